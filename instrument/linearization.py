@@ -1,0 +1,194 @@
+"""Linearization of Eqs. 14-15 about a grip point and the transfer functions (Eqs. 22-42).
+
+With delta u and delta theta3 expanded to first order in delta theta2, delta theta4
+(Eqs. 31-37), the two equations of motion become (Eq. 38)
+
+.. math::
+
+    (a_{22} s^2 + a_{21} s + a_{20})\\,\\delta\\theta_2 + (b_{21} s + b_{20})\\,\\delta\\theta_4 = \\tau_2
+
+    (b_{41} s + b_{40})\\,\\delta\\theta_2 + (a_{42} s^2 + a_{41} s + a_{40})\\,\\delta\\theta_4 = 0
+
+so that W21(s) = delta theta4 / tau2 = -(b41 s + b40) / D(s) with
+D = (a22 s^2 + a21 s + a20)(a42 s^2 + a41 s + a40) - (b21 s + b20)(b41 s + b40) (Eqs. 41-42),
+and the angle-only ratio H(s) = delta theta4 / delta theta2 = -(b41 s + b40) / (a42 s^2 + a41 s + a40).
+The paper writes N(s) = b41 s + b40 and leaves the sign to its convention; here the sign is
+the one that makes W21 the true response of theta4 to tau2 (positive DC gain).
+
+Frequencies ``omega`` in rad/s; magnitudes of W21 in rad/(N m).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .equilibrium import OperatingPoint
+from .kinematics import closure_partials
+from .params import Gripper, KelvinVoigt
+
+__all__ = [
+    "Coefficients",
+    "GeometryTerms",
+    "geometry_terms",
+    "coefficients",
+    "w21",
+    "theta_ratio",
+    "transfer_functions",
+    "state_space",
+    "frequency_response_map",
+]
+
+
+@dataclass(frozen=True)
+class GeometryTerms:
+    """Grip-point geometry that multiplies k and c in the linearized equations.
+
+    ``s2 = sin(theta2~0 - theta3^0)``, ``s4 = sin(theta4~0 - theta3^0)``, ``cos2``, ``cos4``
+    likewise; ``U2, U4`` = d u~/d theta~ (Eqs. 33-34); ``T2, T4`` = d theta3/d theta~
+    (Eqs. 35-36); ``u0`` the deformation at the grip [m]. Fields are floats or arrays.
+    """
+
+    l: object
+    u0: object
+    s2: object
+    s4: object
+    cos2: object
+    cos4: object
+    U2: object
+    U4: object
+    T2: object
+    T4: object
+
+
+def geometry_terms(gripper: Gripper, theta2, theta4) -> GeometryTerms:
+    """Evaluate :class:`GeometryTerms` at the grip rotations (floats or arrays)."""
+    g = gripper
+    th2t = g.theta2_hat + np.asarray(theta2, dtype=float)
+    th4t = g.theta4_hat + np.asarray(theta4, dtype=float)
+    d, l = g.frame_length, g.jaw_length
+    re = d - l * np.cos(th2t) + l * np.cos(th4t)  # Eq. 7
+    im = -l * np.sin(th2t) + l * np.sin(th4t)  # Eq. 8
+    u_t, th3 = np.hypot(re, im), np.arctan2(im, re)  # Eqs. 9-10
+    U2, U4, T2, T4 = closure_partials(th2t, th4t, d, l)  # Eqs. 33-36
+    return GeometryTerms(
+        l=l, u0=u_t - g.rest_length,
+        s2=np.sin(th2t - th3), s4=np.sin(th4t - th3),
+        cos2=np.cos(th2t - th3), cos4=np.cos(th4t - th3),
+        U2=U2, U4=U4, T2=T2, T4=T4,
+    )
+
+
+@dataclass(frozen=True)
+class Coefficients:
+    """a_ij, b_ij of Eq. 38 (floats or arrays broadcast over k, c and the grip point)."""
+
+    a22: object
+    a21: object
+    a20: object
+    b21: object
+    b20: object
+    a42: object
+    a41: object
+    a40: object
+    b41: object
+    b40: object
+
+
+def _coefficients(gt: GeometryTerms, k, c, inertia, k_h, c_h) -> Coefficients:
+    l = gt.l
+    return Coefficients(
+        a22=inertia + 0.0 * k,  # Eq. 37, I2
+        a21=c * l * gt.s2 * gt.U2 + c_h,  # Eq. 37: c l sin(.) du/dth2 + c2
+        a20=k * l * gt.s2 * gt.U2 + k * l * gt.u0 * gt.cos2 * (1.0 - gt.T2) + k_h,  # Eq. 37
+        b21=c * l * gt.s2 * gt.U4,  # Eq. 37
+        b20=k * l * gt.s2 * gt.U4 - k * l * gt.u0 * gt.cos2 * gt.T4,  # Eq. 37
+        a42=inertia + 0.0 * k,  # Eq. 38, I4
+        a41=-c * l * gt.s4 * gt.U4 + c_h,  # Eq. 38: -c l sin(.) du/dth4 + c4
+        a40=-k * l * gt.s4 * gt.U4 - k * l * gt.u0 * gt.cos4 * (1.0 - gt.T4) + k_h,  # Eq. 38
+        b41=-c * l * gt.s4 * gt.U2,  # Eq. 38
+        b40=-k * l * gt.s4 * gt.U2 + k * l * gt.u0 * gt.cos4 * gt.T2,  # Eq. 38
+    )
+
+
+def coefficients(gripper: Gripper, sample: KelvinVoigt, op: OperatingPoint) -> Coefficients:
+    """Closed-form a_ij, b_ij (Eqs. 37-40) at the grip point ``op``."""
+    gt = geometry_terms(gripper, op.theta2, op.theta4)
+    return _coefficients(
+        gt, sample.k, sample.c, gripper.inertia, gripper.hinge_stiffness, gripper.hinge_damping
+    )
+
+
+def _polys(co: Coefficients, s):
+    p2 = (co.a22 * s + co.a21) * s + co.a20
+    p4 = (co.a42 * s + co.a41) * s + co.a40
+    q2 = co.b21 * s + co.b20
+    q4 = co.b41 * s + co.b40
+    return p2, p4, q2, q4
+
+
+def w21(co: Coefficients, omega):
+    """W21(i omega) = delta theta4 / tau2 [rad/(N m)] (Eqs. 41-42), complex."""
+    s = 1j * np.asarray(omega, dtype=float)
+    p2, p4, q2, q4 = _polys(co, s)
+    return -q4 / (p2 * p4 - q2 * q4)  # Eqs. 41-42
+
+
+def theta_ratio(co: Coefficients, omega):
+    """H(i omega) = delta theta4 / delta theta2 [-], from the second row of Eq. 38, complex."""
+    s = 1j * np.asarray(omega, dtype=float)
+    _, p4, _, q4 = _polys(co, s)
+    return -q4 / p4
+
+
+def transfer_functions(gripper: Gripper, sample: KelvinVoigt, op: OperatingPoint):
+    """python-control ``TransferFunction`` objects ``(W21, H)`` at the grip point."""
+    import control
+
+    co = coefficients(gripper, sample, op)
+    p2 = [co.a22, co.a21, co.a20]
+    p4 = [co.a42, co.a41, co.a40]
+    q2 = [co.b21, co.b20]
+    q4 = [co.b41, co.b40]
+    den = np.polysub(np.polymul(p2, p4), np.polymul(q2, q4))  # Eq. 42
+    return control.tf(np.negative(q4), den), control.tf(np.negative(q4), p4)  # Eq. 41
+
+
+def state_space(gripper: Gripper, sample: KelvinVoigt, op: OperatingPoint):
+    """Linearized plant as a python-control ``StateSpace``.
+
+    States ``[dtheta2, dw2, dtheta4, dw4]``, input ``tau2``, outputs ``[dtheta2, dtheta4]``.
+    Built from the same coefficients: M xdd + C xd + K x = [tau2, 0].
+    """
+    import control
+
+    co = coefficients(gripper, sample, op)
+    mass = np.diag([co.a22, co.a42])
+    damp = np.array([[co.a21, co.b21], [co.b41, co.a41]])
+    stiff = np.array([[co.a20, co.b20], [co.b40, co.a40]])
+    minv = np.linalg.inv(mass)
+    a = np.zeros((4, 4))
+    a[0, 1] = a[2, 3] = 1.0
+    a[np.ix_([1, 3], [0, 2])] = -minv @ stiff
+    a[np.ix_([1, 3], [1, 3])] = -minv @ damp
+    b = np.zeros((4, 1))
+    b[[1, 3], 0] = minv @ np.array([1.0, 0.0])
+    cmat = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    return control.ss(a, b, cmat, np.zeros((2, 1)))
+
+
+def frequency_response_map(gripper: Gripper, k, c, omega, theta2, theta4):
+    """Vectorised W21 and H over broadcast arrays of k, c, omega and grip rotations.
+
+    Returns ``(w21, h)`` as complex arrays of the broadcast shape; no Python loop, so a grid
+    of millions of (k, c, omega) points evaluates in well under a second.
+    """
+    gt = geometry_terms(gripper, theta2, theta4)
+    co = _coefficients(
+        gt, np.asarray(k, float), np.asarray(c, float), gripper.inertia,
+        gripper.hinge_stiffness, gripper.hinge_damping,
+    )
+    s = 1j * np.asarray(omega, dtype=float)
+    p2, p4, q2, q4 = _polys(co, s)
+    return -q4 / (p2 * p4 - q2 * q4), -q4 / p4
