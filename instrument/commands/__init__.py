@@ -1,0 +1,1 @@
+"""Command-line subcommands of the instrument library (no web layer needed)."""

@@ -1,0 +1,186 @@
+"""Configuration of one measurement: grip, excitation, regulator, sensing, pacing.
+
+Plain frozen dataclasses with units and documented defaults; the server's request schema
+maps onto them one to one (``server/schemas.py``). ``validate()`` raises ``ValueError``
+naming the field for anything out of range.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Literal
+
+__all__ = [
+    "GripConfig",
+    "ExcitationConfig",
+    "ControllerConfig",
+    "NoiseConfig",
+    "ProtocolConfig",
+    "DEFAULT_FREQUENCIES",
+    "DEFAULT_GRIP_TORQUE",
+]
+
+DEFAULT_GRIP_TORQUE = -2e-9  # [N m], the paper's grip torque (reference values of MODEL.md)
+DEFAULT_FREQUENCIES = (2.0, 5.0, 10.0, 20.0)  # [rad/s]
+
+
+def _finite(name: str, value: float) -> None:
+    if not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+
+
+@dataclass(frozen=True)
+class GripConfig:
+    """How the sample is gripped before the measurement.
+
+    Give at most one target:
+    - ``theta4_ref`` [rad]: the paper's PID on theta4 goes straight to this angle;
+    - ``tau2`` [N m]: a torque ramp to this grip torque, then the PID holds the theta4 it
+      reached (the paper's quasi-static manual grip, made automatic);
+    - neither: ``tau2`` = -2e-9 N m (the default, good for k from 1e-3 to 1 N/m: compression
+      strain from 0.4 % to 6 %).
+    ``ramp_time`` [s] is the duration of the torque ramp; ``settle_tolerance`` [rad] the
+    theta4 band the grip must stay in, over ``settle_window`` [s], to count as settled;
+    ``timeout`` [s] the longest the grip may take.
+    """
+
+    theta4_ref: float | None = None
+    tau2: float | None = None
+    ramp_time: float = 1.0
+    settle_tolerance: float = 2e-6
+    settle_window: float = 0.5
+    timeout: float = 60.0
+
+    def validate(self) -> None:
+        if self.theta4_ref is not None and self.tau2 is not None:
+            raise ValueError("grip: give theta4_ref or tau2, not both")
+        if self.theta4_ref is not None:
+            _finite("grip.theta4_ref", self.theta4_ref)
+            if self.theta4_ref >= 0:
+                raise ValueError("grip.theta4_ref must be < 0: compression pushes jaw 4 open")
+        if self.tau2 is not None:
+            _finite("grip.tau2", self.tau2)
+            if self.tau2 >= 0:
+                raise ValueError("grip.tau2 must be < 0: comb drive 2 only closes jaw 2")
+        for name in ("ramp_time", "settle_tolerance", "settle_window", "timeout"):
+            v = getattr(self, name)
+            _finite(f"grip.{name}", v)
+            if v <= 0:
+                raise ValueError(f"grip.{name} must be > 0")
+
+    @property
+    def grip_torque(self) -> float:
+        """Torque target of the ramp when no theta4_ref is given [N m]."""
+        return DEFAULT_GRIP_TORQUE if self.tau2 is None else self.tau2
+
+
+@dataclass(frozen=True)
+class ExcitationConfig:
+    """The sinusoidal excitation (paper, Section 5.2, Eq. 43-46).
+
+    mode ``"torque"``: tau2 = tau2^0 + eps sin(omega t), eps = ``amplitude`` * |tau2^0|;
+    mode ``"reference"``: theta4_ref = theta4^0 + alpha sin(omega t), alpha = ``amplitude`` *
+    |theta4^0|, in closed loop. ``frequencies`` [rad/s]; None lets the protocol choose them
+    from the measured stiffness (see :mod:`instrument.session`). ``periods``: whole periods
+    acquired per frequency; ``settle_periods``: the least number of periods waited before
+    acquiring (more if the response has not yet converged); ``max_settle_periods`` the most.
+    """
+
+    mode: Literal["torque", "reference"] = "torque"
+    amplitude: float = 0.2
+    frequencies: tuple[float, ...] | None = DEFAULT_FREQUENCIES
+    periods: int = 20
+    settle_periods: int = 5
+    max_settle_periods: int = 60
+
+    def validate(self, rate_hz: float = 10_000.0) -> None:
+        if self.mode not in ("torque", "reference"):
+            raise ValueError(f"excitation.mode must be 'torque' or 'reference', got {self.mode!r}")
+        _finite("excitation.amplitude", self.amplitude)
+        if not 0 < self.amplitude < 1:
+            raise ValueError(
+                "excitation.amplitude must be in (0, 1): a larger one would reverse the "
+                "one-sided comb-drive torque"
+            )
+        if self.frequencies is not None:
+            if len(self.frequencies) == 0:
+                raise ValueError("excitation.frequencies must not be empty")
+            nyquist_safe = 2 * math.pi * rate_hz / 20  # at least 20 samples per period
+            for w in self.frequencies:
+                _finite("excitation.frequencies", w)
+                if w <= 0:
+                    raise ValueError("excitation.frequencies must be > 0 rad/s")
+                if w > nyquist_safe:
+                    raise ValueError(
+                        f"excitation.frequencies: {w} rad/s is above {nyquist_safe:.0f} rad/s, "
+                        f"the highest the {rate_hz:.0f} Hz controller samples 20 times a period"
+                    )
+        for name in ("periods", "settle_periods", "max_settle_periods"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"excitation.{name} must be a positive integer")
+        if self.max_settle_periods < self.settle_periods:
+            raise ValueError("excitation.max_settle_periods must be >= settle_periods")
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    """The device's regulator and loop rate. ``ki=None`` asks the PID advisor for gains."""
+
+    ki: float | None = None  # [N m/(rad s)]
+    kp: float = 0.0  # [N m/rad]
+    kd: float = 0.0  # [N m s/rad]
+    rate_hz: float = 10_000.0  # [Hz]
+
+    def validate(self) -> None:
+        for name in ("kp", "kd", "rate_hz"):
+            _finite(f"controller.{name}", getattr(self, name))
+        if self.ki is not None:
+            _finite("controller.ki", self.ki)
+            if self.ki <= 0:
+                raise ValueError("controller.ki must be > 0 (integral action holds the grip)")
+        if self.kp < 0 or self.kd < 0:
+            raise ValueError("controller.kp and controller.kd must be >= 0")
+        if not 100 <= self.rate_hz <= 1e6:
+            raise ValueError("controller.rate_hz must be between 100 and 1e6 Hz")
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """Capacitive angle readout: white noise per sample and resolution, in angle units.
+
+    ``angle_std`` [rad] per sample (1e-6 rad at 10 kHz is about 7 aF rms with the default comb
+    geometry); ``resolution`` [rad], the readout's quantisation step (0: none).
+    """
+
+    angle_std: float = 1e-6
+    resolution: float = 0.0
+
+    def validate(self) -> None:
+        for name in ("angle_std", "resolution"):
+            v = getattr(self, name)
+            _finite(f"noise.{name}", v)
+            if v < 0:
+                raise ValueError(f"noise.{name} must be >= 0")
+
+
+@dataclass(frozen=True)
+class ProtocolConfig:
+    """Everything the measurement sequence needs besides the gripper itself."""
+
+    grip: GripConfig = field(default_factory=GripConfig)
+    excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    block_seconds: float = 0.05  # [s] of samples per read (frames and abort granularity)
+
+    def validate(self) -> None:
+        self.grip.validate()
+        self.controller.validate()
+        self.excitation.validate(self.controller.rate_hz)
+        _finite("block_seconds", self.block_seconds)
+        if not 0 < self.block_seconds <= 1:
+            raise ValueError("block_seconds must be in (0, 1]")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
