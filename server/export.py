@@ -1,0 +1,372 @@
+"""Export of a session's raw traces and result: CSV, JSON and HDF5, with their metadata.
+
+Every format carries the same three things: the traces (one column per signal, in the
+order of :data:`COLUMNS`), the unit of every column, and the session's metadata (its
+configuration with the seed and the software version, so the run can be replayed, and its
+result). The writers are pure functions of the session's public dict (as served by
+``GET /api/sessions/{id}``) and a mapping of column name to 1-D numpy array; the readers
+invert them, so a file written here parses back to the same numbers.
+
+- CSV: a ``#``-commented header (``# key: value`` lines, the structured values as JSON),
+  then a header row and one row per sample. ``numpy.genfromtxt(..., comments="#")`` and
+  ``pandas.read_csv(..., comment="#")`` read it.
+- JSON: ``{"metadata": {...}, "columns": [...], "data": {column: [values]}}``; non-finite
+  numbers become ``null``.
+- HDF5 (the field's convention for long traces): one dataset per column under ``/traces``
+  with a ``units`` attribute, gzip-compressed in chunks; the metadata as JSON string
+  attributes of the root group (``session``, ``config``, ``result``, ``units``).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from importlib import metadata as _metadata
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "COLUMNS",
+    "UNITS",
+    "FORMATS",
+    "MEDIA_TYPES",
+    "Traces",
+    "software_version",
+    "session_metadata",
+    "traces_csv",
+    "traces_json",
+    "traces_hdf5",
+    "export",
+    "read_csv",
+    "read_json",
+    "read_hdf5",
+    "read",
+]
+
+# Columns of the raw traces, in file order (API.md: t, theta2, theta4, tau2, v2, v4, phase).
+COLUMNS = ("t", "theta2", "theta4", "tau2", "v2", "v4", "phase")
+
+# Unit of every column ("-" for the phase label: grip, stiffness, excitation, ...).
+UNITS = {
+    "t": "s",
+    "theta2": "rad",
+    "theta4": "rad",
+    "tau2": "N*m",
+    "v2": "V",
+    "v4": "V",
+    "phase": "-",
+}
+
+MEDIA_TYPES = {
+    "csv": "text/csv; charset=utf-8",
+    "json": "application/json",
+    "hdf5": "application/x-hdf5",
+}
+FORMATS = tuple(MEDIA_TYPES)
+
+FORMAT_NAME = "mems-tweezers-traces"  # identifies the files written here
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Traces:
+    """A session's traces read back from a file.
+
+    ``metadata``: the dict written by :func:`session_metadata` (``units``, ``config``,
+    ``result``, ``session``, ``software_version``); ``columns``: column names in file order;
+    ``data``: column name to 1-D array (float64, the ``phase`` column as str).
+    """
+
+    metadata: dict
+    columns: tuple[str, ...]
+    data: dict[str, np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.data[self.columns[0]]) if self.columns else 0
+
+
+def software_version() -> str:
+    """The installed package's version, or ``"unknown"`` from a bare checkout."""
+    try:
+        return _metadata.version("mems-tweezers")
+    except _metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def _finite_or_none(obj: Any) -> Any:
+    """A copy of a JSON-like value with NaN/inf replaced by None (strict JSON has neither)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite_or_none(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return _finite_or_none(obj.item())
+    return obj
+
+
+def _dumps(obj: Any) -> str:
+    return json.dumps(_finite_or_none(obj), allow_nan=False, default=str, separators=(",", ":"))
+
+
+def session_metadata(session: Mapping[str, Any]) -> dict:
+    """The metadata block written into every export.
+
+    Parameters
+    ----------
+    session : mapping
+        The session's public dict (``id``, ``name``, ``status``, ``created_at``,
+        ``finished_at``, ``config``, ``result``, ...). Unknown keys are kept under
+        ``session``.
+
+    Returns
+    -------
+    dict
+        ``format``, ``format_version``, ``software_version`` (the config's own if it records
+        one, else the installed package's), ``seed``, ``units``, ``config``, ``result`` and
+        ``session`` (the remaining public fields: id, name, status, timestamps).
+    """
+    session = dict(session)
+    config = session.pop("config", None) or {}
+    result = session.pop("result", None)
+    version = config.get("software_version") if isinstance(config, Mapping) else None
+    seed = config.get("seed") if isinstance(config, Mapping) else None
+    return _finite_or_none(
+        {
+            "format": FORMAT_NAME,
+            "format_version": FORMAT_VERSION,
+            "software_version": version or session.get("software_version") or software_version(),
+            "seed": seed,
+            "units": dict(UNITS),
+            "config": config,
+            "result": result,
+            "session": session,
+        }
+    )
+
+
+def _columns(traces: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """Validate the traces: the known columns (in order) then any extra, all the same length."""
+    names = [c for c in COLUMNS if c in traces] + [c for c in traces if c not in COLUMNS]
+    out: dict[str, np.ndarray] = {}
+    for name in names:
+        arr = np.asarray(traces[name])
+        if arr.ndim != 1:
+            raise ValueError(f"trace column {name!r} must be 1-D, got shape {arr.shape}")
+        if arr.dtype.kind in "OSU":
+            arr = arr.astype(str)
+        else:
+            arr = arr.astype(np.float64)
+        out[name] = arr
+    lengths = {len(a) for a in out.values()}
+    if len(lengths) > 1:
+        raise ValueError(f"trace columns differ in length: { {k: len(v) for k, v in out.items()} }")
+    return out
+
+
+def _unit(name: str) -> str:
+    return UNITS.get(name, "")
+
+
+# -- CSV -----------------------------------------------------------------------------------
+
+
+def traces_csv(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
+    """The traces as CSV with a ``#``-commented metadata header.
+
+    Parameters
+    ----------
+    session : mapping
+        The session's public dict (see :func:`session_metadata`).
+    traces : mapping of str to array_like
+        Column name to 1-D array; the columns of :data:`COLUMNS` first, in that order.
+
+    Returns
+    -------
+    bytes
+        UTF-8 text: ``# key: value`` lines (``units``, ``config``, ``result`` and
+        ``session`` as one-line JSON), a header row, then one row per sample. Floats are
+        written as the shortest text that reads back to the same double.
+    """
+    cols = _columns(traces)
+    meta = session_metadata(session)
+    out = io.StringIO()
+    out.write(f"# {FORMAT_NAME} v{FORMAT_VERSION}: raw traces of one measurement session\n")
+    out.write(f"# software_version: {meta['software_version']}\n")
+    out.write(f"# seed: {_dumps(meta['seed'])}\n")
+    out.write("# columns: " + ", ".join(f"{c} [{_unit(c)}]" for c in cols) + "\n")
+    for key in ("units", "config", "result", "session"):
+        out.write(f"# {key}: {_dumps(meta[key])}\n")
+    out.write(",".join(cols) + "\n")
+    n = len(next(iter(cols.values()))) if cols else 0
+    if n:
+        # repr of a Python float is the shortest text that reads back to the same double
+        text = [list(map(repr, a.tolist())) if a.dtype.kind == "f" else a.tolist()
+                for a in cols.values()]
+        out.write("\n".join(map(",".join, zip(*text, strict=True))))
+        out.write("\n")
+    return out.getvalue().encode("utf-8")
+
+
+def read_csv(content: bytes | str) -> Traces:
+    """Parse a CSV written by :func:`traces_csv` back into :class:`Traces`."""
+    text = content.decode("utf-8") if isinstance(content, bytes) else content
+    lines = text.splitlines()
+    meta: dict[str, Any] = {}
+    i = 0
+    while i < len(lines) and lines[i].startswith("#"):
+        body = lines[i][1:].strip()
+        key, sep, value = body.partition(": ")
+        if sep and key in ("units", "config", "result", "session", "seed"):
+            meta[key] = json.loads(value)
+        elif sep and key == "software_version":
+            meta[key] = value
+        i += 1
+    if i >= len(lines):
+        raise ValueError("CSV has no header row")
+    columns = tuple(lines[i].split(","))
+    body = lines[i + 1 :]
+    data: dict[str, np.ndarray] = {}
+    for j, name in enumerate(columns):
+        dtype = str if name == "phase" else np.float64
+        values = np.loadtxt(body, delimiter=",", usecols=[j], dtype=dtype, ndmin=1)
+        data[name] = values
+    return Traces(meta, columns, data)
+
+
+# -- JSON ----------------------------------------------------------------------------------
+
+
+def traces_json(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
+    """The traces as one JSON document.
+
+    Returns
+    -------
+    bytes
+        ``{"metadata": {...}, "columns": [...], "data": {column: [values]}}`` (UTF-8,
+        strict JSON: non-finite samples become ``null``).
+    """
+    cols = _columns(traces)
+    doc = {
+        "metadata": session_metadata(session),
+        "columns": list(cols),
+        "data": {
+            name: (a.tolist() if a.dtype.kind != "f" else _float_list(a)) for name, a in cols.items()
+        },
+    }
+    return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8")
+
+
+def _float_list(a: np.ndarray) -> list:
+    values = a.tolist()
+    if not np.isfinite(a).all():
+        values = [v if math.isfinite(v) else None for v in values]
+    return values
+
+
+def read_json(content: bytes | str) -> Traces:
+    """Parse a JSON document written by :func:`traces_json` back into :class:`Traces`."""
+    doc = json.loads(content)
+    columns = tuple(doc["columns"])
+    data: dict[str, np.ndarray] = {}
+    for name in columns:
+        values = doc["data"][name]
+        if name == "phase":
+            data[name] = np.array(values, dtype=str)
+        else:
+            data[name] = np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+    return Traces(doc["metadata"], columns, data)
+
+
+# -- HDF5 ----------------------------------------------------------------------------------
+
+_CHUNK = 65_536  # samples per HDF5 chunk (6.5 s at 10 kHz; 512 kB of float64)
+
+
+def traces_hdf5(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
+    """The traces as an HDF5 file (returned as bytes).
+
+    Layout: ``/traces/<column>`` datasets (float64, the phase as fixed-length ASCII) with a
+    ``units`` attribute, gzip level 4 with shuffle in chunks of :data:`_CHUNK` samples; the
+    root group's attributes ``format``, ``format_version``, ``software_version``, ``seed``,
+    and ``units``, ``config``, ``result``, ``session`` as JSON strings.
+    """
+    import h5py  # imported here: only the HDF5 export needs it
+
+    cols = _columns(traces)
+    meta = session_metadata(session)
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        f.attrs["format"] = meta["format"]
+        f.attrs["format_version"] = meta["format_version"]
+        f.attrs["software_version"] = meta["software_version"]
+        f.attrs["seed"] = _dumps(meta["seed"])
+        for key in ("units", "config", "result", "session"):
+            f.attrs[key] = _dumps(meta[key])
+        group = f.create_group("traces")
+        group.attrs["columns"] = _dumps(list(cols))
+        for name, a in cols.items():
+            if a.dtype.kind == "U":
+                a = np.char.encode(a, "ascii") if len(a) else np.zeros(0, dtype="S1")
+            kwargs = {}
+            if len(a):
+                kwargs = dict(chunks=(min(len(a), _CHUNK),), compression="gzip",
+                              compression_opts=4, shuffle=True)
+            ds = group.create_dataset(name, data=a, **kwargs)
+            ds.attrs["units"] = _unit(name)
+    return buf.getvalue()
+
+
+def read_hdf5(content: bytes) -> Traces:
+    """Parse an HDF5 file written by :func:`traces_hdf5` back into :class:`Traces`."""
+    import h5py
+
+    with h5py.File(io.BytesIO(content), "r") as f:
+        meta: dict[str, Any] = {
+            "format": str(f.attrs["format"]),
+            "format_version": int(f.attrs["format_version"]),
+            "software_version": str(f.attrs["software_version"]),
+            "seed": json.loads(f.attrs["seed"]),
+        }
+        for key in ("units", "config", "result", "session"):
+            meta[key] = json.loads(f.attrs[key])
+        group = f["traces"]
+        columns = tuple(json.loads(group.attrs["columns"]))
+        data: dict[str, np.ndarray] = {}
+        for name in columns:
+            raw = group[name][()]
+            data[name] = raw.astype(str) if raw.dtype.kind == "S" else np.asarray(raw, np.float64)
+    return Traces(meta, columns, data)
+
+
+# -- dispatch ------------------------------------------------------------------------------
+
+_WRITERS = {"csv": traces_csv, "json": traces_json, "hdf5": traces_hdf5}
+_READERS = {"csv": read_csv, "json": read_json, "hdf5": read_hdf5}
+
+
+def export(
+    session: Mapping[str, Any], traces: Mapping[str, Any], format: str = "csv"
+) -> tuple[bytes, str]:
+    """Write the traces in ``format`` (one of :data:`FORMATS`); return (content, media type).
+
+    Raises
+    ------
+    ValueError
+        For an unknown format.
+    """
+    if format not in _WRITERS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+    return _WRITERS[format](session, traces), MEDIA_TYPES[format]
+
+
+def read(content: bytes, format: str) -> Traces:
+    """Parse an export of ``format`` back into :class:`Traces`."""
+    if format not in _READERS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+    return _READERS[format](content)
