@@ -59,11 +59,15 @@ def _check_finite(**values: float) -> None:
             raise ValueError(f"{name} must be a finite number, got {v!r}")
 
 
-def _check_grip(gripper: Gripper, u: float, name: str) -> None:
-    if -u >= gripper.rest_length:
+def _check_grip(gripper: Gripper, u: float, th3: float, name: str) -> None:
+    # A closing grip compresses the sample (u <= 0); the tips have crossed when BC has turned by
+    # more than 90 degrees from its rest direction or the "compression" became a tension.
+    crossed = u > 0 or math.cos(th3 - _geometry(gripper, 0.0, 0.0)[3]) <= 0.0
+    if -u >= gripper.rest_length or crossed:
         raise ValueError(
             f"{name}: the grip would close the gap beyond the sample "
-            f"(compression {-u:.3e} m >= rest length {gripper.rest_length:.3e} m)"
+            f"(compression {-u:.3e} m, rest length {gripper.rest_length:.3e} m, "
+            f"jaw tips crossed: {crossed})"
         )
 
 
@@ -117,6 +121,11 @@ def equilibrium_for_theta4(gripper: Gripper, sample: KelvinVoigt, theta4: float)
     g = gripper
     if sample.k <= 0:
         raise ValueError("sample.k must be > 0 to hold a grip")
+    if theta4 > 0:
+        raise ValueError(
+            "theta4 must be <= 0: a grip pushes jaw 4 open, and holding it closed would need "
+            "tau2 > 0, which comb drive 2 cannot produce"
+        )
     if theta4 == 0:
         return OperatingPoint(0.0, 0.0, float(_geometry(g, 0.0, 0.0)[3]), 0.0, 0.0)
 
@@ -132,7 +141,7 @@ def equilibrium_for_theta4(gripper: Gripper, sample: KelvinVoigt, theta4: float)
     except ValueError as exc:
         raise ValueError(f"theta4 = {theta4!r} rad cannot be reached by any grip") from exc
     _, _, u, th3 = _geometry(g, theta2, theta4)
-    _check_grip(g, u, "theta4")
+    _check_grip(g, u, th3, "theta4")
     tau2 = float(torque_from_angles(g, sample.k, theta2, theta4))
     return OperatingPoint(float(theta2), float(theta4), float(th3), float(u), tau2)
 
@@ -168,5 +177,5 @@ def equilibrium_for_torque(gripper: Gripper, sample: KelvinVoigt, tau2: float) -
         raise ValueError(f"no grip equilibrium found for tau2 = {tau2!r} N m")
     theta2, theta4 = (float(v) for v in z)
     _, _, u, th3 = _geometry(g, theta2, theta4)
-    _check_grip(g, u, "tau2")
+    _check_grip(g, u, th3, "tau2")
     return OperatingPoint(theta2, theta4, float(th3), float(u), float(tau2))
