@@ -172,12 +172,16 @@ class ProtocolConfig:
     grip: GripConfig = field(default_factory=GripConfig)
     excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    static_time: float = 2.0  # [s] of the held grip averaged for the stiffness (block A)
     block_seconds: float = 0.05  # [s] of samples per read (frames and abort granularity)
 
     def validate(self) -> None:
         self.grip.validate()
         self.controller.validate()
         self.excitation.validate(self.controller.rate_hz)
+        _finite("static_time", self.static_time)
+        if not 0.01 <= self.static_time <= 600:
+            raise ValueError("static_time must be between 0.01 and 600 s")
         _finite("block_seconds", self.block_seconds)
         if not 0 < self.block_seconds <= 1:
             raise ValueError("block_seconds must be in (0, 1]")

@@ -16,6 +16,7 @@ python-control's ``NonlinearIOSystem``.
 from __future__ import annotations
 
 import numpy as np
+from numba.extending import register_jitable
 
 from .kinematics import closure
 from .params import Gripper, KelvinVoigt
@@ -44,6 +45,7 @@ def plant_vector(gripper: Gripper, sample: KelvinVoigt) -> np.ndarray:
     )
 
 
+@register_jitable
 def rhs(t, x, u, p):
     """State derivative dx/dt of the nonlinear plant (Eqs. 13-15).
 

@@ -14,10 +14,12 @@ simulator uses the same code), so it takes plain numbers rather than parameter o
 from __future__ import annotations
 
 import numpy as np
+from numba.extending import register_jitable
 
 __all__ = ["closure", "closure_partials", "deformation_rate", "sample_state"]
 
 
+@register_jitable
 def closure(th2t, th4t, d, l):
     """Sample length and inclination from the absolute jaw angles (Eqs. 6-10).
 
@@ -38,6 +40,7 @@ def closure(th2t, th4t, d, l):
     return np.sqrt(re * re + im * im), np.arctan2(im, re)  # Eqs. 9-10
 
 
+@register_jitable
 def closure_partials(th2t, th4t, d, l):
     """First derivatives of u_tilde and theta3 with respect to the absolute jaw angles.
 
@@ -56,6 +59,7 @@ def closure_partials(th2t, th4t, d, l):
     return du_d2, du_d4, dth3_d2, dth3_d4
 
 
+@register_jitable
 def deformation_rate(th2t, th4t, theta3, w2, w4, l):
     """Sample deformation rate du/dt from the jaw angular rates (Eq. 13) [m/s]."""
     return w2 * l * np.sin(th2t - theta3) - w4 * l * np.sin(th4t - theta3)  # Eq. 13

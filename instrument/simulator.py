@@ -1,0 +1,396 @@
+"""The simulated gripper: the nonlinear plant under the device's digital real-time loop.
+
+Between two samples of the loop (default 10 kHz) the comb-drive voltages are held (zero-order
+hold) and the plant of Eqs. 13-15 is integrated exactly for its local linearization and to
+second order in its nonlinearity by the exponential Euler (exponential Rosenbrock) step
+
+.. math::  x_{n+1} = x_n + h\\,\\varphi_1(hA)\\, f(x_n, u_n), \\qquad \\varphi_1(z) = (e^z - 1)/z
+
+where ``f`` is the exact nonlinear right-hand side (:func:`instrument.dynamics.rhs`) and ``A``
+its Jacobian, refreshed whenever the jaws have moved by more than ``JACOBIAN_REFRESH_RAD``.
+The step is exact for a linear plant and stable whatever the stiffness (the sample's damping
+against the jaws' inertia gives eigenvalues down to -1e10 1/s, an explicit integrator would
+need 1e6 times more steps). The whole loop (sensing noise and resolution, the PID of
+:func:`instrument.controller.pid_step`, the square-root pre-distortion of the drive voltage,
+its limit and DAC quantisation, the interlocks) runs compiled by numba.
+
+Every run is replayable: the sensor noise comes from the ``rng`` passed in, time is the
+sample counter, and the wall clock (``clock``, ``sleep``) is used for ``realtime`` pacing only.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from typing import Literal
+
+import numba
+import numpy as np
+
+from .config import NoiseConfig
+from .controller import pid_step
+from .dynamics import P_D, P_L, P_TH2HAT, P_TH4HAT, P_UHAT, plant_vector, rhs
+from .gripper import DeviceInfo, Drive, InterlockTripped, RegulatorSettings, SampleBlock
+from .kinematics import closure
+from .params import DEFAULT_GRIPPER, Gripper, KelvinVoigt
+
+__all__ = ["SimulatedGripper", "DAC_BITS", "JACOBIAN_REFRESH_RAD"]
+
+DAC_BITS = 20  # resolution of the high-voltage drivers' DACs over [0, max_voltage]
+JACOBIAN_REFRESH_RAD = 2e-5  # re-linearize when a jaw moved this much [rad]
+JACOBIAN_REFRESH_STEPS = 4096  # ... or after this many steps
+TAYLOR_ORDER = 12  # of exp and phi1 after scaling to norm <= 1/2
+
+MODE_OFF, MODE_TORQUE, MODE_REGULATE = 0, 1, 2
+_MODES = {"off": MODE_OFF, "torque": MODE_TORQUE, "regulate": MODE_REGULATE}
+
+TRIP_NONE, TRIP_VOLTAGE, TRIP_ANGLE, TRIP_STRAIN, TRIP_SATURATION = range(5)
+
+# Layout of the loop's persistent state vector.
+S_X = 0  # 4 entries: theta2, w2, theta4, w4
+S_INTEG, S_DFILT, S_PREV, S_SATTIME, S_TAU, S_MEAS4, S_XREF2, S_XREF4, S_AGE, S_TRIPVAL = range(
+    4, 14
+)
+N_STATE = 14
+# Drive vector: mode, offset, amplitude, omega, t0, ramp_from, ramp_time.
+D_MODE, D_OFFSET, D_AMP, D_OMEGA, D_T0, D_FROM, D_RAMP = range(7)
+# Limits vector: K_T, v_max, v_lsb, max angle, max strain, saturation timeout, resolution, h.
+L_KT, L_VMAX, L_VLSB, L_ANGLE, L_STRAIN, L_SATT, L_RES, L_H = range(8)
+
+
+@numba.njit(cache=True)
+def _phi1(x):
+    """phi1(X) = X^-1 (e^X - I) for a small square matrix, by scaling and squaring."""
+    m = x.shape[0]
+    norm = 0.0
+    for i in range(m):
+        row = 0.0
+        for j in range(m):
+            row += abs(x[i, j])
+        norm = max(norm, row)
+    s = 0
+    if norm > 0.5:
+        s = int(math.ceil(math.log2(norm / 0.5)))
+    y = x / (2.0**s)
+    eye = np.eye(m)
+    e = eye.copy()
+    p = eye.copy()
+    term = eye.copy()
+    for k in range(1, TAYLOR_ORDER + 1):
+        term = term @ y / k  # Y^k / k!
+        e += term
+        p += term / (k + 1)  # Y^k / (k+1)!
+    for _ in range(s):
+        p = 0.5 * p @ (e + eye)  # phi1(2Y) = phi1(Y) (e^Y + I) / 2
+        e = e @ e
+    return p
+
+
+@numba.njit(cache=True)
+def _step_matrix(x, u, p, h):
+    """h phi1(h A) with A the Jacobian of rhs at (x, u) by central differences."""
+    jac = np.empty((4, 4))
+    scale = np.array([1e-8, 1e-4, 1e-8, 1e-4])
+    for j in range(4):
+        xp = x.copy()
+        xm = x.copy()
+        xp[j] += scale[j]
+        xm[j] -= scale[j]
+        fp = rhs(0.0, xp, u, p)
+        fm = rhs(0.0, xm, u, p)
+        for i in range(4):
+            jac[i, j] = (fp[i] - fm[i]) / (2.0 * scale[j])
+    return h * _phi1(h * jac)
+
+
+@numba.njit(cache=True)
+def _waveform(dv, t):
+    """The drive's target at time t: ramped offset plus sine (see instrument.gripper.Drive)."""
+    dt = t - dv[D_T0]
+    base = dv[D_OFFSET]
+    if dv[D_RAMP] > 0.0 and dt < dv[D_RAMP]:
+        base = dv[D_FROM] + (dv[D_OFFSET] - dv[D_FROM]) * max(dt, 0.0) / dv[D_RAMP]
+    return base + dv[D_AMP] * math.sin(dv[D_OMEGA] * dt)
+
+
+@numba.njit(cache=True)
+def _run(n0, n, st, phi, p, dv, ctrl, lim, noise, out):
+    """Advance the device loop by n samples from sample index n0.
+
+    Fills ``out[:, :count]`` with (t, theta2, theta4, tau2, v2, v4) and returns
+    ``(count, trip_code)``; on a trip the drive is switched off and the loop stops.
+    """
+    h = lim[L_H]
+    kt = lim[L_KT]
+    vmax = lim[L_VMAX]
+    vlsb = lim[L_VLSB]
+    res = lim[L_RES]
+    tau_min = -kt * vmax * vmax
+    x = st[0:4].copy()
+    u = np.zeros(2)
+    for i in range(n):
+        t = (n0 + i) * h
+        # Capacitive readout: noise and resolution of the converter, in angle units.
+        m2 = x[0] + noise[0, i]
+        m4 = x[2] + noise[1, i]
+        if res > 0.0:
+            m2 = res * math.floor(m2 / res + 0.5)
+            m4 = res * math.floor(m4 / res + 0.5)
+        mode = int(dv[D_MODE])
+        trip = TRIP_NONE
+        tau = 0.0
+        if mode == MODE_TORQUE:
+            tau = _waveform(dv, t)
+            if tau < tau_min:
+                trip = TRIP_VOLTAGE
+                st[S_TRIPVAL] = math.sqrt(-tau / kt)
+            tau = min(tau, 0.0)  # a comb drive only pulls
+        elif mode == MODE_REGULATE:
+            ref = _waveform(dv, t)
+            tau, st[S_INTEG], st[S_DFILT], sat = pid_step(
+                ref, m4, st[S_INTEG], st[S_DFILT], st[S_PREV],
+                ctrl[0], ctrl[1], ctrl[2], ctrl[3], h, tau_min,
+            )
+            st[S_SATTIME] = st[S_SATTIME] + h if sat == -1 else 0.0
+            if st[S_SATTIME] > lim[L_SATT]:
+                trip = TRIP_SATURATION
+                st[S_TRIPVAL] = st[S_SATTIME]
+        st[S_PREV] = m4
+        # Interlocks on what the device measures.
+        if max(abs(m2), abs(m4)) > lim[L_ANGLE]:
+            trip = TRIP_ANGLE
+            st[S_TRIPVAL] = max(abs(m2), abs(m4))
+        u_t, _ = closure(p[P_TH2HAT] + m2, p[P_TH4HAT] + m4, p[P_D], p[P_L])
+        strain = (p[P_UHAT] - u_t) / p[P_UHAT]
+        if strain > lim[L_STRAIN]:
+            trip = TRIP_STRAIN
+            st[S_TRIPVAL] = strain
+        # Driver: pre-distorted voltage v = sqrt(|tau| / K_T), limited and quantised.
+        v2 = 0.0
+        if trip == TRIP_NONE:
+            v2 = min(math.sqrt(-tau / kt), vmax)
+            if vlsb > 0.0:
+                v2 = vlsb * math.floor(v2 / vlsb + 0.5)
+        tau_applied = -kt * v2 * v2  # Eq. 16, tau2 = -T2
+        out[0, i] = t
+        out[1, i] = m2
+        out[2, i] = m4
+        out[3, i] = tau_applied
+        out[4, i] = v2
+        out[5, i] = 0.0
+        st[S_TAU] = tau_applied
+        st[S_MEAS4] = m4
+        if trip != TRIP_NONE:
+            dv[D_MODE] = MODE_OFF
+        # Plant over one sample with the voltage held (exponential Euler).
+        u[0] = tau_applied
+        st[S_AGE] += 1.0
+        if (
+            abs(x[0] - st[S_XREF2]) > JACOBIAN_REFRESH_RAD
+            or abs(x[2] - st[S_XREF4]) > JACOBIAN_REFRESH_RAD
+            or st[S_AGE] > JACOBIAN_REFRESH_STEPS
+        ):
+            phi[:, :] = _step_matrix(x, u, p, h)
+            st[S_XREF2] = x[0]
+            st[S_XREF4] = x[2]
+            st[S_AGE] = 0.0
+        x = x + phi @ rhs(t, x, u, p)
+        if trip != TRIP_NONE:
+            st[0:4] = x
+            return i + 1, trip
+    st[0:4] = x
+    return n, TRIP_NONE
+
+
+class SimulatedGripper:
+    """A faithful simulation of the tweezers behind the :class:`~instrument.gripper.Gripper`
+    protocol.
+
+    Parameters
+    ----------
+    sample : KelvinVoigt
+        The virtual sample between the jaws (unstressed at theta2 = theta4 = 0).
+    params : Gripper
+        Device parameters (Table 1, comb geometry, interlock limits).
+    rate_hz : float
+        Rate of the device's real-time loop [Hz].
+    noise : NoiseConfig or None
+        Angle readout noise and resolution; None is an ideal device: no readout noise and
+        no quantisation of the drive voltages either.
+    rng : numpy.random.Generator
+        Source of the sensor noise (seeded: the same seed replays the same run).
+    pace : "fast" or "realtime"
+        ``realtime`` makes :meth:`read` return no earlier than the samples would exist.
+    clock, sleep : callables
+        Wall clock [s] and sleep, used only for ``realtime`` pacing.
+    dac_bits : int
+        Resolution of the drive-voltage DACs (0: ideal). With an integral regulator holding
+        the grip, a coarse DAC makes the loop hunt between two codes and ring the jaws'
+        lightly damped common mode: 16 bits over 120 V gives ~1e-5 rad, 20 bits ~1e-6 rad.
+    """
+
+    def __init__(
+        self,
+        sample: KelvinVoigt,
+        *,
+        params: Gripper = DEFAULT_GRIPPER,
+        rate_hz: float = 10_000.0,
+        noise: NoiseConfig | None = NoiseConfig(),
+        rng: np.random.Generator | None = None,
+        pace: Literal["fast", "realtime"] = "fast",
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], None] = time.sleep,
+        dac_bits: int = DAC_BITS,
+    ):
+        if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
+        if pace not in ("fast", "realtime"):
+            raise ValueError(f"pace must be 'fast' or 'realtime', got {pace!r}")
+        if noise is not None:
+            noise.validate()
+        self._params = params
+        self._rate = float(rate_hz)
+        self._h = 1.0 / self._rate
+        self._noise = noise
+        self._rng = rng if rng is not None else np.random.default_rng(0)
+        self._pace = pace
+        self._clock = clock
+        self._sleep = sleep
+        lim = params.limits
+        self._lim = np.array([
+            params.comb.torque_constant, lim.max_voltage,
+            lim.max_voltage / (2**dac_bits - 1) if dac_bits > 0 and noise is not None else 0.0,
+            lim.max_jaw_angle, lim.max_compression_strain, lim.saturation_timeout,
+            noise.resolution if noise is not None else 0.0, self._h,
+        ])
+        self._p = plant_vector(params, sample)
+        self._sample = sample
+        self._st = np.zeros(N_STATE)
+        self._st[S_XREF2] = self._st[S_XREF4] = math.inf  # force a first linearization
+        self._phi = np.zeros((4, 4))
+        self._dv = np.zeros(7)
+        self._ctrl = np.zeros(4)
+        self.configure(RegulatorSettings())
+        self._n = 0
+        self._trip: str | None = None
+        self._wall0: float | None = None
+
+    # -- the Gripper protocol -------------------------------------------------------------
+    @property
+    def info(self) -> DeviceInfo:
+        return DeviceInfo("simulated", "MEMS tweezers (simulated)", self._rate, self._params)
+
+    def configure(self, regulator: RegulatorSettings) -> None:
+        for name in ("ki", "kp", "kd", "derivative_cutoff_hz"):
+            v = getattr(regulator, name)
+            if not math.isfinite(v) or v < 0:
+                raise ValueError(f"regulator.{name} must be finite and >= 0, got {v!r}")
+        alpha = math.exp(-2 * math.pi * regulator.derivative_cutoff_hz * self._h)
+        self._ctrl[:] = (regulator.ki, regulator.kp, regulator.kd, alpha)
+
+    def drive(self, command: Drive) -> float:
+        if self._trip is not None:
+            raise InterlockTripped(self._trip)
+        if command.mode not in _MODES:
+            raise ValueError(f"drive mode must be one of {sorted(_MODES)}, got {command.mode!r}")
+        for name in ("offset", "amplitude", "omega", "ramp"):
+            v = getattr(command, name)
+            if not math.isfinite(v):
+                raise ValueError(f"drive.{name} must be finite, got {v!r}")
+        if command.ramp < 0:
+            raise ValueError("drive.ramp must be >= 0")
+        t0 = self._n * self._h
+        mode = _MODES[command.mode]
+        old_mode = int(self._dv[D_MODE])
+        if mode == MODE_TORQUE:
+            start = self._st[S_TAU]
+        elif mode == MODE_REGULATE:
+            if old_mode == MODE_REGULATE:
+                start = _waveform(self._dv, t0)
+            else:
+                start = self._st[S_MEAS4]
+                self._st[S_INTEG] = self._st[S_TAU]  # bumpless transfer
+                self._st[S_DFILT] = 0.0
+                self._st[S_PREV] = self._st[S_MEAS4]
+            self._st[S_SATTIME] = 0.0
+        else:
+            start = 0.0
+        self._dv[:] = (mode, command.offset, command.amplitude, command.omega, t0, start,
+                       command.ramp)
+        return t0
+
+    def read(self, n: int) -> SampleBlock:
+        if not isinstance(n, int | np.integer) or n < 1:
+            raise ValueError(f"read needs a positive number of samples, got {n!r}")
+        if self._pace == "realtime" and self._wall0 is None:
+            self._wall0 = self._clock() - self._n * self._h
+        if self._noise is not None and self._noise.angle_std > 0:
+            noise = self._rng.standard_normal((2, n)) * self._noise.angle_std
+        else:
+            noise = np.zeros((2, n))
+        out = np.empty((6, n))
+        count, trip = _run(self._n, n, self._st, self._phi, self._p, self._dv, self._ctrl,
+                           self._lim, noise, out)
+        self._n += count
+        reason = self._trip_reason(trip) if trip != TRIP_NONE else None
+        if reason is not None:
+            self._trip = reason
+        if self._pace == "realtime" and self._wall0 is not None:
+            wait = self._wall0 + self._n * self._h - self._clock()
+            if wait > 0:
+                self._sleep(wait)
+        return SampleBlock(*(out[j, :count].copy() for j in range(6)), trip=reason)
+
+    def stop(self) -> None:
+        self._dv[:] = 0.0
+        self._st[S_TAU] = 0.0
+
+    def reset(self) -> None:
+        self.stop()
+        self._trip = None
+
+    def close(self) -> None:
+        self.stop()
+
+    # -- simulator extras -----------------------------------------------------------------
+    @property
+    def sample(self) -> KelvinVoigt:
+        return self._sample
+
+    def set_sample(self, sample: KelvinVoigt) -> None:
+        """Put another virtual sample between the jaws (takes effect at the next sample)."""
+        self._sample = sample
+        self._p = plant_vector(self._params, sample)
+        self._st[S_XREF2] = math.inf
+
+    @property
+    def state(self) -> np.ndarray:
+        """True plant state [theta2, w2, theta4, w4] (not visible to a real device's host)."""
+        return self._st[0:4].copy()
+
+    @property
+    def voltages(self) -> tuple[float, float]:
+        """Drive voltages (v2, v4) being applied now [V]."""
+        kt = self._params.comb.torque_constant
+        return math.sqrt(max(-self._st[S_TAU], 0.0) / kt), 0.0
+
+    @property
+    def tripped(self) -> str | None:
+        return self._trip
+
+    def _trip_reason(self, code: int) -> str:
+        lim = self._params.limits
+        val = self._st[S_TRIPVAL]
+        t = self._n * self._h
+        if code == TRIP_VOLTAGE:
+            return (f"voltage limit at t = {t:.3f} s: the torque waveform needs {val:.1f} V on "
+                    f"comb drive 2, above the {lim.max_voltage:g} V limit")
+        if code == TRIP_ANGLE:
+            return (f"jaw-angle limit at t = {t:.3f} s: a jaw turned {val:.2e} rad, beyond "
+                    f"the {lim.max_jaw_angle:g} rad limit")
+        if code == TRIP_STRAIN:
+            return (f"compression-strain limit at t = {t:.3f} s: the sample is compressed "
+                    f"{100 * val:.1f} %, beyond the {100 * lim.max_compression_strain:g} % limit")
+        return (f"controller saturation timeout at t = {t:.3f} s: the regulator stayed at "
+                f"the voltage limit for {val:.2f} s (limit {lim.saturation_timeout:g} s)")
