@@ -1,0 +1,269 @@
+"""``tweezers run``: one measurement on a running server, followed in the terminal.
+
+Creates a session over REST (:class:`server.client.TweezersClient`), shows its phase and
+progress with a progress bar, then prints k and c with their uncertainties and units, every
+other estimate beside them (the paper's amplitude and phase inversions), and the true values
+of the simulated sample. ``--out`` saves the session (configuration and result) as JSON,
+``--data`` the raw traces (CSV, JSON or HDF5, chosen by the file's extension).
+
+Exit status: 0 completed; 1 the session failed, was aborted or interrupted; 2 the request
+was refused (the server's message is printed) or an option is invalid; 3 no server
+answered at ``--url``; 130 interrupted from the keyboard (the session is aborted).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from ..client import ClientError, Estimate, ServerUnreachable, Session, TweezersClient
+
+__all__ = ["register", "run", "build_request", "data_format"]
+
+EXIT_OK, EXIT_SESSION, EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+
+_EXTENSIONS = {".csv": "csv", ".json": "json", ".h5": "hdf5", ".hdf5": "hdf5", ".hdf": "hdf5"}
+
+
+def _frequencies(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"frequencies must be comma-separated numbers in rad/s, like 2,5,10: got {text!r}"
+        ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("frequencies must list at least one value in rad/s")
+    return values
+
+
+def _noise(text: str) -> float | None:
+    if text.strip().lower() in ("none", "off", "0"):
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"noise must be an angle std in rad (like 1e-6) or 'none': got {text!r}"
+        ) from None
+    return value
+
+
+def data_format(path: str | Path) -> str:
+    """The export format for a file name: ``.csv``, ``.json``, ``.h5``/``.hdf5``."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in _EXTENSIONS:
+        raise ValueError(
+            f"--data {path}: the extension must be one of {', '.join(_EXTENSIONS)} "
+            "(it chooses the format)"
+        )
+    return _EXTENSIONS[suffix]
+
+
+def register(subparsers) -> None:
+    """Add the ``run`` subcommand."""
+    p = subparsers.add_parser(
+        "run",
+        help="run one measurement on a server and print k and c",
+        description="Create a measurement session on a running server, follow its progress, "
+        "print k and c with their uncertainties, the paper's estimates and the true values "
+        "beside them; optionally save the session (--out) and the raw traces (--data).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--url", default="http://127.0.0.1:8000", help="the server's URL")
+    p.add_argument("--token", default=argparse.SUPPRESS,
+                   help="the server's token (default: $TWEEZERS_TOKEN)")
+    p.add_argument("--k", type=float, help="true stiffness of the simulated sample [N/m]")
+    p.add_argument("--c", type=float, help="true damping of the simulated sample [N s/m]")
+    p.add_argument("--backend", choices=("simulated", "hardware"), default=None,
+                   help="backend (default: simulated when --k is given, else the server's)")
+    p.add_argument("--name", default="", help="a label for the session")
+    p.add_argument("--frequencies", type=_frequencies, default=None,
+                   help="excitation frequencies [rad/s], comma-separated (default: the server's)")
+    p.add_argument("--mode", choices=("torque", "reference"), default=None,
+                   help="excitation of the torque or of the theta4 reference")
+    p.add_argument("--amplitude", type=float, default=None,
+                   help="relative excitation amplitude, in (0, 1)")
+    p.add_argument("--periods", type=int, default=None, help="periods acquired per frequency")
+    p.add_argument("--noise", type=_noise, default=argparse.SUPPRESS,
+                   help="angle readout noise std [rad], or 'none' (default: the server's)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the simulated noise")
+    p.add_argument("--pace", choices=("fast", "realtime"), default=None,
+                   help="fast, or simulated time running with the wall clock")
+    p.add_argument("--out", type=Path, default=None, help="save the session and result as JSON")
+    p.add_argument("--data", type=Path, default=None,
+                   help="save the raw traces (.csv, .json, .h5)")
+    p.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
+    p.add_argument("--stream", action="store_true",
+                   help="follow the progress over the WebSocket instead of polling")
+    p.set_defaults(func=run)
+
+
+def build_request(args: argparse.Namespace) -> dict:
+    """The ``POST /api/sessions`` body for the command's options (only those given)."""
+    backend = args.backend or ("simulated" if args.k is not None or args.c is not None else None)
+    body: dict = {}
+    if args.name:
+        body["name"] = args.name
+    if backend:
+        body["backend"] = backend
+    if backend == "simulated":
+        if args.k is None or args.c is None:
+            raise ValueError("a simulated session needs the sample's --k [N/m] and --c [N s/m]")
+        body["sample"] = {"k": args.k, "c": args.c}
+    elif args.k is not None or args.c is not None:
+        raise ValueError("--k and --c describe a simulated sample: not with --backend hardware")
+    excitation = {
+        key: value
+        for key, value in (
+            ("mode", args.mode),
+            ("amplitude", args.amplitude),
+            ("frequencies", args.frequencies),
+            ("periods", args.periods),
+        )
+        if value is not None
+    }
+    if excitation:
+        body["protocol"] = {"excitation": excitation}
+    if hasattr(args, "noise"):
+        body["noise"] = None if args.noise is None else {"angle_std": args.noise}
+    if args.seed is not None:
+        body["seed"] = args.seed
+    if args.pace is not None:
+        body["pace"] = args.pace
+    return body
+
+
+def _fmt(value: float | None, digits: int = 5) -> str:
+    if value is None or not math.isfinite(value):
+        return "-"
+    return f"{value:.{digits}g}"
+
+
+def _estimate_line(symbol: str, est: Estimate | None) -> str:
+    if est is None or est.value is None:
+        return f"{symbol} = not resolved"
+    std = f" ± {_fmt(est.std, 2)}" if est.std is not None else " ± unknown"
+    note = f"  ({est.note})" if est.note else ""
+    return f"{symbol} = {_fmt(est.value)}{std} {est.unit}  [{est.method}]{note}"
+
+
+def _truth_for(unit: str, truth: dict) -> float | None:
+    if unit.startswith("N/m"):
+        return truth.get("k")
+    if unit.replace(" ", "*").startswith("N*s/m"):
+        return truth.get("c")
+    return None
+
+
+def print_result(console: Console, session: Session) -> None:
+    """Print the result: k and c first, then every estimate beside the truth if known."""
+    result = session.result
+    console.print(f"session {session.id} {session.status}"
+                  + (f": {session.error}" if session.error else ""))
+    if result is None:
+        console.print("no result")
+        return
+    console.print(_estimate_line("k", result.stiffness))
+    console.print(_estimate_line("c", result.damping))
+    truth = session.config.get("sample") or {}
+    table = Table(title="All estimates (the paper's methods beside the best ones)")
+    for col in ("quantity", "value", "± std", "unit", "method", "true value", "note"):
+        table.add_column(col, justify="right" if col in ("value", "± std", "true value") else "left")
+    estimates = list(result.estimates) or [e for e in (result.stiffness, result.damping) if e]
+    for est in estimates:
+        quantity = "k" if est.unit.startswith("N/m") else "c" if "s" in est.unit else "?"
+        table.add_row(quantity, _fmt(est.value), _fmt(est.std, 2), est.unit, est.method,
+                      _fmt(_truth_for(est.unit, truth)), est.note)
+    console.print(table)
+    if result.per_frequency:
+        freq = Table(title="Per frequency")
+        for col in ("omega [rad/s]", "|θ4/τ2| [rad/(N m)]", "arg θ4/τ2 [rad]", "|θ4/θ2|",
+                    "arg θ4/θ2 [rad]", "c amplitude [N s/m]", "c phase [N s/m]"):
+            freq.add_column(col, justify="right")
+        for fp in result.per_frequency:
+            freq.add_row(_fmt(fp.omega), _fmt(fp.theta4_over_tau2.magnitude),
+                         _fmt(fp.theta4_over_tau2.phase, 4), _fmt(fp.theta4_over_theta2.magnitude),
+                         _fmt(fp.theta4_over_theta2.phase, 4), _fmt(fp.damping_from_amplitude),
+                         _fmt(fp.damping_from_phase))
+        console.print(freq)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the command; return the exit status (see the module docstring)."""
+    out = Console()
+    err = Console(stderr=True)
+    body = build_request(args)  # ValueError: the CLI prints it and exits 2
+    fmt = data_format(args.data) if args.data is not None else None
+    try:
+        token = getattr(args, "token", None) or os.environ.get("TWEEZERS_TOKEN")
+        client = TweezersClient(args.url, token=token)
+    except ValueError as exc:
+        raise ValueError(f"--url: {exc}") from None
+    session = None
+    with client:
+        try:
+            session = client.create_session(body)
+            err.print(f"session {session.id} created ({session.status}) on {args.url}")
+            columns = (TextColumn("{task.description:<12}"), BarColumn(), TaskProgressColumn(),
+                       TimeElapsedColumn())
+            with Progress(*columns, console=err, transient=False) as bar:
+                task = bar.add_task(session.status, total=1.0)
+
+                def show(s: Session) -> None:
+                    label = s.phase if s.status == "running" and s.phase else s.status
+                    if s.status == "queued" and s.queue_position is not None:
+                        label = f"queued #{s.queue_position + 1}"
+                    bar.update(task, completed=s.progress, description=label)
+
+                session = client.wait(session.id, on_progress=show, timeout=args.timeout,
+                                      stream=args.stream)
+        except ServerUnreachable as exc:
+            err.print(f"error: cannot reach the server at {args.url}: {exc.message}", markup=False)
+            err.print("is it running? start one with: tweezers serve", markup=False)
+            return EXIT_UNREACHABLE
+        except ClientError as exc:
+            err.print(f"error: the server refused the request (HTTP {exc.status}): {exc.message}",
+                      markup=False)
+            return EXIT_REFUSED if exc.status is not None and exc.status < 500 else EXIT_SESSION
+        except TimeoutError as exc:
+            err.print(f"error: {exc}; aborting it", markup=False)
+            _abort(client, session)
+            return EXIT_SESSION
+        except KeyboardInterrupt:
+            err.print("interrupted: aborting the session", markup=False)
+            _abort(client, session)
+            raise
+        print_result(out, session)
+        status = EXIT_OK if session.status == "completed" else EXIT_SESSION
+        try:
+            if args.out is not None:
+                args.out.write_text(json.dumps(session.raw, indent=2) + "\n")
+                err.print(f"session saved to {args.out}")
+            if args.data is not None:
+                args.data.write_bytes(client.data(session.id, fmt, parse=False))
+                err.print(f"traces saved to {args.data} ({fmt})")
+        except ClientError as exc:
+            err.print(f"error: could not fetch the traces: {exc.message}", markup=False)
+            return EXIT_SESSION
+        except OSError as exc:
+            err.print(f"error: could not write the file: {exc}", markup=False)
+            return EXIT_SESSION
+    return status
+
+
+def _abort(client: TweezersClient, session: Session | None) -> None:
+    if session is None:
+        return
+    try:
+        client.abort(session.id)
+    except ClientError as exc:
+        print(f"could not abort session {session.id}: {exc.message}", file=sys.stderr)
