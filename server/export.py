@@ -234,8 +234,10 @@ def read_csv(content: bytes | str) -> Traces:
     data: dict[str, np.ndarray] = {}
     for j, name in enumerate(columns):
         dtype = str if name == "phase" else np.float64
-        values = np.loadtxt(body, delimiter=",", usecols=[j], dtype=dtype, ndmin=1)
-        data[name] = values
+        if body:
+            data[name] = np.loadtxt(body, delimiter=",", usecols=[j], dtype=dtype, ndmin=1)
+        else:
+            data[name] = np.empty(0, dtype=dtype)
     return Traces(meta, columns, data)
 
 
