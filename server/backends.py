@@ -1,0 +1,82 @@
+"""From a session's stored configuration to a gripper that the pipeline can drive.
+
+``simulated``: :class:`instrument.simulator.SimulatedGripper` with the request's virtual
+sample, loop rate, readout noise, seeded generator and pacing. ``hardware``: the device at
+the configured address, :class:`instrument.hardware.backend.HardwareGripper` (imported only
+when a hardware session starts, so the server runs without it).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import socket
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from instrument.config import NoiseConfig
+from instrument.gripper import Gripper
+from instrument.params import KelvinVoigt
+
+from .settings import Settings
+
+__all__ = ["open_gripper", "backend_ready", "HARDWARE_PROBE_TIMEOUT"]
+
+HARDWARE_PROBE_TIMEOUT = 0.5  # [s], TCP connect of the health check
+
+
+def open_gripper(settings: Settings, config: Mapping[str, Any]) -> Gripper:
+    """Open the gripper a session's ``config`` (the stored, normalised request) asks for.
+
+    Raises
+    ------
+    ValueError
+        If the configuration names an unknown backend or lacks the simulated sample.
+    instrument.gripper.DeviceError
+        If the hardware cannot be reached.
+    """
+    backend = config["backend"]
+    rate_hz = float(config["controller"]["rate_hz"])
+    if backend == "simulated":
+        from instrument.simulator import SimulatedGripper
+
+        sample = config.get("sample")
+        if not sample:
+            raise ValueError("sample: required with backend 'simulated'")
+        noise = config.get("noise")
+        return SimulatedGripper(
+            KelvinVoigt(float(sample["k"]), float(sample["c"])),
+            rate_hz=rate_hz,
+            noise=None if noise is None else NoiseConfig(**noise),
+            rng=np.random.default_rng(int(config["seed"])),
+            pace=config.get("pace", "fast"),
+        )
+    if backend == "hardware":
+        from instrument.hardware.backend import HardwareGripper
+
+        host, port = settings.hardware_host_port
+        return HardwareGripper(host, port)
+    raise ValueError(f"backend must be 'simulated' or 'hardware', got {backend!r}")
+
+
+def backend_ready(settings: Settings, *, hardware_busy: bool = False) -> tuple[bool, str]:
+    """Whether the configured backend can take a session, and why not.
+
+    The simulated backend is ready when its module imports; the hardware one when its
+    module exists and its address accepts a TCP connection (or it is running a session).
+    """
+    if settings.backend == "simulated":
+        if importlib.util.find_spec("instrument.simulator") is None:
+            return False, "the simulator is not installed"
+        return True, ""
+    if importlib.util.find_spec("instrument.hardware") is None:
+        return False, "the hardware backend is not installed"
+    if hardware_busy:
+        return True, "busy with a session"
+    host, port = settings.hardware_host_port
+    try:
+        with socket.create_connection((host, port), timeout=HARDWARE_PROBE_TIMEOUT):
+            return True, ""
+    except OSError as exc:
+        return False, f"the device at {settings.hardware_address} does not answer: {exc}"

@@ -1,0 +1,88 @@
+"""The instrument server's ASGI app: ``create_app(settings)``, and ``app`` for uvicorn.
+
+``uvicorn server.main:app`` serves the default configuration (``TWEEZERS_*`` environment
+variables, see :mod:`server.settings`). The store and the session manager are created in the
+lifespan hook and kept on ``app.state``; the API routers come first, then the web page
+(``web/``) as static files at ``/``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import logging
+from contextlib import asynccontextmanager
+from pathlib import Path
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.staticfiles import StaticFiles
+
+from instrument import __version__
+
+from .routes import API_ROUTERS
+from .sessions import SessionManager
+from .settings import Settings
+from .store import Store
+
+__all__ = ["create_app", "app", "web_directory"]
+
+log = logging.getLogger(__name__)
+
+DESCRIPTION = (
+    "Measure the stiffness k and damping c of soft samples with MEMS tweezers "
+    "(Di Giamberardino et al., Micromachines 2018). SI units, angles in rad, "
+    "frequencies in rad/s."
+)
+
+
+def web_directory() -> Path | None:
+    """The ``web`` package's folder (the page), or None if it is not there."""
+    spec = importlib.util.find_spec("web")
+    if spec is not None and spec.submodule_search_locations:
+        folder = Path(next(iter(spec.submodule_search_locations)))
+    else:
+        folder = Path(__file__).resolve().parents[1] / "web"
+    return folder if (folder / "index.html").is_file() else None
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    settings: Settings = app.state.settings
+    store = Store(settings.database)
+    if store.recovered:
+        log.warning("marked %d unfinished session(s) interrupted", len(store.recovered))
+    manager = SessionManager(store, settings)
+    app.state.store = store
+    app.state.manager = manager
+    try:
+        yield
+    finally:
+        await manager.shutdown()
+        store.close()
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Build the app for ``settings`` (from the environment when None)."""
+    settings = settings if settings is not None else Settings()
+    app = FastAPI(title="MEMS tweezers", version=__version__, description=DESCRIPTION,
+                  lifespan=lifespan)
+    app.state.settings = settings
+    if settings.cors_origins:
+        app.add_middleware(
+            CORSMiddleware, allow_origins=settings.cors_origins, allow_credentials=False,
+            allow_methods=["GET", "POST", "DELETE"],
+            allow_headers=["Authorization", "X-Token", "Content-Type"],
+        )
+    for router in API_ROUTERS:
+        app.include_router(router)
+    if settings.viewer and importlib.util.find_spec("server.routes.viewer") is not None:
+        from .routes import viewer
+
+        app.include_router(viewer.router)
+    web = web_directory()
+    if web is not None:
+        app.mount("/", StaticFiles(directory=web, html=True), name="web")
+    return app
+
+
+app = create_app()

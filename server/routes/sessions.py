@@ -1,0 +1,202 @@
+"""``/api/sessions``: create, list, read, abort, delete, export and stream measurement sessions."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Annotated, Literal
+
+from fastapi import (
+    APIRouter,
+    HTTPException,
+    Query,
+    Response,
+    WebSocket,
+    WebSocketDisconnect,
+    status,
+)
+from fastapi.exceptions import RequestValidationError
+from starlette.concurrency import run_in_threadpool
+
+from .. import export
+from ..deps import ManagerDep, StoreDep, TokenDep, websocket_token_ok
+from ..schemas import SessionCreate, SessionList, SessionPublic
+from ..sessions import SessionBusy, SessionNotFound
+from ..stream import result_message, session_status_message
+
+__all__ = ["router"]
+
+log = logging.getLogger(__name__)
+router = APIRouter(prefix="/api/sessions", tags=["sessions"])
+
+_NOT_FOUND = {404: {"description": "No session with that id"}}
+WS_POLICY_VIOLATION = 1008
+
+
+def _not_found(session_id: str) -> HTTPException:
+    return HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no session {session_id!r}")
+
+
+@router.post("", response_model=SessionPublic, status_code=status.HTTP_201_CREATED,
+             responses={401: {"description": "Token missing or wrong"}})
+async def create_session(body: SessionCreate, manager: ManagerDep, _: TokenDep):
+    """Start a measurement session (queued if its backend is busy); stored before 201."""
+    try:
+        return manager.create(body)
+    except ValueError as exc:
+        field = str(exc).split(":", 1)[0].split(".")[0] if ":" in str(exc) else "body"
+        raise RequestValidationError(
+            [{"loc": ("body", field), "msg": str(exc), "type": "value_error", "input": None}]
+        ) from None
+    except RuntimeError as exc:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(exc)) from None
+
+
+@router.get("", response_model=SessionList)
+async def list_sessions(
+    manager: ManagerDep,
+    store: StoreDep,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+):
+    """Sessions, newest first."""
+    rows, total = store.list_sessions(limit, offset)
+    return {"items": [manager.public(r) for r in rows], "total": total,
+            "limit": limit, "offset": offset}
+
+
+@router.get("/{session_id}", response_model=SessionPublic, responses=_NOT_FOUND)
+async def get_session(session_id: str, manager: ManagerDep):
+    """One session, with its live phase, progress and (partial) result."""
+    try:
+        return manager.get(session_id)
+    except SessionNotFound:
+        raise _not_found(session_id) from None
+
+
+@router.get("/{session_id}/history", responses=_NOT_FOUND)
+async def get_history(session_id: str, store: StoreDep) -> list[dict]:
+    """The session's status and phase changes, oldest first."""
+    if store.get_session(session_id) is None:
+        raise _not_found(session_id)
+    return store.history(session_id)
+
+
+@router.post("/{session_id}/abort", response_model=SessionPublic,
+             status_code=status.HTTP_202_ACCEPTED, responses=_NOT_FOUND)
+async def abort_session(session_id: str, manager: ManagerDep, _: TokenDep):
+    """Stop driving the device now; the session ends ``aborted`` and keeps its data."""
+    try:
+        return manager.abort(session_id)
+    except SessionNotFound:
+        raise _not_found(session_id) from None
+
+
+@router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT,
+               responses={**_NOT_FOUND, 409: {"description": "The session is queued or running"}})
+async def delete_session(session_id: str, manager: ManagerDep, _: TokenDep) -> Response:
+    """Remove a finished session with its history and traces."""
+    try:
+        manager.delete(session_id)
+    except SessionNotFound:
+        raise _not_found(session_id) from None
+    except SessionBusy as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, detail=str(exc)) from None
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get(
+    "/{session_id}/data",
+    response_class=Response,
+    responses={
+        **_NOT_FOUND,
+        200: {"description": "Raw traces t, theta2, theta4, tau2, v2, v4, phase with metadata",
+              "content": {media: {} for media in export.MEDIA_TYPES.values()}},
+    },
+)
+async def get_data(
+    session_id: str,
+    manager: ManagerDep,
+    store: StoreDep,
+    format: Annotated[Literal["csv", "json", "hdf5"], Query(description="File format")] = "csv",
+):
+    """The raw traces stored so far, with units, configuration and result."""
+    try:
+        session = manager.get(session_id)
+    except SessionNotFound:
+        raise _not_found(session_id) from None
+
+    def build() -> tuple[bytes, str]:
+        return export.export(session, store.read_traces(session_id), format)
+
+    content, media_type = await run_in_threadpool(build)
+    filename = f"session-{session_id}.{format}"
+    return Response(content, media_type=media_type,
+                    headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+
+
+@router.websocket("/{session_id}/stream")
+async def stream_session(websocket: WebSocket, session_id: str):
+    """JSON messages ``status``, ``frame``, ``estimate``, ``result`` while the session runs."""
+    if not websocket_token_ok(websocket):
+        await _deny(websocket, status.HTTP_401_UNAUTHORIZED, "token missing or wrong")
+        return
+    manager = websocket.app.state.manager
+    try:
+        session = manager.get(session_id)
+    except SessionNotFound:
+        await _deny(websocket, status.HTTP_404_NOT_FOUND, f"no session {session_id!r}")
+        return
+    queue = manager.subscribe(session_id)  # same loop turn as get(): no missed transition
+    await websocket.accept()
+    try:
+        if queue is None:  # finished: its final status and result, then close
+            await websocket.send_text(session_status_message(session, final=True).text)
+            if session.get("result") is not None:
+                await websocket.send_text(
+                    result_message(session_id, session["result"], final=True).text
+                )
+            await websocket.close()
+            return
+        await websocket.send_text(session_status_message(session).text)
+        await _pump(websocket, queue)
+    except WebSocketDisconnect:
+        pass
+    finally:
+        if queue is not None:
+            manager.unsubscribe(session_id, queue)
+
+
+async def _pump(websocket: WebSocket, queue) -> None:
+    """Send queued messages until the session ends or the client goes away."""
+    closed = asyncio.ensure_future(_wait_disconnect(websocket))
+    try:
+        while True:
+            getter = asyncio.ensure_future(queue.get())
+            done, _ = await asyncio.wait({getter, closed}, return_when=asyncio.FIRST_COMPLETED)
+            if closed in done:
+                getter.cancel()
+                return
+            message = getter.result()
+            if message is None:
+                break
+            await websocket.send_text(message.text)
+        await websocket.close()
+    finally:
+        closed.cancel()
+
+
+async def _wait_disconnect(websocket: WebSocket) -> None:
+    """Read (and ignore) client messages until it disconnects."""
+    while True:
+        message = await websocket.receive()
+        if message["type"] == "websocket.disconnect":
+            return
+
+
+async def _deny(websocket: WebSocket, code: int, reason: str) -> None:
+    """Refuse the handshake with an HTTP status (close 1008 if the server cannot)."""
+    try:
+        await websocket.send_denial_response(Response(reason, status_code=code))
+    except RuntimeError:
+        await websocket.close(code=WS_POLICY_VIOLATION, reason=reason)

@@ -1,0 +1,334 @@
+"""Request and response models of the REST API (the contract is API.md).
+
+Request models (``...Create``, ``...In``) validate everything a client sends and convert it
+to the dataclasses of :mod:`instrument.config`; their range checks reuse
+``ProtocolConfig.validate`` so the server and the command line refuse the same things, and
+a refusal is a 422 whose message names the field. Response models (``...Public``) describe
+what the server returns, so the OpenAPI schema is enough to generate a client.
+"""
+
+from __future__ import annotations
+
+import math
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from instrument.config import (
+    DEFAULT_FREQUENCIES,
+    ControllerConfig,
+    ExcitationConfig,
+    GripConfig,
+    NoiseConfig,
+    ProtocolConfig,
+)
+from instrument.params import KelvinVoigt
+
+__all__ = [
+    "SampleIn",
+    "GripIn",
+    "ExcitationIn",
+    "ProtocolIn",
+    "ControllerIn",
+    "NoiseIn",
+    "SessionCreate",
+    "EstimatePublic",
+    "RatioPublic",
+    "FrequencyPublic",
+    "ResultPublic",
+    "SessionPublic",
+    "SessionList",
+    "SteadyStatePublic",
+    "FrequencyResponsePublic",
+    "DevicePublic",
+    "HealthPublic",
+    "SessionStatus",
+    "Backend",
+    "finite_or_none",
+]
+
+SessionStatus = Literal["queued", "running", "completed", "failed", "aborted", "interrupted"]
+PhaseName = Literal["grip", "stiffness", "excitation", "analysis", "done"]
+Backend = Literal["simulated", "hardware"]
+MAX_FREQUENCIES = 64
+MAX_SEED = 2**53 - 1  # exact in every JSON reader (JavaScript numbers)
+
+
+class _Strict(BaseModel):
+    """Unknown fields and non-finite numbers are refused (422)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def _checked(build):
+    """Run ``build()``; its ``ValueError`` (naming the field) becomes the validation error."""
+    try:
+        value = build()
+        if hasattr(value, "validate"):
+            value.validate()
+        return value
+    except (TypeError, ValueError) as exc:
+        raise ValueError(str(exc)) from None
+
+
+class SampleIn(_Strict):
+    """The virtual sample of a simulated session (Kelvin-Voigt: spring k, dashpot c)."""
+
+    k: float = Field(gt=0, le=1e3, description="Stiffness [N/m]", examples=[0.01])
+    c: float = Field(ge=0, le=1e3, description="Damping [N s/m]", examples=[0.001])
+    model: Literal["kelvin-voigt"] = Field("kelvin-voigt", description="Sample model")
+
+    def to_sample(self) -> KelvinVoigt:
+        return KelvinVoigt(k=self.k, c=self.c)
+
+
+class GripIn(_Strict):
+    """How the sample is gripped: ``theta4_ref`` [rad] or ``tau2`` [N m], at most one."""
+
+    theta4_ref: float | None = Field(None, description="PID target of theta4 [rad], < 0")
+    tau2: float | None = Field(None, description="Grip torque [N m], < 0 (default -2e-9)")
+    ramp_time: float = Field(GripConfig.ramp_time, description="Torque ramp duration [s]")
+    settle_tolerance: float = Field(GripConfig.settle_tolerance, description="Settled band [rad]")
+    settle_window: float = Field(GripConfig.settle_window, description="Settled time [s]")
+    timeout: float = Field(GripConfig.timeout, description="Longest grip time [s]")
+
+    def to_config(self) -> GripConfig:
+        return GripConfig(**self.model_dump())
+
+
+class ExcitationIn(_Strict):
+    """The sinusoidal excitation (paper, Section 5.2)."""
+
+    mode: Literal["torque", "reference"] = Field(
+        "torque", description="torque: tau2 = tau2^0 + eps sin(wt); reference: theta4_ref moves"
+    )
+    amplitude: float = Field(
+        ExcitationConfig.amplitude, description="eps/|tau2^0| or alpha/|theta4^0|, in (0, 1)"
+    )
+    frequencies: list[float] | None = Field(
+        list(DEFAULT_FREQUENCIES),
+        max_length=MAX_FREQUENCIES,
+        description="Excitation frequencies [rad/s]; null lets the protocol choose",
+    )
+    periods: int = Field(ExcitationConfig.periods, description="Periods acquired per frequency")
+    settle_periods: int = Field(ExcitationConfig.settle_periods, description="Least periods waited")
+    max_settle_periods: int = Field(
+        ExcitationConfig.max_settle_periods, description="Most periods waited"
+    )
+
+    def to_config(self) -> ExcitationConfig:
+        data = self.model_dump()
+        if data["frequencies"] is not None:
+            data["frequencies"] = tuple(data["frequencies"])
+        return ExcitationConfig(**data)
+
+
+class ProtocolIn(_Strict):
+    """Grip, then excitation."""
+
+    grip: GripIn = Field(default_factory=GripIn)
+    excitation: ExcitationIn = Field(default_factory=ExcitationIn)
+    block_seconds: float = Field(
+        ProtocolConfig.block_seconds, description="Samples per read [s]: frame and abort granularity"
+    )
+
+
+class ControllerIn(_Strict):
+    """The device's PID on theta4 and its loop rate."""
+
+    ki: float | None = Field(
+        ControllerConfig.ki, description="Integral gain [N m/(rad s)]; null asks the PID advisor"
+    )
+    kp: float = Field(ControllerConfig.kp, description="Proportional gain [N m/rad]")
+    kd: float = Field(ControllerConfig.kd, description="Derivative gain [N m s/rad]")
+    rate_hz: float = Field(ControllerConfig.rate_hz, description="Loop rate [Hz]")
+
+    def to_config(self) -> ControllerConfig:
+        return ControllerConfig(**self.model_dump())
+
+
+class NoiseIn(_Strict):
+    """The simulated angle readout's noise."""
+
+    angle_std: float = Field(NoiseConfig.angle_std, description="White noise per sample [rad]")
+    resolution: float = Field(NoiseConfig.resolution, description="Quantisation step [rad]")
+
+    def to_config(self) -> NoiseConfig:
+        return _checked(lambda: NoiseConfig(**self.model_dump()))
+
+
+class SessionCreate(_Strict):
+    """Body of ``POST /api/sessions``: one measurement."""
+
+    name: str = Field("", max_length=200, description="Free label")
+    backend: Backend | None = Field(
+        None, description="simulated or hardware; null: the server's configured backend"
+    )
+    sample: SampleIn | None = Field(
+        None, description="The virtual sample (simulated backend only)"
+    )
+    protocol: ProtocolIn = Field(default_factory=ProtocolIn)
+    controller: ControllerIn = Field(default_factory=ControllerIn)
+    noise: NoiseIn | None = Field(
+        default_factory=NoiseIn, description="Simulated readout noise; null: noise-free"
+    )
+    seed: int | None = Field(
+        None, ge=0, le=MAX_SEED, description="Seed of the simulation's noise; null: random (stored)"
+    )
+    pace: Literal["fast", "realtime"] = Field(
+        "fast", description="fast: as fast as possible; realtime: simulated time runs with the clock"
+    )
+
+    @model_validator(mode="after")
+    def _consistent(self) -> SessionCreate:
+        self.protocol_config()  # raises ValueError naming the field
+        if self.noise is not None:
+            self.noise.to_config()
+        if self.backend == "hardware" and self.sample is not None:
+            raise ValueError("sample: must be absent with backend 'hardware' (the device holds it)")
+        if self.backend == "simulated" and self.sample is None:
+            raise ValueError("sample: required with backend 'simulated' (k and c of the virtual sample)")
+        return self
+
+    def protocol_config(self) -> ProtocolConfig:
+        """The :class:`instrument.config.ProtocolConfig` this request asks for (validated)."""
+        return _checked(
+            lambda: ProtocolConfig(
+                grip=self.protocol.grip.to_config(),
+                excitation=self.protocol.excitation.to_config(),
+                controller=self.controller.to_config(),
+                block_seconds=self.protocol.block_seconds,
+            )
+        )
+
+
+def finite_or_none(value: Any) -> Any:
+    """Copy of plain data with NaN and infinities replaced by None (JSON has neither)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite_or_none(v) for v in value]
+    if hasattr(value, "item") and callable(value.item):  # numpy scalar
+        return finite_or_none(value.item())
+    return value
+
+
+class EstimatePublic(BaseModel):
+    """An estimated quantity with its one-sigma uncertainty (null: not resolvable)."""
+
+    value: float | None
+    std: float | None
+    unit: str
+    method: str
+    note: str = ""
+
+
+class RatioPublic(BaseModel):
+    """A complex ratio: magnitude and phase [rad] with one-sigma uncertainties."""
+
+    magnitude: float | None
+    phase: float | None
+    magnitude_std: float | None = None
+    phase_std: float | None = None
+
+
+class FrequencyPublic(BaseModel):
+    """What one excitation frequency gave."""
+
+    omega: float
+    theta4_over_tau2: RatioPublic
+    theta4_over_theta2: RatioPublic
+    damping_from_amplitude: float | None = None
+    damping_from_phase: float | None = None
+    phase_branch: str = ""
+    amplitude_theta4: float | None = None
+    settle_periods: int = 0
+
+
+class ResultPublic(BaseModel):
+    """Best estimates of k and c, the grip point, per-frequency data, every estimate."""
+
+    stiffness: EstimatePublic
+    damping: EstimatePublic | None = None
+    operating_point: dict[str, float | None] = Field(
+        default_factory=dict, description="theta2, theta4, theta3 [rad], u [m], tau2 [N m]"
+    )
+    per_frequency: list[FrequencyPublic] = Field(default_factory=list)
+    estimates: list[EstimatePublic] = Field(default_factory=list)
+
+
+class SessionPublic(BaseModel):
+    """A session as the API shows it."""
+
+    id: str
+    name: str
+    backend: Backend
+    status: SessionStatus
+    phase: PhaseName | None = None
+    progress: float = 0.0
+    created_at: datetime
+    started_at: datetime | None = None
+    finished_at: datetime | None = None
+    config: dict[str, Any] = Field(
+        description="The normalised request, with the seed and the software version"
+    )
+    error: str | None = None
+    result: ResultPublic | None = None
+    queue_position: int | None = Field(
+        None, description="0-based place in the backend's queue while queued"
+    )
+    samples: int = Field(0, description="Raw samples stored so far")
+
+
+class SessionList(BaseModel):
+    """A page of sessions, newest first."""
+
+    items: list[SessionPublic]
+    total: int
+    limit: int
+    offset: int
+
+
+class SteadyStatePublic(BaseModel):
+    """Static grip point (paper, Eqs. 17-18)."""
+
+    theta2: float = Field(description="[rad]")
+    theta4: float = Field(description="[rad]")
+    theta3: float = Field(description="Absolute inclination of the sample [rad]")
+    u: float = Field(description="Sample deformation [m], compression < 0")
+    tau2: float = Field(description="Grip torque [N m]")
+
+
+class FrequencyResponsePublic(BaseModel):
+    """The linearized model at one frequency (paper, Eqs. 41-42)."""
+
+    omega: float
+    theta4_over_tau2: RatioPublic
+    theta4_over_theta2: RatioPublic
+
+
+class DevicePublic(BaseModel):
+    """The gripper and the backend in use."""
+
+    backend: Backend
+    model: str
+    hardware_address: str | None = None
+    max_simulated_sessions: int
+    params: dict[str, Any] = Field(description="Gripper parameters (Table 1 and derived values)")
+    version: str
+
+
+class HealthPublic(BaseModel):
+    """Readiness of the server, its store and its backend."""
+
+    status: Literal["ok", "unavailable"]
+    store: bool
+    backend: Backend
+    backend_ready: bool
+    detail: str = ""
+    version: str
+    running: int
+    queued: int
