@@ -1,0 +1,111 @@
+"""Closed-loop simulator speed and accuracy against a scipy baseline, side by side.
+
+Both run the same discrete loop at 10 kHz (the PID of ``instrument.controller.pid_step``,
+zero-order hold, noise-free ideal converters): a 0.5 s torque ramp to -2e-9 N m, then the
+PID holding theta4 at -4.1e-4 rad with a 10 rad/s reference sine. The candidate is
+:class:`instrument.simulator.SimulatedGripper` (numba, exponential Euler); the baseline
+integrates the nonlinear plant with scipy ``solve_ivp`` (LSODA, rtol 1e-10) between every
+two samples. Prints the real-time factor of both, their ratio and the largest angle
+difference over the common window.
+
+    python bench/simulator.py [--seconds 2] [--full 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+from scipy.integrate import solve_ivp
+
+from instrument.controller import pid_step
+from instrument.dynamics import plant_vector, rhs
+from instrument.gripper import Drive, RegulatorSettings
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.simulator import SimulatedGripper
+
+RATE = 10_000.0
+KI = 2e-5
+RAMP = 0.5
+TAU_GRIP = -2e-9
+REF, REF_AMP, REF_OMEGA = -4.1e-4, 2e-5, 10.0
+
+
+def candidate(seconds: float, sample: KelvinVoigt):
+    sim = SimulatedGripper(sample, noise=None, rate_hz=RATE)
+    sim.configure(RegulatorSettings(ki=KI))
+    sim.drive(Drive("torque", offset=TAU_GRIP, ramp=RAMP))
+    sim.read(10)  # compile outside the timing (numba caches it on disk after the first run)
+    sim = SimulatedGripper(sample, noise=None, rate_hz=RATE)
+    sim.configure(RegulatorSettings(ki=KI))
+    t0 = time.perf_counter()
+    sim.drive(Drive("torque", offset=TAU_GRIP, ramp=RAMP))
+    a = sim.read(int(RAMP * RATE))
+    sim.drive(Drive("regulate", offset=REF, amplitude=REF_AMP, omega=REF_OMEGA))
+    b = sim.read(int((seconds - RAMP) * RATE))
+    wall = time.perf_counter() - t0
+    return wall, np.concatenate([a.theta2, b.theta2]), np.concatenate([a.theta4, b.theta4])
+
+
+def baseline(seconds: float, sample: KelvinVoigt):
+    p = plant_vector(DEFAULT_GRIPPER, sample)
+    h = 1.0 / RATE
+    kt = DEFAULT_GRIPPER.comb.torque_constant
+    tau_min = -kt * DEFAULT_GRIPPER.limits.max_voltage ** 2
+    n = int(round(seconds * RATE))
+    x = np.zeros(4)
+    th2, th4 = np.empty(n), np.empty(n)
+    integ = dfilt = 0.0
+    prev = 0.0
+    t_switch = int(RAMP * RATE)
+    t0 = time.perf_counter()
+    for i in range(n):
+        t = i * h
+        th2[i], th4[i] = x[0], x[2]
+        if i < t_switch:
+            tau = TAU_GRIP * t / RAMP
+        else:
+            if i == t_switch:
+                integ, prev = tau, x[2]  # bumpless transfer, as the device does
+            ref = REF + REF_AMP * math.sin(REF_OMEGA * (t - t_switch * h))
+            tau, integ, dfilt, _ = pid_step(ref, x[2], integ, dfilt, prev, KI, 0.0, 0.0, 0.0, h,
+                                            tau_min)
+            prev = x[2]
+        v = math.sqrt(-tau / kt)
+        u = np.array([-kt * v * v, 0.0])
+        sol = solve_ivp(lambda _t, y: rhs(_t, y, u, p), (t, t + h), x, method="LSODA",
+                        rtol=1e-10, atol=1e-16)
+        x = sol.y[:, -1]
+    return time.perf_counter() - t0, th2, th4
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--seconds", type=float, default=1.5, help="common window [s]")
+    ap.add_argument("--full", type=float, default=60.0,
+                    help="simulated seconds for the candidate's own real-time factor")
+    ap.add_argument("--k", type=float, default=0.01)
+    ap.add_argument("--c", type=float, default=0.001)
+    args = ap.parse_args()
+    sample = KelvinVoigt(args.k, args.c)
+
+    wall_c, c2, c4 = candidate(args.seconds, sample)
+    wall_b, b2, b4 = baseline(args.seconds, sample)
+    wall_full, _, _ = candidate(args.full, sample)
+    diff = max(np.max(np.abs(c2 - b2)), np.max(np.abs(c4 - b4)))
+    rtf_c = args.seconds / wall_c
+    rtf_full = args.full / wall_full
+    rtf_b = args.seconds / wall_b
+    print(f"sample k = {args.k} N/m, c = {args.c} N s/m; loop at {RATE:.0f} Hz, Ki = {KI}")
+    print(f"{'':28s}{'wall [s]':>10s}{'sim [s]':>10s}{'x real time':>14s}")
+    print(f"{'baseline solve_ivp LSODA':28s}{wall_b:10.3f}{args.seconds:10.2f}{rtf_b:14.3f}")
+    print(f"{'SimulatedGripper (window)':28s}{wall_c:10.4f}{args.seconds:10.2f}{rtf_c:14.1f}")
+    print(f"{'SimulatedGripper (long run)':28s}{wall_full:10.3f}{args.full:10.1f}{rtf_full:14.1f}")
+    print(f"speed ratio (long run / baseline): {rtf_full / rtf_b:.0f}x")
+    print(f"largest angle difference over the common {args.seconds:g} s: {diff:.2e} rad")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,275 @@
+"""The measurement sequence: grip, settle, stiffness, excitation per frequency, analysis.
+
+:func:`run_measurement` drives any :class:`~instrument.gripper.Gripper` (simulated or
+hardware-backed: it cannot tell them apart) through the protocol of the paper (Section 5,
+Figs. 7 and 11) and emits typed events as it goes:
+
+1. **grip** - the regulator gains come from the configuration or from the PID advisor
+   (:func:`instrument.controller.advise_gains`, integral action with a gain margin of 3 over
+   k in [1e-3, 1] N/m). With ``grip.theta4_ref`` the PID takes jaw 4 straight to that
+   angle. Otherwise the torque on jaw 2 ramps quasi-statically to ``grip.tau2`` (the paper's
+   manual grip, default -2e-9 N m) and the PID then holds the theta4 it reached. The grip is
+   *settled* when theta4 stays within ``settle_tolerance`` of its target, and its drift is
+   below it, over ``settle_window`` (detected, not a fixed wait).
+2. **stiffness** - the regulator's mean torque is then held open loop (so that no loop noise
+   or DAC hunting disturbs the jaws) and ``static_time`` seconds are averaged (block A);
+   Eq. 18 gives k (block B) with its std.
+3. **excitation** - for each frequency: torque mode, tau2 = tau2^0 + eps sin(omega t) open
+   loop; reference mode, theta4_ref = theta4^0 + alpha sin(omega t) with the PID closed.
+   The response is demodulated period by period until two consecutive estimates of
+   theta4/theta2 agree to within their noise (at least ``settle_periods``, at most
+   ``max_settle_periods``), then ``periods`` whole periods are acquired and demodulated.
+4. **analysis** - direct (theta4/theta2) estimate of k and c with covariance, the paper's
+   amplitude and phase inversions beside it (:mod:`instrument.analysis`).
+
+The gripper is stopped (voltages to zero) whatever happens: completion, abort
+(:class:`MeasurementAborted`), an interlock trip or a device error. Every sample leaves
+through :class:`~instrument.events.Frames` events, in order, so a subscriber that stores them
+keeps the data taken up to a failure.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from . import analysis
+from .config import ProtocolConfig
+from .controller import advise_gains
+from .events import (
+    Event,
+    Frames,
+    FrequencyEstimate,
+    MeasurementResult,
+    Phase,
+    ResultReady,
+    Status,
+    StiffnessEstimate,
+)
+from .gripper import Drive, Gripper, InterlockTripped, RegulatorSettings, SampleBlock
+from .params import Gripper as GripperParams
+
+__all__ = ["run_measurement", "MeasurementAborted", "plan_duration", "choose_frequencies"]
+
+
+class MeasurementAborted(RuntimeError):
+    """The measurement was cancelled; the gripper has been stopped."""
+
+
+# Convergence test of the excitation transient: two consecutive one-period estimates of
+# theta4/theta2 must agree to this relative tolerance, or to 4 of their noise stds.
+SETTLE_RTOL = 2e-5
+
+
+@lru_cache(maxsize=8)
+def _advised_ki(params: GripperParams, rate_hz: float) -> float:
+    return advise_gains(params=params, rate_hz=rate_hz).settings.ki
+
+
+def choose_frequencies(k: float, params: GripperParams) -> tuple[float, ...]:
+    """Frequencies [rad/s] for ``excitation.frequencies = None``: the default four.
+
+    The direct estimator resolves c best where the sample's viscous force c omega u is not
+    negligible against its elastic force k u, i.e. omega near k / c; with c unknown, four
+    frequencies a factor ~2 apart from 2 to 20 rad/s cover c/k from 0.05 to 0.5 s, and the
+    sensitivity to c stays usable a decade on either side.
+    """
+    del k, params
+    return (2.0, 5.0, 10.0, 20.0)
+
+
+def plan_duration(config: ProtocolConfig, frequencies) -> float:
+    """Planned device time of the whole measurement [s] (for progress; settling may add)."""
+    grip = config.grip
+    t = (grip.ramp_time if grip.theta4_ref is None else 0.0) + 2 * grip.settle_window
+    t += config.static_time
+    ex = config.excitation
+    for w in frequencies:
+        t += (ex.settle_periods + ex.periods) * 2 * math.pi / w
+    return t
+
+
+@dataclass
+class _Recorder:
+    """Reads blocks from the gripper, emits them, tracks progress, checks abort and trips."""
+
+    gripper: Gripper
+    emit: Callable[[Event], None]
+    cancelled: Callable[[], bool]
+    rate_hz: float
+    block_n: int
+    planned: float
+    elapsed: float = 0.0
+    phase: Phase = "grip"
+    _last_progress: float = field(default=-1.0)
+
+    def status(self, phase: Phase, message: str = "") -> None:
+        self.phase = phase
+        self.emit(Status(phase, self.progress, message))
+
+    @property
+    def progress(self) -> float:
+        return min(0.99, self.elapsed / self.planned) if self.planned > 0 else 0.0
+
+    def read(self, n: int) -> SampleBlock:
+        """Read ``n`` samples in blocks of at most ``block_n``; return them joined."""
+        blocks = []
+        left = n
+        while left > 0:
+            if self.cancelled():
+                raise MeasurementAborted("measurement aborted")
+            block = self.gripper.read(min(left, self.block_n))
+            left -= len(block)
+            self.elapsed += len(block) / self.rate_hz
+            self.emit(Frames(self.phase, block))
+            blocks.append(block)
+            if block.trip:
+                raise InterlockTripped(block.trip)
+            if len(block) == 0:
+                break
+            if self.progress - self._last_progress >= 0.01:
+                self._last_progress = self.progress
+                self.emit(Status(self.phase, self.progress))
+        return SampleBlock.concatenate(blocks)
+
+
+def _settle_grip(rec: _Recorder, target: float | None, config: ProtocolConfig) -> SampleBlock:
+    """Read until theta4 settles (around ``target``, or anywhere if None); return the window."""
+    grip = config.grip
+    window_n = max(2, int(round(grip.settle_window * rec.rate_hz)))
+    waited = 0.0
+    while True:
+        win = rec.read(window_n)
+        waited += grip.settle_window
+        half = len(win) // 2
+        m1 = float(np.mean(win.theta4[:half]))
+        m2 = float(np.mean(win.theta4[half:]))
+        near = target is None or abs(m2 - target) <= grip.settle_tolerance
+        if near and abs(m2 - m1) <= grip.settle_tolerance:
+            return win
+        if waited > grip.timeout:
+            where = f"{m2:.3e} rad" + ("" if target is None else f" for a target of {target:.3e}")
+            raise RuntimeError(
+                f"the grip did not settle within {grip.timeout:g} s (theta4 at {where}); "
+                "check the regulator gains or the grip target"
+            )
+
+
+def run_measurement(
+    gripper: Gripper,
+    config: ProtocolConfig,
+    emit: Callable[[Event], None] = lambda event: None,
+    cancelled: Callable[[], bool] = lambda: False,
+) -> MeasurementResult:
+    """Run one measurement of k and c on ``gripper``; return the result.
+
+    Raises
+    ------
+    MeasurementAborted
+        ``cancelled()`` turned true (checked between blocks of ``config.block_seconds``).
+    InterlockTripped, DeviceError
+        The device tripped or failed. In every case the gripper is stopped first.
+    ValueError
+        An invalid configuration (before anything is driven).
+    """
+    config.validate()
+    info = gripper.info
+    params, rate = info.params, float(info.rate_hz)
+    ex = config.excitation
+    freqs = ex.frequencies
+    rec = _Recorder(
+        gripper, emit, cancelled, rate, max(1, int(round(config.block_seconds * rate))),
+        plan_duration(config, freqs or choose_frequencies(0.0, params)),
+    )
+    try:
+        return _sequence(gripper, config, rec, params, rate)
+    finally:
+        gripper.stop()
+
+
+def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> MeasurementResult:
+    ctl, grip, ex = config.controller, config.grip, config.excitation
+    ki = ctl.ki if ctl.ki is not None else _advised_ki(params, rate)
+    gripper.configure(RegulatorSettings(ki=ki, kp=ctl.kp, kd=ctl.kd))
+
+    # 1. Grip (Fig. 7).
+    rec.status("grip", f"gripping (regulator Ki = {ki:.3g} N m/(rad s))")
+    if grip.theta4_ref is None:
+        gripper.drive(Drive("torque", offset=grip.grip_torque, ramp=grip.ramp_time))
+        rec.read(int(round(grip.ramp_time * rate)))
+        win = _settle_grip(rec, None, config)
+        target = float(np.mean(win.theta4[len(win) // 2:]))
+        gripper.drive(Drive("regulate", offset=target))
+    else:
+        target = grip.theta4_ref
+        gripper.drive(Drive("regulate", offset=target))
+    win = _settle_grip(rec, target, config)
+    tau_hold = float(np.mean(win.tau2[len(win) // 2:]))
+
+    # 2. Stiffness: hold the torque open loop and average (blocks A and B).
+    rec.status("stiffness", "holding the grip and averaging the jaw angles")
+    gripper.drive(Drive("torque", offset=tau_hold))
+    static = rec.read(int(round(config.static_time * rate)))
+    k_est, op, _ = analysis.analyse_grip(params, static)
+    rec.emit(StiffnessEstimate(k_est, op.to_dict()))
+
+    # 3. Excitation, one frequency at a time (Fig. 11).
+    freqs = ex.frequencies or choose_frequencies(k_est.value, params)
+    per_freq = []
+    for index, omega in enumerate(freqs):
+        rec.status("excitation", f"exciting at {omega:g} rad/s ({index + 1} of {len(freqs)})")
+        if ex.mode == "torque":
+            gripper.drive(Drive("torque", offset=op.tau2, amplitude=ex.amplitude * abs(op.tau2),
+                                omega=omega))
+        else:
+            gripper.drive(Drive("regulate", offset=op.theta4,
+                                amplitude=ex.amplitude * abs(op.theta4), omega=omega))
+        period_n = 2 * math.pi / omega * rate
+        settled = _settle_excitation(rec, params, op, omega, period_n, k_est.value, config, index)
+        n_acq = int(round(ex.periods * period_n))
+        block = rec.read(n_acq)
+        fres, fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_est.value)
+        fres = _with_settle(fres, settled)
+        per_freq.append(fdata)
+        rec.emit(FrequencyEstimate(index, fres, converged=True))
+        partial = analysis.analyse_measurement(params, k_est, op, per_freq)
+        rec.emit(ResultReady(partial, final=False))
+
+    # 4. Analysis.
+    gripper.stop()
+    rec.status("analysis", "estimating k and c")
+    result = analysis.analyse_measurement(params, k_est, op, per_freq)
+    rec.emit(ResultReady(result, final=True))
+    rec.elapsed = rec.planned
+    rec.emit(Status("done", 1.0, "measurement complete"))
+    return result
+
+
+def _with_settle(fres, settled: int):
+    from dataclasses import replace
+
+    return replace(fres, settle_periods=settled)
+
+
+def _settle_excitation(rec, params, op, omega, period_n, k_static, config, index) -> int:
+    """Wait whole periods until the one-period estimates of theta4/theta2 converge."""
+    ex = config.excitation
+    prev = None
+    for p in range(1, ex.max_settle_periods + 1):
+        n = int(round(p * period_n)) - int(round((p - 1) * period_n))
+        block = rec.read(n)
+        fres, _ = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_static)
+        rec.emit(FrequencyEstimate(index, _with_settle(fres, p), converged=False))
+        h = fres.theta4_over_theta2
+        cur = h.magnitude * np.exp(1j * h.phase)
+        if prev is not None and p >= ex.settle_periods:
+            tol = max(SETTLE_RTOL * abs(cur), 4 * math.hypot(h.magnitude_std,
+                                                             h.magnitude * h.phase_std))
+            if abs(cur - prev) <= tol:
+                return p
+        prev = cur
+    return ex.max_settle_periods
