@@ -1,0 +1,357 @@
+"""The measurement pipeline's analysis: what the session calls on each block of samples.
+
+Signatures (stable)::
+
+    analyse_grip(params: Gripper, block: SampleBlock, *, batches: int = 32)
+        -> tuple[Estimate, OperatingPoint, GripData]
+    analyse_frequency(params: Gripper, op: OperatingPoint, block: SampleBlock, omega: float,
+                      mode: "torque" | "reference", k_static: float, *,
+                      noise: "white" | "local" | None = None, settle_periods: int = 0)
+        -> FrequencyData            # FrequencyData.result is the FrequencyResult
+    analyse_measurement(params: Gripper, k_estimate: Estimate, op: OperatingPoint,
+                        per_frequency: Sequence[FrequencyData], *, grip: GripData | None = None)
+        -> MeasurementResult
+
+- :func:`analyse_grip`: blocks A and B. Means of theta2, theta4, tau2 over the settled grip;
+  their covariance by batch means (the block is cut into ``batches`` contiguous batches, the
+  covariance of the batch means divided by their number), honest when the samples are
+  correlated over less than a batch; k from Eq. 18 with that covariance propagated.
+- :func:`analyse_frequency`: one excitation frequency, ``block`` holding a whole number of
+  periods in steady state. Lock-in phasors of theta2, theta4 and tau2 with their joint
+  covariance; the ratios W21 = theta4/tau2 and H = theta4/theta2 with theirs; the paper's
+  blocks C-E (M = |theta4| / eps, eps the lock-in amplitude of tau2, inverted for c at
+  ``k_static``) and the phase inversion of H (branch picked with the amplitude estimate).
+  ``noise``: how the phasor covariance is estimated, "white" (residual variance; exact for
+  open-loop sensor noise) or "local" (the residual spectrum around omega: coloured noise, as in
+  closed loop); None picks "white" in torque mode and "local" in reference mode.
+- :func:`analyse_measurement`: the final result. The direct estimator over every frequency
+  (k and c jointly from H, with the grip point's uncertainty propagated); best k is the static
+  one unless the direct one is more precise (the method says which), best c the direct one;
+  every estimate ("static", "direct", "amplitude", "phase") beside them; a ``note`` where the
+  gripper does not resolve the sample.
+
+k in N/m, c in N s/m, angles in rad, torques in N m, omega in rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+
+from .demodulation import Demodulated, demodulate_many, peak_amplitude, polar_std, rms_amplitude
+from .equilibrium import OperatingPoint, operating_point_from_angles
+from .estimators import (
+    DirectFit,
+    complex_matrix,
+    direct_estimate,
+    joint_damping,
+    static_stiffness,
+)
+from .events import Estimate, FrequencyResult, MeasurementResult, Ratio
+from .gripper import SampleBlock
+from .inversion import DampingInversion, damping_from_magnitude, damping_from_phase, response
+from .params import Gripper
+
+__all__ = [
+    "GripData",
+    "FrequencyData",
+    "analyse_grip",
+    "analyse_frequency",
+    "analyse_measurement",
+    "ratio",
+    "batch_mean_cov",
+    "K_UNIT",
+    "C_UNIT",
+]
+
+K_UNIT = "N/m"
+C_UNIT = "N*s/m"
+POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
+
+
+@dataclass(frozen=True)
+class GripData:
+    """The settled grip: means and their covariance (batch means).
+
+    ``mean`` is (theta2, theta4, tau2) [rad, rad, N m]; ``cov`` the 3x3 covariance of those
+    means; ``n`` samples cut in ``batches`` batches.
+    """
+
+    mean: tuple[float, float, float]
+    cov: np.ndarray
+    n: int
+    batches: int
+
+    @property
+    def angle_cov(self) -> np.ndarray:
+        """2x2 covariance of the (theta2, theta4) means [rad^2]."""
+        return self.cov[:2, :2]
+
+
+@dataclass(frozen=True)
+class FrequencyData:
+    """Everything one frequency gave: the public result and what the final fit needs.
+
+    ``phasors`` are the lock-in results of theta2, theta4, tau2 (in that order), ``cov`` their
+    6x6 joint covariance of (Re, Im) pairs; ``h``/``h_cov`` and ``w21``/``w21_cov`` the ratios
+    theta4/theta2 and theta4/tau2 with the 2x2 covariance of (Re, Im); ``eps`` the torque
+    amplitude [N m]; ``amplitude_peak`` and ``amplitude_rms`` block C's alternatives on theta4;
+    ``amplitude_inversion`` and ``phase_inversion`` the block E results.
+    """
+
+    omega: float
+    mode: str
+    result: FrequencyResult
+    phasors: tuple[Demodulated, Demodulated, Demodulated]
+    cov: np.ndarray
+    h: complex
+    h_cov: np.ndarray
+    w21: complex
+    w21_cov: np.ndarray
+    eps: float
+    amplitude_peak: float
+    amplitude_rms: float
+    amplitude_inversion: DampingInversion
+    phase_inversion: DampingInversion
+    extra: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def batch_mean_cov(data: np.ndarray, batches: int = 32) -> np.ndarray:
+    """Covariance of the means of the rows of ``data`` (shape (m, n)) by batch means."""
+    data = np.atleast_2d(np.asarray(data, dtype=float))
+    n = data.shape[1]
+    if batches < 2 or n < 2 * batches:
+        raise ValueError(f"need at least {2 * batches} samples for {batches} batches, got {n}")
+    size = n // batches
+    trimmed = data[:, n - size * batches:]  # drop the oldest samples that do not fill a batch
+    means = trimmed.reshape(data.shape[0], batches, size).mean(axis=2)
+    return np.atleast_2d(np.cov(means, ddof=1)) / batches
+
+
+def ratio(num: complex, den: complex, cov: np.ndarray) -> tuple[complex, np.ndarray]:
+    """z = num / den and the 2x2 covariance of (Re z, Im z) to first order.
+
+    ``cov`` is the 4x4 joint covariance of (Re num, Im num, Re den, Im den).
+    """
+    if den == 0:
+        raise ValueError("the denominator phasor is zero: no excitation at this frequency")
+    z = num / den
+    jac = np.hstack([complex_matrix(1.0 / den), complex_matrix(-num / den**2)])  # dz = dN/D - N dD/D^2
+    return z, jac @ np.asarray(cov, float) @ jac.T
+
+
+def _to_ratio(z: complex, cov: np.ndarray) -> Ratio:
+    mag_std, ph_std = polar_std(z, cov)
+    return Ratio(float(abs(z)), float(math.atan2(z.imag, z.real)), float(mag_std), float(ph_std))
+
+
+def _check_block(block: SampleBlock, name: str) -> None:
+    if len(block) == 0:
+        raise ValueError(f"{name}: the block is empty")
+    for f in ("theta2", "theta4", "tau2"):
+        if not np.all(np.isfinite(getattr(block, f))):
+            raise ValueError(f"{name}: block.{f} has non-finite samples")
+
+
+# --------------------------------------------------------------------------- grip
+
+
+def analyse_grip(params: Gripper, block: SampleBlock, *, batches: int = 32):
+    """Blocks A and B: the grip point and k from the settled static block.
+
+    Returns
+    -------
+    estimate : Estimate
+        k [N/m] by Eq. 18, method "static".
+    op : OperatingPoint
+        At the mean angles, with the mean torque.
+    grip : GripData
+        Means and their covariance, for :func:`analyse_measurement`.
+    """
+    _check_block(block, "analyse_grip")
+    data = np.vstack([block.theta2, block.theta4, block.tau2])
+    mean = data.mean(axis=1)  # block A: averaging filter
+    cov = batch_mean_cov(data, batches)
+    op = operating_point_from_angles(params, mean[0], mean[1], mean[2])
+    st = static_stiffness(params, mean[0], mean[1], cov[:2, :2])  # block B, Eq. 18
+    note = _k_note(params, st.k, st.std)
+    estimate = Estimate(st.k, st.std, K_UNIT, "static", note)
+    grip = GripData((float(mean[0]), float(mean[1]), float(mean[2])), cov, data.shape[1], batches)
+    return estimate, op, grip
+
+
+def _k_note(params: Gripper, k: float, std: float) -> str:
+    tip = params.tip_stiffness
+    notes = []
+    if k > 2 * tip:
+        notes.append(
+            f"k is above the jaw's tip stiffness k4/l^2 = {tip:.3g} N/m: both jaws move almost "
+            "rigidly and k is hard to resolve"
+        )
+    if not math.isfinite(std) or std > POOR * abs(k):
+        notes.append("k is not resolved: its std exceeds 30 % of the value")
+    return "; ".join(notes)
+
+
+# --------------------------------------------------------------------------- frequency
+
+
+def analyse_frequency(
+    params: Gripper,
+    op: OperatingPoint,
+    block: SampleBlock,
+    omega: float,
+    mode: Literal["torque", "reference"],
+    k_static: float,
+    *,
+    noise: Literal["white", "local"] | None = None,
+    settle_periods: int = 0,
+) -> FrequencyData:
+    """Lock-in, ratios and the paper's blocks C-E at one frequency (see the module docstring)."""
+    _check_block(block, "analyse_frequency")
+    if mode not in ("torque", "reference"):
+        raise ValueError(f"mode must be 'torque' or 'reference', got {mode!r}")
+    if not (isinstance(k_static, int | float | np.floating) and math.isfinite(k_static)
+            and k_static > 0):
+        raise ValueError(f"k_static must be a finite positive stiffness [N/m], got {k_static!r}")
+    if noise is None:
+        noise = "white" if mode == "torque" else "local"
+    phasors, cov = demodulate_many(
+        block.t, [block.theta2, block.theta4, block.tau2], omega, drift=True, noise=noise
+    )
+    x2, x4, xt = phasors
+    idx_h = [2, 3, 0, 1]  # (theta4, theta2)
+    idx_w = [2, 3, 4, 5]  # (theta4, tau2)
+    h, h_cov = ratio(x4.phasor, x2.phasor, cov[np.ix_(idx_h, idx_h)])
+    w, w_cov = ratio(x4.phasor, xt.phasor, cov[np.ix_(idx_w, idx_w)])
+    eps = xt.amplitude  # torque amplitude (exactly eps in torque mode)
+    w_ratio, h_ratio = _to_ratio(w, w_cov), _to_ratio(h, h_cov)
+    # Blocks C-D: M(omega) = |theta4| / eps = |W21| (Eq. 49); block E at k_static.
+    amp = damping_from_magnitude(params, op, k_static, omega, w_ratio.magnitude)
+    hint_std = None
+    if amp.value is not None:
+        slope = _magnitude_slope(params, op, k_static, omega, amp.value)
+        hint_std = w_ratio.magnitude_std / abs(slope) if slope != 0 else math.inf
+    ph = damping_from_phase(params, op, k_static, omega, h_ratio.phase, quantity="h",
+                            hint=amp.value, hint_std=hint_std)
+    result = FrequencyResult(
+        omega=float(omega),
+        theta4_over_tau2=w_ratio,
+        theta4_over_theta2=h_ratio,
+        damping_from_amplitude=amp.value,
+        damping_from_phase=ph.value,
+        phase_branch=ph.branch,
+        amplitude_theta4=float(x4.amplitude),
+        settle_periods=int(settle_periods),
+    )
+    return FrequencyData(
+        omega=float(omega), mode=mode, result=result, phasors=(x2, x4, xt), cov=cov,
+        h=complex(h), h_cov=h_cov, w21=complex(w), w21_cov=w_cov, eps=float(eps),
+        amplitude_peak=peak_amplitude(block.theta4),
+        amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
+        amplitude_inversion=amp, phase_inversion=ph,
+        extra={"noise": noise, "damping_from_amplitude_std": hint_std},
+    )
+
+
+def _magnitude_slope(params, op, k, omega, c) -> float:
+    """d|W21|/dc at c (central difference in log c)."""
+    hrel = 1e-5
+    zp = abs(complex(response(params, op, k, omega, c * (1 + hrel))))
+    zm = abs(complex(response(params, op, k, omega, c * (1 - hrel))))
+    return (zp - zm) / (2 * hrel * c)
+
+
+# --------------------------------------------------------------------------- result
+
+
+def analyse_measurement(
+    params: Gripper,
+    k_estimate: Estimate,
+    op: OperatingPoint,
+    per_frequency: Sequence[FrequencyData],
+    *,
+    grip: GripData | None = None,
+) -> MeasurementResult:
+    """Best k and c with their std and method, every estimate beside them.
+
+    ``grip`` (from :func:`analyse_grip`) propagates the grip point's uncertainty into the
+    direct fit; without it the grip angles are taken as exact.
+    """
+    estimates = [k_estimate]
+    per = list(per_frequency)
+    if not per:
+        return MeasurementResult(k_estimate, None, op.to_dict(), [], estimates)
+    omega = np.array([fd.omega for fd in per])
+    fit = _direct(params, op, per, grip)
+    best_k = k_estimate
+    c_best = None
+    if fit is not None:
+        k_dir = Estimate(fit.k, fit.k_std, K_UNIT, "direct", _k_note(params, fit.k, fit.k_std))
+        c_dir = Estimate(fit.c, fit.c_std, C_UNIT, "direct", _c_note(fit.k, fit.c, fit.c_std, omega))
+        estimates += [k_dir, c_dir]
+        if math.isfinite(fit.k_std) and fit.k_std < k_estimate.std:
+            best_k = Estimate(fit.k, fit.k_std, K_UNIT, "direct",
+                              _join(k_dir.note, "more precise than the static estimate "
+                                    f"({k_estimate.value:.4g} +- {k_estimate.std:.2g} N/m)"))
+        c_best = c_dir
+    hint = fit.c if fit is not None and fit.c > 0 else None
+    k_std = k_estimate.std if math.isfinite(k_estimate.std) else 0.0
+    for observable, quantity, values, stds in (
+        ("magnitude", "w21", [fd.result.theta4_over_tau2.magnitude for fd in per],
+         [fd.result.theta4_over_tau2.magnitude_std for fd in per]),
+        ("phase", "h", [fd.result.theta4_over_theta2.phase for fd in per],
+         [fd.result.theta4_over_theta2.phase_std for fd in per]),
+    ):
+        try:
+            jf = joint_damping(params, op, k_estimate.value, omega, values, stds,
+                               observable=observable, quantity=quantity, k_std=k_std, hint=hint)
+        except ValueError as exc:
+            estimates.append(Estimate(math.nan, math.inf, C_UNIT, _method(observable), str(exc)))
+            continue
+        note = _join(jf.note, _c_note(k_estimate.value, jf.c, jf.std, omega))
+        estimates.append(Estimate(float(jf.c), float(jf.std), C_UNIT, _method(observable), note))
+    if c_best is None:
+        c_best = next((e for e in estimates if e.method == "amplitude"), None)
+    return MeasurementResult(best_k, c_best, op.to_dict(), [fd.result for fd in per], estimates)
+
+
+def _method(observable: str) -> str:
+    return "amplitude" if observable == "magnitude" else "phase"
+
+
+def _direct(params, op, per, grip) -> DirectFit | None:
+    omega = np.array([fd.omega for fd in per])
+    h = np.array([fd.h for fd in per])
+    h_cov = np.array([fd.h_cov for fd in per])
+    try:
+        return direct_estimate(params, op, omega, h, h_cov,
+                               op_cov=None if grip is None else grip.angle_cov)
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+
+
+def _c_note(k: float, c: float, std: float, omega: np.ndarray) -> str:
+    if math.isfinite(std) and std <= POOR * abs(c):
+        return ""
+    wc_lo, wc_hi = float(np.min(omega)) * abs(c) / k, float(np.max(omega)) * abs(c) / k
+    if wc_hi < 0.05:
+        why = (f"the damping force c omega is small next to k at these frequencies "
+               f"(omega c / k <= {wc_hi:.2g}); higher frequencies would resolve it")
+    elif wc_lo > 20:
+        why = (f"the sample is nearly rigid at these frequencies (omega c / k >= {wc_lo:.2g}); "
+               "lower frequencies would resolve it")
+    else:
+        why = "its std exceeds 30 % of the value"
+    return f"c is not resolved: {why}"
+
+
+def _join(*parts: str) -> str:
+    return "; ".join(p for p in parts if p)

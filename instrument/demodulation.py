@@ -1,0 +1,300 @@
+"""Synchronous (lock-in) demodulation and the paper's signal blocks A, C and D.
+
+The lock-in fits, by linear least squares over the samples of a block,
+
+.. math::
+
+    x(t) = x_0 + a \\cos\\omega t + b \\sin\\omega t \\;[+\\, d\\,(t - \\bar t)]
+
+and reports the complex phasor :math:`X = a - i b`, so that
+:math:`x(t) = x_0 + \\mathrm{Re}(X e^{i\\omega t})`: the amplitude is :math:`|X|` and the
+phase :math:`\\arg X` (a sine of phase :math:`\\varphi` has :math:`X = e^{i(\\varphi - \\pi/2)}`).
+The covariance of :math:`(\\mathrm{Re} X, \\mathrm{Im} X)` is estimated from the data: either
+from the residual variance, assuming the noise is white in time (``noise="white"``), or from the
+residual's own spectrum in a band around omega (``noise="local"``: the residual is projected on
+the neighbouring DFT bins of the window, which estimates the noise spectral density at omega
+even when the noise is coloured, as in closed loop). Several signals demodulated on the same
+samples (theta2, theta4, tau2) get their cross-covariance from the same residuals.
+
+The paper's blocks (Di Giamberardino et al., Micromachines 2018, Section 5.3, Fig. 11):
+A, the averaging filter (mean over a whole number of periods); C, the amplitude of the
+steady-state sinusoid, from the peak (max - min) or from the integral of the square
+(Eqs. 47-49: amplitude = sqrt(2 (<x^2> - <x>^2))); D, M(omega) = amplitude / eps.
+
+Frequencies ``omega`` in rad/s, times in s; time is the last axis of arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+__all__ = [
+    "Demodulated",
+    "demodulate",
+    "demodulate_many",
+    "whole_periods",
+    "periods_in",
+    "average",
+    "peak_amplitude",
+    "rms_amplitude",
+    "amplitude_ratio",
+    "polar_std",
+]
+
+NoiseModel = Literal["white", "local"]
+
+LOCAL_BINS = 12  # sideband DFT bins on each side of omega used by noise="local"
+PERIOD_TOLERANCE = 1e-6  # relative tolerance on "a whole number of periods"
+
+
+@dataclass(frozen=True)
+class Demodulated:
+    """Lock-in result of one signal at one frequency.
+
+    Attributes
+    ----------
+    omega : float
+        Demodulation frequency [rad/s].
+    offset : float
+        Constant part x0 (at the window's mid time if a drift was fitted).
+    phasor : complex
+        X with x = x0 + Re(X exp(i omega t)), t the block's own time stamps.
+    drift : float
+        Fitted slope d [unit/s] (0.0 if no drift term).
+    noise_var : float
+        Residual variance per sample (white-noise estimate), [unit^2].
+    cov : numpy.ndarray
+        2x2 covariance of (Re X, Im X).
+    n : int
+        Number of samples.
+    """
+
+    omega: float
+    offset: float
+    phasor: complex
+    drift: float
+    noise_var: float
+    cov: np.ndarray
+    n: int
+
+    @property
+    def amplitude(self) -> float:
+        """|X|, the amplitude of the sinusoid."""
+        return abs(self.phasor)
+
+    @property
+    def phase(self) -> float:
+        """arg X [rad], the phase of the cosine component."""
+        return math.atan2(self.phasor.imag, self.phasor.real)
+
+    @property
+    def amplitude_std(self) -> float:
+        """One-sigma uncertainty of |X| (first order)."""
+        return polar_std(self.phasor, self.cov)[0]
+
+    @property
+    def phase_std(self) -> float:
+        """One-sigma uncertainty of arg X [rad] (first order)."""
+        return polar_std(self.phasor, self.cov)[1]
+
+
+def polar_std(z: complex, cov: np.ndarray) -> tuple[float, float]:
+    """First-order std of (|z|, arg z) from the 2x2 covariance of (Re z, Im z)."""
+    r = abs(z)
+    if r == 0:
+        s = math.sqrt(max(np.trace(cov), 0.0) / 2)
+        return s, math.inf
+    jac = np.array([[z.real / r, z.imag / r], [-z.imag / r**2, z.real / r**2]])
+    c = jac @ np.asarray(cov, float) @ jac.T
+    return math.sqrt(max(c[0, 0], 0.0)), math.sqrt(max(c[1, 1], 0.0))
+
+
+def _check_block(t, omega: float, signals: Sequence) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(t, dtype=float)
+    if t.ndim != 1 or t.size < 8:
+        raise ValueError("t must be a 1-D array of at least 8 samples")
+    if not (isinstance(omega, int | float | np.floating) and math.isfinite(omega) and omega > 0):
+        raise ValueError(f"omega must be a finite positive number [rad/s], got {omega!r}")
+    x = np.asarray(signals, dtype=float)
+    if x.ndim != 2 or x.shape[1] != t.size:
+        raise ValueError(f"each signal must have the {t.size} samples of t, got shape {x.shape}")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(x))):
+        raise ValueError("t and the signals must be finite")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        raise ValueError("t must be strictly increasing")
+    return t, x
+
+
+def periods_in(t, omega: float) -> float:
+    """Number of periods 2 pi / omega spanned by uniformly sampled ``t`` (n samples * dt)."""
+    t = np.asarray(t, dtype=float)
+    dt = (t[-1] - t[0]) / (t.size - 1)
+    return t.size * dt * omega / (2 * math.pi)
+
+
+def whole_periods(t, omega: float) -> slice:
+    """Slice of the last samples of ``t`` that span the largest whole number of periods.
+
+    Raises ``ValueError`` if ``t`` spans less than one period.
+    """
+    t = np.asarray(t, dtype=float)
+    dt = (t[-1] - t[0]) / (t.size - 1)
+    periods = math.floor(periods_in(t, omega) + PERIOD_TOLERANCE)
+    if periods < 1:
+        raise ValueError(f"the block spans less than one period of omega = {omega} rad/s")
+    n = int(round(periods * 2 * math.pi / omega / dt))
+    return slice(t.size - min(n, t.size), t.size)
+
+
+def demodulate_many(
+    t,
+    signals: Sequence,
+    omega: float,
+    *,
+    drift: bool = True,
+    noise: NoiseModel = "white",
+) -> tuple[list[Demodulated], np.ndarray]:
+    """Lock-in demodulation of several signals sampled at the same times.
+
+    Parameters
+    ----------
+    t : array_like, shape (n,)
+        Sample times [s], strictly increasing (uniform for ``noise="local"``).
+    signals : sequence of array_like, each shape (n,)
+        The signals (m of them).
+    omega : float
+        Frequency [rad/s].
+    drift : bool
+        Fit a linear drift term as well (absorbs a slow residual transient).
+    noise : {"white", "local"}
+        How the phasors' covariance is estimated (see the module docstring).
+
+    Returns
+    -------
+    results : list of Demodulated
+        One per signal.
+    cov : numpy.ndarray, shape (2m, 2m)
+        Joint covariance of (Re X_1, Im X_1, ..., Re X_m, Im X_m).
+    """
+    t, x = _check_block(t, omega, signals)
+    if noise not in ("white", "local"):
+        raise ValueError(f"noise must be 'white' or 'local', got {noise!r}")
+    n, m = t.size, x.shape[0]
+    tm = 0.5 * (t[0] + t[-1])
+    half = 0.5 * (t[-1] - t[0])
+    cols = [np.ones(n), np.cos(omega * t), np.sin(omega * t)]
+    if drift:
+        cols.append((t - tm) / half)
+    a = np.stack(cols, axis=1)
+    q, r = np.linalg.qr(a)
+    coef = np.linalg.solve(r, q.T @ x.T)  # shape (p, m)
+    resid = x - (a @ coef).T
+    p = a.shape[1]
+    if n <= p:
+        raise ValueError("too few samples for the fit")
+    rinv = np.linalg.inv(r)
+    unscaled = (rinv @ rinv.T)[1:3, 1:3]  # (A^T A)^-1 for (a, b)
+    flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
+    base = flip @ unscaled @ flip
+    s = resid @ resid.T / (n - p)  # residual (cross-)covariance per sample
+    cov = np.zeros((2 * m, 2 * m))
+    if noise == "white":
+        for i in range(m):
+            for j in range(m):
+                cov[2 * i:2 * i + 2, 2 * j:2 * j + 2] = s[i, j] * base
+    else:
+        cov = _local_cov(t, resid, omega)
+    out = []
+    for i in range(m):
+        x0, ca, sb = coef[0, i], coef[1, i], coef[2, i]
+        d = coef[3, i] / half if drift else 0.0
+        out.append(
+            Demodulated(
+                omega=float(omega), offset=float(x0), phasor=complex(ca, -sb), drift=float(d),
+                noise_var=float(s[i, i]), cov=cov[2 * i:2 * i + 2, 2 * i:2 * i + 2].copy(), n=n,
+            )
+        )
+    return out, cov
+
+
+def _local_cov(t: np.ndarray, resid: np.ndarray, omega: float) -> np.ndarray:
+    """Phasor covariance from the residual's projections on the sideband DFT bins."""
+    n, m = t.size, resid.shape[0]
+    dt = (t[-1] - t[0]) / (n - 1)
+    if np.max(np.abs(np.diff(t) - dt)) > 1e-6 * dt:
+        raise ValueError("noise='local' needs uniformly sampled t")
+    window = n * dt
+    periods = omega * window / (2 * math.pi)
+    spacing = 2 * math.pi / window
+    bins = []
+    for j in range(1, 4 * LOCAL_BINS + 1):
+        for sign in (-1, 1):
+            w = omega + sign * j * spacing
+            k_harm = w / omega
+            if w < 0.5 * omega or abs(k_harm - round(k_harm)) * periods < 0.5:
+                continue  # skip DC side and the harmonics of omega
+            bins.append(w)
+        if len(bins) >= 2 * LOCAL_BINS:
+            break
+    if len(bins) < 4:
+        raise ValueError("noise='local' needs a window of several periods")
+    z = np.array([(2.0 / n) * (resid @ np.exp(-1j * w * t)) for w in bins])  # (bins, m)
+    c = (z[:, :, None] * np.conj(z[:, None, :])).mean(axis=0)  # cross-spectrum at omega
+    cov = np.zeros((2 * m, 2 * m))
+    for i in range(m):
+        for j in range(m):
+            cij = c[i, j]
+            cov[2 * i:2 * i + 2, 2 * j:2 * j + 2] = 0.5 * np.array(
+                [[cij.real, -cij.imag], [cij.imag, cij.real]]
+            )
+    return cov
+
+
+def demodulate(t, x, omega: float, *, drift: bool = True, noise: NoiseModel = "white") -> Demodulated:
+    """Lock-in demodulation of one signal; see :func:`demodulate_many`.
+
+    Examples
+    --------
+    >>> t = np.arange(2000) / 1000.0
+    >>> d = demodulate(t, 1.0 + 0.5 * np.sin(2 * np.pi * 5 * t), 2 * np.pi * 5)
+    >>> round(d.amplitude, 12), round(d.phase, 12), round(d.offset, 12)
+    (0.5, -1.570796326795, 1.0)
+    """
+    return demodulate_many(t, [x], omega, drift=drift, noise=noise)[0][0]
+
+
+def average(t, x, omega: float) -> float:
+    """Block A: mean of ``x`` over the last whole number of periods (the averaging filter)."""
+    sl = whole_periods(t, omega)
+    return float(np.mean(np.asarray(x, float)[sl]))
+
+
+def peak_amplitude(x) -> float:
+    """Block C, peak detector: (max - min) / 2 of the steady-state sinusoid."""
+    x = np.asarray(x, float)
+    return 0.5 * float(np.max(x) - np.min(x))
+
+
+def rms_amplitude(t, x, omega: float) -> float:
+    """Block C, integral of the square over whole periods (Eqs. 47-49).
+
+    ``sqrt(2 (<x^2> - <x>^2))``: the paper's ``sqrt(2 (u/T - (theta4^0)^2))`` with the mean
+    from block A over the same periods.
+    """
+    sl = whole_periods(t, omega)
+    xs = np.asarray(x, float)[sl]
+    mean = np.mean(xs)
+    return math.sqrt(max(2.0 * (np.mean((xs - mean) ** 2)), 0.0))  # Eqs. 47-49, centred
+
+
+def amplitude_ratio(amplitude: float, eps: float) -> float:
+    """Block D: M(omega) = amplitude of theta4 / eps, eps the torque amplitude (Eq. 49)."""
+    if not (math.isfinite(eps) and eps != 0):
+        raise ValueError(f"eps must be a finite non-zero torque amplitude, got {eps!r}")
+    return amplitude / abs(eps)  # Eq. 49
