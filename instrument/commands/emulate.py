@@ -1,0 +1,110 @@
+"""``tweezers emulate``: serve the controller box's line protocol with a simulated gripper.
+
+The emulated device holds a virtual sample (``--k``, ``--c``, or ``EMUlate:SAMPle`` on the
+link) and runs in real time at its loop rate, with sensor noise, reply latency and faults
+injected from the command line (``--fault drop@2`` fires 2 s into the first drive) or with
+``EMUlate:FAULt`` on the link. The hardware-backed gripper and the server with
+``backend=hardware`` connect to it like to the real box.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+
+__all__ = ["register", "parse_fault", "run"]
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
+def parse_fault(text: str) -> tuple[str, float]:
+    """``NAME`` or ``NAME@SECONDS`` (seconds of active drive before it fires)."""
+    from ..hardware.emulator import FAULT_HELP
+
+    name, _, delay = text.partition("@")
+    if name not in FAULT_HELP:
+        raise argparse.ArgumentTypeError(
+            f"unknown fault {name!r}; choose from {', '.join(FAULT_HELP)}")
+    try:
+        seconds = float(delay) if delay else 1.0
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"fault delay must be seconds, got {delay!r}") from None
+    if not math.isfinite(seconds) or seconds < 0:
+        raise argparse.ArgumentTypeError(f"fault delay must be >= 0 s, got {delay!r}")
+    return name, seconds
+
+
+def register(subparsers) -> None:
+    from ..hardware.protocol import DEFAULT_PORT
+
+    p = subparsers.add_parser(
+        "emulate",
+        help="serve the controller protocol with a simulated gripper (no hardware needed)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--port", type=int, default=DEFAULT_PORT,
+                   help=f"TCP port (default {DEFAULT_PORT}; 0 picks a free one)")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--k", type=_positive, default=0.01, help="sample stiffness [N/m]")
+    p.add_argument("--c", type=_positive, default=0.001, help="sample damping [N s/m]")
+    p.add_argument("--noise", type=_positive, default=1e-6,
+                   help="angle readout noise per sample [rad] (0: none)")
+    p.add_argument("--seed", type=int, default=None, help="seed of the sensor noise")
+    p.add_argument("--latency", type=_positive, default=0.0, help="reply latency [ms]")
+    p.add_argument("--rate", type=float, default=10_000.0, help="device loop rate [Hz]")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="device seconds per wall-clock second (default 1: real time)")
+    p.add_argument("--fault", type=parse_fault, action="append", default=[],
+                   metavar="NAME[@S]",
+                   help="inject a fault S seconds (default 1) into the drive: drop, stall, "
+                   "corrupt, trip or drift; repeatable")
+    p.add_argument("--quiet", action="store_true", help="do not log faults and trips")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from ..config import NoiseConfig
+    from ..hardware.emulator import ControllerEmulator
+    from ..params import KelvinVoigt
+    from ..simulator import SimulatedGripper
+
+    if not 0 <= args.port < 65536:
+        raise ValueError(f"--port must be in 0..65535, got {args.port}")
+    if not (math.isfinite(args.speed) and 0 < args.speed <= 100):
+        raise ValueError(f"--speed must be in (0, 100], got {args.speed}")
+    logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING,
+                        format="%(asctime)s %(message)s")
+    gripper = SimulatedGripper(
+        KelvinVoigt(k=args.k, c=args.c),
+        rate_hz=args.rate,
+        noise=NoiseConfig(angle_std=args.noise) if args.noise > 0 else None,
+        rng=np.random.default_rng(args.seed),
+        pace="fast",
+    )
+    emulator = ControllerEmulator(gripper, latency=args.latency / 1000.0, faults=args.fault,
+                                  speed=args.speed)
+
+    async def main() -> None:
+        host, port = await emulator.start(args.host, args.port)
+        print(f"emulated tweezers controller listening on {host}:{port} "
+              f"(k = {args.k:g} N/m, c = {args.c:g} N s/m, {args.rate:g} Hz)", flush=True)
+        try:
+            await asyncio.Event().wait()
+        finally:
+            await emulator.stop_serving()
+
+    try:
+        asyncio.run(main())
+    except OSError as exc:
+        raise ValueError(f"cannot listen on {args.host}:{args.port}: {exc}") from None
+    return 0

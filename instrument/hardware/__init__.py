@@ -1,0 +1,8 @@
+"""The hardware path: the controller box's line protocol, the hardware-backed gripper that
+speaks it, and an emulator of the box for testing that path end to end without the device.
+"""
+
+from .backend import HardwareGripper
+from .protocol import PROTOCOL_VERSION, ProtocolError
+
+__all__ = ["HardwareGripper", "ProtocolError", "PROTOCOL_VERSION"]
