@@ -214,7 +214,7 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
     rec.status("stiffness", "holding the grip and averaging the jaw angles")
     gripper.drive(Drive("torque", offset=tau_hold))
     static = rec.read(int(round(config.static_time * rate)))
-    k_est, op, _ = analysis.analyse_grip(params, static)
+    k_est, op, grip_data = analysis.analyse_grip(params, static)
     rec.emit(StiffnessEstimate(k_est, op.to_dict()))
 
     # 3. Excitation, one frequency at a time (Fig. 11).
@@ -232,27 +232,21 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
         settled = _settle_excitation(rec, params, op, omega, period_n, k_est.value, config, index)
         n_acq = int(round(ex.periods * period_n))
         block = rec.read(n_acq)
-        fres, fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_est.value)
-        fres = _with_settle(fres, settled)
+        fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_est.value,
+                                           settle_periods=settled)
         per_freq.append(fdata)
-        rec.emit(FrequencyEstimate(index, fres, converged=True))
-        partial = analysis.analyse_measurement(params, k_est, op, per_freq)
+        rec.emit(FrequencyEstimate(index, fdata.result, converged=True))
+        partial = analysis.analyse_measurement(params, k_est, op, per_freq, grip=grip_data)
         rec.emit(ResultReady(partial, final=False))
 
     # 4. Analysis.
     gripper.stop()
     rec.status("analysis", "estimating k and c")
-    result = analysis.analyse_measurement(params, k_est, op, per_freq)
+    result = analysis.analyse_measurement(params, k_est, op, per_freq, grip=grip_data)
     rec.emit(ResultReady(result, final=True))
     rec.elapsed = rec.planned
     rec.emit(Status("done", 1.0, "measurement complete"))
     return result
-
-
-def _with_settle(fres, settled: int):
-    from dataclasses import replace
-
-    return replace(fres, settle_periods=settled)
 
 
 def _settle_excitation(rec, params, op, omega, period_n, k_static, config, index) -> int:
@@ -260,10 +254,10 @@ def _settle_excitation(rec, params, op, omega, period_n, k_static, config, index
     ex = config.excitation
     prev = None
     for p in range(1, ex.max_settle_periods + 1):
-        n = int(round(p * period_n)) - int(round((p - 1) * period_n))
-        block = rec.read(n)
-        fres, _ = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_static)
-        rec.emit(FrequencyEstimate(index, _with_settle(fres, p), converged=False))
+        block = rec.read(int(math.ceil(period_n)) + 1)  # one whole period at least
+        fres = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_static,
+                                          settle_periods=p).result
+        rec.emit(FrequencyEstimate(index, fres, converged=False))
         h = fres.theta4_over_theta2
         cur = h.magnitude * np.exp(1j * h.phase)
         if prev is not None and p >= ex.settle_periods:
