@@ -81,7 +81,7 @@ def _detail_text(detail: Any) -> str:
         for err in detail:
             if isinstance(err, Mapping):
                 loc = [str(p) for p in err.get("loc", ()) if p not in ("body", "query", "path")]
-                msg = str(err.get("msg", err))
+                msg = str(err.get("msg", err)).removeprefix("Value error, ")
                 parts.append(f"{'.'.join(loc)}: {msg}" if loc else msg)
             else:
                 parts.append(str(err))

@@ -199,8 +199,8 @@ def print_result(console: Console, session: Session) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the command; return the exit status (see the module docstring)."""
-    out = Console()
-    err = Console(stderr=True)
+    out = Console(soft_wrap=True)
+    err = Console(stderr=True, soft_wrap=True)
     body = build_request(args)  # ValueError: the CLI prints it and exits 2
     fmt = data_format(args.data) if args.data is not None else None
     try:
