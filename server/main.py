@@ -13,13 +13,17 @@ import logging
 from contextlib import asynccontextmanager
 from pathlib import Path
 
-from fastapi import FastAPI
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from instrument import __version__
 
 from .routes import API_ROUTERS
+from .schemas import public_errors
 from .sessions import SessionManager
 from .settings import Settings
 from .store import Store
@@ -54,11 +58,24 @@ async def lifespan(app: FastAPI):
     manager = SessionManager(store, settings)
     app.state.store = store
     app.state.manager = manager
+    app.state.viewer = None
+    if settings.viewer:
+        from .viewer import start_viewer
+
+        app.state.viewer = start_viewer(settings, store, manager)
     try:
         yield
     finally:
+        if app.state.viewer is not None:
+            app.state.viewer.close()
         await manager.shutdown()
         store.close()
+
+
+async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 with the field in ``loc`` and in the message; never a 500 for odd input."""
+    errors = public_errors(jsonable_encoder(exc.errors()))
+    return JSONResponse({"detail": errors}, status_code=422)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -67,6 +84,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="MEMS tweezers", version=__version__, description=DESCRIPTION,
                   lifespan=lifespan)
     app.state.settings = settings
+    app.add_exception_handler(RequestValidationError, validation_error)
     if settings.cors_origins:
         app.add_middleware(
             CORSMiddleware, allow_origins=settings.cors_origins, allow_credentials=False,

@@ -10,6 +10,7 @@ what the server returns, so the OpenAPI schema is enough to generate a client.
 from __future__ import annotations
 
 import math
+import re
 from datetime import datetime
 from typing import Any, Literal
 
@@ -46,6 +47,7 @@ __all__ = [
     "SessionStatus",
     "Backend",
     "finite_or_none",
+    "public_errors",
 ]
 
 SessionStatus = Literal["queued", "running", "completed", "failed", "aborted", "interrupted"]
@@ -214,6 +216,38 @@ def finite_or_none(value: Any) -> Any:
     if hasattr(value, "item") and callable(value.item):  # numpy scalar
         return finite_or_none(value.item())
     return value
+
+
+# Where a field named by instrument.config's messages sits in the request body.
+_FIELD_PATHS = {
+    "grip": ("protocol", "grip"),
+    "excitation": ("protocol", "excitation"),
+    "block_seconds": ("protocol", "block_seconds"),
+    "controller": ("controller",),
+    "noise": ("noise",),
+    "sample": ("sample",),
+}
+_NAMED = re.compile(r"(?:Value error, )?([a-z_]+)(?:\.([a-z0-9_]+))?\b")
+
+
+def public_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Validation errors fit for JSON: the field named in a message becomes its ``loc``.
+
+    A range check of the whole body (``ProtocolConfig.validate``) reports ``loc = ["body"]``
+    and names the field in its message ("excitation.amplitude must be ..."); the location is
+    refined to ``["body", "protocol", "excitation", "amplitude"]``. Non-finite inputs are
+    echoed as null (JSON has no NaN).
+    """
+    out = []
+    for err in errors:
+        err = dict(err)
+        match = _NAMED.match(str(err.get("msg", "")))
+        if tuple(err.get("loc", ())) == ("body",) and match and match.group(1) in _FIELD_PATHS:
+            sub = (match.group(2),) if match.group(2) and match.group(1) != "block_seconds" else ()
+            err["loc"] = ["body", *_FIELD_PATHS[match.group(1)], *sub]
+        err.pop("ctx", None)  # holds the exception object; the message says it all
+        out.append(finite_or_none(err))
+    return out
 
 
 class EstimatePublic(BaseModel):

@@ -1,0 +1,146 @@
+"""Shared fixtures: a real instrument server (uvicorn in a subprocess) on a free port.
+
+``server_factory(**settings)`` starts one with a temporary SQLite store; every keyword is a
+setting (``token="t"``, ``max_simulated_sessions=2``, ``backend="hardware"``, ...) passed as
+its ``TWEEZERS_*`` environment variable, exactly as a deployment would configure it. The
+returned :class:`LiveServer` has ``url`` (``http://127.0.0.1:<port>``), ``ws_url``,
+``database``, and ``kill()`` (SIGKILL, as a crash), ``stop()`` and ``start()`` (again, on
+the same database). ``live_server`` is one default server; ``server_url`` its base URL.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+STARTUP_TIMEOUT = 60.0  # [s], first start compiles nothing but imports numpy, scipy, numba
+
+
+def free_port() -> int:
+    """A TCP port that was free on the loopback interface a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+class LiveServer:
+    """A uvicorn process serving ``server.main:app`` configured through the environment."""
+
+    def __init__(self, database: Path, log_path: Path, settings: dict | None = None):
+        self.database = Path(database)
+        self.log_path = Path(log_path)
+        self.settings = {"viewer": False, **(settings or {})}
+        self.port = int(self.settings.pop("port", 0)) or free_port()
+        self.host = "127.0.0.1"
+        self.process: subprocess.Popen | None = None
+        self._log = None
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.host}:{self.port}"
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://{self.host}:{self.port}"
+
+    def __str__(self) -> str:
+        return self.url
+
+    def env(self) -> dict[str, str]:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("TWEEZERS_")}
+        env["XDG_DATA_HOME"] = str(self.database.parent)
+        env["TWEEZERS_DATABASE"] = str(self.database)
+        env["TWEEZERS_HOST"] = self.host
+        env["TWEEZERS_PORT"] = str(self.port)
+        for name, value in self.settings.items():
+            if isinstance(value, bool):
+                value = "true" if value else "false"
+            elif isinstance(value, list | tuple):
+                value = ",".join(map(str, value))
+            env[f"TWEEZERS_{name.upper()}"] = str(value)
+        return env
+
+    def start(self) -> LiveServer:
+        """Start the process and wait until it answers HTTP."""
+        if self.process is not None and self.process.poll() is None:
+            raise RuntimeError("the server is already running")
+        self._log = open(self.log_path, "ab")  # noqa: SIM115 (kept open while it runs)
+        cmd = [sys.executable, "-m", "uvicorn", "server.main:app", "--host", self.host,
+               "--port", str(self.port), "--log-level", "warning"]
+        self.process = subprocess.Popen(cmd, cwd=ROOT, env=self.env(), stdout=self._log,
+                                        stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + STARTUP_TIMEOUT
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"the server exited with {self.process.returncode}:\n{self.log()}")
+            try:
+                httpx.get(f"{self.url}/api/health", timeout=1.0)
+                return self
+            except httpx.TransportError:
+                time.sleep(0.1)
+        self.kill()
+        raise RuntimeError(f"the server did not answer within {STARTUP_TIMEOUT} s:\n{self.log()}")
+
+    def log(self) -> str:
+        """What the server printed so far."""
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def kill(self) -> None:
+        """SIGKILL: the server dies at once, as in a crash or power cut of the host process."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGKILL)
+            self.process.wait(timeout=10)
+        self._close_log()
+
+    def stop(self, timeout: float = 15.0) -> None:
+        """SIGTERM, a graceful shutdown (SIGKILL if it takes longer than ``timeout``)."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                self.process.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.kill()
+        self._close_log()
+
+    def _close_log(self) -> None:
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+
+@pytest.fixture
+def server_factory(tmp_path_factory):
+    """``make(**settings) -> LiveServer`` (started); every server is stopped at the end."""
+    servers: list[LiveServer] = []
+
+    def make(*, database: Path | None = None, **settings) -> LiveServer:
+        folder = tmp_path_factory.mktemp("server")
+        server = LiveServer(database or folder / "tweezers.sqlite3", folder / "server.log",
+                            settings)
+        servers.append(server)
+        return server.start()
+
+    yield make
+    for server in servers:
+        server.stop()
+
+
+@pytest.fixture
+def live_server(server_factory) -> LiveServer:
+    """One started server with the default settings (simulated backend, no token)."""
+    return server_factory()
+
+
+@pytest.fixture
+def server_url(live_server) -> str:
+    """Base URL of ``live_server``, e.g. ``http://127.0.0.1:54321``."""
+    return live_server.url

@@ -1,0 +1,268 @@
+"""The REST API in process (TestClient): validation, auth, model, device, health, errors."""
+
+import math
+
+import pytest
+from conftest import free_port
+from fastapi.testclient import TestClient
+
+from instrument.equilibrium import equilibrium_for_torque
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from server.main import create_app
+from server.settings import Settings
+
+SAMPLE = {"k": 0.01, "c": 0.001}
+TOKEN = "correct-horse"
+
+
+def _client(tmp_path, **settings) -> TestClient:
+    return TestClient(create_app(Settings(database=tmp_path / "db.sqlite3", viewer=False,
+                                          **settings)))
+
+
+@pytest.fixture
+def client(tmp_path):
+    with _client(tmp_path) as c:
+        yield c
+
+
+@pytest.fixture
+def secured(tmp_path):
+    with _client(tmp_path, token=TOKEN) as c:
+        yield c
+
+
+def _messages(response) -> str:
+    detail = response.json()["detail"]
+    return " | ".join(
+        f"{'.'.join(map(str, d.get('loc', [])))}: {d.get('msg', '')}" for d in detail
+    ) if isinstance(detail, list) else str(detail)
+
+
+@pytest.mark.parametrize(
+    ("body", "names"),
+    [
+        ({"sample": {"k": -0.01, "c": 0.001}}, "sample.k"),
+        ({"sample": {"k": 0.01, "c": -1.0}}, "sample.c"),
+        ({"sample": {"k": 0.01}}, "sample.c"),
+        ({"sample": SAMPLE, "protocol": {"excitation": {"frequencies": [5, 5000]}}},
+         "excitation.frequencies"),
+        ({"sample": SAMPLE, "controller": {"rate_hz": 1000},
+          "protocol": {"excitation": {"frequencies": [400]}}}, "excitation.frequencies"),
+        ({"sample": SAMPLE, "protocol": {"excitation": {"amplitude": 1.0}}},
+         "excitation.amplitude"),
+        ({"sample": SAMPLE, "protocol": {"excitation": {"amplitude": 1.5}}}, "reverse"),
+        ({"sample": SAMPLE, "protocol": {"excitation": {"mode": "voltage"}}},
+         "excitation.mode"),
+        ({"sample": SAMPLE, "protocol": {"excitation": {"frequencies": []}}},
+         "excitation.frequencies"),
+        ({"sample": SAMPLE, "protocol": {"grip": {"theta4_ref": 1e-4}}}, "grip.theta4_ref"),
+        ({"sample": SAMPLE, "protocol": {"grip": {"theta4_ref": -4e-4, "tau2": -2e-9}}},
+         "grip"),
+        ({"sample": SAMPLE, "protocol": {"grip": {"tau2": 1e-9}}}, "grip.tau2"),
+        ({"sample": SAMPLE, "controller": {"ki": -1.0}}, "controller.ki"),
+        ({"sample": SAMPLE, "controller": {"rate_hz": 10}}, "controller.rate_hz"),
+        ({"sample": SAMPLE, "noise": {"angle_std": -1e-6}}, "noise.angle_std"),
+        ({"sample": SAMPLE, "backend": "quantum"}, "backend"),
+        ({"sample": SAMPLE, "backend": "hardware"}, "sample"),
+        ({"backend": "simulated"}, "sample"),
+        ({}, "sample"),
+        ({"sample": SAMPLE, "pace": "slow"}, "pace"),
+        ({"sample": SAMPLE, "seed": -3}, "seed"),
+        ({"sample": SAMPLE, "colour": "red"}, "colour"),
+        ({"sample": {**SAMPLE, "model": "maxwell"}}, "sample.model"),
+    ],
+)
+def test_bad_session_requests_are_422_naming_the_field(client, body, names):
+    r = client.post("/api/sessions", json=body)
+    assert r.status_code == 422, r.text
+    assert names in _messages(r), _messages(r)
+    assert client.get("/api/sessions").json()["total"] == 0  # nothing was stored
+
+
+def test_non_finite_numbers_are_refused(client):
+    r = client.post("/api/sessions", content='{"sample": {"k": NaN, "c": 0.001}}',
+                    headers={"Content-Type": "application/json"})
+    assert r.status_code == 422 and "sample.k" in _messages(r)
+
+
+def test_unknown_session_is_404(client):
+    for method, path in [("GET", "/api/sessions/nope"), ("POST", "/api/sessions/nope/abort"),
+                         ("DELETE", "/api/sessions/nope"), ("GET", "/api/sessions/nope/data"),
+                         ("GET", "/api/sessions/nope/history")]:
+        r = client.request(method, path)
+        assert r.status_code == 404, (method, path, r.status_code)
+        assert "nope" in r.json()["detail"]
+
+
+def test_empty_list_and_pagination_bounds(client):
+    r = client.get("/api/sessions", params={"limit": 5, "offset": 0})
+    assert r.status_code == 200
+    assert r.json() == {"items": [], "total": 0, "limit": 5, "offset": 0}
+    assert client.get("/api/sessions", params={"limit": 0}).status_code == 422
+    assert client.get("/api/sessions", params={"offset": -1}).status_code == 422
+
+
+def test_mutations_need_the_token(secured):
+    bad = {"sample": {"k": -1, "c": 0}}
+    assert secured.post("/api/sessions", json=bad).status_code == 401
+    assert secured.post("/api/sessions", json=bad,
+                        headers={"Authorization": "Bearer wrong"}).status_code == 401
+    assert secured.post("/api/sessions", json=bad,
+                        headers={"X-Token": TOKEN[:-1]}).status_code == 401
+    # with the token the request gets through to validation
+    assert secured.post("/api/sessions", json=bad,
+                        headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 422
+    assert secured.post("/api/sessions", json=bad, headers={"X-Token": TOKEN}).status_code == 422
+    assert secured.post("/api/sessions/x/abort").status_code == 401
+    assert secured.post("/api/sessions/x/abort", headers={"X-Token": TOKEN}).status_code == 404
+    assert secured.delete("/api/sessions/x").status_code == 401
+    assert secured.delete("/api/sessions/x", headers={"X-Token": TOKEN}).status_code == 404
+    assert secured.get("/api/sessions").status_code == 200  # reads stay open
+    assert secured.post("/api/sessions", json=bad).headers["WWW-Authenticate"] == "Bearer"
+
+
+def test_websocket_needs_the_token(secured):
+    from starlette.testclient import WebSocketDenialResponse
+
+    with pytest.raises(WebSocketDenialResponse) as info:
+        with secured.websocket_connect("/api/sessions/x/stream"):
+            pass
+    assert info.value.status_code == 401
+    with pytest.raises(WebSocketDenialResponse) as info:  # token right, session unknown
+        with secured.websocket_connect(f"/api/sessions/x/stream?token={TOKEN}"):
+            pass
+    assert info.value.status_code == 404
+
+
+def test_steady_state_matches_the_equilibrium_and_model_reference(client):
+    r = client.get("/api/model/steady-state", params={"k": 0.01, "tau2": -2e-9})
+    assert r.status_code == 200
+    body = r.json()
+    op = equilibrium_for_torque(DEFAULT_GRIPPER, KelvinVoigt(0.01, 0.0), -2e-9)
+    assert body["theta2"] == op.theta2 and body["theta4"] == op.theta4
+    # MODEL.md reference table, k = 0.01
+    assert body["theta2"] == pytest.approx(-6.241863e-03, rel=1e-6)
+    assert body["theta4"] == pytest.approx(-4.265119e-04, rel=1e-6)
+    assert body["u"] == pytest.approx(-8.612835e-06, rel=1e-6)
+    assert body["theta3"] == pytest.approx(1.088036e-02, rel=1e-6)
+    back = client.get("/api/model/steady-state", params={"k": 0.01, "theta4": op.theta4}).json()
+    assert back["tau2"] == pytest.approx(-2e-9, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("k", "c", "omega", "mag", "phase", "hmag", "hphase"),
+    [  # MODEL.md reference values (linearized model, grip torque -2e-9 N m)
+        (0.01, 0.001, 5, 2.379400e05, 0.399380, 0.076333, 0.428971),
+        (0.1, 0.01, 1, 9.954823e05, 0.040232, 0.424326, 0.057243),
+        (0.001, 0.0001, 50, 1.224438e05, 1.300678, 0.037067, 1.336472),
+    ],
+)
+def test_frequency_response_matches_model_reference(client, k, c, omega, mag, phase, hmag, hphase):
+    r = client.get("/api/model/frequency-response",
+                   params={"k": k, "c": c, "tau2": -2e-9, "omega": [omega, 2 * omega]})
+    assert r.status_code == 200
+    first, second = r.json()
+    assert first["omega"] == omega and second["omega"] == 2 * omega
+    assert first["theta4_over_tau2"]["magnitude"] == pytest.approx(mag, rel=1e-5)
+    assert first["theta4_over_tau2"]["phase"] == pytest.approx(phase, abs=1e-5)
+    assert first["theta4_over_theta2"]["magnitude"] == pytest.approx(hmag, rel=1e-4)
+    assert first["theta4_over_theta2"]["phase"] == pytest.approx(hphase, abs=1e-5)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"k": -0.01, "tau2": -2e-9},
+        {"k": 0, "tau2": -2e-9},
+        {"k": "inf", "tau2": -2e-9},
+        {"k": "nan", "tau2": -2e-9},
+        {"k": 0.01, "tau2": 2e-9},
+        {"k": 0.01},
+        {"k": 0.01, "tau2": -2e-9, "theta4": -1e-4},
+        {"k": 0.01, "tau2": "abc"},
+    ],
+)
+def test_steady_state_refuses_non_physical_input(client, params):
+    r = client.get("/api/model/steady-state", params=params)
+    assert r.status_code == 422, r.text
+
+
+@pytest.mark.parametrize(
+    "params",
+    [
+        {"k": 0.01, "c": 0.001, "tau2": -2e-9},
+        {"k": 0.01, "c": 0.001, "tau2": -2e-9, "omega": [-5]},
+        {"k": 0.01, "c": 0.001, "tau2": -2e-9, "omega": [0]},
+        {"k": 0.01, "c": 0.001, "tau2": -2e-9, "omega": ["inf"]},
+        {"k": 0.01, "c": -0.001, "tau2": -2e-9, "omega": [5]},
+        {"k": 0.01, "c": 0.001, "tau2": 0, "omega": [5]},
+    ],
+)
+def test_frequency_response_refuses_non_physical_input(client, params):
+    assert client.get("/api/model/frequency-response", params=params).status_code == 422
+
+
+def test_device_shows_parameters_and_backend(client):
+    body = client.get("/api/device").json()
+    assert body["backend"] == "simulated" and body["max_simulated_sessions"] == 4
+    assert body["params"]["jaw_length"] == DEFAULT_GRIPPER.jaw_length
+    assert body["params"]["derived"]["rest_length"] == pytest.approx(159.135e-6, rel=1e-5)
+
+
+def test_health_ok_with_simulated_backend(client):
+    r = client.get("/api/health")
+    assert r.status_code == 200
+    body = r.json()
+    assert body["status"] == "ok" and body["store"] and body["backend_ready"]
+    assert body["running"] == 0 and body["queued"] == 0
+
+
+def test_health_503_when_the_hardware_does_not_answer(tmp_path):
+    with _client(tmp_path, backend="hardware", hardware_address=f"127.0.0.1:{free_port()}") as c:
+        r = c.get("/api/health")
+        assert r.status_code == 503
+        body = r.json()
+        assert body["status"] == "unavailable" and body["store"] and not body["backend_ready"]
+        assert "does not answer" in body["detail"]
+        assert c.get("/api/device").json()["backend"] == "hardware"
+
+
+def test_openapi_publishes_every_route_with_models(client):
+    schema = client.get("/openapi.json").json()
+    paths = schema["paths"]
+    for path in ["/api/sessions", "/api/sessions/{session_id}", "/api/sessions/{session_id}/abort",
+                 "/api/sessions/{session_id}/data", "/api/model/steady-state",
+                 "/api/model/frequency-response", "/api/device", "/api/health"]:
+        assert path in paths, path
+    created = paths["/api/sessions"]["post"]["responses"]["201"]["content"]["application/json"]
+    assert created["schema"]["$ref"].endswith("/SessionPublic")
+    assert "SessionCreate" in schema["components"]["schemas"]
+    assert client.get("/docs").status_code == 200
+
+
+def test_no_cors_headers_by_default_and_listed_origins_only(tmp_path, client):
+    r = client.get("/api/health", headers={"Origin": "http://evil.example"})
+    assert "access-control-allow-origin" not in r.headers
+    with _client(tmp_path / "b", cors_origins="http://lab.example") as c:
+        ok = c.get("/api/health", headers={"Origin": "http://lab.example"})
+        assert ok.headers["access-control-allow-origin"] == "http://lab.example"
+        other = c.get("/api/health", headers={"Origin": "http://evil.example"})
+        assert "access-control-allow-origin" not in other.headers
+
+
+def test_web_page_served_at_root_after_the_api(client):
+    r = client.get("/")
+    assert r.status_code == 200 and "<html" in r.text.lower()
+    missing = client.get("/api/not-a-route")
+    assert missing.status_code == 404 and "detail" in missing.json()
+    assert not math.isnan(client.get("/api/health").json()["running"])
+
+
+def test_range_errors_of_the_whole_body_point_at_the_field(client):
+    r = client.post("/api/sessions",
+                    json={"sample": SAMPLE, "protocol": {"excitation": {"amplitude": 1.5}}})
+    (error,) = r.json()["detail"]
+    assert error["loc"] == ["body", "protocol", "excitation", "amplitude"]
+    r = client.post("/api/sessions", json={"sample": SAMPLE, "backend": "hardware"})
+    assert r.json()["detail"][0]["loc"] == ["body", "sample"]
