@@ -21,6 +21,7 @@ import sys
 from pathlib import Path
 
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
@@ -148,12 +149,22 @@ def _fmt(value: float | None, digits: int = 5) -> str:
     return f"{value:.{digits}g}"
 
 
+def _digits(value: float | None, std: float | None) -> int:
+    """Significant digits of ``value`` that its ``std`` resolves (two digits of the std)."""
+    if value is None or std is None or not value or not std > 0:
+        return 5
+    if not (math.isfinite(value) and math.isfinite(std)):
+        return 5
+    return max(2, min(12, math.floor(math.log10(abs(value))) - math.floor(math.log10(std)) + 2))
+
+
 def _estimate_line(symbol: str, est: Estimate | None) -> str:
     if est is None or est.value is None:
         return f"{symbol} = not resolved"
     std = f" ± {_fmt(est.std, 2)}" if est.std is not None else " ± unknown"
     note = f"  ({est.note})" if est.note else ""
-    return f"{symbol} = {_fmt(est.value)}{std} {est.unit}  [{est.method}]{note}"
+    value = _fmt(est.value, _digits(est.value, est.std))
+    return f"{symbol} = {value}{std} {est.unit}  ({est.method}){note}"
 
 
 def _truth_for(unit: str, truth: dict) -> float | None:
@@ -172,8 +183,8 @@ def print_result(console: Console, session: Session) -> None:
     if result is None:
         console.print("no result")
         return
-    console.print(_estimate_line("k", result.stiffness))
-    console.print(_estimate_line("c", result.damping))
+    console.print(_estimate_line("k", result.stiffness), markup=False)
+    console.print(_estimate_line("c", result.damping), markup=False)
     truth = session.config.get("sample") or {}
     table = Table(title="All estimates (the paper's methods beside the best ones)")
     for col in ("quantity", "value", "± std", "unit", "method", "true value", "note"):
@@ -181,25 +192,28 @@ def print_result(console: Console, session: Session) -> None:
     estimates = list(result.estimates) or [e for e in (result.stiffness, result.damping) if e]
     for est in estimates:
         quantity = "k" if est.unit.startswith("N/m") else "c" if "s" in est.unit else "?"
-        table.add_row(quantity, _fmt(est.value), _fmt(est.std, 2), est.unit, est.method,
-                      _fmt(_truth_for(est.unit, truth)), est.note)
+        table.add_row(quantity, _fmt(est.value, _digits(est.value, est.std)), _fmt(est.std, 2),
+                      est.unit, escape(est.method), _fmt(_truth_for(est.unit, truth)),
+                      escape(est.note))
     console.print(table)
     if result.per_frequency:
-        freq = Table(title="Per frequency")
-        for col in ("omega [rad/s]", "|θ4/τ2| [rad/(N m)]", "arg θ4/τ2 [rad]", "|θ4/θ2|",
-                    "arg θ4/θ2 [rad]", "c amplitude [N s/m]", "c phase [N s/m]"):
+        freq = Table(title=escape("Per frequency: ω [rad/s], |θ4/τ2| [rad/(N m)], phases [rad], "
+                                  "c from the paper's amplitude and phase inversions [N s/m]"))
+        for col in ("ω", "|θ4/τ2|", "∠θ4/τ2", "|θ4/θ2|", "∠θ4/θ2", "c (ampl.)", "c (phase)"):
             freq.add_column(col, justify="right")
         for fp in result.per_frequency:
-            freq.add_row(_fmt(fp.omega), _fmt(fp.theta4_over_tau2.magnitude),
-                         _fmt(fp.theta4_over_tau2.phase, 4), _fmt(fp.theta4_over_theta2.magnitude),
-                         _fmt(fp.theta4_over_theta2.phase, 4), _fmt(fp.damping_from_amplitude),
-                         _fmt(fp.damping_from_phase))
+                freq.add_row(_fmt(fp.omega), _fmt(fp.theta4_over_tau2.magnitude, 4),
+                         _fmt(fp.theta4_over_tau2.phase, 4),
+                         _fmt(fp.theta4_over_theta2.magnitude, 4),
+                         _fmt(fp.theta4_over_theta2.phase, 4),
+                         _fmt(fp.damping_from_amplitude, 4), _fmt(fp.damping_from_phase, 4))
         console.print(freq)
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the command; return the exit status (see the module docstring)."""
-    out = Console(soft_wrap=True)
+    # a pipe or file gets the tables at full width, not cut at 80 columns
+    out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 132)
     err = Console(stderr=True, soft_wrap=True)
     body = build_request(args)  # ValueError: the CLI prints it and exits 2
     fmt = data_format(args.data) if args.data is not None else None
