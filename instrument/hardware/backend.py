@@ -142,11 +142,29 @@ class HardwareGripper:
         self._closed = False
         self._serial = ""
         self._resyncing = False
+        self.device_state: dict = {}  # what opening or the last resynchronisation found
         with self._io:
             self._connect()
-            self._info = self._identify()
-            self._next = int(self._ask("DATA:IND?").numbers(1)[0])
-        self.device_state: dict = {}  # what the last resynchronisation found
+            try:
+                self._open()
+            except ProtocolError as exc:
+                self._drop_link()
+                raise DeviceError(f"the controller at {self.address} answered the opening "
+                                  f"queries wrongly ({exc.message})") from None
+
+    def _open(self) -> None:
+        """Identify the device and bring it to a clean state (io lock held)."""
+        self._info = self._identify()
+        # Opening the device starts from a clean state, like a freshly built simulated
+        # gripper: nothing driven, a trip left by an earlier run recorded and cleared.
+        self._ask("ABOR")
+        trip = self._ask("STAT:TRIP?")
+        if trip.fields[:1] == ("1",):
+            self.device_state["previous_trip"] = trip.string(1)
+            log.warning("controller at %s was tripped (%s); clearing it",
+                        self.address, trip.string(1))
+        self._ask("*CLS")
+        self._next = int(self._ask("DATA:IND?").numbers(1)[0])
 
     @property
     def address(self) -> str:

@@ -10,7 +10,7 @@ lets the host resynchronise after any fault without ``*OPC?`` polling.
 
 Sample blocks travel as one reply line, ``OK <start>,<count>,<crc32>,"<trip>",<base64>``:
 the six traces of :data:`instrument.gripper.TRACE_FIELDS` as little-endian float64, channel
-after channel, base64-encoded and checked by a CRC-32. float64 keeps the readout bit-exact
+after channel, base64-encoded; the CRC-32 covers the binary payload followed by the trip text. float64 keeps the readout bit-exact
 (the hardware backend then returns exactly what the device measured, like the simulated
 one), base64 costs 4/3 of the binary size where decimal text would cost about 3 times and
 need rounding rules, and the line stays 7-bit ASCII, so a corrupted or truncated block is
@@ -352,8 +352,11 @@ def format_command(header: str, *args: float | int | str) -> str:
 
 def quote(text: str) -> str:
     """SCPI string: double quotes, inner quotes doubled, printable ASCII only."""
-    clean = "".join(ch if 0x20 <= ord(ch) <= 0x7E else "?" for ch in text)
-    return '"' + clean.replace('"', '""') + '"'
+    return '"' + _printable(text).replace('"', '""') + '"'
+
+
+def _printable(text: str) -> str:
+    return "".join(ch if 0x20 <= ord(ch) <= 0x7E else "?" for ch in text)
 
 
 def _unquote(field: str) -> str:
@@ -431,9 +434,10 @@ def encode_block(start: int, block: SampleBlock) -> str:
     data = np.ascontiguousarray(
         np.stack([np.asarray(getattr(block, n), dtype="<f8") for n in TRACE_FIELDS])
     ).tobytes()
-    crc = zlib.crc32(data)
+    trip = _printable(block.trip or "")
+    crc = zlib.crc32(data + trip.encode("ascii"))
     payload = base64.b64encode(data).decode("ascii")
-    return format_ok(int(start), len(block), f"{crc:08x}", quote(block.trip or ""), payload)
+    return format_ok(int(start), len(block), f"{crc:08x}", quote(trip), payload)
 
 
 def decode_block(
@@ -467,7 +471,7 @@ def decode_block(
         raise ProtocolError(-102, "data reply: payload is not valid base64") from None
     if len(data) != count_i * _N_CH * 8:
         raise ProtocolError(-102, "data reply: payload length does not match the count")
-    if zlib.crc32(data) != int(crc_text, 16):
+    if zlib.crc32(data + (trip or "").encode("ascii")) != int(crc_text, 16):
         raise ProtocolError(-102, "data reply: checksum mismatch (corrupted in transit)")
     arrays = np.frombuffer(data, dtype="<f8").reshape(_N_CH, count_i).astype(float)
     if not np.all(np.isfinite(arrays)):
