@@ -13,7 +13,8 @@ The covariance of :math:`(\\mathrm{Re} X, \\mathrm{Im} X)` is estimated from the
 from the residual variance, assuming the noise is white in time (``noise="white"``), or from the
 residual's own spectrum in a band around omega (``noise="local"``: the residual is projected on
 the neighbouring DFT bins of the window, which estimates the noise spectral density at omega
-even when the noise is coloured, as in closed loop). Several signals demodulated on the same
+even when the noise is coloured, as in closed loop; a window too short for that, about three
+periods or less, falls back to the white estimate). Several signals demodulated on the same
 samples (theta2, theta4, tau2) get their cross-covariance from the same residuals.
 
 The paper's blocks (Di Giamberardino et al., Micromachines 2018, Section 5.3, Fig. 11):
@@ -203,13 +204,11 @@ def demodulate_many(
     flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
     base = flip @ unscaled @ flip
     s = resid @ resid.T / (n - p)  # residual (cross-)covariance per sample
-    cov = np.zeros((2 * m, 2 * m))
-    if noise == "white":
-        for i in range(m):
-            for j in range(m):
-                cov[2 * i:2 * i + 2, 2 * j:2 * j + 2] = s[i, j] * base
-    else:
-        cov = _local_cov(t, resid, omega)
+    cov = np.kron(s, base)  # block (i, j) = s_ij (A^T A)^-1 on (Re X, Im X)
+    if noise == "local":
+        local = _local_cov(t, resid, omega)
+        if local is not None:
+            cov = local
     out = []
     for i in range(m):
         x0, ca, sb = coef[0, i], coef[1, i], coef[2, i]
@@ -223,37 +222,37 @@ def demodulate_many(
     return out, cov
 
 
-def _local_cov(t: np.ndarray, resid: np.ndarray, omega: float) -> np.ndarray:
-    """Phasor covariance from the residual's projections on the sideband DFT bins."""
-    n, m = t.size, resid.shape[0]
+def _local_cov(t: np.ndarray, resid: np.ndarray, omega: float) -> np.ndarray | None:
+    """Phasor covariance from the residual's projections on the sideband DFT bins.
+
+    None when the window has fewer than 4 usable bins (about 3 periods or less).
+    """
+    n = t.size
     dt = (t[-1] - t[0]) / (n - 1)
     if np.max(np.abs(np.diff(t) - dt)) > 1e-6 * dt:
         raise ValueError("noise='local' needs uniformly sampled t")
     window = n * dt
     periods = omega * window / (2 * math.pi)
     spacing = 2 * math.pi / window
-    bins = []
+    bins = []  # offsets j of the bins omega + j * 2 pi / window
     for j in range(1, 4 * LOCAL_BINS + 1):
         for sign in (-1, 1):
             w = omega + sign * j * spacing
             k_harm = w / omega
             if w < 0.5 * omega or abs(k_harm - round(k_harm)) * periods < 0.5:
                 continue  # skip DC side and the harmonics of omega
-            bins.append(w)
+            bins.append(sign * j)
         if len(bins) >= 2 * LOCAL_BINS:
             break
-    if len(bins) < 4:
-        raise ValueError("noise='local' needs a window of several periods")
-    z = np.array([(2.0 / n) * (resid @ np.exp(-1j * w * t)) for w in bins])  # (bins, m)
+    if len(bins) < 4 or 2 * max(abs(j) for j in bins) >= n:
+        return None  # too short a window: the caller keeps the white-noise estimate
+    # Shift omega to 0, then the sideband bins are plain DFT bins (common phases cancel below).
+    spectrum = np.fft.fft(resid * np.exp(-1j * omega * t)[None, :], axis=1)
+    z = (2.0 / n) * spectrum[:, np.array(bins) % n].T  # (bins, m)
     c = (z[:, :, None] * np.conj(z[:, None, :])).mean(axis=0)  # cross-spectrum at omega
-    cov = np.zeros((2 * m, 2 * m))
-    for i in range(m):
-        for j in range(m):
-            cij = c[i, j]
-            cov[2 * i:2 * i + 2, 2 * j:2 * j + 2] = 0.5 * np.array(
-                [[cij.real, -cij.imag], [cij.imag, cij.real]]
-            )
-    return cov
+    rot = np.array([[0.0, -1.0], [1.0, 0.0]])
+    # block (i, j) = 0.5 [[Re c_ij, -Im c_ij], [Im c_ij, Re c_ij]] (circular complex noise)
+    return 0.5 * (np.kron(c.real, np.eye(2)) + np.kron(c.imag, rot))
 
 
 def demodulate(t, x, omega: float, *, drift: bool = True, noise: NoiseModel = "white") -> Demodulated:

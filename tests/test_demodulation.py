@@ -1,0 +1,169 @@
+"""Lock-in demodulation and the paper's blocks A, C, D."""
+
+import doctest
+import math
+
+import numpy as np
+import pytest
+
+from instrument import demodulation
+from instrument.demodulation import (
+    amplitude_ratio,
+    average,
+    demodulate,
+    demodulate_many,
+    peak_amplitude,
+    periods_in,
+    polar_std,
+    rms_amplitude,
+    whole_periods,
+)
+
+RATE = 10_000.0
+
+
+def _t(periods: float, omega: float, t0: float = 0.0) -> np.ndarray:
+    n = int(round(periods * 2 * math.pi / omega * RATE))
+    return t0 + np.arange(n) / RATE
+
+
+@pytest.mark.parametrize("omega", [1.0, 5.0, 31.4, 400.0])
+@pytest.mark.parametrize("phase", [-2.5, 0.0, 0.7, 3.0])
+@pytest.mark.parametrize("drift", [False, True])
+def test_recovers_sinusoid_to_1e9(omega, phase, drift):
+    t = _t(3, omega, t0=12.345)
+    amp, x0 = 3.2e-4, -6.2e-3
+    x = x0 + amp * np.cos(omega * t + phase)
+    d = demodulate(t, x, omega, drift=drift)
+    assert abs(d.amplitude / amp - 1) < 1e-9
+    assert abs(np.angle(np.exp(1j * (d.phase - phase)))) < 1e-9
+    assert abs(d.offset / x0 - 1) < 1e-9
+    assert d.phasor == pytest.approx(amp * np.exp(1j * phase), rel=1e-9)
+
+
+def test_phasor_convention_sine():
+    t = _t(2, 5.0)
+    d = demodulate(t, 2.0 * np.sin(5.0 * t), 5.0)
+    assert d.phasor == pytest.approx(-2.0j, abs=1e-9)  # sin = Re(-i e^{i w t})
+
+
+def test_drift_is_absorbed():
+    omega = 10.0
+    t = _t(5, omega)
+    x = 1e-3 + 4e-5 * (t - t.mean()) + 2e-4 * np.cos(omega * t + 0.3)
+    with_drift = demodulate(t, x, omega, drift=True)
+    without = demodulate(t, x, omega, drift=False)
+    assert with_drift.drift == pytest.approx(4e-5, rel=1e-9)
+    assert abs(with_drift.amplitude / 2e-4 - 1) < 1e-9
+    assert abs(without.amplitude / 2e-4 - 1) > 1e-4  # the drift leaks without its term
+
+
+def _z_scores(noise_fn, noise: str, trials: int, seed: int):
+    rng = np.random.default_rng(seed)
+    omega = 2 * math.pi * 5
+    t = _t(10, omega)
+    true = 1e-5 * np.exp(0.4j)
+    clean = 1e-3 + np.real(true * np.exp(1j * omega * t))
+    signals = clean[None, :] + np.array([noise_fn(rng, t.size) for _ in range(trials)])
+    results, _ = demodulate_many(t, signals, omega, noise=noise)  # trials side by side
+    z = []
+    for d in results:
+        err = np.array([(d.phasor - true).real, (d.phasor - true).imag])
+        z.append(err / np.sqrt(np.diag(d.cov)))
+    return np.array(z)
+
+
+@pytest.mark.parametrize("noise", ["white", "local"])
+def test_covariance_calibrated_on_white_noise(noise):
+    z = _z_scores(lambda rng, n: 1e-6 * rng.standard_normal(n), noise, 400, seed=1)
+    assert np.all(np.abs(np.std(z, axis=0) - 1) < 0.12)
+    assert np.all(np.abs(np.mean(z, axis=0)) < 0.2)
+
+
+def test_local_noise_estimate_honest_on_coloured_noise():
+    from scipy.signal import lfilter
+
+    def coloured(rng, n):
+        return lfilter([1.0], [1.0, -0.995], 1e-7 * rng.standard_normal(n))
+
+    z_local = _z_scores(coloured, "local", 200, seed=2)
+    z_white = _z_scores(coloured, "white", 200, seed=2)
+    assert np.all(np.abs(np.std(z_local, axis=0) - 1) < 0.25)
+    assert np.all(np.std(z_white, axis=0) > 3)  # the white estimate is over-confident here
+
+
+def test_cross_covariance_of_correlated_signals():
+    rng = np.random.default_rng(3)
+    omega = 20.0
+    t = _t(10, omega)
+    n = t.size
+    errs, covs = [], []
+    for _ in range(300):
+        common = 1e-6 * rng.standard_normal(n)
+        a = common + 0.5e-6 * rng.standard_normal(n)
+        b = -common + 0.5e-6 * rng.standard_normal(n)
+        (da, db), cov = demodulate_many(t, [a, b], omega)
+        errs.append([da.phasor.real, da.phasor.imag, db.phasor.real, db.phasor.imag])
+        covs.append(cov)
+    emp = np.cov(np.array(errs).T)
+    pred = np.mean(covs, axis=0)
+    # predicted correlation between Re X_a and Re X_b is -1/1.25 = -0.8
+    corr_pred = pred[0, 2] / math.sqrt(pred[0, 0] * pred[2, 2])
+    corr_emp = emp[0, 2] / math.sqrt(emp[0, 0] * emp[2, 2])
+    assert corr_pred == pytest.approx(-0.8, abs=0.02)
+    assert corr_emp == pytest.approx(corr_pred, abs=0.06)
+    assert np.allclose(np.diag(emp), np.diag(pred), rtol=0.2)
+
+
+def test_polar_std_matches_monte_carlo():
+    rng = np.random.default_rng(4)
+    z = 2.0 + 1.0j
+    cov = np.array([[0.01, 0.004], [0.004, 0.02]])
+    s = rng.multivariate_normal([z.real, z.imag], cov, size=20000)
+    zs = s[:, 0] + 1j * s[:, 1]
+    mag_std, ph_std = polar_std(z, cov)
+    assert np.std(np.abs(zs)) == pytest.approx(mag_std, rel=0.05)
+    assert np.std(np.angle(zs)) == pytest.approx(ph_std, rel=0.05)
+
+
+def test_blocks_a_c_d():
+    omega = 7.0
+    t = _t(4.6, omega)  # not a whole number of periods: blocks A and C trim
+    x = 2e-3 + 3e-4 * np.sin(omega * t + 0.2)
+    sl = whole_periods(t, omega)
+    assert periods_in(t[sl], omega) == pytest.approx(4.0, abs=1e-3)
+    assert average(t, x, omega) == pytest.approx(2e-3, rel=1e-6)
+    assert rms_amplitude(t, x, omega) == pytest.approx(3e-4, rel=1e-6)  # Eqs. 47-49
+    assert peak_amplitude(x[sl]) == pytest.approx(3e-4, rel=1e-5)
+    assert amplitude_ratio(3e-4, -4e-10) == pytest.approx(7.5e5)  # Eq. 49, |eps|
+
+
+def test_bad_input_is_refused():
+    t = _t(2, 5.0)
+    x = np.sin(5 * t)
+    with pytest.raises(ValueError, match="omega"):
+        demodulate(t, x, -1.0)
+    with pytest.raises(ValueError, match="samples"):
+        demodulate(t, x[:-1], 5.0)
+    with pytest.raises(ValueError, match="increasing"):
+        demodulate(t[::-1], x, 5.0)
+    with pytest.raises(ValueError, match="finite"):
+        demodulate(t, np.where(t > 0.5, np.nan, x), 5.0)
+    with pytest.raises(ValueError, match="noise"):
+        demodulate(t, x, 5.0, noise="pink")
+    with pytest.raises(ValueError, match="eps"):
+        amplitude_ratio(1.0, 0.0)
+    with pytest.raises(ValueError, match="less than one period"):
+        whole_periods(t[:100], 5.0)
+
+
+def test_local_falls_back_to_white_on_a_short_window():
+    rng = np.random.default_rng(5)
+    t = _t(1.02, 5.0)
+    x = np.sin(5 * t) + 1e-3 * rng.standard_normal(t.size)
+    assert np.allclose(demodulate(t, x, 5.0, noise="local").cov, demodulate(t, x, 5.0).cov)
+
+
+def test_docstrings():
+    result = doctest.testmod(demodulation)
+    assert result.attempted > 0 and result.failed == 0
