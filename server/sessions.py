@@ -93,6 +93,7 @@ class _Run:
     phase: str | None = None
     progress: float = 0.0
     result: dict[str, Any] | None = None  # latest (partial) result
+    final_sent: bool = False  # a final result message went out
     task: asyncio.Task | None = None
     recorder: _Recorder | None = None
 
@@ -240,6 +241,7 @@ class SessionManager:
             run.phase, run.progress = event.phase, float(event.progress)
         elif isinstance(event, ResultReady):
             run.result = finite_or_none(event.result.to_dict())
+            run.final_sent = run.final_sent or event.final
         if message is not None:
             for queue in list(run.subscribers):
                 queue.put(message)
@@ -416,7 +418,7 @@ class SessionManager:
             phase="done" if done else None, progress=1.0 if done else None,
         )
         run.status = status
-        if result is not None:
+        if result is not None and not run.final_sent:
             message = result_message(run.id, result, final=True)
             for queue in list(run.subscribers):
                 queue.put(message)

@@ -1,0 +1,190 @@
+"""End to end against a real uvicorn server on a free port: REST, WebSocket, abort, crash."""
+
+import json
+import time
+
+import httpx
+import numpy as np
+import pytest
+from conftest import free_port
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.sync.client import connect
+
+TRUE_K, TRUE_C = 0.01, 0.001
+SHORT = {  # a quick noise-free protocol: two frequencies, few periods
+    "sample": {"k": TRUE_K, "c": TRUE_C},
+    "noise": None,
+    "seed": 1,
+    "protocol": {"excitation": {"frequencies": [10, 20], "periods": 4, "settle_periods": 2}},
+}
+LONG = {  # long enough to be caught running: many slow periods
+    **SHORT,
+    "protocol": {"excitation": {"frequencies": [1], "periods": 50, "settle_periods": 5}},
+}
+FINISHED = ("completed", "failed", "aborted", "interrupted")
+
+
+def wait_for(client: httpx.Client, sid: str, done, timeout: float = 60.0, every: float = 0.02):
+    """Poll the session until ``done(session)``; return it (fail after ``timeout`` s)."""
+    deadline = time.monotonic() + timeout
+    while True:
+        session = client.get(f"/api/sessions/{sid}").json()
+        if done(session):
+            return session
+        if time.monotonic() > deadline:
+            pytest.fail(f"session {sid} still {session['status']}/{session['phase']}")
+        time.sleep(every)
+
+
+def finished(session) -> bool:
+    return session["status"] in FINISHED
+
+
+def test_simulated_session_measures_true_k_and_c(live_server):
+    with httpx.Client(base_url=live_server.url, timeout=30) as client:
+        r = client.post("/api/sessions", json={**SHORT, "name": "reference"})
+        assert r.status_code == 201
+        created = r.json()
+        assert created["status"] in ("queued", "running") and created["name"] == "reference"
+        assert created["config"]["seed"] == 1 and created["config"]["software_version"]
+        session = wait_for(client, created["id"], finished)
+        assert session["status"] == "completed", session["error"]
+        assert session["phase"] == "done" and session["progress"] == 1.0
+        result = session["result"]
+        assert result["stiffness"]["value"] == pytest.approx(TRUE_K, rel=5e-3)
+        assert result["damping"]["value"] == pytest.approx(TRUE_C, rel=2e-2)
+        assert [f["omega"] for f in result["per_frequency"]] == [10, 20]
+        assert result["stiffness"]["unit"] == "N/m" and result["damping"]["unit"] == "N*s/m"
+
+        listed = client.get("/api/sessions").json()
+        assert listed["total"] == 1 and listed["items"][0]["id"] == created["id"]
+
+        csv = client.get(f"/api/sessions/{created['id']}/data", params={"format": "csv"})
+        assert csv.status_code == 200 and csv.headers["content-type"].startswith("text/csv")
+        lines = [ln for ln in csv.text.splitlines() if not ln.startswith("#")]
+        assert lines[0] == "t,theta2,theta4,tau2,v2,v4,phase"
+        assert len(lines) - 1 == session["samples"] > 0
+        data = client.get(f"/api/sessions/{created['id']}/data", params={"format": "json"}).json()
+        t = np.asarray(data["data"]["t"])
+        assert len(t) == session["samples"] and np.all(np.diff(t) > 0)  # every sample, in order
+        assert set(data["data"]["phase"]) >= {"grip", "stiffness", "excitation"}
+        assert client.get(f"/api/sessions/{created['id']}/data",
+                          params={"format": "xml"}).status_code == 422
+
+
+def test_websocket_follows_a_queued_session_to_its_result(server_factory):
+    server = server_factory(max_simulated_sessions=1)
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        first = client.post("/api/sessions", json=SHORT).json()
+        second = client.post("/api/sessions", json=SHORT).json()
+        assert second["status"] == "queued" and second["queue_position"] == 0
+        messages = []
+        with connect(f"{server.ws_url}/api/sessions/{second['id']}/stream") as ws:
+            try:
+                while True:
+                    messages.append(json.loads(ws.recv(timeout=60)))
+            except ConnectionClosed:
+                pass  # the server closes the stream when the session ends
+        assert client.get(f"/api/sessions/{first['id']}").json()["status"] == "completed"
+        stored = client.get(f"/api/sessions/{second['id']}").json()
+    kinds = [m["type"] for m in messages]
+    assert messages[0]["type"] == "status" and messages[0]["status"] == "queued"
+    assert messages[0]["queue_position"] == 0
+    statuses = [m["status"] for m in messages if m["type"] == "status"]
+    assert "running" in statuses and statuses[-1] == "completed"
+    frames = [m for m in messages if m["type"] == "frame"]
+    assert len(frames) > 5
+    for f in frames:
+        assert len({len(f[k]) for k in ("t", "theta2", "theta4", "tau2", "v2", "v4")}) == 1
+    t = np.concatenate([f["t"] for f in frames])
+    assert np.all(np.diff(t) > 0)  # in order, across frames
+    assert {f["phase"] for f in frames} >= {"grip", "excitation"}
+    assert any(m["type"] == "estimate" and m["kind"] == "frequency" for m in messages)
+    finals = [m for m in messages if m["type"] == "result" and m["final"]]
+    assert len(finals) == 1 and kinds.index("result") < len(kinds) - 1
+    assert finals[0]["result"]["stiffness"]["value"] == stored["result"]["stiffness"]["value"]
+
+
+def test_websocket_on_a_finished_session_gives_status_and_result(live_server):
+    with httpx.Client(base_url=live_server.url, timeout=30) as client:
+        sid = client.post("/api/sessions", json=SHORT).json()["id"]
+        wait_for(client, sid, finished)
+    with connect(f"{live_server.ws_url}/api/sessions/{sid}/stream") as ws:
+        status = json.loads(ws.recv(timeout=10))
+        result = json.loads(ws.recv(timeout=10))
+        with pytest.raises(ConnectionClosed):
+            ws.recv(timeout=10)
+    assert status["type"] == "status" and status["status"] == "completed"
+    assert result["type"] == "result" and result["final"]
+    assert result["result"]["stiffness"]["value"] == pytest.approx(TRUE_K, rel=5e-3)
+
+
+def test_abort_stops_the_session_and_keeps_its_data(live_server):
+    with httpx.Client(base_url=live_server.url, timeout=30) as client:
+        sid = client.post("/api/sessions", json=LONG).json()["id"]
+        wait_for(client, sid, lambda s: s["status"] == "running" and s["samples"] > 0)
+        assert client.delete(f"/api/sessions/{sid}").status_code == 409  # still running
+        t0 = time.monotonic()
+        r = client.post(f"/api/sessions/{sid}/abort")
+        assert r.status_code == 202
+        session = wait_for(client, sid, finished, every=0.005)
+        elapsed = time.monotonic() - t0
+        assert session["status"] == "aborted" and session["error"] is None
+        assert elapsed < 0.5, f"abort took {elapsed:.3f} s"
+        assert session["finished_at"] is not None and session["samples"] > 0
+        data = client.get(f"/api/sessions/{sid}/data", params={"format": "json"}).json()
+        assert len(data["data"]["t"]) == session["samples"]
+        history = client.get(f"/api/sessions/{sid}/history").json()
+        assert history[-1]["status"] == "aborted"
+        assert client.post(f"/api/sessions/{sid}/abort").status_code == 202  # idempotent
+        assert client.delete(f"/api/sessions/{sid}").status_code == 204
+        assert client.get(f"/api/sessions/{sid}").status_code == 404
+
+
+def test_kill_and_restart_keeps_finished_and_marks_running_interrupted(server_factory):
+    server = server_factory()
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        done = wait_for(client, client.post("/api/sessions", json=SHORT).json()["id"], finished)
+        assert done["status"] == "completed"
+        sid = client.post("/api/sessions", json=LONG).json()["id"]
+        running = wait_for(client, sid, lambda s: s["samples"] > 20_000)
+    server.kill()  # SIGKILL mid-session: no shutdown hook runs
+    server.start()  # the same database, a new process
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        again = client.get(f"/api/sessions/{done['id']}").json()
+        assert again["status"] == "completed" and again["result"] == done["result"]
+        assert again["samples"] == done["samples"]
+        cut = client.get(f"/api/sessions/{sid}").json()
+        assert cut["status"] == "interrupted" and "server stopped" in cut["error"]
+        assert cut["samples"] >= running["samples"]  # what was flushed is still there
+        data = client.get(f"/api/sessions/{sid}/data", params={"format": "json"}).json()
+        assert len(data["data"]["t"]) == cut["samples"]
+        assert client.get("/api/sessions").json()["total"] == 2
+        assert client.get("/api/health").status_code == 200
+
+
+def test_failing_session_ends_failed_and_the_server_carries_on(server_factory):
+    server = server_factory(hardware_address=f"127.0.0.1:{free_port()}")  # nothing listens
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        r = client.post("/api/sessions", json={"backend": "hardware"})
+        assert r.status_code == 201
+        session = wait_for(client, r.json()["id"], finished)
+        assert session["status"] == "failed" and "device" in session["error"].lower()
+        assert client.get("/api/health").status_code == 200  # the simulated backend is fine
+        ok = wait_for(client, client.post("/api/sessions", json=SHORT).json()["id"], finished)
+        assert ok["status"] == "completed"
+
+
+def test_token_guards_a_real_server(server_factory):
+    server = server_factory(token="s3cret")
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        assert client.post("/api/sessions", json=SHORT).status_code == 401
+        assert client.get("/api/sessions").status_code == 200
+        r = client.post("/api/sessions", json=SHORT, headers={"Authorization": "Bearer s3cret"})
+        assert r.status_code == 201
+        sid = r.json()["id"]
+    with pytest.raises(InvalidStatus) as info:
+        connect(f"{server.ws_url}/api/sessions/{sid}/stream")
+    assert info.value.response.status_code == 401
+    with connect(f"{server.ws_url}/api/sessions/{sid}/stream?token=s3cret") as ws:
+        assert json.loads(ws.recv(timeout=10))["type"] == "status"
