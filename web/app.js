@@ -1,0 +1,582 @@
+/* The dashboard: sets up sessions through the REST API, follows them on the WebSocket
+ * stream, shows their result, and reopens stored sessions. See docs/dashboard.md.
+ *
+ * Nothing here blocks: requests are async, stream messages only update in-memory state and
+ * mark what changed, and one requestAnimationFrame loop redraws what was marked.
+ */
+"use strict";
+
+(() => {
+  const { fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots } = window.TweezersPlots;
+  const $ = (id) => document.getElementById(id);
+  const esc = (text) => String(text).replace(/[&<>"']/g, (ch) => `&#${ch.charCodeAt(0)};`);
+  const TOKEN = new URLSearchParams(location.search).get("token");
+  const ACTIVE = new Set(["queued", "running"]);
+  const TIME_REDRAW_MS = 80; // the trace plots redraw at most this often
+  const MODEL_POINTS = 60; // ω samples of the model curve
+
+  // ---------------------------------------------------------------- the API
+  function withToken(url) {
+    return TOKEN ? `${url}${url.includes("?") ? "&" : "?"}token=${encodeURIComponent(TOKEN)}` : url;
+  }
+
+  class ApiError extends Error {
+    constructor(status, detail) {
+      super(typeof detail === "string" ? detail : `HTTP ${status}`);
+      this.status = status;
+      this.detail = detail;
+    }
+  }
+
+  async function api(path, { method = "GET", json } = {}) {
+    const headers = { Accept: "application/json" };
+    if (TOKEN) headers.Authorization = `Bearer ${TOKEN}`;
+    const init = { method, headers };
+    if (json !== undefined) { headers["Content-Type"] = "application/json"; init.body = JSON.stringify(json); }
+    const response = await fetch(path, init);
+    const type = response.headers.get("content-type") || "";
+    const body = type.includes("json") ? await response.json() : await response.text();
+    if (!response.ok) throw new ApiError(response.status, body && body.detail !== undefined ? body.detail : body);
+    return body;
+  }
+
+  // ---------------------------------------------------------------- state
+  const state = {
+    device: null,
+    restLength: null, // û [m], from /api/device
+    id: null, // the session on screen
+    session: null,
+    result: null,
+    ws: null,
+    lastT: 0,
+    freq: new Map(), // index -> {result, converged}
+    modelKey: "",
+    dirty: { time: false, freq: false, bode: false },
+    lastTimeDraw: 0,
+  };
+  const traces = new TraceBuffer();
+  let timePlots, convergence, bode;
+
+  // ---------------------------------------------------------------- the form
+  const form = $("session-form");
+  const field = (name) => form.elements.namedItem(name);
+
+  function numberOrNull(name) {
+    const raw = field(name).value.trim();
+    return raw === "" ? null : Number(raw);
+  }
+
+  function parseFrequencies(text) {
+    const parts = text.split(/[\s,;]+/).filter(Boolean);
+    const values = parts.map(Number);
+    const bad = parts.filter((p, i) => !Number.isFinite(values[i]));
+    if (bad.length) throw new Error(`not a number: ${bad.join(", ")}`);
+    if (!values.length) throw new Error("give at least one frequency");
+    return values;
+  }
+
+  function readForm() {
+    const backend = field("backend").value;
+    const grip = {};
+    grip[field("grip.kind").value] = numberOrNull("grip.value");
+    const body = {
+      name: field("name").value.trim(),
+      backend,
+      protocol: {
+        grip,
+        excitation: {
+          mode: field("excitation.mode").value,
+          amplitude: numberOrNull("excitation.amplitude"),
+          frequencies: parseFrequencies(field("excitation.frequencies").value),
+          periods: numberOrNull("excitation.periods"),
+          settle_periods: numberOrNull("excitation.settle_periods"),
+        },
+      },
+      controller: {
+        ki: numberOrNull("controller.ki"),
+        kp: numberOrNull("controller.kp"),
+        kd: numberOrNull("controller.kd"),
+        rate_hz: numberOrNull("controller.rate_hz"),
+      },
+      noise: field("noise.off").checked ? null : { angle_std: numberOrNull("noise.angle_std") },
+      seed: numberOrNull("seed"),
+      pace: field("pace").value,
+    };
+    if (backend === "simulated") body.sample = { k: numberOrNull("sample.k"), c: numberOrNull("sample.c") };
+    return body;
+  }
+
+  function clearErrors() {
+    for (const el of form.querySelectorAll(".err")) el.textContent = "";
+    for (const el of form.querySelectorAll(".invalid")) el.classList.remove("invalid");
+    $("form-error").hidden = true;
+    $("form-error").textContent = "";
+  }
+
+  /* Where a validation message belongs: the API's `loc` path, or the field its text names. */
+  function errorKey(loc, msg) {
+    let path = (loc || []).filter((p) => typeof p === "string" && p !== "body");
+    if (path[0] === "protocol") path = path.slice(1);
+    if (!path.length) {
+      const m = /^(sample|grip|excitation|controller|noise|seed|pace|backend|name)(?:\.(\w+))?/.exec(msg);
+      if (m) path = m[2] ? [m[1], m[2]] : [m[1]];
+    }
+    if (path[0] === "grip") return "grip";
+    if (path[0] === "excitation" && path[1] === "frequencies") return "excitation.frequencies";
+    return path.slice(0, 2).join(".");
+  }
+
+  function showError(key, msg) {
+    const candidates = [key, key.split(".")[0]];
+    for (const k of candidates) {
+      const el = form.querySelector(`.err[data-for="${k}"]`);
+      if (el) {
+        el.textContent = el.textContent ? `${el.textContent}; ${msg}` : msg;
+        const input = el.parentElement.querySelector("input, select");
+        if (input) input.classList.add("invalid");
+        return;
+      }
+    }
+    const box = $("form-error");
+    box.hidden = false;
+    box.textContent = box.textContent ? `${box.textContent} ${msg}` : msg;
+  }
+
+  function showValidation(detail) {
+    clearErrors();
+    const items = Array.isArray(detail) ? detail : [{ loc: [], msg: String(detail) }];
+    for (const item of items) {
+      const msg = String(item.msg || "").replace(/^Value error, /, "");
+      showError(errorKey(item.loc, msg), msg);
+    }
+  }
+
+  function syncForm() {
+    const simulated = field("backend").value === "simulated";
+    $("sample-fields").disabled = !simulated;
+    const kind = field("grip.kind").value;
+    $("grip-unit").textContent = kind === "tau2" ? "N·m" : "rad";
+    const ampUnit = form.querySelector('[name="excitation.amplitude"]').parentElement.querySelector(".unit");
+    ampUnit.textContent = field("excitation.mode").value === "torque" ? "× |τ₂⁰|" : "× |θ₄⁰|";
+    field("noise.angle_std").disabled = field("noise.off").checked;
+  }
+
+  field("grip.kind").addEventListener("change", () => {
+    field("grip.value").value = field("grip.kind").value === "tau2" ? "-2e-9" : "-4e-4";
+    syncForm();
+  });
+  for (const name of ["backend", "excitation.mode", "noise.off"]) field(name).addEventListener("change", syncForm);
+
+  form.addEventListener("submit", async (event) => {
+    event.preventDefault();
+    clearErrors();
+    let body;
+    try {
+      body = readForm();
+    } catch (err) {
+      showError("excitation.frequencies", err.message);
+      return;
+    }
+    const button = $("start");
+    button.disabled = true;
+    try {
+      const session = await api("/api/sessions", { method: "POST", json: body });
+      await openSession(session.id, session);
+      refreshHistory();
+    } catch (err) {
+      if (err instanceof ApiError && (err.status === 422 || err.status === 400)) showValidation(err.detail);
+      else showError("", err instanceof ApiError ? `${err.status}: ${detailText(err.detail)}` : String(err));
+    } finally {
+      button.disabled = false;
+    }
+  });
+
+  function detailText(detail) {
+    if (typeof detail === "string") return detail;
+    if (Array.isArray(detail)) return detail.map((d) => d.msg).join("; ");
+    return JSON.stringify(detail);
+  }
+
+  $("abort").addEventListener("click", async () => {
+    if (!state.id) return;
+    $("abort").disabled = true;
+    try {
+      await api(`/api/sessions/${state.id}/abort`, { method: "POST" });
+      setMessage("Abort requested: the drive stops at once; the data taken are kept.");
+    } catch (err) {
+      setMessage(`Abort failed: ${err.message}`);
+      $("abort").disabled = false;
+    }
+  });
+
+  // ---------------------------------------------------------------- the session on screen
+  function setMessage(text, kind = "") {
+    const el = $("session-message");
+    el.textContent = text;
+    el.dataset.kind = kind;
+  }
+
+  function renderStatus(s) {
+    const chip = $("session-status");
+    chip.textContent = s.status;
+    chip.dataset.status = s.status;
+    $("session-name").textContent = s.name ? `${s.name}` : `Session ${s.id}`;
+    $("session-name").title = s.id;
+    const progress = Math.max(0, Math.min(1, s.progress ?? 0));
+    $("progress-bar").style.width = `${(progress * 100).toFixed(1)}%`;
+    $("progress").setAttribute("aria-valuenow", (progress * 100).toFixed(0));
+    $("progress").dataset.status = s.status;
+    const order = ["grip", "stiffness", "excitation", "analysis", "done"];
+    const at = order.indexOf(s.phase);
+    for (const el of $("phases").children) {
+      const i = order.indexOf(el.dataset.phase);
+      el.className = i < at || s.phase === "done" ? "past" : i === at ? "current" : "";
+    }
+    $("abort").disabled = !ACTIVE.has(s.status);
+    if (s.status === "queued") setMessage(`Queued${s.queue_position != null ? ` (place ${s.queue_position + 1})` : ""}…`);
+    else if (s.status === "running") setMessage(s.message || `Running: ${s.phase || "starting"} · ${(progress * 100).toFixed(0)} %`);
+    else if (s.status === "completed") setMessage("Completed.", "ok");
+    else if (s.status === "aborted") setMessage("Aborted: the drive was stopped; the data taken are kept.", "warn");
+    else if (s.status === "failed") setMessage(`Failed: ${s.error || "unknown error"}`, "error");
+    else if (s.status === "interrupted") setMessage("Interrupted: the server stopped during this session.", "warn");
+  }
+
+  function truth() {
+    const cfg = state.session && state.session.config;
+    return cfg && cfg.sample ? cfg.sample : null;
+  }
+
+  const METHOD_NAMES = {
+    static: "static grip (paper, Eqs. 17–18)",
+    direct: "direct fit of θ₄/θ₂",
+    amplitude: "amplitude M(ω) (paper, Eqs. 47–49)",
+    phase: "phase of θ₄/θ₂ (paper, Figs. 17–18)",
+  };
+  const methodName = (m) => METHOD_NAMES[m] || esc(m);
+  const unitText = (u) => (u || "").replace(/\*/g, "·");
+
+  function estimateHtml(e, trueValue) {
+    if (!e || e.value == null) return { value: "—", detail: e && e.note ? e.note : "" };
+    const value = `${fmtWithStd(e.value, e.std)} <span class="unit">${unitText(e.unit)}</span>`;
+    const parts = [`± ${fmt(e.std, 2)} (1σ) · ${methodName(e.method)}`];
+    if (e.note) parts.push(`<span class="note">${esc(e.note)}</span>`);
+    if (trueValue != null && trueValue !== 0) {
+      const rel = (e.value - trueValue) / trueValue;
+      const sig = e.std > 0 ? Math.abs(e.value - trueValue) / e.std : null;
+      parts.push(`virtual sample ${fmt(trueValue, 3)}: ${rel >= 0 ? "+" : "−"}${Math.abs(rel * 100).toFixed(3)} %${sig != null ? ` (${sig.toFixed(1)} σ)` : ""}`);
+    }
+    return { value, detail: parts.join("<br>") };
+  }
+
+  function othersHtml(result, best, unit) {
+    const others = ((result && result.estimates) || []).filter((e) => e.unit === unit && e.value != null && !(best && e.method === best.method));
+    if (!others.length) return "";
+    return `<div class="others">${others.map((e) => `<span>${methodName(e.method)}: <b>${fmtWithStd(e.value, e.std)}</b> ± ${fmt(e.std, 2)}</span>`).join("")}</div>`;
+  }
+
+  function renderResult(result) {
+    state.result = result;
+    const t = truth();
+    const best = { k: result && result.stiffness, c: result && result.damping };
+    const k = estimateHtml(best.k, t && t.k);
+    const c = estimateHtml(best.c, t && t.c);
+    $("k-value").innerHTML = k.value;
+    $("k-detail").innerHTML = k.detail + othersHtml(result, best.k, "N/m");
+    $("c-value").innerHTML = c.value;
+    $("c-detail").innerHTML = c.detail + othersHtml(result, best.c, "N*s/m");
+    if (result && result.operating_point) renderOperatingPoint(result.operating_point);
+    if (result && result.per_frequency && result.per_frequency.length) {
+      result.per_frequency.forEach((r, i) => { if (!state.freq.has(i) || state.freq.get(i).result.omega === r.omega) state.freq.set(i, { result: r, converged: true }); });
+      state.dirty.freq = true;
+      state.dirty.bode = true;
+      fetchModel();
+    }
+  }
+
+  function renderConfig(session) {
+    const cfg = session && session.config;
+    if (!cfg) { $("session-config").textContent = ""; return; }
+    const parts = [];
+    if (cfg.sample) parts.push(`virtual sample k = ${cfg.sample.k} N/m, c = ${cfg.sample.c} N·s/m`);
+    else parts.push(`${cfg.backend || "hardware"} backend`);
+    const p = cfg.protocol || {};
+    const g = p.grip || {};
+    if (g.theta4_ref != null) parts.push(`grip θ₄ = ${g.theta4_ref} rad`);
+    else if (g.tau2 != null) parts.push(`grip τ₂⁰ = ${g.tau2} N·m`);
+    const x = p.excitation || {};
+    if (x.mode) parts.push(`${x.mode} excitation ×${x.amplitude} at ω = ${(x.frequencies || ["auto"]).join(", ")} rad/s`);
+    parts.push(cfg.noise ? `noise ${cfg.noise.angle_std} rad` : "noise-free");
+    if (cfg.seed != null) parts.push(`seed ${cfg.seed}`);
+    if (cfg.pace) parts.push(cfg.pace === "realtime" ? "real time" : "fast");
+    $("session-config").textContent = parts.join(" · ");
+  }
+
+  function renderOperatingPoint(op) {
+    const strain = state.restLength && op.u != null ? ` (${((op.u / state.restLength) * 100).toFixed(2)} %)` : "";
+    const rows = [
+      ["θ₂⁰", op.theta2 != null ? `${fmt(op.theta2 * 1e3)} mrad` : "—"],
+      ["θ₄⁰", op.theta4 != null ? `${fmt(op.theta4 * 1e3)} mrad` : "—"],
+      ["θ₃⁰", op.theta3 != null ? `${fmt(op.theta3 * 1e3)} mrad` : "—"],
+      ["u⁰", op.u != null ? `${fmt(op.u * 1e6)} µm${strain}` : "—"],
+      ["τ₂⁰", op.tau2 != null ? `${fmt(op.tau2 * 1e9)} nN·m` : "—"],
+    ];
+    $("operating-point").innerHTML = rows.map(([k, v]) => `<dt>${k}</dt><dd>${v}</dd>`).join("");
+  }
+
+  function renderExports(id) {
+    for (const format of ["csv", "json", "hdf5"]) {
+      const a = $(`export-${format}`);
+      a.href = withToken(`/api/sessions/${id}/data?format=${format}`);
+      a.setAttribute("download", `${id}.${format === "hdf5" ? "h5" : format}`);
+    }
+    $("exports").hidden = false;
+  }
+
+  function resetView() {
+    if (state.ws) { state.ws.onclose = null; state.ws.close(); state.ws = null; }
+    traces.clear();
+    convergence.clear();
+    state.freq.clear();
+    state.result = null;
+    state.lastT = 0;
+    state.modelKey = "";
+    bode.setMeasured([]);
+    bode.setModel([]);
+    for (const id of ["k-value", "c-value"]) $(id).textContent = "—";
+    for (const id of ["k-detail", "c-detail"]) $(id).textContent = "";
+    $("operating-point").innerHTML = "<dt>—</dt><dd></dd>";
+    $("exports").hidden = true;
+    Object.assign(state.dirty, { time: true, freq: true, bode: true });
+  }
+
+  async function openSession(id, known) {
+    resetView();
+    state.id = id;
+    highlightHistory();
+    const session = known || (await api(`/api/sessions/${id}`));
+    if (state.id !== id) return;
+    state.session = session;
+    renderStatus(session);
+    renderConfig(session);
+    renderExports(id);
+    if (session.result) renderResult(session.result);
+    if (ACTIVE.has(session.status)) connect(id);
+    else await loadStored(id);
+  }
+
+  async function loadStored(id) {
+    try {
+      const data = await api(`/api/sessions/${id}/data?format=json&max_points=${traces.capacity}`);
+      if (state.id !== id) return;
+      const columns = data.data || data;
+      if (columns && columns.t) traces.load(columns);
+      state.dirty.time = true;
+    } catch (err) {
+      setMessage(`${$("session-message").textContent} (traces not available: ${err.message})`);
+    }
+  }
+
+  // ---------------------------------------------------------------- the live stream
+  function connect(id) {
+    const scheme = location.protocol === "https:" ? "wss:" : "ws:";
+    const ws = new WebSocket(withToken(`${scheme}//${location.host}/api/sessions/${id}/stream`));
+    state.ws = ws;
+    ws.onmessage = (event) => {
+      if (state.id !== id) return;
+      let msg;
+      try { msg = JSON.parse(event.data); } catch { return; }
+      onMessage(msg);
+    };
+    ws.onclose = async () => {
+      if (state.ws !== ws) return;
+      state.ws = null;
+      if (state.id !== id) return;
+      try {
+        const s = await api(`/api/sessions/${id}`);
+        state.session = s;
+        renderStatus(s);
+        if (s.result) renderResult(s.result);
+        if (ACTIVE.has(s.status)) setTimeout(() => { if (state.id === id && !state.ws) connect(id); }, 1000);
+      } catch (err) {
+        setMessage(`Lost the stream: ${err.message}`, "error");
+      }
+      refreshHistory();
+    };
+  }
+
+  function onMessage(msg) {
+    switch (msg.type) {
+      case "status": {
+        const s = Object.assign({}, state.session, {
+          status: msg.status || (state.session && state.session.status),
+          phase: msg.phase ?? (state.session && state.session.phase),
+          progress: msg.progress ?? (state.session && state.session.progress),
+          error: msg.error ?? null,
+          queue_position: msg.queue_position,
+          message: msg.message,
+        });
+        state.session = s;
+        renderStatus(s);
+        if (!ACTIVE.has(s.status)) refreshHistory();
+        break;
+      }
+      case "frame":
+        traces.push(msg);
+        if (msg.t.length) state.lastT = msg.t[msg.t.length - 1];
+        state.dirty.time = true;
+        break;
+      case "estimate":
+        if (msg.kind === "stiffness") {
+          const partial = Object.assign({}, state.result || {}, { stiffness: msg.stiffness, operating_point: msg.operating_point });
+          renderResult(partial);
+        } else if (msg.kind === "frequency") {
+          state.freq.set(msg.index, { result: msg.result, converged: msg.converged });
+          convergence.push(state.lastT, msg.index, msg.result);
+          state.dirty.freq = true;
+          state.dirty.bode = true;
+        }
+        break;
+      case "result":
+        renderResult(msg.result);
+        break;
+      default:
+        break;
+    }
+  }
+
+  // ---------------------------------------------------------------- model curve
+  async function fetchModel() {
+    const r = state.result;
+    if (!r || !r.stiffness || r.stiffness.value == null || !r.damping || r.damping.value == null) return;
+    const tau2 = r.operating_point && r.operating_point.tau2;
+    const omegas = [...state.freq.values()].map((f) => f.result.omega).filter((w) => w > 0);
+    if (tau2 == null || !omegas.length) return;
+    const lo = Math.min(...omegas) / 3, hi = Math.max(...omegas) * 3;
+    const key = [r.stiffness.value, r.damping.value, tau2, lo, hi].map((v) => v.toPrecision(4)).join("|");
+    if (key === state.modelKey) return;
+    state.modelKey = key;
+    const params = new URLSearchParams({ k: r.stiffness.value, c: r.damping.value, tau2 });
+    for (let i = 0; i < MODEL_POINTS; i++) params.append("omega", (lo * Math.pow(hi / lo, i / (MODEL_POINTS - 1))).toPrecision(6));
+    try {
+      const points = await api(`/api/model/frequency-response?${params}`);
+      if (state.modelKey !== key) return;
+      bode.setModel(points);
+      $("bode-note").textContent = `points: measured · line: model at k = ${fmt(r.stiffness.value)} N/m, c = ${fmt(r.damping.value)} N·s/m`;
+      state.dirty.bode = true;
+    } catch (err) {
+      $("bode-note").textContent = `model not available: ${err.message}`;
+    }
+  }
+
+  // ---------------------------------------------------------------- per-frequency table
+  function renderFreqTable() {
+    const body = $("freq-table").tBodies[0];
+    const rows = [...state.freq.entries()].sort((a, b) => a[0] - b[0]);
+    if (!rows.length) { body.innerHTML = '<tr><td colspan="8" class="muted">No frequency measured yet.</td></tr>'; return; }
+    body.innerHTML = rows.map(([, { result: r, converged }]) => {
+      const a = r.theta4_over_theta2 || {}, b = r.theta4_over_tau2 || {};
+      const state_ = converged ? '<span class="ok" title="converged">✓</span>' : '<span class="spin" title="converging">…</span>';
+      return `<tr><td>${Number(r.omega.toPrecision(6))}</td><td>${fmt(a.magnitude)}</td><td>${fmt(a.phase)}</td><td>${fmt(b.magnitude)}</td><td>${fmt(b.phase)}</td><td>${fmt(r.damping_from_amplitude, 3)}</td><td>${fmt(r.damping_from_phase, 3)}</td><td>${state_}</td></tr>`;
+    }).join("");
+  }
+
+  // ---------------------------------------------------------------- history
+  async function refreshHistory() {
+    try {
+      const page = await api("/api/sessions?limit=50");
+      const items = Array.isArray(page) ? page : page.items || [];
+      const list = $("history");
+      if (!items.length) { list.innerHTML = '<li class="muted">No session yet.</li>'; return; }
+      list.innerHTML = "";
+      for (const s of items) {
+        const li = document.createElement("li");
+        li.dataset.id = s.id;
+        const when = s.created_at ? new Date(s.created_at).toLocaleString([], { month: "short", day: "numeric", hour: "2-digit", minute: "2-digit", second: "2-digit" }) : "";
+        const k = s.result && s.result.stiffness && s.result.stiffness.value != null ? `k ${fmt(s.result.stiffness.value, 3)}` : "";
+        const c = s.result && s.result.damping && s.result.damping.value != null ? ` · c ${fmt(s.result.damping.value, 3)}` : "";
+        li.innerHTML = `<button type="button"><span class="h-name"></span><span class="chip" data-status="${s.status}">${s.status}</span><span class="h-meta">${when}</span><span class="h-result">${k}${c}</span></button>`;
+        li.querySelector(".h-name").textContent = s.name || s.id;
+        li.querySelector("button").addEventListener("click", () => openSession(s.id));
+        list.appendChild(li);
+      }
+      highlightHistory();
+    } catch (err) {
+      $("history").innerHTML = `<li class="muted">Cannot list sessions: ${esc(err.message)}</li>`;
+    }
+  }
+  function highlightHistory() {
+    for (const li of $("history").children) li.classList.toggle("selected", li.dataset.id === state.id);
+  }
+  $("refresh-history").addEventListener("click", refreshHistory);
+
+  // ---------------------------------------------------------------- device, viewer
+  async function loadDevice() {
+    try {
+      const [device, health] = await Promise.all([api("/api/device"), api("/api/health").catch((e) => ({ status: "unavailable", detail: e.message }))]);
+      state.device = device;
+      state.restLength = device.params && device.params.derived ? device.params.derived.rest_length : null;
+      $("device-text").textContent = `${device.model || device.backend} · ${health.status === "ok" ? "ready" : health.detail || "not ready"}`;
+      $("health-dot").dataset.ok = health.status === "ok" ? "yes" : "no";
+      if (device.backend) field("backend").value = device.backend;
+      syncForm();
+    } catch (err) {
+      $("device-text").textContent = `server not reachable: ${err.message}`;
+      $("health-dot").dataset.ok = "no";
+    }
+  }
+
+  async function loadViewer() {
+    try {
+      const v = await api("/api/viewer");
+      if (!v.enabled || !v.url) return;
+      $("viewer-card").hidden = false;
+      $("viewer-frame").src = v.url;
+      $("viewer-link").href = v.url;
+    } catch {
+      /* no 3D view on this server */
+    }
+  }
+
+  // ---------------------------------------------------------------- drawing loop
+  function tick(now) {
+    const d = state.dirty;
+    if (d.time && now - state.lastTimeDraw >= TIME_REDRAW_MS) {
+      d.time = false;
+      state.lastTimeDraw = now;
+      const w = $("window").value;
+      timePlots.draw(traces.view(w === "all" ? 0 : Number(w)), traces.phaseStarts);
+    }
+    if (d.freq) {
+      d.freq = false;
+      renderFreqTable();
+      convergence.draw();
+    }
+    if (d.bode) {
+      d.bode = false;
+      bode.setMeasured([...state.freq.values()].map((f) => f.result));
+      bode.draw();
+    }
+    requestAnimationFrame(tick);
+  }
+
+  function init() {
+    timePlots = new TimePlots($("plot-time"));
+    convergence = new ConvergencePlot($("plot-converge"));
+    bode = new BodePlots($("plot-bode"));
+    $("window").addEventListener("change", () => { state.dirty.time = true; });
+    let resizeTimer = null;
+    new ResizeObserver(() => {
+      clearTimeout(resizeTimer);
+      resizeTimer = setTimeout(() => { timePlots.resize(); convergence.resize(); bode.resize(); }, 100);
+    }).observe(document.querySelector(".content"));
+    syncForm();
+    loadDevice();
+    loadViewer();
+    refreshHistory();
+    requestAnimationFrame(tick);
+  }
+
+  // For the browser test and for scripting from the console.
+  window.tweezers = { state, traces, openSession, refreshHistory };
+  init();
+})();
