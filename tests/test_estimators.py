@@ -1,0 +1,206 @@
+"""Static stiffness (block B), the direct estimator and the joint damping fits."""
+
+import math
+
+import numpy as np
+import pytest
+
+from instrument.equilibrium import equilibrium_for_torque, operating_point_from_angles
+from instrument.estimators import (
+    complex_matrix,
+    direct_estimate,
+    direct_terms,
+    joint_damping,
+    static_stiffness,
+)
+from instrument.linearization import coefficients, theta_ratio, w21
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+
+G = DEFAULT_GRIPPER
+KS = [1e-3, 1e-2, 1e-1, 1.0]
+CS = [1e-4, 1e-3, 1e-2, 1e-1]
+OMEGAS = np.array([2.0, 5.0, 10.0, 20.0])
+
+
+def _case(k, c):
+    sample = KelvinVoigt(k, c)
+    op = equilibrium_for_torque(G, sample, -2e-9)
+    return op, coefficients(G, sample, op)
+
+
+# --------------------------------------------------------------------------- block B
+
+
+@pytest.mark.parametrize("k", KS + [10.0])
+def test_static_stiffness_noise_free(k):
+    op, _ = _case(k, 0.0)
+    st = static_stiffness(G, op.theta2, op.theta4)
+    assert abs(st.k / k - 1) < 1e-9
+    assert st.std == 0.0
+
+
+def test_static_std_matches_monte_carlo():
+    rng = np.random.default_rng(10)
+    op, _ = _case(1e-2, 0.0)
+    cov = np.array([[4e-16, 1e-16], [1e-16, 2e-16]])
+    st = static_stiffness(G, op.theta2, op.theta4, cov)
+    draws = rng.multivariate_normal([op.theta2, op.theta4], cov, size=4000)
+    ks = [static_stiffness(G, a, b).k for a, b in draws]
+    assert np.std(ks) == pytest.approx(st.std, rel=0.06)
+    assert np.mean(ks) == pytest.approx(st.k, abs=4 * st.std / math.sqrt(len(ks)) + 1e-3 * st.std)
+
+
+def test_static_std_grows_above_the_tip_stiffness():
+    cov = 1e-16 * np.eye(2)
+    rel = []
+    for k in [1.0, 3.0, 10.0, 30.0]:
+        op, _ = _case(k, 0.0)
+        st = static_stiffness(G, op.theta2, op.theta4, cov)
+        rel.append(st.std / st.k)
+    assert all(b > 2 * a for a, b in zip(rel, rel[1:], strict=False))
+    assert G.tip_stiffness == pytest.approx(0.134, rel=0.01)
+
+
+def test_static_bad_input():
+    with pytest.raises(ValueError, match="finite"):
+        static_stiffness(G, math.nan, -1e-3)
+    with pytest.raises(ValueError, match="not deformed"):
+        static_stiffness(G, 0.0, 0.0)
+    with pytest.raises(ValueError, match="2x2"):
+        static_stiffness(G, -6e-3, -4e-4, np.eye(3))
+
+
+# --------------------------------------------------------------------------- direct
+
+
+@pytest.mark.parametrize("k", KS)
+@pytest.mark.parametrize("c", CS)
+def test_direct_terms_vanish_on_model_data(k, c):
+    op, co = _case(k, c)
+    h = theta_ratio(co, OMEGAS)
+    terms = direct_terms(G, op, OMEGAS, h)
+    resid = k * terms.gk + c * terms.gc - terms.r  # Eq. 38, second row
+    assert np.all(np.abs(resid) <= 1e-12 * np.abs(terms.r))
+    # de/dH = p4, the polynomial a42 s^2 + a41 s + a40 of the true sample
+    s = 1j * OMEGAS
+    p4 = (co.a42 * s + co.a41) * s + co.a40
+    assert np.allclose(terms.p4(k, c), p4, rtol=1e-12)
+
+
+@pytest.mark.parametrize("k", KS)
+@pytest.mark.parametrize("c", CS)
+def test_direct_estimate_exact_noise_free(k, c):
+    op, co = _case(k, c)
+    h = theta_ratio(co, OMEGAS)
+    fit = direct_estimate(G, op, OMEGAS, h, np.zeros((4, 2, 2)))
+    assert abs(fit.k / k - 1) < 1e-9 and abs(fit.c / c - 1) < 1e-9
+    one = direct_estimate(G, op, OMEGAS[2:3], h[2:3], np.zeros((1, 2, 2)))
+    assert abs(one.k / k - 1) < 1e-9 and abs(one.c / c - 1) < 1e-9  # one frequency suffices
+    assert one.dof == 0 and fit.dof == 6
+
+
+def _noisy_h(rng, h, rel=1e-3):
+    covs, draws = [], []
+    for z in h:
+        s = rel * abs(z)
+        cov = np.array([[s**2, 0.3 * s**2], [0.3 * s**2, 0.5 * s**2]])
+        d = rng.multivariate_normal([0, 0], cov)
+        covs.append(cov)
+        draws.append(z + d[0] + 1j * d[1])
+    return np.array(draws), np.array(covs)
+
+
+def test_direct_estimate_covariance_calibrated():
+    rng = np.random.default_rng(11)
+    k, c = 1e-2, 1e-3
+    op, co = _case(k, c)
+    h = theta_ratio(co, OMEGAS)
+    z = []
+    for _ in range(400):
+        hn, covs = _noisy_h(rng, h)
+        fit = direct_estimate(G, op, OMEGAS, hn, covs)
+        z.append([(fit.k - k) / fit.k_std, (fit.c - c) / fit.c_std])
+    z = np.array(z)
+    assert np.all(np.abs(np.std(z, axis=0) - 1) < 0.12)
+    assert np.all(np.abs(np.mean(z, axis=0)) < 0.2)
+
+
+def test_direct_estimate_propagates_the_operating_point():
+    rng = np.random.default_rng(12)
+    k, c = 1e-2, 1e-3
+    op, co = _case(k, c)
+    h = theta_ratio(co, OMEGAS)
+    covs = np.array([1e-22 * np.eye(2)] * 4)  # almost exact H: the grip point dominates
+    op_cov = np.array([[1e-14, 3e-15], [3e-15, 5e-15]])
+    fit = direct_estimate(G, op, OMEGAS, h, covs, op_cov=op_cov)
+    bare = direct_estimate(G, op, OMEGAS, h, covs)
+    assert fit.k_std > 3 * bare.k_std
+    ks, cs = [], []
+    for a, b in rng.multivariate_normal([op.theta2, op.theta4], op_cov, size=300):
+        f = direct_estimate(G, operating_point_from_angles(G, a, b, op.tau2), OMEGAS, h, covs)
+        ks.append(f.k)
+        cs.append(f.c)
+    assert np.std(ks) == pytest.approx(math.sqrt(fit.k_std**2 - bare.k_std**2), rel=0.15)
+    assert np.std(cs) == pytest.approx(math.sqrt(fit.c_std**2 - bare.c_std**2), rel=0.15)
+
+
+def test_direct_estimate_bad_input():
+    op, co = _case(1e-2, 1e-3)
+    h = theta_ratio(co, OMEGAS)
+    with pytest.raises(ValueError, match="same"):
+        direct_estimate(G, op, OMEGAS, h[:2], np.zeros((4, 2, 2)))
+    with pytest.raises(ValueError, match="finite"):
+        direct_estimate(G, op, OMEGAS, h * np.nan, np.zeros((4, 2, 2)))
+    with pytest.raises(ValueError, match="> 0"):
+        direct_estimate(G, op, -OMEGAS, h, np.zeros((4, 2, 2)))
+
+
+def test_complex_matrix():
+    z, w = 1.5 - 0.3j, -0.2 + 2.0j
+    assert complex_matrix(z) @ np.array([w.real, w.imag]) == pytest.approx(
+        np.array([(z * w).real, (z * w).imag])
+    )
+
+
+# --------------------------------------------------------------------------- joint
+
+
+@pytest.mark.parametrize("k", KS)
+@pytest.mark.parametrize("c", CS)
+def test_joint_damping_noise_free(k, c):
+    op, co = _case(k, c)
+    mag = np.abs(w21(co, OMEGAS))
+    fit = joint_damping(G, op, k, OMEGAS, mag, np.zeros(4))
+    assert abs(fit.c / c - 1) < 1e-6
+    ph = np.angle(theta_ratio(co, OMEGAS))
+    fit = joint_damping(G, op, k, OMEGAS, ph, np.zeros(4), observable="phase", quantity="h",
+                        hint=c)
+    assert abs(fit.c / c - 1) < 1e-6
+
+
+def test_joint_damping_std_calibrated_and_includes_k():
+    rng = np.random.default_rng(13)
+    k, c = 1e-2, 1e-3
+    op, co = _case(k, c)
+    mag = np.abs(w21(co, OMEGAS))
+    sig = 2e-3 * mag
+    z = []
+    for _ in range(300):
+        fit = joint_damping(G, op, k, OMEGAS, mag + sig * rng.standard_normal(4), sig)
+        z.append((fit.c - c) / fit.std)
+    assert abs(np.std(z) - 1) < 0.13
+    base = joint_damping(G, op, k, OMEGAS, mag, sig)
+    with_k = joint_damping(G, op, k, OMEGAS, mag, sig, k_std=1e-3 * k)
+    assert with_k.std > base.std
+    assert not base.ambiguous
+
+
+def test_joint_damping_single_phase_is_ambiguous():
+    k, c = 1e-2, 1e-2
+    op, co = _case(k, c)
+    ph = np.angle(theta_ratio(co, OMEGAS[3:]))
+    fit = joint_damping(G, op, k, OMEGAS[3:], ph, [1e-3], observable="phase", quantity="h")
+    assert fit.ambiguous and "ambiguous" in fit.note
+    picked = joint_damping(G, op, k, OMEGAS[3:], ph, [1e-3], observable="phase", quantity="h",
+                           hint=c)
+    assert abs(picked.c / c - 1) < 1e-6
