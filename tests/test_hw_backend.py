@@ -1,0 +1,304 @@
+"""The hardware-backed gripper against the emulator (and a hostile device) over real TCP."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from instrument.config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
+from instrument.gripper import (
+    DeviceError,
+    Drive,
+    Gripper,
+    InterlockTripped,
+    RegulatorSettings,
+)
+from instrument.hardware import protocol as P
+from instrument.hardware.backend import HardwareGripper
+from instrument.hardware.emulator import ControllerEmulator, EmulatorThread
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.session import run_measurement
+from instrument.simulator import SimulatedGripper
+
+SAMPLE = KelvinVoigt(0.01, 0.001)
+GRIP = Drive("torque", offset=-2e-9)
+
+
+def _emulator(seed: int = 5, **options) -> EmulatorThread:
+    sim = SimulatedGripper(SAMPLE, noise=NoiseConfig(1e-6), rng=np.random.default_rng(seed))
+    return EmulatorThread(ControllerEmulator(sim, **options))
+
+
+@pytest.fixture
+def emulator():
+    with _emulator() as running:
+        yield running
+
+
+def _voltages(emulator) -> tuple[float, float]:
+    return emulator.call(lambda: emulator.emulator.voltages)
+
+
+def _wait_zero_volts(emulator, within: float = 1.0) -> bool:
+    deadline = time.monotonic() + within
+    while time.monotonic() < deadline:
+        if _voltages(emulator) == (0.0, 0.0):
+            return True
+        time.sleep(0.01)
+    return False
+
+
+def test_it_implements_the_gripper_protocol_and_reports_the_device(emulator):
+    with HardwareGripper(*emulator.address) as gripper:
+        assert isinstance(gripper, Gripper)
+        info = gripper.info
+        assert info.backend == "hardware" and info.rate_hz == 10_000.0
+        assert info.params == DEFAULT_GRIPPER and info.firmware.startswith("emulator-")
+        assert "CB-1" in info.model
+
+
+def test_configure_drive_read_stop_with_consistent_time_stamps(emulator):
+    with HardwareGripper(*emulator.address) as gripper:
+        gripper.configure(RegulatorSettings(ki=3e-5, kp=1e-7))
+        gains = emulator.call(lambda: emulator.emulator._gains)
+        assert (gains.ki, gains.kp) == (3e-5, 1e-7)
+        first = gripper.read(200)
+        t0 = gripper.drive(GRIP)
+        blocks = [first] + [gripper.read(n) for n in (500, 1, 12_345)]  # > one DATA? block
+        t = np.concatenate([b.t for b in blocks])
+        assert np.allclose(np.diff(t), 1e-4, rtol=0, atol=1e-12)  # contiguous, no gap
+        assert first.t[-1] < t0 <= t[-1]
+        applied = t >= t0
+        assert np.all(blocks[-1].v2[-100:] > 20) and np.all(t[~applied][:10] >= 0)
+        assert np.all(np.abs(np.concatenate([b.tau2 for b in blocks])) < 5e-8)
+        assert _voltages(emulator)[0] > 20
+        gripper.stop()
+        assert _voltages(emulator) == (0.0, 0.0)
+        after = gripper.read(2000)  # the device runs ahead of the host by its buffer
+        assert after.t[0] == pytest.approx(t[-1] + 1e-4)
+        off = np.flatnonzero(after.v2 == 0)
+        assert off.size > 1000 and np.all(np.diff(off) == 1) and off[-1] == 1999
+
+
+def test_bad_arguments_are_refused_before_anything_is_sent(emulator):
+    with HardwareGripper(*emulator.address) as gripper:
+        for bad in (0, -5, 2.5, True):
+            with pytest.raises(ValueError):
+                gripper.read(bad)
+        with pytest.raises(ValueError, match="offset"):
+            gripper.drive(Drive("torque", offset=-1.0))  # far beyond the comb drive
+        with pytest.raises(ValueError, match="mode"):
+            gripper.drive(Drive("spin"))
+        with pytest.raises(ValueError, match="ki"):
+            gripper.configure(RegulatorSettings(ki=float("nan")))
+        assert gripper.read(10).t.size == 10  # the link is still fine
+
+
+def test_an_unreachable_controller_is_a_clear_device_error():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]  # nobody listens here once closed
+    t = time.monotonic()
+    with pytest.raises(DeviceError, match=rf"cannot reach .*127\.0\.0\.1:{port}"):
+        HardwareGripper("127.0.0.1", port, connect_retries=2, retry_delay=0.05)
+    assert time.monotonic() - t < 5
+
+
+EXPECTED = {
+    "drop": (InterlockTripped, "link to the host lost"),
+    "stall": (DeviceError, "did not answer"),
+    "corrupt": (DeviceError, "corrupt"),
+    "trip": (InterlockTripped, "over-voltage"),
+    "drift": (InterlockTripped, "drift"),
+}
+
+
+@pytest.mark.parametrize("fault", sorted(EXPECTED))
+def test_each_fault_ends_in_a_clear_error_at_zero_volts_and_a_new_run_works(emulator, fault):
+    kind, words = EXPECTED[fault]
+    gripper = HardwareGripper(*emulator.address, timeout=0.5)
+    gripper.drive(GRIP)
+    gripper.read(1000)
+    emulator.call(emulator.emulator.arm_fault, fault, 0.1)
+    kept = []
+    with pytest.raises(DeviceError) as err:
+        for _ in range(60):
+            block = gripper.read(500)
+            kept.append(block)
+            if block.trip:  # what the measurement pipeline does with a tripped block
+                raise InterlockTripped(block.trip)
+    assert type(err.value) is kind and words in str(err.value), str(err.value)
+    gripper.stop()  # never raises, whatever state the link is in
+    assert _wait_zero_volts(emulator), _voltages(emulator)
+    if kept and kept[-1].trip:
+        assert kept[-1].v2[-1] == 0  # the tripped block ends at zero volts
+
+    gripper.reset()  # the fault has cleared: a new run works normally on the same object
+    gripper.drive(GRIP)
+    block = gripper.read(2000)
+    assert block.trip is None and block.v2[-1] > 20
+    assert np.allclose(np.diff(block.t), 1e-4)
+    gripper.close()
+    assert _wait_zero_volts(emulator)
+
+
+def test_stop_from_another_thread_acts_while_a_read_is_blocked(emulator):
+    gripper = HardwareGripper(*emulator.address)
+    gripper.drive(GRIP)
+    gripper.read(100)
+    result = {}
+    reader = threading.Thread(target=lambda: result.setdefault("block", gripper.read(8000)))
+    reader.start()
+    time.sleep(0.2)
+    t_stop = time.monotonic()
+    gripper.stop()
+    assert time.monotonic() - t_stop < 0.1  # did not wait for the read
+    assert _wait_zero_volts(emulator, within=0.1)
+    reader.join(5)
+    block = result["block"]
+    assert len(block) == 8000 and block.v2[0] > 20 and block.v2[-1] == 0
+    assert gripper.read(10).t[0] == pytest.approx(block.t[-1] + 1e-4)  # ABOR reply skipped
+    assert gripper.drive(GRIP) > block.t[-1]
+    gripper.close()
+
+
+def test_a_link_dropped_while_idle_is_reopened_without_losing_samples(emulator):
+    gripper = HardwareGripper(*emulator.address)
+    before = gripper.read(500)
+    emulator.call(lambda: [c.drop() for c in list(emulator.emulator._connections)])
+    after = gripper.read(500)
+    assert after.t[0] == pytest.approx(before.t[-1] + 1e-4)
+    assert gripper.device_state == {"tripped": False, "trip": None, "drive": "off"}
+    gripper.drive(GRIP)  # and it drives again
+    assert gripper.read(1000).v2[-1] > 20
+    gripper.close()
+
+
+def test_a_trip_left_by_an_earlier_run_is_cleared_when_the_device_is_opened(emulator):
+    emulator.call(emulator.emulator._set_trip, "jaw-angle limit (earlier run)", 0)
+    gripper = HardwareGripper(*emulator.address)
+    assert gripper.device_state["previous_trip"] == "jaw-angle limit (earlier run)"
+    gripper.drive(GRIP)
+    assert gripper.read(500).trip is None
+    gripper.close()
+
+
+# ---- a hostile device -------------------------------------------------------------------
+class FakeController:
+    """A TCP server answering each line through ``respond(line) -> bytes`` (real sockets)."""
+
+    def __init__(self, respond):
+        self.respond = respond
+        self.server = socket.create_server(("127.0.0.1", 0))
+        self.address = self.server.getsockname()
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self):
+        while True:
+            try:
+                conn, _ = self.server.accept()
+            except OSError:
+                return
+            with conn:
+                buffer = b""
+                try:
+                    while chunk := conn.recv(4096):
+                        buffer += chunk
+                        while b"\n" in buffer:
+                            line, buffer = buffer.split(b"\n", 1)
+                            conn.sendall(self.respond(line.decode()))
+                except OSError:
+                    pass
+
+    def close(self):
+        self.server.close()
+
+
+def _honest(line: str) -> bytes:
+    header = line.split(" ")[0]
+    replies = {
+        "*IDN?": "OK ACME,Box,1,1.0", "SYST:VERS?": "OK 1.0", "SYST:RATE?": "OK 10000.0",
+        "SYST:PAR?": P.format_ok(*P.params_to_fields(DEFAULT_GRIPPER)), "STAT:TRIP?": "OK 0",
+        "DATA:IND?": "OK 0",
+    }
+    return (replies.get(header, "OK 0.0") + "\n").encode()
+
+
+def _block_reply(**values) -> bytes:
+    n = 10
+    arrays = {"t": np.arange(n) / 1e4, "theta2": np.zeros(n), "theta4": np.zeros(n),
+              "tau2": np.zeros(n), "v2": np.zeros(n), "v4": np.zeros(n), **values}
+    from instrument.gripper import SampleBlock
+
+    return (P.encode_block(0, SampleBlock(*arrays.values())) + "\n").encode()
+
+
+HOSTILE = {
+    "binary reply": lambda line: b"\xde\xad\xbe\xef\x00\n",
+    "endless reply": lambda line: b"OK " + b"9" * (P.MAX_REPLY_LINE + 10),
+    "wrong version": lambda line: b"OK 7.3\n" if line == "SYST:VERS?" else _honest(line),
+    "absurd rate": lambda line: b"OK 1e300\n" if line == "SYST:RATE?" else _honest(line),
+    "bad parameters": lambda line: b"OK jaw_length=-3\n" if line == "SYST:PAR?" else _honest(line),
+    "silence": lambda line: b"",
+    "not a reply": lambda line: b"HELLO THERE\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(HOSTILE))
+def test_a_hostile_device_at_open_gives_a_device_error_not_a_crash(name):
+    fake = FakeController(HOSTILE[name])
+    try:
+        with pytest.raises(DeviceError):
+            HardwareGripper(*fake.address, timeout=0.5, connect_retries=0)
+    finally:
+        fake.close()
+
+
+@pytest.mark.parametrize("reply", [
+    _block_reply(theta4=np.full(10, 5.0)),  # out-of-range angles
+    _block_reply(v2=np.full(10, np.nan)),
+    _block_reply(t=np.arange(10) / 1e3),  # time stamps of another clock
+    b"OK 0,10,00000000,\"\",AAAA\n",
+    b"OK 0,3,1,2\n",
+    b"ERR 999,\"unheard of\"\n",
+])
+def test_hostile_sample_blocks_give_a_device_error(reply):
+    fake = FakeController(lambda line: reply if line.startswith("DATA? ") else _honest(line))
+    try:
+        gripper = HardwareGripper(*fake.address, timeout=0.5, connect_retries=0)
+        with pytest.raises(DeviceError):
+            gripper.read(10)
+        gripper.stop()  # never raises, even here
+        gripper.close()
+    finally:
+        fake.close()
+
+
+# ---- the measurement pipeline ------------------------------------------------------------
+SHORT = ProtocolConfig(
+    grip=GripConfig(ramp_time=0.5, settle_window=0.3),
+    excitation=ExcitationConfig(frequencies=(10.0,), periods=6, settle_periods=2,
+                                max_settle_periods=10),
+    static_time=0.5,
+)
+
+
+@pytest.mark.slow
+def test_a_full_measurement_identifies_k_and_c_as_well_as_on_the_simulated_backend():
+    simulated = run_measurement(
+        SimulatedGripper(SAMPLE, noise=NoiseConfig(1e-6), rng=np.random.default_rng(11)), SHORT)
+    with _emulator(seed=12) as emulator, HardwareGripper(*emulator.address) as gripper:
+        frames = []
+        t = time.monotonic()
+        hardware = run_measurement(gripper, SHORT, emit=frames.append)
+        assert time.monotonic() - t < 30
+        assert _voltages(emulator) == (0.0, 0.0)
+    for name, true in (("stiffness", SAMPLE.k), ("damping", SAMPLE.c)):
+        hw, sim = getattr(hardware, name), getattr(simulated, name)
+        assert abs(hw.value - true) < 4 * hw.std, (name, hw)
+        assert 0.5 < hw.std / sim.std < 2, (name, hw, sim)  # as precise as the simulation
+    assert hardware.per_frequency[0].omega == 10.0
