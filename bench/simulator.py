@@ -1,7 +1,7 @@
 """Closed-loop simulator speed and accuracy against a scipy baseline, side by side.
 
 Both run the same discrete loop at 10 kHz (the PID of ``instrument.controller.pid_step``,
-zero-order hold, noise-free ideal converters): a 0.5 s torque ramp to -2e-9 N m, then the
+zero-order hold, noise-free ideal converters reading the instantaneous angles): a 0.5 s torque ramp to -2e-9 N m, then the
 PID holding theta4 at -4.1e-4 rad with a 10 rad/s reference sine. The candidate is
 :class:`instrument.simulator.SimulatedGripper` (numba, exponential Euler); the baseline
 integrates the nonlinear plant with scipy ``solve_ivp`` (LSODA, rtol 1e-10) between every
@@ -34,11 +34,11 @@ REF, REF_AMP, REF_OMEGA = -4.1e-4, 2e-5, 10.0
 
 
 def candidate(seconds: float, sample: KelvinVoigt):
-    sim = SimulatedGripper(sample, noise=None, rate_hz=RATE)
+    sim = SimulatedGripper(sample, noise=None, rate_hz=RATE, readout="instantaneous")
     sim.configure(RegulatorSettings(ki=KI))
     sim.drive(Drive("torque", offset=TAU_GRIP, ramp=RAMP))
     sim.read(10)  # compile outside the timing (numba caches it on disk after the first run)
-    sim = SimulatedGripper(sample, noise=None, rate_hz=RATE)
+    sim = SimulatedGripper(sample, noise=None, rate_hz=RATE, readout="instantaneous")
     sim.configure(RegulatorSettings(ki=KI))
     t0 = time.perf_counter()
     sim.drive(Drive("torque", offset=TAU_GRIP, ramp=RAMP))

@@ -49,19 +49,23 @@ TRIP_NONE, TRIP_VOLTAGE, TRIP_ANGLE, TRIP_STRAIN, TRIP_SATURATION = range(5)
 
 # Layout of the loop's persistent state vector.
 S_X = 0  # 4 entries: theta2, w2, theta4, w4
-S_INTEG, S_DFILT, S_PREV, S_SATTIME, S_TAU, S_MEAS4, S_XREF2, S_XREF4, S_AGE, S_TRIPVAL = range(
-    4, 14
-)
-N_STATE = 14
+(S_INTEG, S_DFILT, S_PREV, S_SATTIME, S_TAU, S_MEAS4, S_XREF2, S_XREF4, S_AGE, S_TRIPVAL,
+ S_AVG2, S_AVG4) = range(4, 16)
+N_STATE = 16
 # Drive vector: mode, offset, amplitude, omega, t0, ramp_from, ramp_time.
 D_MODE, D_OFFSET, D_AMP, D_OMEGA, D_T0, D_FROM, D_RAMP = range(7)
-# Limits vector: K_T, v_max, v_lsb, max angle, max strain, saturation timeout, resolution, h.
-L_KT, L_VMAX, L_VLSB, L_ANGLE, L_STRAIN, L_SATT, L_RES, L_H = range(8)
+# Limits vector: K_T, v_max, v_lsb, max angle, max strain, saturation timeout, resolution, h,
+# integrating readout (1) or instantaneous (0).
+L_KT, L_VMAX, L_VLSB, L_ANGLE, L_STRAIN, L_SATT, L_RES, L_H, L_INTEG = range(9)
 
 
 @numba.njit(cache=True)
-def _phi1(x):
-    """phi1(X) = X^-1 (e^X - I) for a small square matrix, by scaling and squaring."""
+def _phis(x):
+    """(phi1(X), phi2(X)) of a small square matrix by Taylor series, scaling and squaring.
+
+    phi1(X) = X^-1 (e^X - I) and phi2(X) = X^-2 (e^X - I - X); the doubling formulas are
+    phi1(2Y) = (e^Y phi1(Y) + phi1(Y)) / 2 and phi2(2Y) = (e^Y phi2(Y) + phi1(Y) + phi2(Y)) / 4.
+    """
     m = x.shape[0]
     norm = 0.0
     for i in range(m):
@@ -75,21 +79,30 @@ def _phi1(x):
     y = x / (2.0**s)
     eye = np.eye(m)
     e = eye.copy()
-    p = eye.copy()
+    p1 = eye.copy()
+    p2 = 0.5 * eye
     term = eye.copy()
+    fact = 1.0
     for k in range(1, TAYLOR_ORDER + 1):
-        term = term @ y / k  # Y^k / k!
-        e += term
-        p += term / (k + 1)  # Y^k / (k+1)!
+        term = term @ y  # Y^k
+        fact *= k  # k!
+        e += term / fact
+        p1 += term / (fact * (k + 1))  # Y^k / (k+1)!
+        p2 += term / (fact * (k + 1) * (k + 2))  # Y^k / (k+2)!
     for _ in range(s):
-        p = 0.5 * p @ (e + eye)  # phi1(2Y) = phi1(Y) (e^Y + I) / 2
+        p2 = 0.25 * (e @ p2 + p1 + p2)
+        p1 = 0.5 * (e @ p1 + p1)
         e = e @ e
-    return p
+    return p1, p2
 
 
 @numba.njit(cache=True)
-def _step_matrix(x, u, p, h):
-    """h phi1(h A) with A the Jacobian of rhs at (x, u) by central differences."""
+def _step_matrices(x, u, p, h, phi, psi):
+    """Fill phi = h phi1(h A) and psi = h phi2(h A), A the Jacobian of rhs at (x, u).
+
+    The Jacobian is taken by central differences. With them one step is
+    x(t + h) = x + phi f(x) and the mean of x over the step is x + psi f(x).
+    """
     jac = np.empty((4, 4))
     scale = np.array([1e-8, 1e-4, 1e-8, 1e-4])
     for j in range(4):
@@ -101,7 +114,9 @@ def _step_matrix(x, u, p, h):
         fm = rhs(0.0, xm, u, p)
         for i in range(4):
             jac[i, j] = (fp[i] - fm[i]) / (2.0 * scale[j])
-    return h * _phi1(h * jac)
+    p1, p2 = _phis(h * jac)
+    phi[:, :] = h * p1
+    psi[:, :] = h * p2
 
 
 @numba.njit(cache=True)
@@ -115,8 +130,12 @@ def _waveform(dv, t):
 
 
 @numba.njit(cache=True)
-def _run(n0, n, st, phi, p, dv, ctrl, lim, noise, out):
+def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
     """Advance the device loop by n samples from sample index n0.
+
+    The readout of sample i is the mean of the jaw angles over the interval that ends at it
+    (an integrating capacitance-to-digital converter) when ``lim[L_INTEG]`` is 1, the
+    instantaneous angles otherwise.
 
     Fills ``out[:, :count]`` with (t, theta2, theta4, tau2, v2, v4) and returns
     ``(count, trip_code)``; on a trip the drive is switched off and the loop stops.
@@ -132,8 +151,12 @@ def _run(n0, n, st, phi, p, dv, ctrl, lim, noise, out):
     for i in range(n):
         t = (n0 + i) * h
         # Capacitive readout: noise and resolution of the converter, in angle units.
-        m2 = x[0] + noise[0, i]
-        m4 = x[2] + noise[1, i]
+        if lim[L_INTEG] > 0.0:
+            m2 = st[S_AVG2] + noise[0, i]
+            m4 = st[S_AVG4] + noise[1, i]
+        else:
+            m2 = x[0] + noise[0, i]
+            m4 = x[2] + noise[1, i]
         if res > 0.0:
             m2 = res * math.floor(m2 / res + 0.5)
             m4 = res * math.floor(m4 / res + 0.5)
@@ -191,11 +214,15 @@ def _run(n0, n, st, phi, p, dv, ctrl, lim, noise, out):
             or abs(x[2] - st[S_XREF4]) > JACOBIAN_REFRESH_RAD
             or st[S_AGE] > JACOBIAN_REFRESH_STEPS
         ):
-            phi[:, :] = _step_matrix(x, u, p, h)
+            _step_matrices(x, u, p, h, phi, psi)
             st[S_XREF2] = x[0]
             st[S_XREF4] = x[2]
             st[S_AGE] = 0.0
-        x = x + phi @ rhs(t, x, u, p)
+        fx = rhs(t, x, u, p)
+        mean = x + psi @ fx  # mean state over the step, what the converter integrates
+        st[S_AVG2] = mean[0]
+        st[S_AVG4] = mean[2]
+        x = x + phi @ fx
         if trip != TRIP_NONE:
             st[0:4] = x
             return i + 1, trip
@@ -228,6 +255,12 @@ class SimulatedGripper:
         Resolution of the drive-voltage DACs (0: ideal). With an integral regulator holding
         the grip, a coarse DAC makes the loop hunt between two codes and ring the jaws'
         lightly damped common mode: 16 bits over 120 V gives ~1e-5 rad, 20 bits ~1e-6 rad.
+    readout : "integrating" or "instantaneous"
+        What a sample of the angle readout is: the mean over the conversion interval that ends
+        at the sample (a capacitance-to-digital converter integrates charge; this is also its
+        anti-aliasing filter: without it the jaws' inertial response to the drive's voltage
+        steps aliases onto the excitation frequency and biases the phase of theta4/theta2 by
+        about 2e-7 s x omega at 10 kHz), or the angle at the sample instant.
     """
 
     def __init__(
@@ -242,11 +275,14 @@ class SimulatedGripper:
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], None] = time.sleep,
         dac_bits: int = DAC_BITS,
+        readout: Literal["integrating", "instantaneous"] = "integrating",
     ):
         if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
         if pace not in ("fast", "realtime"):
             raise ValueError(f"pace must be 'fast' or 'realtime', got {pace!r}")
+        if readout not in ("integrating", "instantaneous"):
+            raise ValueError(f"readout must be 'integrating' or 'instantaneous', got {readout!r}")
         if noise is not None:
             noise.validate()
         self._params = params
@@ -263,12 +299,14 @@ class SimulatedGripper:
             lim.max_voltage / (2**dac_bits - 1) if dac_bits > 0 and noise is not None else 0.0,
             lim.max_jaw_angle, lim.max_compression_strain, lim.saturation_timeout,
             noise.resolution if noise is not None else 0.0, self._h,
+            1.0 if readout == "integrating" else 0.0,
         ])
         self._p = plant_vector(params, sample)
         self._sample = sample
         self._st = np.zeros(N_STATE)
         self._st[S_XREF2] = self._st[S_XREF4] = math.inf  # force a first linearization
         self._phi = np.zeros((4, 4))
+        self._psi = np.zeros((4, 4))
         self._dv = np.zeros(7)
         self._ctrl = np.zeros(4)
         self.configure(RegulatorSettings())
@@ -330,8 +368,8 @@ class SimulatedGripper:
         else:
             noise = np.zeros((2, n))
         out = np.empty((6, n))
-        count, trip = _run(self._n, n, self._st, self._phi, self._p, self._dv, self._ctrl,
-                           self._lim, noise, out)
+        count, trip = _run(self._n, n, self._st, self._phi, self._psi, self._p, self._dv,
+                           self._ctrl, self._lim, noise, out)
         self._n += count
         reason = self._trip_reason(trip) if trip != TRIP_NONE else None
         if reason is not None:

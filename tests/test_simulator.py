@@ -56,7 +56,7 @@ def test_sample_block_times_are_the_sample_clock():
 
 def test_matches_a_tight_solve_ivp_integration_under_a_torque_sine():
     """The exponential-Euler step against LSODA on the same zero-order-held input."""
-    sim = SimulatedGripper(SAMPLE, noise=None)
+    sim = SimulatedGripper(SAMPLE, noise=None, readout="instantaneous")
     _grip(sim, seconds=1.0)
     x0 = sim.state
     sim.drive(Drive("torque", offset=-2e-9, amplitude=4e-10, omega=300.0))
@@ -70,6 +70,22 @@ def test_matches_a_tight_solve_ivp_integration_under_a_torque_sine():
         x = solve_ivp(lambda t, y: rhs(t, y, u, p), (0, 1e-4), x, method="LSODA", rtol=1e-11,
                       atol=1e-17).y[:, -1]
     assert worst < 1e-9
+
+
+def test_integrating_readout_is_the_mean_angle_over_the_conversion_interval():
+    sim = SimulatedGripper(SAMPLE, noise=None)
+    _grip(sim, seconds=1.0)
+    x0 = sim.state
+    sim.drive(Drive("torque", offset=-2e-9, amplitude=4e-10, omega=300.0))
+    first, second = sim.read(1), sim.read(1)
+    p = plant_vector(DEFAULT_GRIPPER, SAMPLE)
+    u = np.array([first.tau2[0], 0.0])
+    sol = solve_ivp(lambda t, y: rhs(t, y, u, p), (0, 1e-4), x0, method="LSODA", rtol=1e-11,
+                    atol=1e-17, dense_output=True)
+    ts = np.linspace(0, 1e-4, 2001)
+    mean = np.trapezoid(sol.sol(ts), ts, axis=1) / 1e-4
+    assert second.theta2[0] == pytest.approx(mean[0], abs=1e-12)
+    assert second.theta4[0] == pytest.approx(mean[2], abs=1e-12)
 
 
 def test_same_seed_replays_identically_and_another_seed_differs():
