@@ -6,6 +6,13 @@ client) has a :class:`ClientQueue`: control messages (status, estimate, result) 
 dropped; frames are bounded, and when a slow client's queue is full the oldest frames are
 dropped (the next frame says how many), so a slow client sees decimated frames and never
 stalls the session, the other clients or the server.
+
+Message shapes (every one has ``type`` and ``session``): ``status`` (``status``, ``phase``,
+``progress``, ``message``, ``error``, ``queue_position``), ``frame`` (``phase``, the arrays
+``t, theta2, theta4, tau2, v2, v4``, ``decimation``: every n-th sample kept, ``dropped``:
+frames this client missed just before this one), ``estimate`` (``kind`` = ``stiffness`` with
+``stiffness`` and ``operating_point``, or ``frequency`` with ``index``, ``converged`` and
+``result``), ``result`` (``final``, ``result`` as in the REST session).
 """
 
 from __future__ import annotations
@@ -40,7 +47,7 @@ __all__ = [
     "result_message",
 ]
 
-MAX_FRAME_POINTS = 2000  # samples per trace in one frame message (decimated beyond)
+MAX_FRAME_POINTS = 500  # samples per trace in one frame message: 50 ms at 10 kHz, decimated beyond
 FRAME_QUEUE = 32  # frame messages a client may have pending before frames drop
 
 
@@ -49,10 +56,19 @@ class Message:
 
     __slots__ = ("kind", "text", "final")
 
-    def __init__(self, payload: Mapping[str, Any], *, final: bool = False):
-        self.kind = "frame" if payload.get("type") == "frame" else "control"
-        self.text = json.dumps(payload, allow_nan=False, separators=(",", ":"))
+    def __init__(self, payload: Mapping[str, Any] | None = None, *, final: bool = False,
+                 kind: str = "", text: str = ""):
+        if payload is not None:
+            kind = "frame" if payload.get("type") == "frame" else "control"
+            text = json.dumps(payload, allow_nan=False, separators=(",", ":"))
+        self.kind, self.text = kind, text
         self.final = final  # the stream ends after this message
+
+    def with_dropped(self, n: int) -> Message:
+        """This frame with ``"dropped": n`` (frames left out before it) added."""
+        assert self.kind == "frame" and self.text.startswith("{")
+        return Message(kind="frame", text=f'{{"dropped":{int(n)},{self.text[1:]}',
+                       final=self.final)
 
 
 def decimate(block: SampleBlock, max_points: int = MAX_FRAME_POINTS) -> tuple[SampleBlock, int]:
@@ -138,6 +154,7 @@ class ClientQueue:
         self._frames = 0
         self._ready = asyncio.Event()
         self.dropped = 0  # frames dropped so far
+        self._reported = 0  # drops already announced to the client
         self.closed = False
 
     def __len__(self) -> int:
@@ -176,6 +193,9 @@ class ClientQueue:
         message = self._items.popleft()
         if message.kind == "frame":
             self._frames -= 1
+            if self.dropped > self._reported:  # tell the client how many it missed
+                message = message.with_dropped(self.dropped - self._reported)
+                self._reported = self.dropped
         return message
 
     def close(self) -> None:

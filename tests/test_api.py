@@ -266,3 +266,65 @@ def test_range_errors_of_the_whole_body_point_at_the_field(client):
     assert error["loc"] == ["body", "protocol", "excitation", "amplitude"]
     r = client.post("/api/sessions", json={"sample": SAMPLE, "backend": "hardware"})
     assert r.json()["detail"][0]["loc"] == ["body", "sample"]
+
+
+LONG = {"sample": SAMPLE, "noise": None, "seed": 3,
+        "protocol": {"excitation": {"frequencies": [1], "periods": 50}}}
+SHORT = {"sample": SAMPLE, "noise": None, "seed": 3,
+         "protocol": {"excitation": {"frequencies": [10, 20], "periods": 4, "settle_periods": 2}}}
+
+
+def _wait(client, sid, done, timeout=60.0):
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not done(session := client.get(f"/api/sessions/{sid}").json()):
+        assert time.monotonic() < deadline, session
+        time.sleep(0.02)
+    return session
+
+
+def test_queue_positions_and_aborting_a_queued_session(tmp_path):
+    with _client(tmp_path, max_simulated_sessions=1) as c:
+        ids = [c.post("/api/sessions", json=LONG).json()["id"] for _ in range(3)]
+        states = [c.get(f"/api/sessions/{i}").json() for i in ids]
+        assert [s["status"] for s in states] == ["running", "queued", "queued"]
+        assert [s["queue_position"] for s in states] == [None, 0, 1]
+        assert c.get("/api/health").json()["queued"] == 2
+        r = c.post(f"/api/sessions/{ids[1]}/abort")
+        assert r.status_code == 202 and r.json()["status"] == "aborted"  # at once
+        assert c.get(f"/api/sessions/{ids[2]}").json()["queue_position"] == 0
+        assert c.delete(f"/api/sessions/{ids[2]}").status_code == 409  # queued
+        _wait(c, ids[0], lambda s: s["samples"] > 0)
+        c.post(f"/api/sessions/{ids[0]}/abort")
+        assert _wait(c, ids[0], lambda s: s["status"] == "aborted")["samples"] > 0
+        assert _wait(c, ids[2], lambda s: s["status"] == "running")["queue_position"] is None
+        c.post(f"/api/sessions/{ids[2]}/abort")
+        _wait(c, ids[2], lambda s: s["status"] == "aborted")
+        history = [h["status"] for h in c.get(f"/api/sessions/{ids[1]}/history").json()]
+        assert history == ["queued", "aborted"]
+
+
+def test_listeners_follow_every_session_and_a_broken_one_does_no_harm(tmp_path):
+    from instrument.events import Frames, ResultReady, Status
+    from server.sessions import SessionUpdate
+
+    seen = []
+
+    def broken(session_id, event):
+        raise RuntimeError("a follower's bug")
+
+    with _client(tmp_path) as c:
+        manager = c.app.state.manager
+        manager.add_listener(broken)
+        manager.add_listener(lambda sid, event: seen.append((sid, event)))
+        sid = c.post("/api/sessions", json=SHORT).json()["id"]
+        session = _wait(c, sid, lambda s: s["status"] not in ("queued", "running"))
+    assert session["status"] == "completed"
+    assert {s for s, _ in seen} == {sid}
+    events = [e for _, e in seen]
+    updates = [e.status for e in events if isinstance(e, SessionUpdate)]
+    assert updates[0] == "running" and updates[-1] == "completed"
+    assert any(isinstance(e, Frames) and len(e.block) > 0 for e in events)
+    assert {e.phase for e in events if isinstance(e, Status)} >= {"grip", "excitation", "done"}
+    assert any(isinstance(e, ResultReady) and e.final for e in events)
