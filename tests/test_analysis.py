@@ -1,0 +1,224 @@
+"""The analysis entry points on synthetic data from the linear model, with and without noise."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from instrument.analysis import (
+    FrequencyData,
+    analyse_frequency,
+    analyse_grip,
+    analyse_measurement,
+    batch_mean_cov,
+    ratio,
+)
+from instrument.equilibrium import equilibrium_for_torque
+from instrument.events import Estimate, MeasurementResult
+from instrument.gripper import SampleBlock
+from instrument.linearization import coefficients, theta_ratio, w21
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+
+G = DEFAULT_GRIPPER
+RATE = 10_000.0
+TAU0 = -2e-9
+
+
+def synthetic(k, c, omegas, noise_std, rng, *, periods=20, static_time=0.5, mode="torque"):
+    """Static block and one steady-state block per frequency from the linearized model.
+
+    Torque mode: tau2 = tau0 + eps sin(omega t), eps = 0.2 |tau0|; theta4 = theta4^0 +
+    Re(W21 X_tau e^{i w t}), theta2 = theta2^0 + Re(X4 / H e^{i w t}); white noise of
+    ``noise_std`` rad per sample on both angles (tau2 is the exact applied torque).
+    """
+    sample = KelvinVoigt(k, c)
+    op = equilibrium_for_torque(G, sample, TAU0)
+    co = coefficients(G, sample, op)
+
+    def nz(n):
+        return noise_std * rng.standard_normal(n) if noise_std else np.zeros(n)
+
+    n = int(static_time * RATE)
+    t = np.arange(n) / RATE
+    zero = np.zeros(n)
+    static = SampleBlock(t, op.theta2 + nz(n), op.theta4 + nz(n), np.full(n, op.tau2), zero, zero)
+    blocks, t0 = [], static_time + 1.0
+    for w in omegas:
+        n = int(round(periods * 2 * math.pi / w * RATE))
+        t = t0 + np.arange(n) / RATE
+        t0 = t[-1] + 1.0
+        xt = -1j * 0.2 * abs(op.tau2)
+        x4 = complex(w21(co, w)) * xt
+        x2 = x4 / complex(theta_ratio(co, w))
+        e = np.exp(1j * w * t)
+        tau = op.tau2 + np.real(xt * e)
+        if mode == "reference":
+            tau = tau + 1e-3 * abs(op.tau2) * nz(n) / max(noise_std, 1e-300)
+        zero = np.zeros(n)
+        blocks.append(SampleBlock(t, op.theta2 + np.real(x2 * e) + nz(n),
+                                  op.theta4 + np.real(x4 * e) + nz(n), tau, zero, zero))
+    return op, co, static, blocks
+
+
+def run(k, c, omegas, noise_std, seed, **kw):
+    rng = np.random.default_rng(seed)
+    op_true, co, static, blocks = synthetic(k, c, omegas, noise_std, rng, **kw)
+    k_est, op, grip = analyse_grip(G, static)
+    mode = kw.get("mode", "torque")
+    per = [analyse_frequency(G, op, b, w, mode, k_est.value) for b, w in zip(blocks, omegas, strict=True)]
+    return analyse_measurement(G, k_est, op, per, grip=grip), per, co
+
+
+KS = [1e-3, 1e-2, 1e-1, 1.0]
+CS = [1e-4, 1e-3, 1e-2, 1e-1]
+
+
+@pytest.mark.parametrize("k", KS)
+@pytest.mark.parametrize("c", CS)
+def test_noise_free_exact(k, c):
+    omegas = [5.0, 20.0]
+    res, per, co = run(k, c, omegas, 0.0, 0, periods=3)
+    assert isinstance(res, MeasurementResult)
+    assert abs(res.stiffness.value / k - 1) < 1e-9 and res.stiffness.method == "static"
+    assert abs(res.damping.value / c - 1) < 1e-9 and res.damping.method == "direct"
+    methods = {(e.method, e.unit) for e in res.estimates}
+    assert methods == {("static", "N/m"), ("direct", "N/m"), ("direct", "N*s/m"),
+                       ("amplitude", "N*s/m"), ("phase", "N*s/m")}
+    for e in res.estimates:
+        truth = k if e.unit == "N/m" else c
+        assert abs(e.value / truth - 1) < 1e-5, e  # amplitude/phase: conditioning of |W21|(c)
+    for fd, w in zip(per, omegas, strict=True):
+        r = fd.result
+        wz, hz = complex(w21(co, w)), complex(theta_ratio(co, w))
+        assert r.theta4_over_tau2.magnitude == pytest.approx(abs(wz), rel=1e-9)
+        assert r.theta4_over_tau2.phase == pytest.approx(np.angle(wz), abs=1e-9)
+        assert r.theta4_over_theta2.magnitude == pytest.approx(abs(hz), rel=1e-9)
+        assert r.theta4_over_theta2.phase == pytest.approx(np.angle(hz), abs=1e-9)
+        assert r.amplitude_theta4 == pytest.approx(abs(wz) * 0.2 * 2e-9, rel=1e-9)
+        assert abs(r.damping_from_amplitude / c - 1) < 1e-4
+        assert r.phase_branch in ("low-c", "high-c")
+        assert abs(r.damping_from_phase / c - 1) < 1e-4
+        assert fd.eps == pytest.approx(0.4e-9, rel=1e-9)
+        # Eqs. 47-49 over the whole periods that fit the sampled block (period not a whole sample count)
+        assert fd.amplitude_rms == pytest.approx(r.amplitude_theta4, rel=1e-4)
+
+
+def test_calibrated_with_white_noise_over_50_seeds():
+    k, c = 1e-2, 1e-3
+    z = {}
+    for seed in range(50):
+        res, _, _ = run(k, c, [10.0, 20.0], 1e-6, 100 + seed)
+        for e in [res.stiffness, res.damping, *res.estimates]:
+            truth = k if e.unit == "N/m" else c
+            z.setdefault((e.method, e.unit), []).append((e.value - truth) / e.std)
+    assert len(z) == 5
+    for key, values in z.items():
+        values = np.array(values)
+        assert 0.7 <= np.std(values) <= 1.4, (key, np.std(values))
+        assert np.mean(np.abs(values) <= 3) >= 0.97, key
+
+
+def test_noisy_result_is_close_and_std_is_small():
+    res, per, _ = run(1e-2, 1e-3, [10.0, 20.0], 1e-6, 7)
+    assert res.stiffness.std / 1e-2 < 1e-3
+    assert res.damping.std / 1e-3 < 1e-2
+    assert abs(res.damping.value / 1e-3 - 1) < 5 * res.damping.std / 1e-3
+    for fd in per:
+        assert fd.result.theta4_over_theta2.phase_std > 0
+        assert fd.result.theta4_over_tau2.magnitude_std > 0
+
+
+def test_stiff_sample_says_it_is_not_resolved():
+    soft, _, _ = run(1e-2, 1e-3, [10.0, 20.0], 1e-6, 3)
+    stiff, _, _ = run(10.0, 1e-3, [10.0, 20.0], 1e-6, 3)
+    assert "tip stiffness" in stiff.stiffness.note
+    assert "tip stiffness" not in soft.stiffness.note
+    assert stiff.stiffness.std / 10.0 > 5 * soft.stiffness.std / 1e-2
+
+
+def test_weak_damping_says_it_is_not_resolved():
+    res, _, _ = run(1.0, 1e-6, [2.0, 5.0], 1e-6, 4)
+    assert res.damping.std > 0.3 * 1e-6
+    assert "c is not resolved" in res.damping.note and "higher frequencies" in res.damping.note
+
+
+def test_direct_k_is_taken_when_more_precise():
+    # a short, noisy static block and long, clean excitation blocks
+    rng = np.random.default_rng(5)
+    op, _, static, blocks = synthetic(1e-2, 1e-2, [10.0, 20.0], 1e-6, rng, static_time=0.02)
+    k_est, op2, grip = analyse_grip(G, static)
+    per = [analyse_frequency(G, op2, b, w, "torque", k_est.value)
+           for b, w in zip(blocks, [10.0, 20.0], strict=True)]
+    res = analyse_measurement(G, k_est, op2, per, grip=grip)
+    direct = next(e for e in res.estimates if e.method == "direct" and e.unit == "N/m")
+    if direct.std < k_est.std:
+        assert res.stiffness.method == "direct" and "more precise" in res.stiffness.note
+    else:
+        assert res.stiffness.method == "static"
+
+
+def test_reference_mode_uses_the_local_noise_estimate():
+    res, per, _ = run(1e-2, 1e-3, [10.0], 1e-6, 6, mode="reference")
+    assert per[0].extra["noise"] == "local" and per[0].mode == "reference"
+    assert abs(res.damping.value / 1e-3 - 1) < 5 * res.damping.std / 1e-3
+
+
+def test_no_frequencies_gives_no_damping():
+    rng = np.random.default_rng(0)
+    _, _, static, _ = synthetic(1e-2, 1e-3, [], 1e-6, rng)
+    k_est, op, grip = analyse_grip(G, static)
+    assert isinstance(k_est, Estimate) and k_est.method == "static" and k_est.unit == "N/m"
+    res = analyse_measurement(G, k_est, op, [], grip=grip)
+    assert res.damping is None and res.stiffness == k_est
+    assert grip.angle_cov.shape == (2, 2) and grip.n == static.t.size
+
+
+def test_frequency_data_type_and_settle_periods():
+    rng = np.random.default_rng(1)
+    op, _, _, blocks = synthetic(1e-2, 1e-3, [20.0], 0.0, rng, periods=2)
+    fd = analyse_frequency(G, op, blocks[0], 20.0, "torque", 1e-2, settle_periods=7)
+    assert isinstance(fd, FrequencyData) and fd.result.settle_periods == 7
+
+
+def test_bad_input_is_refused():
+    rng = np.random.default_rng(2)
+    op, _, static, blocks = synthetic(1e-2, 1e-3, [20.0], 1e-6, rng, periods=2)
+    with pytest.raises(ValueError, match="mode"):
+        analyse_frequency(G, op, blocks[0], 20.0, "voltage", 1e-2)
+    with pytest.raises(ValueError, match="k_static"):
+        analyse_frequency(G, op, blocks[0], 20.0, "torque", -1.0)
+    empty = SampleBlock.concatenate([])
+    with pytest.raises(ValueError, match="empty"):
+        analyse_grip(G, empty)
+    short = SampleBlock(*(getattr(static, f)[:10] for f in ("t", "theta2", "theta4", "tau2", "v2", "v4")))
+    with pytest.raises(ValueError, match="samples"):
+        analyse_grip(G, short)
+
+
+def test_batch_means_honest_on_correlated_noise():
+    rng = np.random.default_rng(8)
+    n, phi = 20_000, 0.95  # correlation time ~ 20 samples, batches of 625
+    means, stds = [], []
+    for _ in range(300):
+        x = lfilter([1.0], [1.0, -phi], rng.standard_normal(n))
+        means.append(x.mean())
+        stds.append(math.sqrt(batch_mean_cov(x)[0, 0]))
+    assert np.mean(stds) == pytest.approx(np.std(means), rel=0.12)
+    naive = np.std(x) / math.sqrt(n)
+    assert np.mean(stds) > 4 * naive  # the naive std would be far too small
+
+
+def test_ratio_propagation():
+    rng = np.random.default_rng(9)
+    num, den = 1.0 + 0.5j, 0.3 - 2.0j
+    cov = np.diag([1e-4, 2e-4, 1e-4, 3e-4])
+    cov[0, 2] = cov[2, 0] = 5e-5
+    z, zc = ratio(num, den, cov)
+    assert z == num / den
+    d = rng.multivariate_normal([num.real, num.imag, den.real, den.imag], cov, size=20000)
+    zs = (d[:, 0] + 1j * d[:, 1]) / (d[:, 2] + 1j * d[:, 3])
+    emp = np.cov(np.vstack([zs.real, zs.imag]))
+    assert np.allclose(emp, zc, rtol=0.1, atol=0.05 * np.max(zc))
+    with pytest.raises(ValueError, match="zero"):
+        ratio(num, 0j, cov)
