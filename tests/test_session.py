@@ -1,0 +1,127 @@
+"""The measurement sequence end to end on the simulated gripper."""
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+
+from instrument.config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
+from instrument.events import Frames, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
+from instrument.gripper import InterlockTripped
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt, OperatingLimits
+from instrument.session import MeasurementAborted, run_measurement
+from instrument.simulator import SimulatedGripper
+
+GRID = list(itertools.product([1e-3, 3e-2, 1.0], [1e-4, 3e-3, 1e-1]))
+
+
+def _estimate(result, method, unit):
+    return next(e for e in result.estimates if e.method == method and e.unit == unit)
+
+
+@pytest.mark.parametrize("k, c", GRID, ids=[f"k={k:g},c={c:g}" for k, c in GRID])
+def test_noise_free_default_protocol_returns_the_true_sample(k, c):
+    result = run_measurement(SimulatedGripper(KelvinVoigt(k, c), noise=None), ProtocolConfig())
+    assert result.stiffness.value == pytest.approx(k, rel=1e-3)
+    assert result.damping.method == "direct"
+    assert result.damping.value == pytest.approx(c, rel=5e-3)
+    amp = _estimate(result, "amplitude", "N*s/m")
+    # The paper's amplitude inversion: within 2 %, or honestly unresolved (std says so).
+    assert abs(amp.value - c) <= 0.02 * c or amp.std > 10 * abs(amp.value - c) / 3
+
+
+def test_reference_mode_and_a_theta4_grip_target():
+    k, c = 0.01, 0.001
+    config = ProtocolConfig(
+        grip=GripConfig(theta4_ref=-4e-4),
+        excitation=ExcitationConfig(mode="reference", frequencies=(5.0, 10.0), periods=10),
+    )
+    result = run_measurement(SimulatedGripper(KelvinVoigt(k, c), noise=None), config)
+    assert result.operating_point["theta4"] == pytest.approx(-4e-4, rel=1e-2)
+    assert result.stiffness.value == pytest.approx(k, rel=1e-3)
+    assert result.damping.value == pytest.approx(c, rel=5e-3)
+
+
+def test_events_cover_every_sample_in_order_and_the_phases_in_sequence():
+    events = []
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(10.0, 20.0), periods=5))
+    result = run_measurement(SimulatedGripper(KelvinVoigt(0.01, 0.001)), config, events.append)
+    t = np.concatenate([e.block.t for e in events if isinstance(e, Frames)])
+    assert np.allclose(np.diff(t), 1e-4) and t[0] == 0.0
+    phases = [e.phase for e in events if isinstance(e, Status)]
+    order = ["grip", "stiffness", "excitation", "analysis", "done"]
+    assert [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]] == order
+    progress = [e.progress for e in events if isinstance(e, Status)]
+    assert progress == sorted(progress) and progress[-1] == 1.0
+    assert sum(isinstance(e, StiffnessEstimate) for e in events) == 1
+    final = [e for e in events if isinstance(e, FrequencyEstimate) and e.converged]
+    assert [e.result.omega for e in final] == [10.0, 20.0]
+    results = [e for e in events if isinstance(e, ResultReady)]
+    assert results[-1].final and results[-1].result == result
+    assert not any(e.final for e in results[:-1])
+
+
+def test_abort_stops_the_drive_and_keeps_the_data():
+    sim = SimulatedGripper(KelvinVoigt(0.01, 0.001))
+    frames = []
+    calls = {"n": 0}
+
+    def cancelled():
+        calls["n"] += 1
+        return calls["n"] > 60  # about 3 s of device time
+
+    with pytest.raises(MeasurementAborted):
+        run_measurement(sim, ProtocolConfig(), frames.append, cancelled)
+    blocks = [e.block for e in frames if isinstance(e, Frames)]
+    assert sum(len(b) for b in blocks) == 60 * 500
+    assert sim.voltages == (0.0, 0.0)
+
+
+def test_an_interlock_trip_ends_the_run_with_voltages_at_zero_and_the_data_kept():
+    params = dataclasses.replace(
+        DEFAULT_GRIPPER, limits=OperatingLimits(max_compression_strain=0.03)
+    )
+    sim = SimulatedGripper(KelvinVoigt(1e-3, 1e-3), params=params)
+    frames = []
+    with pytest.raises(InterlockTripped, match="compression-strain limit"):
+        run_measurement(sim, ProtocolConfig(), frames.append)
+    blocks = [e.block for e in frames if isinstance(e, Frames)]
+    assert blocks and blocks[-1].trip is not None and blocks[-1].v2[-1] == 0.0
+    assert sim.voltages == (0.0, 0.0)
+
+
+def test_invalid_configuration_is_refused_before_driving():
+    sim = SimulatedGripper(KelvinVoigt(0.01, 0.001))
+    bad = ProtocolConfig(excitation=ExcitationConfig(amplitude=1.5))
+    with pytest.raises(ValueError, match="amplitude"):
+        run_measurement(sim, bad)
+    assert sim.read(1).t[0] == 0.0  # nothing ran
+
+
+def test_replay_with_the_same_seed_gives_the_same_result():
+    def run(seed):
+        sim = SimulatedGripper(KelvinVoigt(0.02, 0.002), rng=np.random.default_rng(seed))
+        config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(10.0,), periods=5))
+        return run_measurement(sim, config)
+
+    assert run(3) == run(3)
+    assert run(3).damping.value != run(4).damping.value
+
+
+@pytest.mark.slow
+def test_uncertainties_are_calibrated_over_seeds():
+    """30 seeds with the default sensor noise: the stds mean what they say."""
+    k, c = 0.02, 0.002
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(5.0, 20.0), periods=10))
+    zk, zc = [], []
+    for seed in range(30):
+        sim = SimulatedGripper(KelvinVoigt(k, c), noise=NoiseConfig(1e-6),
+                               rng=np.random.default_rng(1000 + seed))
+        r = run_measurement(sim, config)
+        zk.append((r.stiffness.value - k) / r.stiffness.std)
+        zc.append((r.damping.value - c) / r.damping.std)
+    for z in (np.array(zk), np.array(zc)):
+        # P(|z| > 3) = 0.27 %: at most one of 30 (fixed seeds, so this is deterministic).
+        assert np.sum(np.abs(z) >= 3) <= 1
+        assert 0.7 < np.std(z) < 1.4
