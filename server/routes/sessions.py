@@ -57,7 +57,7 @@ async def list_sessions(
     manager: ManagerDep,
     store: StoreDep,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=2**63 - 1)] = 0,  # SQLite INTEGER range
 ):
     """Sessions, newest first."""
     rows, total = store.list_sessions(limit, offset)

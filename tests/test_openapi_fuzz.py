@@ -1,0 +1,137 @@
+"""Fuzz the API from its own OpenAPI schema (schemathesis) against a real uvicorn server.
+
+For every operation of ``/openapi.json``, schemathesis generates requests, valid and
+invalid, from the schema; every response must be no 5xx, have a documented content type,
+and match the response schema documented for its status code.
+
+The sessions the fuzzer creates are real simulations: the server runs at most one at a
+time (``max_simulated_sessions=1``) and every session a ``POST /api/sessions`` creates is
+aborted right after the call, so a generated request for hours of excitation costs at most
+a fraction of a second of simulation and the run stays bounded.
+"""
+
+import time
+
+import httpx
+import pytest
+import schemathesis
+from conftest import LiveServer
+from hypothesis import HealthCheck, given, settings
+from schemathesis import GenerationMode
+from schemathesis.checks import not_a_server_error
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    response_schema_conformance,
+)
+
+MAX_EXAMPLES = 25  # per operation and mode: about a minute for the whole API
+CHECKS = [not_a_server_error, response_schema_conformance, content_type_conformance]
+
+# Every operation of the API (the last test checks that the schema has no other), in the
+# order they are fuzzed: DELETE last, so that the known session is deleted last.
+OPERATIONS = [
+    ("GET", "/api/health"),
+    ("GET", "/api/device"),
+    ("GET", "/api/model/steady-state"),
+    ("GET", "/api/model/frequency-response"),
+    ("POST", "/api/sessions"),
+    ("GET", "/api/sessions"),
+    ("GET", "/api/sessions/{session_id}"),
+    ("GET", "/api/sessions/{session_id}/history"),
+    ("GET", "/api/sessions/{session_id}/data"),
+    ("POST", "/api/sessions/{session_id}/abort"),
+    ("DELETE", "/api/sessions/{session_id}"),
+]
+
+
+@pytest.fixture(scope="module")
+def fuzzed_server(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("fuzz-server")
+    live = LiveServer(folder / "tweezers.sqlite3", folder / "server.log",
+                      {"max_simulated_sessions": 1}).start()
+    yield live
+    live.stop()
+
+
+@pytest.fixture(scope="module")
+def api_schema(fuzzed_server):
+    """The schema the running server publishes."""
+    return schemathesis.openapi.from_url(f"{fuzzed_server.url}/openapi.json")
+
+
+@pytest.fixture(scope="module")
+def http(fuzzed_server):
+    with httpx.Client(base_url=fuzzed_server.url, timeout=10.0) as client:
+        yield client
+
+
+@pytest.fixture(scope="module")
+def known_session(http):
+    """A finished session, so that fuzzed requests on {session_id} also reach a real one."""
+    body = {"sample": {"k": 0.01, "c": 0.001}, "seed": 1,
+            "protocol": {"excitation": {"frequencies": [20.0], "periods": 3}}}
+    created = http.post("/api/sessions", json=body)
+    assert created.status_code == 201, created.text
+    session_id = created.json()["id"]
+    for _ in range(600):
+        if http.get(f"/api/sessions/{session_id}").json()["status"] != "running":
+            break
+        time.sleep(0.1)
+    return session_id
+
+
+def _fuzz(operation, http, mode, path_parameters=None):
+    strategy = operation.as_strategy(generation_mode=mode, path_parameters=path_parameters)
+
+    @settings(max_examples=MAX_EXAMPLES, deadline=None, database=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+    @given(case=strategy)
+    def check(case):
+        response = case.call_and_validate(checks=CHECKS)
+        if operation.method.upper() == "POST" and operation.path == "/api/sessions" \
+                and response.status_code == 201:
+            # a real simulation started: stop it now (see the module docstring)
+            aborted = http.post(f"/api/sessions/{response.json()['id']}/abort")
+            assert aborted.status_code == 202, aborted.text
+
+    check()
+
+
+def _negatable(operation) -> bool:
+    """True if the operation has an input that a wrong value can be sent for.
+
+    A string path parameter alone is not: every string is a valid session id (404).
+    """
+    definition = operation.definition.raw
+    if "requestBody" in definition:
+        return True
+    return any(p.get("in") == "query" for p in definition.get("parameters", []))
+
+
+@pytest.mark.parametrize("method, path", OPERATIONS, ids=[f"{m} {p}" for m, p in OPERATIONS])
+def test_api_conforms_to_its_schema(api_schema, http, known_session, method, path):
+    """No 5xx, documented content types, responses that match their schema.
+
+    Valid requests (random ids, then the known session's id), then invalid ones where the
+    operation has inputs to get wrong.
+    """
+    operation = api_schema[path][method]
+    _fuzz(operation, http, GenerationMode.POSITIVE)
+    if "{session_id}" in path:
+        _fuzz(operation, http, GenerationMode.POSITIVE,
+              path_parameters={"session_id": known_session})
+    if _negatable(operation):
+        _fuzz(operation, http, GenerationMode.NEGATIVE)
+
+
+def test_the_fuzzed_operations_are_the_whole_api(api_schema):
+    """The schema has exactly the operations fuzzed above (a new one must be added here)."""
+    operations = {(op.method.upper(), op.path)
+                  for op in (r.ok() for r in api_schema.get_all_operations())}
+    assert operations == set(OPERATIONS)
+    negatable = {(op.method.upper(), op.path)
+                 for op in (r.ok() for r in api_schema.get_all_operations()) if _negatable(op)}
+    assert negatable == {("POST", "/api/sessions"), ("GET", "/api/sessions"),
+                         ("GET", "/api/sessions/{session_id}/data"),
+                         ("GET", "/api/model/steady-state"),
+                         ("GET", "/api/model/frequency-response")}
