@@ -189,18 +189,23 @@ def demodulate_many(
     n, m = t.size, x.shape[0]
     tm = 0.5 * (t[0] + t[-1])
     half = 0.5 * (t[-1] - t[0])
-    cols = [np.ones(n), np.cos(omega * t), np.sin(omega * t)]
-    if drift:
-        cols.append((t - tm) / half)
-    a = np.stack(cols, axis=1)
-    q, r = np.linalg.qr(a)
-    coef = np.linalg.solve(r, q.T @ x.T)  # shape (p, m)
-    resid = x - (a @ coef).T
-    p = a.shape[1]
+    p = 4 if drift else 3
     if n <= p:
         raise ValueError("too few samples for the fit")
-    rinv = np.linalg.inv(r)
-    unscaled = (rinv @ rinv.T)[1:3, 1:3]  # (A^T A)^-1 for (a, b)
+    a = np.empty((p, n))  # regressors as rows: 1, cos, sin, drift
+    a[0] = 1.0
+    np.cos(omega * t, out=a[1])
+    np.sin(omega * t, out=a[2])
+    if drift:
+        a[3] = (t - tm) / half
+    centre = x.mean(axis=1)  # fit the centred signals: smaller dynamic range
+    xc = x - centre[:, None]
+    # Normal equations: the regressors are nearly orthogonal over whole periods (cond ~ 3).
+    gram = a @ a.T
+    coef = np.linalg.solve(gram, a @ xc.T)  # shape (p, m)
+    resid = xc - coef.T @ a
+    coef[0] += centre
+    unscaled = np.linalg.inv(gram)[1:3, 1:3]  # (A^T A)^-1 for (a, b)
     flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
     base = flip @ unscaled @ flip
     s = resid @ resid.T / (n - p)  # residual (cross-)covariance per sample
