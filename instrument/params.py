@@ -2,7 +2,7 @@
 
 Values come from Table 1 of Di Giamberardino et al., Micromachines 2018, 9(1), 15 (the
 "paper"); the comb-drive geometry is not given there and uses documented assumptions
-(see ``docs/MODEL.md`` of the project). Derived quantities (rest length of the sample,
+(see ``docs/physics.md``). Derived quantities (rest length of the sample,
 comb-drive equivalent radius, air damping) are computed, never typed in.
 
 Conventions: SI units, angles in rad; absolute jaw angles are counter-clockwise from the

@@ -101,10 +101,11 @@ def test_time_history_reaches_the_grip_and_follows_the_linear_model(out):
     assert tau2[grip_end] == pytest.approx(GRIP_TORQUE, rel=5e-3)
     assert abs(theta4[grip_end] - target.theta4) < 0.05 * abs(target.theta4 - theta4[10])
     assert np.all(tau2 <= 0)  # the comb drive only pulls
-    late = t > 3.0  # transients of the excitation have decayed
+    late = t > 2.5  # transients of the excitation have decayed
     swing = np.ptp(theta4[late])
     assert swing > 1e-4
-    assert np.max(np.abs(theta4[late] - linear[late])) < 0.02 * swing
+    # At 25 % of the grip torque the nonlinear plant is still linear to 1e-4 of the swing.
+    assert np.max(np.abs(theta4[late] - linear[late])) < 1e-3 * swing
 
 
 def test_time_history_rejects_bad_timing():
