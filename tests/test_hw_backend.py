@@ -67,13 +67,15 @@ def test_configure_drive_read_stop_with_consistent_time_stamps(emulator):
         gains = emulator.call(lambda: emulator.emulator._gains)
         assert (gains.ki, gains.kp) == (3e-5, 1e-7)
         first = gripper.read(200)
+        assert np.all(first.v2 == 0)
+        time.sleep(0.1)  # the host is busy; the device samples on
         t0 = gripper.drive(GRIP)
-        blocks = [first] + [gripper.read(n) for n in (500, 1, 12_345)]  # > one DATA? block
+        assert t0 >= first.t[-1] + 0.1
+        blocks = [gripper.read(n) for n in (500, 1, 12_345)]  # the last: > one DATA? block
         t = np.concatenate([b.t for b in blocks])
+        assert t[0] == pytest.approx(t0)  # the first sample read is the first one driven
         assert np.allclose(np.diff(t), 1e-4, rtol=0, atol=1e-12)  # contiguous, no gap
-        assert first.t[-1] < t0 <= t[-1]
-        applied = t >= t0
-        assert np.all(blocks[-1].v2[-100:] > 20) and np.all(t[~applied][:10] >= 0)
+        assert blocks[0].v2[0] > 0 and np.all(blocks[-1].v2[-100:] > 20)
         assert np.all(np.abs(np.concatenate([b.tau2 for b in blocks])) < 5e-8)
         assert _voltages(emulator)[0] > 20
         gripper.stop()

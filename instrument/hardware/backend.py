@@ -15,6 +15,9 @@ Robustness:
   read is repeated after a reconnection without losing or duplicating samples;
 - device errors become :class:`DeviceError`, interlock trips :class:`InterlockTripped`, with
   the controller's own explanation;
+- the device samples all the time, the host reads what it buffered; after a drive command
+  the next sample read is the first one the command acts on (samples the host never asked
+  for before it are skipped, and ``t`` shows the gap), exactly as on the simulated gripper;
 - :meth:`HardwareGripper.stop` never raises and works while another thread is blocked in
   :meth:`HardwareGripper.read`: the ``ABORt`` line goes out at once on the same link (its
   reply is skipped in order) or, if that link is broken, on a fresh connection.
@@ -192,8 +195,14 @@ class HardwareGripper:
         else:
             raise ValueError(f"drive mode must be 'off', 'torque' or 'regulate', got "
                              f"{command.mode!r}")
-        reply = self._command(line, retry=command.mode == "off")
-        return reply.numbers(1)[0]
+        with self._io:
+            reply = self._transaction(line, retry=command.mode == "off")
+            self._raise_for(reply, line)
+            t0 = reply.numbers(1)[0]
+            # The device kept sampling while the host was busy; like the simulated gripper,
+            # the next sample read is the first one the command acts on.
+            self._next = max(self._next, int(round(t0 * self._info.rate_hz)))
+        return t0
 
     def read(self, n: int) -> SampleBlock:
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:

@@ -463,6 +463,11 @@ class ControllerEmulator:
             except ValueError as exc:
                 self._push_error(-224, str(exc))
                 reply = format_error(-224, str(exc))
+            except Exception as exc:  # noqa: BLE001 - a device fault is reported, not fatal
+                log.exception("device fault while executing %s", cmd.header)
+                self._stop()
+                self._push_error(203, f"device fault: {exc}")
+                reply = format_error(203, f"device fault: {exc}")
             fut.set_result(reply)
 
     async def _write_replies(self, conn: _Connection, replies: asyncio.Queue) -> None:
