@@ -390,7 +390,10 @@ class SessionManager:
         except DeviceError as exc:
             status, error = "failed", f"device error: {exc}"
         except Exception as exc:  # any failure ends this session only; the server carries on
-            if aborted is not None and isinstance(exc, aborted):
+            if (aborted is not None and isinstance(exc, aborted)) or run.cancel.is_set():
+                # aborted, or failed while stopping on the user's request: the user's word counts
+                if not (aborted is not None and isinstance(exc, aborted)):
+                    log.info("session %s: %s while aborting", run.id, exc)
                 if self._closing:
                     status, error = "interrupted", "the server stopped during the session"
                 else:

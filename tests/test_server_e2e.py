@@ -188,3 +188,56 @@ def test_token_guards_a_real_server(server_factory):
     assert info.value.response.status_code == 401
     with connect(f"{server.ws_url}/api/sessions/{sid}/stream?token=s3cret") as ws:
         assert json.loads(ws.recv(timeout=10))["type"] == "status"
+
+
+@pytest.fixture
+def emulated_device():
+    """The controller box's emulator (real TCP, real time) holding a k=0.01, c=0.001 sample."""
+    from instrument.hardware.emulator import ControllerEmulator, EmulatorThread
+    from instrument.params import KelvinVoigt
+    from instrument.simulator import SimulatedGripper
+
+    device = SimulatedGripper(KelvinVoigt(TRUE_K, TRUE_C), noise=None)
+    with EmulatorThread(ControllerEmulator(device)) as emulator:
+        host, port = emulator.address
+        yield f"{host}:{port}"
+
+
+def test_hardware_sessions_run_one_at_a_time(server_factory, emulated_device):
+    server = server_factory(backend="hardware", hardware_address=emulated_device)
+    body = {"protocol": SHORT["protocol"]}  # no sample: the device holds it
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        assert client.get("/api/health").json()["backend_ready"] is True
+        ids = [client.post("/api/sessions", json=body).json()["id"] for _ in range(3)]
+        states = [client.get(f"/api/sessions/{i}").json() for i in ids]
+        assert [s["status"] for s in states] == ["running", "queued", "queued"]
+        assert [s["queue_position"] for s in states] == [None, 0, 1]
+        assert all(s["backend"] == "hardware" and s["config"]["sample"] is None for s in states)
+        wait_for(client, ids[0], lambda s: s["samples"] > 0)
+        client.post(f"/api/sessions/{ids[0]}/abort")
+        assert wait_for(client, ids[0], finished)["status"] == "aborted"
+        second = wait_for(client, ids[1], lambda s: s["status"] != "queued")
+        assert second["status"] == "running"
+        assert client.get(f"/api/sessions/{ids[2]}").json()["queue_position"] == 0
+        for sid in ids[1:]:
+            client.post(f"/api/sessions/{sid}/abort")
+            assert wait_for(client, sid, finished)["status"] == "aborted"
+        assert client.get(f"/api/sessions/{ids[0]}").json()["samples"] > 0
+
+
+def test_graceful_stop_interrupts_the_running_session_and_keeps_its_data(server_factory):
+    server = server_factory()
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        sid = client.post("/api/sessions", json=LONG).json()["id"]
+        wait_for(client, sid, lambda s: s["samples"] > 0)
+    t0 = time.monotonic()
+    server.stop()  # SIGTERM: the lifespan hook stops the sessions
+    assert time.monotonic() - t0 < 10  # (uvicorn re-raises SIGTERM after its shutdown)
+    server.start()
+    with httpx.Client(base_url=server.url, timeout=30) as client:
+        session = client.get(f"/api/sessions/{sid}").json()
+        assert session["status"] == "interrupted" and session["samples"] > 0
+        assert "server stopped" in session["error"]
+        history = client.get(f"/api/sessions/{sid}/history").json()
+        assert [h["status"] for h in history].count("interrupted") == 1
+        assert "found unfinished" not in (history[-1]["message"] or "")  # marked while stopping
