@@ -295,7 +295,12 @@ def analyse_measurement(
     c_best = None
     if fit is not None:
         k_dir = Estimate(fit.k, fit.k_std, K_UNIT, "direct", _k_note(params, fit.k, fit.k_std))
-        c_dir = Estimate(fit.c, fit.c_std, C_UNIT, "direct", _c_note(fit.k, fit.c, fit.c_std, omega))
+        misfit = (f"misfit chi2/dof = {fit.chi2 / fit.dof:.3g}: std widened accordingly"
+                  if fit.scale > 1 else "")
+        k_dir = Estimate(fit.k, fit.k_std, K_UNIT, "direct",
+                         _join(k_dir.note, misfit))
+        c_dir = Estimate(fit.c, fit.c_std, C_UNIT, "direct",
+                         _join(_c_note(fit.k, fit.c, fit.c_std, omega), misfit))
         estimates += [k_dir, c_dir]
         if math.isfinite(fit.k_std) and fit.k_std < k_estimate.std:
             best_k = Estimate(fit.k, fit.k_std, K_UNIT, "direct",

@@ -10,7 +10,8 @@
   H = delta theta4 / delta theta2 at s = i omega it reads k g_k + c g_c = r, two real
   equations per frequency. Several frequencies give a weighted least squares whose weights
   come from the covariance of H mapped through dq/dH = p4(i omega) (errors in variables to
-  first order, "effective variance"), iterated because p4 depends on (k, c).
+  first order, "effective variance"), iterated because p4 depends on (k, c). A misfit
+  larger than noise explains widens the covariance (:func:`mismatch_scale`).
 - :func:`joint_damping`: c at known k from several frequencies at once, by least squares on
   the amplitudes |W21| (the paper's blocks C-E, jointly) or on the phases.
 
@@ -39,6 +40,7 @@ __all__ = [
     "JointFit",
     "joint_damping",
     "complex_matrix",
+    "mismatch_scale",
 ]
 
 
@@ -108,6 +110,20 @@ def static_stiffness(params: Gripper, theta2: float, theta4: float,
 # --------------------------------------------------------------------------- direct
 
 
+def mismatch_scale(chi2: float, dof: int) -> float:
+    """Variance factor for a fit whose misfit is significant (Birge ratio), else 1.
+
+    ``chi2 / dof`` when chi2 exceeds ``dof + 3 sqrt(2 dof)`` (pure noise does so about 1 % of
+    the time): the residuals then say the model does not describe the data to within the
+    noise (nonlinearity, drift, a wrong noise model), and the std is widened to match.
+    """
+    if dof <= 0 or not math.isfinite(chi2):
+        return 1.0
+    if chi2 > dof + 3.0 * math.sqrt(2.0 * dof):
+        return chi2 / dof
+    return 1.0
+
+
 @dataclass(frozen=True)
 class DirectTerms:
     """The second row of Eq. 38 split as k g_k + c g_c = r, and p4's parts.
@@ -164,6 +180,7 @@ class DirectFit:
     chi2: float
     dof: int
     iterations: int
+    scale: float = 1.0  # factor applied to cov for a significant misfit (see mismatch_scale)
 
     @property
     def k_std(self) -> float:
@@ -258,6 +275,8 @@ def direct_estimate(
     else:
         cov = np.zeros((2, 2))
         chi2 = 0.0
+    scale = mismatch_scale(chi2, 2 * omega.size - 2)
+    cov = cov * scale
     if op_cov is not None:
         op_cov = np.asarray(op_cov, dtype=float)
         jac = np.zeros((2, 2))
@@ -273,7 +292,7 @@ def direct_estimate(
                 est.append(_solve(t_i, h_cov, theta if weighted else None)[0])
             jac[:, i] = (est[0] - est[1]) / (2 * dh)
         cov = cov + jac @ op_cov @ jac.T
-    return DirectFit(float(theta[0]), float(theta[1]), cov, chi2, 2 * omega.size - 2, done)
+    return DirectFit(float(theta[0]), float(theta[1]), cov, chi2, 2 * omega.size - 2, done, scale)
 
 
 # --------------------------------------------------------------------------- joint c
@@ -399,7 +418,11 @@ def joint_damping(
     c = 10.0**lc
     jj = float(jac @ jac)
     var_lc = 1.0 / jj if jj > 0 else math.inf
-    var = (c * math.log(10)) ** 2 * var_lc
+    scale = mismatch_scale(chi2, omega.size - 1)
+    var = (c * math.log(10)) ** 2 * var_lc * scale
+    if scale > 1:
+        note = (note + "; " if note else "") + (
+            f"misfit chi2/dof = {chi2 / (omega.size - 1):.3g}: std widened accordingly")
     if k_std > 0:
         dk = 1e-4 * k
         shifted = []

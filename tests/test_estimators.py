@@ -11,6 +11,7 @@ from instrument.estimators import (
     direct_estimate,
     direct_terms,
     joint_damping,
+    mismatch_scale,
     static_stiffness,
 )
 from instrument.linearization import coefficients, theta_ratio, w21
@@ -204,3 +205,18 @@ def test_joint_damping_single_phase_is_ambiguous():
     picked = joint_damping(G, op, k, OMEGAS[3:], ph, [1e-3], observable="phase", quantity="h",
                            hint=c)
     assert abs(picked.c / c - 1) < 1e-6
+
+
+def test_misfit_widens_the_covariance():
+    k, c = 1e-2, 1e-3
+    op, co = _case(k, c)
+    h = theta_ratio(co, OMEGAS)
+    covs = np.array([(1e-6 * abs(z)) ** 2 * np.eye(2) for z in h])
+    clean = direct_estimate(G, op, OMEGAS, h, covs)
+    assert clean.scale == 1.0
+    bent = h * np.array([1.0, 1.0, 1.0, 1.0 + 1e-4])  # one frequency off the model
+    fit = direct_estimate(G, op, OMEGAS, bent, covs)
+    assert fit.scale == pytest.approx(fit.chi2 / fit.dof) and fit.scale > 10
+    assert fit.k_std > 3 * clean.k_std
+    assert mismatch_scale(5.0, 6) == 1.0 and mismatch_scale(60.0, 6) == 10.0
+    assert mismatch_scale(1e9, 0) == 1.0
