@@ -61,6 +61,11 @@ def test_w21_equals_the_state_space_transfer_function(k, c):
     resp = state_space(G, s, op)(1j * OMEGAS)  # shape (2 outputs, 1 input, n)
     np.testing.assert_allclose(w21(co, OMEGAS), resp[1, 0], rtol=1e-9)
     np.testing.assert_allclose(theta_ratio(co, OMEGAS), resp[1, 0] / resp[0, 0], rtol=1e-9)
+    # python-control's own conversion of the state-space model to transfer functions.
+    tf = control.ss2tf(state_space(G, s, op))
+    np.testing.assert_allclose(w21(co, OMEGAS), tf[1, 0](1j * OMEGAS), rtol=1e-8)
+    np.testing.assert_allclose(theta_ratio(co, OMEGAS),
+                               tf[1, 0](1j * OMEGAS) / tf[0, 0](1j * OMEGAS), rtol=1e-8)
     # ... and the numerical-Jacobian plant, built without the coefficients, agrees too.
     jac, b = _numerical_jacobian(s, op)
     num = control.ss(jac, b, [[1.0, 0, 0, 0], [0, 0, 1.0, 0]], np.zeros((2, 1)))(1j * OMEGAS)
