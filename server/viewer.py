@@ -72,10 +72,18 @@ class _State:
     source: str = ""
 
 
-def _fmt(e: Estimate | None) -> str:
-    if e is None:
+def _digits(value: float, std: float) -> int:
+    """Significant digits that show two digits of the uncertainty."""
+    if not (math.isfinite(value) and math.isfinite(std)) or std <= 0 or value == 0:
+        return 4
+    return int(np.clip(math.ceil(math.log10(abs(value) / std)) + 2, 2, 8))
+
+
+def _fmt(e: Estimate | None, with_method: bool = True) -> str:
+    if e is None or e.value is None:
         return "—"
-    return f"{e.value:.4g} ± {e.std:.2g} {e.unit} ({e.method})"
+    text = f"{e.value:#.{_digits(e.value, e.std)}g} ± {e.std:.2g} {e.unit.replace('*', '·')}"
+    return f"{text} ({e.method})" if with_method else text
 
 
 def _estimate_md(r: FrequencyResult, converged: bool) -> str:
@@ -187,8 +195,8 @@ class Viewer:
         h = g.comb.thickness
         sc.set_up_direction("+y")
         cam = self.server.initial_camera
-        cam.position = (0.27, 0.25, 2.9)
-        cam.look_at = (0.27, 0.25, 0.0)
+        cam.position = (0.62, 0.3, 2.3)  # the mechanism left of the GUI panel
+        cam.look_at = (0.62, 0.3, 0.0)
         cam.up = (0.0, 1.0, 0.0)
         n = self.nodes
         d = g.frame_length * SCENE_SCALE
@@ -201,7 +209,7 @@ class Viewer:
                 f"/pivot_{name}", radius=0.045, color=(30, 41, 59), position=lift([x, 0.0]),
             )
             n[f"label_{name}"] = sc.add_label(
-                f"/label_{name}", name, position=lift([x, -0.12]), anchor="top-center",
+                f"/label_{name}", name, position=lift([x, -0.07e-3]), anchor="top-center",
             )
         for j, rgb in ((2, JAW2_RGB), (4, JAW4_RGB)):
             n[f"jaw{j}"] = sc.add_box(
@@ -228,8 +236,8 @@ class Viewer:
                         h * SCENE_SCALE),
         )
         for key, anchor in (("theta2", "center-right"), ("theta4", "center-left"),
-                            ("u", "bottom-center"), ("tau2", "top-right"),
-                            ("B", "bottom-right"), ("C", "bottom-left")):
+                            ("u", "bottom-center"), ("tau2", "top-center"),
+                            ("B", "center-right"), ("C", "center-left")):
             n[f"label_{key}"] = sc.add_label(f"/label_{key}", "", anchor=anchor)
 
     def _build_gui(self) -> None:
@@ -318,17 +326,17 @@ class Viewer:
             n["label_theta2"].text = f"θ2 = {state.theta2 * 1e3:+.3f} mrad"
             n["label_theta4"].position = lift(mid_c + [0.07e-3, 0.0])
             n["label_theta4"].text = f"θ4 = {state.theta4 * 1e3:+.3f} mrad"
-            n["label_u"].position = lift(mid_s + [0.0, 0.06e-3])
+            n["label_u"].position = lift(mid_s + [0.0, 0.11e-3])
             n["label_u"].text = f"u = {p.u * 1e6:+.3f} µm ({p.strain * 100:+.2f} %)"
-            n["label_tau2"].position = lift([-0.15e-3, -0.25e-3])
+            n["label_tau2"].position = lift([-0.55e-3, -1.0e-3])
             n["label_tau2"].text = f"τ2 = {state.tau2 * 1e9:+.3f} nN·m"
-            n["label_B"].position = lift(p.b + [-0.02e-3, 0.02e-3])
+            n["label_B"].position = lift(p.b + [-0.045e-3, -0.01e-3])
             n["label_B"].text = "B"
-            n["label_C"].position = lift(p.c + [0.02e-3, 0.02e-3])
+            n["label_C"].position = lift(p.c + [0.045e-3, -0.01e-3])
             n["label_C"].text = "C"
         where = f"{state.source} · t = {state.t:.3f} s" if state.source else "rest configuration"
         self._gui["scale"].content = (
-            f"Drawn ×{m:g}: sample drawn {p.length * 1e6:.1f} µm long "
+            f"Drawn ×{m:.3g}: sample drawn {p.length * 1e6:.1f} µm long "
             f"(true {(g.rest_length + p.u) * 1e6:.3f} µm).  \n{where}"
         )
         return p
@@ -386,7 +394,7 @@ class Viewer:
                  f"c = {_fmt(r.damping)}"]
         others = [e for e in r.estimates if e is not r.stiffness and e is not r.damping]
         for e in others:
-            lines += ["", f"{e.method}: {e.value:.4g} ± {e.std:.2g} {e.unit}"]
+            lines += ["", f"{e.method}: {_fmt(e, with_method=False)}"]
         self._gui["result"].content = "\n".join(lines)
 
     # -- replay --------------------------------------------------------------------------
@@ -420,6 +428,7 @@ class Viewer:
         self._live = None
         stop = self._replay_stop = threading.Event()
         self._gui["replay"].content = f"Playing {session_id} at ×{speed:g}…"
+        self._gui["status"].content = f"**Replay** of session {session_id}"
 
         def run() -> None:
             start = self._clock()

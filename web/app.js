@@ -305,7 +305,8 @@
     else if (g.tau2 != null) parts.push(`grip τ₂⁰ = ${g.tau2} N·m`);
     const x = p.excitation || {};
     if (x.mode) parts.push(`${x.mode} excitation ×${x.amplitude} at ω = ${(x.frequencies || ["auto"]).join(", ")} rad/s`);
-    parts.push(cfg.noise ? `noise ${cfg.noise.angle_std} rad` : "noise-free");
+    const plain = (v) => (Math.abs(v) > 0 && Math.abs(v) < 1e-3 ? v.toExponential() : String(v));
+    parts.push(cfg.noise ? `noise ${plain(cfg.noise.angle_std)} rad` : "noise-free");
     if (cfg.seed != null) parts.push(`seed ${cfg.seed}`);
     if (cfg.pace) parts.push(cfg.pace === "realtime" ? "real time" : "fast");
     $("session-config").textContent = parts.join(" · ");
