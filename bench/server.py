@@ -4,8 +4,10 @@ Starts a real uvicorn server (a subprocess on a free loopback port, a temporary 
 store), then measures, side by side:
 
 1. **idle**: ``--readers`` concurrent REST clients (default 100), each reading a session,
-   the session list or the health endpoint in a loop with a short think time, for
-   ``--duration`` seconds: requests per second, p50 and p99 latency;
+   the session list or the health endpoint in a loop with ``--think`` seconds between two
+   requests (default 1 s: a hundred dashboards polling every second), for ``--duration``
+   seconds: requests per second, p50 and p99 latency, the server's CPU use; then the same
+   clients without think time for the server's capacity;
 2. **alone**: each of ``--sessions`` simulated sessions (default 4) run on its own, one
    after the other: its wall time (server timestamps, started to finished);
 3. **loaded**: the same sessions run at once, ``--ws`` WebSocket clients (default 20)
@@ -27,6 +29,7 @@ import argparse
 import asyncio
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -35,6 +38,7 @@ import time
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import httpx
 import websockets
@@ -50,10 +54,16 @@ class LoadFigures:
     errors: int = 0
     seconds: float = 0.0
     latencies: list[float] = field(default_factory=list)  # [s]
+    server_cpu: float = float("nan")  # server CPU time over the run [s]
 
     @property
     def rps(self) -> float:
         return self.requests / self.seconds if self.seconds else 0.0
+
+    @property
+    def cpu_share(self) -> float:
+        """Server CPU time per wall second (1.0 = one core busy)."""
+        return self.server_cpu / self.seconds if self.seconds else float("nan")
 
     def percentile(self, q: float) -> float:
         if not self.latencies:
@@ -72,6 +82,15 @@ class StreamFigures:
     messages: int = 0
     results: int = 0
     seconds: float = 0.0
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process [s] (Linux ``/proc``; NaN elsewhere)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return float("nan")
 
 
 def free_port() -> int:
@@ -145,35 +164,83 @@ async def wait_done(client: httpx.AsyncClient, ids: list[str], timeout: float) -
     return [done[sid] for sid in ids]
 
 
+class RawHTTP:
+    """A minimal HTTP/1.1 keep-alive GET client on one connection.
+
+    The load generator shares the cores with the server, so it must cost far less per
+    request than the server does: httpx's async client tops out near 100 requests/s with a
+    hundred concurrent connections here, below what the server answers.
+    """
+
+    def __init__(self, host: str, port: int):
+        self.host, self.port = host, port
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def get(self, path: str) -> int:
+        """Send ``GET path``; return the status code once the whole body has arrived."""
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        self.writer.write(f"GET {path} HTTP/1.1\r\nHost: {self.host}\r\n\r\n".encode())
+        await self.writer.drain()
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        lines = head.decode("latin-1").split("\r\n")
+        status = int(lines[0].split()[1])
+        headers = {k.strip().lower(): v.strip() for k, _, v in
+                   (line.partition(":") for line in lines[1:] if line)}
+        if "content-length" in headers:
+            await self.reader.readexactly(int(headers["content-length"]))
+        elif headers.get("transfer-encoding") == "chunked":
+            while True:
+                size = int((await self.reader.readuntil(b"\r\n")).strip(), 16)
+                await self.reader.readexactly(size + 2)
+                if size == 0:
+                    break
+        if headers.get("connection", "").lower() == "close":
+            await self.close()
+        return status
+
+    async def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
+
+
 async def rest_load(base: str, readers: int, stop: asyncio.Event, paths: list[str],
                     think: float) -> LoadFigures:
-    """``readers`` clients in a loop (request, think) until ``stop`` is set."""
+    """``readers`` clients, one connection each, in a loop (request, think) until ``stop``."""
     figures = LoadFigures()
-    limits = httpx.Limits(max_connections=readers, max_keepalive_connections=readers)
-    async with httpx.AsyncClient(base_url=base, limits=limits, timeout=10.0) as client:
+    parts = urlsplit(base)
 
-        async def reader(i: int) -> None:
-            n = i
-            await asyncio.sleep(think * i / readers)  # spread the start
+    async def reader(i: int) -> None:
+        client = RawHTTP(parts.hostname, parts.port)
+        n = i
+        await asyncio.sleep(think * i / readers)  # spread the start
+        try:
             while not stop.is_set():
                 path = paths[n % len(paths)]
                 n += 1
                 t0 = time.perf_counter()
                 try:
-                    r = await client.get(path)
-                    ok = r.status_code == 200
-                except httpx.HTTPError:
+                    ok = await client.get(path) == 200
+                except (OSError, asyncio.IncompleteReadError, ValueError):
                     ok = False
+                    await client.close()
                 figures.latencies.append(time.perf_counter() - t0)
                 figures.requests += 1
                 figures.errors += 0 if ok else 1
-                await asyncio.sleep(think)
+                if think:
+                    await asyncio.sleep(think)
+                else:
+                    await asyncio.sleep(0)
+        finally:
+            await client.close()
 
-        start = time.perf_counter()
-        tasks = [asyncio.create_task(reader(i)) for i in range(readers)]
-        await stop.wait()
-        await asyncio.gather(*tasks)
-        figures.seconds = time.perf_counter() - start
+    start = time.perf_counter()
+    tasks = [asyncio.create_task(reader(i)) for i in range(readers)]
+    await stop.wait()
+    await asyncio.gather(*tasks)
+    figures.seconds = time.perf_counter() - start
     return figures
 
 
@@ -186,19 +253,42 @@ async def timed_load(base: str, readers: int, seconds: float, paths: list[str],
     return await task
 
 
+_FRAME = '{"type":"frame"'
+_DECIMATION = re.compile(r'"decimation":(\d+)')
+
+
+def frame_samples(text: str) -> tuple[int, int] | None:
+    """(samples, decimation) of a ``frame`` message, None for another message.
+
+    Counted in the text (commas of the ``t`` array) rather than by parsing the JSON: twenty
+    clients parsing every frame would cost this process more CPU than the server spends
+    sending them, on the same cores.
+    """
+    if not text.startswith(_FRAME):
+        return None
+    start = text.find('"t":[')
+    if start < 0:
+        msg = json.loads(text)
+        return len(msg.get("t", ())), int(msg.get("decimation", 1))
+    start += 5
+    end = text.index("]", start)
+    n = 0 if end == start else text.count(",", start, end) + 1
+    m = _DECIMATION.search(text, 0, start)
+    return n, int(m[1]) if m else 1
+
+
 async def ws_follow(url: str, figures: StreamFigures) -> None:
     """Receive a session's stream until the server closes it."""
     try:
         async with websockets.connect(url, max_size=None, open_timeout=10) as ws:
             async for text in ws:
-                msg = json.loads(text)
                 figures.messages += 1
-                if msg.get("type") == "frame":
-                    n = len(msg.get("t", ()))
+                frame = frame_samples(text)
+                if frame is not None:
                     figures.frames += 1
-                    figures.samples += n
-                    figures.represented += n * int(msg.get("decimation", 1))
-                elif msg.get("type") == "result" and msg.get("final"):
+                    figures.samples += frame[0]
+                    figures.represented += frame[0] * frame[1]
+                elif '"type":"result"' in text and json.loads(text).get("final"):
                     figures.results += 1
     except (OSError, websockets.exceptions.WebSocketException) as exc:
         print(f"  WebSocket {url}: {type(exc).__name__}: {exc}", file=sys.stderr)
@@ -217,11 +307,12 @@ async def run_sessions_alone(base: str, requests: list[dict], timeout: float) ->
     return walls
 
 
-async def run_loaded(base: str, requests: list[dict], ws_clients: int, readers: int,
+async def run_loaded(base: str, pid: int, requests: list[dict], ws_clients: int, readers: int,
                      paths: list[str], think: float, timeout: float):
     ws_base = base.replace("http://", "ws://")
     stream = StreamFigures()
     stop = asyncio.Event()
+    cpu0 = cpu_seconds(pid)
     load = asyncio.create_task(rest_load(base, readers, stop, paths, think))
     await asyncio.sleep(0.5)  # the REST load is running before the sessions start
     async with httpx.AsyncClient(base_url=base, timeout=10.0) as client:
@@ -241,30 +332,42 @@ async def run_loaded(base: str, requests: list[dict], ws_clients: int, readers: 
         await asyncio.wait(followers, timeout=5.0)
     stop.set()
     figures = await load
+    figures.server_cpu = cpu_seconds(pid) - cpu0
     return figures, stream, sessions
 
 
-def print_table(idle: LoadFigures, loaded: LoadFigures, stream: StreamFigures,
-                alone: list[float], together: list[dict], args) -> bool:
+def print_table(idle: LoadFigures, capacity: LoadFigures, loaded: LoadFigures,
+                stream: StreamFigures, alone: list[float], together: list[dict], args) -> bool:
     def ratio(a: float, b: float) -> str:
         return f"{b / a:.2f}" if a and a == a and b == b else "-"
 
+    def ms(figures: LoadFigures, q: float) -> str:
+        return f"{figures.percentile(q) * 1e3:.1f}"
+
+    offered = args.readers / args.think if args.think > 0 else float("inf")
     rows = [
-        ("REST requests/s", f"{idle.rps:.0f}", f"{loaded.rps:.0f}", ratio(idle.rps, loaded.rps)),
-        ("REST p50 latency [ms]", f"{idle.percentile(50) * 1e3:.1f}",
-         f"{loaded.percentile(50) * 1e3:.1f}", ratio(idle.percentile(50), loaded.percentile(50))),
-        ("REST p99 latency [ms]", f"{idle.percentile(99) * 1e3:.1f}",
-         f"{loaded.percentile(99) * 1e3:.1f}", ratio(idle.percentile(99), loaded.percentile(99))),
+        (f"REST requests/s ({args.readers} clients)", f"{idle.rps:.0f}", f"{loaded.rps:.0f}",
+         ratio(idle.rps, loaded.rps)),
+        ("REST p50 latency [ms]", ms(idle, 50), ms(loaded, 50),
+         ratio(idle.percentile(50), loaded.percentile(50))),
+        ("REST p99 latency [ms]", ms(idle, 99), ms(loaded, 99),
+         ratio(idle.percentile(99), loaded.percentile(99))),
         ("REST errors", f"{idle.errors}", f"{loaded.errors}", ""),
+        ("server CPU [cores]", f"{idle.cpu_share:.2f}", f"{loaded.cpu_share:.2f}",
+         ratio(idle.cpu_share, loaded.cpu_share)),
         ("WS frames/s (all clients)", "-", f"{stream.frames / stream.seconds:.0f}", ""),
         ("WS samples/s delivered", "-", f"{stream.samples / stream.seconds:.0f}", ""),
         ("WS device samples/s represented", "-", f"{stream.represented / stream.seconds:.0f}", ""),
         ("WS final results received", "-", f"{stream.results}/{args.ws}", ""),
     ]
     print()
-    print(f"{'':34s} {'idle':>10s} {'loaded':>10s} {'ratio':>8s}")
+    print(f"REST load: {args.readers} clients, each a request then {args.think} s of think "
+          f"time (up to {offered:.0f} requests/s offered); capacity idle with no think time: "
+          f"{capacity.rps:.0f} requests/s, p50 {ms(capacity, 50)} ms")
+    print()
+    print(f"{'':38s} {'idle':>10s} {'loaded':>10s} {'ratio':>8s}")
     for name, a, b, r in rows:
-        print(f"{name:34s} {a:>10s} {b:>10s} {r:>8s}")
+        print(f"{name:38s} {a:>10s} {b:>10s} {r:>8s}")
     print()
     print(f"{'session':12s} {'alone [s]':>10s} {'together [s]':>13s} {'ratio':>8s}  status")
     worst = 0.0
@@ -286,6 +389,9 @@ def print_table(idle: LoadFigures, loaded: LoadFigures, stream: StreamFigures,
 async def main_async(args) -> int:
     port = free_port()
     base = f"http://127.0.0.1:{port}"
+    load1, _, _ = os.getloadavg()
+    print(f"{os.cpu_count()} CPUs, load average {load1:.1f} at start "
+          "(other processes on the same cores skew every figure)")
     with tempfile.TemporaryDirectory(prefix="tweezers-bench-") as tmp:
         proc = start_server(port, Path(tmp) / "bench.sqlite3", max(args.sessions, 1))
         try:
@@ -302,20 +408,23 @@ async def main_async(args) -> int:
             paths = [f"/api/sessions/{warm_id}", "/api/sessions?limit=10", "/api/health"]
 
             print(f"idle: {args.readers} REST clients for {args.duration} s")
+            cpu0 = cpu_seconds(proc.pid)
             idle = await timed_load(base, args.readers, args.duration, paths, args.think)
+            idle.server_cpu = cpu_seconds(proc.pid) - cpu0
+            capacity = await timed_load(base, args.readers, min(args.duration, 3.0), paths, 0.0)
             print(f"alone: {args.sessions} sessions one after the other (pace {args.pace})")
             alone = await run_sessions_alone(base, requests, args.timeout)
             print(f"loaded: {args.sessions} sessions at once, {args.ws} WebSocket clients, "
                   f"{args.readers} REST clients")
             loaded, stream, together = await run_loaded(
-                base, requests, args.ws, args.readers, paths, args.think, args.timeout)
+                base, proc.pid, requests, args.ws, args.readers, paths, args.think, args.timeout)
         finally:
             proc.terminate()
             try:
                 proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    ok = print_table(idle, loaded, stream, alone, together, args)
+    ok = print_table(idle, capacity, loaded, stream, alone, together, args)
     return 0 if ok else 1
 
 
@@ -324,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sessions", type=int, default=4, help="simulated sessions at once")
     parser.add_argument("--ws", type=int, default=20, help="WebSocket clients")
     parser.add_argument("--readers", type=int, default=100, help="concurrent REST clients")
-    parser.add_argument("--think", type=float, default=0.2,
+    parser.add_argument("--think", type=float, default=1.0,
                         help="pause of each REST client between two requests [s]")
     parser.add_argument("--duration", type=float, default=5.0, help="idle load duration [s]")
     parser.add_argument("--pace", choices=("realtime", "fast"), default="realtime")
@@ -333,8 +442,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--periods", type=int, default=8, help="periods acquired per frequency")
     parser.add_argument("--timeout", type=float, default=90.0, help="longest wait per phase [s]")
     args = parser.parse_args(argv)
-    if args.sessions < 1 or args.ws < 0 or args.readers < 1:
-        parser.error("--sessions and --readers must be >= 1, --ws >= 0")
+    if args.sessions < 1 or args.ws < 0 or args.readers < 1 or args.think < 0:
+        parser.error("--sessions and --readers must be >= 1, --ws and --think >= 0")
     return asyncio.run(main_async(args))
 
 
