@@ -443,7 +443,9 @@ class TweezersClient:
                 for message in self.stream(session_id, timeout=timeout):
                     kind = message.get("type")
                     if kind == "status":
-                        changes = {k: message[k] for k in ("status", "phase", "progress") if k in message}
+                        changes = {k: message[k] for k in ("status", "phase", "progress",
+                                                           "queue_position")
+                                   if message.get(k) is not None}
                         session = replace(session, **changes)
                         report(session)
                     if deadline is not None and time.monotonic() > deadline:
