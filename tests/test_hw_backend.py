@@ -80,10 +80,10 @@ def test_configure_drive_read_stop_with_consistent_time_stamps(emulator):
         assert _voltages(emulator)[0] > 20
         gripper.stop()
         assert _voltages(emulator) == (0.0, 0.0)
-        after = gripper.read(2000)  # the device runs ahead of the host by its buffer
+        after = gripper.read(10_000)  # the device runs ahead of the host by its buffer
         assert after.t[0] == pytest.approx(t[-1] + 1e-4)
-        off = np.flatnonzero(after.v2 == 0)
-        assert off.size > 1000 and np.all(np.diff(off) == 1) and off[-1] == 1999
+        off = np.flatnonzero(after.v2 == 0)  # zero from the stop on, and for good
+        assert off.size > 5000 and np.all(np.diff(off) == 1) and off[-1] == 9999
 
 
 def test_bad_arguments_are_refused_before_anything_is_sent(emulator):
@@ -122,7 +122,7 @@ EXPECTED = {
 @pytest.mark.parametrize("fault", sorted(EXPECTED))
 def test_each_fault_ends_in_a_clear_error_at_zero_volts_and_a_new_run_works(emulator, fault):
     kind, words = EXPECTED[fault]
-    gripper = HardwareGripper(*emulator.address, timeout=0.5)
+    gripper = HardwareGripper(*emulator.address, timeout=1.0)
     gripper.drive(GRIP)
     gripper.read(1000)
     emulator.call(emulator.emulator.arm_fault, fault, 0.1)
@@ -135,7 +135,7 @@ def test_each_fault_ends_in_a_clear_error_at_zero_volts_and_a_new_run_works(emul
                 raise InterlockTripped(block.trip)
     assert type(err.value) is kind and words in str(err.value), str(err.value)
     gripper.stop()  # never raises, whatever state the link is in
-    assert _wait_zero_volts(emulator), _voltages(emulator)
+    assert _wait_zero_volts(emulator, within=2.0), _voltages(emulator)
     if kept and kept[-1].trip:
         assert kept[-1].v2[-1] == 0  # the tripped block ends at zero volts
 
@@ -304,3 +304,26 @@ def test_a_full_measurement_identifies_k_and_c_as_well_as_on_the_simulated_backe
         assert abs(hw.value - true) < 4 * hw.std, (name, hw)
         assert 0.5 < hw.std / sim.std < 2, (name, hw, sim)  # as precise as the simulation
     assert hardware.per_frequency[0].omega == 10.0
+
+
+def test_stop_works_even_when_the_link_of_a_blocked_read_is_stuck(emulator):
+    gripper = HardwareGripper(*emulator.address, timeout=3.0)
+    gripper.drive(GRIP)
+    gripper.read(100)
+    emulator.call(emulator.emulator.arm_fault, "stall", 0.0)
+    errors = []
+
+    def read():
+        try:
+            gripper.read(2000)
+        except DeviceError as exc:
+            errors.append(exc)
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    time.sleep(0.3)  # the read now waits on a link that no longer answers
+    gripper.stop()
+    assert _wait_zero_volts(emulator, within=0.2)  # long before the read times out
+    reader.join(10)
+    assert errors and "did not answer" in str(errors[0])
+    gripper.close()

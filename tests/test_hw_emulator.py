@@ -9,6 +9,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from instrument.config import NoiseConfig
 from instrument.hardware.backend import LineLink
@@ -194,3 +196,17 @@ def test_the_emulate_command_serves_the_protocol_and_refuses_bad_options():
     bad = subprocess.run([sys.executable, "-m", "server.cli", "emulate", "--fault", "melt"],
                          capture_output=True, text=True, timeout=60)
     assert bad.returncode == 2 and "unknown fault" in bad.stderr
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(st.binary(max_size=300).map(lambda b: b.replace(b"\n", b"")), min_size=1,
+                max_size=5))
+def test_fuzz_hostile_lines_over_tcp_never_break_the_emulator(emulator, lines):
+    link = _link(emulator)
+    for raw in lines:
+        link._sock.sendall(raw + b"\n")
+        reply = parse_reply(link.read_line(5.0))  # always exactly one well-formed reply
+        assert reply.ok or reply.code in (-101, -102, -104, -108, -109, -113, -222, -224, -363)
+    assert ask(link, "*IDN?").ok
+    assert ask(link, "EMU:VOLT?").numbers(2) == (0.0, 0.0)  # nothing hostile drove the jaws
+    link.close()

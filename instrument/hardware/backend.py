@@ -250,7 +250,7 @@ class HardwareGripper:
                     if self._link is not None:
                         self._link.send("ABOR")
                         self._inflight.append(_ABORT)
-                        return
+                # ... and confirm on a connection of its own, in case this link is stuck
         except Exception as exc:  # noqa: BLE001 - an emergency stop must not raise
             log.warning("ABOR on the link to %s failed (%s); trying a new connection",
                         self.address, exc)

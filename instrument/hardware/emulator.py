@@ -58,6 +58,7 @@ FAULT_HELP = {
 }
 ERROR_QUEUE = 16  # SCPI error queue length (overflow replaces the newest with -350)
 COMMAND_QUEUE = 64  # pending commands per connection before -350
+REPLY_BACKLOG = 4096  # unsent replies after which a connection is closed
 TICK = 0.005  # [s] between two advances of the simulation
 MAX_CATCH_UP = 0.5  # [s] of samples computed at most in one tick (else the clock is rebased)
 
@@ -425,6 +426,9 @@ class ControllerEmulator:
                     break
                 if conn.stalled:
                     continue
+                if replies.qsize() >= REPLY_BACKLOG:  # a host that sends but never reads
+                    log.warning("connection %d does not read its replies; closing it", conn.ident)
+                    break
                 try:
                     cmd = parse_command(line)
                 except ProtocolError as exc:
