@@ -1,0 +1,92 @@
+"""Cramér-Rao bound of k and c for a measurement protocol, from the model's Fisher information.
+
+The data of a protocol, in steady state and to first order, are the means of theta2 and
+theta4 over the held grip (``static_time``) and, per excitation frequency omega_j over N_j
+samples, the means and the lock-in phasors
+
+.. math::  \\Theta_2 = W_{11}(i\\omega_j) U_j, \\qquad \\Theta_4 = W_{21}(i\\omega_j) U_j
+
+with W11 = (a42 s^2 + a41 s + a40) / D and W21 = -(b41 s + b40) / D (Eqs. 38-42). With white
+readout noise of std sigma per sample, a mean over N samples has variance sigma^2 / N and
+each real component of a phasor 2 sigma^2 / N. The parameters are (k, c), the grip torque
+tau0 (a nuisance: the regulator finds it) and, unless ``torque_known``, the complex torque
+amplitude U_j of every frequency (nuisances too: an estimator from theta4/theta2 alone does
+not use the torque). The bound is the (k, c) block of the inverse Fisher information.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .config import ProtocolConfig
+from .equilibrium import equilibrium_for_torque
+from .linearization import coefficients
+from .params import Gripper, KelvinVoigt
+
+__all__ = ["cramer_rao"]
+
+
+def _responses(params: Gripper, k: float, c: float, tau0: float, omega: np.ndarray):
+    sample = KelvinVoigt(k, c)
+    op = equilibrium_for_torque(params, sample, tau0)
+    co = coefficients(params, sample, op)
+    s = 1j * omega
+    p2 = (co.a22 * s + co.a21) * s + co.a20
+    p4 = (co.a42 * s + co.a41) * s + co.a40
+    q2 = co.b21 * s + co.b20
+    q4 = co.b41 * s + co.b40
+    den = p2 * p4 - q2 * q4
+    return op, p4 / den, -q4 / den  # W11, W21 (Eqs. 41-42)
+
+
+def cramer_rao(
+    params: Gripper, sample: KelvinVoigt, config: ProtocolConfig, noise_std: float, *,
+    rate_hz: float = 10_000.0, grip_torque: float = -2e-9, torque_known: bool = False,
+) -> np.ndarray:
+    """2x2 Cramér-Rao covariance bound of (k, c) for the protocol ``config``.
+
+    ``grip_torque`` is the torque that holds the grip [N m]; the excitation's amplitude is
+    ``config.excitation.amplitude`` times its magnitude (torque mode).
+    """
+    if noise_std <= 0:
+        raise ValueError("noise_std must be > 0")
+    ex = config.excitation
+    omega = np.asarray(ex.frequencies, dtype=float)
+    n_static = config.static_time * rate_hz
+    n_freq = ex.periods * 2 * math.pi / omega * rate_hz
+    eps = ex.amplitude * abs(grip_torque)
+    m = len(omega)
+
+    def observe(theta: np.ndarray) -> np.ndarray:
+        k, c, tau0 = theta[:3]
+        if torque_known:
+            u = np.full(m, -1j * eps)  # tau = eps sin(wt) = Re(-i eps e^{iwt})
+        else:
+            u = theta[3::2] + 1j * theta[4::2]
+        op, w11, w21 = _responses(params, k, c, tau0, omega)
+        y = [op.theta2, op.theta4]
+        for j in range(m):
+            th2, th4 = w11[j] * u[j], w21[j] * u[j]
+            y += [op.theta2, op.theta4, th2.real, th2.imag, th4.real, th4.imag]
+        return np.array(y)
+
+    var = [noise_std**2 / n_static] * 2
+    for j in range(m):
+        var += [noise_std**2 / n_freq[j]] * 2 + [2 * noise_std**2 / n_freq[j]] * 4
+    weight = 1.0 / np.array(var)
+
+    theta = [sample.k, sample.c, grip_torque]
+    if not torque_known:
+        for _ in range(m):
+            theta += [0.0, -eps]
+    theta = np.array(theta)
+    scale = np.abs(theta) + np.r_[0, 0, 0, [eps] * (len(theta) - 3)]
+    jac = np.empty((len(observe(theta)), len(theta)))
+    for i in range(len(theta)):
+        d = np.zeros_like(theta)
+        d[i] = 1e-6 * scale[i]
+        jac[:, i] = (observe(theta + d) - observe(theta - d)) / (2 * d[i])
+    fim = jac.T @ (weight[:, None] * jac)
+    return np.linalg.inv(fim)[:2, :2]

@@ -1,0 +1,32 @@
+"""The Cramér-Rao bound of the protocol."""
+
+import numpy as np
+import pytest
+
+from instrument.config import ExcitationConfig, ProtocolConfig
+from instrument.fisher import cramer_rao
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+
+SAMPLE = KelvinVoigt(0.01, 0.001)
+CONFIG = ProtocolConfig(excitation=ExcitationConfig(frequencies=(5.0, 20.0), periods=10))
+
+
+def test_bound_scales_with_the_noise_and_is_a_covariance():
+    a = cramer_rao(DEFAULT_GRIPPER, SAMPLE, CONFIG, 1e-6)
+    b = cramer_rao(DEFAULT_GRIPPER, SAMPLE, CONFIG, 2e-6)
+    assert np.allclose(b, 4 * a, rtol=1e-6)
+    assert np.allclose(a, a.T) and np.all(np.linalg.eigvalsh(a) > 0)
+
+
+def test_knowing_the_torque_can_only_help_and_more_data_helps():
+    unknown = cramer_rao(DEFAULT_GRIPPER, SAMPLE, CONFIG, 1e-6)
+    known = cramer_rao(DEFAULT_GRIPPER, SAMPLE, CONFIG, 1e-6, torque_known=True)
+    assert np.all(np.diag(known) <= np.diag(unknown) * (1 + 1e-9))
+    longer = ProtocolConfig(excitation=ExcitationConfig(frequencies=(5.0, 20.0), periods=40))
+    more = cramer_rao(DEFAULT_GRIPPER, SAMPLE, longer, 1e-6)
+    assert np.all(np.diag(more) < np.diag(unknown))
+
+
+def test_refuses_zero_noise():
+    with pytest.raises(ValueError, match="noise_std"):
+        cramer_rao(DEFAULT_GRIPPER, SAMPLE, CONFIG, 0.0)
