@@ -241,3 +241,40 @@ def test_graceful_stop_interrupts_the_running_session_and_keeps_its_data(server_
         history = client.get(f"/api/sessions/{sid}/history").json()
         assert [h["status"] for h in history].count("interrupted") == 1
         assert "found unfinished" not in (history[-1]["message"] or "")  # marked while stopping
+
+
+def test_serve_command_prints_the_url_and_serves(tmp_path):
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    port = free_port()
+    env = {k: v for k, v in __import__("os").environ.items() if not k.startswith("TWEEZERS_")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--db",
+         str(tmp_path / "s.sqlite3"), "--no-viewer", "--log-level", "warning"],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        line = proc.stdout.readline()
+        assert f"http://127.0.0.1:{port}/" in line
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                assert httpx.get(f"http://127.0.0.1:{port}/api/health").status_code == 200
+                break
+            except httpx.TransportError:
+                assert time.monotonic() < deadline and proc.poll() is None
+                time.sleep(0.1)
+        assert (tmp_path / "s.sqlite3").exists()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=15)
+    refused = subprocess.run(
+        [sys.executable, "-m", "server.cli", "serve", "--host", "0.0.0.0", "--db",
+         str(tmp_path / "t.sqlite3")], cwd=ROOT, env=env, capture_output=True, text=True,
+        timeout=60,
+    )
+    assert refused.returncode == 2 and "set a token" in refused.stderr
+    assert not (tmp_path / "t.sqlite3").exists()
