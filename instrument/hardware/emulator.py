@@ -262,6 +262,13 @@ class ControllerEmulator:
                     self._armed.remove(fault)
                     self._fire(fault[0])
 
+    def _fill_dead(self, n: int) -> None:
+        """Time goes on without the loop: ``n`` samples of zeros (time stamps kept)."""
+        index = self._produced + np.arange(n)
+        self._ring[:, index % self._cap] = 0.0
+        self._ring[0, index % self._cap] = index / self._rate
+        self._produced += n
+
     def _fire(self, name: str) -> None:
         log.warning("injecting fault %r", name)
         conn = self._controller
@@ -504,7 +511,12 @@ class ControllerEmulator:
                 base += (due - limit) / (self._rate * self._speed)
                 due = limit
             if due > 0:
-                self._advance(due)
+                try:
+                    self._advance(due)
+                except Exception as exc:  # noqa: BLE001 - the box reports it and stays up
+                    log.exception("device loop failed")
+                    self._set_trip(f"device fault in the real-time loop: {exc}", self._produced)
+                    self._fill_dead(due)
                 event, self._new_data = self._new_data, asyncio.Event()
                 assert event is not None
                 event.set()
