@@ -210,3 +210,17 @@ def test_fuzz_hostile_lines_over_tcp_never_break_the_emulator(emulator, lines):
     assert ask(link, "*IDN?").ok
     assert ask(link, "EMU:VOLT?").numbers(2) == (0.0, 0.0)  # nothing hostile drove the jaws
     link.close()
+
+
+def test_drive_state_is_queryable_and_reset_restores_the_defaults(emulator):
+    link = _link(emulator)
+    assert ask(link, "REG:GAIN 4e-5,1e-7,0,50").ok
+    t0 = ask(link, "DRIV:REG -4e-4,1e-5,10,0.5").numbers(1)[0]
+    state = ask(link, "DRIV?")
+    assert state.fields[0] == "regulate"
+    assert state.fields[1:] == ("-0.0004", "1e-05", "10.0", "0.5", repr(t0))
+    assert ask(link, "*RST").ok
+    assert ask(link, "DRIV?").fields[0] == "off"
+    assert ask(link, "REG:GAIN?").numbers(4) == (2e-5, 0.0, 0.0, 100.0)
+    assert ask(link, "EMU:VOLT?").numbers(2) == (0.0, 0.0)
+    link.close()
