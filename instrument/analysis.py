@@ -20,7 +20,8 @@ Signatures (stable)::
   periods in steady state. Lock-in phasors of theta2, theta4 and tau2 with their joint
   covariance; the ratios W21 = theta4/tau2 and H = theta4/theta2 with theirs; the paper's
   blocks C-E (M = |theta4| / eps, eps the lock-in amplitude of tau2, inverted for c at
-  ``k_static``) and the phase inversion of H (branch picked with the amplitude estimate).
+  ``k_static``) and the phase inversion of H (branch picked with the amplitude estimate);
+  both are skipped (None, branch "none") if ``k_static`` is not a positive stiffness.
   ``noise``: how the phasor covariance is estimated, "white" (residual variance; exact for
   open-loop sensor noise) or "local" (the residual spectrum around omega: coloured noise, as in
   closed loop); None picks "white" in torque mode and "local" in reference mode.
@@ -218,9 +219,8 @@ def analyse_frequency(
     _check_block(block, "analyse_frequency")
     if mode not in ("torque", "reference"):
         raise ValueError(f"mode must be 'torque' or 'reference', got {mode!r}")
-    if not (isinstance(k_static, int | float | np.floating) and math.isfinite(k_static)
-            and k_static > 0):
-        raise ValueError(f"k_static must be a finite positive stiffness [N/m], got {k_static!r}")
+    if not isinstance(k_static, int | float | np.floating):
+        raise ValueError(f"k_static must be a number [N/m], got {k_static!r}")
     if noise is None:
         noise = "white" if mode == "torque" else "local"
     phasors, cov = demodulate_many(
@@ -233,14 +233,18 @@ def analyse_frequency(
     w, w_cov = ratio(x4.phasor, xt.phasor, cov[np.ix_(idx_w, idx_w)])
     eps = xt.amplitude  # torque amplitude (exactly eps in torque mode)
     w_ratio, h_ratio = _to_ratio(w, w_cov), _to_ratio(h, h_cov)
-    # Blocks C-D: M(omega) = |theta4| / eps = |W21| (Eq. 49); block E at k_static.
-    amp = damping_from_magnitude(params, op, k_static, omega, w_ratio.magnitude)
     hint_std = None
-    if amp.value is not None:
-        slope = _magnitude_slope(params, op, k_static, omega, amp.value)
-        hint_std = w_ratio.magnitude_std / abs(slope) if slope != 0 else math.inf
-    ph = damping_from_phase(params, op, k_static, omega, h_ratio.phase, quantity="h",
-                            hint=amp.value, hint_std=hint_std)
+    if math.isfinite(k_static) and k_static > 0 and math.isfinite(w_ratio.magnitude):
+        # Blocks C-D: M(omega) = |theta4| / eps = |W21| (Eq. 49); block E at k_static.
+        amp = damping_from_magnitude(params, op, k_static, omega, w_ratio.magnitude)
+        if amp.value is not None:
+            slope = _magnitude_slope(params, op, k_static, omega, amp.value)
+            hint_std = w_ratio.magnitude_std / abs(slope) if slope != 0 else math.inf
+        ph = damping_from_phase(params, op, k_static, omega, h_ratio.phase, quantity="h",
+                                hint=amp.value, hint_std=hint_std)
+    else:  # no usable static k: the inversions need one, the direct estimator does not
+        why = f"no inversion: the static k ({k_static!r} N/m) is not a positive stiffness"
+        amp = ph = DampingInversion(None, (), (), "none", False, (), why)
     result = FrequencyResult(
         omega=float(omega),
         theta4_over_tau2=w_ratio,
@@ -302,19 +306,26 @@ def analyse_measurement(
         c_dir = Estimate(fit.c, fit.c_std, C_UNIT, "direct",
                          _join(_c_note(fit.k, fit.c, fit.c_std, omega), misfit))
         estimates += [k_dir, c_dir]
-        if math.isfinite(fit.k_std) and fit.k_std < k_estimate.std:
+        static_ok = math.isfinite(k_estimate.value) and k_estimate.value > 0
+        if not static_ok or (math.isfinite(fit.k_std) and fit.k_std < k_estimate.std):
+            why = "more precise than" if static_ok else "taken instead of"
             best_k = Estimate(fit.k, fit.k_std, K_UNIT, "direct",
-                              _join(k_dir.note, "more precise than the static estimate "
+                              _join(k_dir.note, f"{why} the static estimate "
                                     f"({k_estimate.value:.4g} +- {k_estimate.std:.2g} N/m)"))
         c_best = c_dir
     hint = fit.c if fit is not None and fit.c > 0 else None
     k_std = k_estimate.std if math.isfinite(k_estimate.std) else 0.0
+    k_ok = math.isfinite(k_estimate.value) and k_estimate.value > 0
     for observable, quantity, values, stds in (
         ("magnitude", "w21", [fd.result.theta4_over_tau2.magnitude for fd in per],
          [fd.result.theta4_over_tau2.magnitude_std for fd in per]),
         ("phase", "h", [fd.result.theta4_over_theta2.phase for fd in per],
          [fd.result.theta4_over_theta2.phase_std for fd in per]),
     ):
+        if not k_ok:
+            estimates.append(Estimate(math.nan, math.inf, C_UNIT, _method(observable),
+                                      "needs a positive static k"))
+            continue
         try:
             jf = joint_damping(params, op, k_estimate.value, omega, values, stds,
                                observable=observable, quantity=quantity, k_std=k_std, hint=hint)

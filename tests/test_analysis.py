@@ -187,7 +187,7 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="mode"):
         analyse_frequency(G, op, blocks[0], 20.0, "voltage", 1e-2)
     with pytest.raises(ValueError, match="k_static"):
-        analyse_frequency(G, op, blocks[0], 20.0, "torque", -1.0)
+        analyse_frequency(G, op, blocks[0], 20.0, "torque", "0.01")
     empty = SampleBlock.concatenate([])
     with pytest.raises(ValueError, match="empty"):
         analyse_grip(G, empty)
@@ -222,3 +222,20 @@ def test_ratio_propagation():
     assert np.allclose(emp, zc, rtol=0.1, atol=0.05 * np.max(zc))
     with pytest.raises(ValueError, match="zero"):
         ratio(num, 0j, cov)
+
+
+def test_without_a_usable_static_k_the_direct_estimate_still_works():
+    rng = np.random.default_rng(3)
+    op, _, static, blocks = synthetic(1e-2, 1e-3, [10.0, 20.0], 0.0, rng, periods=3)
+    _, op2, grip = analyse_grip(G, static)
+    per = [analyse_frequency(G, op2, b, w, "torque", -1.0)
+           for b, w in zip(blocks, [10.0, 20.0], strict=True)]
+    for fd in per:
+        assert fd.result.damping_from_amplitude is None and fd.result.phase_branch == "none"
+    bad_k = Estimate(-1.0, 1e-12, "N/m", "static")
+    res = analyse_measurement(G, bad_k, op2, per, grip=grip)
+    assert abs(res.stiffness.value / 1e-2 - 1) < 1e-9 and res.stiffness.method == "direct"
+    assert "instead of the static" in res.stiffness.note
+    assert abs(res.damping.value / 1e-3 - 1) < 1e-9
+    amp = next(e for e in res.estimates if e.method == "amplitude")
+    assert math.isnan(amp.value) and math.isinf(amp.std) and "static k" in amp.note
