@@ -16,17 +16,14 @@ import math
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 
 import numpy as np
 import viser
 
 from instrument.events import (
-    Estimate,
     Frames,
     FrequencyEstimate,
-    FrequencyResult,
-    MeasurementResult,
     ResultReady,
     Status,
     StiffnessEstimate,
@@ -79,25 +76,45 @@ def _digits(value: float, std: float) -> int:
     return int(np.clip(math.ceil(math.log10(abs(value) / std)) + 2, 2, 8))
 
 
-def _fmt(e: Estimate | None, with_method: bool = True) -> str:
-    if e is None or e.value is None:
+def _fmt(e: Mapping | None, with_method: bool = True) -> str:
+    """``value ± std unit (method)`` of an estimate (as a dict), digits set by the std."""
+    if not e or e.get("value") is None:
         return "—"
-    text = f"{e.value:#.{_digits(e.value, e.std)}g} ± {e.std:.2g} {e.unit.replace('*', '·')}"
-    return f"{text} ({e.method})" if with_method else text
+    value, std = float(e["value"]), float(e.get("std") or 0.0)
+    text = f"{value:#.{_digits(value, std)}g} ± {std:.2g} {str(e.get('unit', '')).replace('*', '·')}"
+    return f"{text} ({e.get('method', '')})" if with_method else text
 
 
-def _estimate_md(r: FrequencyResult, converged: bool) -> str:
-    a, b = r.theta4_over_theta2, r.theta4_over_tau2
+def _estimate_md(r: Mapping, converged: bool) -> str:
+    """Markdown of one frequency's result (a dict of :class:`FrequencyResult`)."""
+    a, b = r.get("theta4_over_theta2") or {}, r.get("theta4_over_tau2") or {}
     state = "converged" if converged else "converging…"
+
+    def num(x, spec):
+        return "—" if x is None else format(x, spec)
+
     lines = [
-        f"**ω = {r.omega:g} rad/s** ({state})",
+        f"**ω = {r['omega']:g} rad/s** ({state})",
         "",
-        f"|θ4/θ2| = {a.magnitude:.4g}, ∠ = {a.phase:.4f} rad",
+        f"|θ4/θ2| = {num(a.get('magnitude'), '.4g')}, ∠ = {num(a.get('phase'), '.4f')} rad",
         "",
-        f"|θ4/τ2| = {b.magnitude:.4g} rad/(N·m), ∠ = {b.phase:.4f} rad",
+        f"|θ4/τ2| = {num(b.get('magnitude'), '.4g')} rad/(N·m), "
+        f"∠ = {num(b.get('phase'), '.4f')} rad",
     ]
-    if r.amplitude_theta4:
-        lines += ["", f"θ4 amplitude = {r.amplitude_theta4 * 1e6:.3g} µrad"]
+    if r.get("amplitude_theta4"):
+        lines += ["", f"θ4 amplitude = {r['amplitude_theta4'] * 1e6:.3g} µrad"]
+    return "\n".join(lines)
+
+
+def _result_md(r: Mapping, final: bool) -> str:
+    """Markdown of a result (a dict of :class:`MeasurementResult`): best k and c, then the rest."""
+    best = [e for e in (r.get("stiffness"), r.get("damping")) if e]
+    lines = [("**Final**" if final else "*Partial*"), "", f"k = {_fmt(r.get('stiffness'))}", "",
+             f"c = {_fmt(r.get('damping'))}"]
+    for e in r.get("estimates") or []:
+        if not any(e.get("method") == b.get("method") and e.get("unit") == b.get("unit")
+                   for b in best):
+            lines += ["", f"{e.get('method')}: {_fmt(e, with_method=False)}"]
     return "\n".join(lines)
 
 
@@ -116,6 +133,8 @@ class Viewer:
         ``traces(session_id) -> {"t", "theta2", "theta4", "tau2", ...}`` arrays, for replay.
     sessions : callable, optional
         ``sessions() -> [session_id, ...]``: the stored sessions that can be replayed.
+    results : callable, optional
+        ``results(session_id) -> dict | None``: a stored session's result, shown in replay.
     clock : callable
         Monotonic wall clock [s], for the replay's timing.
 
@@ -136,6 +155,7 @@ class Viewer:
         fps: float = 30.0,
         traces: Callable[[str], Mapping[str, Sequence[float]]] | None = None,
         sessions: Callable[[], Sequence[str]] | None = None,
+        results: Callable[[str], Mapping | None] | None = None,
         clock: Callable[[], float] = time.monotonic,
     ):
         if not 1 <= fps <= 120:
@@ -144,6 +164,7 @@ class Viewer:
         self.fps = float(fps)
         self._traces = traces
         self._sessions = sessions
+        self._results = results
         self._clock = clock
         self._lock = threading.Lock()
         self._state = _State()
@@ -377,25 +398,17 @@ class Viewer:
             w["status"].content = text + (f"  \n{event.message}" if event.message else "")
             w["progress"].value = float(np.clip(event.progress * 100, 0, 100))
         elif isinstance(event, FrequencyEstimate):
-            w["estimate"].content = _estimate_md(event.result, event.converged)
+            w["estimate"].content = _estimate_md(asdict(event.result), event.converged)
         elif isinstance(event, StiffnessEstimate):
-            w["result"].content = f"k = {_fmt(event.stiffness)}"
+            w["result"].content = f"k = {_fmt(asdict(event.stiffness))}"
             op = event.operating_point
             if w["auto"].value and "theta2" in op and "theta4" in op:
                 strain = pose(op["theta2"], op["theta4"], self.gripper).strain
                 self.magnification = auto_magnification(strain)
         elif isinstance(event, ResultReady):
-            self._show_result(event.result, event.final)
+            self._gui["result"].content = _result_md(event.result.to_dict(), event.final)
             if event.final:
                 self.refresh_sessions()
-
-    def _show_result(self, r: MeasurementResult, final: bool) -> None:
-        lines = [("**Final**" if final else "*Partial*"), "", f"k = {_fmt(r.stiffness)}", "",
-                 f"c = {_fmt(r.damping)}"]
-        others = [e for e in r.estimates if e is not r.stiffness and e is not r.damping]
-        for e in others:
-            lines += ["", f"{e.method}: {_fmt(e, with_method=False)}"]
-        self._gui["result"].content = "\n".join(lines)
 
     # -- replay --------------------------------------------------------------------------
     def refresh_sessions(self) -> list[str]:
@@ -429,6 +442,11 @@ class Viewer:
         stop = self._replay_stop = threading.Event()
         self._gui["replay"].content = f"Playing {session_id} at ×{speed:g}…"
         self._gui["status"].content = f"**Replay** of session {session_id}"
+        result = self._results(session_id) if self._results is not None else None
+        self._gui["result"].content = _result_md(result, True) if result else "—"
+        per_frequency = (result or {}).get("per_frequency") or []
+        self._gui["estimate"].content = "\n\n".join(
+            _estimate_md(r, True) for r in per_frequency) or "—"
 
         def run() -> None:
             start = self._clock()
@@ -501,9 +519,13 @@ def start_viewer(settings, store, manager) -> Viewer | None:
         rows, _ = store.list_sessions(limit=100)
         return [r["id"] for r in rows if r["status"] in FINISHED and r.get("samples", 0) > 0]
 
+    def result(session_id: str) -> Mapping | None:
+        row = store.get_session(session_id)
+        return None if row is None else row.get("result")
+
     try:
         viewer = Viewer(host=settings.host, port=settings.viewer_port, traces=store.read_traces,
-                        sessions=finished)
+                        sessions=finished, results=result)
     except (OSError, RuntimeError) as exc:
         log.error("the 3D view could not start on %s:%s: %s", settings.host,
                   settings.viewer_port, exc)

@@ -161,7 +161,11 @@ def test_replay_plays_the_stored_motion_to_its_end():
         with lock:
             return 0.25 * next(ticks)
 
-    v = Viewer(port=0, traces=lambda sid: traces, sessions=lambda: ["abc"], clock=clock)
+    stored = MeasurementResult(
+        Estimate(0.0123, 1e-6, "N/m", "static"), Estimate(4.5e-4, 1e-7, "N*s/m", "direct"), {},
+        [FrequencyResult(7.0, Ratio(1e5, 0.3), Ratio(0.0812, 0.25))]).to_dict()
+    v = Viewer(port=0, traces=lambda sid: traces, sessions=lambda: ["abc"],
+               results=lambda sid: stored if sid == "abc" else None, clock=clock)
     try:
         assert v.refresh_sessions() == ["abc"]
         assert v._gui["session"].options == ("abc",)
@@ -170,6 +174,9 @@ def test_replay_plays_the_stored_motion_to_its_end():
         p = pose(traces["theta2"][-1], traces["theta4"][-1], G, v.magnification)
         assert np.allclose(v.nodes["jaw2"].position, lift((p.a + p.b) / 2))
         assert "finished" in v._gui["replay"].content
+        assert "Replay" in v._gui["status"].content
+        assert "0.012300" in v._gui["result"].content and "N·s/m" in v._gui["result"].content
+        assert "ω = 7 rad/s" in v._gui["estimate"].content and "0.0812" in v._gui["estimate"].content
         with pytest.raises(ValueError):
             v.replay("abc", speed=0.0)
     finally:

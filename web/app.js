@@ -14,6 +14,7 @@
   const ACTIVE = new Set(["queued", "running"]);
   const TIME_REDRAW_MS = 80; // the trace plots redraw at most this often
   const MODEL_POINTS = 60; // ω samples of the model curve
+  const HISTORY_POLL_MS = 10000; // the list of sessions reloads this often
 
   // ---------------------------------------------------------------- the API
   function withToken(url) {
@@ -361,6 +362,7 @@
     renderConfig(session);
     renderExports(id);
     if (session.result) renderResult(session.result);
+    $("converge-note").hidden = ACTIVE.has(session.status);
     if (ACTIVE.has(session.status)) connect(id);
     else await loadStored(id);
   }
@@ -422,6 +424,7 @@
         break;
       }
       case "frame":
+        if (msg.trip) setMessage(`Interlock tripped: ${msg.trip}`, "error");
         traces.push(msg);
         if (msg.t.length) state.lastT = msg.t[msg.t.length - 1];
         state.dirty.time = true;
@@ -574,6 +577,8 @@
     loadDevice();
     loadViewer();
     refreshHistory();
+    // Sessions started elsewhere (another tab, a script) appear without a reload.
+    setInterval(() => { if (document.visibilityState === "visible") refreshHistory(); }, HISTORY_POLL_MS);
     requestAnimationFrame(tick);
   }
 
