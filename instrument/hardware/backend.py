@@ -241,8 +241,14 @@ class HardwareGripper:
             if self._io.acquire(blocking=False):
                 try:
                     if self._link is not None:
-                        self._transaction("ABOR", retry=False)
-                        return
+                        with self._send_lock:
+                            self._link.send("ABOR")
+                            self._inflight.append("ABOR")
+                        if self._own_reply(min(self._timeout, 1.0)).ok:
+                            return
+                except Exception:
+                    self._drop_link()  # its state is unknown now
+                    raise
                 finally:
                     self._io.release()
             else:

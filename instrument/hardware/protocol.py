@@ -106,6 +106,7 @@ _NUMBER_RE = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d{1,3})?")
 _INT_RE = re.compile(r"\+?\d{1,16}")
 _NAME_RE = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,31}")
 _BASE64_RE = re.compile(r"[A-Za-z0-9+/]*={0,2}")
+_NOT_PRINTABLE = re.compile(rb"[^\x20-\x7e]")
 
 
 @dataclass(frozen=True)
@@ -254,32 +255,30 @@ def _ascii(line: bytes | str, limit: int) -> str:
         line = line[:-1]
     if line.endswith(b"\r"):
         line = line[:-1]
-    bad = next((b for b in line if not 0x20 <= b <= 0x7E), None)
+    bad = _NOT_PRINTABLE.search(line)
     if bad is not None:
-        raise ProtocolError(-101, f"invalid character 0x{bad:02x} in line")
+        raise ProtocolError(-101, f"invalid character 0x{bad.group()[0]:02x} in line")
     return line.decode("ascii")
 
 
 def _split_fields(text: str) -> list[str]:
     """Split on commas outside double-quoted strings ("" escapes a quote)."""
-    fields, current, quoted, i = [], [], False, 0
-    while i < len(text):
-        ch = text[i]
-        if ch == '"':
-            if quoted and i + 1 < len(text) and text[i + 1] == '"':
-                current.append('""')
-                i += 2
-                continue
-            quoted = not quoted
-            current.append(ch)
-        elif ch == "," and not quoted:
-            fields.append("".join(current).strip())
-            current = []
-        else:
-            current.append(ch)
-        i += 1
-    if quoted:
+    if '"' not in text:
+        return [f.strip() for f in text.split(",")]
+    parts = text.split('"')  # odd-numbered parts are inside quotes ("" gives an empty even one)
+    if len(parts) % 2 == 0:
         raise ProtocolError(-102, "unterminated string")
+    fields: list[str] = []
+    current: list[str] = []
+    for i, part in enumerate(parts):
+        if i % 2:
+            current.append('"' + part + '"')
+            continue
+        pieces = part.split(",")
+        current.append(pieces[0])
+        for piece in pieces[1:]:
+            fields.append("".join(current).strip())
+            current = [piece]
     fields.append("".join(current).strip())
     return fields
 
