@@ -75,8 +75,8 @@ def baseline(seconds: float, sample: KelvinVoigt):
             prev = x[2]
         v = math.sqrt(-tau / kt)
         u = np.array([-kt * v * v, 0.0])
-        sol = solve_ivp(lambda _t, y: rhs(_t, y, u, p), (t, t + h), x, method="LSODA",
-                        rtol=1e-10, atol=1e-16)
+        sol = solve_ivp(rhs, (t, t + h), x, method="LSODA", args=(u, p), rtol=1e-10,
+                        atol=1e-16)
         x = sol.y[:, -1]
     return time.perf_counter() - t0, th2, th4
 

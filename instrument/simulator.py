@@ -40,6 +40,7 @@ __all__ = ["SimulatedGripper", "DAC_BITS", "JACOBIAN_REFRESH_RAD"]
 DAC_BITS = 20  # resolution of the high-voltage drivers' DACs over [0, max_voltage]
 JACOBIAN_REFRESH_RAD = 2e-5  # re-linearize when a jaw moved this much [rad]
 JACOBIAN_REFRESH_STEPS = 4096  # ... or after this many steps
+DEFAULT_NOISE = NoiseConfig()  # 1e-6 rad per sample
 TAYLOR_ORDER = 12  # of exp and phi1 after scaling to norm <= 1/2
 
 MODE_OFF, MODE_TORQUE, MODE_REGULATE = 0, 1, 2
@@ -269,7 +270,7 @@ class SimulatedGripper:
         *,
         params: Gripper = DEFAULT_GRIPPER,
         rate_hz: float = 10_000.0,
-        noise: NoiseConfig | None = NoiseConfig(),
+        noise: NoiseConfig | None = DEFAULT_NOISE,
         rng: np.random.Generator | None = None,
         pace: Literal["fast", "realtime"] = "fast",
         clock: Callable[[], float] = time.monotonic,

@@ -7,7 +7,7 @@ import pytest
 
 from instrument.controller import advise_gains, loop_margins, pid_step
 from instrument.equilibrium import equilibrium_for_torque
-from instrument.gripper import Drive, RegulatorSettings
+from instrument.gripper import Drive
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
 from instrument.simulator import SimulatedGripper
 

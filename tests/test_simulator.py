@@ -67,7 +67,7 @@ def test_matches_a_tight_solve_ivp_integration_under_a_torque_sine():
     for i in range(300):
         worst = max(worst, abs(x[0] - block.theta2[i]), abs(x[2] - block.theta4[i]))
         u = np.array([block.tau2[i], 0.0])
-        x = solve_ivp(lambda t, y: rhs(t, y, u, p), (0, 1e-4), x, method="LSODA", rtol=1e-11,
+        x = solve_ivp(rhs, (0, 1e-4), x, method="LSODA", args=(u, p), rtol=1e-11,
                       atol=1e-17).y[:, -1]
     assert worst < 1e-9
 
@@ -140,10 +140,10 @@ def test_regulator_reaches_and_holds_theta4():
     assert np.max(np.abs(tail.theta4 + 3e-4)) < 1e-9
 
 
-def _tripped(limits, drive, regulator=RegulatorSettings(), seconds=5.0, sample=SAMPLE):
+def _tripped(limits, drive, regulator=None, seconds=5.0, sample=SAMPLE):
     params = dataclasses.replace(DEFAULT_GRIPPER, limits=limits)
     sim = SimulatedGripper(sample, params=params, noise=None)
-    sim.configure(regulator)
+    sim.configure(regulator or RegulatorSettings())
     sim.drive(drive)
     block = sim.read(int(seconds * 10_000))
     return sim, block
