@@ -60,5 +60,8 @@ def run(args: argparse.Namespace) -> int:
         shown = f"[{shown}]"
     print(f"MEMS tweezers: open http://{shown}:{settings.port}/  (API docs: /docs; "
           f"store: {settings.database})", flush=True)
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level)
+    # Frames are already decimated JSON; compressing them per message costs the event loop
+    # more than it saves on a lab network (measured with bench/server.py: half the CPU).
+    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
+                ws_per_message_deflate=False)
     return 0
