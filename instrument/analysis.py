@@ -48,6 +48,7 @@ from .equilibrium import OperatingPoint, operating_point_from_angles
 from .estimators import (
     DirectFit,
     complex_matrix,
+    creep_corrected_stiffness,
     direct_estimate,
     joint_damping,
     static_stiffness,
@@ -55,6 +56,7 @@ from .estimators import (
 from .events import Estimate, FrequencyResult, MeasurementResult, Ratio
 from .gripper import SampleBlock
 from .inversion import DampingInversion, damping_from_magnitude, damping_from_phase, response
+from .linearization import geometry_terms
 from .params import Gripper
 
 __all__ = [
@@ -65,6 +67,7 @@ __all__ = [
     "analyse_measurement",
     "ratio",
     "batch_mean_cov",
+    "batch_trend",
     "K_UNIT",
     "C_UNIT",
 ]
@@ -72,6 +75,7 @@ __all__ = [
 K_UNIT = "N/m"
 C_UNIT = "N*s/m"
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
+CREEP_SIGMA = 4.0  # a static-block drift of du/dt beyond this many std counts as creep
 
 
 @dataclass(frozen=True)
@@ -86,6 +90,9 @@ class GripData:
     cov: np.ndarray
     n: int
     batches: int
+    rates: tuple[float, float] = (0.0, 0.0)  # d theta2/dt, d theta4/dt [rad/s], linear trend
+    rate_cov: np.ndarray | None = None  # 2x2 covariance of the rates [rad^2/s^2]
+    creep_sigma: float = 0.0  # |du/dt| over its std: > CREEP_SIGMA means the grip still creeps
 
     @property
     def angle_cov(self) -> np.ndarray:
@@ -122,6 +129,39 @@ class FrequencyData:
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+def batch_trend(t, data: np.ndarray, batches: int = 32):
+    """Means, linear-trend slopes and their covariances by batch means.
+
+    ``data`` has shape (m, n), ``t`` shape (n,). The block is cut into ``batches`` contiguous
+    batches (the oldest samples that do not fill one are dropped); a straight line is fitted to
+    the batch means, and the scatter of the batch means about it (``batches - 2`` degrees of
+    freedom) gives the covariances: honest when the samples are correlated over less than a
+    batch, and not inflated by a slow drift.
+
+    Returns
+    -------
+    mean, slope : numpy.ndarray, shape (m,)
+        The means (at the batches' mean time) and the slopes [unit/s].
+    mean_cov, slope_cov : numpy.ndarray, shape (m, m)
+    """
+    data = np.atleast_2d(np.asarray(data, dtype=float))
+    t = np.asarray(t, dtype=float)
+    n = data.shape[1]
+    if batches < 3 or n < 2 * batches:
+        raise ValueError(f"need at least {2 * batches} samples for {batches} batches, got {n}")
+    size = n // batches
+    start = n - size * batches
+    means = data[:, start:].reshape(data.shape[0], batches, size).mean(axis=2)
+    tb = t[start:].reshape(batches, size).mean(axis=1)
+    dtb = tb - tb.mean()
+    sxx = float(dtb @ dtb)
+    mean = means.mean(axis=1)
+    slope = means @ dtb / sxx
+    resid = means - mean[:, None] - slope[:, None] * dtb[None, :]
+    scatter = np.atleast_2d(resid @ resid.T) / (batches - 2)
+    return mean, slope, scatter / batches, scatter / sxx
 
 
 def batch_mean_cov(data: np.ndarray, batches: int = 32) -> np.ndarray:
@@ -178,13 +218,24 @@ def analyse_grip(params: Gripper, block: SampleBlock, *, batches: int = 32):
     """
     _check_block(block, "analyse_grip")
     data = np.vstack([block.theta2, block.theta4, block.tau2])
-    mean = data.mean(axis=1)  # block A: averaging filter
-    cov = batch_mean_cov(data, batches)
+    # Block A: averaging filter, with a linear trend to see whether the grip still creeps.
+    mean, slope, cov, slope_cov = batch_trend(block.t, data, batches)
     op = operating_point_from_angles(params, mean[0], mean[1], mean[2])
     st = static_stiffness(params, mean[0], mean[1], cov[:2, :2])  # block B, Eq. 18
+    gt = geometry_terms(params, mean[0], mean[1])
+    du = np.array([float(gt.U2), float(gt.U4)])  # Eqs. 33-34: du/dt = U2 w2 + U4 w4
+    udot = float(du @ slope[:2])
+    udot_std = math.sqrt(max(float(du @ slope_cov[:2, :2] @ du), 0.0))
+    duration = float(block.t[-1] - block.t[0]) if len(block) > 1 else 0.0
+    floor = 1e-9 * abs(op.u) / duration if duration > 0 else math.inf  # round-off level
+    creep = abs(udot) / max(udot_std, floor)
     note = _k_note(params, st.k, st.std)
+    if creep > CREEP_SIGMA:
+        note = _join(note, f"the grip still creeps (du/dt = {udot:.3g} m/s, {creep:.0f} std): "
+                     "Eq. 18 is biased; the final result corrects it with the measured c")
     estimate = Estimate(st.k, st.std, K_UNIT, "static", note)
-    grip = GripData((float(mean[0]), float(mean[1]), float(mean[2])), cov, data.shape[1], batches)
+    grip = GripData((float(mean[0]), float(mean[1]), float(mean[2])), cov, data.shape[1], batches,
+                    (float(slope[0]), float(slope[1])), slope_cov[:2, :2].copy(), float(creep))
     return estimate, op, grip
 
 
@@ -289,12 +340,14 @@ def analyse_measurement(
     ``grip`` (from :func:`analyse_grip`) propagates the grip point's uncertainty into the
     direct fit; without it the grip angles are taken as exact.
     """
-    estimates = [k_estimate]
     per = list(per_frequency)
     if not per:
-        return MeasurementResult(k_estimate, None, op.to_dict(), [], estimates)
+        return MeasurementResult(k_estimate, None, op.to_dict(), [], [k_estimate])
     omega = np.array([fd.omega for fd in per])
     fit = _direct(params, op, per, grip)
+    if fit is not None and grip is not None and grip.creep_sigma > CREEP_SIGMA:
+        k_estimate = _creep_corrected(params, grip, fit, k_estimate)
+    estimates = [k_estimate]
     best_k = k_estimate
     c_best = None
     if fit is not None:
@@ -337,6 +390,24 @@ def analyse_measurement(
     if c_best is None:
         c_best = next((e for e in estimates if e.method == "amplitude"), None)
     return MeasurementResult(best_k, c_best, op.to_dict(), [fd.result for fd in per], estimates)
+
+
+def _creep_corrected(params: Gripper, grip: GripData, fit: DirectFit, k_estimate: Estimate
+                     ) -> Estimate:
+    """The static k of a creeping grip, corrected with the direct c (Eqs. 13, 15)."""
+    cov = np.zeros((5, 5))
+    cov[:2, :2] = grip.angle_cov
+    cov[2:4, 2:4] = grip.rate_cov
+    cov[4, 4] = fit.c_std**2
+    try:
+        st = creep_corrected_stiffness(params, grip.mean[0], grip.mean[1], grip.rates[0],
+                                       grip.rates[1], fit.c, cov)
+    except ValueError:
+        return k_estimate
+    note = _join(_k_note(params, st.k, st.std),
+                 f"corrected for the creep of the grip with c = {fit.c:.3g} N s/m "
+                 f"(Eq. 18 alone gave {k_estimate.value:.4g} N/m)")
+    return Estimate(st.k, st.std, K_UNIT, "static", note)
 
 
 def _method(observable: str) -> str:

@@ -2,6 +2,8 @@
 
 - :func:`static_stiffness` (block B of the paper): k from the mean grip angles by Eq. 18,
   its std propagated from the angles' covariance through a numerical gradient.
+- :func:`creep_corrected_stiffness`: the same balance for a grip that still creeps (a slow
+  sample: c / k of tens of seconds), with the measured angular rates and a known c.
 - :func:`direct_estimate`: the direct estimator. The second linearized equation (Eq. 38)
 
   .. math:: (b_{41} s + b_{40}) + (a_{42} s^2 + a_{41} s + a_{40})\\,H(s) = 0
@@ -27,12 +29,13 @@ import numpy as np
 
 from .equilibrium import OperatingPoint, operating_point_from_angles, stiffness_from_angles
 from .inversion import C_BRACKET, Observable, Quantity, response
-from .linearization import coefficients
+from .linearization import coefficients, geometry_terms
 from .params import Gripper, KelvinVoigt
 
 __all__ = [
     "StaticStiffness",
     "static_stiffness",
+    "creep_corrected_stiffness",
     "DirectTerms",
     "direct_terms",
     "DirectFit",
@@ -105,6 +108,52 @@ def static_stiffness(params: Gripper, theta2: float, theta4: float,
             raise ValueError("cov must be the 2x2 covariance of (theta2, theta4)")
         std = math.sqrt(max(float(g @ cov @ g), 0.0))
     return StaticStiffness(k, std, (grad[0], grad[1]))
+
+
+def creep_corrected_stiffness(params: Gripper, theta2: float, theta4: float, rate2: float,
+                              rate4: float, c: float, cov: np.ndarray | None = None
+                              ) -> StaticStiffness:
+    r"""k from the jaw-4 balance of a grip that is still creeping (Eqs. 13, 15, quasi-static).
+
+    With tau4 = 0 and the jaw's inertia negligible at the creep's time scale, Eq. 15 gives
+    F l sin(theta4~ - theta3) = c4 dtheta4/dt + k4 theta4 with F = k u + c du/dt, so
+
+    .. math::  k = \frac{(c_4 \dot\theta_4 + k_4 \theta_4) / (l \sin(\tilde\theta_4 -
+               \theta_3)) - c\,\dot u}{u}, \qquad
+               \dot u = \frac{\partial u}{\partial\theta_2}\dot\theta_2
+               + \frac{\partial u}{\partial\theta_4}\dot\theta_4
+
+    which is Eq. 18 when the rates vanish. ``cov`` is the 5x5 covariance of
+    (theta2, theta4, rate2, rate4, c); the std follows from a numerical gradient.
+    """
+    x0 = np.array([theta2, theta4, rate2, rate4, c], dtype=float)
+    if not np.all(np.isfinite(x0)):
+        raise ValueError("angles, rates and c must be finite")
+
+    def k_of(x: np.ndarray) -> float:
+        gt = geometry_terms(params, x[0], x[1])
+        udot = gt.U2 * x[2] + gt.U4 * x[3]  # Eqs. 13, 33-34
+        force = (params.hinge_damping * x[3] + params.hinge_stiffness * x[1]) / (
+            gt.l * gt.s4)  # Eq. 15 with tau4 = 0 and I4 theta4'' neglected
+        return float((force - x[4] * udot) / gt.u0)
+
+    k = k_of(x0)
+    if not math.isfinite(k):
+        raise ValueError("k is undefined at these angles: the sample is not deformed")
+    grad = np.zeros(5)
+    for i in range(5):
+        h = 1e-6 * abs(x0[i]) + (1e-12 if i < 2 else 1e-15)
+        xp, xm = x0.copy(), x0.copy()
+        xp[i] += h
+        xm[i] -= h
+        grad[i] = (k_of(xp) - k_of(xm)) / (2 * h)
+    std = 0.0
+    if cov is not None:
+        cov = np.asarray(cov, dtype=float)
+        if cov.shape != (5, 5):
+            raise ValueError("cov must be the 5x5 covariance of (theta2, theta4, rate2, rate4, c)")
+        std = math.sqrt(max(float(grad @ cov @ grad), 0.0))
+    return StaticStiffness(k, std, (float(grad[0]), float(grad[1])))
 
 
 # --------------------------------------------------------------------------- direct
@@ -384,7 +433,7 @@ def joint_damping(
         raise ValueError("omega, values and stds must have the same non-zero length")
     if not (np.all(np.isfinite(values)) and np.all(np.isfinite(omega)) and k > 0):
         raise ValueError("omega and values must be finite and k > 0")
-    floor = 1e-12 * np.maximum(np.abs(values), 1e-300) if observable == "magnitude" else 1e-15
+    floor = 1e-12 * np.maximum(np.abs(values), 1e-300) if observable == "magnitude" else 1e-12
     sigma = np.maximum(np.nan_to_num(stds, nan=np.inf), floor)
     lo, hi = math.log10(bracket[0]), math.log10(bracket[1])
     grid = np.linspace(lo, hi, int(40 * (hi - lo)) + 1)

@@ -12,6 +12,7 @@ from instrument.analysis import (
     analyse_grip,
     analyse_measurement,
     batch_mean_cov,
+    batch_trend,
     ratio,
 )
 from instrument.equilibrium import equilibrium_for_torque
@@ -239,3 +240,55 @@ def test_without_a_usable_static_k_the_direct_estimate_still_works():
     assert abs(res.damping.value / 1e-3 - 1) < 1e-9
     amp = next(e for e in res.estimates if e.method == "amplitude")
     assert math.isnan(amp.value) and math.isinf(amp.std) and "static k" in amp.note
+
+
+def test_creeping_grip_is_flagged_and_corrected():
+    k, c = 1e-3, 0.1
+    rng = np.random.default_rng(14)
+    op, _, _, blocks = synthetic(k, c, [2.0, 5.0], 1e-6, rng)
+    # A grip not yet at equilibrium: theta4 off by 2 %, creeping as Eq. 15 says (theta2 held).
+    from instrument.linearization import geometry_terms
+
+    th2, th4 = op.theta2, 1.02 * op.theta4
+    gt = geometry_terms(G, th2, th4)
+    l_s4 = G.jaw_length * float(gt.s4)
+    w4 = (G.hinge_stiffness * th4 / l_s4 - k * float(gt.u0)) / (c * float(gt.U4)
+                                                                  - G.hinge_damping / l_s4)
+    n = 20_000
+    t = np.arange(n) / RATE
+    zero = np.zeros(n)
+    static = SampleBlock(t, th2 + 1e-6 * rng.standard_normal(n),
+                         th4 + w4 * (t - t.mean()) + 1e-6 * rng.standard_normal(n),
+                         np.full(n, op.tau2), zero, zero)
+    k_est, op2, grip = analyse_grip(G, static)
+    assert grip.creep_sigma > 4 and "creeps" in k_est.note
+    assert abs(k_est.value - k) > 5 * k_est.std  # Eq. 18 alone is biased
+    per = [analyse_frequency(G, op2, b, w, "torque", k_est.value)
+           for b, w in zip(blocks, [2.0, 5.0], strict=True)]
+    res = analyse_measurement(G, k_est, op2, per, grip=grip)
+    static_k = next(e for e in res.estimates if e.method == "static")
+    assert "corrected for the creep" in static_k.note
+    assert abs(static_k.value - k) < 4 * static_k.std
+    assert abs(static_k.value - k) < 0.1 * abs(k_est.value - k)
+
+
+def test_settled_grip_is_not_flagged():
+    rng = np.random.default_rng(15)
+    _, _, static, _ = synthetic(1e-2, 1e-3, [], 1e-6, rng, static_time=2.0)
+    k_est, _, grip = analyse_grip(G, static)
+    assert grip.creep_sigma < 4 and "creeps" not in k_est.note
+    assert grip.rate_cov.shape == (2, 2)
+
+
+def test_batch_trend_recovers_slopes_with_calibrated_std():
+    rng = np.random.default_rng(16)
+    t = np.arange(10_000) / RATE
+    z = []
+    for _ in range(200):
+        x = np.vstack([3e-6 * t + 1e-6 * rng.standard_normal(t.size),
+                       -2e-6 * t + 1e-6 * rng.standard_normal(t.size)])
+        mean, slope, mean_cov, slope_cov = batch_trend(t, x)
+        z.append((slope - [3e-6, -2e-6]) / np.sqrt(np.diag(slope_cov)))
+    z = np.array(z)
+    assert np.all(np.abs(np.std(z, axis=0) - 1) < 0.15)
+    assert mean_cov.shape == (2, 2) and mean[0] == pytest.approx(3e-6 * t.mean(), abs=1e-7)

@@ -8,6 +8,7 @@ import pytest
 from instrument.equilibrium import equilibrium_for_torque, operating_point_from_angles
 from instrument.estimators import (
     complex_matrix,
+    creep_corrected_stiffness,
     direct_estimate,
     direct_terms,
     joint_damping,
@@ -220,3 +221,24 @@ def test_misfit_widens_the_covariance():
     assert fit.k_std > 3 * clean.k_std
     assert mismatch_scale(5.0, 6) == 1.0 and mismatch_scale(60.0, 6) == 10.0
     assert mismatch_scale(1e9, 0) == 1.0
+
+
+def test_creep_correction_reduces_to_eq18_and_recovers_k():
+    from instrument.linearization import geometry_terms
+
+    k, c = 1e-3, 0.1
+    op, _ = _case(k, c)
+    still = creep_corrected_stiffness(G, op.theta2, op.theta4, 0.0, 0.0, c)
+    assert still.k == pytest.approx(static_stiffness(G, op.theta2, op.theta4).k, rel=1e-12)
+    th2, th4 = op.theta2, 1.05 * op.theta4  # off equilibrium, creeping per Eq. 15
+    gt = geometry_terms(G, th2, th4)
+    l_s4 = G.jaw_length * float(gt.s4)
+    w4 = (G.hinge_stiffness * th4 / l_s4 - k * float(gt.u0)) / (c * float(gt.U4)
+                                                                  - G.hinge_damping / l_s4)
+    cov = np.diag([1e-18, 1e-18, 1e-16, 1e-16, (1e-3 * c) ** 2])
+    moving = creep_corrected_stiffness(G, th2, th4, 0.0, w4, c, cov)
+    assert moving.k == pytest.approx(k, rel=1e-9)
+    assert abs(static_stiffness(G, th2, th4).k / k - 1) > 0.04  # Eq. 18 alone is off
+    assert moving.std > 0
+    with pytest.raises(ValueError, match="5x5"):
+        creep_corrected_stiffness(G, th2, th4, 0.0, w4, c, np.eye(2))
