@@ -13,9 +13,17 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from instrument.config import NoiseConfig
+from instrument.gripper import SampleBlock
 from instrument.hardware.backend import LineLink
 from instrument.hardware.emulator import ControllerEmulator, EmulatorThread
-from instrument.hardware.protocol import MAX_COMMAND_LINE, decode_block, parse_reply
+from instrument.hardware.faults import FaultSchedule, corrupt_line
+from instrument.hardware.protocol import (
+    MAX_COMMAND_LINE,
+    ProtocolError,
+    decode_block,
+    encode_block,
+    parse_reply,
+)
 from instrument.params import KelvinVoigt
 from instrument.simulator import SimulatedGripper
 
@@ -224,3 +232,31 @@ def test_drive_state_is_queryable_and_reset_restores_the_defaults(emulator):
     assert ask(link, "REG:GAIN?").numbers(4) == (2e-5, 0.0, 0.0, 100.0)
     assert ask(link, "EMU:VOLT?").numbers(2) == (0.0, 0.0)
     link.close()
+
+
+def test_faults_fire_once_after_their_seconds_of_drive_in_arming_order():
+    schedule = FaultSchedule()
+    schedule.arm("trip", 0.5)
+    schedule.arm("drop", 0.2)
+    schedule.arm("stall")
+    assert schedule.advance(0.1) == ["stall"]
+    assert schedule.first() == ("trip", pytest.approx(0.4))
+    assert schedule.advance(0.15) == ["drop"]
+    assert schedule.advance(1.0) == ["trip"] and schedule.first() is None
+    schedule.arm("drift", 3)
+    schedule.arm("none")
+    assert schedule.advance(10) == []
+    for bad in (("melt", 0.0), ("trip", -1.0), ("trip", float("nan"))):
+        with pytest.raises(ValueError):
+            schedule.arm(*bad)
+
+
+def test_a_corrupted_line_never_passes_as_the_original():
+    one = SampleBlock(*(np.array([v]) for v in (0.0, -6e-3, -4e-4, -2e-9, 24.4, 0.0)))
+    line = (encode_block(0, one) + "\n").encode()
+    assert len(decode_block(parse_reply(line), rate_hz=RATE, start=0)[1]) == 1
+    for data in (line, b"OK 1.0\n"):
+        damaged = corrupt_line(data)
+        assert damaged != data and damaged.endswith(b"\n")
+        with pytest.raises(ProtocolError):
+            decode_block(parse_reply(damaged), rate_hz=RATE)

@@ -26,7 +26,7 @@ def _positive(text: str) -> float:
 
 def parse_fault(text: str) -> tuple[str, float]:
     """``NAME`` or ``NAME@SECONDS`` (seconds of active drive before it fires)."""
-    from ..hardware.emulator import FAULT_HELP
+    from ..hardware.faults import FAULT_HELP
 
     name, _, delay = text.partition("@")
     if name not in FAULT_HELP:

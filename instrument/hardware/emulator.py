@@ -10,7 +10,7 @@ moment their line arrives (even while a ``DATA?`` is waiting) and are answered i
 Like a real box, the emulator stops the drive by itself when the host that commands it
 goes away: if the connection that sent the last drive command closes while the drive is
 on, it zeroes both voltages and trips ("link to the host lost"). Faults are injected with
-``EMUlate:FAULt`` or from the command line (see :data:`FAULT_HELP`); each arms once and fires
+``EMUlate:FAULt`` or from the command line (see :data:`instrument.hardware.faults.FAULT_HELP`); each arms once and fires
 after the given seconds of active drive.
 """
 
@@ -31,6 +31,7 @@ import numpy as np
 from ..gripper import TRACE_FIELDS, Drive, InterlockTripped, RegulatorSettings, SampleBlock
 from ..params import KelvinVoigt
 from ..simulator import SimulatedGripper
+from .faults import FaultSchedule, corrupt_line
 from .protocol import (
     MAX_COMMAND_LINE,
     PROTOCOL_VERSION,
@@ -44,18 +45,11 @@ from .protocol import (
     quote,
 )
 
-__all__ = ["ControllerEmulator", "EmulatorThread", "FAULT_HELP", "FIRMWARE"]
+__all__ = ["ControllerEmulator", "EmulatorThread", "FIRMWARE"]
 
 log = logging.getLogger(__name__)
 
 FIRMWARE = f"emulator-{PROTOCOL_VERSION}"
-FAULT_HELP = {
-    "drop": "close the commanding connection (the box then stops the drive: link lost)",
-    "stall": "stop answering the commanding connection (the host times out)",
-    "corrupt": "send one corrupted reply line (bad checksum or binary bytes)",
-    "trip": "trip an interlock at once (emulated over-voltage on comb drive 2)",
-    "drift": "drift the capacitive readout's offset until its self-check trips",
-}
 ERROR_QUEUE = 16  # SCPI error queue length (overflow replaces the newest with -350)
 COMMAND_QUEUE = 64  # pending commands per connection before -350
 REPLY_BACKLOG = 4096  # unsent replies after which a connection is closed
@@ -155,7 +149,7 @@ class ControllerEmulator:
         self._t0 = 0.0
         self._gains = RegulatorSettings()
         self._errors: deque[tuple[int, str]] = deque()
-        self._armed: list[list] = []
+        self._faults = FaultSchedule()
         for name, delay in faults:
             self.arm_fault(name, delay)
         self._drift_from: int | None = None
@@ -185,15 +179,9 @@ class ControllerEmulator:
         return self._trip
 
     def arm_fault(self, name: str, delay: float = 0.0) -> None:
-        """Arm a fault (see :data:`FAULT_HELP`) to fire after ``delay`` s of active drive."""
-        if name == "none":
-            self._armed.clear()
-            return
-        if name not in FAULT_HELP:
-            raise ValueError(f"unknown fault {name!r}; choose from {', '.join(FAULT_HELP)}")
-        if not math.isfinite(delay) or delay < 0:
-            raise ValueError(f"fault delay must be >= 0 s, got {delay!r}")
-        self._armed.append([name, float(delay)])
+        """Arm a fault (see :data:`~instrument.hardware.faults.FAULT_HELP`) to fire after
+        ``delay`` s of active drive; ``"none"`` disarms them all."""
+        self._faults.arm(name, delay)
 
     def _driving(self) -> bool:
         return self._drive.mode != "off" and self._trip is None
@@ -256,11 +244,8 @@ class ControllerEmulator:
                     f"{self._drift_limit:.1e} rad); recalibrate the readout", self._produced,
                 )
         if self._driving():
-            for fault in list(self._armed):
-                fault[1] -= n / self._rate
-                if fault[1] <= 0:
-                    self._armed.remove(fault)
-                    self._fire(fault[0])
+            for name in self._faults.advance(n / self._rate):
+                self._fire(name)
 
     def _fill_dead(self, n: int) -> None:
         """Time goes on without the loop: ``n`` samples of zeros (time stamps kept)."""
@@ -350,9 +335,8 @@ class ControllerEmulator:
             self.arm_fault(str(a[0]), float(a[1]) if len(a) > 1 else 0.0)
             return format_ok()
         if h == "EMU:FAUL?":
-            if not self._armed:
-                return format_ok("none")
-            return format_ok(self._armed[0][0], max(self._armed[0][1], 0.0))
+            first = self._faults.first()
+            return format_ok("none") if first is None else format_ok(first[0], first[1])
         if h == "EMU:VOLT?":
             return format_ok(*self.voltages)
         if h == "EMU:LAT":
@@ -495,7 +479,7 @@ class ControllerEmulator:
                 data = (text + "\n").encode("ascii")
                 if conn.corrupt_next:
                     conn.corrupt_next = False
-                    data = _corrupt(data)
+                    data = corrupt_line(data)
                 conn.writer.write(data)
                 await conn.writer.drain()
         except (ConnectionError, OSError):
@@ -543,15 +527,6 @@ class ControllerEmulator:
         if self._server is not None:
             self._server.close()
             await self._server.wait_closed()
-
-
-def _corrupt(data: bytes) -> bytes:
-    """A reply line damaged in transit: one payload character changed, or binary bytes."""
-    if len(data) > 64:
-        i = len(data) - 8
-        swapped = b"B" if data[i : i + 1] != b"B" else b"C"
-        return data[:i] + swapped + data[i + 1 :]
-    return b"OK \x00\xff\xfe" + data[3:]
 
 
 class EmulatorThread:
