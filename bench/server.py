@@ -55,6 +55,8 @@ class LoadFigures:
     seconds: float = 0.0
     latencies: list[float] = field(default_factory=list)  # [s]
     server_cpu: float = float("nan")  # server CPU time over the run [s]
+    by_path: dict[str, list[float]] = field(default_factory=dict)  # latencies per path [s]
+    client_lag: list[float] = field(default_factory=list)  # the load generator's own lag [s]
 
     @property
     def rps(self) -> float:
@@ -65,10 +67,13 @@ class LoadFigures:
         """Server CPU time per wall second (1.0 = one core busy)."""
         return self.server_cpu / self.seconds if self.seconds else float("nan")
 
-    def percentile(self, q: float) -> float:
-        if not self.latencies:
+    def percentile(self, q: float, path: str | None = None, *, lag: bool = False) -> float:
+        if lag:
+            data = sorted(self.client_lag)
+        else:
+            data = sorted(self.latencies if path is None else self.by_path.get(path, []))
+        if not data:
             return float("nan")
-        data = sorted(self.latencies)
         return data[min(len(data) - 1, int(q / 100 * len(data)))]
 
 
@@ -226,7 +231,9 @@ async def rest_load(base: str, readers: int, stop: asyncio.Event, paths: list[st
                 except (OSError, asyncio.IncompleteReadError, ValueError):
                     ok = False
                     await client.close()
-                figures.latencies.append(time.perf_counter() - t0)
+                latency = time.perf_counter() - t0
+                figures.latencies.append(latency)
+                figures.by_path.setdefault(path, []).append(latency)
                 figures.requests += 1
                 figures.errors += 0 if ok else 1
                 if think:
@@ -236,8 +243,16 @@ async def rest_load(base: str, readers: int, stop: asyncio.Event, paths: list[st
         finally:
             await client.close()
 
+    async def probe() -> None:
+        """This process's own scheduling lag: how late a 10 ms sleep wakes up."""
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            await asyncio.sleep(0.010)
+            figures.client_lag.append(time.perf_counter() - t0 - 0.010)
+
     start = time.perf_counter()
     tasks = [asyncio.create_task(reader(i)) for i in range(readers)]
+    tasks.append(asyncio.create_task(probe()))
     await stop.wait()
     await asyncio.gather(*tasks)
     figures.seconds = time.perf_counter() - start
@@ -353,6 +368,8 @@ def print_table(idle: LoadFigures, capacity: LoadFigures, loaded: LoadFigures,
         ("REST p99 latency [ms]", ms(idle, 99), ms(loaded, 99),
          ratio(idle.percentile(99), loaded.percentile(99))),
         ("REST errors", f"{idle.errors}", f"{loaded.errors}", ""),
+        ("load generator's own p99 lag [ms]", f"{idle.percentile(99, lag=True) * 1e3:.1f}",
+         f"{loaded.percentile(99, lag=True) * 1e3:.1f}", ""),
         ("server CPU [cores]", f"{idle.cpu_share:.2f}", f"{loaded.cpu_share:.2f}",
          ratio(idle.cpu_share, loaded.cpu_share)),
         ("WS frames/s (all clients)", "-", f"{stream.frames / stream.seconds:.0f}", ""),
@@ -368,6 +385,11 @@ def print_table(idle: LoadFigures, capacity: LoadFigures, loaded: LoadFigures,
     print(f"{'':38s} {'idle':>10s} {'loaded':>10s} {'ratio':>8s}")
     for name, a, b, r in rows:
         print(f"{name:38s} {a:>10s} {b:>10s} {r:>8s}")
+    for path in sorted(idle.by_path):
+        name = "  p99 " + re.sub(r"^/api/sessions/[^/?]+$", "/api/sessions/{id}", path)
+        print(f"{name:38s} {idle.percentile(99, path) * 1e3:10.1f} "
+              f"{loaded.percentile(99, path) * 1e3:10.1f} "
+              f"{ratio(idle.percentile(99, path), loaded.percentile(99, path)):>8s}")
     print()
     print(f"{'session':12s} {'alone [s]':>10s} {'together [s]':>13s} {'ratio':>8s}  status")
     worst = 0.0
