@@ -327,3 +327,21 @@ def test_stop_works_even_when_the_link_of_a_blocked_read_is_stuck(emulator):
     reader.join(10)
     assert errors and "did not answer" in str(errors[0])
     gripper.close()
+
+
+def test_noise_free_traces_equal_those_of_the_simulated_gripper_sample_for_sample():
+    drive = Drive("torque", offset=-2e-9, amplitude=4e-10, omega=20.0, ramp=0.1)
+    direct = SimulatedGripper(SAMPLE, noise=None)
+    direct.read(10)
+    t0_sim = direct.drive(drive)
+    expected = direct.read(3000)
+    sim = SimulatedGripper(SAMPLE, noise=None)
+    with EmulatorThread(ControllerEmulator(sim)) as emulator, \
+            HardwareGripper(*emulator.address) as gripper:
+        gripper.read(10)
+        t0_hw = gripper.drive(drive)
+        got = gripper.read(3000)
+    assert np.allclose(got.t - t0_hw, expected.t - t0_sim, rtol=0, atol=1e-12)
+    for name in ("theta2", "theta4", "tau2", "v2"):
+        assert np.allclose(getattr(got, name), getattr(expected, name), rtol=1e-9, atol=1e-18)
+    assert np.ptp(got.theta4) > 1e-5  # the comparison is not of two flat lines

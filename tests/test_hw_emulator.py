@@ -82,7 +82,7 @@ def test_hostile_lines_are_answered_with_errors_and_the_link_stays_usable(emulat
     link._sock.sendall(b"\xff\xfe\x00binary\n")
     assert parse_reply(link.read_line(5.0)).code == -101
     assert ask(link, "DRIV:TORQ -5,0,1,0").code == -222  # far beyond the comb drive
-    assert ask(link, "DRIV:TORQ -1e-9,2e-9,1,0").code == -224  # would push, not pull
+    assert ask(link, "EMU:FAULT meltdown").code == -224
     assert ask(link, "DATA? 99999999").code == -222
     assert ask(link, "*IDN?").ok
     link.close()

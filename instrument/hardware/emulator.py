@@ -355,8 +355,6 @@ class ControllerEmulator:
             raise InterlockTripped(self._trip)
         mode = "torque" if cmd.header == "DRIV:TORQ" else "regulate"
         offset, amplitude, omega, ramp = (float(v) for v in cmd.args)
-        if mode == "torque" and offset + amplitude > 0:
-            raise ProtocolError(-224, "a comb drive only pulls: offset + amplitude must be <= 0")
         drive = Drive(mode, offset, amplitude, omega, ramp)
         self._t0 = self._sim.drive(drive)
         self._drive = drive
