@@ -280,6 +280,21 @@ def test_hostile_sample_blocks_give_a_device_error(reply):
         fake.close()
 
 
+@pytest.mark.parametrize("reply", [b"OK soon\n", b"OK -5.0\n", b"OK 1e300\n", b"OK 1,2\n",
+                                   b"ERR 201,\"over-voltage\"\n"])
+def test_hostile_drive_replies_give_a_device_error(reply):
+    fake = FakeController(lambda line: reply if line.startswith("DRIV:") else _honest(line))
+    try:
+        gripper = HardwareGripper(*fake.address, timeout=0.5, connect_retries=0)
+        with pytest.raises(DeviceError) as err:
+            gripper.drive(GRIP)
+        if b"201" in reply:
+            assert isinstance(err.value, InterlockTripped) and err.value.reason == "over-voltage"
+        gripper.close()
+    finally:
+        fake.close()
+
+
 # ---- the measurement pipeline ------------------------------------------------------------
 SHORT = ProtocolConfig(
     grip=GripConfig(ramp_time=0.5, settle_window=0.3),

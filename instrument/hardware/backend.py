@@ -154,6 +154,9 @@ class HardwareGripper:
                 self._drop_link()
                 raise DeviceError(f"the controller at {self.address} answered the opening "
                                   f"queries wrongly ({exc.message})") from None
+            except DeviceError:
+                self._drop_link()
+                raise
 
     def _open(self) -> None:
         """Identify the device and bring it to a clean state (io lock held)."""
@@ -198,7 +201,14 @@ class HardwareGripper:
         with self._io:
             reply = self._transaction(line, retry=command.mode == "off")
             self._raise_for(reply, line)
-            t0 = reply.numbers(1)[0]
+            try:
+                t0 = reply.numbers(1)[0]
+                if not 0 <= t0 < 2**53 / self._info.rate_hz:
+                    raise ProtocolError(-222, f"t0 = {t0} s is not a device time")
+            except ProtocolError as exc:
+                self._drop_link()
+                raise DeviceError(f"the controller at {self.address} answered {line!r} with "
+                                  f"a malformed reply ({exc.message}); the link was closed") from None
             # The device kept sampling while the host was busy; like the simulated gripper,
             # the next sample read is the first one the command acts on.
             self._next = max(self._next, int(round(t0 * self._info.rate_hz)))
