@@ -5,7 +5,7 @@ Each session is an asyncio task on the server's event loop; the numerical work
 ``emit`` callback records the raw samples in the store (flushed every
 ``settings.flush_interval`` seconds, from the worker thread, so storage never blocks the
 loop) and forwards the events to the loop thread-safely (``loop.call_soon_threadsafe``),
-frames merged and decimated to at most 20 messages per second per session.
+frames merged and decimated to at most 25 messages per second per session.
 
 Scheduling: at most ``settings.max_simulated_sessions`` simulated sessions run at once and
 hardware sessions strictly one at a time; the others wait in a FIFO queue per backend
@@ -54,7 +54,8 @@ __all__ = ["SessionManager", "SessionUpdate", "SessionNotFound", "SessionBusy", 
 
 log = logging.getLogger(__name__)
 
-FRAME_INTERVAL = 0.05  # [s] of wall time between two frame messages of one session
+FRAME_INTERVAL = 0.04  # [s] of wall time between two frame messages: below one 50 ms block,
+# so a real-time session streams every block as it comes (at most 25 messages a second)
 STATUS_INTERVAL = 0.1  # [s] of wall time between two progress messages of one phase
 SHUTDOWN_GRACE = 5.0  # [s] a stopping server waits for running sessions to end
 SERVER_SEED_BITS = 32  # seeds the server draws when the request gives none

@@ -47,7 +47,7 @@ __all__ = [
     "result_message",
 ]
 
-MAX_FRAME_POINTS = 500  # samples per trace in one frame message: 50 ms at 10 kHz, decimated beyond
+MAX_FRAME_POINTS = 1000  # samples per trace in one frame message: two 50 ms blocks at 10 kHz
 FRAME_QUEUE = 32  # frame messages a client may have pending before frames drop
 
 

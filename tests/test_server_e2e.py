@@ -278,3 +278,24 @@ def test_serve_command_prints_the_url_and_serves(tmp_path):
     )
     assert refused.returncode == 2 and "set a token" in refused.stderr
     assert not (tmp_path / "t.sqlite3").exists()
+
+
+def test_realtime_stream_carries_every_sample(live_server):
+    with httpx.Client(base_url=live_server.url, timeout=30) as client:
+        sid = client.post("/api/sessions", json={**LONG, "pace": "realtime"}).json()["id"]
+        frames = []
+        with connect(f"{live_server.ws_url}/api/sessions/{sid}/stream") as ws:
+            while len(frames) < 20:
+                message = json.loads(ws.recv(timeout=30))
+                if message["type"] == "frame":
+                    frames.append(message)
+        client.post(f"/api/sessions/{sid}/abort")
+        assert wait_for(client, sid, finished)["status"] == "aborted"
+    assert all("dropped" not in f for f in frames)  # this client keeps up: nothing dropped
+    full = [f for f in frames if f["decimation"] == 1]
+    assert len(full) >= 0.8 * len(frames)  # merged catch-up blocks may be decimated
+    for f in full:
+        np.testing.assert_allclose(np.diff(f["t"]), 1e-4, rtol=1e-6)  # every sample, 10 kHz
+    for before, after in zip(frames[:-1], frames[1:], strict=True):  # no gap between frames
+        assert after["t"][0] == pytest.approx(before["t"][-1] + 1e-4 * before["decimation"],
+                                              abs=1e-4 * before["decimation"])
