@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from instrument.config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
 from instrument.gripper import (
@@ -227,6 +229,8 @@ def _honest(line: str) -> bytes:
         "SYST:PAR?": P.format_ok(*P.params_to_fields(DEFAULT_GRIPPER)), "STAT:TRIP?": "OK 0",
         "DATA:IND?": "OK 0",
     }
+    if header == "DATA?":
+        return _block_reply()
     return (replies.get(header, "OK 0.0") + "\n").encode()
 
 
@@ -290,6 +294,44 @@ def test_hostile_drive_replies_give_a_device_error(reply):
             gripper.drive(GRIP)
         if b"201" in reply:
             assert isinstance(err.value, InterlockTripped) and err.value.reason == "over-voltage"
+        gripper.close()
+    finally:
+        fake.close()
+
+
+def test_the_fake_device_is_honest_unless_told_otherwise():
+    fake = FakeController(_honest)  # the control of the hostile-device tests below
+    try:
+        with HardwareGripper(*fake.address, timeout=0.5, connect_retries=0) as gripper:
+            gripper.configure(RegulatorSettings())
+            gripper.drive(GRIP)
+            assert len(gripper.read(10)) == 10
+            gripper.reset()
+    finally:
+        fake.close()
+
+
+_HEADERS = ["*IDN?", "SYST:VERS?", "SYST:RATE?", "SYST:PAR?", "ABOR", "STAT:TRIP?", "*CLS",
+            "DATA:IND?", "REG:GAIN", "DRIV:TORQ", "DATA?"]
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.sampled_from(_HEADERS), st.binary(max_size=200))
+def test_fuzz_any_reply_of_a_hostile_device_ends_in_device_error_or_works(header, junk):
+    def respond(line: str) -> bytes:
+        return junk + b"\n" if line.split(" ")[0] == header else _honest(line)
+
+    fake = FakeController(respond)
+    try:
+        gripper = HardwareGripper(*fake.address, timeout=0.2, connect_retries=0)
+        gripper.configure(RegulatorSettings())
+        gripper.drive(GRIP)
+        gripper.read(10)
+        gripper.reset()
+    except DeviceError:
+        pass
+    else:
+        gripper.stop()
         gripper.close()
     finally:
         fake.close()

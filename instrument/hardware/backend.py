@@ -410,7 +410,8 @@ class HardwareGripper:
         try:
             self._connect()
             self._resync()
-        except DeviceError as again:
+        except (DeviceError, ProtocolError) as again:
+            self._drop_link()
             return f"{message}; reconnecting failed: {again}"
         trip = self.device_state.get("trip")
         return f"{message}; the controller reports: {trip}" if trip else message
