@@ -106,6 +106,18 @@ def _estimate_md(r: Mapping, converged: bool) -> str:
     return "\n".join(lines)
 
 
+def _stored_md(per_frequency: Sequence[Mapping]) -> str:
+    """One line per frequency of a stored result: |θ4/θ2| and its phase."""
+    lines = []
+    for r in per_frequency:
+        a = r.get("theta4_over_theta2") or {}
+        if a.get("magnitude") is None or a.get("phase") is None:
+            continue
+        lines.append(f"ω = {r['omega']:g} rad/s: |θ4/θ2| = {a['magnitude']:.4g}, "
+                     f"∠ = {a['phase']:.4f} rad")
+    return ("**Stored result**  \n" + "  \n".join(lines)) if lines else "—"
+
+
 def _result_md(r: Mapping, final: bool) -> str:
     """Markdown of a result (a dict of :class:`MeasurementResult`): best k and c, then the rest."""
     best = [e for e in (r.get("stiffness"), r.get("damping")) if e]
@@ -445,8 +457,7 @@ class Viewer:
         result = self._results(session_id) if self._results is not None else None
         self._gui["result"].content = _result_md(result, True) if result else "—"
         per_frequency = (result or {}).get("per_frequency") or []
-        self._gui["estimate"].content = "\n\n".join(
-            _estimate_md(r, True) for r in per_frequency) or "—"
+        self._gui["estimate"].content = _stored_md(per_frequency)
 
         def run() -> None:
             start = self._clock()

@@ -104,6 +104,12 @@ def server(tmp_path_factory):
         yield s
 
 
+def _page(browser, width: int = 1280, height: int = 800):
+    page = browser.new_page(viewport={"width": width, "height": height})
+    page.set_default_timeout(60_000)  # a loaded 2-core machine is slow, not broken
+    return page
+
+
 def _shot(page, name: str, **kw) -> None:
     if SCREENSHOTS:
         IMG.mkdir(parents=True, exist_ok=True)
@@ -126,7 +132,7 @@ def _frames_per_second(page) -> int:
 
 
 def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page = _page(browser)
     errors = _errors(page)
     page.goto(server.url + "/")
     page.wait_for_function("document.getElementById('device-text').textContent.includes('ready')")
@@ -138,7 +144,13 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     err.wait_for(state="visible")
     assert "amplitude" in err.text_content() and "(0, 1)" in err.text_content()
     assert page.locator('[name="excitation.amplitude"].invalid').count() == 1
+    page.fill('[name="excitation.frequencies"]', "2, five")
+    page.click("#start")
+    bad = page.locator('.err[data-for="excitation.frequencies"]')
+    bad.wait_for(state="visible")
+    assert "not a number: five" in bad.text_content()
     assert httpx.get(server.url + "/api/sessions").json()["total"] == 0
+    page.fill('[name="excitation.frequencies"]', "2, 5, 10, 20")
 
     # The measurement.
     page.fill('[name="excitation.amplitude"]', "0.2")
@@ -229,23 +241,25 @@ def test_the_3d_view_loads_and_holds_the_mechanism(browser, server):
         assert name in viewer.nodes
     assert viewer.nodes["sample"].dimensions[0] > 0
     connected = len(viewer.server.get_clients())
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page = _page(browser)
     page.goto(info["url"])
     page.wait_for_selector("canvas", timeout=60_000)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 90  # software WebGL on a loaded machine can be slow
     while len(viewer.server.get_clients()) <= connected and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert len(viewer.server.get_clients()) > connected  # the page's scene client connected
+    clients = len(viewer.server.get_clients())
+    assert clients > connected, f"no viser client connected ({clients} before and after)"
     # Replay the measured session from the store: the jaws move in the view.
     sessions = httpx.get(server.url + "/api/sessions").json()["items"]
     gel = next(s for s in sessions if s["name"] == "gel-A")
     assert gel["id"] in viewer.refresh_sessions()
     viewer.replay(gel["id"], speed=3.0)
     seen = set()
-    for _ in range(20):
+    deadline = time.monotonic() + 20
+    while len(seen) <= 3 and time.monotonic() < deadline:
         time.sleep(0.1)
         seen.add(tuple(np.round(viewer.nodes["jaw4"].wxyz, 12)))
-    assert len(seen) > 3  # live motion, redrawn at the viewer's rate
+    assert len(seen) > 3, f"jaw 4 took {len(seen)} poses during the replay"  # it moves
     page.wait_for_timeout(2500)
     close = page.locator(".mantine-Notification-closeButton")  # "software WebGL" notice
     if close.count():
@@ -256,7 +270,7 @@ def test_the_3d_view_loads_and_holds_the_mechanism(browser, server):
     page.close()
 
     # The page embeds it.
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page = _page(browser)
     page.goto(server.url + "/")
     page.wait_for_function("!document.getElementById('viewer-card').hidden")
     assert page.get_attribute("#viewer-frame", "src") == info["url"]
@@ -265,7 +279,7 @@ def test_the_3d_view_loads_and_holds_the_mechanism(browser, server):
 
 def test_the_page_sends_the_token_from_its_url(browser, tmp_path):
     with InProcessServer(tmp_path, viewer=False, token="s3cret") as s:
-        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page = _page(browser)
         page.goto(s.url + "/")
         page.click("#start")
         page.locator("#form-error").wait_for(state="visible")

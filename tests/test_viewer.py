@@ -177,6 +177,7 @@ def test_replay_plays_the_stored_motion_to_its_end():
         assert "Replay" in v._gui["status"].content
         assert "0.012300" in v._gui["result"].content and "N·s/m" in v._gui["result"].content
         assert "ω = 7 rad/s" in v._gui["estimate"].content and "0.0812" in v._gui["estimate"].content
+        assert "0.2500 rad" in v._gui["estimate"].content
         with pytest.raises(ValueError):
             v.replay("abc", speed=0.0)
     finally:

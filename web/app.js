@@ -68,11 +68,11 @@
   }
 
   function parseFrequencies(text) {
+    if (/^\s*(auto)?\s*$/i.test(text)) return null; // the protocol chooses from the measured k
     const parts = text.split(/[\s,;]+/).filter(Boolean);
     const values = parts.map(Number);
     const bad = parts.filter((p, i) => !Number.isFinite(values[i]));
     if (bad.length) throw new Error(`not a number: ${bad.join(", ")}`);
-    if (!values.length) throw new Error("give at least one frequency");
     return values;
   }
 
