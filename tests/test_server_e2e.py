@@ -1,6 +1,7 @@
 """End to end against a real uvicorn server on a free port: REST, WebSocket, abort, crash."""
 
 import json
+import socket
 import time
 
 import httpx
@@ -299,3 +300,78 @@ def test_realtime_stream_carries_every_sample(live_server):
     for before, after in zip(frames[:-1], frames[1:], strict=True):  # no gap between frames
         assert after["t"][0] == pytest.approx(before["t"][-1] + 1e-4 * before["decimation"],
                                               abs=1e-4 * before["decimation"])
+
+
+class RawWebSocket:
+    """A WebSocket client on a bare socket that reads only when asked (a truly slow client)."""
+
+    def __init__(self, host: str, port: int, path: str):
+        self.sock = socket.socket()
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)  # a small window
+        self.sock.connect((host, port))
+        self.sock.sendall(
+            f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+            "Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\n"
+            "Sec-WebSocket-Version: 13\r\n\r\n".encode()
+        )
+        self.buffer = b""
+        while b"\r\n\r\n" not in self.buffer:
+            self.buffer += self.sock.recv(4096)
+        head, self.buffer = self.buffer.split(b"\r\n\r\n", 1)
+        assert head.startswith(b"HTTP/1.1 101"), head
+
+    def _read(self, n: int) -> bytes:
+        while len(self.buffer) < n:
+            chunk = self.sock.recv(1 << 16)
+            if not chunk:
+                raise ConnectionError("closed")
+            self.buffer += chunk
+        out, self.buffer = self.buffer[:n], self.buffer[n:]
+        return out
+
+    def messages(self):
+        """Every text message until the server's close frame (server frames are unmasked)."""
+        while True:
+            b0, b1 = self._read(2)
+            n = b1 & 0x7F
+            if n == 126:
+                n = int.from_bytes(self._read(2), "big")
+            elif n == 127:
+                n = int.from_bytes(self._read(8), "big")
+            payload = self._read(n)
+            if b0 & 0x0F == 0x8:  # close
+                return
+            if b0 & 0x0F == 0x1:
+                yield json.loads(payload)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_a_client_that_does_not_read_stalls_nothing(live_server):
+    with httpx.Client(base_url=live_server.url, timeout=30) as client:
+        sid = client.post("/api/sessions", json={**LONG, "pace": "realtime"}).json()["id"]
+        ws = RawWebSocket(live_server.host, live_server.port, f"/api/sessions/{sid}/stream")
+        try:
+            # the client reads nothing while the stream outgrows every buffer (about 3 MB/s)
+            start = wait_for(client, sid, lambda s: s["samples"] > 10_000)
+            t_start = time.monotonic()
+            end = wait_for(client, sid, lambda s: s["samples"] > 75_000)
+            rate = (end["samples"] - start["samples"]) / (time.monotonic() - t_start)
+            assert rate > 0.8 * 10_000  # the session kept its real-time pace
+            t0 = time.monotonic()
+            assert client.get("/api/health").status_code == 200
+            assert time.monotonic() - t0 < 1.0
+            client.post(f"/api/sessions/{sid}/abort")
+            session = wait_for(client, sid, finished)
+            assert session["status"] == "aborted"
+            messages = list(ws.messages())  # now read everything that is left
+        finally:
+            ws.close()
+    frames = [m for m in messages if m["type"] == "frame"]
+    represented = sum(len(f["t"]) * f["decimation"] for f in frames)
+    assert represented < session["samples"]  # the slow client got a thinned stream ...
+    assert sum(f.get("dropped", 0) for f in frames) > 0  # ... and was told so
+    statuses = [m for m in messages if m["type"] == "status"]
+    assert statuses[0]["status"] == "running"
+    assert statuses[-1]["status"] == "aborted"  # control messages are never dropped
