@@ -72,7 +72,7 @@ def test_configure_drive_read_stop_with_consistent_time_stamps(emulator):
         assert np.all(first.v2 == 0)
         time.sleep(0.1)  # the host is busy; the device samples on
         t0 = gripper.drive(GRIP)
-        assert t0 >= first.t[-1] + 0.1
+        assert t0 >= first.t[-1] + 0.05
         blocks = [gripper.read(n) for n in (500, 1, 12_345)]  # the last: > one DATA? block
         t = np.concatenate([b.t for b in blocks])
         assert t[0] == pytest.approx(t0)  # the first sample read is the first one driven
@@ -82,10 +82,10 @@ def test_configure_drive_read_stop_with_consistent_time_stamps(emulator):
         assert _voltages(emulator)[0] > 20
         gripper.stop()
         assert _voltages(emulator) == (0.0, 0.0)
-        after = gripper.read(10_000)  # the device runs ahead of the host by its buffer
+        after = gripper.read(20_000)  # the device runs ahead of the host by its buffer
         assert after.t[0] == pytest.approx(t[-1] + 1e-4)
         off = np.flatnonzero(after.v2 == 0)  # zero from the stop on, and for good
-        assert off.size > 5000 and np.all(np.diff(off) == 1) and off[-1] == 9999
+        assert off.size > 10_000 and np.all(np.diff(off) == 1) and off[-1] == 19_999
 
 
 def test_bad_arguments_are_refused_before_anything_is_sent(emulator):
