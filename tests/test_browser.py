@@ -162,7 +162,7 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     assert err.text_content() == ""
     page.wait_for_function("document.getElementById('session-status').textContent === 'running'")
     page.wait_for_function(
-        "parseFloat(document.getElementById('progress-bar').style.width) > 30 "
+        "parseFloat(document.getElementById('progress-bar').style.width) > 62 "
         "|| document.getElementById('session-status').textContent === 'completed'",
         timeout=120_000,
     )

@@ -275,12 +275,20 @@
     return `<div class="others">${others.map((e) => `<span>${methodName(e.method)}: <b>${fmtWithStd(e.value, e.std)}</b> ± ${fmt(e.std, 2)}</span>`).join("")}</div>`;
   }
 
-  function renderResult(result) {
+  function renderResult(result, final = true) {
     state.result = result;
     const t = truth();
     const best = { k: result && result.stiffness, c: result && result.damping };
     const k = estimateHtml(best.k, t && t.k);
     const c = estimateHtml(best.c, t && t.c);
+    if (!final && result && result.per_frequency) {
+      const n = result.per_frequency.length;
+      const planned = (((state.session || {}).config || {}).protocol || {}).excitation;
+      const of = planned && planned.frequencies ? ` of ${planned.frequencies.length}` : "";
+      const count = `${n}${of} frequenc${n === 1 && !of ? "y" : "ies"}`;
+      if (best.c && best.c.value != null) c.detail += `<br><i>partial: from ${count}</i>`;
+      else c.detail = `<i>${count} measured so far</i>`;
+    }
     $("k-value").innerHTML = k.value;
     $("k-detail").innerHTML = k.detail + othersHtml(result, best.k, "N/m");
     $("c-value").innerHTML = c.value;
@@ -433,6 +441,7 @@
         if (msg.kind === "stiffness") {
           const partial = Object.assign({}, state.result || {}, { stiffness: msg.stiffness, operating_point: msg.operating_point });
           renderResult(partial);
+          if (!partial.damping) $("c-detail").innerHTML = "<i>from the excitation: it appears once the first frequency is measured</i>";
         } else if (msg.kind === "frequency") {
           state.freq.set(msg.index, { result: msg.result, converged: msg.converged });
           convergence.push(state.lastT, msg.index, msg.result);
@@ -441,7 +450,7 @@
         }
         break;
       case "result":
-        renderResult(msg.result);
+        renderResult(msg.result, msg.final !== false);
         break;
       default:
         break;
