@@ -408,6 +408,7 @@
         renderStatus(s);
         if (s.result) renderResult(s.result);
         if (ACTIVE.has(s.status)) setTimeout(() => { if (state.id === id && !state.ws) connect(id); }, 1000);
+        else if (traces.length === 0) await loadStored(id); // it ended before the stream opened
       } catch (err) {
         setMessage(`Lost the stream: ${err.message}`, "error");
       }
