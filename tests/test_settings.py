@@ -107,3 +107,14 @@ def test_serve_refuses_public_host_without_token_with_a_clear_message():
     with pytest.raises(ValueError, match="set a token"):
         settings_from_args(_serve_args("--host", "0.0.0.0"))
     assert settings_from_args(_serve_args("--host", "0.0.0.0", "--token", "t")).host == "0.0.0.0"
+
+
+def test_serve_refuses_a_database_it_cannot_write(tmp_path):
+    from server.commands.serve import _check_database
+
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(ValueError, match="database: cannot create the folder"):
+        _check_database(blocker / "sub" / "db.sqlite3")
+    _check_database(tmp_path / "new" / "db.sqlite3")
+    assert (tmp_path / "new").is_dir()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from pydantic import ValidationError
 
@@ -48,12 +49,24 @@ def settings_from_args(args: argparse.Namespace):
         raise ValueError(messages) from None
 
 
+def _check_database(path) -> None:
+    """``ValueError`` with a clear message if the store's file cannot be created or written."""
+    folder = path.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"database: cannot create the folder {folder}: {exc.strerror}") from None
+    if not os.access(folder, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        raise ValueError(f"database: {path} is not writable")
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from server.main import create_app
 
     settings = settings_from_args(args)
+    _check_database(settings.database)
     app = create_app(settings)
     shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
     if ":" in shown:

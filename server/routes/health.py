@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, status
+import time
+
+from fastapi import APIRouter, Request, status
 from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 
@@ -12,19 +14,29 @@ from .. import backends
 from ..deps import ManagerDep, SettingsDep, StoreDep
 from ..schemas import HealthPublic
 
-__all__ = ["router"]
+__all__ = ["router", "PROBE_TTL"]
 
 router = APIRouter(prefix="/api/health", tags=["health"])
+
+PROBE_TTL = 2.0  # [s] a backend probe is reused this long (a device is not probed per request)
+
+
+async def _backend_ready(request: Request, settings, busy: bool) -> tuple[bool, str]:
+    cached = getattr(request.app.state, "backend_probe", None)
+    now = time.monotonic()
+    if cached is not None and now - cached[0] < PROBE_TTL and cached[1] == busy:
+        return cached[2], cached[3]
+    ready, detail = await run_in_threadpool(backends.backend_ready, settings, hardware_busy=busy)
+    request.app.state.backend_probe = (now, busy, ready, detail)
+    return ready, detail
 
 
 @router.get("", response_model=HealthPublic,
             responses={503: {"model": HealthPublic, "description": "Store or backend not ready"}})
-async def health(settings: SettingsDep, store: StoreDep, manager: ManagerDep):
+async def health(request: Request, settings: SettingsDep, store: StoreDep, manager: ManagerDep):
     """Readiness: the store answers and the configured backend can take a session."""
     store_ok = store.ping()
-    ready, detail = await run_in_threadpool(
-        backends.backend_ready, settings, hardware_busy=manager.hardware_busy
-    )
+    ready, detail = await _backend_ready(request, settings, manager.hardware_busy)
     running, queued = manager.counts()
     body = HealthPublic(
         status="ok" if store_ok and ready else "unavailable",
