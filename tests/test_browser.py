@@ -225,6 +225,11 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     page.locator("#history li", has_text="gel-A").locator("button").click()
     page.wait_for_function("document.getElementById('session-name').textContent === 'gel-A'")
     page.wait_for_function("window.tweezers.traces.length > 1000")
+    assert page.evaluate("window.tweezers.traces.stride") == 1  # the server decimated them
+    sid = page.evaluate("window.tweezers.state.id")
+    small = httpx.get(f"{server.url}/api/sessions/{sid}/data?format=json&max_points=500",
+                      timeout=60).json()
+    assert 250 <= len(small["data"]["t"]) <= 500
     assert abs(page.evaluate("window.tweezers.state.result.stiffness.value") - TRUE_K) < 1e-3
     page.wait_for_function("document.querySelectorAll('#freq-table tbody tr').length === 4")
     assert errors == []
