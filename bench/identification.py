@@ -8,7 +8,7 @@ the estimates against the mean reported std, and against the Cramér-Rao bound o
 protocol (``instrument.fisher``; target within 1.5x), with the torque amplitudes unknown
 (what an estimator from the angles alone can reach) and known.
 
-    python bench/identification.py [--seeds 30] [--cases 0.01:0.001,0.1:0.01]
+    python bench/identification.py [--seeds 30] [--cases 0.01:0.001,0.1:0.01] [--frequencies 2,5,10,20]
 """
 
 from __future__ import annotations
@@ -18,10 +18,10 @@ import time
 
 import numpy as np
 
-from instrument.config import NoiseConfig, ProtocolConfig
+from instrument.config import ExcitationConfig, NoiseConfig, ProtocolConfig
 from instrument.fisher import cramer_rao
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
-from instrument.session import run_measurement
+from instrument.session import PROBE_PERIODS, run_measurement
 from instrument.simulator import SimulatedGripper
 
 NOISE = 1e-6
@@ -29,6 +29,7 @@ NOISE = 1e-6
 
 def run_case(k: float, c: float, seeds: int, config: ProtocolConfig):
     est, std, grip = [], [], []
+    omegas: list[float] = []
     for seed in range(seeds):
         sim = SimulatedGripper(KelvinVoigt(k, c), noise=NoiseConfig(NOISE),
                                rng=np.random.default_rng(10_000 + seed))
@@ -36,7 +37,8 @@ def run_case(k: float, c: float, seeds: int, config: ProtocolConfig):
         est.append((r.stiffness.value, r.damping.value))
         std.append((r.stiffness.std, r.damping.std))
         grip.append(r.operating_point["tau2"])
-    return np.array(est), np.array(std), float(np.mean(grip))
+        omegas = [f.omega for f in r.per_frequency]
+    return np.array(est), np.array(std), float(np.mean(grip)), omegas
 
 
 def main() -> None:
@@ -44,8 +46,11 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=30)
     ap.add_argument("--cases", default="0.01:0.001,0.1:0.01,0.001:0.0001",
                     help="comma-separated k:c pairs")
+    ap.add_argument("--frequencies", default=None,
+                    help="comma-separated frequencies [rad/s] (default: the adaptive protocol)")
     args = ap.parse_args()
-    config = ProtocolConfig()
+    freqs = tuple(float(f) for f in args.frequencies.split(",")) if args.frequencies else None
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=freqs))
     print(f"default protocol, {args.seeds} seeds per case, angle noise {NOISE:g} rad/sample")
     header = (f"{'case':>20s} {'par':>3s} {'cover3':>7s} {'std(z)':>7s} {'emp std':>10s} "
               f"{'rep std':>10s} {'CRB(U?)':>10s} {'emp/CRB':>8s} {'CRB(U)':>10s}")
@@ -53,11 +58,15 @@ def main() -> None:
     for case in args.cases.split(","):
         k, c = (float(v) for v in case.split(":"))
         t0 = time.perf_counter()
-        est, std, tau0 = run_case(k, c, args.seeds, config)
-        crb_u = np.sqrt(np.diag(cramer_rao(DEFAULT_GRIPPER, KelvinVoigt(k, c), config, NOISE,
-                                           grip_torque=tau0)))
-        crb_known = np.sqrt(np.diag(cramer_rao(DEFAULT_GRIPPER, KelvinVoigt(k, c), config, NOISE,
-                                               grip_torque=tau0, torque_known=True)))
+        est, std, tau0, omegas = run_case(k, c, args.seeds, config)
+        # The adaptive protocol's probes (4 periods) come first, then its chosen frequencies.
+        periods = [PROBE_PERIODS if i < len(omegas) - 4 else config.excitation.periods
+                   for i in range(len(omegas))] if config.excitation.frequencies is None else None
+        bound = {known: np.sqrt(np.diag(cramer_rao(
+            DEFAULT_GRIPPER, KelvinVoigt(k, c), config, NOISE, grip_torque=tau0,
+            torque_known=known, frequencies=omegas, periods=periods))) for known in (False, True)}
+        crb_u, crb_known = bound[False], bound[True]
+        print(f"{'':>20s} frequencies " + ", ".join(f"{w:g}" for w in omegas) + " rad/s")
         for i, (name, truth) in enumerate((("k", k), ("c", c))):
             z = (est[:, i] - truth) / std[:, i]
             emp = np.std(est[:, i], ddof=1)

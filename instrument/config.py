@@ -81,15 +81,16 @@ class ExcitationConfig:
 
     mode ``"torque"``: tau2 = tau2^0 + eps sin(omega t), eps = ``amplitude`` * |tau2^0|;
     mode ``"reference"``: theta4_ref = theta4^0 + alpha sin(omega t), alpha = ``amplitude`` *
-    |theta4^0|, in closed loop. ``frequencies`` [rad/s]; None lets the protocol choose them
-    from the measured stiffness (see :mod:`instrument.session`). ``periods``: whole periods
+    |theta4^0|, in closed loop. ``frequencies`` [rad/s]; None (the default) lets the protocol
+    choose them from the measured stiffness and a coarse probe sweep (see
+    :mod:`instrument.session`); ``DEFAULT_FREQUENCIES`` are the API example's. ``periods``: whole periods
     acquired per frequency; ``settle_periods``: the least number of periods waited before
     acquiring (more if the response has not yet converged); ``max_settle_periods`` the most.
     """
 
     mode: Literal["torque", "reference"] = "torque"
     amplitude: float = 0.2
-    frequencies: tuple[float, ...] | None = DEFAULT_FREQUENCIES
+    frequencies: tuple[float, ...] | None = None
     periods: int = 20
     settle_periods: int = 5
     max_settle_periods: int = 60

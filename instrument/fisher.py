@@ -44,18 +44,28 @@ def _responses(params: Gripper, k: float, c: float, tau0: float, omega: np.ndarr
 def cramer_rao(
     params: Gripper, sample: KelvinVoigt, config: ProtocolConfig, noise_std: float, *,
     rate_hz: float = 10_000.0, grip_torque: float = -2e-9, torque_known: bool = False,
+    frequencies=None, periods=None,
 ) -> np.ndarray:
     """2x2 Cramér-Rao covariance bound of (k, c) for the protocol ``config``.
 
     ``grip_torque`` is the torque that holds the grip [N m]; the excitation's amplitude is
-    ``config.excitation.amplitude`` times its magnitude (torque mode).
+    ``config.excitation.amplitude`` times its magnitude (torque mode). ``frequencies`` [rad/s]
+    and ``periods`` (one count per frequency) default to the configuration's; give them for
+    the adaptive protocol, whose frequencies depend on the sample.
     """
     if noise_std <= 0:
         raise ValueError("noise_std must be > 0")
     ex = config.excitation
-    omega = np.asarray(ex.frequencies, dtype=float)
+    if frequencies is None:
+        frequencies = ex.frequencies
+    if frequencies is None:
+        raise ValueError("frequencies: the configuration lets the protocol choose them; "
+                         "give the ones it chose")
+    omega = np.asarray(frequencies, dtype=float)
+    cycles = np.broadcast_to(np.asarray(ex.periods if periods is None else periods, float),
+                             omega.shape)
     n_static = config.static_time * rate_hz
-    n_freq = ex.periods * 2 * math.pi / omega * rate_hz
+    n_freq = cycles * 2 * math.pi / omega * rate_hz
     eps = ex.amplitude * abs(grip_torque)
     m = len(omega)
 

@@ -14,7 +14,11 @@ Figs. 7 and 11) and emits typed events as it goes:
 2. **stiffness** - the regulator's mean torque is then held open loop (so that no loop noise
    or DAC hunting disturbs the jaws) and ``static_time`` seconds are averaged (block A);
    Eq. 18 gives k (block B) with its std.
-3. **excitation** - for each frequency: torque mode, tau2 = tau2^0 + eps sin(omega t) open
+3. **excitation** - with ``excitation.frequencies = None`` (the default) the protocol first
+   probes at 3, 30 and 300 rad/s (4 periods each), takes a rough c from them, and chooses four
+   frequencies a factor 2 apart around the one where theta4/theta2 carries the most
+   information on c per second (:func:`choose_frequencies`); the probes stay in the fit.
+   Then for each frequency: torque mode, tau2 = tau2^0 + eps sin(omega t) open
    loop; reference mode, theta4_ref = theta4^0 + alpha sin(omega t) with the PID closed.
    The response is demodulated period by period until two consecutive estimates of
    theta4/theta2 agree to within their noise (at least ``settle_periods``, at most
@@ -38,7 +42,7 @@ from functools import lru_cache
 import numpy as np
 
 from . import analysis
-from .config import ProtocolConfig
+from .config import DEFAULT_FREQUENCIES, ProtocolConfig
 from .controller import advise_gains
 from .events import (
     Event,
@@ -51,6 +55,7 @@ from .events import (
     StiffnessEstimate,
 )
 from .gripper import Drive, Gripper, InterlockTripped, RegulatorSettings, SampleBlock
+from .linearization import frequency_response_map
 from .params import Gripper as GripperParams
 
 __all__ = ["run_measurement", "MeasurementAborted", "plan_duration", "choose_frequencies"]
@@ -70,24 +75,48 @@ def _advised_ki(params: GripperParams, rate_hz: float) -> float:
     return advise_gains(params=params, rate_hz=rate_hz).settings.ki
 
 
-def choose_frequencies(k: float, params: GripperParams) -> tuple[float, ...]:
-    """Frequencies [rad/s] for ``excitation.frequencies = None``: the default four.
+PROBE_FREQUENCIES = (3.0, 30.0, 300.0)  # [rad/s], coarse sweep of the adaptive protocol
+PROBE_PERIODS = 4  # periods acquired per probe frequency
+ADAPTIVE_RANGE = (1.0, 600.0)  # [rad/s]: >= 1 to bound the time; well below the 4898 rad/s mode
 
-    The direct estimator resolves c best where the sample's viscous force c omega u is not
-    negligible against its elastic force k u, i.e. omega near k / c; with c unknown, four
-    frequencies a factor ~2 apart from 2 to 20 rad/s cover c/k from 0.05 to 0.5 s, and the
-    sensitivity to c stays usable a decade on either side.
+
+def choose_frequencies(params: GripperParams, op, k: float, c: float) -> tuple[float, ...]:
+    """Four frequencies [rad/s] where theta4/theta2 carries the most information on c.
+
+    The direct estimator's information on c per second of acquisition at omega is, for white
+    readout noise, proportional to |dH/dc|^2 |W11|^2 / (1 + |H|^2) (the variance of the ratio
+    H = theta4/theta2 of two lock-in phasors, theta2's amplitude being |W11| eps). It is
+    evaluated on a log grid at the static k and a rough c (from the probe sweep), and the
+    frequencies are the best one times 2^-1.5, 2^-0.5, 2^0.5, 2^1.5, kept in ADAPTIVE_RANGE.
     """
-    del k, params
-    return (2.0, 5.0, 10.0, 20.0)
+    lo, hi = ADAPTIVE_RANGE
+    grid = np.geomspace(lo, hi, 41)
+    c = min(max(c, 1e-6), 1.0)
+    rel = 1e-4
+    w21, h = frequency_response_map(params, k, c, grid, op.theta2, op.theta4)
+    _, hp = frequency_response_map(params, k, c * (1 + rel), grid, op.theta2, op.theta4)
+    _, hm = frequency_response_map(params, k, c * (1 - rel), grid, op.theta2, op.theta4)
+    dh = (hp - hm) / (2 * rel * c)
+    score = np.abs(dh) ** 2 * np.abs(w21 / h) ** 2 / (1 + np.abs(h) ** 2)
+    best = float(grid[int(np.argmax(score))])
+    best = min(max(best, lo * 2**1.5), hi / 2**1.5)
+    return tuple(float(f"{best * 2**e:.3g}") for e in (-1.5, -0.5, 0.5, 1.5))
 
 
-def plan_duration(config: ProtocolConfig, frequencies) -> float:
-    """Planned device time of the whole measurement [s] (for progress; settling may add)."""
+def plan_duration(config: ProtocolConfig, frequencies=None) -> float:
+    """Planned device time of the whole measurement [s] (for progress; settling may add).
+
+    Without ``frequencies`` (adaptive protocol) the probes and four frequencies at the
+    default ones' durations are planned.
+    """
     grip = config.grip
     t = (grip.ramp_time if grip.theta4_ref is None else 0.0) + 2 * grip.settle_window
     t += config.static_time
     ex = config.excitation
+    if frequencies is None:
+        frequencies = DEFAULT_FREQUENCIES
+        for w in PROBE_FREQUENCIES:
+            t += (ex.settle_periods + PROBE_PERIODS) * 2 * math.pi / w
     for w in frequencies:
         t += (ex.settle_periods + ex.periods) * 2 * math.pi / w
     return t
@@ -106,6 +135,7 @@ class _Recorder:
     elapsed: float = 0.0
     phase: Phase = "grip"
     _last_progress: float = field(default=-1.0)
+    _floor: float = field(default=0.0)
 
     def status(self, phase: Phase, message: str = "") -> None:
         self.phase = phase
@@ -113,7 +143,10 @@ class _Recorder:
 
     @property
     def progress(self) -> float:
-        return min(0.99, self.elapsed / self.planned) if self.planned > 0 else 0.0
+        """Fraction of the planned device time done, never decreasing (plans may change)."""
+        now = min(0.99, self.elapsed / self.planned) if self.planned > 0 else 0.0
+        self._floor = max(self._floor, now)
+        return self._floor
 
     def read(self, n: int) -> SampleBlock:
         """Read ``n`` samples in blocks of at most ``block_n``; return them joined."""
@@ -183,7 +216,7 @@ def run_measurement(
     freqs = ex.frequencies
     rec = _Recorder(
         gripper, emit, cancelled, rate, max(1, int(round(config.block_seconds * rate))),
-        plan_duration(config, freqs or choose_frequencies(0.0, params)),
+        plan_duration(config, freqs),
     )
     try:
         return _sequence(gripper, config, rec, params, rate)
@@ -218,26 +251,24 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
     rec.emit(StiffnessEstimate(k_est, op.to_dict()))
 
     # 3. Excitation, one frequency at a time (Fig. 11).
-    freqs = ex.frequencies or choose_frequencies(k_est.value, params)
     per_freq = []
+    freqs = ex.frequencies
+    if freqs is None:
+        # Adaptive protocol: a coarse sweep, a rough c, then the most informative frequencies.
+        for omega in PROBE_FREQUENCIES:
+            rec.status("excitation", f"probing at {omega:g} rad/s to choose the frequencies")
+            per_freq.append(_excite(gripper, rec, params, op, k_est, grip_data, per_freq,
+                                    omega, PROBE_PERIODS, config))
+        rough = analysis.analyse_measurement(params, k_est, op, per_freq, grip=grip_data)
+        c_rough = rough.damping.value if rough.damping is not None else 1e-3
+        freqs = choose_frequencies(params, op, k_est.value, c_rough)
+        rec.planned = rec.elapsed + sum((ex.settle_periods + ex.periods) * 2 * math.pi / w
+                                        for w in freqs)
+        rec.status("excitation", "chose " + ", ".join(f"{w:g}" for w in freqs) + " rad/s")
     for index, omega in enumerate(freqs):
         rec.status("excitation", f"exciting at {omega:g} rad/s ({index + 1} of {len(freqs)})")
-        if ex.mode == "torque":
-            gripper.drive(Drive("torque", offset=op.tau2, amplitude=ex.amplitude * abs(op.tau2),
-                                omega=omega))
-        else:
-            gripper.drive(Drive("regulate", offset=op.theta4,
-                                amplitude=ex.amplitude * abs(op.theta4), omega=omega))
-        period_n = 2 * math.pi / omega * rate
-        settled = _settle_excitation(rec, params, op, omega, period_n, k_est.value, config, index)
-        n_acq = int(round(ex.periods * period_n))
-        block = rec.read(n_acq)
-        fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_est.value,
-                                           settle_periods=settled)
-        per_freq.append(fdata)
-        rec.emit(FrequencyEstimate(index, fdata.result, converged=True))
-        partial = analysis.analyse_measurement(params, k_est, op, per_freq, grip=grip_data)
-        rec.emit(ResultReady(partial, final=False))
+        per_freq.append(_excite(gripper, rec, params, op, k_est, grip_data, per_freq, omega,
+                                ex.periods, config))
 
     # 4. Analysis.
     gripper.stop()
@@ -247,6 +278,27 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
     rec.elapsed = rec.planned
     rec.emit(Status("done", 1.0, "measurement complete"))
     return result
+
+
+def _excite(gripper, rec, params, op, k_est, grip_data, done, omega, periods, config):
+    """Excite at omega, wait for the steady state, acquire ``periods`` periods, analyse."""
+    ex = config.excitation
+    if ex.mode == "torque":
+        gripper.drive(Drive("torque", offset=op.tau2, amplitude=ex.amplitude * abs(op.tau2),
+                            omega=omega))
+    else:
+        gripper.drive(Drive("regulate", offset=op.theta4, amplitude=ex.amplitude * abs(op.theta4),
+                            omega=omega))
+    index = len(done)
+    period_n = 2 * math.pi / omega * rec.rate_hz
+    settled = _settle_excitation(rec, params, op, omega, period_n, k_est.value, config, index)
+    block = rec.read(int(round(periods * period_n)))
+    fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_est.value,
+                                       settle_periods=settled)
+    rec.emit(FrequencyEstimate(index, fdata.result, converged=True))
+    partial = analysis.analyse_measurement(params, k_est, op, [*done, fdata], grip=grip_data)
+    rec.emit(ResultReady(partial, final=False))
+    return fdata
 
 
 def _settle_excitation(rec, params, op, omega, period_n, k_static, config, index) -> int:

@@ -31,6 +31,29 @@ def test_noise_free_default_protocol_returns_the_true_sample(k, c):
     assert abs(amp.value - c) <= 0.02 * c or amp.std > 10 * abs(amp.value - c) / 3
 
 
+def test_the_adaptive_protocol_moves_the_frequencies_to_the_sample():
+    """Stiff and barely viscous: high frequencies; soft and very viscous: low ones."""
+    from instrument.equilibrium import equilibrium_for_torque
+    from instrument.session import ADAPTIVE_RANGE, choose_frequencies
+
+    def chosen(k, c):
+        op = equilibrium_for_torque(DEFAULT_GRIPPER, KelvinVoigt(k, c), -2e-9)
+        return choose_frequencies(DEFAULT_GRIPPER, op, k, c)
+
+    stiff, soft = chosen(1.0, 1e-4), chosen(1e-3, 1e-1)
+    assert len(stiff) == len(soft) == 4
+    assert min(stiff) > 50 and max(soft) < 10
+    for f in (*stiff, *soft):
+        assert ADAPTIVE_RANGE[0] <= f <= ADAPTIVE_RANGE[1]
+
+
+def test_explicit_frequencies_are_used_as_given():
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(2.0, 5.0, 10.0, 20.0)))
+    result = run_measurement(SimulatedGripper(KelvinVoigt(1.0, 1e-2), noise=None), config)
+    assert [f.omega for f in result.per_frequency] == [2.0, 5.0, 10.0, 20.0]
+    assert result.damping.value == pytest.approx(1e-2, rel=5e-3)
+
+
 def test_reference_mode_and_a_theta4_grip_target():
     k, c = 0.01, 0.001
     config = ProtocolConfig(

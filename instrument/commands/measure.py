@@ -27,7 +27,8 @@ def register(sub) -> None:
     p.add_argument("--k", type=float, required=True, help="true sample stiffness [N/m]")
     p.add_argument("--c", type=float, required=True, help="true sample damping [N s/m]")
     p.add_argument("--frequencies", type=_floats, default=None,
-                   help="excitation frequencies [rad/s], comma-separated (default 2,5,10,20)")
+                   help="excitation frequencies [rad/s], comma-separated (default: chosen by the "
+                   "protocol from the static k and a probe sweep)")
     p.add_argument("--mode", choices=["torque", "reference"], default="torque")
     p.add_argument("--amplitude", type=float, default=0.2,
                    help="excitation amplitude relative to the grip (default 0.2)")
