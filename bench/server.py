@@ -57,6 +57,7 @@ class LoadFigures:
     server_cpu: float = float("nan")  # server CPU time over the run [s]
     by_path: dict[str, list[float]] = field(default_factory=dict)  # latencies per path [s]
     client_lag: list[float] = field(default_factory=list)  # the load generator's own lag [s]
+    sent_at: list[float] = field(default_factory=list)  # perf_counter() of each request [s]
 
     @property
     def rps(self) -> float:
@@ -87,6 +88,7 @@ class StreamFigures:
     messages: int = 0
     results: int = 0
     seconds: float = 0.0
+    created_at: float = 0.0  # perf_counter() when the sessions were created [s]
 
 
 def cpu_seconds(pid: int) -> float:
@@ -233,6 +235,7 @@ async def rest_load(base: str, readers: int, stop: asyncio.Event, paths: list[st
                     await client.close()
                 latency = time.perf_counter() - t0
                 figures.latencies.append(latency)
+                figures.sent_at.append(t0)
                 figures.by_path.setdefault(path, []).append(latency)
                 figures.requests += 1
                 figures.errors += 0 if ok else 1
@@ -332,6 +335,7 @@ async def run_loaded(base: str, pid: int, requests: list[dict], ws_clients: int,
     await asyncio.sleep(0.5)  # the REST load is running before the sessions start
     async with httpx.AsyncClient(base_url=base, timeout=10.0) as client:
         ids = []
+        stream.created_at = time.perf_counter()
         for body in requests:
             r = await client.post("/api/sessions", json=body)
             r.raise_for_status()
@@ -344,11 +348,24 @@ async def run_loaded(base: str, pid: int, requests: list[dict], ws_clients: int,
         ]
         sessions = await wait_done(client, ids, timeout)
         stream.seconds = time.perf_counter() - t0
-        await asyncio.wait(followers, timeout=5.0)
+        if followers:
+            await asyncio.wait(followers, timeout=5.0)
     stop.set()
     figures = await load
     figures.server_cpu = cpu_seconds(pid) - cpu0
     return figures, stream, sessions
+
+
+def stalls(figures: LoadFigures, origin: float, threshold: float = 0.050) -> str:
+    """When the slow requests were sent, relative to ``origin`` [s], grouped by 0.1 s."""
+    slots: dict[float, int] = {}
+    for t, latency in zip(figures.sent_at, figures.latencies, strict=True):
+        if latency > threshold:
+            slot = round(t - origin, 1)
+            slots[slot] = slots.get(slot, 0) + 1
+    if not slots:
+        return "none"
+    return ", ".join(f"{n} at {t:+.1f} s" for t, n in sorted(slots.items()))
 
 
 def print_table(idle: LoadFigures, capacity: LoadFigures, loaded: LoadFigures,
@@ -398,6 +415,9 @@ def print_table(idle: LoadFigures, capacity: LoadFigures, loaded: LoadFigures,
         worst = max(worst, t_loaded / t_alone)
         print(f"{s['name']:12s} {t_alone:10.2f} {t_loaded:13.2f} {t_loaded / t_alone:8.2f}  "
               f"{s['status']}")
+    print()
+    print("requests slower than 50 ms under load, by send time from the sessions' creation: "
+          + stalls(loaded, stream.created_at))
     p99_ok = loaded.percentile(99) < 0.050
     slow_ok = worst <= 1.20
     print()
