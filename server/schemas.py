@@ -38,6 +38,8 @@ __all__ = [
     "RatioPublic",
     "FrequencyPublic",
     "ResultPublic",
+    "SessionConfigPublic",
+    "StatusChangePublic",
     "SessionPublic",
     "SessionList",
     "SteadyStatePublic",
@@ -294,6 +296,32 @@ class ResultPublic(BaseModel):
     estimates: list[EstimatePublic] = Field(default_factory=list)
 
 
+class SessionConfigPublic(BaseModel):
+    """The stored configuration: the request as normalised by the server (enough to replay)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    name: str = ""
+    backend: Backend
+    sample: SampleIn | None = None
+    protocol: ProtocolIn
+    controller: ControllerIn
+    noise: NoiseIn | None = None
+    seed: int = Field(description="Seed of the simulation's noise (drawn by the server if absent)")
+    pace: Literal["fast", "realtime"] = "fast"
+    software_version: str = Field(description="Version of the software that ran the session")
+
+
+class StatusChangePublic(BaseModel):
+    """One entry of a session's history."""
+
+    at: datetime
+    status: SessionStatus
+    phase: PhaseName | None = None
+    progress: float | None = None
+    message: str | None = None
+
+
 class SessionPublic(BaseModel):
     """A session as the API shows it."""
 
@@ -306,9 +334,7 @@ class SessionPublic(BaseModel):
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None
-    config: dict[str, Any] = Field(
-        description="The normalised request, with the seed and the software version"
-    )
+    config: SessionConfigPublic
     error: str | None = None
     result: ResultPublic | None = None
     queue_position: int | None = Field(
