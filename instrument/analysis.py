@@ -46,11 +46,14 @@ import numpy as np
 from .demodulation import Demodulated, demodulate_many, peak_amplitude, polar_std, rms_amplitude
 from .equilibrium import OperatingPoint, operating_point_from_angles
 from .estimators import (
+    Balance,
     DirectFit,
+    block_balance,
     complex_matrix,
     creep_corrected_stiffness,
     direct_estimate,
     joint_damping,
+    static_balance,
     static_stiffness,
 )
 from .events import Estimate, FrequencyResult, MeasurementResult, Ratio
@@ -126,6 +129,7 @@ class FrequencyData:
     amplitude_inversion: DampingInversion
     phase_inversion: DampingInversion
     extra: dict = field(default_factory=dict)
+    balance: Balance | None = None  # mean force balance of jaw 4 over the block (Eq. 15)
 
 
 # --------------------------------------------------------------------------- helpers
@@ -307,6 +311,7 @@ def analyse_frequency(
         settle_periods=int(settle_periods),
     )
     return FrequencyData(
+        balance=_block_balance(params, block, omega, x2, x4),
         omega=float(omega), mode=mode, result=result, phasors=(x2, x4, xt), cov=cov,
         h=complex(h), h_cov=h_cov, w21=complex(w), w21_cov=w_cov, eps=float(eps),
         amplitude_peak=peak_amplitude(block.theta4),
@@ -314,6 +319,24 @@ def analyse_frequency(
         amplitude_inversion=amp, phase_inversion=ph,
         extra={"noise": noise, "damping_from_amplitude_std": hint_std},
     )
+
+
+def _block_balance(params: Gripper, block: SampleBlock, omega: float, x2: Demodulated,
+                   x4: Demodulated, batches: int = 32) -> Balance | None:
+    """Jaw 4's mean force balance over the block; None if the block is too short for it."""
+    t = np.asarray(block.t, float)
+    if t.size < 2 * batches:
+        return None
+    tm = 0.5 * (t[0] + t[-1])
+    e = np.exp(1j * omega * t)
+    fits, rates = [], []
+    for d in (x2, x4):
+        fits.append(d.offset + d.drift * (t - tm) + np.real(d.phasor * e))
+        rates.append(d.drift + np.real(1j * omega * d.phasor * e))
+    resid = np.vstack([block.theta2 - fits[0], block.theta4 - fits[1]])
+    _, _, mean_cov, rate_cov = batch_trend(t, resid, batches)
+    return block_balance(params, block.theta2, block.theta4, fits[0], fits[1], rates[0],
+                         rates[1], mean_cov, rate_cov)
 
 
 def _magnitude_slope(params, op, k, omega, c) -> float:
@@ -415,12 +438,20 @@ def _method(observable: str) -> str:
 
 
 def _direct(params, op, per, grip) -> DirectFit | None:
+    """The direct fit: jaw 4's equation at every frequency (H) and at zero (the mean balances
+    of the static block and of every excitation block)."""
     omega = np.array([fd.omega for fd in per])
     h = np.array([fd.h for fd in per])
     h_cov = np.array([fd.h_cov for fd in per])
+    balances = [fd.balance for fd in per if fd.balance is not None]
+    if grip is not None:
+        rate_cov = grip.rate_cov if grip.rate_cov is not None else np.zeros((2, 2))
+        balances.insert(0, static_balance(params, grip.mean[0], grip.mean[1], grip.rates[0],
+                                          grip.rates[1], grip.angle_cov, rate_cov))
     try:
         return direct_estimate(params, op, omega, h, h_cov,
-                               op_cov=None if grip is None else grip.angle_cov)
+                               op_cov=None if grip is None else grip.angle_cov,
+                               balances=tuple(balances))
     except (ValueError, np.linalg.LinAlgError):
         return None
 

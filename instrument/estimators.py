@@ -40,6 +40,9 @@ __all__ = [
     "direct_terms",
     "DirectFit",
     "direct_estimate",
+    "Balance",
+    "static_balance",
+    "block_balance",
     "JointFit",
     "joint_damping",
     "complex_matrix",
@@ -240,10 +243,97 @@ class DirectFit:
         return math.sqrt(max(self.cov[1, 1], 0.0))
 
 
-def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None):
+@dataclass(frozen=True)
+class Balance:
+    """The mean force balance of jaw 4 over one block: k A + c B = R (Eq. 15, averaged).
+
+    With tau4 = 0, Eq. 15 averaged over a block in steady state (whole periods, or a static
+    grip) is exactly ``k <u l s4> + c <du/dt l s4> = <k4 theta4 + c4 dtheta4/dt + I4 theta4''>``
+    (s4 = sin(theta4~ - theta3)), the nonlinear form of Eq. 18: no linearization, no torque.
+    ``a_grad`` is dA/d(mean theta2, mean theta4) [m^2/rad], ``mean_cov`` the covariance of the
+    block's mean angles; ``b_grad`` dB/d(rate2, rate4) [m^2/rad], ``rate_cov`` the covariance
+    of the block's mean angular rates. The inertia term averages to zero and is left out.
+    """
+
+    A: float  # <u l s4> [m^2]
+    B: float  # <du/dt l s4> [m^2/s]
+    R: float  # <k4 theta4 + c4 dtheta4/dt> [N m]
+    a_grad: np.ndarray
+    mean_cov: np.ndarray
+    b_grad: np.ndarray
+    rate_cov: np.ndarray
+
+    def variance(self, params: Gripper, k: float, c: float) -> float:
+        """Variance of the residual k A + c B - R at (k, c) [N^2 m^2]."""
+        w_mean = k * self.a_grad - np.array([0.0, params.hinge_stiffness])
+        w_rate = c * self.b_grad - np.array([0.0, params.hinge_damping])
+        return float(w_mean @ self.mean_cov @ w_mean + w_rate @ self.rate_cov @ w_rate)
+
+
+def _arm(params: Gripper, theta2, theta4):
+    """u l s4 and its ingredients at rotations (floats or arrays)."""
+    gt = geometry_terms(params, theta2, theta4)
+    return gt.u0 * gt.l * gt.s4, gt
+
+
+def _arm_grad(params: Gripper, theta2: float, theta4: float) -> np.ndarray:
+    grad = np.zeros(2)
+    for i in range(2):
+        x = np.array([theta2, theta4], dtype=float)
+        h = 1e-6 * abs(x[i]) + 1e-12
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        grad[i] = (float(_arm(params, *xp)[0]) - float(_arm(params, *xm)[0])) / (2 * h)
+    return grad
+
+
+def static_balance(params: Gripper, theta2: float, theta4: float, rate2: float, rate4: float,
+                   mean_cov: np.ndarray, rate_cov: np.ndarray) -> Balance:
+    """:class:`Balance` of a held grip from its mean angles and rates (Eqs. 13, 15, 18)."""
+    arm, gt = _arm(params, theta2, theta4)
+    b_grad = gt.l * float(gt.s4) * np.array([float(gt.U2), float(gt.U4)])  # Eq. 13
+    return Balance(
+        A=float(arm), B=float(b_grad @ np.array([rate2, rate4])),
+        R=params.hinge_stiffness * theta4 + params.hinge_damping * rate4,
+        a_grad=_arm_grad(params, theta2, theta4), mean_cov=np.asarray(mean_cov, float),
+        b_grad=b_grad, rate_cov=np.asarray(rate_cov, float),
+    )
+
+
+def block_balance(params: Gripper, theta2, theta4, fitted2, fitted4, rates2, rates4,
+                  mean_cov: np.ndarray, rate_cov: np.ndarray) -> Balance:
+    """:class:`Balance` of a block of samples in periodic steady state.
+
+    ``theta2``, ``theta4``: the measured samples (A and R are their exact means);
+    ``fitted2``, ``fitted4`` and ``rates2``, ``rates4``: the fitted (noise-free) trajectories
+    and their time derivatives, used for B = <du/dt l s4> (a derivative of the raw samples
+    would be all noise). Covariances as in :class:`Balance`.
+    """
+    arm, _ = _arm(params, np.asarray(theta2, float), np.asarray(theta4, float))
+    _, gtf = _arm(params, np.asarray(fitted2, float), np.asarray(fitted4, float))
+    udot = gtf.U2 * np.asarray(rates2, float) + gtf.U4 * np.asarray(rates4, float)  # Eq. 13
+    m2, m4 = float(np.mean(theta2)), float(np.mean(theta4))
+    _, gt = _arm(params, m2, m4)
+    b_grad = gt.l * float(gt.s4) * np.array([float(gt.U2), float(gt.U4)])
+    return Balance(
+        A=float(np.mean(arm)), B=float(np.mean(udot * gtf.l * gtf.s4)),
+        R=params.hinge_stiffness * m4 + params.hinge_damping * float(np.mean(rates4)),
+        a_grad=_arm_grad(params, m2, m4), mean_cov=np.asarray(mean_cov, float),
+        b_grad=b_grad, rate_cov=np.asarray(rate_cov, float),
+    )
+
+
+def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None,
+           balances: tuple = (), params: Gripper | None = None):
     """One weighted least-squares solve; weights from p4 at ``theta`` (None: unweighted)."""
     n = terms.gk.size
     rows, rhs, whit = [], [], []
+    for bal in balances:
+        var = bal.variance(params, theta[0], theta[1]) if theta is not None else 0.0
+        w = 1.0 / math.sqrt(var) if var > 0 and math.isfinite(var) else 1.0 / max(abs(bal.R), 1e-300)
+        rows.append(w * np.array([[bal.A, bal.B]]))
+        rhs.append(np.array([w * bal.R]))
     for j in range(n):
         a = np.array([[terms.gk[j].real, terms.gc[j].real], [terms.gk[j].imag, terms.gc[j].imag]])
         b = np.array([terms.r[j].real, terms.r[j].imag])
@@ -279,6 +369,7 @@ def direct_estimate(
     h_cov,
     *,
     op_cov: np.ndarray | None = None,
+    balances: tuple[Balance, ...] = (),
     iterations: int = 3,
 ) -> DirectFit:
     """k and c jointly from H = delta theta4 / delta theta2 at one or several frequencies.
@@ -296,6 +387,10 @@ def direct_estimate(
     op_cov : array_like, shape (2, 2), optional
         Covariance of the grip angles (theta2, theta4); propagated through a numerical
         Jacobian of the estimate (the H are independent of it).
+    balances : sequence of Balance
+        Mean force balances of jaw 4 (:func:`static_balance`, :func:`block_balance`): the
+        same equation at zero frequency, one more row each, weighted by its own variance.
+        They carry most of the information on k; the H rows most of it on c.
     iterations : int
         Reweighting passes after the first unweighted solve.
 
@@ -312,11 +407,13 @@ def direct_estimate(
         raise ValueError("omega, h and h_cov must be finite")
     if np.any(omega <= 0):
         raise ValueError("omega must be > 0")
+    balances = tuple(balances)
+    dof = 2 * omega.size + len(balances) - 2
     terms = direct_terms(params, op, omega, h)
-    theta, a_w, chi2 = _solve(terms, h_cov, None)
+    theta, a_w, chi2 = _solve(terms, h_cov, None, balances, params)
     done = 0
     for _ in range(iterations):
-        theta, a_w, chi2 = _solve(terms, h_cov, theta)
+        theta, a_w, chi2 = _solve(terms, h_cov, theta, balances, params)
         done += 1
     weighted = bool(np.any(h_cov != 0))
     if weighted:
@@ -324,7 +421,7 @@ def direct_estimate(
     else:
         cov = np.zeros((2, 2))
         chi2 = 0.0
-    scale = mismatch_scale(chi2, 2 * omega.size - 2)
+    scale = mismatch_scale(chi2, dof)
     cov = cov * scale
     if op_cov is not None:
         op_cov = np.asarray(op_cov, dtype=float)
@@ -338,10 +435,10 @@ def direct_estimate(
                 x[i] += sgn * dh
                 op_i = operating_point_from_angles(params, x[0], x[1], op.tau2)
                 t_i = direct_terms(params, op_i, omega, h)
-                est.append(_solve(t_i, h_cov, theta if weighted else None)[0])
+                est.append(_solve(t_i, h_cov, theta if weighted else None, balances, params)[0])
             jac[:, i] = (est[0] - est[1]) / (2 * dh)
         cov = cov + jac @ op_cov @ jac.T
-    return DirectFit(float(theta[0]), float(theta[1]), cov, chi2, 2 * omega.size - 2, done, scale)
+    return DirectFit(float(theta[0]), float(theta[1]), cov, chi2, dof, done, scale)
 
 
 # --------------------------------------------------------------------------- joint c

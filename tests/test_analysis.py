@@ -1,5 +1,6 @@
 """The analysis entry points on synthetic data from the linear model, with and without noise."""
 
+import functools
 import math
 
 import numpy as np
@@ -32,6 +33,9 @@ def synthetic(k, c, omegas, noise_std, rng, *, periods=20, static_time=0.5, mode
     Torque mode: tau2 = tau0 + eps sin(omega t), eps = 0.2 |tau0|; theta4 = theta4^0 +
     Re(W21 X_tau e^{i w t}), theta2 = theta2^0 + Re(X4 / H e^{i w t}); white noise of
     ``noise_std`` rad per sample on both angles (tau2 is the exact applied torque).
+    The mean of theta4 over each excitation block is shifted by the second-order amount
+    that makes jaw 4's averaged force balance (Eq. 15) hold exactly, as it does for the
+    nonlinear plant in periodic steady state (a linear response alone would miss it).
     """
     sample = KelvinVoigt(k, c)
     op = equilibrium_for_torque(G, sample, TAU0)
@@ -53,13 +57,49 @@ def synthetic(k, c, omegas, noise_std, rng, *, periods=20, static_time=0.5, mode
         x4 = complex(w21(co, w)) * xt
         x2 = x4 / complex(theta_ratio(co, w))
         e = np.exp(1j * w * t)
+        th2 = op.theta2 + np.real(x2 * e)
+        th4 = op.theta4 + np.real(x4 * e) + _rectification(k, c, w, n, float(t[0]))
         tau = op.tau2 + np.real(xt * e)
         if mode == "reference":
             tau = tau + 1e-3 * abs(op.tau2) * nz(n) / max(noise_std, 1e-300)
         zero = np.zeros(n)
-        blocks.append(SampleBlock(t, op.theta2 + np.real(x2 * e) + nz(n),
-                                  op.theta4 + np.real(x4 * e) + nz(n), tau, zero, zero))
+        blocks.append(SampleBlock(t, th2 + nz(n), th4 + nz(n), tau, zero, zero))
     return op, co, static, blocks
+
+
+@functools.lru_cache(maxsize=256)
+def _rectification(k, c, w, n, t0):
+    """Offset d of theta4 with k <u l s4> + c <du/dt l s4> = k4 <theta4> (Eq. 15 averaged).
+
+    Noise-free trajectories of the block (the same for every seed, hence cached); the
+    balance is affine in d to round-off, so a few secant steps converge.
+    """
+    from instrument.estimators import block_balance
+
+    sample = KelvinVoigt(k, c)
+    op = equilibrium_for_torque(G, sample, TAU0)
+    co = coefficients(G, sample, op)
+    t = t0 + np.arange(n) / RATE
+    xt = -1j * 0.2 * abs(op.tau2)
+    x4 = complex(w21(co, w)) * xt
+    x2 = x4 / complex(theta_ratio(co, w))
+    e = np.exp(1j * w * t)
+    th2, th4 = op.theta2 + np.real(x2 * e), op.theta4 + np.real(x4 * e)
+    w2, w4 = np.real(1j * w * x2 * e), np.real(1j * w * x4 * e)
+    zero = np.zeros((2, 2))
+
+    def residual(d):
+        b = block_balance(G, th2, th4 + d, th2, th4 + d, w2, w4, zero, zero)
+        return k * b.A + c * b.B - b.R
+
+    d0, d1 = 0.0, 1e-9
+    r0, r1 = residual(d0), residual(d1)
+    for _ in range(4):
+        if r1 == r0:
+            break
+        d0, d1 = d1, d1 - r1 * (d1 - d0) / (r1 - r0)
+        r0, r1 = r1, residual(d1)
+    return d1
 
 
 def run(k, c, omegas, noise_std, seed, **kw):
