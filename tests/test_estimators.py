@@ -13,6 +13,7 @@ from instrument.estimators import (
     direct_terms,
     joint_damping,
     mismatch_scale,
+    static_balance,
     static_stiffness,
 )
 from instrument.linearization import coefficients, theta_ratio, w21
@@ -242,3 +243,27 @@ def test_creep_correction_reduces_to_eq18_and_recovers_k():
     assert moving.std > 0
     with pytest.raises(ValueError, match="5x5"):
         creep_corrected_stiffness(G, th2, th4, 0.0, w4, c, np.eye(2))
+
+
+def test_static_balance_is_eq18_and_sharpens_k():
+    rng = np.random.default_rng(17)
+    k, c = 1e-2, 1e-3
+    op, co = _case(k, c)
+    mean_cov = np.array([[4e-16, 1e-16], [1e-16, 2e-16]])
+    bal = static_balance(G, op.theta2, op.theta4, 0.0, 0.0, mean_cov, np.zeros((2, 2)))
+    assert k * bal.A == pytest.approx(bal.R, rel=1e-12)  # Eq. 18 at rest
+    h = theta_ratio(co, OMEGAS)
+    exact = direct_estimate(G, op, OMEGAS, h, np.zeros((4, 2, 2)), balances=(bal,))
+    assert abs(exact.k / k - 1) < 1e-9 and abs(exact.c / c - 1) < 1e-9
+    z, stds, bare_stds = [], [], []
+    for _ in range(300):
+        hn, covs = _noisy_h(rng, h)
+        a, b = rng.multivariate_normal([op.theta2, op.theta4], mean_cov)
+        noisy = static_balance(G, a, b, 0.0, 0.0, mean_cov, np.zeros((2, 2)))
+        fit = direct_estimate(G, op, OMEGAS, hn, covs, balances=(noisy,))
+        z.append([(fit.k - k) / fit.k_std, (fit.c - c) / fit.c_std])
+        stds.append(fit.k_std)
+        bare_stds.append(direct_estimate(G, op, OMEGAS, hn, covs).k_std)
+    z = np.array(z)
+    assert np.all(np.abs(np.std(z, axis=0) - 1) < 0.13)
+    assert np.mean(stds) < 0.5 * np.mean(bare_stds)  # the balance carries k
