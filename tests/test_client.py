@@ -135,6 +135,19 @@ def test_stream_delivers_frames_and_the_result(tw):
     assert final["stiffness"]["value"] == done.result.stiffness.value
 
 
+def test_wait_over_the_websocket_reports_progress(tw):
+    s = tw.create_session(sample={"k": 0.01, "c": 0.001}, seed=6,
+                          protocol={"excitation": {"frequencies": [20.0], "periods": 5}})
+    seen = []
+    # polling every 30 s would see the start and the end only: the phases come from the stream
+    done = tw.wait(s.id, on_progress=seen.append, poll=30.0, stream=True, timeout=60)
+    assert done.status == "completed" and done.result is not None
+    running = [x for x in seen if x.status == "running"]
+    assert len(running) >= 3
+    assert {"grip", "excitation"} <= {x.phase for x in running}
+    assert seen[-1].status == "completed"
+
+
 def test_abort_stops_and_keeps_the_data(tw):
     s = tw.create_session(sample={"k": 0.01, "c": 0.001}, seed=5, pace="realtime")
     deadline = time.monotonic() + 30
