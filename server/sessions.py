@@ -5,7 +5,8 @@ Each session is an asyncio task on the server's event loop; the numerical work
 ``emit`` callback records the raw samples in the store (flushed every
 ``settings.flush_interval`` seconds, from the worker thread, so storage never blocks the
 loop) and forwards the events to the loop thread-safely (``loop.call_soon_threadsafe``),
-frames merged and decimated to at most 25 messages per second per session.
+frames merged and decimated to ``settings.stream_rate`` samples per second and at most 25
+messages per second per session (a live view: the store keeps every sample).
 
 Scheduling: at most ``settings.max_simulated_sessions`` simulated sessions run at once and
 hardware sessions strictly one at a time; the others wait in a FIFO queue per backend
@@ -23,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import secrets
 import threading
 import time
@@ -103,10 +105,10 @@ class _Recorder:
     """The worker thread's ``emit``: stores samples in chunks and forwards events to the loop."""
 
     def __init__(self, store: Store, run: _Run, flush_interval: float,
-                 forward: Callable[[object, Message | None], None],
+                 forward: Callable[[object, Message | None], None], stream_step: int = 1,
                  clock: Callable[[], float] = time.monotonic):
         self.store, self.run, self.flush_interval = store, run, flush_interval
-        self.forward, self.clock = forward, clock
+        self.forward, self.stream_step, self.clock = forward, stream_step, clock
         self.phase: str | None = None
         self.progress = 0.0
         self.partial: dict[str, Any] | None = None
@@ -150,7 +152,7 @@ class _Recorder:
         block = SampleBlock.concatenate([f.block for f in self._to_stream])
         self._to_stream.clear()
         self._last_frame = self.clock()
-        small, step = decimate(block)
+        small, step = decimate(block, min_step=self.stream_step)
         event = Frames(phase, small)  # type: ignore[arg-type]
         self.forward(event, event_message(self.run.id, event, step))
 
@@ -368,7 +370,9 @@ class SessionManager:
             loop.call_soon_threadsafe(self._notify, run, event, message)
 
         def work(gripper, runner):
-            recorder = _Recorder(self.store, run, self.settings.flush_interval, forward)
+            rate_hz = float(run.config["controller"]["rate_hz"])
+            recorder = _Recorder(self.store, run, self.settings.flush_interval, forward,
+                                 stream_step=math.ceil(rate_hz / self.settings.stream_rate))
             run.recorder = recorder
             try:
                 return runner(gripper, run.protocol, recorder.emit, run.cancel.is_set)

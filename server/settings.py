@@ -81,6 +81,11 @@ class Settings(BaseSettings):
     cors_origins: Annotated[list[str], NoDecode] = Field(
         default_factory=list, description="Allowed browser origins, comma-separated; no '*'"
     )
+    stream_rate: float = Field(
+        1000.0, ge=10, le=1e6,
+        description="Samples per second a session's live stream carries per trace (decimated "
+        "beyond; the store keeps every sample)",
+    )
     flush_interval: float = Field(
         0.25, gt=0, le=0.5, description="Seconds between writes of raw traces to the store [s]"
     )

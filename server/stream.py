@@ -71,10 +71,12 @@ class Message:
                        final=self.final)
 
 
-def decimate(block: SampleBlock, max_points: int = MAX_FRAME_POINTS) -> tuple[SampleBlock, int]:
-    """Keep every ``step``-th sample so that at most ``max_points`` remain; return (block, step)."""
+def decimate(block: SampleBlock, max_points: int = MAX_FRAME_POINTS,
+             min_step: int = 1) -> tuple[SampleBlock, int]:
+    """Keep every ``step``-th sample, ``step >= min_step``, so that at most ``max_points``
+    remain; return ``(block, step)``."""
     n = len(block)
-    step = max(1, -(-n // max_points))
+    step = max(1, int(min_step), -(-n // max_points))
     if step == 1:
         return block, 1
     return SampleBlock(*(getattr(block, f)[::step] for f in TRACE_FIELDS), trip=block.trip), step

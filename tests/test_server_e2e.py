@@ -281,7 +281,7 @@ def test_serve_command_prints_the_url_and_serves(tmp_path):
     assert not (tmp_path / "t.sqlite3").exists()
 
 
-def test_realtime_stream_carries_every_sample(live_server):
+def test_realtime_stream_is_a_steady_decimated_view(live_server):
     with httpx.Client(base_url=live_server.url, timeout=30) as client:
         sid = client.post("/api/sessions", json={**LONG, "pace": "realtime"}).json()["id"]
         frames = []
@@ -293,10 +293,10 @@ def test_realtime_stream_carries_every_sample(live_server):
         client.post(f"/api/sessions/{sid}/abort")
         assert wait_for(client, sid, finished)["status"] == "aborted"
     assert all("dropped" not in f for f in frames)  # this client keeps up: nothing dropped
-    full = [f for f in frames if f["decimation"] == 1]
-    assert len(full) >= 0.8 * len(frames)  # merged catch-up blocks may be decimated
-    for f in full:
-        np.testing.assert_allclose(np.diff(f["t"]), 1e-4, rtol=1e-6)  # every sample, 10 kHz
+    steady = [f for f in frames if f["decimation"] == 10]  # 10 kHz shown at 1000 samples/s
+    assert len(steady) >= 0.8 * len(frames)  # merged catch-up blocks may be thinned more
+    for f in steady:
+        np.testing.assert_allclose(np.diff(f["t"]), 1e-3, rtol=1e-6)
     for before, after in zip(frames[:-1], frames[1:], strict=True):  # no gap between frames
         assert after["t"][0] == pytest.approx(before["t"][-1] + 1e-4 * before["decimation"],
                                               abs=1e-4 * before["decimation"])
@@ -348,7 +348,8 @@ class RawWebSocket:
         self.sock.close()
 
 
-def test_a_client_that_does_not_read_stalls_nothing(live_server):
+def test_a_client_that_does_not_read_stalls_nothing(server_factory):
+    live_server = server_factory(stream_rate=1e6)  # every sample: about 3 MB/s of stream
     with httpx.Client(base_url=live_server.url, timeout=30) as client:
         sid = client.post("/api/sessions", json={**LONG, "pace": "realtime"}).json()["id"]
         ws = RawWebSocket(live_server.host, live_server.port, f"/api/sessions/{sid}/stream")

@@ -25,6 +25,7 @@ def test_defaults_are_loopback_simulated_and_closed_to_browsers(tmp_path):
     assert s.max_simulated_sessions == 4
     assert s.token is None and s.token_value() is None
     assert s.cors_origins == []
+    assert s.stream_rate == 1000.0 and s.flush_interval <= 0.5
     assert s.database == tmp_path / "data" / "tweezers" / "tweezers.sqlite3"
 
 

@@ -49,6 +49,8 @@ def test_decimate_keeps_every_nth_sample_within_the_bound():
     np.testing.assert_array_equal(small.t, block.t[::3])
     same, one = decimate(block, max_points=5000)
     assert one == 1 and same is block
+    thin, ten = decimate(block, max_points=5000, min_step=10)
+    assert ten == 10 and len(thin) == 124
 
 
 def test_frame_message_carries_all_traces():
