@@ -26,7 +26,8 @@ Signatures (stable)::
   open-loop sensor noise) or "local" (the residual spectrum around omega: coloured noise, as in
   closed loop); None picks "white" in torque mode and "local" in reference mode.
 - :func:`analyse_measurement`: the final result. The direct estimator over every frequency
-  (k and c jointly from H, with the grip point's uncertainty propagated); best k is the static
+  (k and c jointly from H and from jaw 4's mean force balance over the static block and every
+  excitation block, with the grip point's uncertainty propagated); best k is the static
   one unless the direct one is more precise (the method says which), best c the direct one;
   every estimate ("static", "direct", "amplitude", "phase") beside them; a ``note`` where the
   gripper does not resolve the sample.

@@ -12,7 +12,10 @@
   H = delta theta4 / delta theta2 at s = i omega it reads k g_k + c g_c = r, two real
   equations per frequency. Several frequencies give a weighted least squares whose weights
   come from the covariance of H mapped through dq/dH = p4(i omega) (errors in variables to
-  first order, "effective variance"), iterated because p4 depends on (k, c). A misfit
+  first order, "effective variance"), iterated because p4 depends on (k, c). The same
+  equation at zero frequency, jaw 4's force balance averaged over a block (:class:`Balance`,
+  exact for the nonlinear plant), adds one row per block and carries most of the
+  information on k. A misfit
   larger than noise explains widens the covariance (:func:`mismatch_scale`).
 - :func:`joint_damping`: c at known k from several frequencies at once, by least squares on
   the amplitudes |W21| (the paper's blocks C-E, jointly) or on the phases.
