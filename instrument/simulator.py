@@ -60,7 +60,7 @@ D_MODE, D_OFFSET, D_AMP, D_OMEGA, D_T0, D_FROM, D_RAMP = range(7)
 L_KT, L_VMAX, L_VLSB, L_ANGLE, L_STRAIN, L_SATT, L_RES, L_H, L_INTEG = range(9)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _phis(x):
     """(phi1(X), phi2(X)) of a small square matrix by Taylor series, scaling and squaring.
 
@@ -97,7 +97,7 @@ def _phis(x):
     return p1, p2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _step_matrices(x, u, p, h, phi, psi):
     """Fill phi = h phi1(h A) and psi = h phi2(h A), A the Jacobian of rhs at (x, u).
 
@@ -120,7 +120,7 @@ def _step_matrices(x, u, p, h, phi, psi):
     psi[:, :] = h * p2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _waveform(dv, t):
     """The drive's target at time t: ramped offset plus sine (see instrument.gripper.Drive)."""
     dt = t - dv[D_T0]
@@ -130,7 +130,7 @@ def _waveform(dv, t):
     return base + dv[D_AMP] * math.sin(dv[D_OMEGA] * dt)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
     """Advance the device loop by n samples from sample index n0.
 
