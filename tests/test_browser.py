@@ -116,9 +116,16 @@ def _shot(page, name: str, **kw) -> None:
         page.screenshot(path=str(IMG / name), **kw)
 
 
-def _errors(page) -> list[str]:
+def _errors(page, origin: str) -> list[str]:
+    """Uncaught errors of the page's own scripts (not of the embedded 3D view's frame)."""
     errors: list[str] = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
+
+    def seen(error) -> None:
+        stack = getattr(error, "stack", "") or ""
+        if origin in stack or "://" not in stack:
+            errors.append(f"{error}\n{stack}")
+
+    page.on("pageerror", seen)
     return errors
 
 
@@ -133,7 +140,7 @@ def _frames_per_second(page) -> int:
 
 def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     page = _page(browser)
-    errors = _errors(page)
+    errors = _errors(page, server.url)
     page.goto(server.url + "/")
     page.wait_for_function("document.getElementById('device-text').textContent.includes('ready')")
 
@@ -193,6 +200,10 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     assert hdf5.status_code == 200 and hdf5.content[:4] == b"\x89HDF"
     page.wait_for_timeout(500)
     _shot(page, "dashboard-result.png")
+    page.evaluate("document.getElementById('freq-card').scrollIntoView({block: 'start'})")
+    page.wait_for_timeout(300)
+    _shot(page, "dashboard-bode.png")
+    page.evaluate("window.scrollTo(0, 0)")
 
     # The narrow window: one column, nothing wider than the screen.
     page.set_viewport_size({"width": 420, "height": 860})
@@ -299,3 +310,36 @@ def test_the_page_sends_the_token_from_its_url(browser, tmp_path):
         page.wait_for_function(
             "document.getElementById('session-status').textContent === 'aborted'", timeout=30_000)
         page.close()
+
+
+def test_bode_plots_take_any_positive_data(browser, server):
+    """Log axes on arbitrary measured and model points: no error, no hang (a seeded fuzz)."""
+    page = _page(browser)
+    errors = _errors(page, server.url)
+    page.goto(server.url + "/")
+    done = page.evaluate("""() => new Promise((resolve) => {
+        let seed = 12345;
+        const rand = () => (seed = (seed * 16807) % 2147483647) / 2147483647;
+        const span = (a, b) => a * Math.pow(b / a, rand());
+        const ratio = (w, m1, m2) => ({ omega: w, theta4_over_theta2: { magnitude: m1, phase: rand() },
+                                        theta4_over_tau2: { magnitude: m2, phase: rand() } });
+        const el = document.createElement("div");
+        el.style.width = "600px";
+        document.body.appendChild(el);
+        const bode = new window.TweezersPlots.BodePlots(el);
+        let i = 0;
+        const step = () => {
+            const points = [];
+            for (let k = 0; k < 1 + Math.floor(rand() * 5); k++) points.push(ratio(span(0.3, 300), span(1e-3, 3), span(1e3, 1e7)));
+            bode.setMeasured(points);
+            const lo = span(0.1, 5), hi = lo * span(1.5, 300), model = [];
+            for (let j = 0; j < 40 && rand() < 0.98; j++) model.push(ratio(lo * Math.pow(hi / lo, j / 39), span(1e-2, 1), span(1e4, 1e6)));
+            bode.setModel(model);
+            bode.draw();
+            if (++i < 200) requestAnimationFrame(step); else resolve(i);
+        };
+        requestAnimationFrame(step);
+    })""")
+    assert done == 200
+    assert errors == []
+    page.close()

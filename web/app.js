@@ -490,7 +490,7 @@
     body.innerHTML = rows.map(([, { result: r, converged }]) => {
       const a = r.theta4_over_theta2 || {}, b = r.theta4_over_tau2 || {};
       const state_ = converged ? '<span class="ok" title="converged">✓</span>' : '<span class="spin" title="converging">…</span>';
-      return `<tr><td>${Number(r.omega.toPrecision(6))}</td><td>${fmt(a.magnitude)}</td><td>${fmt(a.phase)}</td><td>${fmt(b.magnitude)}</td><td>${fmt(b.phase)}</td><td>${fmt(r.damping_from_amplitude, 3)}</td><td>${fmt(r.damping_from_phase, 3)}</td><td>${state_}</td></tr>`;
+      return `<tr><td>${Number(r.omega.toPrecision(6))}</td><td>${fmt(a.magnitude)}</td><td>${fmt(a.phase)}</td><td>${fmt(b.magnitude)}</td><td>${fmt(b.phase)}</td><td>${fmt(r.damping_from_amplitude)}</td><td>${fmt(r.damping_from_phase)}</td><td>${state_}</td></tr>`;
     }).join("");
   }
 

@@ -46,6 +46,20 @@ function logTicks(u, values) {
   });
 }
 
+/* [lo, hi] widened to the nearest 1, 2 or 5 × 10ⁿ; `fallback` without positive data. */
+function logRange(lo, hi, fallback) {
+  if (!(lo > 0 && hi > 0 && Number.isFinite(lo) && Number.isFinite(hi))) return fallback;
+  const nice = (v, up) => {
+    const e = Math.floor(Math.log10(v));
+    const steps = [1, 2, 5, 10].map((m) => m * Math.pow(10, e));
+    const pick = up ? steps.find((s) => s >= v * (1 - 1e-9)) : [...steps].reverse().find((s) => s <= v * (1 + 1e-9));
+    return Number(pick.toPrecision(1));
+  };
+  const a = nice(lo / 1.05, false);
+  const b = nice(hi * 1.05, true);
+  return a < b ? [a, b] : [a / 2, b * 2];
+}
+
 /* A bounded, decimating store of the raw traces: at most `capacity` samples are kept over
  * the whole session; when full, every other sample is dropped and the stride doubles, so
  * memory and drawing cost stay bounded however long the session runs. */
@@ -245,7 +259,12 @@ class BodePlots {
         height: 150,
         legend: { show: false },
         cursor: { sync: { key: "bode" } },
-        scales: { x: { time: false, distr: 3 }, y: log ? { distr: 3 } : {} },
+        // Log scales end at 1, 2 or 5 times a power of ten around the data, not at whole
+        // decades (uPlot's log ticks need such round ends).
+        scales: {
+          x: { time: false, distr: 3, range: (u, lo, hi) => logRange(lo, hi, [0.1, 100]) },
+          y: log ? { distr: 3, range: (u, lo, hi) => logRange(lo, hi, [0.1, 10]) } : {},
+        },
         series: [
           {},
           { label: "model", stroke: COLORS.model, width: 1.5, spanGaps: true, points: { show: false } },
