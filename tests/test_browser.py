@@ -200,10 +200,13 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     assert hdf5.status_code == 200 and hdf5.content[:4] == b"\x89HDF"
     page.wait_for_timeout(500)
     _shot(page, "dashboard-result.png")
-    page.evaluate("document.getElementById('freq-card').scrollIntoView({block: 'start'})")
-    page.wait_for_timeout(300)
-    _shot(page, "dashboard-bode.png")
-    page.evaluate("window.scrollTo(0, 0)")
+    box = page.evaluate("""() => {
+        const a = document.getElementById('freq-card').getBoundingClientRect();
+        const b = document.getElementById('bode-card').getBoundingClientRect();
+        return {x: a.left - 14, y: a.top + window.scrollY - 14, width: a.width + 28,
+                height: b.bottom - a.top + 28};
+    }""")
+    _shot(page, "dashboard-bode.png", clip=box, full_page=True)
 
     # The narrow window: one column, nothing wider than the screen.
     page.set_viewport_size({"width": 420, "height": 860})
