@@ -196,14 +196,17 @@ class Viewer:
     # -- where it is ---------------------------------------------------------------------
     @property
     def host(self) -> str:
+        """The address the viser server is bound to."""
         return self.server.get_host()
 
     @property
     def port(self) -> int:
+        """The port it listens on (the one bound, if 0 or a busy port was asked for)."""
         return self.server.get_port()
 
     @property
     def url(self) -> str:
+        """``http://host:port`` of the view (loopback for a wildcard bind)."""
         host = self.host
         if host in ("0.0.0.0", "::", ""):
             host = "127.0.0.1"
@@ -213,6 +216,7 @@ class Viewer:
 
     @property
     def magnification(self) -> float:
+        """Factor on the drawn rotations (the GUI slider); setting it clips to [1, 200]."""
         return float(self._gui["magnification"].value)
 
     @magnification.setter
@@ -496,6 +500,7 @@ class Viewer:
         return True
 
     def mark_dirty(self) -> None:
+        """Redraw at the next tick even if no new sample came (e.g. a new magnification)."""
         with self._lock:
             self._dirty = True
 
