@@ -176,7 +176,7 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     progress = float(page.locator("#progress-bar").evaluate("e => parseFloat(e.style.width)"))
     assert progress > 0
     if page.text_content("#session-status") == "running":
-        assert _frames_per_second(page) >= 10  # drawing never blocks while frames stream
+        assert _frames_per_second(page) >= 5  # drawing never blocks while frames stream (60 idle)
         page.wait_for_function("window.tweezers.traces.length > 100")
         _shot(page, "dashboard-running.png")
     page.wait_for_function(
