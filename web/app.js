@@ -544,6 +544,7 @@
       const v = await api("/api/viewer");
       if (!v.enabled || !v.url) return;
       $("viewer-card").hidden = false;
+      $("viewer-top").hidden = false;
       $("viewer-frame").src = v.url;
       $("viewer-link").href = v.url;
     } catch {
