@@ -21,7 +21,7 @@ from instrument.params import KelvinVoigt
 
 from .settings import Settings
 
-__all__ = ["open_gripper", "backend_ready", "HARDWARE_PROBE_TIMEOUT"]
+__all__ = ["open_gripper", "backend_ready", "warm_up", "HARDWARE_PROBE_TIMEOUT"]
 
 HARDWARE_PROBE_TIMEOUT = 0.5  # [s], TCP connect of the health check
 
@@ -80,3 +80,22 @@ def backend_ready(settings: Settings, *, hardware_busy: bool = False) -> tuple[b
             return True, ""
     except OSError as exc:
         return False, f"the device at {settings.hardware_address} does not answer: {exc}"
+
+
+def warm_up(settings: Settings) -> None:
+    """Load the measurement pipeline and run the simulator for a few samples.
+
+    The simulator's loop is compiled by numba (cached on disk after the first run: about
+    1 s to load, 20 s or more to compile); doing it once at start-up, in a worker thread,
+    keeps that out of the first session and its API requests.
+    """
+    import instrument.session  # noqa: F401  (the pipeline and its analysis)
+    from instrument.gripper import Drive
+    from instrument.simulator import SimulatedGripper
+
+    gripper = SimulatedGripper(KelvinVoigt(0.01, 0.001), noise=None)
+    try:
+        gripper.drive(Drive("torque", offset=-1e-9))
+        gripper.read(10)
+    finally:
+        gripper.close()

@@ -1,7 +1,8 @@
 """Shared wiring of the routes: the app's resources and the token check, as ``Annotated`` aliases.
 
 The resources live on ``app.state`` (created in the lifespan hook); routes get them through
-these dependencies, so tests can override them instead of patching globals.
+these dependencies, so tests can override them instead of patching globals. They are
+``async`` so that FastAPI calls them on the event loop, not through its thread pool.
 """
 
 from __future__ import annotations
@@ -32,15 +33,15 @@ _bearer = HTTPBearer(auto_error=False, description="The server's token (when one
 _x_token = APIKeyHeader(name="X-Token", auto_error=False, description="The server's token")
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_store(request: Request) -> Store:
+async def get_store(request: Request) -> Store:
     return request.app.state.store
 
 
-def get_manager(request: Request) -> SessionManager:
+async def get_manager(request: Request) -> SessionManager:
     return request.app.state.manager
 
 
@@ -53,7 +54,7 @@ def _matches(expected: str, given: str | None) -> bool:
     return given is not None and secrets.compare_digest(expected.encode(), given.encode())
 
 
-def require_token(
+async def require_token(
     settings: SettingsDep,
     bearer: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
     x_token: Annotated[str | None, Depends(_x_token)],

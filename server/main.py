@@ -56,6 +56,7 @@ async def lifespan(app: FastAPI):
     if store.recovered:
         log.warning("marked %d unfinished session(s) interrupted", len(store.recovered))
     manager = SessionManager(store, settings)
+    manager.warm_up()  # numba and the pipeline load in a worker thread; health waits for it
     app.state.store = store
     app.state.manager = manager
     app.state.viewer = None

@@ -215,6 +215,23 @@ class SessionManager:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closing = False
 
+    # -- start-up ------------------------------------------------------------------------
+    def warm_up(self, warm: Callable[[Settings], None] = backends.warm_up) -> None:
+        """Load the pipeline and compile the simulator in a worker thread (non-blocking)."""
+        self._warm = asyncio.get_running_loop().run_in_executor(
+            self._executor, warm, self.settings
+        )
+
+    def warm_status(self) -> str | None:
+        """None once warmed up (or if never asked to), else what is still going on or failed."""
+        warm = getattr(self, "_warm", None)
+        if warm is None:
+            return None
+        if not warm.done():
+            return "warming up: loading the pipeline and the simulator (compiled on first start)"
+        exc = warm.exception()
+        return None if exc is None else f"the simulator could not start: {exc}"
+
     # -- followers -----------------------------------------------------------------------
     def add_listener(self, callback: Listener) -> None:
         """Call ``callback(session_id, event)`` on the loop's thread for every event."""

@@ -70,7 +70,7 @@ class LiveServer:
         return env
 
     def start(self) -> LiveServer:
-        """Start the process and wait until it answers HTTP."""
+        """Start the process and wait until it answers HTTP and has warmed up."""
         if self.process is not None and self.process.poll() is None:
             raise RuntimeError("the server is already running")
         self._log = open(self.log_path, "ab")  # noqa: SIM115 (kept open while it runs)
@@ -83,10 +83,12 @@ class LiveServer:
             if self.process.poll() is not None:
                 raise RuntimeError(f"the server exited with {self.process.returncode}:\n{self.log()}")
             try:
-                httpx.get(f"{self.url}/api/health", timeout=1.0)
-                return self
+                health = httpx.get(f"{self.url}/api/health", timeout=1.0).json()
+                if not health.get("detail", "").startswith("warming up"):
+                    return self  # answering, and done loading the pipeline
             except httpx.TransportError:
-                time.sleep(0.1)
+                pass
+            time.sleep(0.1)
         self.kill()
         raise RuntimeError(f"the server did not answer within {STARTUP_TIMEOUT} s:\n{self.log()}")
 

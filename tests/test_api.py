@@ -210,17 +210,39 @@ def test_device_shows_parameters_and_backend(client):
     assert body["params"]["derived"]["rest_length"] == pytest.approx(159.135e-6, rel=1e-5)
 
 
+def _when_warm(client):
+    import time
+
+    deadline = time.monotonic() + 120
+    while (r := client.get("/api/health")).json()["detail"].startswith("warming up"):
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    return r
+
+
 def test_health_ok_with_simulated_backend(client):
-    r = client.get("/api/health")
+    r = _when_warm(client)
     assert r.status_code == 200
     body = r.json()
     assert body["status"] == "ok" and body["store"] and body["backend_ready"]
     assert body["running"] == 0 and body["queued"] == 0
 
 
+def test_health_503_while_warming_up(client):
+    import threading
+
+    _when_warm(client)
+    release = threading.Event()
+    client.portal.call(client.app.state.manager.warm_up, lambda settings: release.wait(30))
+    r = client.get("/api/health")
+    assert r.status_code == 503 and r.json()["detail"].startswith("warming up")
+    release.set()
+    assert _when_warm(client).status_code == 200
+
+
 def test_health_503_when_the_hardware_does_not_answer(tmp_path):
     with _client(tmp_path, backend="hardware", hardware_address=f"127.0.0.1:{free_port()}") as c:
-        r = c.get("/api/health")
+        r = _when_warm(c)
         assert r.status_code == 503
         body = r.json()
         assert body["status"] == "unavailable" and body["store"] and not body["backend_ready"]

@@ -263,11 +263,12 @@ def test_serve_command_prints_the_url_and_serves(tmp_path):
         deadline = time.monotonic() + 60
         while True:
             try:
-                assert httpx.get(f"http://127.0.0.1:{port}/api/health").status_code == 200
-                break
+                if httpx.get(f"http://127.0.0.1:{port}/api/health").status_code == 200:
+                    break  # up and warmed up
             except httpx.TransportError:
-                assert time.monotonic() < deadline and proc.poll() is None
-                time.sleep(0.1)
+                pass
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.1)
         assert (tmp_path / "s.sqlite3").exists()
     finally:
         proc.terminate()

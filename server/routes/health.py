@@ -1,4 +1,8 @@
-"""``/api/health``: 200 when the server, its store and its backend are ready, else 503."""
+"""``/api/health``: 200 when the server, its store and its backend are ready, else 503.
+
+Not ready: the store does not answer, the backend cannot take a session (device link down),
+or the server is still warming up (loading the pipeline, compiling the simulator).
+"""
 
 from __future__ import annotations
 
@@ -37,6 +41,9 @@ async def health(request: Request, settings: SettingsDep, store: StoreDep, manag
     """Readiness: the store answers and the configured backend can take a session."""
     store_ok = store.ping()
     ready, detail = await _backend_ready(request, settings, manager.hardware_busy)
+    warming = manager.warm_status()
+    if warming is not None:
+        ready, detail = False, warming
     running, queued = manager.counts()
     body = HealthPublic(
         status="ok" if store_ok and ready else "unavailable",
