@@ -181,7 +181,8 @@ class Viewer:
         self._lock = threading.Lock()
         self._state = _State()
         self._dirty = True
-        self._live: str | None = None  # session whose grip sets the auto magnification
+        self._live: str | None = None  # the session the view follows
+        self._live_done = False  # ... has finished: the next session to speak takes the view
         self._stop = threading.Event()
         self._replay_stop = threading.Event()
         self._replay_thread: threading.Thread | None = None
@@ -393,22 +394,36 @@ class Viewer:
         except Exception:  # a broken view must not stop a measurement: log it, go on
             log.exception("viewer: could not show an event of session %s", session_id)
 
+    def _follows(self, sid: str) -> bool:
+        """Whether the view shows session ``sid``'s events: it follows one session at a time
+        (the first to speak once the previous one has finished), and a running replay holds
+        the view until it ends or is stopped."""
+        thread = self._replay_thread
+        if thread is not None and thread.is_alive() and not self._replay_stop.is_set():
+            return False
+        if sid == self._live:
+            return True
+        if self._live is None or self._live_done:
+            self._live, self._live_done = sid, False
+            return True
+        return False
+
     def _handle(self, sid: str, event: object) -> None:
         w = self._gui
+        if isinstance(event, SessionUpdate) and event.status in FINISHED:
+            self.refresh_sessions()
+        if not self._follows(sid):
+            return
         if isinstance(event, Frames):
             block = event.block
             if len(block):
-                if self._live != sid:
-                    self._live = sid
-                    self._replay_stop.set()  # a live session takes the view
                 self.show(block.theta2[-1], block.theta4[-1], block.tau2[-1], t=block.t[-1],
                           source=f"session {sid} · {event.phase}")
         elif isinstance(event, SessionUpdate):
-            if sid == self._live or self._live is None:
-                text = f"**Session {sid}** · {event.status}"
-                w["status"].content = text + (f"  \n{event.error}" if event.error else "")
-                if event.status in FINISHED:
-                    self.refresh_sessions()
+            text = f"**Session {sid}** · {event.status}"
+            w["status"].content = text + (f"  \n{event.error}" if event.error else "")
+            if event.status in FINISHED:
+                self._live_done = True
         elif isinstance(event, Status):
             text = f"**Session {sid}** · {event.phase} · {event.progress * 100:.0f} %"
             w["status"].content = text + (f"  \n{event.message}" if event.message else "")
@@ -422,9 +437,7 @@ class Viewer:
                 strain = pose(op["theta2"], op["theta4"], self.gripper).strain
                 self.magnification = auto_magnification(strain)
         elif isinstance(event, ResultReady):
-            self._gui["result"].content = _result_md(event.result.to_dict(), event.final)
-            if event.final:
-                self.refresh_sessions()
+            w["result"].content = _result_md(event.result.to_dict(), event.final)
 
     # -- replay --------------------------------------------------------------------------
     def refresh_sessions(self) -> list[str]:
@@ -454,7 +467,6 @@ class Viewer:
         th2, th4, tau2 = (np.asarray(data[k], dtype=float) for k in ("theta2", "theta4", "tau2"))
         phases = list(data["phase"]) if "phase" in data else None
         self.stop_replay()
-        self._live = None
         stop = self._replay_stop = threading.Event()
         self._gui["replay"].content = f"Playing {session_id} at ×{speed:g}…"
         self._gui["status"].content = f"**Replay** of session {session_id}"

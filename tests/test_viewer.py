@@ -21,6 +21,7 @@ from instrument.events import (
 from instrument.gripper import SampleBlock
 from instrument.params import DEFAULT_GRIPPER as G
 from server.routes.viewer import viewer_url
+from server.sessions import SessionUpdate
 from server.viewer import Viewer
 from server.viewer_geometry import (
     AUTO_STRAIN,
@@ -113,11 +114,31 @@ def test_magnification_changes_the_drawing_not_the_strain(viewer):
 def test_frames_events_show_the_newest_sample_only(viewer):
     viewer.magnification = 4.0
     block = _block([0.0, -1e-3, -2e-3], [0.0, -1e-4, -2e-4], [0.0, -1e-9, -2e-9])
-    viewer.on_event("s1", Frames("grip", block))
+    viewer.on_event("s1", Frames("grip", block))  # the first session to speak is followed
     viewer.redraw()
     p = pose(-2e-3, -2e-4, G, 4.0)
     assert np.allclose(viewer.nodes["jaw2"].position, lift((p.a + p.b) / 2))
     assert "session s1" in viewer._gui["scale"].content
+
+
+def test_the_view_follows_one_session_at_a_time(viewer):
+    viewer.magnification = 4.0
+    viewer.on_event("s1", SessionUpdate("completed"))  # whatever came before has finished
+    viewer.on_event("a", Frames("grip", _block([-1e-3], [-1e-4], [-1e-9])))
+    viewer.on_event("b", Frames("grip", _block([-3e-3], [-3e-4], [-1e-9])))  # a runs: ignored
+    viewer.on_event("b", Status("grip", 0.1))
+    viewer.redraw()
+    p = pose(-1e-3, -1e-4, G, 4.0)
+    assert np.allclose(viewer.nodes["jaw2"].position, lift((p.a + p.b) / 2))
+    assert "session a" in viewer._gui["scale"].content
+    assert "Session b" not in viewer._gui["status"].content
+    viewer.on_event("a", SessionUpdate("completed"))
+    assert "completed" in viewer._gui["status"].content
+    viewer.on_event("b", Frames("grip", _block([-3e-3], [-3e-4], [-1e-9])))  # b takes over
+    viewer.redraw()
+    p = pose(-3e-3, -3e-4, G, 4.0)
+    assert np.allclose(viewer.nodes["jaw2"].position, lift((p.a + p.b) / 2))
+    viewer.on_event("b", SessionUpdate("aborted"))
 
 
 def test_status_estimates_and_results_reach_the_panel(viewer):
@@ -140,6 +161,7 @@ def test_status_estimates_and_results_reach_the_panel(viewer):
     viewer.on_event("s2", ResultReady(result, final=True))
     text = viewer._gui["result"].content
     assert "Final" in text and "0.01" in text and "0.001" in text and "amplitude" in text
+    viewer.on_event("s2", SessionUpdate("completed"))
 
 
 def test_a_broken_event_does_not_raise(viewer, caplog):
