@@ -65,6 +65,7 @@ class _State:
     theta2: float = 0.0  # [rad]
     theta4: float = 0.0  # [rad]
     tau2: float = 0.0  # [N m]
+    v2: float = 0.0  # [V], drive voltage of comb 2
     t: float = 0.0  # [s], device time
     source: str = ""
 
@@ -367,7 +368,7 @@ class Viewer:
             n["label_u"].position = lift(mid_s + [0.0, 0.11e-3])
             n["label_u"].text = f"u = {p.u * 1e6:+.3f} µm ({p.strain * 100:+.2f} %)"
             n["label_tau2"].position = lift([-0.55e-3, -1.0e-3])
-            n["label_tau2"].text = f"τ2 = {state.tau2 * 1e9:+.3f} nN·m"
+            n["label_tau2"].text = f"τ2 = {state.tau2 * 1e9:+.3f} nN·m  (v2 = {state.v2:.2f} V)"
             n["label_B"].position = lift(p.b + [-0.045e-3, -0.01e-3])
             n["label_B"].text = "B"
             n["label_C"].position = lift(p.c + [0.045e-3, -0.01e-3])
@@ -380,11 +381,13 @@ class Viewer:
         return p
 
     # -- input ---------------------------------------------------------------------------
-    def show(self, theta2: float, theta4: float, tau2: float = 0.0, *, t: float = 0.0,
-             source: str = "") -> None:
-        """Ask for the jaws at rotations ``theta2``, ``theta4`` [rad] at the next redraw."""
+    def show(self, theta2: float, theta4: float, tau2: float = 0.0, *, v2: float = 0.0,
+             t: float = 0.0, source: str = "") -> None:
+        """Ask for the jaws at rotations ``theta2``, ``theta4`` [rad], torque ``tau2`` [N m]
+        and drive voltage ``v2`` [V] at the next redraw."""
         with self._lock:
-            self._state = _State(float(theta2), float(theta4), float(tau2), float(t), source)
+            self._state = _State(float(theta2), float(theta4), float(tau2), float(v2), float(t),
+                                 source)
             self._dirty = True
 
     def on_event(self, session_id: str, event: object) -> None:
@@ -417,8 +420,8 @@ class Viewer:
         if isinstance(event, Frames):
             block = event.block
             if len(block):
-                self.show(block.theta2[-1], block.theta4[-1], block.tau2[-1], t=block.t[-1],
-                          source=f"session {sid} · {event.phase}")
+                self.show(block.theta2[-1], block.theta4[-1], block.tau2[-1], v2=block.v2[-1],
+                          t=block.t[-1], source=f"session {sid} · {event.phase}")
         elif isinstance(event, SessionUpdate):
             text = f"**Session {sid}** · {event.status}"
             w["status"].content = text + (f"  \n{event.error}" if event.error else "")
@@ -465,6 +468,7 @@ class Viewer:
         if t.size == 0:
             raise ValueError(f"session {session_id} has no recorded samples")
         th2, th4, tau2 = (np.asarray(data[k], dtype=float) for k in ("theta2", "theta4", "tau2"))
+        v2 = np.asarray(data["v2"], dtype=float) if "v2" in data else np.zeros_like(t)
         phases = list(data["phase"]) if "phase" in data else None
         self.stop_replay()
         stop = self._replay_stop = threading.Event()
@@ -482,7 +486,8 @@ class Viewer:
                 i = min(int(np.searchsorted(t, t[0] + (self._clock() - start) * speed)),
                         t.size - 1)
                 tag = f" · {phases[i]}" if phases else ""
-                self.show(th2[i], th4[i], tau2[i], t=t[i], source=f"replay {session_id}{tag}")
+                self.show(th2[i], th4[i], tau2[i], v2=v2[i], t=t[i],
+                          source=f"replay {session_id}{tag}")
                 if i == t.size - 1:
                     break
                 stop.wait(1.0 / self.fps)

@@ -73,7 +73,7 @@ def test_scene_holds_the_mechanism(viewer):
 
 def test_draw_puts_the_jaws_and_sample_where_the_kinematics_say(viewer):
     viewer.magnification = 8.0
-    viewer.show(*GRIP, -2e-9, t=1.5, source="test")
+    viewer.show(*GRIP, -2e-9, v2=24.43, t=1.5, source="test")
     assert viewer.redraw()
     assert not viewer.redraw()  # nothing new: no redraw
     p = pose(*GRIP, G, 8.0)
@@ -94,7 +94,7 @@ def test_draw_puts_the_jaws_and_sample_where_the_kinematics_say(viewer):
     assert "-6.242 mrad" in n["label_theta2"].text
     assert "-0.427 mrad" in n["label_theta4"].text
     assert "-8.613 µm" in n["label_u"].text and "-5.41 %" in n["label_u"].text
-    assert "-2.000 nN·m" in n["label_tau2"].text
+    assert "-2.000 nN·m" in n["label_tau2"].text and "24.43 V" in n["label_tau2"].text
 
 
 def test_magnification_changes_the_drawing_not_the_strain(viewer):
