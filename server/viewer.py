@@ -31,6 +31,7 @@ from instrument.events import (
 from instrument.params import DEFAULT_GRIPPER, Gripper
 
 from .sessions import SessionUpdate
+from .settings import is_loopback
 from .store import FINISHED
 from .viewer_geometry import (
     JAW_WIDTH,
@@ -565,4 +566,7 @@ def start_viewer(settings, store, manager) -> Viewer | None:
         return None
     manager.add_listener(viewer.on_event)
     log.info("3D view at %s", viewer.url)
+    if not is_loopback(settings.host):
+        log.warning("the 3D view at %s has no token: it shows the sessions (read-only) to "
+                    "anyone who can reach it", viewer.url)
     return viewer
