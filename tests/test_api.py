@@ -1,5 +1,6 @@
 """The REST API in process (TestClient): validation, auth, model, device, health, errors."""
 
+import json
 import math
 
 import pytest
@@ -350,3 +351,20 @@ def test_listeners_follow_every_session_and_a_broken_one_does_no_harm(tmp_path):
     assert any(isinstance(e, Frames) and len(e.block) > 0 for e in events)
     assert {e.phase for e in events if isinstance(e, Status)} >= {"grip", "excitation", "done"}
     assert any(isinstance(e, ResultReady) and e.final for e in events)
+
+
+def test_data_export_thinned_for_plots_and_typed_history(tmp_path):
+    with _client(tmp_path) as c:
+        sid = c.post("/api/sessions", json=SHORT).json()["id"]
+        session = _wait(c, sid, lambda s: s["status"] not in ("queued", "running"))
+        full = c.get(f"/api/sessions/{sid}/data", params={"format": "json"}).json()
+        thin = c.get(f"/api/sessions/{sid}/data",
+                     params={"format": "json", "max_points": 1000}).json()
+        assert len(full["data"]["t"]) == session["samples"]
+        assert 500 < len(thin["data"]["t"]) <= 1000
+        assert thin["data"]["t"][:2] == full["data"]["t"][:: -(-session["samples"] // 1000)][:2]
+        history = c.get(f"/api/sessions/{sid}/history").json()
+        assert history[0]["status"] == "queued" and history[-1]["status"] == "completed"
+        assert all(h["at"].endswith("Z") or "+00:00" in h["at"] for h in history)
+        spec = c.get("/openapi.json").json()["paths"]["/api/sessions/{session_id}/history"]
+        assert "StatusChangePublic" in json.dumps(spec)

@@ -20,7 +20,7 @@ from starlette.concurrency import run_in_threadpool
 
 from .. import export
 from ..deps import ManagerDep, StoreDep, TokenDep, websocket_token_ok
-from ..schemas import SessionCreate, SessionList, SessionPublic
+from ..schemas import SessionCreate, SessionList, SessionPublic, StatusChangePublic
 from ..sessions import SessionBusy, SessionNotFound
 from ..stream import result_message, session_status_message
 
@@ -74,8 +74,9 @@ async def get_session(session_id: str, manager: ManagerDep):
         raise _not_found(session_id) from None
 
 
-@router.get("/{session_id}/history", responses=_NOT_FOUND)
-async def get_history(session_id: str, store: StoreDep) -> list[dict]:
+@router.get("/{session_id}/history", response_model=list[StatusChangePublic],
+            responses=_NOT_FOUND)
+async def get_history(session_id: str, store: StoreDep):
     """The session's status and phase changes, oldest first."""
     if store.get_session(session_id) is None:
         raise _not_found(session_id)
@@ -119,6 +120,9 @@ async def get_data(
     manager: ManagerDep,
     store: StoreDep,
     format: Annotated[Literal["csv", "json", "hdf5"], Query(description="File format")] = "csv",
+    max_points: Annotated[int | None, Query(
+        ge=2, le=10_000_000, description="Keep every n-th sample so that at most this many remain "
+        "(for plotting); all samples when absent")] = None,
 ):
     """The raw traces stored so far, with units, configuration and result."""
     try:
@@ -127,7 +131,12 @@ async def get_data(
         raise _not_found(session_id) from None
 
     def build() -> tuple[bytes, str]:
-        return export.export(session, store.read_traces(session_id), format)
+        traces = store.read_traces(session_id)
+        n = len(traces["t"])
+        if max_points is not None and n > max_points:
+            step = -(-n // max_points)
+            traces = {name: column[::step] for name, column in traces.items()}
+        return export.export(session, traces, format)
 
     content, media_type = await run_in_threadpool(build)
     filename = f"session-{session_id}.{format}"
