@@ -80,6 +80,7 @@ K_UNIT = "N/m"
 C_UNIT = "N*s/m"
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
 CREEP_SIGMA = 4.0  # a static-block drift of du/dt beyond this many std counts as creep
+TREND_DEGREE = 3  # lock-in trend polynomial: absorbs the slow creep left after settling
 
 
 @dataclass(frozen=True)
@@ -280,7 +281,7 @@ def analyse_frequency(
     if noise is None:
         noise = "white" if mode == "torque" else "local"
     phasors, cov = demodulate_many(
-        block.t, [block.theta2, block.theta4, block.tau2], omega, drift=True, noise=noise
+        block.t, [block.theta2, block.theta4, block.tau2], omega, drift=TREND_DEGREE, noise=noise
     )
     x2, x4, xt = phasors
     idx_h = [2, 3, 0, 1]  # (theta4, theta2)
@@ -328,12 +329,11 @@ def _block_balance(params: Gripper, block: SampleBlock, omega: float, x2: Demodu
     t = np.asarray(block.t, float)
     if t.size < 2 * batches:
         return None
-    tm = 0.5 * (t[0] + t[-1])
     e = np.exp(1j * omega * t)
     fits, rates = [], []
     for d in (x2, x4):
-        fits.append(d.offset + d.drift * (t - tm) + np.real(d.phasor * e))
-        rates.append(d.drift + np.real(1j * omega * d.phasor * e))
+        fits.append(d.baseline(t) + np.real(d.phasor * e))
+        rates.append(d.baseline_rate(t) + np.real(1j * omega * d.phasor * e))
     resid = np.vstack([block.theta2 - fits[0], block.theta4 - fits[1]])
     _, _, mean_cov, rate_cov = batch_trend(t, resid, batches)
     return block_balance(params, block.theta2, block.theta4, fits[0], fits[1], rates[0],

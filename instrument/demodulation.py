@@ -4,9 +4,11 @@ The lock-in fits, by linear least squares over the samples of a block,
 
 .. math::
 
-    x(t) = x_0 + a \\cos\\omega t + b \\sin\\omega t \\;[+\\, d\\,(t - \\bar t)]
+    x(t) = x_0 + a \\cos\\omega t + b \\sin\\omega t \\;[+\\, \\textstyle\\sum_k d_k P_k(\\tau)]
 
-and reports the complex phasor :math:`X = a - i b`, so that
+(the optional trend: Legendre polynomials P_k of the reduced time tau = (t - t_mid) / half_span,
+which absorb a slow drift or a slow residual transient) and reports the complex phasor
+:math:`X = a - i b`, so that
 :math:`x(t) = x_0 + \\mathrm{Re}(X e^{i\\omega t})`: the amplitude is :math:`|X|` and the
 phase :math:`\\arg X` (a sine of phase :math:`\\varphi` has :math:`X = e^{i(\\varphi - \\pi/2)}`).
 The covariance of :math:`(\\mathrm{Re} X, \\mathrm{Im} X)` is estimated from the data: either
@@ -66,13 +68,18 @@ class Demodulated:
     phasor : complex
         X with x = x0 + Re(X exp(i omega t)), t the block's own time stamps.
     drift : float
-        Fitted slope d [unit/s] (0.0 if no drift term).
+        Slope of the fitted trend at the window's mid time [unit/s] (0.0 without a trend).
     noise_var : float
         Residual variance per sample (white-noise estimate), [unit^2].
     cov : numpy.ndarray
         2x2 covariance of (Re X, Im X).
     n : int
         Number of samples.
+    trend : tuple of float
+        Coefficients of the Legendre polynomials P1..Pd of the trend, in the window's reduced
+        time tau = (t - t_mid) / half_span in [-1, 1] (empty without a trend).
+    t_mid, half_span : float
+        The window's mid time and half length [s].
     """
 
     omega: float
@@ -82,6 +89,20 @@ class Demodulated:
     noise_var: float
     cov: np.ndarray
     n: int
+    trend: tuple[float, ...] = ()
+    t_mid: float = 0.0
+    half_span: float = 1.0
+
+    def baseline(self, t) -> np.ndarray:
+        """The fitted non-oscillating part x0 + sum_k c_k P_k(tau) at times ``t``."""
+        tau = (np.asarray(t, float) - self.t_mid) / self.half_span
+        return self.offset + np.polynomial.legendre.legval(tau, (0.0, *self.trend))
+
+    def baseline_rate(self, t) -> np.ndarray:
+        """Time derivative of :meth:`baseline` [unit/s]."""
+        tau = (np.asarray(t, float) - self.t_mid) / self.half_span
+        der = np.polynomial.legendre.legder((0.0, *self.trend)) if self.trend else (0.0,)
+        return np.polynomial.legendre.legval(tau, der) / self.half_span + 0.0 * tau
 
     @property
     def amplitude(self) -> float:
@@ -158,7 +179,7 @@ def demodulate_many(
     signals: Sequence,
     omega: float,
     *,
-    drift: bool = True,
+    drift: bool | int = True,
     noise: NoiseModel = "white",
 ) -> tuple[list[Demodulated], np.ndarray]:
     """Lock-in demodulation of several signals sampled at the same times.
@@ -171,8 +192,10 @@ def demodulate_many(
         The signals (m of them).
     omega : float
         Frequency [rad/s].
-    drift : bool
-        Fit a linear drift term as well (absorbs a slow residual transient).
+    drift : bool or int
+        Degree of a polynomial trend fitted as well (Legendre polynomials of the reduced time):
+        True is 1, a linear drift; 3 also absorbs a slow, curved residual transient (the
+        sample's creep); False or 0, none.
     noise : {"white", "local"}
         How the phasors' covariance is estimated (see the module docstring).
 
@@ -189,15 +212,19 @@ def demodulate_many(
     n, m = t.size, x.shape[0]
     tm = 0.5 * (t[0] + t[-1])
     half = 0.5 * (t[-1] - t[0])
-    p = 4 if drift else 3
+    degree = int(drift)
+    if degree < 0 or degree > 8:
+        raise ValueError(f"drift must be a polynomial degree from 0 to 8, got {drift!r}")
+    p = 3 + degree
     if n <= p:
         raise ValueError("too few samples for the fit")
-    a = np.empty((p, n))  # regressors as rows: 1, cos, sin, drift
+    a = np.empty((p, n))  # regressors as rows: 1, cos, sin, P1..Pd of the reduced time
     a[0] = 1.0
     np.cos(omega * t, out=a[1])
     np.sin(omega * t, out=a[2])
-    if drift:
-        a[3] = (t - tm) / half
+    if degree:
+        tau = (t - tm) / half
+        a[3:] = np.polynomial.legendre.legvander(tau, degree)[:, 1:].T
     centre = x.mean(axis=1)  # fit the centred signals: smaller dynamic range
     xc = x - centre[:, None]
     # Normal equations: the regressors are nearly orthogonal over whole periods (cond ~ 3).
@@ -217,11 +244,16 @@ def demodulate_many(
     out = []
     for i in range(m):
         x0, ca, sb = coef[0, i], coef[1, i], coef[2, i]
-        d = coef[3, i] / half if drift else 0.0
+        trend = tuple(float(v) for v in coef[3:, i])
+        d = 0.0
+        if degree:
+            d = float(np.polynomial.legendre.legval(0.0, np.polynomial.legendre.legder(
+                (0.0, *trend)))) / half
         out.append(
             Demodulated(
                 omega=float(omega), offset=float(x0), phasor=complex(ca, -sb), drift=float(d),
                 noise_var=float(s[i, i]), cov=cov[2 * i:2 * i + 2, 2 * i:2 * i + 2].copy(), n=n,
+                trend=trend, t_mid=float(tm), half_span=float(half),
             )
         )
     return out, cov
@@ -260,7 +292,8 @@ def _local_cov(t: np.ndarray, resid: np.ndarray, omega: float) -> np.ndarray | N
     return 0.5 * (np.kron(c.real, np.eye(2)) + np.kron(c.imag, rot))
 
 
-def demodulate(t, x, omega: float, *, drift: bool = True, noise: NoiseModel = "white") -> Demodulated:
+def demodulate(t, x, omega: float, *, drift: bool | int = True,
+               noise: NoiseModel = "white") -> Demodulated:
     """Lock-in demodulation of one signal; see :func:`demodulate_many`.
 
     Examples

@@ -167,3 +167,22 @@ def test_local_falls_back_to_white_on_a_short_window():
 def test_docstrings():
     result = doctest.testmod(demodulation)
     assert result.attempted > 0 and result.failed == 0
+
+
+def test_trend_polynomial_absorbs_a_slow_transient():
+    omega = 30.0
+    t = _t(20, omega)
+    creep = 5e-6 * np.exp(-(t - t[0]) / 2.0)  # slow relaxation, 2 s against a 4 s window
+    x = 1e-3 + 2e-5 * np.cos(omega * t + 0.4) + creep
+    linear = demodulate(t, x, omega, drift=1)
+    cubic = demodulate(t, x, omega, drift=3)
+    err_lin = abs(linear.phasor / (2e-5 * np.exp(0.4j)) - 1)
+    err_cub = abs(cubic.phasor / (2e-5 * np.exp(0.4j)) - 1)
+    assert err_cub < err_lin / 10
+    base = cubic.baseline(t)
+    assert np.max(np.abs(base - (1e-3 + creep))) < 1e-2 * 5e-6  # the trend follows the creep
+    rate = cubic.baseline_rate(t)
+    assert rate[len(t) // 2] == pytest.approx(cubic.drift)
+    assert cubic.drift == pytest.approx(-5e-6 / 2.0 * np.exp(-(t.mean() - t[0]) / 2.0), rel=0.05)
+    with pytest.raises(ValueError, match="degree"):
+        demodulate(t, x, omega, drift=12)
