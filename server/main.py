@@ -94,7 +94,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
     for router in API_ROUTERS:
         app.include_router(router)
-    if settings.viewer and importlib.util.find_spec("server.routes.viewer") is not None:
+    if importlib.util.find_spec("server.routes.viewer") is not None:  # says if the view is on
         from .routes import viewer
 
         app.include_router(viewer.router)

@@ -368,3 +368,8 @@ def test_data_export_thinned_for_plots_and_typed_history(tmp_path):
         assert all(h["at"].endswith("Z") or "+00:00" in h["at"] for h in history)
         spec = c.get("/openapi.json").json()["paths"]["/api/sessions/{session_id}/history"]
         assert "StatusChangePublic" in json.dumps(spec)
+
+
+def test_viewer_route_says_the_view_is_off(client):
+    r = client.get("/api/viewer")
+    assert r.status_code == 200 and r.json()["enabled"] is False
