@@ -181,8 +181,7 @@ def test_trend_polynomial_absorbs_a_slow_transient():
     assert err_cub < err_lin / 10
     base = cubic.baseline(t)
     assert np.max(np.abs(base - (1e-3 + creep))) < 1e-2 * 5e-6  # the trend follows the creep
-    rate = cubic.baseline_rate(t)
-    assert rate[len(t) // 2] == pytest.approx(cubic.drift)
+    assert cubic.baseline_rate(cubic.t_mid) == pytest.approx(cubic.drift, rel=1e-12)
     assert cubic.drift == pytest.approx(-5e-6 / 2.0 * np.exp(-(t.mean() - t[0]) / 2.0), rel=0.05)
     with pytest.raises(ValueError, match="degree"):
         demodulate(t, x, omega, drift=12)
