@@ -378,7 +378,6 @@ class SessionManager:
 
     async def _execute(self, run: _Run) -> None:
         loop = asyncio.get_running_loop()
-        self._status_changed(run)
         status, error, result = "completed", None, None
         gripper = None
         aborted: type[BaseException] | None = None
@@ -397,6 +396,7 @@ class SessionManager:
                 recorder.close()
 
         try:
+            self._status_changed(run)
             from instrument.session import MeasurementAborted, run_measurement
 
             aborted = MeasurementAborted
@@ -432,8 +432,15 @@ class SessionManager:
         if result is None and run.recorder is not None:
             result = run.recorder.partial
         self._running[run.backend].discard(run)
-        self._finish(run, status, error=error, result=result)
-        self._schedule()
+        try:
+            self._finish(run, status, error=error, result=result)
+        except Exception:  # the store failed: the row stays "running", marked interrupted later
+            log.exception("session %s: recording its end (%s) failed", run.id, status)
+            self._runs.pop(run.id, None)
+            for queue in list(run.subscribers):
+                queue.close()
+        finally:
+            self._schedule()  # the next session in the queue starts whatever happened here
 
     def _finish(self, run: _Run, status: str, *, error: str | None,
                 result: dict[str, Any] | None) -> None:

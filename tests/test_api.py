@@ -373,3 +373,16 @@ def test_data_export_thinned_for_plots_and_typed_history(tmp_path):
 def test_viewer_route_says_the_view_is_off(client):
     r = client.get("/api/viewer")
     assert r.status_code == 200 and r.json()["enabled"] is False
+
+
+def test_an_interlock_trip_fails_the_session_with_its_reason(tmp_path):
+    crushing = {**SHORT, "protocol": {**SHORT["protocol"], "grip": {"tau2": -1e-6}}}
+    with _client(tmp_path) as c:
+        sid = c.post("/api/sessions", json=crushing).json()["id"]
+        session = _wait(c, sid, lambda s: s["status"] not in ("queued", "running"))
+        assert session["status"] == "failed", session
+        assert session["error"].startswith("interlock tripped")
+        assert session["samples"] > 0  # the data up to the trip is kept
+        assert c.get("/api/health").status_code == 200
+        ok = c.post("/api/sessions", json=SHORT).json()["id"]
+        assert _wait(c, ok, lambda s: s["status"] not in ("queued", "running"))["status"] == "completed"
