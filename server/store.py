@@ -28,12 +28,13 @@ import numpy as np
 
 from instrument.gripper import TRACE_FIELDS
 
-__all__ = ["Store", "SessionRow", "utcnow", "FINISHED", "ACTIVE"]
+__all__ = ["Store", "SessionRow", "utcnow", "FINISHED", "ACTIVE", "SCHEMA_VERSION"]
 
 FINISHED = ("completed", "failed", "aborted", "interrupted")
 ACTIVE = ("queued", "running")
 _DTYPE = np.dtype("<f8")
 BUSY_TIMEOUT_MS = 10_000  # a writer waits this long for another one
+SCHEMA_VERSION = 1  # PRAGMA user_version of the tables below
 
 SessionRow = dict[str, Any]
 
@@ -98,8 +99,15 @@ class Store:
         self._lock = threading.Lock()
         self._closed = False
         conn = self._conn()
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+        if version > SCHEMA_VERSION:
+            raise RuntimeError(
+                f"{self.path} was written by a newer version of the software "
+                f"(store schema {version}, this one reads {SCHEMA_VERSION})"
+            )
         with conn:
             conn.executescript(_SCHEMA)
+            conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
         self.recovered = self._mark_interrupted()
 
     # -- connections ---------------------------------------------------------------------

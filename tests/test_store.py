@@ -147,3 +147,17 @@ def test_non_finite_result_is_refused_not_stored_as_invalid_json(store):
     with pytest.raises(ValueError):
         store.set_status("a1", "completed", result={"std": float("inf")})
     assert store.get_session("a1")["status"] == "queued"
+
+
+def test_schema_version_recorded_and_newer_store_refused(tmp_path):
+    from server.store import SCHEMA_VERSION
+
+    path = tmp_path / "db.sqlite3"
+    Store(path).close()
+    conn = sqlite3.connect(path)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
+    conn.execute(f"PRAGMA user_version={SCHEMA_VERSION + 1}")
+    conn.commit()
+    conn.close()
+    with pytest.raises(RuntimeError, match="newer version"):
+        Store(path)
