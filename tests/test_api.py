@@ -386,3 +386,17 @@ def test_an_interlock_trip_fails_the_session_with_its_reason(tmp_path):
         assert c.get("/api/health").status_code == 200
         ok = c.post("/api/sessions", json=SHORT).json()["id"]
         assert _wait(c, ok, lambda s: s["status"] not in ("queued", "running"))["status"] == "completed"
+
+
+def test_partial_result_visible_while_running(tmp_path):
+    two = {**SHORT, "protocol": {"excitation": {"frequencies": [20, 0.5], "periods": 20}}}
+    with _client(tmp_path) as c:
+        sid = c.post("/api/sessions", json=two).json()["id"]
+        running = _wait(c, sid, lambda s: s["status"] != "running" or (
+            s["result"] is not None and len(s["result"]["per_frequency"]) >= 1))
+        assert running["status"] == "running" and running["phase"] == "excitation"
+        assert [f["omega"] for f in running["result"]["per_frequency"]] == [20]
+        assert running["result"]["stiffness"]["value"] == pytest.approx(0.01, rel=5e-3)
+        c.post(f"/api/sessions/{sid}/abort")
+        aborted = _wait(c, sid, lambda s: s["status"] == "aborted")
+        assert aborted["result"]["per_frequency"][0]["omega"] == 20  # kept with the data
