@@ -44,7 +44,14 @@ from typing import Literal
 
 import numpy as np
 
-from .demodulation import Demodulated, demodulate_many, peak_amplitude, polar_std, rms_amplitude
+from .demodulation import (
+    Demodulated,
+    demodulate_many,
+    peak_amplitude,
+    periods_in,
+    polar_std,
+    rms_amplitude,
+)
 from .equilibrium import OperatingPoint, operating_point_from_angles
 from .estimators import (
     Balance,
@@ -80,7 +87,7 @@ K_UNIT = "N/m"
 C_UNIT = "N*s/m"
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
 CREEP_SIGMA = 4.0  # a static-block drift of du/dt beyond this many std counts as creep
-TREND_DEGREE = 3  # lock-in trend polynomial: absorbs the slow creep left after settling
+TREND_DEGREE = 3  # lock-in trend polynomial (blocks of >= 4 periods; else linear): slow creep
 
 
 @dataclass(frozen=True)
@@ -280,8 +287,10 @@ def analyse_frequency(
         raise ValueError(f"k_static must be a number [N/m], got {k_static!r}")
     if noise is None:
         noise = "white" if mode == "torque" else "local"
+    # A cubic trend over a window of a few periods would be confounded with the sinusoid.
+    degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, omega) >= 4 else 1
     phasors, cov = demodulate_many(
-        block.t, [block.theta2, block.theta4, block.tau2], omega, drift=TREND_DEGREE, noise=noise
+        block.t, [block.theta2, block.theta4, block.tau2], omega, drift=degree, noise=noise
     )
     x2, x4, xt = phasors
     idx_h = [2, 3, 0, 1]  # (theta4, theta2)
