@@ -46,7 +46,7 @@ ENV PATH="/opt/venv/bin:$PATH" \
     TWEEZERS_PORT=8000 \
     TWEEZERS_VIEWER_PORT=8080 \
     TWEEZERS_DATABASE=/data/tweezers.sqlite3 \
-    NUMBA_CACHE_DIR=/tmp/numba-cache \
+    NUMBA_CACHE_DIR=/data/numba-cache \
     MPLCONFIGDIR=/tmp/matplotlib
 
 USER tweezers

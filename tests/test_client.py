@@ -42,13 +42,17 @@ def tw(server):
 
 @pytest.fixture(scope="module")
 def finished(server):
-    """A completed session with k = 0.01 N/m, c = 0.001 N s/m, and its progress reports."""
+    """A completed session with k = 0.01 N/m, c = 0.001 N s/m, and its progress reports.
+
+    Followed over the WebSocket: every phase is reported, however short (polling may miss a
+    grip that lasts a fraction of a second).
+    """
     seen = []
     with TweezersClient(server.url) as client:
         s = client.create_session(name="reference", sample={"k": 0.01, "c": 0.001}, seed=11,
                                   protocol={"excitation": EXCITATION})
         assert s.status in ("queued", "running")
-        s = client.wait(s.id, on_progress=seen.append, timeout=120)
+        s = client.wait(s.id, on_progress=seen.append, timeout=120, stream=True)
     return s, seen
 
 
