@@ -116,7 +116,8 @@ def start_server(port: int, database: Path, max_sessions: int) -> subprocess.Pop
         TWEEZERS_MAX_SIMULATED_SESSIONS=str(max_sessions),
     )
     cmd = [sys.executable, "-m", "uvicorn", "server.main:app", "--host", "127.0.0.1",
-           "--port", str(port), "--log-level", "warning", "--no-access-log"]
+           "--port", str(port), "--log-level", "warning", "--no-access-log",
+           "--ws-per-message-deflate", "false"]  # as `tweezers serve` runs it
     return subprocess.Popen(cmd, cwd=ROOT, env=env)
 
 
