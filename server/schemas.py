@@ -111,9 +111,11 @@ class ExcitationIn(_Strict):
         ExcitationConfig.amplitude, description="eps/|tau2^0| or alpha/|theta4^0|, in (0, 1)"
     )
     frequencies: list[float] | None = Field(
-        list(DEFAULT_FREQUENCIES),
+        None,
         max_length=MAX_FREQUENCIES,
-        description="Excitation frequencies [rad/s]; null lets the protocol choose",
+        description="Excitation frequencies [rad/s]; null (the default) lets the protocol choose "
+        "them from the static k and a probe sweep at 3, 30 and 300 rad/s",
+        examples=[list(DEFAULT_FREQUENCIES)],
     )
     periods: int = Field(ExcitationConfig.periods, description="Periods acquired per frequency")
     settle_periods: int = Field(ExcitationConfig.settle_periods, description="Least periods waited")

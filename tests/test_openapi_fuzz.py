@@ -41,6 +41,7 @@ OPERATIONS = [
     ("GET", "/api/sessions/{session_id}/data"),
     ("POST", "/api/sessions/{session_id}/abort"),
     ("DELETE", "/api/sessions/{session_id}"),
+    ("GET", "/api/viewer"),
 ]
 
 
