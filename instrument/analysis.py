@@ -12,10 +12,11 @@ Signatures (stable)::
                         per_frequency: Sequence[FrequencyData], *, grip: GripData | None = None)
         -> MeasurementResult
 
-- :func:`analyse_grip`: blocks A and B. Means of theta2, theta4, tau2 over the settled grip;
-  their covariance by batch means (the block is cut into ``batches`` contiguous batches, the
-  covariance of the batch means divided by their number), honest when the samples are
-  correlated over less than a batch; k from Eq. 18 with that covariance propagated.
+- :func:`analyse_grip`: blocks A and B. Means and linear trends of theta2, theta4, tau2 over
+  the held grip, their covariances by batch means (:func:`batch_trend`: honest when the
+  samples are correlated over less than a batch); k from Eq. 18 with that covariance
+  propagated. A significant trend of the sample length marks the grip as still creeping (a
+  note; the final result corrects k with the measured c).
 - :func:`analyse_frequency`: one excitation frequency, ``block`` holding a whole number of
   periods in steady state. Lock-in phasors of theta2, theta4 and tau2 with their joint
   covariance; the ratios W21 = theta4/tau2 and H = theta4/theta2 with theirs; the paper's
