@@ -142,7 +142,7 @@ class FrequencyData:
     balance: Balance | None = None  # mean force balance of jaw 4 over the block (Eq. 15)
 
 
-# --------------------------------------------------------------------------- helpers
+# --------------------------------------------------------------------------- ratios and batch means
 
 
 def batch_trend(t, data: np.ndarray, batches: int = 32):
