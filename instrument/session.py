@@ -12,8 +12,9 @@ Figs. 7 and 11) and emits typed events as it goes:
    *settled* when theta4 stays within ``settle_tolerance`` of its target, and its drift is
    below it, over ``settle_window`` (detected, not a fixed wait).
 2. **stiffness** - the regulator's mean torque is then held open loop (so that no loop noise
-   or DAC hunting disturbs the jaws) and ``static_time`` seconds are averaged (block A);
-   Eq. 18 gives k (block B) with its std.
+   or DAC hunting disturbs the jaws); after ten of the plant's slowest time constants (at the
+   rough k of the grip and the most viscous sample of the range, since c is not known yet)
+   ``static_time`` seconds are averaged (block A); Eq. 18 gives k (block B) with its std.
 3. **excitation** - with ``excitation.frequencies = None`` (the default) the protocol first
    probes at 3, 30 and 300 rad/s (4 periods each), takes a rough c from them, and chooses four
    frequencies a factor 2 apart around the one where theta4/theta2 carries the most
@@ -21,8 +22,9 @@ Figs. 7 and 11) and emits typed events as it goes:
    Then for each frequency: torque mode, tau2 = tau2^0 + eps sin(omega t) open
    loop; reference mode, theta4_ref = theta4^0 + alpha sin(omega t) with the PID closed.
    The response is demodulated period by period until two consecutive estimates of
-   theta4/theta2 agree to within their noise (at least ``settle_periods``, at most
-   ``max_settle_periods``), then ``periods`` whole periods are acquired and demodulated.
+   theta4/theta2 agree to within their noise, and for at least ``settle_periods`` and ten of
+   the plant's slowest time constants at the damping estimated so far (at most
+   ``max_settle_periods``); then ``periods`` whole periods are acquired and demodulated.
 4. **analysis** - direct (theta4/theta2) estimate of k and c with covariance, the paper's
    amplitude and phase inversions beside it (:mod:`instrument.analysis`).
 
@@ -44,6 +46,7 @@ import numpy as np
 from . import analysis
 from .config import DEFAULT_FREQUENCIES, ProtocolConfig
 from .controller import advise_gains
+from .equilibrium import operating_point_from_angles, stiffness_from_angles
 from .events import (
     Event,
     Frames,
@@ -55,8 +58,9 @@ from .events import (
     StiffnessEstimate,
 )
 from .gripper import Drive, Gripper, InterlockTripped, RegulatorSettings, SampleBlock
-from .linearization import frequency_response_map
+from .linearization import frequency_response_map, state_space
 from .params import Gripper as GripperParams
+from .params import KelvinVoigt
 
 __all__ = ["run_measurement", "MeasurementAborted", "plan_duration", "choose_frequencies"]
 
@@ -68,6 +72,21 @@ class MeasurementAborted(RuntimeError):
 # Convergence test of the excitation transient: two consecutive one-period estimates of
 # theta4/theta2 must agree to this relative tolerance, or to 4 of their noise stds.
 SETTLE_RTOL = 2e-5
+# Noise cannot tell a slow creep from a settled grip within a few periods, so every wait also
+# lasts at least this many of the linearized plant's slowest time constants (e^-10 ~ 5e-5),
+# evaluated at the damping estimate so far, or at SLOW_C before there is one.
+SETTLE_TIME_CONSTANTS = 10.0
+SLOW_C = 0.1  # [N s/m], the most viscous sample of the specified range (MODEL.md)
+
+
+def slowest_time_constant(params: GripperParams, op, k: float, c: float) -> float:
+    """The open-loop plant's slowest time constant [s] at the grip point (linearized model)."""
+    if not (math.isfinite(k) and k > 0 and math.isfinite(c) and c >= 0):
+        return 0.0
+    a = state_space(params, KelvinVoigt(k, c), op).A
+    rates = -np.real(np.linalg.eigvals(a))
+    rates = rates[rates > 0]
+    return float(1.0 / np.min(rates)) if len(rates) else 0.0
 
 
 @lru_cache(maxsize=8)
@@ -243,9 +262,15 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
     win = _settle_grip(rec, target, config)
     tau_hold = float(np.mean(win.tau2[len(win) // 2:]))
 
-    # 2. Stiffness: hold the torque open loop and average (blocks A and B).
+    # 2. Stiffness: hold the torque open loop, let it relax, and average (blocks A and B).
     rec.status("stiffness", "holding the grip and averaging the jaw angles")
     gripper.drive(Drive("torque", offset=tau_hold))
+    th2, th4 = float(np.mean(win.theta2)), float(np.mean(win.theta4))
+    k_rough = float(stiffness_from_angles(params, th2, th4))
+    relax = SETTLE_TIME_CONSTANTS * slowest_time_constant(
+        params, operating_point_from_angles(params, th2, th4, tau_hold), k_rough, SLOW_C)
+    if relax > 0:
+        rec.read(int(round(min(relax, grip.timeout) * rate)))
     static = rec.read(int(round(config.static_time * rate)))
     k_est, op, grip_data = analysis.analyse_grip(params, static)
     rec.emit(StiffnessEstimate(k_est, op.to_dict()))
@@ -291,7 +316,15 @@ def _excite(gripper, rec, params, op, k_est, grip_data, done, omega, periods, co
                             omega=omega))
     index = len(done)
     period_n = 2 * math.pi / omega * rec.rate_hz
-    settled = _settle_excitation(rec, params, op, omega, period_n, k_est.value, config, index)
+    c_guess = SLOW_C
+    if done:
+        so_far = analysis.analyse_measurement(params, k_est, op, done, grip=grip_data).damping
+        if so_far is not None and math.isfinite(so_far.value) and so_far.value > 0:
+            c_guess = min(SLOW_C, 2 * so_far.value + 3 * so_far.std)
+    tau_slow = slowest_time_constant(params, op, k_est.value, c_guess)
+    least = math.ceil(SETTLE_TIME_CONSTANTS * tau_slow * omega / (2 * math.pi))
+    settled = _settle_excitation(rec, params, op, omega, period_n, k_est.value, config, index,
+                                 least)
     block = rec.read(int(round(periods * period_n)))
     fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_est.value,
                                        settle_periods=settled)
@@ -301,9 +334,14 @@ def _excite(gripper, rec, params, op, k_est, grip_data, done, omega, periods, co
     return fdata
 
 
-def _settle_excitation(rec, params, op, omega, period_n, k_static, config, index) -> int:
-    """Wait whole periods until the one-period estimates of theta4/theta2 converge."""
+def _settle_excitation(rec, params, op, omega, period_n, k_static, config, index,
+                       least: int = 0) -> int:
+    """Wait whole periods until the one-period estimates of theta4/theta2 converge.
+
+    At least ``settle_periods`` and ``least`` periods, at most ``max_settle_periods``.
+    """
     ex = config.excitation
+    least = min(max(ex.settle_periods, least), ex.max_settle_periods)
     prev = None
     for p in range(1, ex.max_settle_periods + 1):
         block = rec.read(int(math.ceil(period_n)) + 1)  # one whole period at least
@@ -312,7 +350,7 @@ def _settle_excitation(rec, params, op, omega, period_n, k_static, config, index
         rec.emit(FrequencyEstimate(index, fres, converged=False))
         h = fres.theta4_over_theta2
         cur = h.magnitude * np.exp(1j * h.phase)
-        if prev is not None and p >= ex.settle_periods:
+        if prev is not None and p >= least:
             tol = max(SETTLE_RTOL * abs(cur), 4 * math.hypot(h.magnitude_std,
                                                              h.magnitude * h.phase_std))
             if abs(cur - prev) <= tol:
