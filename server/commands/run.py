@@ -88,7 +88,8 @@ def register(subparsers) -> None:
                    help="backend (default: simulated when --k is given, else the server's)")
     p.add_argument("--name", default="", help="a label for the session")
     p.add_argument("--frequencies", type=_frequencies, default=None,
-                   help="excitation frequencies [rad/s], comma-separated (default: the server's)")
+                   help="excitation frequencies [rad/s], comma-separated (default: chosen by "
+                   "the protocol from the static k and a probe sweep)")
     p.add_argument("--mode", choices=("torque", "reference"), default=None,
                    help="excitation of the torque or of the theta4 reference")
     p.add_argument("--amplitude", type=float, default=None,
