@@ -226,7 +226,8 @@ class DirectFit:
     """(k, c) from the direct estimator with their covariance.
 
     ``cov`` includes the propagated covariance of the operating point if one was given;
-    ``chi2`` is the weighted residual sum (``dof`` = 2 n_freq - 2 degrees of freedom).
+    ``chi2`` is the weighted residual sum (``dof`` = 2 n_freq + n_balances - 2 degrees of
+    freedom).
     """
 
     k: float  # [N/m]
