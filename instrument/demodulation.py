@@ -64,7 +64,8 @@ class Demodulated:
     omega : float
         Demodulation frequency [rad/s].
     offset : float
-        Constant part x0 (at the window's mid time if a drift was fitted).
+        Constant part x0: the trend's mean over the window (its value at the window's mid
+        time for a linear drift; P2, P4, ... do not vanish there).
     phasor : complex
         X with x = x0 + Re(X exp(i omega t)), t the block's own time stamps.
     drift : float
