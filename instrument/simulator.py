@@ -220,10 +220,12 @@ def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
             st[S_XREF4] = x[2]
             st[S_AGE] = 0.0
         fx = rhs(t, x, u, p)
-        mean = x + psi @ fx  # mean state over the step, what the converter integrates
-        st[S_AVG2] = mean[0]
-        st[S_AVG4] = mean[2]
-        x = x + phi @ fx
+        # Mean state over the step (what the converter integrates) and the next state, as
+        # explicit 4x4 products (no temporary arrays in the hot loop).
+        st[S_AVG2] = x[0] + psi[0, 0] * fx[0] + psi[0, 1] * fx[1] + psi[0, 2] * fx[2] + psi[0, 3] * fx[3]
+        st[S_AVG4] = x[2] + psi[2, 0] * fx[0] + psi[2, 1] * fx[1] + psi[2, 2] * fx[2] + psi[2, 3] * fx[3]
+        for r in range(4):
+            x[r] += phi[r, 0] * fx[0] + phi[r, 1] * fx[1] + phi[r, 2] * fx[2] + phi[r, 3] * fx[3]
         if trip != TRIP_NONE:
             st[0:4] = x
             return i + 1, trip
