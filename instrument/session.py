@@ -285,7 +285,9 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
             per_freq.append(_excite(gripper, rec, params, op, k_est, grip_data, per_freq,
                                     omega, PROBE_PERIODS, config))
         rough = analysis.analyse_measurement(params, k_est, op, per_freq, grip=grip_data)
-        c_rough = rough.damping.value if rough.damping is not None else 1e-3
+        c_rough = rough.damping.value if rough.damping is not None else math.nan
+        if not math.isfinite(c_rough):  # a nan c would make choose_frequencies pick the lowest
+            c_rough = 1e-3
         freqs = choose_frequencies(params, op, k_est.value, c_rough)
         rec.planned = rec.elapsed + sum((ex.settle_periods + ex.periods) * 2 * math.pi / w
                                         for w in freqs)
