@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba.extending import register_jitable
+from scipy.linalg import expm
 
 from .equilibrium import equilibrium_for_torque
 from .gripper import RegulatorSettings
@@ -118,7 +119,7 @@ def advise_gains(
     lo, hi = k_range
     if not 0 < lo <= hi:
         raise ValueError("k_range must be (k_min, k_max) with 0 < k_min <= k_max")
-    ks = np.geomspace(lo, hi, 7)
+    ks = np.geomspace(lo, hi, 13)
     gms = [loop_margins(1.0, 0.0, 0.0, k, params=params, grip_torque=grip_torque,
                         rate_hz=rate_hz)[0] for k in ks]
     ki = float(min(gms) / target_gain_margin)
@@ -138,19 +139,26 @@ def advise_gains(
 
 def predicted_step(ki: float, k: float, *, params: Gripper = DEFAULT_GRIPPER,
                    grip_torque: float = -2e-9, duration: float | None = None):
-    """Closed-loop step response theta4/theta4_ref of the integral regulator (python-control)."""
+    """Closed-loop step response theta4/theta4_ref of the integral regulator (python-control).
+
+    Built in state space (the transfer function's coefficients span too many decades for a
+    polynomial form to stay accurate), on a log-spaced time grid from 1e-5 s to ``duration``.
+    """
     import control
 
-    from .linearization import transfer_functions
+    from .linearization import state_space
 
     sample = KelvinVoigt(k, 1e-3)
     op = equilibrium_for_torque(params, sample, grip_torque)
-    plant, _ = transfer_functions(params, sample, op)
-    loop = control.tf([ki], [1, 0]) * plant
-    closed = control.feedback(loop, 1)
+    plant = state_space(params, sample, op)[1, 0]  # tau2 -> theta4
+    regulator = control.ss([[0.0]], [[1.0]], [[ki]], [[0.0]])  # ki / s
+    closed = control.feedback(control.series(regulator, plant), 1)
     dc = float(np.real(w21(coefficients(params, sample, op), 0.0)))
     if duration is None:
         duration = 8.0 / max(ki * dc, 1e-6)  # a few time constants of the integral loop
-    t = np.linspace(0.0, duration, 400)
-    resp = control.step_response(closed, t)
-    return np.asarray(resp.time), np.asarray(resp.outputs).ravel()
+    t = np.concatenate([[0.0], np.geomspace(1e-5, duration, 600)])
+    a, b, c = (np.asarray(m) for m in (closed.A, closed.B, closed.C))
+    # Step response of x' = A x + B, y = C x, exactly: y(t) = C A^-1 (e^{At} - I) B.
+    ainv_b = np.linalg.solve(a, b)
+    y = np.array([(c @ (expm(a * ti) @ ainv_b - ainv_b)).item() for ti in t])
+    return t, y

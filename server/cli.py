@@ -15,6 +15,7 @@ COMMANDS = [
     "server.commands.serve",
     "server.commands.run",
     "instrument.commands.measure",
+    "instrument.commands.advise",
     "instrument.commands.figures",
     "instrument.commands.emulate",
 ]
@@ -27,13 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue  # a subcommand not yet written
-        module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 

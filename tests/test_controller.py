@@ -66,3 +66,26 @@ def test_advised_pid_holds_the_grip_without_oscillation(k):
     assert np.max(np.abs(err)) < 1e-2 * abs(target)
     assert np.all(np.sign(err) == np.sign(err[0]))
     assert np.all(np.diff(np.abs(err)) <= 1e-15)
+
+
+def test_predicted_step_starts_at_zero_and_settles_without_offset():
+    from instrument.controller import predicted_step
+
+    t, y = predicted_step(2e-5, 1e-2)
+    assert t[0] == 0.0 and abs(y[0]) < 1e-12
+    assert np.all(np.diff(t) > 0)
+    assert y[-1] == pytest.approx(1.0, abs=0.02)
+    assert np.max(y) < 1.1  # no large overshoot
+
+
+def test_advise_command_prints_the_margins_and_plots(tmp_path, capsys):
+    from server.cli import main
+
+    png = tmp_path / "step.png"
+    assert main(["advise", "--gain-margin", "3", "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "proposed integral gain" in out
+    margins = [float(line.split()[1]) for line in out.splitlines()[2:7]]
+    assert min(margins) == pytest.approx(3.0, abs=0.05)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["advise", "--k-min", "1", "--k-max", "0.1"]) == 2
