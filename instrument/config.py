@@ -42,7 +42,8 @@ class GripConfig:
       strain from 0.4 % to 6 %).
     ``ramp_time`` [s] is the duration of the torque ramp; ``settle_tolerance`` [rad] the
     theta4 band the grip must stay in, over ``settle_window`` [s], to count as settled;
-    ``timeout`` [s] the longest the grip may take.
+    ``timeout`` [s] the longest the grip may take (it also caps the wait for the held grip
+    to relax before the stiffness is averaged).
     """
 
     theta4_ref: float | None = None
