@@ -77,6 +77,29 @@ CREATE TABLE IF NOT EXISTS trace_chunks (
 """
 
 
+def _lock_exclusively(path: Path):
+    """Hold an exclusive lock on ``<database>.lock`` for the life of the store.
+
+    Two server processes on one database would each mark the other's running sessions
+    interrupted at start-up; the second one is refused instead. Without ``fcntl`` (Windows) no
+    lock is taken.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not on POSIX
+        return None
+    lock = open(path.with_name(path.name + ".lock"), "a")  # noqa: SIM115 - held until close()
+    try:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        lock.close()
+        raise RuntimeError(
+            f"the session store {path} is in use by another server process: stop it, or "
+            "give this one another database (--db)"
+        ) from None
+    return lock
+
+
 def utcnow() -> str:
     """The current time, ISO 8601 in UTC with microseconds."""
     return datetime.now(UTC).isoformat()
@@ -98,6 +121,7 @@ class Store:
         self._connections: list[sqlite3.Connection] = []
         self._lock = threading.Lock()
         self._closed = False
+        self._lock_file = _lock_exclusively(self.path)
         conn = self._conn()
         version = conn.execute("PRAGMA user_version").fetchone()[0]
         if version > SCHEMA_VERSION:
@@ -156,7 +180,14 @@ class Store:
                 except sqlite3.Error:
                     pass
             self._connections.clear()
+            self._unlock()
         self._local = threading.local()
+
+    def _unlock(self) -> None:
+        """Release the database's lock file (the OS does it when the process dies)."""
+        if self._lock_file is not None:
+            self._lock_file.close()
+            self._lock_file = None
 
     # -- sessions ------------------------------------------------------------------------
     def _mark_interrupted(self) -> list[str]:

@@ -96,7 +96,8 @@ def test_unfinished_sessions_are_interrupted_on_reopen_and_keep_their_data(tmp_p
     first.set_status("run", "running")
     chunk = _chunk(rng, 30)
     first.append_traces("run", [("grip", chunk)])
-    # no close(): the process dies here
+    # no close(): the process dies here, and the OS releases its lock on the database
+    first._unlock()
     second = Store(path)
     try:
         assert sorted(second.recovered) == ["run", "wait"]
@@ -161,3 +162,19 @@ def test_schema_version_recorded_and_newer_store_refused(tmp_path):
     conn.close()
     with pytest.raises(RuntimeError, match="newer version"):
         Store(path)
+
+
+def test_a_second_store_on_the_same_database_is_refused(tmp_path):
+    path = tmp_path / "db.sqlite3"
+    first = Store(path)
+    try:
+        with pytest.raises(RuntimeError, match="in use by another server process"):
+            Store(path)
+        first.create_session("kept", "kept", "simulated", CONFIG)
+    finally:
+        first.close()
+    again = Store(path)  # closed: free again, and nothing was lost
+    try:
+        assert again.get_session("kept")["name"] == "kept"
+    finally:
+        again.close()
