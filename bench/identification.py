@@ -28,7 +28,12 @@ NOISE = 1e-6
 
 
 def run_case(k: float, c: float, seeds: int, config: ProtocolConfig):
-    est, std, grip = [], [], []
+    """Estimates, reported stds and the two bounds (torque unknown, known) of every seed.
+
+    The adaptive protocol's frequencies may differ from seed to seed, so each seed's bound is
+    computed for the frequencies that seed used (its probes, 4 periods each, come first).
+    """
+    est, std, bounds = [], [], []
     omegas: list[float] = []
     for seed in range(seeds):
         sim = SimulatedGripper(KelvinVoigt(k, c), noise=NoiseConfig(NOISE),
@@ -36,9 +41,14 @@ def run_case(k: float, c: float, seeds: int, config: ProtocolConfig):
         r = run_measurement(sim, config)
         est.append((r.stiffness.value, r.damping.value))
         std.append((r.stiffness.std, r.damping.std))
-        grip.append(r.operating_point["tau2"])
         omegas = [f.omega for f in r.per_frequency]
-    return np.array(est), np.array(std), float(np.mean(grip)), omegas
+        periods = ([PROBE_PERIODS] * (len(omegas) - 4) + [config.excitation.periods] * 4
+                   if config.excitation.frequencies is None else None)
+        bounds.append([np.sqrt(np.diag(cramer_rao(
+            DEFAULT_GRIPPER, KelvinVoigt(k, c), config, NOISE,
+            grip_torque=r.operating_point["tau2"], torque_known=known, frequencies=omegas,
+            periods=periods))) for known in (False, True)])
+    return np.array(est), np.array(std), np.array(bounds), omegas
 
 
 def main() -> None:
@@ -58,15 +68,11 @@ def main() -> None:
     for case in args.cases.split(","):
         k, c = (float(v) for v in case.split(":"))
         t0 = time.perf_counter()
-        est, std, tau0, omegas = run_case(k, c, args.seeds, config)
-        # The adaptive protocol's probes (4 periods) come first, then its chosen frequencies.
-        periods = [PROBE_PERIODS if i < len(omegas) - 4 else config.excitation.periods
-                   for i in range(len(omegas))] if config.excitation.frequencies is None else None
-        bound = {known: np.sqrt(np.diag(cramer_rao(
-            DEFAULT_GRIPPER, KelvinVoigt(k, c), config, NOISE, grip_torque=tau0,
-            torque_known=known, frequencies=omegas, periods=periods))) for known in (False, True)}
-        crb_u, crb_known = bound[False], bound[True]
-        print(f"{'':>20s} frequencies " + ", ".join(f"{w:g}" for w in omegas) + " rad/s")
+        est, std, bounds, omegas = run_case(k, c, args.seeds, config)
+        # RMS over the seeds of each seed's bound.
+        crb_u, crb_known = np.sqrt(np.mean(bounds**2, axis=0))
+        print(f"{'':>20s} frequencies (last seed) " + ", ".join(f"{w:g}" for w in omegas)
+              + " rad/s")
         for i, (name, truth) in enumerate((("k", k), ("c", c))):
             z = (est[:, i] - truth) / std[:, i]
             emp = np.std(est[:, i], ddof=1)
