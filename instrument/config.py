@@ -11,6 +11,8 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
+from .params import DEFAULT_GRIPPER, Gripper
+
 __all__ = [
     "GripConfig",
     "ExcitationConfig",
@@ -53,7 +55,8 @@ class GripConfig:
     settle_window: float = 0.5
     timeout: float = 60.0
 
-    def validate(self) -> None:
+    def validate(self, max_torque: float = math.inf) -> None:
+        """Raise ``ValueError`` naming the field; ``max_torque`` [N m] is the drive's limit."""
         if self.theta4_ref is not None and self.tau2 is not None:
             raise ValueError("grip: give theta4_ref or tau2, not both")
         if self.theta4_ref is not None:
@@ -64,6 +67,11 @@ class GripConfig:
             _finite("grip.tau2", self.tau2)
             if self.tau2 >= 0:
                 raise ValueError("grip.tau2 must be < 0: comb drive 2 only closes jaw 2")
+            if -self.tau2 > max_torque:
+                raise ValueError(
+                    f"grip.tau2 must be >= {-max_torque:.3g} N m: comb drive 2 reaches at most "
+                    f"{max_torque:.3g} N m at its voltage limit"
+                )
         for name in ("ramp_time", "settle_tolerance", "settle_window", "timeout"):
             v = getattr(self, name)
             _finite(f"grip.{name}", v)
@@ -177,8 +185,9 @@ class ProtocolConfig:
     static_time: float = 2.0  # [s] of the held grip averaged for the stiffness (block A)
     block_seconds: float = 0.05  # [s] of samples per read (frames and abort granularity)
 
-    def validate(self) -> None:
-        self.grip.validate()
+    def validate(self, params: Gripper = DEFAULT_GRIPPER) -> None:
+        """Raise ``ValueError`` naming the field; ``params`` gives the drive's torque limit."""
+        self.grip.validate(params.comb.torque_constant * params.limits.max_voltage**2)
         self.controller.validate()
         self.excitation.validate(self.controller.rate_hz)
         _finite("static_time", self.static_time)

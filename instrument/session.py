@@ -228,9 +228,9 @@ def run_measurement(
     ValueError
         An invalid configuration (before anything is driven).
     """
-    config.validate()
     info = gripper.info
     params, rate = info.params, float(info.rate_hz)
+    config.validate(params)
     ex = config.excitation
     freqs = ex.frequencies
     rec = _Recorder(

@@ -400,3 +400,10 @@ def test_partial_result_visible_while_running(tmp_path):
         c.post(f"/api/sessions/{sid}/abort")
         aborted = _wait(c, sid, lambda s: s["status"] == "aborted")
         assert aborted["result"]["per_frequency"][0]["omega"] == 20  # kept with the data
+
+
+def test_a_grip_torque_beyond_the_drive_limit_is_a_422_naming_the_field(client):
+    r = client.post("/api/sessions", json={"sample": {"k": 0.01, "c": 0.001},
+                                           "protocol": {"grip": {"tau2": -1e-3}}})
+    assert r.status_code == 422
+    assert "grip.tau2" in str(r.json()["detail"])

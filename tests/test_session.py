@@ -148,3 +148,10 @@ def test_uncertainties_are_calibrated_over_seeds():
         # P(|z| > 3) = 0.27 %: at most one of 30 (fixed seeds, so this is deterministic).
         assert np.sum(np.abs(z) >= 3) <= 1
         assert 0.7 < np.std(z) < 1.4
+
+
+def test_a_grip_torque_beyond_the_drive_limit_is_refused_before_driving():
+    sim = SimulatedGripper(KelvinVoigt(0.01, 0.001))
+    with pytest.raises(ValueError, match="grip.tau2 must be >= -4.8"):
+        run_measurement(sim, ProtocolConfig(grip=GripConfig(tau2=-1e-3)))
+    assert sim.read(1).t[0] == 0.0  # nothing ran
