@@ -376,7 +376,8 @@ def test_viewer_route_says_the_view_is_off(client):
 
 
 def test_an_interlock_trip_fails_the_session_with_its_reason(tmp_path):
-    crushing = {**SHORT, "protocol": {**SHORT["protocol"], "grip": {"tau2": -1e-6}}}
+    # Within the drive's torque limit, but it compresses the sample beyond the strain limit.
+    crushing = {**SHORT, "protocol": {**SHORT["protocol"], "grip": {"tau2": -4e-8}}}
     with _client(tmp_path) as c:
         sid = c.post("/api/sessions", json=crushing).json()["id"]
         session = _wait(c, sid, lambda s: s["status"] not in ("queued", "running"))
