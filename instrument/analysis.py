@@ -79,6 +79,7 @@ __all__ = [
     "analyse_measurement",
     "ratio",
     "batch_mean_cov",
+    "sampled_data_factor",
     "batch_trend",
     "K_UNIT",
     "C_UNIT",
@@ -176,6 +177,20 @@ def batch_trend(t, data: np.ndarray, batches: int = 32):
     resid = means - mean[:, None] - slope[:, None] * dtb[None, :]
     scatter = np.atleast_2d(resid @ resid.T) / (batches - 2)
     return mean, slope, scatter / batches, scatter / sxx
+
+
+def sampled_data_factor(omega: float, dt: float) -> complex:
+    """theta_recorded / tau_recorded over the continuous W21 at omega, for a sample time dt.
+
+    The device holds a recorded torque over the interval that follows its sample (zero-order
+    hold: the torque's fundamental lags by dt/2 and shrinks by sinc(omega dt/2)), and a
+    recorded angle is the mean over the interval that precedes its sample (an integrating
+    capacitance-to-digital converter: the same lag and factor again). So the recorded ratio
+    is W21(i omega) sinc^2(omega dt / 2) e^{-i omega dt}; H = theta4/theta2 is unaffected.
+    """
+    x = 0.5 * omega * dt
+    sinc = math.sin(x) / x if x != 0 else 1.0
+    return complex(sinc * sinc * np.exp(-2j * x))
 
 
 def batch_mean_cov(data: np.ndarray, batches: int = 32) -> np.ndarray:
@@ -298,6 +313,10 @@ def analyse_frequency(
     idx_w = [2, 3, 4, 5]  # (theta4, tau2)
     h, h_cov = ratio(x4.phasor, x2.phasor, cov[np.ix_(idx_h, idx_h)])
     w, w_cov = ratio(x4.phasor, xt.phasor, cov[np.ix_(idx_w, idx_w)])
+    if len(block) > 1:  # back to the continuous-time W21 (H needs no correction)
+        undo = complex_matrix(1.0 / sampled_data_factor(omega, float(np.median(np.diff(block.t)))))
+        w = complex(np.array([w.real, w.imag]) @ undo.T @ np.array([1.0, 1j]))
+        w_cov = undo @ w_cov @ undo.T
     eps = xt.amplitude  # torque amplitude (exactly eps in torque mode)
     w_ratio, h_ratio = _to_ratio(w, w_cov), _to_ratio(h, h_cov)
     hint_std = None

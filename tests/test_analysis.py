@@ -15,6 +15,7 @@ from instrument.analysis import (
     batch_mean_cov,
     batch_trend,
     ratio,
+    sampled_data_factor,
 )
 from instrument.equilibrium import equilibrium_for_torque
 from instrument.events import Estimate, MeasurementResult
@@ -31,7 +32,8 @@ def synthetic(k, c, omegas, noise_std, rng, *, periods=20, static_time=0.5, mode
     """Static block and one steady-state block per frequency from the linearized model.
 
     Torque mode: tau2 = tau0 + eps sin(omega t), eps = 0.2 |tau0|; theta4 = theta4^0 +
-    Re(W21 X_tau e^{i w t}), theta2 = theta2^0 + Re(X4 / H e^{i w t}); white noise of
+    Re(W21 S X_tau e^{i w t}), theta2 = theta2^0 + Re(X4 / H e^{i w t}), with S the device's
+    sampled-data factor (zero-order hold and integrating readout); white noise of
     ``noise_std`` rad per sample on both angles (tau2 is the exact applied torque).
     The mean of theta4 over each excitation block is shifted by the second-order amount
     that makes jaw 4's averaged force balance (Eq. 15) hold exactly, as it does for the
@@ -54,7 +56,7 @@ def synthetic(k, c, omegas, noise_std, rng, *, periods=20, static_time=0.5, mode
         t = t0 + np.arange(n) / RATE
         t0 = t[-1] + 1.0
         xt = -1j * 0.2 * abs(op.tau2)
-        x4 = complex(w21(co, w)) * xt
+        x4 = complex(w21(co, w)) * xt * sampled_data_factor(w, 1 / RATE)  # as the device records
         x2 = x4 / complex(theta_ratio(co, w))
         e = np.exp(1j * w * t)
         th2 = op.theta2 + np.real(x2 * e)
@@ -81,7 +83,7 @@ def _rectification(k, c, w, n, t0):
     co = coefficients(G, sample, op)
     t = t0 + np.arange(n) / RATE
     xt = -1j * 0.2 * abs(op.tau2)
-    x4 = complex(w21(co, w)) * xt
+    x4 = complex(w21(co, w)) * xt * sampled_data_factor(w, 1 / RATE)
     x2 = x4 / complex(theta_ratio(co, w))
     e = np.exp(1j * w * t)
     th2, th4 = op.theta2 + np.real(x2 * e), op.theta4 + np.real(x4 * e)
@@ -136,7 +138,8 @@ def test_noise_free_exact(k, c):
         assert r.theta4_over_tau2.phase == pytest.approx(np.angle(wz), abs=1e-9)
         assert r.theta4_over_theta2.magnitude == pytest.approx(abs(hz), rel=1e-9)
         assert r.theta4_over_theta2.phase == pytest.approx(np.angle(hz), abs=1e-9)
-        assert r.amplitude_theta4 == pytest.approx(abs(wz) * 0.2 * 2e-9, rel=1e-9)
+        recorded = abs(wz * sampled_data_factor(w, 1 / RATE))  # theta4 as the device records it
+        assert r.amplitude_theta4 == pytest.approx(recorded * 0.2 * 2e-9, rel=1e-9)
         assert abs(r.damping_from_amplitude / c - 1) < 1e-4
         assert r.phase_branch in ("low-c", "high-c")
         assert abs(r.damping_from_phase / c - 1) < 1e-4

@@ -155,3 +155,21 @@ def test_a_grip_torque_beyond_the_drive_limit_is_refused_before_driving():
     with pytest.raises(ValueError, match="grip.tau2 must be >= -4.8"):
         run_measurement(sim, ProtocolConfig(grip=GripConfig(tau2=-1e-3)))
     assert sim.read(1).t[0] == 0.0  # nothing ran
+
+
+def test_theta4_over_tau2_matches_the_continuous_model_after_the_sampled_data_correction():
+    """Zero-order hold and integrating readout delay theta4/tau2 by one sample: undone."""
+    from instrument.equilibrium import operating_point_from_angles
+    from instrument.linearization import coefficients, w21
+
+    k, c = 0.5, 5e-4
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(150.0, 600.0), periods=20))
+    result = run_measurement(SimulatedGripper(KelvinVoigt(k, c), noise=None), config)
+    o = result.operating_point
+    op = operating_point_from_angles(DEFAULT_GRIPPER, o["theta2"], o["theta4"], o["tau2"])
+    for f in result.per_frequency:
+        model = w21(coefficients(DEFAULT_GRIPPER, KelvinVoigt(k, c), op), f.omega)
+        assert f.theta4_over_tau2.phase == pytest.approx(np.angle(model), abs=2e-4)
+        assert f.theta4_over_tau2.magnitude == pytest.approx(abs(model), rel=2e-4)
+    amp = _estimate(result, "amplitude", "N*s/m")
+    assert amp.value == pytest.approx(c, rel=0.02)
