@@ -323,6 +323,9 @@ class SessionManager:
             raise ValueError("sample: required with backend 'simulated' (k and c of the virtual sample)")
         if backend == "hardware" and request.sample is not None:
             raise ValueError("sample: must be absent with backend 'hardware' (the device holds it)")
+        if backend == "hardware" and not self.settings.hardware_configured:
+            raise ValueError("backend: this server has no hardware gripper configured (start it "
+                             "with --backend hardware --hardware-address HOST:PORT)")
         if self._closing:
             raise RuntimeError("the server is shutting down")
         protocol = request.protocol_config()

@@ -128,6 +128,11 @@ class Settings(BaseSettings):
         return self
 
     @property
+    def hardware_configured(self) -> bool:
+        """Whether hardware sessions have a device: the hardware backend, or an address given."""
+        return self.backend == "hardware" or "hardware_address" in self.model_fields_set
+
+    @property
     def hardware_host_port(self) -> tuple[str, int]:
         """The device link's (host, port)."""
         return parse_address(self.hardware_address)

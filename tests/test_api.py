@@ -408,3 +408,10 @@ def test_a_grip_torque_beyond_the_drive_limit_is_a_422_naming_the_field(client):
                                            "protocol": {"grip": {"tau2": -1e-3}}})
     assert r.status_code == 422
     assert "grip.tau2" in str(r.json()["detail"])
+
+
+def test_hardware_sessions_are_refused_by_a_server_without_a_device(client):
+    r = client.post("/api/sessions", json={"backend": "hardware"})
+    assert r.status_code == 422
+    assert "no hardware gripper configured" in str(r.json()["detail"])
+    assert client.get("/api/sessions").json()["total"] == 0  # nothing stored
