@@ -179,8 +179,12 @@ def _truth_for(unit: str, truth: dict) -> float | None:
 def print_result(console: Console, session: Session) -> None:
     """Print the result: k and c first, then every estimate beside the truth if known."""
     result = session.result
-    console.print(f"session {session.id} {session.status}"
-                  + (f": {session.error}" if session.error else ""))
+    backend = session.config.get("backend", "?")
+    sample = session.config.get("sample") or {}
+    where = (f"simulated gripper, virtual sample k = {sample.get('k')} N/m, c = {sample.get('c')} N*s/m"
+             if backend == "simulated" else f"{backend} gripper")
+    console.print(f"session {session.id} {session.status} on the {where}"
+                  + (f": {session.error}" if session.error else ""), markup=False)
     if result is None:
         console.print("no result")
         return
