@@ -19,6 +19,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 
 from instrument import __version__
 
@@ -82,8 +83,10 @@ async def validation_error(request: Request, exc: RequestValidationError) -> JSO
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app for ``settings`` (from the environment when None)."""
     settings = settings if settings is not None else Settings()
-    app = FastAPI(title="MEMS tweezers", version=__version__, description=DESCRIPTION,
-                  lifespan=lifespan)
+    # The API docs (/docs, /redoc) serve their scripts from the package, not from a CDN: the
+    # instrument must work offline in a lab.
+    app = FastAPIOffline(title="MEMS tweezers", version=__version__, description=DESCRIPTION,
+                         lifespan=lifespan)
     app.state.settings = settings
     app.add_exception_handler(RequestValidationError, validation_error)
     if settings.cors_origins:

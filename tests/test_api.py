@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 
 import pytest
 from conftest import free_port
@@ -415,3 +416,10 @@ def test_hardware_sessions_are_refused_by_a_server_without_a_device(client):
     assert r.status_code == 422
     assert "no hardware gripper configured" in str(r.json()["detail"])
     assert client.get("/api/sessions").json()["total"] == 0  # nothing stored
+
+
+def test_api_docs_work_offline(client):
+    page = client.get("/docs")
+    assert page.status_code == 200 and "cdn." not in page.text
+    scripts = re.findall(r'src="([^"]+\.js)"', page.text)
+    assert scripts and all(client.get(src).status_code == 200 for src in scripts)
