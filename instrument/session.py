@@ -44,7 +44,7 @@ from functools import lru_cache
 import numpy as np
 
 from . import analysis
-from .config import DEFAULT_FREQUENCIES, ProtocolConfig
+from .config import ProtocolConfig
 from .controller import advise_gains
 from .equilibrium import operating_point_from_angles, stiffness_from_angles
 from .events import (
@@ -97,6 +97,7 @@ def _advised_ki(params: GripperParams, rate_hz: float) -> float:
 PROBE_FREQUENCIES = (3.0, 30.0, 300.0)  # [rad/s], coarse sweep of the adaptive protocol
 PROBE_PERIODS = 4  # periods acquired per probe frequency
 ADAPTIVE_RANGE = (1.0, 600.0)  # [rad/s]: >= 1 to bound the time; well below the 4898 rad/s mode
+PLANNED_FREQUENCIES = (5.0, 10.0, 20.0, 40.0)  # [rad/s], a middle guess for the first plan
 
 
 def choose_frequencies(params: GripperParams, op, k: float, c: float) -> tuple[float, ...]:
@@ -133,7 +134,7 @@ def plan_duration(config: ProtocolConfig, frequencies=None) -> float:
     t += config.static_time
     ex = config.excitation
     if frequencies is None:
-        frequencies = DEFAULT_FREQUENCIES
+        frequencies = PLANNED_FREQUENCIES  # re-planned once the probes have chosen
         for w in PROBE_FREQUENCIES:
             t += (ex.settle_periods + PROBE_PERIODS) * 2 * math.pi / w
     for w in frequencies:
@@ -270,6 +271,7 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
     relax = SETTLE_TIME_CONSTANTS * slowest_time_constant(
         params, operating_point_from_angles(params, th2, th4, tau_hold), k_rough, SLOW_C)
     if relax > 0:
+        rec.planned += min(relax, grip.timeout)  # the plan did not know the sample yet
         rec.read(int(round(min(relax, grip.timeout) * rate)))
     static = rec.read(int(round(config.static_time * rate)))
     k_est, op, grip_data = analysis.analyse_grip(params, static)

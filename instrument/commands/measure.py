@@ -55,6 +55,10 @@ def run(args) -> int:
     from ..session import run_measurement
     from ..simulator import SimulatedGripper
 
+    if not args.k > 0:
+        raise ValueError(f"--k must be > 0 N/m, got {args.k:g}")
+    if not args.c >= 0:
+        raise ValueError(f"--c must be >= 0 N s/m, got {args.c:g}")
     console = Console(stderr=True)
     noise = None if args.noise.lower() in ("none", "null", "0") else NoiseConfig(float(args.noise))
     excitation = ExcitationConfig(
