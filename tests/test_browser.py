@@ -231,6 +231,13 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     page.click("#start")
     page.wait_for_function("document.getElementById('session-status').textContent === 'running'")
     page.wait_for_function("!document.getElementById('abort').disabled")
+    # Reopened while it runs, it shows what was stored from its start, then goes on live.
+    page.wait_for_function("window.tweezers.traces.length > 0 && window.tweezers.state.lastT > 1.0",
+                           timeout=30_000)
+    page.evaluate("window.tweezers.openSession(window.tweezers.state.id)")
+    page.wait_for_function("window.tweezers.traces.length > 0 && window.tweezers.state.ws")
+    assert page.evaluate("window.tweezers.traces.data.t[0]") < 0.05
+    page.wait_for_function("!document.getElementById('abort').disabled")
     page.click("#abort")
     page.wait_for_function(
         "document.getElementById('session-status').textContent === 'aborted'", timeout=30_000)

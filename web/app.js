@@ -371,8 +371,11 @@
     renderExports(id);
     if (session.result) renderResult(session.result);
     $("converge-note").hidden = ACTIVE.has(session.status);
-    if (ACTIVE.has(session.status)) connect(id);
-    else await loadStored(id);
+    if (ACTIVE.has(session.status)) {
+      // A running session: what it stored so far first, then the live stream appends to it.
+      if (session.status === "running") await loadStored(id);
+      if (state.id === id) connect(id);
+    } else await loadStored(id);
   }
 
   async function loadStored(id) {

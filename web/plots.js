@@ -80,7 +80,9 @@ class TraceBuffer {
     const n = frame.t.length;
     const last = this.phaseStarts[this.phaseStarts.length - 1];
     if (n && (!last || last[1] !== frame.phase)) this.phaseStarts.push([frame.t[0], frame.phase]);
+    const after = this.length ? this.data.t[this.length - 1] : -Infinity;
     for (let i = 0; i < n; i++) {
+      if (frame.t[i] <= after) continue; // already loaded from the store
       if (this.counter++ % this.stride !== 0) continue;
       if (this.length === this.capacity) this.compact();
       const k = this.length++;
