@@ -488,7 +488,7 @@
   // ---------------------------------------------------------------- per-frequency table
   function renderFreqTable() {
     const body = $("freq-table").tBodies[0];
-    const rows = [...state.freq.entries()].sort((a, b) => a[0] - b[0]);
+    const rows = [...state.freq.entries()].sort((a, b) => a[1].result.omega - b[1].result.omega || a[0] - b[0]);
     if (!rows.length) { body.innerHTML = '<tr><td colspan="8" class="muted">No frequency measured yet.</td></tr>'; return; }
     body.innerHTML = rows.map(([, { result: r, converged }]) => {
       const a = r.theta4_over_theta2 || {}, b = r.theta4_over_tau2 || {};
