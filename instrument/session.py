@@ -279,15 +279,15 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
 
     # 3. Excitation, one frequency at a time (Fig. 11).
     per_freq = []
+    latest: MeasurementResult | None = None  # the analysis of what was measured so far
     freqs = ex.frequencies
     if freqs is None:
         # Adaptive protocol: a coarse sweep, a rough c, then the most informative frequencies.
         for omega in PROBE_FREQUENCIES:
             rec.status("excitation", f"probing at {omega:g} rad/s to choose the frequencies")
-            per_freq.append(_excite(gripper, rec, params, op, k_est, grip_data, per_freq,
-                                    omega, PROBE_PERIODS, config))
-        rough = analysis.analyse_measurement(params, k_est, op, per_freq, grip=grip_data)
-        c_rough = rough.damping.value if rough.damping is not None else math.nan
+            latest = _excite(gripper, rec, params, op, k_est, grip_data, per_freq, latest,
+                             omega, PROBE_PERIODS, config)
+        c_rough = latest.damping.value if latest.damping is not None else math.nan
         if not math.isfinite(c_rough):  # a nan c would make choose_frequencies pick the lowest
             c_rough = 1e-3
         freqs = choose_frequencies(params, op, k_est.value, c_rough)
@@ -296,21 +296,25 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
         rec.status("excitation", "chose " + ", ".join(f"{w:g}" for w in freqs) + " rad/s")
     for index, omega in enumerate(freqs):
         rec.status("excitation", f"exciting at {omega:g} rad/s ({index + 1} of {len(freqs)})")
-        per_freq.append(_excite(gripper, rec, params, op, k_est, grip_data, per_freq, omega,
-                                ex.periods, config))
+        latest = _excite(gripper, rec, params, op, k_est, grip_data, per_freq, latest, omega,
+                         ex.periods, config)
 
     # 4. Analysis.
     gripper.stop()
     rec.status("analysis", "estimating k and c")
-    result = analysis.analyse_measurement(params, k_est, op, per_freq, grip=grip_data)
+    result = latest  # every frequency is in it: the last partial analysis is the final one
     rec.emit(ResultReady(result, final=True))
     rec.elapsed = rec.planned
     rec.emit(Status("done", 1.0, "measurement complete"))
     return result
 
 
-def _excite(gripper, rec, params, op, k_est, grip_data, done, omega, periods, config):
-    """Excite at omega, wait for the steady state, acquire ``periods`` periods, analyse."""
+def _excite(gripper, rec, params, op, k_est, grip_data, done, so_far, omega, periods, config):
+    """Excite at omega, wait for the steady state, acquire ``periods`` periods, analyse.
+
+    ``done`` (the data of the frequencies before) gets this frequency's data appended;
+    ``so_far`` is their analysis. Returns the analysis with this frequency included.
+    """
     ex = config.excitation
     if ex.mode == "torque":
         gripper.drive(Drive("torque", offset=op.tau2, amplitude=ex.amplitude * abs(op.tau2),
@@ -321,10 +325,9 @@ def _excite(gripper, rec, params, op, k_est, grip_data, done, omega, periods, co
     index = len(done)
     period_n = 2 * math.pi / omega * rec.rate_hz
     c_guess = SLOW_C
-    if done:
-        so_far = analysis.analyse_measurement(params, k_est, op, done, grip=grip_data).damping
-        if so_far is not None and math.isfinite(so_far.value) and so_far.value > 0:
-            c_guess = min(SLOW_C, 2 * so_far.value + 3 * so_far.std)
+    damping = so_far.damping if so_far is not None else None
+    if damping is not None and math.isfinite(damping.value) and damping.value > 0:
+        c_guess = min(SLOW_C, 2 * damping.value + 3 * damping.std)
     tau_slow = slowest_time_constant(params, op, k_est.value, c_guess)
     least = math.ceil(SETTLE_TIME_CONSTANTS * tau_slow * omega / (2 * math.pi))
     settled = _settle_excitation(rec, params, op, omega, period_n, k_est.value, config, index,
@@ -333,9 +336,10 @@ def _excite(gripper, rec, params, op, k_est, grip_data, done, omega, periods, co
     fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_est.value,
                                        settle_periods=settled)
     rec.emit(FrequencyEstimate(index, fdata.result, converged=True))
-    partial = analysis.analyse_measurement(params, k_est, op, [*done, fdata], grip=grip_data)
+    done.append(fdata)
+    partial = analysis.analyse_measurement(params, k_est, op, done, grip=grip_data)
     rec.emit(ResultReady(partial, final=False))
-    return fdata
+    return partial
 
 
 def _settle_excitation(rec, params, op, omega, period_n, k_static, config, index,
