@@ -340,7 +340,9 @@ def test_fuzz_any_reply_of_a_hostile_device_ends_in_device_error_or_works(header
 # ---- the measurement pipeline ------------------------------------------------------------
 SHORT = ProtocolConfig(
     grip=GripConfig(ramp_time=0.5, settle_window=0.3),
-    excitation=ExcitationConfig(frequencies=(10.0,), periods=6, settle_periods=2,
+    # Two frequencies: with one, the direct fit has so few degrees of freedom that its misfit
+    # test widened the real-time run's std in about a third of the runs.
+    excitation=ExcitationConfig(frequencies=(10.0, 20.0), periods=6, settle_periods=2,
                                 max_settle_periods=10),
     static_time=0.5,
 )
