@@ -21,8 +21,8 @@ import numpy as np
 from scipy.integrate import solve_ivp
 
 from instrument.controller import pid_step
+from instrument.device import Drive, RegulatorSettings
 from instrument.dynamics import plant_vector, rhs
-from instrument.gripper import Drive, RegulatorSettings
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
 from instrument.simulator import SimulatedGripper
 

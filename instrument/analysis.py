@@ -2,13 +2,13 @@
 
 Signatures (stable)::
 
-    analyse_grip(params: Gripper, block: SampleBlock, *, batches: int = 32)
+    analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = 32)
         -> tuple[Estimate, OperatingPoint, GripData]
-    analyse_frequency(params: Gripper, op: OperatingPoint, block: SampleBlock, omega: float,
+    analyse_frequency(params: GripperParams, op: OperatingPoint, block: SampleBlock, omega: float,
                       mode: "torque" | "reference", k_static: float, *,
                       noise: "white" | "local" | None = None, settle_periods: int = 0)
         -> FrequencyData            # FrequencyData.result is the FrequencyResult
-    analyse_measurement(params: Gripper, k_estimate: Estimate, op: OperatingPoint,
+    analyse_measurement(params: GripperParams, k_estimate: Estimate, op: OperatingPoint,
                         per_frequency: Sequence[FrequencyData], *, grip: GripData | None = None)
         -> MeasurementResult
 
@@ -53,6 +53,7 @@ from .demodulation import (
     polar_std,
     rms_amplitude,
 )
+from .device import SampleBlock
 from .equilibrium import OperatingPoint, operating_point_from_angles
 from .estimators import (
     Balance,
@@ -66,10 +67,9 @@ from .estimators import (
     static_stiffness,
 )
 from .events import Estimate, FrequencyResult, MeasurementResult, Ratio
-from .gripper import SampleBlock
 from .inversion import DampingInversion, damping_from_magnitude, damping_from_phase, response
 from .linearization import geometry_terms
-from .params import Gripper
+from .params import GripperParams
 
 __all__ = [
     "GripData",
@@ -233,7 +233,7 @@ def _check_block(block: SampleBlock, name: str) -> None:
 # --------------------------------------------------------------------------- grip
 
 
-def analyse_grip(params: Gripper, block: SampleBlock, *, batches: int = 32):
+def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = 32):
     """Blocks A and B: the grip point and k from the settled static block.
 
     Returns
@@ -268,7 +268,7 @@ def analyse_grip(params: Gripper, block: SampleBlock, *, batches: int = 32):
     return estimate, op, grip
 
 
-def _k_note(params: Gripper, k: float, std: float) -> str:
+def _k_note(params: GripperParams, k: float, std: float) -> str:
     tip = params.tip_stiffness
     notes = []
     if k > 2 * tip:
@@ -285,7 +285,7 @@ def _k_note(params: Gripper, k: float, std: float) -> str:
 
 
 def analyse_frequency(
-    params: Gripper,
+    params: GripperParams,
     op: OperatingPoint,
     block: SampleBlock,
     omega: float,
@@ -352,7 +352,7 @@ def analyse_frequency(
     )
 
 
-def _block_balance(params: Gripper, block: SampleBlock, omega: float, x2: Demodulated,
+def _block_balance(params: GripperParams, block: SampleBlock, omega: float, x2: Demodulated,
                    x4: Demodulated, batches: int = 32) -> Balance | None:
     """Jaw 4's mean force balance over the block; None if the block is too short for it."""
     t = np.asarray(block.t, float)
@@ -381,7 +381,7 @@ def _magnitude_slope(params, op, k, omega, c) -> float:
 
 
 def analyse_measurement(
-    params: Gripper,
+    params: GripperParams,
     k_estimate: Estimate,
     op: OperatingPoint,
     per_frequency: Sequence[FrequencyData],
@@ -445,7 +445,7 @@ def analyse_measurement(
     return MeasurementResult(best_k, c_best, op.to_dict(), [fd.result for fd in per], estimates)
 
 
-def _creep_corrected(params: Gripper, grip: GripData, fit: DirectFit, k_estimate: Estimate
+def _creep_corrected(params: GripperParams, grip: GripData, fit: DirectFit, k_estimate: Estimate
                      ) -> Estimate:
     """The static k of a creeping grip, corrected with the direct c (Eqs. 13, 15)."""
     cov = np.zeros((5, 5))

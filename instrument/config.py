@@ -11,7 +11,7 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
-from .params import DEFAULT_GRIPPER, Gripper
+from .params import DEFAULT_GRIPPER, GripperParams
 
 __all__ = [
     "GripConfig",
@@ -185,7 +185,7 @@ class ProtocolConfig:
     static_time: float = 2.0  # [s] of the held grip averaged for the stiffness (block A)
     block_seconds: float = 0.05  # [s] of samples per read (frames and abort granularity)
 
-    def validate(self, params: Gripper = DEFAULT_GRIPPER) -> None:
+    def validate(self, params: GripperParams = DEFAULT_GRIPPER) -> None:
         """Raise ``ValueError`` naming the field; ``params`` gives the drive's torque limit."""
         self.grip.validate(params.comb.torque_constant * params.limits.max_voltage**2)
         self.controller.validate()

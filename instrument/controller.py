@@ -20,10 +20,10 @@ import numpy as np
 from numba.extending import register_jitable
 from scipy.linalg import expm
 
+from .device import RegulatorSettings
 from .equilibrium import equilibrium_for_torque
-from .gripper import RegulatorSettings
 from .linearization import coefficients, w21
-from .params import DEFAULT_GRIPPER, Gripper, KelvinVoigt
+from .params import DEFAULT_GRIPPER, GripperParams, KelvinVoigt
 
 __all__ = ["pid_step", "Advice", "advise_gains", "loop_margins"]
 
@@ -55,7 +55,7 @@ def pid_step(ref, meas, integ, dfilt, prev_meas, ki, kp, kd, alpha, h, tau_min):
 
 
 def loop_margins(
-    ki: float, kp: float, kd: float, k: float, *, params: Gripper = DEFAULT_GRIPPER,
+    ki: float, kp: float, kd: float, k: float, *, params: GripperParams = DEFAULT_GRIPPER,
     grip_torque: float = -2e-9, rate_hz: float = 10_000.0, omega=None,
 ) -> tuple[float, float, float]:
     """Gain margin, phase margin [rad] and gain-crossover frequency [rad/s] of the grip loop.
@@ -105,7 +105,7 @@ class Advice:
 
 
 def advise_gains(
-    *, params: Gripper = DEFAULT_GRIPPER, k_range=(1e-3, 1.0), target_gain_margin: float = 3.0,
+    *, params: GripperParams = DEFAULT_GRIPPER, k_range=(1e-3, 1.0), target_gain_margin: float = 3.0,
     rate_hz: float = 10_000.0, grip_torque: float = -2e-9,
 ) -> Advice:
     """Propose an integral-only regulator with the target gain margin over ``k_range``.
@@ -137,7 +137,7 @@ def advise_gains(
     )
 
 
-def predicted_step(ki: float, k: float, *, params: Gripper = DEFAULT_GRIPPER,
+def predicted_step(ki: float, k: float, *, params: GripperParams = DEFAULT_GRIPPER,
                    grip_torque: float = -2e-9, duration: float | None = None):
     """Closed-loop step response theta4/theta4_ref of the integral regulator (python-control).
 

@@ -19,7 +19,7 @@ import numpy as np
 from numba.extending import register_jitable
 
 from .kinematics import closure
-from .params import Gripper, KelvinVoigt
+from .params import GripperParams, KelvinVoigt
 
 __all__ = [
     "P_TH2HAT", "P_TH4HAT", "P_D", "P_L", "P_I", "P_KH", "P_CH", "P_UHAT", "P_K", "P_C",
@@ -33,7 +33,7 @@ __all__ = [
 P_TH2HAT, P_TH4HAT, P_D, P_L, P_I, P_KH, P_CH, P_UHAT, P_K, P_C = range(10)
 
 
-def plant_vector(gripper: Gripper, sample: KelvinVoigt) -> np.ndarray:
+def plant_vector(gripper: GripperParams, sample: KelvinVoigt) -> np.ndarray:
     """Flat parameter vector ``p`` for :func:`rhs` (layout: the ``P_*`` constants)."""
     g = gripper
     return np.array(
@@ -93,7 +93,7 @@ def energy(x, p):
     )
 
 
-def nonlinear_system(gripper: Gripper, sample: KelvinVoigt, name: str = "tweezers"):
+def nonlinear_system(gripper: GripperParams, sample: KelvinVoigt, name: str = "tweezers"):
     """The plant as a python-control ``NonlinearIOSystem`` (inputs tau2, tau4; outputs angles)."""
     import control
 

@@ -19,7 +19,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 from .kinematics import closure
-from .params import Gripper, KelvinVoigt
+from .params import GripperParams, KelvinVoigt
 
 __all__ = [
     "OperatingPoint",
@@ -45,7 +45,7 @@ class OperatingPoint:
         return asdict(self)
 
 
-def _geometry(gripper: Gripper, theta2, theta4):
+def _geometry(gripper: GripperParams, theta2, theta4):
     g = gripper
     th2t = g.theta2_hat + theta2
     th4t = g.theta4_hat + theta4
@@ -59,7 +59,7 @@ def _check_finite(**values: float) -> None:
             raise ValueError(f"{name} must be a finite number, got {v!r}")
 
 
-def _check_grip(gripper: Gripper, u: float, th3: float, name: str) -> None:
+def _check_grip(gripper: GripperParams, u: float, th3: float, name: str) -> None:
     # A closing grip compresses the sample (u <= 0); the tips have crossed when BC has turned by
     # more than 90 degrees from its rest direction or the "compression" became a tension.
     crossed = u > 0 or math.cos(th3 - _geometry(gripper, 0.0, 0.0)[3]) <= 0.0
@@ -88,7 +88,7 @@ def _newton(residual, z0: np.ndarray, tol: float = 1e-13, max_iter: int = 50):
     return z if np.max(np.abs(residual(z))) < 1e3 * tol else None
 
 
-def stiffness_from_angles(gripper: Gripper, theta2, theta4):
+def stiffness_from_angles(gripper: GripperParams, theta2, theta4):
     """Sample stiffness k [N/m] from the steady-state jaw rotations (Eq. 18).
 
     Works elementwise on arrays. Undefined (nan) where the sample is not deformed.
@@ -99,20 +99,20 @@ def stiffness_from_angles(gripper: Gripper, theta2, theta4):
         return g.hinge_stiffness * theta4 / (g.jaw_length * np.sin(th4t - th3) * u)  # Eq. 18
 
 
-def torque_from_angles(gripper: Gripper, k: float, theta2, theta4):
+def torque_from_angles(gripper: GripperParams, k: float, theta2, theta4):
     """Grip torque tau2 [N m] that holds the given rotations with stiffness k (Eq. 17)."""
     g = gripper
     th2t, _, u, th3 = _geometry(g, np.asarray(theta2, float), np.asarray(theta4, float))
     return k * g.jaw_length * np.sin(th2t - th3) * u + g.hinge_stiffness * theta2  # Eq. 17
 
 
-def operating_point_from_angles(gripper: Gripper, theta2: float, theta4: float, tau2=math.nan):
+def operating_point_from_angles(gripper: GripperParams, theta2: float, theta4: float, tau2=math.nan):
     """The :class:`OperatingPoint` at measured rotations (u, theta3 from the closure)."""
     _, _, u, th3 = _geometry(gripper, float(theta2), float(theta4))
     return OperatingPoint(float(theta2), float(theta4), float(th3), float(u), float(tau2))
 
 
-def equilibrium_for_theta4(gripper: Gripper, sample: KelvinVoigt, theta4: float) -> OperatingPoint:
+def equilibrium_for_theta4(gripper: GripperParams, sample: KelvinVoigt, theta4: float) -> OperatingPoint:
     """Grip point where the regulator holds jaw 4 at ``theta4`` (tau4 = 0), Eqs. 17-18.
 
     Solves Eq. 18 for theta2, then Eq. 17 gives the torque that holds it.
@@ -146,7 +146,7 @@ def equilibrium_for_theta4(gripper: Gripper, sample: KelvinVoigt, theta4: float)
     return OperatingPoint(float(theta2), float(theta4), float(th3), float(u), tau2)
 
 
-def equilibrium_for_torque(gripper: Gripper, sample: KelvinVoigt, tau2: float) -> OperatingPoint:
+def equilibrium_for_torque(gripper: GripperParams, sample: KelvinVoigt, tau2: float) -> OperatingPoint:
     """Grip point reached with a constant torque ``tau2`` on jaw 2 and tau4 = 0 (Eqs. 17-18)."""
     _check_finite(tau2=tau2)
     g = gripper

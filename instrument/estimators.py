@@ -33,7 +33,7 @@ import numpy as np
 from .equilibrium import OperatingPoint, operating_point_from_angles, stiffness_from_angles
 from .inversion import C_BRACKET, Observable, Quantity, response
 from .linearization import coefficients, geometry_terms
-from .params import Gripper, KelvinVoigt
+from .params import GripperParams, KelvinVoigt
 
 __all__ = [
     "StaticStiffness",
@@ -70,13 +70,13 @@ class StaticStiffness:
     gradient: tuple[float, float]  # dk/dtheta2, dk/dtheta4 [N/m/rad]
 
 
-def static_stiffness(params: Gripper, theta2: float, theta4: float,
+def static_stiffness(params: GripperParams, theta2: float, theta4: float,
                      cov: np.ndarray | None = None) -> StaticStiffness:
     """Block B: k = k4 theta4 / (l sin(theta4~ - theta3) u) (Eq. 18), std by linear propagation.
 
     Parameters
     ----------
-    params : Gripper
+    params : GripperParams
     theta2, theta4 : float
         Mean jaw rotations at the grip [rad].
     cov : array_like, shape (2, 2), optional
@@ -116,7 +116,7 @@ def static_stiffness(params: Gripper, theta2: float, theta4: float,
     return StaticStiffness(k, std, (grad[0], grad[1]))
 
 
-def creep_corrected_stiffness(params: Gripper, theta2: float, theta4: float, rate2: float,
+def creep_corrected_stiffness(params: GripperParams, theta2: float, theta4: float, rate2: float,
                               rate4: float, c: float, cov: np.ndarray | None = None
                               ) -> StaticStiffness:
     r"""k from the jaw-4 balance of a grip that is still creeping (Eqs. 13, 15, quasi-static).
@@ -199,7 +199,7 @@ class DirectTerms:
         return self.p0 + k * self.pk + c * self.pc
 
 
-def _row_parts(params: Gripper, op: OperatingPoint, s: np.ndarray):
+def _row_parts(params: GripperParams, op: OperatingPoint, s: np.ndarray):
     """Affine parts of q4 = b41 s + b40 and p4 = a42 s^2 + a41 s + a40 in (k, c) (Eq. 38)."""
     c00 = coefficients(params, KelvinVoigt(0.0, 0.0), op)
     c10 = coefficients(params, KelvinVoigt(1.0, 0.0), op)
@@ -212,7 +212,7 @@ def _row_parts(params: Gripper, op: OperatingPoint, s: np.ndarray):
     return p0, pk, pc, qk, qc
 
 
-def direct_terms(params: Gripper, op: OperatingPoint, omega, h) -> DirectTerms:
+def direct_terms(params: GripperParams, op: OperatingPoint, omega, h) -> DirectTerms:
     """Split (b41 s + b40) + (a42 s^2 + a41 s + a40) H = 0 into k g_k + c g_c = r (Eq. 38)."""
     s = 1j * np.asarray(omega, dtype=float)
     h = np.asarray(h, dtype=complex)
@@ -267,20 +267,20 @@ class Balance:
     b_grad: np.ndarray
     rate_cov: np.ndarray
 
-    def variance(self, params: Gripper, k: float, c: float) -> float:
+    def variance(self, params: GripperParams, k: float, c: float) -> float:
         """Variance of the residual k A + c B - R at (k, c) [N^2 m^2]."""
         w_mean = k * self.a_grad - np.array([0.0, params.hinge_stiffness])
         w_rate = c * self.b_grad - np.array([0.0, params.hinge_damping])
         return float(w_mean @ self.mean_cov @ w_mean + w_rate @ self.rate_cov @ w_rate)
 
 
-def _arm(params: Gripper, theta2, theta4):
+def _arm(params: GripperParams, theta2, theta4):
     """u l s4 and its ingredients at rotations (floats or arrays)."""
     gt = geometry_terms(params, theta2, theta4)
     return gt.u0 * gt.l * gt.s4, gt
 
 
-def _arm_grad(params: Gripper, theta2: float, theta4: float) -> np.ndarray:
+def _arm_grad(params: GripperParams, theta2: float, theta4: float) -> np.ndarray:
     grad = np.zeros(2)
     for i in range(2):
         x = np.array([theta2, theta4], dtype=float)
@@ -292,7 +292,7 @@ def _arm_grad(params: Gripper, theta2: float, theta4: float) -> np.ndarray:
     return grad
 
 
-def static_balance(params: Gripper, theta2: float, theta4: float, rate2: float, rate4: float,
+def static_balance(params: GripperParams, theta2: float, theta4: float, rate2: float, rate4: float,
                    mean_cov: np.ndarray, rate_cov: np.ndarray) -> Balance:
     """:class:`Balance` of a held grip from its mean angles and rates (Eqs. 13, 15, 18)."""
     arm, gt = _arm(params, theta2, theta4)
@@ -305,7 +305,7 @@ def static_balance(params: Gripper, theta2: float, theta4: float, rate2: float, 
     )
 
 
-def block_balance(params: Gripper, theta2, theta4, fitted2, fitted4, rates2, rates4,
+def block_balance(params: GripperParams, theta2, theta4, fitted2, fitted4, rates2, rates4,
                   mean_cov: np.ndarray, rate_cov: np.ndarray) -> Balance:
     """:class:`Balance` of a block of samples in periodic steady state.
 
@@ -329,7 +329,7 @@ def block_balance(params: Gripper, theta2, theta4, fitted2, fitted4, rates2, rat
 
 
 def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None,
-           balances: tuple = (), params: Gripper | None = None):
+           balances: tuple = (), params: GripperParams | None = None):
     """One weighted least-squares solve; weights from p4 at ``theta`` (None: unweighted)."""
     n = terms.gk.size
     rows, rhs, whit = [], [], []
@@ -366,7 +366,7 @@ def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None,
 
 
 def direct_estimate(
-    params: Gripper,
+    params: GripperParams,
     op: OperatingPoint,
     omega,
     h,
@@ -380,7 +380,7 @@ def direct_estimate(
 
     Parameters
     ----------
-    params, op : Gripper, OperatingPoint
+    params, op : GripperParams, OperatingPoint
         The gripper and the grip point (its angles set the geometry of Eq. 38).
     omega : array_like, shape (n,)
         Frequencies [rad/s].
@@ -506,7 +506,7 @@ def _gauss_newton(params, op, k, omega, values, sigma, lc0, observable, quantity
 
 
 def joint_damping(
-    params: Gripper,
+    params: GripperParams,
     op: OperatingPoint,
     k: float,
     omega,

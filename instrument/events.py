@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
-from .gripper import SampleBlock
+from .device import SampleBlock
 
 __all__ = [
     "Phase",

@@ -28,7 +28,7 @@ from .dynamics import plant_vector, rhs
 from .equilibrium import equilibrium_for_torque
 from .kinematics import sample_state
 from .linearization import coefficients, frequency_response_map, w21
-from .params import DEFAULT_GRIPPER, Gripper, KelvinVoigt
+from .params import DEFAULT_GRIPPER, GripperParams, KelvinVoigt
 
 __all__ = [
     "GRIP_TORQUE",
@@ -66,7 +66,7 @@ class Table:
             out.writerows(zip(*(np.ravel(col) for col in self.columns), strict=True))
 
 
-def grip_points(gripper: Gripper, ks, tau2: float = GRIP_TORQUE):
+def grip_points(gripper: GripperParams, ks, tau2: float = GRIP_TORQUE):
     """Steady grip rotations ``(theta2, theta4)`` [rad] for each stiffness in ``ks`` (Eqs. 17-18).
 
     The steady state does not depend on c, so the sample is taken spring-only.
@@ -75,7 +75,7 @@ def grip_points(gripper: Gripper, ks, tau2: float = GRIP_TORQUE):
     return np.array([o.theta2 for o in ops]), np.array([o.theta4 for o in ops])
 
 
-def steady_state_data(gripper: Gripper, ks, cs=C_CURVES, tau2: float = GRIP_TORQUE) -> dict:
+def steady_state_data(gripper: GripperParams, ks, cs=C_CURVES, tau2: float = GRIP_TORQUE) -> dict:
     """Steady theta2, theta4, delta theta3 [rad] against k for each c (Figs. 8-10).
 
     Returns a dict of arrays of shape ``(len(cs), len(ks))`` keyed ``theta2``, ``theta4``,
@@ -95,7 +95,7 @@ def steady_state_data(gripper: Gripper, ks, cs=C_CURVES, tau2: float = GRIP_TORQ
 
 
 def time_history_data(
-    gripper: Gripper,
+    gripper: GripperParams,
     sample: KelvinVoigt,
     *,
     t_grip: float = 2.0,
@@ -162,7 +162,7 @@ def time_history_data(
             "theta4_ref": target.theta4, "tau2_0": tau2_0, "eps": eps, "omega": omega}
 
 
-def map_c_omega(gripper: Gripper, cs, omegas, k: float = K_FIXED, tau2: float = GRIP_TORQUE):
+def map_c_omega(gripper: GripperParams, cs, omegas, k: float = K_FIXED, tau2: float = GRIP_TORQUE):
     """W21 and H on the (c, omega) grid at stiffness ``k`` (Figs. 13, 15, 17).
 
     Returns complex arrays of shape ``(len(cs), len(omegas))``.
@@ -172,7 +172,7 @@ def map_c_omega(gripper: Gripper, cs, omegas, k: float = K_FIXED, tau2: float = 
     return frequency_response_map(gripper, k, c, np.asarray(omegas, float)[None, :], th2[0], th4[0])
 
 
-def map_c_k(gripper: Gripper, cs, ks, omega: float = OMEGA_FIXED, tau2: float = GRIP_TORQUE):
+def map_c_k(gripper: GripperParams, cs, ks, omega: float = OMEGA_FIXED, tau2: float = GRIP_TORQUE):
     """W21 and H on the (c, k) grid at frequency ``omega`` (Figs. 14, 16, 18).
 
     Returns complex arrays of shape ``(len(cs), len(ks))``; each k has its own grip point.
@@ -204,7 +204,7 @@ def _save(fig, table: Table, out: Path, stem: str, written: list[Path]) -> None:
     written += [png, data]
 
 
-def _steady_figures(g: Gripper, out: Path, written: list[Path]) -> None:
+def _steady_figures(g: GripperParams, out: Path, written: list[Path]) -> None:
     ks = np.geomspace(1e-3, 1.0, 40)
     data = steady_state_data(g, ks)
     labels = {"theta4": (8, "theta4,ss", r"$\theta_{4,ss}$"),
@@ -224,7 +224,7 @@ def _steady_figures(g: Gripper, out: Path, written: list[Path]) -> None:
         _save(fig, Table(tuple(names), (ks, *data[name])), out, f"fig{num:02d}_{name}_ss", written)
 
 
-def _time_figure(g: Gripper, out: Path, written: list[Path]) -> None:
+def _time_figure(g: GripperParams, out: Path, written: list[Path]) -> None:
     d = time_history_data(g, KelvinVoigt(K_FIXED, 1e-3))
     fig, ax = _figure(
         f"Fig. 12: grip (integral regulator) then torque sine, k = {K_FIXED:g} N/m, c = 1e-3 N s/m",
@@ -265,7 +265,7 @@ def _map(a, x, y, z, *, log_color: bool, label: str, fig, contours=None):
     fig.colorbar(mesh, ax=a, label=label)
 
 
-def _map_figures(g: Gripper, out: Path, written: list[Path]) -> None:
+def _map_figures(g: GripperParams, out: Path, written: list[Path]) -> None:
     cs = np.geomspace(1e-4, 1e-1, 90)
     omegas = np.geomspace(0.1, 1e3, 120)  # below the 4898 rad/s jaw resonance
     ks = np.geomspace(1e-3, 1.0, 90)
@@ -309,7 +309,7 @@ def _map_figures(g: Gripper, out: Path, written: list[Path]) -> None:
         _save(fig, Table(names, (*cols, z)), out, f"fig{num:02d}_{stem}", written)
 
 
-def write_all(out_dir, gripper: Gripper = DEFAULT_GRIPPER) -> list[Path]:
+def write_all(out_dir, gripper: GripperParams = DEFAULT_GRIPPER) -> list[Path]:
     """Compute and write every figure (PNG + CSV) into ``out_dir``; return the paths written.
 
     Raises ``ValueError`` if ``out_dir`` exists and is not a directory.

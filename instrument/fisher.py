@@ -23,12 +23,12 @@ import numpy as np
 from .config import ProtocolConfig
 from .equilibrium import equilibrium_for_torque
 from .linearization import coefficients
-from .params import Gripper, KelvinVoigt
+from .params import GripperParams, KelvinVoigt
 
 __all__ = ["cramer_rao"]
 
 
-def _responses(params: Gripper, k: float, c: float, tau0: float, omega: np.ndarray):
+def _responses(params: GripperParams, k: float, c: float, tau0: float, omega: np.ndarray):
     sample = KelvinVoigt(k, c)
     op = equilibrium_for_torque(params, sample, tau0)
     co = coefficients(params, sample, op)
@@ -42,7 +42,7 @@ def _responses(params: Gripper, k: float, c: float, tau0: float, omega: np.ndarr
 
 
 def cramer_rao(
-    params: Gripper, sample: KelvinVoigt, config: ProtocolConfig, noise_std: float, *,
+    params: GripperParams, sample: KelvinVoigt, config: ProtocolConfig, noise_std: float, *,
     rate_hz: float = 10_000.0, grip_torque: float = -2e-9, torque_known: bool = False,
     frequencies=None, periods=None,
 ) -> np.ndarray:

@@ -29,7 +29,7 @@ from scipy.optimize import brentq, minimize_scalar
 
 from .equilibrium import OperatingPoint
 from .linearization import frequency_response_map
-from .params import Gripper
+from .params import GripperParams
 
 __all__ = [
     "DampingInversion",
@@ -81,7 +81,7 @@ class DampingInversion:
     note: str = ""
 
 
-def response(params: Gripper, op: OperatingPoint, k: float, omega: float, c,
+def response(params: GripperParams, op: OperatingPoint, k: float, omega: float, c,
              quantity: Quantity = "w21"):
     """W21(i omega) or H(i omega) at grip ``op`` for stiffness k and damping(s) ``c``."""
     w, h = frequency_response_map(params, k, c, omega, op.theta2, op.theta4)  # Eqs. 41-42
@@ -112,7 +112,7 @@ def _check(k: float, omega: float, value: float, bracket: tuple[float, float], q
 
 
 def invert_damping(
-    params: Gripper,
+    params: GripperParams,
     op: OperatingPoint,
     k: float,
     omega: float,
@@ -128,7 +128,7 @@ def invert_damping(
 
     Parameters
     ----------
-    params, op : Gripper, OperatingPoint
+    params, op : GripperParams, OperatingPoint
         The gripper and the grip point (only its angles are used).
     k : float
         Sample stiffness [N/m], known (e.g. from block B).
@@ -245,7 +245,7 @@ def _select(candidates, branches, monotone, extrema, hint, hint_std, bracket) ->
                             extrema, f"picked by {why}")
 
 
-def damping_from_magnitude(params: Gripper, op: OperatingPoint, k: float, omega: float,
+def damping_from_magnitude(params: GripperParams, op: OperatingPoint, k: float, omega: float,
                            magnitude: float, *, quantity: Quantity = "w21",
                            bracket: tuple[float, float] = C_BRACKET, hint: float | None = None,
                            hint_std: float | None = None) -> DampingInversion:
@@ -254,7 +254,7 @@ def damping_from_magnitude(params: Gripper, op: OperatingPoint, k: float, omega:
                           quantity=quantity, bracket=bracket, hint=hint, hint_std=hint_std)
 
 
-def damping_from_phase(params: Gripper, op: OperatingPoint, k: float, omega: float,
+def damping_from_phase(params: GripperParams, op: OperatingPoint, k: float, omega: float,
                        phase: float, *, quantity: Quantity = "h",
                        bracket: tuple[float, float] = C_BRACKET, hint: float | None = None,
                        hint_std: float | None = None) -> DampingInversion:

@@ -26,7 +26,7 @@ import numpy as np
 
 from .equilibrium import OperatingPoint
 from .kinematics import closure_partials
-from .params import Gripper, KelvinVoigt
+from .params import GripperParams, KelvinVoigt
 
 __all__ = [
     "Coefficients",
@@ -62,7 +62,7 @@ class GeometryTerms:
     T4: object
 
 
-def geometry_terms(gripper: Gripper, theta2, theta4) -> GeometryTerms:
+def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
     """Evaluate :class:`GeometryTerms` at the grip rotations (floats or arrays)."""
     g = gripper
     th2t = g.theta2_hat + np.asarray(theta2, dtype=float)
@@ -112,7 +112,7 @@ def _coefficients(gt: GeometryTerms, k, c, inertia, k_h, c_h) -> Coefficients:
     )
 
 
-def coefficients(gripper: Gripper, sample: KelvinVoigt, op: OperatingPoint) -> Coefficients:
+def coefficients(gripper: GripperParams, sample: KelvinVoigt, op: OperatingPoint) -> Coefficients:
     """Closed-form a_ij, b_ij (Eqs. 37-40) at the grip point ``op``."""
     gt = geometry_terms(gripper, op.theta2, op.theta4)
     return _coefficients(
@@ -142,7 +142,7 @@ def theta_ratio(co: Coefficients, omega):
     return -q4 / p4
 
 
-def transfer_functions(gripper: Gripper, sample: KelvinVoigt, op: OperatingPoint):
+def transfer_functions(gripper: GripperParams, sample: KelvinVoigt, op: OperatingPoint):
     """python-control ``TransferFunction`` objects ``(W21, H)`` at the grip point."""
     import control
 
@@ -155,7 +155,7 @@ def transfer_functions(gripper: Gripper, sample: KelvinVoigt, op: OperatingPoint
     return control.tf(np.negative(q4), den), control.tf(np.negative(q4), p4)  # Eq. 41
 
 
-def state_space(gripper: Gripper, sample: KelvinVoigt, op: OperatingPoint):
+def state_space(gripper: GripperParams, sample: KelvinVoigt, op: OperatingPoint):
     """Linearized plant as a python-control ``StateSpace``.
 
     States ``[dtheta2, dw2, dtheta4, dw4]``, input ``tau2``, outputs ``[dtheta2, dtheta4]``.
@@ -178,7 +178,7 @@ def state_space(gripper: Gripper, sample: KelvinVoigt, op: OperatingPoint):
     return control.ss(a, b, cmat, np.zeros((2, 1)))
 
 
-def frequency_response_map(gripper: Gripper, k, c, omega, theta2, theta4):
+def frequency_response_map(gripper: GripperParams, k, c, omega, theta2, theta4):
     """Vectorised W21 and H over broadcast arrays of k, c, omega and grip rotations.
 
     Returns ``(w21, h)`` as complex arrays of the broadcast shape; no Python loop, so a grid

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field, fields
 __all__ = [
     "AirDamping",
     "CombDrive",
-    "Gripper",
+    "GripperParams",
     "KelvinVoigt",
     "OperatingLimits",
     "check_positive",
@@ -145,7 +145,7 @@ class OperatingLimits:
 
 
 @dataclass(frozen=True)
-class Gripper:
+class GripperParams:
     """The microgripper of the paper (Table 1): two jaws on CSFH hinges and the frame link AD.
 
     Jaw 2 (AB) pivots at A = 0, jaw 4 (DC) at D = d; both have length ``l``. Jaw 2 and jaw 4
@@ -173,7 +173,7 @@ class Gripper:
         if self.damping is not None:
             check_positive(self, "damping", allow_zero=True)
         if self.rest_length <= 0:
-            raise ValueError("Gripper geometry closes the jaws: the rest length u_hat is not > 0")
+            raise ValueError("GripperParams geometry closes the jaws: the rest length u_hat is not > 0")
 
     @property
     def hinge_damping(self) -> float:
@@ -232,4 +232,4 @@ class KelvinVoigt:
         check_positive(self, "k", "c", allow_zero=True)
 
 
-DEFAULT_GRIPPER = Gripper()
+DEFAULT_GRIPPER = GripperParams()

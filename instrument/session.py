@@ -1,6 +1,6 @@
 """The measurement sequence: grip, settle, stiffness, excitation per frequency, analysis.
 
-:func:`run_measurement` drives any :class:`~instrument.gripper.Gripper` (simulated or
+:func:`run_measurement` drives any :class:`~instrument.device.Gripper` (simulated or
 hardware-backed: it cannot tell them apart) through the protocol of the paper (Section 5,
 Figs. 7 and 11) and emits typed events as it goes:
 
@@ -46,6 +46,7 @@ import numpy as np
 from . import analysis
 from .config import ProtocolConfig
 from .controller import advise_gains
+from .device import Drive, Gripper, InterlockTripped, RegulatorSettings, SampleBlock
 from .equilibrium import operating_point_from_angles, stiffness_from_angles
 from .events import (
     Event,
@@ -57,10 +58,8 @@ from .events import (
     Status,
     StiffnessEstimate,
 )
-from .gripper import Drive, Gripper, InterlockTripped, RegulatorSettings, SampleBlock
 from .linearization import frequency_response_map, state_space
-from .params import Gripper as GripperParams
-from .params import KelvinVoigt
+from .params import GripperParams, KelvinVoigt
 
 __all__ = ["run_measurement", "MeasurementAborted", "plan_duration", "choose_frequencies"]
 

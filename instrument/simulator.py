@@ -30,10 +30,10 @@ import numpy as np
 
 from .config import NoiseConfig
 from .controller import pid_step
+from .device import DeviceInfo, Drive, InterlockTripped, RegulatorSettings, SampleBlock
 from .dynamics import P_D, P_L, P_TH2HAT, P_TH4HAT, P_UHAT, plant_vector, rhs
-from .gripper import DeviceInfo, Drive, InterlockTripped, RegulatorSettings, SampleBlock
 from .kinematics import closure
-from .params import DEFAULT_GRIPPER, Gripper, KelvinVoigt
+from .params import DEFAULT_GRIPPER, GripperParams, KelvinVoigt
 
 __all__ = ["SimulatedGripper", "DAC_BITS", "JACOBIAN_REFRESH_RAD"]
 
@@ -122,7 +122,7 @@ def _step_matrices(x, u, p, h, phi, psi):
 
 @numba.njit(cache=True, nogil=True)
 def _waveform(dv, t):
-    """The drive's target at time t: ramped offset plus sine (see instrument.gripper.Drive)."""
+    """The drive's target at time t: ramped offset plus sine (see instrument.device.Drive)."""
     dt = t - dv[D_T0]
     base = dv[D_OFFSET]
     if dv[D_RAMP] > 0.0 and dt < dv[D_RAMP]:
@@ -234,14 +234,14 @@ def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
 
 
 class SimulatedGripper:
-    """A faithful simulation of the tweezers behind the :class:`~instrument.gripper.Gripper`
+    """A faithful simulation of the tweezers behind the :class:`~instrument.device.Gripper`
     protocol.
 
     Parameters
     ----------
     sample : KelvinVoigt
         The virtual sample between the jaws (unstressed at theta2 = theta4 = 0).
-    params : Gripper
+    params : GripperParams
         Device parameters (Table 1, comb geometry, interlock limits).
     rate_hz : float
         Rate of the device's real-time loop [Hz].
@@ -270,7 +270,7 @@ class SimulatedGripper:
         self,
         sample: KelvinVoigt,
         *,
-        params: Gripper = DEFAULT_GRIPPER,
+        params: GripperParams = DEFAULT_GRIPPER,
         rate_hz: float = 10_000.0,
         noise: NoiseConfig | None = DEFAULT_NOISE,
         rng: np.random.Generator | None = None,

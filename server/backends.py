@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from instrument.config import NoiseConfig
-from instrument.gripper import Gripper
+from instrument.device import Gripper
 from instrument.params import KelvinVoigt
 
 from .settings import Settings
@@ -33,7 +33,7 @@ def open_gripper(settings: Settings, config: Mapping[str, Any]) -> Gripper:
     ------
     ValueError
         If the configuration names an unknown backend or lacks the simulated sample.
-    instrument.gripper.DeviceError
+    instrument.device.DeviceError
         If the hardware cannot be reached.
     """
     backend = config["backend"]
@@ -90,7 +90,7 @@ def warm_up(settings: Settings) -> None:
     keeps that out of the first session and its API requests.
     """
     import instrument.session  # noqa: F401  (the pipeline and its analysis)
-    from instrument.gripper import Drive
+    from instrument.device import Drive
     from instrument.simulator import SimulatedGripper
 
     gripper = SimulatedGripper(KelvinVoigt(0.01, 0.001), noise=None)

@@ -36,8 +36,8 @@ from typing import Any
 
 from instrument import __version__
 from instrument.config import ProtocolConfig
+from instrument.device import DeviceError, InterlockTripped, SampleBlock
 from instrument.events import Frames, ResultReady, Status
-from instrument.gripper import DeviceError, InterlockTripped, SampleBlock
 
 from . import backends
 from .schemas import SessionCreate, finite_or_none

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from instrument.gripper import TRACE_FIELDS
+from instrument.device import TRACE_FIELDS
 
 __all__ = ["Store", "SessionRow", "utcnow", "FINISHED", "ACTIVE", "SCHEMA_VERSION"]
 

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from instrument.device import TRACE_FIELDS, SampleBlock
 from instrument.events import (
     Frames,
     FrequencyEstimate,
@@ -33,7 +34,6 @@ from instrument.events import (
     Status,
     StiffnessEstimate,
 )
-from instrument.gripper import TRACE_FIELDS, SampleBlock
 
 from .schemas import finite_or_none
 

@@ -28,7 +28,7 @@ from instrument.events import (
     Status,
     StiffnessEstimate,
 )
-from instrument.params import DEFAULT_GRIPPER, Gripper
+from instrument.params import DEFAULT_GRIPPER, GripperParams
 
 from .sessions import SessionUpdate
 from .settings import is_loopback
@@ -139,7 +139,7 @@ class Viewer:
     ----------
     host, port : str, int
         Where the viser server listens (port 0: any free port).
-    gripper : Gripper
+    gripper : GripperParams
         Geometry to draw (Table 1).
     fps : float
         Highest redraw rate [Hz]; each redraw shows the newest sample only.
@@ -165,7 +165,7 @@ class Viewer:
         *,
         host: str = "127.0.0.1",
         port: int = 0,
-        gripper: Gripper = DEFAULT_GRIPPER,
+        gripper: GripperParams = DEFAULT_GRIPPER,
         fps: float = 30.0,
         traces: Callable[[str], Mapping[str, Sequence[float]]] | None = None,
         sessions: Callable[[], Sequence[str]] | None = None,

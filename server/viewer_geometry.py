@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from instrument.kinematics import closure
-from instrument.params import DEFAULT_GRIPPER, Gripper
+from instrument.params import DEFAULT_GRIPPER, GripperParams
 
 __all__ = [
     "SCENE_SCALE",
@@ -88,7 +88,7 @@ class Pose:
     magnification: float
 
 
-def pose(theta2: float, theta4: float, gripper: Gripper = DEFAULT_GRIPPER,
+def pose(theta2: float, theta4: float, gripper: GripperParams = DEFAULT_GRIPPER,
          magnification: float = 1.0) -> Pose:
     """Drawn configuration for the jaw rotations ``theta2``, ``theta4`` [rad].
 
@@ -96,7 +96,7 @@ def pose(theta2: float, theta4: float, gripper: Gripper = DEFAULT_GRIPPER,
     ----------
     theta2, theta4 : float
         True jaw rotations from the initial configuration [rad].
-    gripper : Gripper
+    gripper : GripperParams
         Geometry (Table 1).
     magnification : float
         Factor m > 0 on the rotations (see the module docstring).
@@ -146,7 +146,7 @@ def auto_magnification(strain: float, target: float = AUTO_STRAIN) -> float:
     return float(np.clip(target / abs(strain), 1.0, MAX_MAGNIFICATION))
 
 
-def comb_arcs(gripper: Gripper, drive: int, segments: int = 12) -> tuple[np.ndarray, np.ndarray]:
+def comb_arcs(gripper: GripperParams, drive: int, segments: int = 12) -> tuple[np.ndarray, np.ndarray]:
     """Finger arcs of comb drive ``drive`` (2 or 4), in its pivot's frame, in metres.
 
     Returns ``(rotor, stator)`` as arrays of line segments, shape (N, 2, 2), at the rest

@@ -17,9 +17,9 @@ from instrument.analysis import (
     ratio,
     sampled_data_factor,
 )
+from instrument.device import SampleBlock
 from instrument.equilibrium import equilibrium_for_torque
 from instrument.events import Estimate, MeasurementResult
-from instrument.gripper import SampleBlock
 from instrument.linearization import coefficients, theta_ratio, w21
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from instrument.controller import advise_gains, loop_margins, pid_step
+from instrument.device import Drive
 from instrument.equilibrium import equilibrium_for_torque
-from instrument.gripper import Drive
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
 from instrument.simulator import SimulatedGripper
 

@@ -6,9 +6,9 @@ from scipy.integrate import solve_ivp
 
 from instrument.dynamics import energy, nonlinear_system, plant_vector, rhs
 from instrument.equilibrium import equilibrium_for_torque
-from instrument.params import Gripper, KelvinVoigt
+from instrument.params import GripperParams, KelvinVoigt
 
-G = Gripper()
+G = GripperParams()
 ZERO = np.zeros(2)
 
 
@@ -43,7 +43,7 @@ def test_torque_on_jaw_2_closes_it():
 
 @pytest.mark.parametrize("k", [1e-3, 1e-2, 1.0])
 def test_energy_is_conserved_by_the_undamped_equations(k):
-    g = Gripper(damping=0.0)
+    g = GripperParams(damping=0.0)
     p = plant_vector(g, KelvinVoigt(k, 0.0))
     rng = np.random.default_rng(int(k * 1000))
     steps = [1e-7, 1e-3, 1e-7, 1e-3]
@@ -58,7 +58,7 @@ def test_energy_is_conserved_by_the_undamped_equations(k):
 
 
 def test_energy_is_conserved_along_an_undamped_trajectory():
-    p = plant_vector(Gripper(damping=0.0), KelvinVoigt(1e-2, 0.0))
+    p = plant_vector(GripperParams(damping=0.0), KelvinVoigt(1e-2, 0.0))
     x0 = np.array([-5e-3, 1.0, -1e-3, -2.0])
     sol = solve_ivp(lambda t, x: rhs(t, x, ZERO, p), (0.0, 5e-3), x0, method="DOP853",
                     rtol=1e-11, atol=1e-15)

@@ -13,9 +13,9 @@ from instrument.equilibrium import (
     torque_from_angles,
 )
 from instrument.kinematics import sample_state
-from instrument.params import Gripper, KelvinVoigt
+from instrument.params import GripperParams, KelvinVoigt
 
-G = Gripper()
+G = GripperParams()
 KS = np.geomspace(1e-3, 1.0, 13)
 
 

@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from instrument.config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
-from instrument.gripper import (
+from instrument.device import (
     DeviceError,
     Drive,
     Gripper,
@@ -238,7 +238,7 @@ def _block_reply(**values) -> bytes:
     n = 10
     arrays = {"t": np.arange(n) / 1e4, "theta2": np.zeros(n), "theta4": np.zeros(n),
               "tau2": np.zeros(n), "v2": np.zeros(n), "v4": np.zeros(n), **values}
-    from instrument.gripper import SampleBlock
+    from instrument.device import SampleBlock
 
     return (P.encode_block(0, SampleBlock(*arrays.values())) + "\n").encode()
 

@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from instrument.config import NoiseConfig
-from instrument.gripper import SampleBlock
+from instrument.device import SampleBlock
 from instrument.hardware.backend import LineLink
 from instrument.hardware.emulator import ControllerEmulator, EmulatorThread
 from instrument.hardware.faults import FaultSchedule, corrupt_line

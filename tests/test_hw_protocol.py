@@ -12,10 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from instrument.gripper import TRACE_FIELDS, SampleBlock
+from instrument.device import TRACE_FIELDS, SampleBlock
 from instrument.hardware import protocol as P
 from instrument.hardware.protocol import ProtocolError
-from instrument.params import DEFAULT_GRIPPER, CombDrive, Gripper, OperatingLimits
+from instrument.params import DEFAULT_GRIPPER, CombDrive, GripperParams, OperatingLimits
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 RATE = 10_000.0
@@ -218,7 +218,7 @@ def test_blocks_with_implausible_values_are_rejected(channel, value):
 # ---- parameters --------------------------------------------------------------------------
 def test_gripper_parameters_round_trip_through_fields():
     assert P.params_from_fields(P.params_to_fields(DEFAULT_GRIPPER)) == DEFAULT_GRIPPER
-    other = Gripper(damping=None, comb=CombDrive(fingers=60), limits=OperatingLimits(80.0))
+    other = GripperParams(damping=None, comb=CombDrive(fingers=60), limits=OperatingLimits(80.0))
     back = P.params_from_fields(P.parse_reply(P.format_ok(*P.params_to_fields(other))).fields)
     assert back == other and back.comb.fingers == 60 and back.damping is None
 

@@ -16,9 +16,9 @@ from instrument.linearization import (
     transfer_functions,
     w21,
 )
-from instrument.params import Gripper, KelvinVoigt
+from instrument.params import GripperParams, KelvinVoigt
 
-G = Gripper()
+G = GripperParams()
 CASES = [(1e-3, 1e-4), (1e-2, 1e-3), (1e-2, 1e-2), (0.1, 1e-2), (1.0, 1e-1)]
 OMEGAS = np.array([0.1, 1.0, 5.0, 50.0, 800.0, 4898.0, 3e4])
 

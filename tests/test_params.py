@@ -9,14 +9,14 @@ from instrument.params import (
     DEFAULT_GRIPPER,
     AirDamping,
     CombDrive,
-    Gripper,
+    GripperParams,
     KelvinVoigt,
     OperatingLimits,
 )
 
 
 def test_rest_length_is_the_closure_at_zero_rotation():
-    g = Gripper()
+    g = GripperParams()
     assert g.rest_length == pytest.approx(159.135e-6, abs=1e-9)
     # Not Table 1's rounded 150 um, nor the paper's d - 2 l cos(theta2_hat).
     paper = g.frame_length - 2 * g.jaw_length * math.cos(g.theta2_hat)
@@ -26,7 +26,7 @@ def test_rest_length_is_the_closure_at_zero_rotation():
 
 def test_rest_length_follows_the_geometry():
     # Symmetric jaws (theta2_hat = pi - theta4_hat) give u_hat = d + 2 l cos(theta4_hat).
-    g = Gripper(theta2_hat=math.pi - 1.7, theta4_hat=1.7)
+    g = GripperParams(theta2_hat=math.pi - 1.7, theta4_hat=1.7)
     assert g.rest_length == pytest.approx(g.frame_length + 2 * g.jaw_length * math.cos(1.7), rel=1e-12)
 
 
@@ -62,8 +62,8 @@ def test_air_damping_with_and_without_knudsen():
 
 def test_hinge_damping_table_or_air_model():
     assert DEFAULT_GRIPPER.hinge_damping == 1.24e-12
-    assert Gripper(damping=None).hinge_damping == pytest.approx(AirDamping().coefficient)
-    assert Gripper(damping=0.0).hinge_damping == 0.0
+    assert GripperParams(damping=None).hinge_damping == pytest.approx(AirDamping().coefficient)
+    assert GripperParams(damping=0.0).hinge_damping == 0.0
 
 
 def test_tip_stiffness():
@@ -82,12 +82,12 @@ def test_frozen_and_plain_data():
 @pytest.mark.parametrize(
     ("make", "name"),
     [
-        (lambda: Gripper(jaw_length=-1.496e-3), "jaw_length"),
-        (lambda: Gripper(frame_length=-5.47e-4), "frame_length"),
-        (lambda: Gripper(frame_length=math.nan), "frame_length"),
-        (lambda: Gripper(inertia=0.0), "inertia"),
-        (lambda: Gripper(hinge_stiffness=math.inf), "hinge_stiffness"),
-        (lambda: Gripper(damping=-1e-12), "damping"),
+        (lambda: GripperParams(jaw_length=-1.496e-3), "jaw_length"),
+        (lambda: GripperParams(frame_length=-5.47e-4), "frame_length"),
+        (lambda: GripperParams(frame_length=math.nan), "frame_length"),
+        (lambda: GripperParams(inertia=0.0), "inertia"),
+        (lambda: GripperParams(hinge_stiffness=math.inf), "hinge_stiffness"),
+        (lambda: GripperParams(damping=-1e-12), "damping"),
         (lambda: CombDrive(gap=-3e-6), "gap"),
         (lambda: CombDrive(inner_radius=math.nan), "inner_radius"),
         (lambda: CombDrive(fingers=0), "fingers"),

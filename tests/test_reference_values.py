@@ -5,7 +5,7 @@ import pytest
 
 from instrument.equilibrium import equilibrium_for_torque
 from instrument.linearization import coefficients, theta_ratio, w21
-from instrument.params import Gripper, KelvinVoigt
+from instrument.params import GripperParams, KelvinVoigt
 
 # k, c, omega, theta2, theta4, u, theta3, |W21|, arg W21, |H|, arg H  (MODEL.md)
 REFERENCE = [
@@ -33,7 +33,7 @@ def _printed(x: float, ref: float, digits: int = 7) -> bool:
 @pytest.mark.parametrize("row", REFERENCE, ids=lambda r: f"k={r[0]},c={r[1]},w={r[2]}")
 def test_reference_row(row):
     k, c, omega, th2, th4, u, th3, mag_w, ph_w, mag_h, ph_h = row
-    g = Gripper()
+    g = GripperParams()
     s = KelvinVoigt(k, c)
     op = equilibrium_for_torque(g, s, -2e-9)
     co = coefficients(g, s, op)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from instrument.config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
+from instrument.device import InterlockTripped
 from instrument.events import Frames, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
-from instrument.gripper import InterlockTripped
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt, OperatingLimits
 from instrument.session import MeasurementAborted, run_measurement
 from instrument.simulator import SimulatedGripper

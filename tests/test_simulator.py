@@ -7,9 +7,9 @@ import pytest
 from scipy.integrate import solve_ivp
 
 from instrument.config import NoiseConfig
+from instrument.device import Drive, Gripper, InterlockTripped, RegulatorSettings
 from instrument.dynamics import plant_vector, rhs
 from instrument.equilibrium import equilibrium_for_torque
-from instrument.gripper import Drive, Gripper, InterlockTripped, RegulatorSettings
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt, OperatingLimits
 from instrument.simulator import SimulatedGripper
 

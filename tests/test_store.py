@@ -6,7 +6,7 @@ import threading
 import numpy as np
 import pytest
 
-from instrument.gripper import TRACE_FIELDS
+from instrument.device import TRACE_FIELDS
 from server.store import Store
 
 CONFIG = {"backend": "simulated", "seed": 7, "software_version": "0.1.0",

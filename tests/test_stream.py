@@ -6,8 +6,8 @@ import json
 import numpy as np
 import pytest
 
+from instrument.device import SampleBlock
 from instrument.events import Frames, Status
-from instrument.gripper import SampleBlock
 from server.stream import (
     ClientQueue,
     Message,

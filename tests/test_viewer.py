@@ -7,6 +7,7 @@ import httpx
 import numpy as np
 import pytest
 
+from instrument.device import SampleBlock
 from instrument.events import (
     Estimate,
     Frames,
@@ -18,7 +19,6 @@ from instrument.events import (
     Status,
     StiffnessEstimate,
 )
-from instrument.gripper import SampleBlock
 from instrument.params import DEFAULT_GRIPPER as G
 from server.routes.viewer import viewer_url
 from server.sessions import SessionUpdate

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from instrument.kinematics import closure, sample_state
-from instrument.params import DEFAULT_GRIPPER, CombDrive, Gripper
+from instrument.params import DEFAULT_GRIPPER, CombDrive, GripperParams
 from server.viewer_geometry import (
     AUTO_STRAIN,
     DEFAULT_STRAIN_SCALE,
@@ -104,7 +104,7 @@ def _span(segments):
 @pytest.mark.parametrize("drive", [2, 4])
 def test_comb_fingers_interleave_and_overlap_by_chi(drive):
     comb = CombDrive()
-    rotor, stator = comb_arcs(Gripper(comb=comb), drive, segments=8)
+    rotor, stator = comb_arcs(GripperParams(comb=comb), drive, segments=8)
     assert rotor.shape == (comb.fingers * 8, 2, 2) and stator.shape == rotor.shape
     pitch = comb.gap + comb.finger_width
     r_rotor = np.unique(np.round(np.hypot(*rotor.reshape(-1, 2).T), 12))

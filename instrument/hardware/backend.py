@@ -1,4 +1,4 @@
-"""The hardware-backed gripper: the :class:`~instrument.gripper.Gripper` protocol over TCP.
+"""The hardware-backed gripper: the :class:`~instrument.device.Gripper` protocol over TCP.
 
 :class:`HardwareGripper` talks to the tweezers' controller box (or its emulator) with the
 line protocol of :mod:`instrument.hardware.protocol`, over a blocking socket with timeouts;
@@ -32,7 +32,7 @@ import threading
 import time
 from collections import deque
 
-from ..gripper import (
+from ..device import (
     DeviceError,
     DeviceInfo,
     Drive,

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..gripper import TRACE_FIELDS, Drive, InterlockTripped, RegulatorSettings, SampleBlock
+from ..device import TRACE_FIELDS, Drive, InterlockTripped, RegulatorSettings, SampleBlock
 from ..params import KelvinVoigt
 from ..simulator import SimulatedGripper
 from .faults import FaultSchedule, corrupt_line

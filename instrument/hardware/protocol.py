@@ -9,7 +9,7 @@ reply line, in order: ``OK`` (optionally followed by comma-separated fields) or
 lets the host resynchronise after any fault without ``*OPC?`` polling.
 
 Sample blocks travel as one reply line, ``OK <start>,<count>,<crc32>,"<trip>",<base64>``:
-the six traces of :data:`instrument.gripper.TRACE_FIELDS` as little-endian float64, channel
+the six traces of :data:`instrument.device.TRACE_FIELDS` as little-endian float64, channel
 after channel, base64-encoded; the CRC-32 covers the binary payload followed by the trip text. float64 keeps the readout bit-exact
 (the hardware backend then returns exactly what the device measured, like the simulated
 one), base64 costs 4/3 of the binary size where decimal text would cost about 3 times and
@@ -35,8 +35,8 @@ from typing import Literal
 
 import numpy as np
 
-from ..gripper import TRACE_FIELDS, SampleBlock
-from ..params import Gripper as GripperParams
+from ..device import TRACE_FIELDS, SampleBlock
+from ..params import GripperParams
 
 __all__ = [
     "PROTOCOL_VERSION",

@@ -20,7 +20,7 @@ from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from .params import Gripper as GripperParams
+from .params import GripperParams
 
 __all__ = [
     "Drive",
