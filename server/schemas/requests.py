@@ -1,17 +1,14 @@
-"""Request and response models of the REST API (the contract is API.md).
+"""Request models of the REST API: everything a client sends, validated (the contract is API.md).
 
 Request models (``...Create``, ``...In``) validate everything a client sends and convert it
 to the dataclasses of :mod:`instrument.config`; their range checks reuse
 ``ProtocolConfig.validate`` so the server and the command line refuse the same things, and
-a refusal is a 422 whose message names the field. Response models (``...Public``) describe
-what the server returns, so the OpenAPI schema is enough to generate a client.
+a refusal is a 422 whose message names the field.
 """
 
 from __future__ import annotations
 
-import math
 import re
-from datetime import datetime
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -26,6 +23,8 @@ from instrument.config import (
 )
 from instrument.params import KelvinVoigt
 
+from .common import MAX_FREQUENCIES, MAX_SEED, Backend, finite_or_none
+
 __all__ = [
     "SampleIn",
     "GripIn",
@@ -34,29 +33,9 @@ __all__ = [
     "ControllerIn",
     "NoiseIn",
     "SessionCreate",
-    "EstimatePublic",
-    "RatioPublic",
-    "FrequencyPublic",
-    "ResultPublic",
-    "SessionConfigPublic",
-    "StatusChangePublic",
-    "SessionPublic",
-    "SessionList",
-    "SteadyStatePublic",
-    "FrequencyResponsePublic",
-    "DevicePublic",
-    "HealthPublic",
-    "SessionStatus",
-    "Backend",
-    "finite_or_none",
     "public_errors",
 ]
 
-SessionStatus = Literal["queued", "running", "completed", "failed", "aborted", "interrupted"]
-PhaseName = Literal["grip", "stiffness", "excitation", "analysis", "done"]
-Backend = Literal["simulated", "hardware"]
-MAX_FREQUENCIES = 64
-MAX_SEED = 2**53 - 1  # exact in every JSON reader (JavaScript numbers)
 
 
 class _Strict(BaseModel):
@@ -209,19 +188,6 @@ class SessionCreate(_Strict):
         )
 
 
-def finite_or_none(value: Any) -> Any:
-    """Copy of plain data with NaN and infinities replaced by None (JSON has neither)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: finite_or_none(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [finite_or_none(v) for v in value]
-    if hasattr(value, "item") and callable(value.item):  # numpy scalar
-        return finite_or_none(value.item())
-    return value
-
-
 # Where a field named by instrument.config's messages sits in the request body.
 _FIELD_PATHS = {
     "grip": ("protocol", "grip"),
@@ -253,144 +219,3 @@ def public_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
         out.append(finite_or_none(err))
     return out
 
-
-class EstimatePublic(BaseModel):
-    """An estimated quantity with its one-sigma uncertainty (null: not resolvable)."""
-
-    value: float | None
-    std: float | None
-    unit: str
-    method: str
-    note: str = ""
-
-
-class RatioPublic(BaseModel):
-    """A complex ratio: magnitude and phase [rad] with one-sigma uncertainties."""
-
-    magnitude: float | None
-    phase: float | None
-    magnitude_std: float | None = None
-    phase_std: float | None = None
-
-
-class FrequencyPublic(BaseModel):
-    """What one excitation frequency gave."""
-
-    omega: float
-    theta4_over_tau2: RatioPublic
-    theta4_over_theta2: RatioPublic
-    damping_from_amplitude: float | None = None
-    damping_from_phase: float | None = None
-    phase_branch: str = ""
-    amplitude_theta4: float | None = None
-    settle_periods: int = 0
-
-
-class ResultPublic(BaseModel):
-    """Best estimates of k and c, the grip point, per-frequency data, every estimate."""
-
-    stiffness: EstimatePublic
-    damping: EstimatePublic | None = None
-    operating_point: dict[str, float | None] = Field(
-        default_factory=dict, description="theta2, theta4, theta3 [rad], u [m], tau2 [N m]"
-    )
-    per_frequency: list[FrequencyPublic] = Field(default_factory=list)
-    estimates: list[EstimatePublic] = Field(default_factory=list)
-
-
-class SessionConfigPublic(BaseModel):
-    """The stored configuration: the request as normalised by the server (enough to replay)."""
-
-    model_config = ConfigDict(extra="allow")
-
-    name: str = ""
-    backend: Backend
-    sample: SampleIn | None = None
-    protocol: ProtocolIn
-    controller: ControllerIn
-    noise: NoiseIn | None = None
-    seed: int = Field(description="Seed of the simulation's noise (drawn by the server if absent)")
-    pace: Literal["fast", "realtime"] = "fast"
-    software_version: str = Field(description="Version of the software that ran the session")
-
-
-class StatusChangePublic(BaseModel):
-    """One entry of a session's history."""
-
-    at: datetime
-    status: SessionStatus
-    phase: PhaseName | None = None
-    progress: float | None = None
-    message: str | None = None
-
-
-class SessionPublic(BaseModel):
-    """A session as the API shows it."""
-
-    id: str
-    name: str
-    backend: Backend
-    status: SessionStatus
-    phase: PhaseName | None = None
-    progress: float = 0.0
-    created_at: datetime
-    started_at: datetime | None = None
-    finished_at: datetime | None = None
-    config: SessionConfigPublic
-    error: str | None = None
-    result: ResultPublic | None = None
-    queue_position: int | None = Field(
-        None, description="0-based place in the backend's queue while queued"
-    )
-    samples: int = Field(0, description="Raw samples stored so far")
-
-
-class SessionList(BaseModel):
-    """A page of sessions, newest first."""
-
-    items: list[SessionPublic]
-    total: int
-    limit: int
-    offset: int
-
-
-class SteadyStatePublic(BaseModel):
-    """Static grip point (paper, Eqs. 17-18)."""
-
-    theta2: float = Field(description="[rad]")
-    theta4: float = Field(description="[rad]")
-    theta3: float = Field(description="Absolute inclination of the sample [rad]")
-    u: float = Field(description="Sample deformation [m], compression < 0")
-    tau2: float = Field(description="Grip torque [N m]")
-
-
-class FrequencyResponsePublic(BaseModel):
-    """The linearized model at one frequency (paper, Eqs. 41-42)."""
-
-    omega: float
-    theta4_over_tau2: RatioPublic
-    theta4_over_theta2: RatioPublic
-
-
-class DevicePublic(BaseModel):
-    """The gripper and the backend in use."""
-
-    backend: Backend
-    model: str
-    hardware_address: str | None = None
-    max_simulated_sessions: int
-    params: dict[str, Any] = Field(description="Gripper parameters (Table 1 and derived values)")
-    version: str
-
-
-class HealthPublic(BaseModel):
-    """Readiness of the server, its store and its backend."""
-
-    status: Literal["ok", "unavailable"]
-    store: bool
-    backend: Backend
-    backend_ready: bool
-    detail: str = ""
-    version: str
-    running: int
-    queued: int
