@@ -384,6 +384,7 @@ def test_an_interlock_trip_fails_the_session_with_its_reason(tmp_path):
         session = _wait(c, sid, lambda s: s["status"] not in ("queued", "running"))
         assert session["status"] == "failed", session
         assert session["error"].startswith("interlock tripped")
+        assert "compression-strain limit" in session["error"], session["error"]  # not another
         assert session["samples"] > 0  # the data up to the trip is kept
         assert c.get("/api/health").status_code == 200
         ok = c.post("/api/sessions", json=SHORT).json()["id"]

@@ -175,8 +175,7 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     )
     progress = float(page.locator("#progress-bar").evaluate("e => parseFloat(e.style.width)"))
     assert progress > 0
-    if page.text_content("#session-status") == "running":
-        assert _frames_per_second(page) >= 5  # drawing never blocks while frames stream (60 idle)
+    if page.text_content("#session-status") == "running":  # the documentation's screenshot
         page.wait_for_function("window.tweezers.traces.length > 100")
         _shot(page, "dashboard-running.png")
     page.wait_for_function(
@@ -234,6 +233,10 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     # Reopened while it runs, it shows what was stored from its start, then goes on live.
     page.wait_for_function("window.tweezers.traces.length > 0 && window.tweezers.state.lastT > 1.0",
                            timeout=30_000)
+    # A real-time session is still running here (it is aborted below): drawing never blocks
+    # while frames stream (about 60 callbacks a second idle).
+    assert page.text_content("#session-status") == "running"
+    assert _frames_per_second(page) >= 5
     page.evaluate("window.tweezers.openSession(window.tweezers.state.id)")
     page.wait_for_function("window.tweezers.traces.length > 0 && window.tweezers.state.ws")
     assert page.evaluate("window.tweezers.traces.data.t[0]") < 0.05

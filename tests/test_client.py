@@ -83,8 +83,11 @@ def test_progress_reports_phases_in_order(finished):
     assert progress == sorted(progress) and progress[-1] == 1.0
     phases = [s.phase for s in seen if s.phase]
     order = ["grip", "stiffness", "excitation", "analysis", "done"]
-    assert [p for p in order if p in phases] == sorted(set(phases), key=order.index)
-    assert {"grip", "excitation"} <= set(phases)
+    runs = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    # Each phase once, in the protocol's order (a phase seen again after a later one fails).
+    assert [order.index(p) for p in runs] == sorted(set(order.index(p) for p in runs)), runs
+    assert runs[0] == "grip" and runs[-1] == "done"
+    assert {"grip", "stiffness", "excitation"} <= set(runs)
     assert seen[-1].status == "completed"
 
 

@@ -138,8 +138,12 @@ def test_each_fault_ends_in_a_clear_error_at_zero_volts_and_a_new_run_works(emul
     assert type(err.value) is kind and words in str(err.value), str(err.value)
     gripper.stop()  # never raises, whatever state the link is in
     assert _wait_zero_volts(emulator, within=2.0), _voltages(emulator)
-    if kept and kept[-1].trip:
-        assert kept[-1].v2[-1] == 0  # the tripped block ends at zero volts
+    # The device trips on drop, trip and drift and says so in a block, which ends at zero
+    # volts; a stalled or corrupt link raises from the read itself, no block tripped.
+    tripped = [b for b in kept if b.trip]
+    assert len(tripped) == (1 if kind is InterlockTripped else 0), [b.trip for b in kept]
+    if tripped:
+        assert tripped[0] is kept[-1] and kept[-1].v2[-1] == 0
 
     gripper.reset()  # the fault has cleared: a new run works normally on the same object
     gripper.drive(GRIP)
@@ -155,16 +159,20 @@ def test_stop_from_another_thread_acts_while_a_read_is_blocked(emulator):
     gripper.drive(GRIP)
     gripper.read(100)
     result = {}
-    reader = threading.Thread(target=lambda: result.setdefault("block", gripper.read(8000)))
+    reader = threading.Thread(target=lambda: result.setdefault("block", gripper.read(30000)))
     reader.start()
     time.sleep(0.2)
     t_stop = time.monotonic()
     gripper.stop()
-    assert time.monotonic() - t_stop < 0.1  # did not wait for the read
-    assert _wait_zero_volts(emulator, within=0.1)
-    reader.join(5)
+    # The read has about 2.8 s of device time to go: a stop that waited for it would take
+    # that long; one that acts at once takes milliseconds (1 s is a loaded machine's margin).
+    assert time.monotonic() - t_stop < 1.0  # did not wait for the read
+    assert _wait_zero_volts(emulator, within=1.0)
+    reader.join(10)
     block = result["block"]
-    assert len(block) == 8000 and block.v2[0] > 20 and block.v2[-1] == 0
+    assert len(block) == 30000 and block.v2[0] > 20 and block.v2[-1] == 0
+    t_zero = block.t[np.argmax(block.v2 == 0)] - block.t[0]
+    assert t_zero < 1.5, t_zero  # zero volts in the first half of the read, not at its end
     assert gripper.read(10).t[0] == pytest.approx(block.t[-1] + 1e-4)  # ABOR reply skipped
     assert gripper.drive(GRIP) > block.t[-1]
     gripper.close()

@@ -93,9 +93,11 @@ def test_data_arrives_in_real_time_with_contiguous_time_stamps(emulator):
     start = int(ask(link, "DATA:IND?").numbers(1)[0])
     t_wall = time.monotonic()
     first, a = decode_block(ask(link, f"DATA? 1000,{start}"), rate_hz=RATE, start=start)
-    _, b = decode_block(ask(link, f"DATA? 2000,{start + 1000}"), rate_hz=RATE)
+    _, b = decode_block(ask(link, f"DATA? 9000,{start + 1000}"), rate_hz=RATE)
     elapsed = time.monotonic() - t_wall
-    assert 0.25 < elapsed < 1.5  # 0.3 s of device time, delivered as it happens
+    # 1 s of device time, delivered as it happens: never sooner than the device samples it,
+    # and not at half speed (2 s) either; the 1.5 s above real time is a loaded machine's.
+    assert 0.9 < elapsed < 2.5, elapsed
     t = np.concatenate([a.t, b.t])
     assert np.allclose(np.diff(t), 1 / RATE) and t[0] == pytest.approx(start / RATE)
     link.close()

@@ -44,10 +44,14 @@ def test_phase_inversion_noise_free_with_side_information(k, c, quantity):
     inv = damping_from_phase(G, op, k, OMEGA, phase, quantity=quantity, hint=c * 1.05)
     assert not inv.monotone and len(inv.extrema) == 1
     assert any(abs(x / c - 1) < 1e-6 for x in inv.candidates)
-    if len(inv.candidates) == 2:
-        assert abs(inv.value / c - 1) < 1e-6
-        assert inv.branch == ("low-c" if c < inv.extrema[0] else "high-c")
-        assert "picked" in inv.note
+    # Every case resolves to the true c on the right side of the phase peak: with two
+    # candidates the side information picks it, with one (k = 1, c = 1e-4: the partner
+    # lies outside the bracket) it is the only one.
+    assert abs(inv.value / c - 1) < 1e-6
+    assert inv.branch == ("low-c" if c < inv.extrema[0] else "high-c")
+    expected_candidates = 1 if (k, c) == (1.0, 1e-4) else 2
+    assert len(inv.candidates) == expected_candidates, inv.candidates
+    assert ("picked" in inv.note) == (expected_candidates == 2), inv.note
 
 
 def test_far_side_of_the_phase_peak_is_ambiguous_without_side_information():

@@ -1,4 +1,14 @@
-"""MODEL.md's table of reference values, reproduced from the library."""
+"""MODEL.md's table of reference values, reproduced from the library to the printed digits.
+
+The table is read from ``docs/MODEL.md`` itself, so the test and the specification cannot
+drift apart. Each entry must agree with the library to half a unit of its last printed digit,
+a *relative* tolerance of at most 5e-5 for every entry (the smallest printed numbers have
+seven significant digits, the phases six decimals): no absolute fallback lets a small
+quantity such as u or theta4 at k = 1e-3 be wrong by a percent.
+"""
+
+from decimal import Decimal
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -7,32 +17,48 @@ from instrument.equilibrium import equilibrium_for_torque
 from instrument.linearization import coefficients, theta_ratio, w21
 from instrument.params import GripperParams, KelvinVoigt
 
-# k, c, omega, theta2, theta4, u, theta3, |W21|, arg W21, |H|, arg H  (MODEL.md)
-REFERENCE = [
-    (0.01, 0.001, 5, -6.241863e-03, -4.265119e-04, -8.612835e-06, 1.088036e-02,
-     2.379400e+05, 0.399380, 0.076333, 0.428971),
-    (0.01, 0.01, 10, -6.241863e-03, -4.265119e-04, -8.612835e-06, 1.088036e-02,
-     1.319494e+06, 0.564046, 0.565859, 0.870181),
-    (0.1, 0.01, 1, -4.690929e-03, -1.983362e-03, -4.004604e-06, 1.044189e-02,
-     9.954823e+05, 0.040232, 0.424326, 0.057243),
-    (0.001, 0.0001, 50, -6.618668e-03, -4.819373e-05, -9.732385e-06, 1.099083e-02,
-     1.224438e+05, 1.300678, 0.037067, 1.336472),
-    (1, 0.1, 2, -3.555402e-03, -3.122917e-03, -6.304865e-07, 1.013654e-02,
-     1.566337e+06, 0.012279, 0.881054, 0.023075),
-]
+MODEL = Path(__file__).resolve().parents[1] / "docs" / "MODEL.md"
+COLUMNS = ["k", "c", "omega", "theta2", "theta4", "u", "theta3", "|W21|", "arg W21", "|H|",
+           "arg H"]
+MAX_REL = 5e-5  # the coarsest relative precision the table prints (arg W21 = 0.012279)
 
 
-def _printed(x: float, ref: float, digits: int = 7) -> bool:
-    """True where x agrees with ref to 1e-6 relative or to the digits the table prints."""
-    if abs(x - ref) <= 1e-6 * abs(ref):
-        return True
-    # The table prints 7 significant digits (6 decimals for the phases and ratios).
-    return f"{x:.{digits - 1}e}" == f"{ref:.{digits - 1}e}" or round(x, 6) == round(ref, 6)
+def reference_rows() -> list[list[str]]:
+    """The rows of MODEL.md's reference table, as the printed strings."""
+    text = MODEL.read_text()
+    section = text.split("## Reference values", 1)[1].split("\n## ", 1)[0]
+    rows = []
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == len(COLUMNS) and cells[0][:1].isdigit():
+            rows.append(cells)
+    return rows
 
 
-@pytest.mark.parametrize("row", REFERENCE, ids=lambda r: f"k={r[0]},c={r[1]},w={r[2]}")
+def half_unit(printed: str) -> float:
+    """Half a unit of the last digit of a printed number (``-6.241863e-03`` -> 5e-10)."""
+    return 0.5 * 10.0 ** Decimal(printed).as_tuple().exponent
+
+
+ROWS = reference_rows()
+
+
+def test_the_table_is_read_whole():
+    assert len(ROWS) == 5
+    for row in ROWS:
+        for printed in row[3:]:
+            assert half_unit(printed) / abs(float(printed)) <= MAX_REL, printed
+
+
+def test_half_unit_is_relative_to_the_printed_digits():
+    assert half_unit("-8.612835e-06") == pytest.approx(5e-13)
+    assert half_unit("0.012279") == pytest.approx(5e-7)
+    assert half_unit("2.379400e+05") == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize("row", ROWS, ids=lambda r: f"k={r[0]},c={r[1]},w={r[2]}")
 def test_reference_row(row):
-    k, c, omega, th2, th4, u, th3, mag_w, ph_w, mag_h, ph_h = row
+    k, c, omega = (float(x) for x in row[:3])
     g = GripperParams()
     s = KelvinVoigt(k, c)
     op = equilibrium_for_torque(g, s, -2e-9)
@@ -40,9 +66,8 @@ def test_reference_row(row):
     w = w21(co, omega)
     h = theta_ratio(co, omega)
     got = [op.theta2, op.theta4, op.u, op.theta3, abs(w), np.angle(w), abs(h), np.angle(h)]
-    want = [th2, th4, u, th3, mag_w, ph_w, mag_h, ph_h]
-    for name, x, ref in zip(
-        ["theta2", "theta4", "u", "theta3", "|W21|", "arg W21", "|H|", "arg H"], got, want,
-        strict=True,
-    ):
-        assert _printed(x, ref), f"{name}: {x!r} != {ref!r}"
+    for name, x, printed in zip(COLUMNS[3:], got, row[3:], strict=True):
+        ref = float(printed)
+        # Half a unit of the last printed digit, plus 1e-9 relative for the rounding itself.
+        tol = half_unit(printed) + 1e-9 * abs(ref)
+        assert abs(x - ref) <= tol, f"{name}: {x!r} != {printed} (|diff| {abs(x - ref):.2e})"

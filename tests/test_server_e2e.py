@@ -122,7 +122,9 @@ def test_websocket_on_a_finished_session_gives_status_and_result(live_server):
 
 def test_abort_stops_the_session_and_keeps_its_data(live_server):
     with httpx.Client(base_url=live_server.url, timeout=30) as client:
-        sid = client.post("/api/sessions", json=LONG).json()["id"]
+        # Real time: about 330 s of device time left when the abort comes.
+        created = time.monotonic()
+        sid = client.post("/api/sessions", json={**LONG, "pace": "realtime"}).json()["id"]
         wait_for(client, sid, lambda s: s["status"] == "running" and s["samples"] > 0)
         assert client.delete(f"/api/sessions/{sid}").status_code == 409  # still running
         t0 = time.monotonic()
@@ -131,7 +133,10 @@ def test_abort_stops_the_session_and_keeps_its_data(live_server):
         session = wait_for(client, sid, finished, every=0.005)
         elapsed = time.monotonic() - t0
         assert session["status"] == "aborted" and session["error"] is None
-        assert elapsed < 0.5, f"abort took {elapsed:.3f} s"
+        # Acts at once (milliseconds idle), not when the run would end (minutes away): 5 s
+        # is a loaded machine's margin; the device time recorded matches the wall time.
+        assert elapsed < 5.0, f"abort took {elapsed:.3f} s"
+        assert session["samples"] / 10_000 < time.monotonic() - created + 1.0
         assert session["finished_at"] is not None and session["samples"] > 0
         data = client.get(f"/api/sessions/{sid}/data", params={"format": "json"}).json()
         assert len(data["data"]["t"]) == session["samples"]
@@ -184,11 +189,31 @@ def test_token_guards_a_real_server(server_factory):
         r = client.post("/api/sessions", json=SHORT, headers={"Authorization": "Bearer s3cret"})
         assert r.status_code == 201
         sid = r.json()["id"]
-    with pytest.raises(InvalidStatus) as info:
-        connect(f"{server.ws_url}/api/sessions/{sid}/stream")
-    assert info.value.response.status_code == 401
-    with connect(f"{server.ws_url}/api/sessions/{sid}/stream?token=s3cret") as ws:
-        assert json.loads(ws.recv(timeout=10))["type"] == "status"
+        # The REST API takes the token as X-Token too.
+        assert client.post("/api/sessions", json=SHORT, headers={"X-Token": "s3cret"}).status_code == 201
+        assert client.post("/api/sessions", json=SHORT, headers={"X-Token": "s3cre"}).status_code == 401
+    stream = f"{server.ws_url}/api/sessions/{sid}/stream"
+    refused = [
+        (stream, {}),  # no token
+        (stream + "?token=wrong", {}),
+        (stream + "?token=s3cre", {}),  # a prefix of the token
+        (stream + "?token=s3cretx", {}),
+        (stream, {"X-Token": "wrong"}),
+        (stream, {"Authorization": "Bearer wrong"}),
+        (stream, {"Authorization": "Basic s3cret"}),  # the right word, the wrong scheme
+    ]
+    for url, headers in refused:
+        with pytest.raises(InvalidStatus) as info:
+            connect(url, additional_headers=headers)
+        assert info.value.response.status_code == 401, (url, headers)
+    accepted = [
+        (stream + "?token=s3cret", {}),
+        (stream, {"X-Token": "s3cret"}),  # as the REST API accepts it
+        (stream, {"Authorization": "Bearer s3cret"}),
+    ]
+    for url, headers in accepted:
+        with connect(url, additional_headers=headers) as ws:
+            assert json.loads(ws.recv(timeout=10))["type"] == "status", (url, headers)
 
 
 @pytest.fixture

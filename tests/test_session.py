@@ -2,6 +2,7 @@
 
 import dataclasses
 import itertools
+import math
 
 import numpy as np
 import pytest
@@ -27,8 +28,10 @@ def test_noise_free_default_protocol_returns_the_true_sample(k, c):
     assert result.damping.method == "direct"
     assert result.damping.value == pytest.approx(c, rel=5e-3)
     amp = _estimate(result, "amplitude", "N*s/m")
-    # The paper's amplitude inversion: within 2 %, or honestly unresolved (std says so).
-    assert abs(amp.value - c) <= 0.02 * c or amp.std > 10 * abs(amp.value - c) / 3
+    # The paper's amplitude inversion, noise free: the true c (largest error on this grid
+    # 2.4e-4, at k = 1, c = 1e-4) with a finite, positive std.
+    assert abs(amp.value - c) <= 1e-3 * c, amp
+    assert math.isfinite(amp.std) and 0 < amp.std < 0.01 * c, amp
 
 
 def test_the_adaptive_protocol_moves_the_frequencies_to_the_sample():
