@@ -128,6 +128,51 @@ def test_direct_estimate_covariance_calibrated():
     assert np.all(np.abs(np.mean(z, axis=0)) < 0.2)
 
 
+def _propagated_cov(op, h, covs, step=1e-7):
+    """J cov(H) J^T with J = d(k, c)/d(Re H, Im H) of the estimator, by central differences."""
+    jac = np.zeros((2, 2 * len(h)))
+    for j in range(len(h)):
+        for part, unit in enumerate((1.0, 1j)):
+            dz = step * abs(h[j]) * unit
+            hp, hm = h.copy(), h.copy()
+            hp[j] += dz
+            hm[j] -= dz
+            fp = direct_estimate(G, op, OMEGAS, hp, covs)
+            fm = direct_estimate(G, op, OMEGAS, hm, covs)
+            jac[:, 2 * j + part] = (np.array([fp.k, fp.c]) - np.array([fm.k, fm.c])) / (
+                2 * step * abs(h[j]))
+    big = np.zeros((2 * len(h), 2 * len(h)))
+    for j, cov in enumerate(covs):
+        big[2 * j:2 * j + 2, 2 * j:2 * j + 2] = cov
+    return jac @ big @ jac.T
+
+
+@pytest.mark.parametrize("k, c", [(1e-2, 1e-3), (1.0, 1e-1), (1e-3, 1e-1)])
+def test_direct_estimate_covariance_is_the_propagated_covariance(k, c):
+    """The reported cov equals J cov(H) J^T of the estimator itself (weights right: GLS).
+
+    With anisotropic, correlated errors in H, rotated from one frequency to the next, a fit
+    weighted by anything but the inverse covariance of its equations' errors reports a cov
+    that is not what its own sensitivity to H propagates (deterministic, no draws).
+    """
+    op, co = _case(k, c)
+    h = theta_ratio(co, OMEGAS)
+    covs = []
+    for j, z in enumerate(h):
+        s = 1e-4 * abs(z)
+        rot = np.array([[np.cos(0.7 * j), -np.sin(0.7 * j)], [np.sin(0.7 * j), np.cos(0.7 * j)]])
+        covs.append(rot @ np.diag([s**2, 0.01 * s**2]) @ rot.T)
+    covs = np.array(covs)
+    fit = direct_estimate(G, op, OMEGAS, h, covs)
+    assert fit.scale == 1.0  # exact data: no misfit widening
+    expected = _propagated_cov(op, h, covs)
+    for i in range(2):
+        assert fit.cov[i, i] == pytest.approx(expected[i, i], rel=1e-3), (fit.cov, expected)
+    corr = fit.cov[0, 1] / math.sqrt(fit.cov[0, 0] * fit.cov[1, 1])
+    assert corr == pytest.approx(expected[0, 1] / math.sqrt(expected[0, 0] * expected[1, 1]),
+                                 abs=1e-3)
+
+
 def test_direct_estimate_propagates_the_operating_point():
     rng = np.random.default_rng(12)
     k, c = 1e-2, 1e-3
