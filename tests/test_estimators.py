@@ -290,6 +290,23 @@ def test_creep_correction_reduces_to_eq18_and_recovers_k():
         creep_corrected_stiffness(G, th2, th4, 0.0, w4, c, np.eye(2))
 
 
+def test_creep_corrected_std_matches_monte_carlo():
+    """The creep-corrected k's std against the spread of k over draws of its five inputs."""
+    rng = np.random.default_rng(12)
+    k, c = 1e-3, 0.1
+    op, _ = _case(k, c)
+    x0 = np.array([op.theta2, 1.05 * op.theta4, 2e-7, 5e-7, c])
+    # Correlated angles, noisy rates, c known to 2 %: every input contributes.
+    cov = np.diag([4e-16, 2e-16, 1e-14, 4e-14, (0.02 * c) ** 2])
+    cov[0, 1] = cov[1, 0] = 1e-16
+    st = creep_corrected_stiffness(G, *x0, cov)
+    draws = rng.multivariate_normal(x0, cov, size=3000)
+    ks = np.array([creep_corrected_stiffness(G, *d).k for d in draws])
+    # 3000 draws: the sample std is within 4 % of the truth with probability > 0.99.
+    assert np.std(ks) == pytest.approx(st.std, rel=0.05)
+    assert st.std > 1e-3 * abs(st.k)  # a spread the check can see
+
+
 def test_static_balance_is_eq18_and_sharpens_k():
     rng = np.random.default_rng(17)
     k, c = 1e-2, 1e-3
