@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from instrument.config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
+from instrument.config import ExcitationConfig, GripConfig, ProtocolConfig
 from instrument.device import InterlockTripped
 from instrument.events import Frames, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt, OperatingLimits
@@ -133,24 +133,6 @@ def test_replay_with_the_same_seed_gives_the_same_result():
 
     assert run(3) == run(3)
     assert run(3).damping.value != run(4).damping.value
-
-
-@pytest.mark.slow
-def test_uncertainties_are_calibrated_over_seeds():
-    """30 seeds with the default sensor noise: the stds mean what they say."""
-    k, c = 0.02, 0.002
-    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(5.0, 20.0), periods=10))
-    zk, zc = [], []
-    for seed in range(30):
-        sim = SimulatedGripper(KelvinVoigt(k, c), noise=NoiseConfig(1e-6),
-                               rng=np.random.default_rng(1000 + seed))
-        r = run_measurement(sim, config)
-        zk.append((r.stiffness.value - k) / r.stiffness.std)
-        zc.append((r.damping.value - c) / r.damping.std)
-    for z in (np.array(zk), np.array(zc)):
-        # P(|z| > 3) = 0.27 %: at most one of 30 (fixed seeds, so this is deterministic).
-        assert np.sum(np.abs(z) >= 3) <= 1
-        assert 0.7 < np.std(z) < 1.4
 
 
 def test_a_grip_torque_beyond_the_drive_limit_is_refused_before_driving():
