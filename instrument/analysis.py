@@ -66,10 +66,10 @@ from .estimators import (
     static_balance,
     static_stiffness,
 )
-from .events import Estimate, FrequencyResult, MeasurementResult, Ratio
 from .inversion import DampingInversion, damping_from_magnitude, damping_from_phase, response
 from .linearization import geometry_terms
 from .params import GripperParams
+from .results import Estimate, FrequencyResult, MeasurementResult, Ratio
 
 __all__ = [
     "GripData",
@@ -81,12 +81,8 @@ __all__ = [
     "batch_mean_cov",
     "sampled_data_factor",
     "batch_trend",
-    "K_UNIT",
-    "C_UNIT",
 ]
 
-K_UNIT = "N/m"
-C_UNIT = "N*s/m"
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
 CREEP_SIGMA = 4.0  # a static-block drift of du/dt beyond this many std counts as creep
 TREND_DEGREE = 3  # lock-in trend polynomial (blocks of >= 4 periods; else linear): slow creep
@@ -262,7 +258,7 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = 32
     if creep > CREEP_SIGMA:
         note = _join(note, f"the grip still creeps (du/dt = {udot:.3g} m/s, {creep:.0f} std): "
                      "Eq. 18 is biased; the final result corrects it with the measured c")
-    estimate = Estimate(st.k, st.std, K_UNIT, "static", note)
+    estimate = Estimate("stiffness", st.k, st.std, "static", note)
     grip = GripData((float(mean[0]), float(mean[1]), float(mean[2])), cov, data.shape[1], batches,
                     (float(slope[0]), float(slope[1])), slope_cov[:2, :2].copy(), float(creep))
     return estimate, op, grip
@@ -395,7 +391,7 @@ def analyse_measurement(
     """
     per = list(per_frequency)
     if not per:
-        return MeasurementResult(k_estimate, None, op.to_dict(), [], [k_estimate])
+        return MeasurementResult(k_estimate, None, op, [], [k_estimate])
     omega = np.array([fd.omega for fd in per])
     fit = _direct(params, op, per, grip)
     if fit is not None and grip is not None and grip.creep_sigma > CREEP_SIGMA:
@@ -404,18 +400,18 @@ def analyse_measurement(
     best_k = k_estimate
     c_best = None
     if fit is not None:
-        k_dir = Estimate(fit.k, fit.k_std, K_UNIT, "direct", _k_note(params, fit.k, fit.k_std))
+        k_dir = Estimate("stiffness", fit.k, fit.k_std, "direct", _k_note(params, fit.k, fit.k_std))
         misfit = (f"misfit chi2/dof = {fit.chi2 / fit.dof:.3g}: std widened accordingly"
                   if fit.scale > 1 else "")
-        k_dir = Estimate(fit.k, fit.k_std, K_UNIT, "direct",
+        k_dir = Estimate("stiffness", fit.k, fit.k_std, "direct",
                          _join(k_dir.note, misfit))
-        c_dir = Estimate(fit.c, fit.c_std, C_UNIT, "direct",
+        c_dir = Estimate("damping", fit.c, fit.c_std, "direct",
                          _join(_c_note(fit.k, fit.c, fit.c_std, omega), misfit))
         estimates += [k_dir, c_dir]
         static_ok = math.isfinite(k_estimate.value) and k_estimate.value > 0
         if not static_ok or (math.isfinite(fit.k_std) and fit.k_std < k_estimate.std):
             why = "more precise than" if static_ok else "taken instead of"
-            best_k = Estimate(fit.k, fit.k_std, K_UNIT, "direct",
+            best_k = Estimate("stiffness", fit.k, fit.k_std, "direct",
                               _join(k_dir.note, f"{why} the static estimate "
                                     f"({k_estimate.value:.4g} +- {k_estimate.std:.2g} N/m)"))
         c_best = c_dir
@@ -429,20 +425,20 @@ def analyse_measurement(
          [fd.result.theta4_over_theta2.phase_std for fd in per]),
     ):
         if not k_ok:
-            estimates.append(Estimate(math.nan, math.inf, C_UNIT, _method(observable),
+            estimates.append(Estimate("damping", math.nan, math.inf, _method(observable),
                                       "needs a positive static k"))
             continue
         try:
             jf = joint_damping(params, op, k_estimate.value, omega, values, stds,
                                observable=observable, quantity=quantity, k_std=k_std, hint=hint)
         except ValueError as exc:
-            estimates.append(Estimate(math.nan, math.inf, C_UNIT, _method(observable), str(exc)))
+            estimates.append(Estimate("damping", math.nan, math.inf, _method(observable), str(exc)))
             continue
         note = _join(jf.note, _c_note(k_estimate.value, jf.c, jf.std, omega))
-        estimates.append(Estimate(float(jf.c), float(jf.std), C_UNIT, _method(observable), note))
+        estimates.append(Estimate("damping", float(jf.c), float(jf.std), _method(observable), note))
     if c_best is None:
         c_best = next((e for e in estimates if e.method == "amplitude"), None)
-    return MeasurementResult(best_k, c_best, op.to_dict(), [fd.result for fd in per], estimates)
+    return MeasurementResult(best_k, c_best, op, [fd.result for fd in per], estimates)
 
 
 def _creep_corrected(params: GripperParams, grip: GripData, fit: DirectFit, k_estimate: Estimate
@@ -460,7 +456,7 @@ def _creep_corrected(params: GripperParams, grip: GripData, fit: DirectFit, k_es
     note = _join(_k_note(params, st.k, st.std),
                  f"corrected for the creep of the grip with c = {fit.c:.3g} N s/m "
                  f"(Eq. 18 alone gave {k_estimate.value:.4g} N/m)")
-    return Estimate(st.k, st.std, K_UNIT, "static", note)
+    return Estimate("stiffness", st.k, st.std, "static", note)
 
 
 def _method(observable: str) -> str:

@@ -13,13 +13,13 @@ so ``k = k4 theta4 / (l sin(theta4~ - theta3) u)`` needs the two angles only.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.optimize import brentq
 
 from .kinematics import closure
 from .params import GripperParams, KelvinVoigt
+from .results import OperatingPoint
 
 __all__ = [
     "OperatingPoint",
@@ -29,20 +29,6 @@ __all__ = [
     "stiffness_from_angles",
     "torque_from_angles",
 ]
-
-
-@dataclass(frozen=True)
-class OperatingPoint:
-    """A grip point: jaw rotations, sample inclination and deformation, grip torque."""
-
-    theta2: float  # [rad]
-    theta4: float  # [rad]
-    theta3: float  # [rad], absolute inclination of BC
-    u: float  # [m], sample deformation (compression < 0)
-    tau2: float  # [N m], torque on jaw 2 (<= 0 to grip)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 def _geometry(gripper: GripperParams, theta2, theta4):

@@ -1,81 +1,25 @@
-"""Typed events that a measurement emits while it runs, and its result.
+"""Typed events that a measurement emits while it runs.
 
 Subscribers (the server's store and WebSocket, the terminal progress bar, live plots)
-receive them through one callback ``emit(event)``; they never touch the device. The
-result mirrors the REST contract (``result`` of a session in API.md).
+receive them through one callback ``emit(event)``; they never touch the device. The result
+types they carry are defined once, in :mod:`instrument.results`.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-from typing import Literal
+from dataclasses import dataclass
 
 from .device import SampleBlock
+from .results import Estimate, FrequencyResult, MeasurementResult, OperatingPoint, Phase
 
 __all__ = [
-    "Phase",
-    "Estimate",
-    "Ratio",
-    "FrequencyResult",
-    "MeasurementResult",
     "Status",
     "Frames",
-    "FrequencyEstimate",
     "StiffnessEstimate",
+    "FrequencyEstimate",
     "ResultReady",
     "Event",
 ]
-
-Phase = Literal["grip", "stiffness", "excitation", "analysis", "done"]
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """One estimated quantity with its one-sigma uncertainty."""
-
-    value: float
-    std: float
-    unit: str
-    method: str  # "static", "direct", "amplitude", "phase", ...
-    note: str = ""  # e.g. why the uncertainty is large
-
-
-@dataclass(frozen=True)
-class Ratio:
-    """A complex ratio as magnitude and phase [rad], with their one-sigma uncertainties."""
-
-    magnitude: float
-    phase: float
-    magnitude_std: float = 0.0
-    phase_std: float = 0.0
-
-
-@dataclass(frozen=True)
-class FrequencyResult:
-    """What one excitation frequency gave."""
-
-    omega: float  # [rad/s]
-    theta4_over_tau2: Ratio  # [rad/(N m)]
-    theta4_over_theta2: Ratio  # [-]
-    damping_from_amplitude: float | None = None  # [N s/m], paper's blocks C-E
-    damping_from_phase: float | None = None  # [N s/m], phase inversion (branch resolved)
-    phase_branch: str = ""  # "low-c", "high-c", or "ambiguous"
-    amplitude_theta4: float = 0.0  # [rad], steady-state amplitude of theta4
-    settle_periods: int = 0  # periods waited before acquiring
-
-
-@dataclass(frozen=True)
-class MeasurementResult:
-    """Best estimates of k and c, the operating point, per-frequency data, other estimates."""
-
-    stiffness: Estimate
-    damping: Estimate | None
-    operating_point: dict
-    per_frequency: list[FrequencyResult] = field(default_factory=list)
-    estimates: list[Estimate] = field(default_factory=list)  # every estimate, paper's too
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass(frozen=True)
@@ -100,7 +44,7 @@ class StiffnessEstimate:
     """k from the static equilibrium, as soon as the grip has settled."""
 
     stiffness: Estimate
-    operating_point: dict
+    operating_point: OperatingPoint
 
 
 @dataclass(frozen=True)

@@ -48,18 +48,10 @@ from .config import ProtocolConfig
 from .controller import advise_gains
 from .device import Drive, Gripper, InterlockTripped, RegulatorSettings, SampleBlock
 from .equilibrium import operating_point_from_angles, stiffness_from_angles
-from .events import (
-    Event,
-    Frames,
-    FrequencyEstimate,
-    MeasurementResult,
-    Phase,
-    ResultReady,
-    Status,
-    StiffnessEstimate,
-)
+from .events import Event, Frames, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
 from .linearization import frequency_response_map, state_space
 from .params import GripperParams, KelvinVoigt
+from .results import MeasurementResult, Phase
 
 __all__ = ["run_measurement", "MeasurementAborted", "plan_duration", "choose_frequencies"]
 
@@ -274,7 +266,7 @@ def _sequence(gripper, config: ProtocolConfig, rec: _Recorder, params, rate) -> 
         rec.read(int(round(min(relax, grip.timeout) * rate)))
     static = rec.read(int(round(config.static_time * rate)))
     k_est, op, grip_data = analysis.analyse_grip(params, static)
-    rec.emit(StiffnessEstimate(k_est, op.to_dict()))
+    rec.emit(StiffnessEstimate(k_est, op))
 
     # 3. Excitation, one frequency at a time (Fig. 11).
     per_freq = []

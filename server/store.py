@@ -27,10 +27,11 @@ from typing import Any
 import numpy as np
 
 from instrument.device import TRACE_FIELDS
+from instrument.results import TERMINAL_STATUSES
 
 __all__ = ["Store", "SessionRow", "utcnow", "FINISHED", "ACTIVE", "SCHEMA_VERSION"]
 
-FINISHED = ("completed", "failed", "aborted", "interrupted")
+FINISHED = tuple(sorted(TERMINAL_STATUSES))  # the words of instrument.results
 ACTIVE = ("queued", "running")
 _DTYPE = np.dtype("<f8")
 BUSY_TIMEOUT_MS = 10_000  # a writer waits this long for another one

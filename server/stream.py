@@ -111,7 +111,7 @@ def event_message(session_id: str, event: object, step: int = 1) -> Message | No
     if isinstance(event, StiffnessEstimate):
         return Message(finite_or_none({
             "type": "estimate", "session": session_id, "kind": "stiffness",
-            "stiffness": asdict(event.stiffness), "operating_point": dict(event.operating_point),
+            "stiffness": asdict(event.stiffness), "operating_point": asdict(event.operating_point),
         }))
     if isinstance(event, FrequencyEstimate):
         return Message(finite_or_none({

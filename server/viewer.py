@@ -83,7 +83,7 @@ def _fmt(e: Mapping | None, with_method: bool = True) -> str:
     if not e or e.get("value") is None:
         return "—"
     value, std = float(e["value"]), float(e.get("std") or 0.0)
-    text = f"{value:#.{_digits(value, std)}g} ± {std:.2g} {str(e.get('unit', '')).replace('*', '·')}"
+    text = f"{value:#.{_digits(value, std)}g} ± {std:.2g} {str(e.get('unit', '')).replace(' ', '·')}"
     return f"{text} ({e.get('method', '')})" if with_method else text
 
 
@@ -437,8 +437,8 @@ class Viewer:
         elif isinstance(event, StiffnessEstimate):
             w["result"].content = f"k = {_fmt(asdict(event.stiffness))}"
             op = event.operating_point
-            if w["auto"].value and "theta2" in op and "theta4" in op:
-                strain = pose(op["theta2"], op["theta4"], self.gripper).strain
+            if w["auto"].value:
+                strain = pose(op.theta2, op.theta4, self.gripper).strain
                 self.magnification = auto_magnification(strain)
         elif isinstance(event, ResultReady):
             w["result"].content = _result_md(event.result.to_dict(), event.final)

@@ -19,9 +19,9 @@ from instrument.analysis import (
 )
 from instrument.device import SampleBlock
 from instrument.equilibrium import equilibrium_for_torque
-from instrument.events import Estimate, MeasurementResult
 from instrument.linearization import coefficients, theta_ratio, w21
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.results import Estimate, MeasurementResult
 
 G = DEFAULT_GRIPPER
 RATE = 10_000.0
@@ -125,11 +125,11 @@ def test_noise_free_exact(k, c):
     assert isinstance(res, MeasurementResult)
     assert abs(res.stiffness.value / k - 1) < 1e-9 and res.stiffness.method == "static"
     assert abs(res.damping.value / c - 1) < 1e-9 and res.damping.method == "direct"
-    methods = {(e.method, e.unit) for e in res.estimates}
-    assert methods == {("static", "N/m"), ("direct", "N/m"), ("direct", "N*s/m"),
-                       ("amplitude", "N*s/m"), ("phase", "N*s/m")}
+    methods = {(e.method, e.quantity) for e in res.estimates}
+    assert methods == {("static", "stiffness"), ("direct", "stiffness"), ("direct", "damping"),
+                       ("amplitude", "damping"), ("phase", "damping")}
     for e in res.estimates:
-        truth = k if e.unit == "N/m" else c
+        truth = k if e.quantity == "stiffness" else c
         assert abs(e.value / truth - 1) < 1e-5, e  # amplitude/phase: conditioning of |W21|(c)
     for fd, w in zip(per, omegas, strict=True):
         r = fd.result
@@ -154,8 +154,8 @@ def test_calibrated_with_white_noise_over_50_seeds():
     for seed in range(50):
         res, _, _ = run(k, c, [10.0, 20.0], 1e-6, 100 + seed)
         for e in [res.stiffness, res.damping, *res.estimates]:
-            truth = k if e.unit == "N/m" else c
-            z.setdefault((e.method, e.unit), []).append((e.value - truth) / e.std)
+            truth = k if e.quantity == "stiffness" else c
+            z.setdefault((e.method, e.quantity), []).append((e.value - truth) / e.std)
     assert len(z) == 5
     for key, values in z.items():
         values = np.array(values)
@@ -195,7 +195,7 @@ def test_direct_k_is_taken_when_more_precise():
     per = [analyse_frequency(G, op2, b, w, "torque", k_est.value)
            for b, w in zip(blocks, [10.0, 20.0], strict=True)]
     res = analyse_measurement(G, k_est, op2, per, grip=grip)
-    direct = next(e for e in res.estimates if e.method == "direct" and e.unit == "N/m")
+    direct = next(e for e in res.estimates if e.method == "direct" and e.quantity == "stiffness")
     if direct.std < k_est.std:
         assert res.stiffness.method == "direct" and "more precise" in res.stiffness.note
     else:
@@ -212,7 +212,7 @@ def test_no_frequencies_gives_no_damping():
     rng = np.random.default_rng(0)
     _, _, static, _ = synthetic(1e-2, 1e-3, [], 1e-6, rng)
     k_est, op, grip = analyse_grip(G, static)
-    assert isinstance(k_est, Estimate) and k_est.method == "static" and k_est.unit == "N/m"
+    assert isinstance(k_est, Estimate) and k_est.method == "static" and k_est.quantity == "stiffness" and k_est.unit == "N/m"
     res = analyse_measurement(G, k_est, op, [], grip=grip)
     assert res.damping is None and res.stiffness == k_est
     assert grip.angle_cov.shape == (2, 2) and grip.n == static.t.size
@@ -276,7 +276,7 @@ def test_without_a_usable_static_k_the_direct_estimate_still_works():
            for b, w in zip(blocks, [10.0, 20.0], strict=True)]
     for fd in per:
         assert fd.result.damping_from_amplitude is None and fd.result.phase_branch == "none"
-    bad_k = Estimate(-1.0, 1e-12, "N/m", "static")
+    bad_k = Estimate("stiffness", -1.0, 1e-12, "static")
     res = analyse_measurement(G, bad_k, op2, per, grip=grip)
     assert abs(res.stiffness.value / 1e-2 - 1) < 1e-9 and res.stiffness.method == "direct"
     assert "instead of the static" in res.stiffness.note

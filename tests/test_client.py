@@ -68,7 +68,8 @@ def test_session_completes_with_the_true_k_and_c(finished):
     s, seen = finished
     assert s.status == "completed" and s.done and s.error is None
     assert s.result is not None
-    assert s.result.stiffness.unit == "N/m" and s.result.damping.unit == "N*s/m"
+    assert s.result.stiffness.quantity == "stiffness" and s.result.damping.quantity == "damping"
+    assert s.result.stiffness.unit == "N/m" and s.result.damping.unit == "N s/m"
     assert_agrees(s.result.stiffness, 0.01)
     assert_agrees(s.result.damping, 0.001)
     assert [p.omega for p in s.result.per_frequency] == EXCITATION["frequencies"]
@@ -237,7 +238,7 @@ def test_run_command_prints_k_and_c_and_saves(server, tmp_path):
                    "--data", str(data))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     k = re.search(r"^k = ([0-9.e+-]+) ± ([0-9.e+-]+) N/m", proc.stdout, re.M)
-    c = re.search(r"^c = ([0-9.e+-]+) ± ([0-9.e+-]+) N\*s/m", proc.stdout, re.M)
+    c = re.search(r"^c = ([0-9.e+-]+) ± ([0-9.e+-]+) N s/m", proc.stdout, re.M)
     assert k and c, proc.stdout
     assert float(k[1]) == pytest.approx(0.02, rel=0.01)
     assert float(c[1]) == pytest.approx(0.002, rel=0.01)

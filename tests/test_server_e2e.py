@@ -55,7 +55,8 @@ def test_simulated_session_measures_true_k_and_c(live_server):
         assert result["stiffness"]["value"] == pytest.approx(TRUE_K, rel=5e-3)
         assert result["damping"]["value"] == pytest.approx(TRUE_C, rel=2e-2)
         assert [f["omega"] for f in result["per_frequency"]] == [10, 20]
-        assert result["stiffness"]["unit"] == "N/m" and result["damping"]["unit"] == "N*s/m"
+        assert result["stiffness"]["unit"] == "N/m" and result["damping"]["unit"] == "N s/m"
+        assert result["stiffness"]["quantity"] == "stiffness" and result["damping"]["quantity"] == "damping"
 
         listed = client.get("/api/sessions").json()
         assert listed["total"] == 1 and listed["items"][0]["id"] == created["id"]

@@ -16,8 +16,8 @@ from instrument.simulator import SimulatedGripper
 GRID = list(itertools.product([1e-3, 3e-2, 1.0], [1e-4, 3e-3, 1e-1]))
 
 
-def _estimate(result, method, unit):
-    return next(e for e in result.estimates if e.method == method and e.unit == unit)
+def _estimate(result, method, quantity):
+    return next(e for e in result.estimates if e.method == method and e.quantity == quantity)
 
 
 @pytest.mark.parametrize("k, c", GRID, ids=[f"k={k:g},c={c:g}" for k, c in GRID])
@@ -26,7 +26,7 @@ def test_noise_free_default_protocol_returns_the_true_sample(k, c):
     assert result.stiffness.value == pytest.approx(k, rel=1e-3)
     assert result.damping.method == "direct"
     assert result.damping.value == pytest.approx(c, rel=5e-3)
-    amp = _estimate(result, "amplitude", "N*s/m")
+    amp = _estimate(result, "amplitude", "damping")
     # The paper's amplitude inversion: within 2 %, or honestly unresolved (std says so).
     assert abs(amp.value - c) <= 0.02 * c or amp.std > 10 * abs(amp.value - c) / 3
 
@@ -61,7 +61,7 @@ def test_reference_mode_and_a_theta4_grip_target():
         excitation=ExcitationConfig(mode="reference", frequencies=(5.0, 10.0), periods=10),
     )
     result = run_measurement(SimulatedGripper(KelvinVoigt(k, c), noise=None), config)
-    assert result.operating_point["theta4"] == pytest.approx(-4e-4, rel=1e-2)
+    assert result.operating_point.theta4 == pytest.approx(-4e-4, rel=1e-2)
     assert result.stiffness.value == pytest.approx(k, rel=1e-3)
     assert result.damping.value == pytest.approx(c, rel=5e-3)
 
@@ -166,10 +166,10 @@ def test_theta4_over_tau2_matches_the_continuous_model_after_the_sampled_data_co
     config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(150.0, 600.0), periods=20))
     result = run_measurement(SimulatedGripper(KelvinVoigt(k, c), noise=None), config)
     o = result.operating_point
-    op = operating_point_from_angles(DEFAULT_GRIPPER, o["theta2"], o["theta4"], o["tau2"])
+    op = operating_point_from_angles(DEFAULT_GRIPPER, o.theta2, o.theta4, o.tau2)
     for f in result.per_frequency:
         model = w21(coefficients(DEFAULT_GRIPPER, KelvinVoigt(k, c), op), f.omega)
         assert f.theta4_over_tau2.phase == pytest.approx(np.angle(model), abs=2e-4)
         assert f.theta4_over_tau2.magnitude == pytest.approx(abs(model), rel=2e-4)
-    amp = _estimate(result, "amplitude", "N*s/m")
+    amp = _estimate(result, "amplitude", "damping")
     assert amp.value == pytest.approx(c, rel=0.02)

@@ -9,17 +9,14 @@ import pytest
 
 from instrument.device import SampleBlock
 from instrument.events import (
-    Estimate,
     Frames,
     FrequencyEstimate,
-    FrequencyResult,
-    MeasurementResult,
-    Ratio,
     ResultReady,
     Status,
     StiffnessEstimate,
 )
 from instrument.params import DEFAULT_GRIPPER as G
+from instrument.results import Estimate, FrequencyResult, MeasurementResult, OperatingPoint, Ratio
 from server.routes.viewer import viewer_url
 from server.sessions import SessionUpdate
 from server.viewer import Viewer
@@ -149,15 +146,15 @@ def test_status_estimates_and_results_reach_the_panel(viewer):
     viewer.on_event("s2", FrequencyEstimate(0, fr, converged=False))
     text = viewer._gui["estimate"].content
     assert "ω = 5 rad/s" in text and "0.0763" in text and "0.429" in text and "converging" in text
-    k = Estimate(0.01, 2e-7, "N/m", "static")
-    op = {"theta2": GRIP[0], "theta4": GRIP[1], "theta3": 0.0109, "u": -8.6e-6, "tau2": -2e-9}
+    k = Estimate("stiffness", 0.01, 2e-7, "static")
+    op = OperatingPoint(theta2=GRIP[0], theta4=GRIP[1], theta3=0.0109, u=-8.6e-6, tau2=-2e-9)
     viewer._gui["auto"].value = True
     viewer.on_event("s2", StiffnessEstimate(k, op))
     strain = pose(*GRIP, G).strain
     assert viewer.magnification == pytest.approx(auto_magnification(strain), abs=0.5)
     assert viewer.magnification == pytest.approx(AUTO_STRAIN / abs(strain), rel=0.1)
-    result = MeasurementResult(k, Estimate(1e-3, 3e-8, "N*s/m", "direct"), op, [fr],
-                               [k, Estimate(1.0001e-3, 4e-8, "N*s/m", "amplitude")])
+    result = MeasurementResult(k, Estimate("damping", 1e-3, 3e-8, "direct"), op, [fr],
+                               [k, Estimate("damping", 1.0001e-3, 4e-8, "amplitude")])
     viewer.on_event("s2", ResultReady(result, final=True))
     text = viewer._gui["result"].content
     assert "Final" in text and "0.01" in text and "0.001" in text and "amplitude" in text
@@ -184,7 +181,8 @@ def test_replay_plays_the_stored_motion_to_its_end():
             return 0.25 * next(ticks)
 
     stored = MeasurementResult(
-        Estimate(0.0123, 1e-6, "N/m", "static"), Estimate(4.5e-4, 1e-7, "N*s/m", "direct"), {},
+        Estimate("stiffness", 0.0123, 1e-6, "static"), Estimate("damping", 4.5e-4, 1e-7, "direct"),
+        OperatingPoint(0.0, 0.0, 0.0, 0.0),
         [FrequencyResult(7.0, Ratio(1e5, 0.3), Ratio(0.0812, 0.25))]).to_dict()
     v = Viewer(port=0, traces=lambda sid: traces, sessions=lambda: ["abc"],
                results=lambda sid: stored if sid == "abc" else None, clock=clock)

@@ -15,6 +15,15 @@
   const TIME_REDRAW_MS = 80; // the trace plots redraw at most this often
   const MODEL_POINTS = 60; // ω samples of the model curve
   const HISTORY_POLL_MS = 10000; // the list of sessions reloads this often
+  // The fields of a session's result this page reads, by the API schema's model name.
+  // tests/test_contract.py checks them against the schema derived from instrument/results.py.
+  const RESULT_FIELDS = {
+    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates"],
+    EstimatePublic: ["quantity", "value", "std", "unit", "method", "note"],
+    FrequencyPublic: ["omega", "theta4_over_tau2", "theta4_over_theta2", "damping_from_amplitude", "damping_from_phase"],
+    RatioPublic: ["magnitude", "phase"],
+    OperatingPointPublic: ["theta2", "theta4", "theta3", "u", "tau2"],
+  };
 
   // ---------------------------------------------------------------- the API
   function withToken(url) {
@@ -49,7 +58,8 @@
     session: null,
     result: null,
     ws: null,
-    lastT: 0,
+    lastT: null, // time of the last sample shown [s]
+    held: null, // live frames held while the stored traces load
     freq: new Map(), // index -> {result, converged}
     modelKey: "",
     dirty: { time: false, freq: false, bode: false },
@@ -254,7 +264,7 @@
     phase: "phase of θ₄/θ₂ (paper, Figs. 17–18)",
   };
   const methodName = (m) => METHOD_NAMES[m] || esc(m);
-  const unitText = (u) => (u || "").replace(/\*/g, "·");
+  const unitText = (u) => (u || "").replace(/[* ]/g, "·"); // "N s/m" reads "N·s/m"
 
   function estimateHtml(e, trueValue) {
     if (!e || e.value == null) return { value: "—", detail: e && e.note ? e.note : "" };
@@ -269,8 +279,8 @@
     return { value, detail: parts.join("<br>") };
   }
 
-  function othersHtml(result, best, unit) {
-    const others = ((result && result.estimates) || []).filter((e) => e.unit === unit && e.value != null && !(best && e.method === best.method));
+  function othersHtml(result, best, quantity) {
+    const others = ((result && result.estimates) || []).filter((e) => e.quantity === quantity && e.value != null && !(best && e.method === best.method));
     if (!others.length) return "";
     return `<div class="others">${others.map((e) => `<span>${methodName(e.method)}: <b>${fmtWithStd(e.value, e.std)}</b> ± ${fmt(e.std, 2)}</span>`).join("")}</div>`;
   }
@@ -290,9 +300,9 @@
       else c.detail = `<i>${count} measured so far</i>`;
     }
     $("k-value").innerHTML = k.value;
-    $("k-detail").innerHTML = k.detail + othersHtml(result, best.k, "N/m");
+    $("k-detail").innerHTML = k.detail + othersHtml(result, best.k, "stiffness");
     $("c-value").innerHTML = c.value;
-    $("c-detail").innerHTML = c.detail + othersHtml(result, best.c, "N*s/m");
+    $("c-detail").innerHTML = c.detail + othersHtml(result, best.c, "damping");
     if (result && result.operating_point) renderOperatingPoint(result.operating_point);
     if (result && result.per_frequency && result.per_frequency.length) {
       result.per_frequency.forEach((r, i) => { if (!state.freq.has(i) || state.freq.get(i).result.omega === r.omega) state.freq.set(i, { result: r, converged: true }); });
@@ -348,7 +358,8 @@
     convergence.clear();
     state.freq.clear();
     state.result = null;
-    state.lastT = 0;
+    state.lastT = null;
+    state.held = null;
     state.modelKey = "";
     bode.setMeasured([]);
     bode.setModel([]);
@@ -372,10 +383,31 @@
     if (session.result) renderResult(session.result);
     $("converge-note").hidden = ACTIVE.has(session.status);
     if (ACTIVE.has(session.status)) {
-      // A running session: what it stored so far first, then the live stream appends to it.
-      if (session.status === "running") await loadStored(id);
-      if (state.id === id) connect(id);
+      // A live session: open the stream first and hold its frames, load what the store has
+      // so far, then append the held frames that come after it: nothing is missed between
+      // the two (the plot starts at t = 0 however late the page opened the session).
+      state.held = [];
+      connect(id);
+      await loadStored(id);
+      if (state.id !== id) return;
+      const held = state.held || [];
+      state.held = null;
+      for (const msg of held) pushFrame(msg);
     } else await loadStored(id);
+  }
+
+  const TRACE_NAMES = ["t", "theta2", "theta4", "tau2", "v2", "v4"];
+
+  /* Append a live frame, without the samples the stored traces already hold. */
+  function pushFrame(msg) {
+    const last = state.lastT == null ? -Infinity : state.lastT;
+    const from = msg.t.findIndex((t) => t > last);
+    if (from < 0) return;
+    const part = from === 0 ? msg : Object.assign({}, msg, Object.fromEntries(
+      TRACE_NAMES.filter((f) => msg[f]).map((f) => [f, msg[f].slice(from)])));
+    traces.push(part);
+    state.lastT = part.t[part.t.length - 1];
+    state.dirty.time = true;
   }
 
   async function loadStored(id) {
@@ -383,7 +415,10 @@
       const data = await api(`/api/sessions/${id}/data?format=json&max_points=${traces.capacity}`);
       if (state.id !== id) return;
       const columns = data.data || data;
-      if (columns && columns.t) traces.load(columns);
+      if (columns && columns.t) {
+        traces.load(columns);
+        if (columns.t.length) state.lastT = columns.t[columns.t.length - 1];
+      }
       state.dirty.time = true;
     } catch (err) {
       setMessage(`${$("session-message").textContent} (traces not available: ${err.message})`);
@@ -437,9 +472,8 @@
       }
       case "frame":
         if (msg.trip) setMessage(`Interlock tripped: ${msg.trip}`, "error");
-        traces.push(msg);
-        if (msg.t.length) state.lastT = msg.t[msg.t.length - 1];
-        state.dirty.time = true;
+        if (state.held) state.held.push(msg); // the stored traces are still loading
+        else pushFrame(msg);
         break;
       case "estimate":
         if (msg.kind === "stiffness") {
@@ -448,7 +482,7 @@
           if (!partial.damping) $("c-detail").innerHTML = "<i>from the excitation: it appears once the first frequency is measured</i>";
         } else if (msg.kind === "frequency") {
           state.freq.set(msg.index, { result: msg.result, converged: msg.converged });
-          convergence.push(state.lastT, msg.index, msg.result);
+          convergence.push(state.lastT ?? 0, msg.index, msg.result);
           state.dirty.freq = true;
           state.dirty.bode = true;
         }

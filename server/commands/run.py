@@ -160,20 +160,16 @@ def _digits(value: float | None, std: float | None) -> int:
 
 
 def _estimate_line(symbol: str, est: Estimate | None) -> str:
-    if est is None or est.value is None:
+    if est is None or not math.isfinite(est.value):
         return f"{symbol} = not resolved"
-    std = f" ± {_fmt(est.std, 2)}" if est.std is not None else " ± unknown"
+    std = f" ± {_fmt(est.std, 2)}" if math.isfinite(est.std) else " ± unknown"
     note = f"  ({est.note})" if est.note else ""
     value = _fmt(est.value, _digits(est.value, est.std))
     return f"{symbol} = {value}{std} {est.unit}  ({est.method}){note}"
 
 
-def _truth_for(unit: str, truth: dict) -> float | None:
-    if unit.startswith("N/m"):
-        return truth.get("k")
-    if unit.replace(" ", "*").startswith("N*s/m"):
-        return truth.get("c")
-    return None
+def _truth_for(est: Estimate, truth: dict) -> float | None:
+    return truth.get(est.symbol)
 
 
 def print_result(console: Console, session: Session) -> None:
@@ -181,7 +177,7 @@ def print_result(console: Console, session: Session) -> None:
     result = session.result
     backend = session.config.get("backend", "?")
     sample = session.config.get("sample") or {}
-    where = (f"simulated gripper, virtual sample k = {sample.get('k')} N/m, c = {sample.get('c')} N*s/m"
+    where = (f"simulated gripper, virtual sample k = {sample.get('k')} N/m, c = {sample.get('c')} N s/m"
              if backend == "simulated" else f"{backend} gripper")
     console.print(f"session {session.id} {session.status} on the {where}"
                   + (f": {session.error}" if session.error else ""), markup=False)
@@ -196,9 +192,8 @@ def print_result(console: Console, session: Session) -> None:
         table.add_column(col, justify="right" if col in ("value", "± std", "true value") else "left")
     estimates = list(result.estimates) or [e for e in (result.stiffness, result.damping) if e]
     for est in estimates:
-        quantity = "k" if est.unit.startswith("N/m") else "c" if "s" in est.unit else "?"
-        table.add_row(quantity, _fmt(est.value, _digits(est.value, est.std)), _fmt(est.std, 2),
-                      est.unit, escape(est.method), _fmt(_truth_for(est.unit, truth)),
+        table.add_row(est.symbol, _fmt(est.value, _digits(est.value, est.std)), _fmt(est.std, 2),
+                      est.unit, escape(est.method), _fmt(_truth_for(est, truth)),
                       escape(est.note))
     console.print(table)
     if result.per_frequency:

@@ -5,10 +5,11 @@ from __future__ import annotations
 import math
 from typing import Any, Literal
 
+from instrument.results import Phase, SessionStatus
+
 __all__ = ["SessionStatus", "PhaseName", "Backend", "MAX_FREQUENCIES", "MAX_SEED", "finite_or_none"]
 
-SessionStatus = Literal["queued", "running", "completed", "failed", "aborted", "interrupted"]
-PhaseName = Literal["grip", "stiffness", "excitation", "analysis", "done"]
+PhaseName = Phase  # the status words are defined once, in instrument.results
 Backend = Literal["simulated", "hardware"]
 MAX_FREQUENCIES = 64
 MAX_SEED = 2**53 - 1  # exact in every JSON reader (JavaScript numbers)

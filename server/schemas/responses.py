@@ -1,6 +1,8 @@
 """Response models of the REST API (``...Public``): what the server returns.
 
-The OpenAPI schema built from them is enough to generate a client.
+The result's models are not written here: they are derived from the one definition in
+:mod:`instrument.results` by :func:`server.schemas.derive.public_model`. The OpenAPI schema
+built from them is enough to generate a client.
 """
 
 from __future__ import annotations
@@ -10,13 +12,17 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from instrument import results
+
 from .common import Backend, PhaseName, SessionStatus
+from .derive import public_model
 from .requests import ControllerIn, NoiseIn, ProtocolIn, SampleIn
 
 __all__ = [
     "EstimatePublic",
     "RatioPublic",
     "FrequencyPublic",
+    "OperatingPointPublic",
     "ResultPublic",
     "SessionConfigPublic",
     "StatusChangePublic",
@@ -29,48 +35,19 @@ __all__ = [
 ]
 
 
-class EstimatePublic(BaseModel):
-    """An estimated quantity with its one-sigma uncertainty (null: not resolvable)."""
-
-    value: float | None
-    std: float | None
-    unit: str
-    method: str
-    note: str = ""
+def _legacy_estimate(data: Any) -> Any:
+    """Results stored before estimates carried their quantity: infer it from the unit."""
+    if isinstance(data, dict) and "quantity" not in data:
+        unit = str(data.get("unit", "")).replace("*", " ")
+        return {**data, "quantity": "damping" if unit.startswith("N s") else "stiffness"}
+    return data
 
 
-class RatioPublic(BaseModel):
-    """A complex ratio: magnitude and phase [rad] with one-sigma uncertainties."""
-
-    magnitude: float | None
-    phase: float | None
-    magnitude_std: float | None = None
-    phase_std: float | None = None
-
-
-class FrequencyPublic(BaseModel):
-    """What one excitation frequency gave."""
-
-    omega: float
-    theta4_over_tau2: RatioPublic
-    theta4_over_theta2: RatioPublic
-    damping_from_amplitude: float | None = None
-    damping_from_phase: float | None = None
-    phase_branch: str = ""
-    amplitude_theta4: float | None = None
-    settle_periods: int = 0
-
-
-class ResultPublic(BaseModel):
-    """Best estimates of k and c, the grip point, per-frequency data, every estimate."""
-
-    stiffness: EstimatePublic
-    damping: EstimatePublic | None = None
-    operating_point: dict[str, float | None] = Field(
-        default_factory=dict, description="theta2, theta4, theta3 [rad], u [m], tau2 [N m]"
-    )
-    per_frequency: list[FrequencyPublic] = Field(default_factory=list)
-    estimates: list[EstimatePublic] = Field(default_factory=list)
+EstimatePublic = public_model(results.Estimate, "EstimatePublic", before=_legacy_estimate)
+RatioPublic = public_model(results.Ratio, "RatioPublic")
+OperatingPointPublic = public_model(results.OperatingPoint, "OperatingPointPublic")
+FrequencyPublic = public_model(results.FrequencyResult, "FrequencyPublic")
+ResultPublic = public_model(results.MeasurementResult, "ResultPublic")
 
 
 class SessionConfigPublic(BaseModel):
@@ -129,14 +106,8 @@ class SessionList(BaseModel):
     offset: int
 
 
-class SteadyStatePublic(BaseModel):
-    """Static grip point (paper, Eqs. 17-18)."""
-
-    theta2: float = Field(description="[rad]")
-    theta4: float = Field(description="[rad]")
-    theta3: float = Field(description="Absolute inclination of the sample [rad]")
-    u: float = Field(description="Sample deformation [m], compression < 0")
-    tau2: float = Field(description="Grip torque [N m]")
+# The model's static grip point (paper, Eqs. 17-18) is an operating point.
+SteadyStatePublic = OperatingPointPublic
 
 
 class FrequencyResponsePublic(BaseModel):

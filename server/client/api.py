@@ -1,263 +1,29 @@
-"""A small synchronous client of the instrument's REST API (API.md), with typed results.
-
->>> from server.client import TweezersClient
->>> with TweezersClient("http://127.0.0.1:8000") as tw:                  # doctest: +SKIP
-...     s = tw.create_session(sample={"k": 0.01, "c": 0.001}, seed=1)
-...     s = tw.wait(s.id, on_progress=lambda s: print(s.phase, s.progress))
-...     print(s.result.stiffness.value, s.result.damping.value)
-...     traces = tw.data(s.id, "hdf5")                # parsed: metadata, columns, arrays
-
-Every error the server reports (4xx, 5xx) raises :class:`ClientError` with the HTTP status
-and the server's ``detail`` message; a server that cannot be reached raises
-:class:`ServerUnreachable` (a ``ClientError`` whose ``status`` is None). Results are frozen
-dataclasses that keep only the fields they know, so a newer server's extra fields do not
-break an older client (``Session.raw`` holds the whole JSON object).
-"""
+"""The HTTP client of one instrument server: sessions, their data, the model, health."""
 
 from __future__ import annotations
 
 import json
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import replace
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
 import httpx
 
-from . import export
+from .. import export
+from .errors import ClientError, ServerUnreachable
+from .types import (
+    Device,
+    FrequencyPoint,
+    Health,
+    Session,
+    SteadyState,
+    _build,
+    from_dict,
+)
 
-__all__ = [
-    "TweezersClient",
-    "ClientError",
-    "ServerUnreachable",
-    "Estimate",
-    "Ratio",
-    "FrequencyPoint",
-    "Result",
-    "Session",
-    "SteadyState",
-    "Health",
-    "Device",
-    "TERMINAL_STATUSES",
-]
-
-# A session in one of these states will not change any more.
-TERMINAL_STATUSES = frozenset({"completed", "failed", "aborted", "interrupted"})
-
-
-class ClientError(Exception):
-    """The server refused or failed a request.
-
-    Attributes
-    ----------
-    status : int or None
-        The HTTP status code (None: no response, see :class:`ServerUnreachable`).
-    detail : Any
-        The server's ``detail`` (a string, or FastAPI's list of validation errors).
-    message : str
-        ``detail`` as one readable line (validation errors as ``field: message``).
-    """
-
-    def __init__(self, status: int | None, detail: Any, *, method: str = "", url: str = ""):
-        self.status = status
-        self.detail = detail
-        self.method = method
-        self.url = url
-        self.message = _detail_text(detail)
-        where = f"{method} {url}: " if method else ""
-        code = f"HTTP {status}: " if status is not None else ""
-        super().__init__(f"{where}{code}{self.message}")
-
-
-class ServerUnreachable(ClientError):
-    """No server answered at the base URL (refused, timed out, name not resolved)."""
-
-
-def _detail_text(detail: Any) -> str:
-    """FastAPI's validation errors (a list of {loc, msg}) as ``a.b: msg; c: msg``."""
-    if isinstance(detail, list):
-        parts = []
-        for err in detail:
-            if isinstance(err, Mapping):
-                loc = [str(p) for p in err.get("loc", ()) if p not in ("body", "query", "path")]
-                msg = str(err.get("msg", err)).removeprefix("Value error, ")
-                parts.append(f"{'.'.join(loc)}: {msg}" if loc else msg)
-            else:
-                parts.append(str(err))
-        return "; ".join(parts)
-    return str(detail)
-
-
-def _build(cls, data: Mapping[str, Any] | None, **nested):
-    """An instance of the dataclass ``cls`` from the known keys of ``data``."""
-    if data is None:
-        return None
-    names = {f.name for f in fields(cls)}
-    kwargs = {k: v for k, v in data.items() if k in names}
-    for key, conv in nested.items():
-        if key in kwargs:
-            kwargs[key] = conv(kwargs[key])
-    if "raw" in names:
-        kwargs["raw"] = dict(data)
-    return cls(**kwargs)
-
-
-@dataclass(frozen=True)
-class Estimate:
-    """An estimated quantity with its one-sigma uncertainty (None: not resolvable)."""
-
-    value: float | None
-    std: float | None
-    unit: str
-    method: str
-    note: str = ""
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any] | None) -> Estimate | None:
-        return _build(cls, data)
-
-
-@dataclass(frozen=True)
-class Ratio:
-    """A complex ratio: magnitude and phase [rad] with one-sigma uncertainties."""
-
-    magnitude: float | None
-    phase: float | None
-    magnitude_std: float | None = None
-    phase_std: float | None = None
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any] | None) -> Ratio | None:
-        return _build(cls, data)
-
-
-@dataclass(frozen=True)
-class FrequencyPoint:
-    """One excitation frequency ``omega`` [rad/s]: measured (a session) or modelled.
-
-    ``theta4_over_tau2`` in rad/(N m), ``theta4_over_theta2`` dimensionless; the damping
-    estimates [N s/m] exist only in a measurement's result.
-    """
-
-    omega: float
-    theta4_over_tau2: Ratio
-    theta4_over_theta2: Ratio
-    damping_from_amplitude: float | None = None
-    damping_from_phase: float | None = None
-    phase_branch: str = ""
-    amplitude_theta4: float | None = None
-    settle_periods: int = 0
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> FrequencyPoint:
-        return _build(
-            cls, data, theta4_over_tau2=Ratio.from_json, theta4_over_theta2=Ratio.from_json
-        )
-
-
-@dataclass(frozen=True)
-class Result:
-    """A session's result: k and c with uncertainties, the grip point, every estimate."""
-
-    stiffness: Estimate
-    damping: Estimate | None = None
-    operating_point: dict[str, float | None] = field(default_factory=dict)
-    per_frequency: list[FrequencyPoint] = field(default_factory=list)
-    estimates: list[Estimate] = field(default_factory=list)
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any] | None) -> Result | None:
-        return _build(
-            cls,
-            data,
-            stiffness=Estimate.from_json,
-            damping=Estimate.from_json,
-            per_frequency=lambda items: [FrequencyPoint.from_json(d) for d in items],
-            estimates=lambda items: [Estimate.from_json(d) for d in items],
-        )
-
-
-@dataclass(frozen=True)
-class Session:
-    """One measurement session as the server shows it (``GET /api/sessions/{id}``).
-
-    ``status``: queued, running, completed, failed, aborted or interrupted; ``phase``: grip,
-    stiffness, excitation, analysis or done; ``progress`` in [0, 1]; timestamps as the
-    server's ISO 8601 strings; ``config`` the normalised request (with the seed and the
-    software version); ``raw`` the whole JSON object.
-    """
-
-    id: str
-    status: str
-    name: str = ""
-    backend: str = ""
-    phase: str | None = None
-    progress: float = 0.0
-    created_at: str | None = None
-    started_at: str | None = None
-    finished_at: str | None = None
-    config: dict[str, Any] = field(default_factory=dict)
-    error: str | None = None
-    result: Result | None = None
-    queue_position: int | None = None
-    samples: int = 0
-    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> Session:
-        return _build(cls, data, result=Result.from_json)
-
-    @property
-    def done(self) -> bool:
-        """True once the session will not change any more."""
-        return self.status in TERMINAL_STATUSES
-
-
-@dataclass(frozen=True)
-class SteadyState:
-    """The static grip point of the model (paper, Eqs. 17-18).
-
-    ``theta2``, ``theta4`` jaw rotations [rad], ``theta3`` inclination of the sample [rad],
-    ``u`` deformation of the sample [m] (compression < 0), ``tau2`` the grip torque [N m].
-    """
-
-    theta2: float
-    theta4: float
-    theta3: float
-    u: float
-    tau2: float | None = None
-
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> SteadyState:
-        return _build(cls, data)
-
-
-@dataclass(frozen=True)
-class Health:
-    """``GET /api/health``: ``ok`` is True when the server, its store and backend are ready."""
-
-    status: str
-    ok: bool
-    backend: str = ""
-    version: str = ""
-    running: int = 0
-    queued: int = 0
-    detail: str = ""
-    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
-
-
-@dataclass(frozen=True)
-class Device:
-    """``GET /api/device``: the backend in use and the gripper's parameters."""
-
-    backend: str
-    model: str = ""
-    version: str = ""
-    hardware_address: str | None = None
-    max_simulated_sessions: int | None = None
-    params: dict[str, Any] = field(default_factory=dict)
-    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+__all__ = ["TweezersClient"]
 
 
 def _merge(base: dict, extra: Mapping) -> dict:
@@ -512,7 +278,7 @@ class TweezersClient:
         """``GET /api/model/steady-state``: the grip point for stiffness ``k`` [N/m] at
         grip torque ``tau2`` [N m]."""
         data = self._json("GET", "/api/model/steady-state", params={"k": k, "tau2": tau2})
-        return SteadyState.from_json({"tau2": tau2, **data})
+        return from_dict(SteadyState, {"tau2": tau2, **data})
 
     def model_frequency_response(
         self, k: float, c: float, tau2: float = -2e-9, omegas: Sequence[float] = (5.0,)
@@ -521,4 +287,4 @@ class TweezersClient:
         theta4/theta2 at each ``omegas`` [rad/s] for the sample (k, c) gripped at ``tau2``."""
         params = [("k", k), ("c", c), ("tau2", tau2)] + [("omega", w) for w in omegas]
         data = self._json("GET", "/api/model/frequency-response", params=params)
-        return [FrequencyPoint.from_json(d) for d in data]
+        return [from_dict(FrequencyPoint, d) for d in data]
