@@ -45,6 +45,7 @@ from typing import Literal
 
 import numpy as np
 
+from .batch_means import batch_trend
 from .demodulation import (
     Demodulated,
     demodulate_many,
@@ -69,6 +70,7 @@ from .estimators import (
 from .inversion import DampingInversion, damping_from_magnitude, damping_from_phase, response
 from .linearization import geometry_terms
 from .params import GripperParams
+from .readout import sampled_data_factor
 from .results import Estimate, FrequencyResult, MeasurementResult, Ratio
 
 __all__ = [
@@ -78,9 +80,6 @@ __all__ = [
     "analyse_frequency",
     "analyse_measurement",
     "ratio",
-    "batch_mean_cov",
-    "sampled_data_factor",
-    "batch_trend",
 ]
 
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
@@ -139,66 +138,11 @@ class FrequencyData:
     balance: Balance | None = None  # mean force balance of jaw 4 over the block (Eq. 15)
 
 
-# --------------------------------------------------------------------------- ratios and batch means
+# --------------------------------------------------------------------------- ratios
 
 
-def batch_trend(t, data: np.ndarray, batches: int = 32):
-    """Means, linear-trend slopes and their covariances by batch means.
-
-    ``data`` has shape (m, n), ``t`` shape (n,). The block is cut into ``batches`` contiguous
-    batches (the oldest samples that do not fill one are dropped); a straight line is fitted to
-    the batch means, and the scatter of the batch means about it (``batches - 2`` degrees of
-    freedom) gives the covariances: honest when the samples are correlated over less than a
-    batch, and not inflated by a slow drift.
-
-    Returns
-    -------
-    mean, slope : numpy.ndarray, shape (m,)
-        The means (at the batches' mean time) and the slopes [unit/s].
-    mean_cov, slope_cov : numpy.ndarray, shape (m, m)
-    """
-    data = np.atleast_2d(np.asarray(data, dtype=float))
-    t = np.asarray(t, dtype=float)
-    n = data.shape[1]
-    if batches < 3 or n < 2 * batches:
-        raise ValueError(f"need at least {2 * batches} samples for {batches} batches, got {n}")
-    size = n // batches
-    start = n - size * batches
-    means = data[:, start:].reshape(data.shape[0], batches, size).mean(axis=2)
-    tb = t[start:].reshape(batches, size).mean(axis=1)
-    dtb = tb - tb.mean()
-    sxx = float(dtb @ dtb)
-    mean = means.mean(axis=1)
-    slope = means @ dtb / sxx
-    resid = means - mean[:, None] - slope[:, None] * dtb[None, :]
-    scatter = np.atleast_2d(resid @ resid.T) / (batches - 2)
-    return mean, slope, scatter / batches, scatter / sxx
 
 
-def sampled_data_factor(omega: float, dt: float) -> complex:
-    """theta_recorded / tau_recorded over the continuous W21 at omega, for a sample time dt.
-
-    The device holds a recorded torque over the interval that follows its sample (zero-order
-    hold: the torque's fundamental lags by dt/2 and shrinks by sinc(omega dt/2)), and a
-    recorded angle is the mean over the interval that precedes its sample (an integrating
-    capacitance-to-digital converter: the same lag and factor again). So the recorded ratio
-    is W21(i omega) sinc^2(omega dt / 2) e^{-i omega dt}; H = theta4/theta2 is unaffected.
-    """
-    x = 0.5 * omega * dt
-    sinc = math.sin(x) / x if x != 0 else 1.0
-    return complex(sinc * sinc * np.exp(-2j * x))
-
-
-def batch_mean_cov(data: np.ndarray, batches: int = 32) -> np.ndarray:
-    """Covariance of the means of the rows of ``data`` (shape (m, n)) by batch means."""
-    data = np.atleast_2d(np.asarray(data, dtype=float))
-    n = data.shape[1]
-    if batches < 2 or n < 2 * batches:
-        raise ValueError(f"need at least {2 * batches} samples for {batches} batches, got {n}")
-    size = n // batches
-    trimmed = data[:, n - size * batches:]  # drop the oldest samples that do not fill a batch
-    means = trimmed.reshape(data.shape[0], batches, size).mean(axis=2)
-    return np.atleast_2d(np.cov(means, ddof=1)) / batches
 
 
 def ratio(num: complex, den: complex, cov: np.ndarray) -> tuple[complex, np.ndarray]:

@@ -12,15 +12,14 @@ from instrument.analysis import (
     analyse_frequency,
     analyse_grip,
     analyse_measurement,
-    batch_mean_cov,
-    batch_trend,
     ratio,
-    sampled_data_factor,
 )
+from instrument.batch_means import batch_mean_cov, batch_trend
 from instrument.device import SampleBlock
 from instrument.equilibrium import equilibrium_for_torque
 from instrument.linearization import coefficients, theta_ratio, w21
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.readout import sampled_data_factor
 from instrument.results import Estimate, MeasurementResult
 
 G = DEFAULT_GRIPPER

@@ -1,0 +1,314 @@
+"""The direct estimator of k and c: theta4/theta2 and jaw 4's force balance (Eq. 38).
+
+:func:`direct_estimate`: the direct estimator. The second linearized equation (Eq. 38)
+
+.. math:: (b_{41} s + b_{40}) + (a_{42} s^2 + a_{41} s + a_{40})\\,H(s) = 0
+
+is affine in (k, c) (the coefficients of Eqs. 37-38 are), so with the measured
+H = delta theta4 / delta theta2 at s = i omega it reads k g_k + c g_c = r, two real
+equations per frequency. Several frequencies give a weighted least squares whose weights
+come from the covariance of H mapped through dq/dH = p4(i omega) (errors in variables to
+first order, "effective variance"), iterated because p4 depends on (k, c). The same
+equation at zero frequency, jaw 4's force balance averaged over a block (:class:`Balance`,
+exact for the nonlinear plant), adds one row per block and carries most of the
+information on k. A misfit
+larger than noise explains widens the covariance (:func:`mismatch_scale`).
+
+Pure functions; k in N/m, c in N s/m, omega in rad/s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..equilibrium import OperatingPoint, operating_point_from_angles
+from ..linearization import coefficients, geometry_terms
+from ..params import GripperParams, KelvinVoigt
+from .misfit import mismatch_scale
+
+__all__ = [
+    "complex_matrix",
+    "DirectTerms",
+    "direct_terms",
+    "DirectFit",
+    "Balance",
+    "static_balance",
+    "block_balance",
+    "direct_estimate",
+]
+
+
+def complex_matrix(z: complex) -> np.ndarray:
+    """The real 2x2 matrix of multiplication by ``z`` on (Re, Im)."""
+    return np.array([[z.real, -z.imag], [z.imag, z.real]])
+
+
+
+
+@dataclass(frozen=True)
+class DirectTerms:
+    """The second row of Eq. 38 split as k g_k + c g_c = r, and p4's parts.
+
+    ``p4 = p0 + k pk + c pc`` is a42 s^2 + a41 s + a40 at s = i omega; every field is a
+    complex array over the frequencies.
+    """
+
+    gk: np.ndarray
+    gc: np.ndarray
+    r: np.ndarray
+    p0: np.ndarray
+    pk: np.ndarray
+    pc: np.ndarray
+
+    def p4(self, k: float, c: float) -> np.ndarray:
+        """d(residual)/dH = a42 s^2 + a41 s + a40 at (k, c)."""
+        return self.p0 + k * self.pk + c * self.pc
+
+
+def _row_parts(params: GripperParams, op: OperatingPoint, s: np.ndarray):
+    """Affine parts of q4 = b41 s + b40 and p4 = a42 s^2 + a41 s + a40 in (k, c) (Eq. 38)."""
+    c00 = coefficients(params, KelvinVoigt(0.0, 0.0), op)
+    c10 = coefficients(params, KelvinVoigt(1.0, 0.0), op)
+    c01 = coefficients(params, KelvinVoigt(0.0, 1.0), op)
+    p0 = (c00.a42 * s + c00.a41) * s + c00.a40  # Eq. 38: I4 s^2 + c4 s + k4 at k = c = 0
+    pk = c10.a40 - c00.a40  # Eq. 38: d a40 / dk
+    pc = (c01.a41 - c00.a41) * s  # Eq. 38: s d a41 / dc
+    qk = c10.b40 - c00.b40  # Eq. 38: d b40 / dk (b40 = b41 = 0 at k = c = 0)
+    qc = (c01.b41 - c00.b41) * s  # Eq. 38: s d b41 / dc
+    return p0, pk, pc, qk, qc
+
+
+def direct_terms(params: GripperParams, op: OperatingPoint, omega, h) -> DirectTerms:
+    """Split (b41 s + b40) + (a42 s^2 + a41 s + a40) H = 0 into k g_k + c g_c = r (Eq. 38)."""
+    s = 1j * np.asarray(omega, dtype=float)
+    h = np.asarray(h, dtype=complex)
+    p0, pk, pc, qk, qc = _row_parts(params, op, s)
+    return DirectTerms(gk=qk + pk * h, gc=qc + pc * h, r=-p0 * h, p0=p0 + 0 * h, pk=pk + 0 * h,
+                       pc=pc + 0 * h)
+
+
+@dataclass(frozen=True)
+class DirectFit:
+    """(k, c) from the direct estimator with their covariance.
+
+    ``cov`` includes the propagated covariance of the operating point if one was given;
+    ``chi2`` is the weighted residual sum (``dof`` = 2 n_freq + n_balances - 2 degrees of
+    freedom).
+    """
+
+    k: float  # [N/m]
+    c: float  # [N s/m]
+    cov: np.ndarray  # 2x2, [(N/m)^2, N/m N s/m; ..., (N s/m)^2]
+    chi2: float
+    dof: int
+    iterations: int
+    scale: float = 1.0  # factor applied to cov for a significant misfit (see mismatch_scale)
+
+    @property
+    def k_std(self) -> float:
+        return math.sqrt(max(self.cov[0, 0], 0.0))
+
+    @property
+    def c_std(self) -> float:
+        return math.sqrt(max(self.cov[1, 1], 0.0))
+
+
+@dataclass(frozen=True)
+class Balance:
+    """The mean force balance of jaw 4 over one block: k A + c B = R (Eq. 15, averaged).
+
+    With tau4 = 0, Eq. 15 averaged over a block in steady state (whole periods, or a static
+    grip) is exactly ``k <u l s4> + c <du/dt l s4> = <k4 theta4 + c4 dtheta4/dt + I4 theta4''>``
+    (s4 = sin(theta4~ - theta3)), the nonlinear form of Eq. 18: no linearization, no torque.
+    ``a_grad`` is dA/d(mean theta2, mean theta4) [m^2/rad], ``mean_cov`` the covariance of the
+    block's mean angles; ``b_grad`` dB/d(rate2, rate4) [m^2/rad], ``rate_cov`` the covariance
+    of the block's mean angular rates. The inertia term averages to zero and is left out.
+    """
+
+    A: float  # <u l s4> [m^2]
+    B: float  # <du/dt l s4> [m^2/s]
+    R: float  # <k4 theta4 + c4 dtheta4/dt> [N m]
+    a_grad: np.ndarray
+    mean_cov: np.ndarray
+    b_grad: np.ndarray
+    rate_cov: np.ndarray
+
+    def variance(self, params: GripperParams, k: float, c: float) -> float:
+        """Variance of the residual k A + c B - R at (k, c) [N^2 m^2]."""
+        w_mean = k * self.a_grad - np.array([0.0, params.hinge_stiffness])
+        w_rate = c * self.b_grad - np.array([0.0, params.hinge_damping])
+        return float(w_mean @ self.mean_cov @ w_mean + w_rate @ self.rate_cov @ w_rate)
+
+
+def _arm(params: GripperParams, theta2, theta4):
+    """u l s4 and its ingredients at rotations (floats or arrays)."""
+    gt = geometry_terms(params, theta2, theta4)
+    return gt.u0 * gt.l * gt.s4, gt
+
+
+def _arm_grad(params: GripperParams, theta2: float, theta4: float) -> np.ndarray:
+    grad = np.zeros(2)
+    for i in range(2):
+        x = np.array([theta2, theta4], dtype=float)
+        h = 1e-6 * abs(x[i]) + 1e-12
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        grad[i] = (float(_arm(params, *xp)[0]) - float(_arm(params, *xm)[0])) / (2 * h)
+    return grad
+
+
+def static_balance(params: GripperParams, theta2: float, theta4: float, rate2: float, rate4: float,
+                   mean_cov: np.ndarray, rate_cov: np.ndarray) -> Balance:
+    """:class:`Balance` of a held grip from its mean angles and rates (Eqs. 13, 15, 18)."""
+    arm, gt = _arm(params, theta2, theta4)
+    b_grad = gt.l * float(gt.s4) * np.array([float(gt.U2), float(gt.U4)])  # Eq. 13
+    return Balance(
+        A=float(arm), B=float(b_grad @ np.array([rate2, rate4])),
+        R=params.hinge_stiffness * theta4 + params.hinge_damping * rate4,
+        a_grad=_arm_grad(params, theta2, theta4), mean_cov=np.asarray(mean_cov, float),
+        b_grad=b_grad, rate_cov=np.asarray(rate_cov, float),
+    )
+
+
+def block_balance(params: GripperParams, theta2, theta4, fitted2, fitted4, rates2, rates4,
+                  mean_cov: np.ndarray, rate_cov: np.ndarray) -> Balance:
+    """:class:`Balance` of a block of samples in periodic steady state.
+
+    ``theta2``, ``theta4``: the measured samples (A and R are their exact means);
+    ``fitted2``, ``fitted4`` and ``rates2``, ``rates4``: the fitted (noise-free) trajectories
+    and their time derivatives, used for B = <du/dt l s4> (a derivative of the raw samples
+    would be all noise). Covariances as in :class:`Balance`.
+    """
+    arm, _ = _arm(params, np.asarray(theta2, float), np.asarray(theta4, float))
+    _, gtf = _arm(params, np.asarray(fitted2, float), np.asarray(fitted4, float))
+    udot = gtf.U2 * np.asarray(rates2, float) + gtf.U4 * np.asarray(rates4, float)  # Eq. 13
+    m2, m4 = float(np.mean(theta2)), float(np.mean(theta4))
+    _, gt = _arm(params, m2, m4)
+    b_grad = gt.l * float(gt.s4) * np.array([float(gt.U2), float(gt.U4)])
+    return Balance(
+        A=float(np.mean(arm)), B=float(np.mean(udot * gtf.l * gtf.s4)),
+        R=params.hinge_stiffness * m4 + params.hinge_damping * float(np.mean(rates4)),
+        a_grad=_arm_grad(params, m2, m4), mean_cov=np.asarray(mean_cov, float),
+        b_grad=b_grad, rate_cov=np.asarray(rate_cov, float),
+    )
+
+
+def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None,
+           balances: tuple = (), params: GripperParams | None = None):
+    """One weighted least-squares solve; weights from p4 at ``theta`` (None: unweighted)."""
+    n = terms.gk.size
+    rows, rhs, whit = [], [], []
+    for bal in balances:
+        var = bal.variance(params, theta[0], theta[1]) if theta is not None else 0.0
+        w = 1.0 / math.sqrt(var) if var > 0 and math.isfinite(var) else 1.0 / max(abs(bal.R), 1e-300)
+        rows.append(w * np.array([[bal.A, bal.B]]))
+        rhs.append(np.array([w * bal.R]))
+    for j in range(n):
+        a = np.array([[terms.gk[j].real, terms.gc[j].real], [terms.gk[j].imag, terms.gc[j].imag]])
+        b = np.array([terms.r[j].real, terms.r[j].imag])
+        if theta is None:
+            w = np.eye(2) / max(abs(terms.p0[j]), 1e-300)
+        else:
+            p4 = complex(terms.p4(theta[0], theta[1])[j])
+            m = complex_matrix(p4)
+            cov_e = m @ h_cov[j] @ m.T  # errors in variables: de = p4 dH
+            scale = np.trace(cov_e)
+            if scale <= 0 or not math.isfinite(scale):
+                w = np.eye(2) / max(abs(p4), 1e-300)
+            else:
+                cov_e = cov_e + 1e-12 * scale * np.eye(2)
+                w = np.linalg.cholesky(np.linalg.inv(cov_e)).T  # whitening: w^T w = cov_e^-1
+        rows.append(w @ a)
+        rhs.append(w @ b)
+        whit.append(w)
+    a_w = np.vstack(rows)
+    b_w = np.concatenate(rhs)
+    colscale = np.maximum(np.linalg.norm(a_w, axis=0), 1e-300)
+    sol, *_ = np.linalg.lstsq(a_w / colscale, b_w, rcond=None)
+    theta_new = sol / colscale
+    resid = b_w - a_w @ theta_new
+    return theta_new, a_w, float(resid @ resid)
+
+
+def direct_estimate(
+    params: GripperParams,
+    op: OperatingPoint,
+    omega,
+    h,
+    h_cov,
+    *,
+    op_cov: np.ndarray | None = None,
+    balances: tuple[Balance, ...] = (),
+    iterations: int = 3,
+) -> DirectFit:
+    """k and c jointly from H = delta theta4 / delta theta2 at one or several frequencies.
+
+    Parameters
+    ----------
+    params, op : GripperParams, OperatingPoint
+        The gripper and the grip point (its angles set the geometry of Eq. 38).
+    omega : array_like, shape (n,)
+        Frequencies [rad/s].
+    h : array_like of complex, shape (n,)
+        Measured H(i omega).
+    h_cov : array_like, shape (n, 2, 2)
+        Covariance of (Re H, Im H) at each frequency (zeros for exact data).
+    op_cov : array_like, shape (2, 2), optional
+        Covariance of the grip angles (theta2, theta4); propagated through a numerical
+        Jacobian of the estimate (the H are independent of it).
+    balances : sequence of Balance
+        Mean force balances of jaw 4 (:func:`static_balance`, :func:`block_balance`): the
+        same equation at zero frequency, one more row each, weighted by its own variance.
+        They carry most of the information on k; the H rows most of it on c.
+    iterations : int
+        Reweighting passes after the first unweighted solve.
+
+    Returns
+    -------
+    DirectFit
+    """
+    omega = np.atleast_1d(np.asarray(omega, dtype=float))
+    h = np.atleast_1d(np.asarray(h, dtype=complex))
+    h_cov = np.asarray(h_cov, dtype=float).reshape(-1, 2, 2)
+    if not (omega.size == h.size == h_cov.shape[0]) or omega.size == 0:
+        raise ValueError("omega, h and h_cov must describe the same (non-empty) set of frequencies")
+    if not (np.all(np.isfinite(omega)) and np.all(np.isfinite(h)) and np.all(np.isfinite(h_cov))):
+        raise ValueError("omega, h and h_cov must be finite")
+    if np.any(omega <= 0):
+        raise ValueError("omega must be > 0")
+    balances = tuple(balances)
+    dof = 2 * omega.size + len(balances) - 2
+    terms = direct_terms(params, op, omega, h)
+    theta, a_w, chi2 = _solve(terms, h_cov, None, balances, params)
+    done = 0
+    for _ in range(iterations):
+        theta, a_w, chi2 = _solve(terms, h_cov, theta, balances, params)
+        done += 1
+    weighted = bool(np.any(h_cov != 0))
+    if weighted:
+        cov = np.linalg.pinv(a_w.T @ a_w)
+    else:
+        cov = np.zeros((2, 2))
+        chi2 = 0.0
+    scale = mismatch_scale(chi2, dof)
+    cov = cov * scale
+    if op_cov is not None:
+        op_cov = np.asarray(op_cov, dtype=float)
+        jac = np.zeros((2, 2))
+        angles = np.array([op.theta2, op.theta4])
+        for i in range(2):
+            dh = 1e-6 * abs(angles[i]) + 1e-12
+            est = []
+            for sgn in (1, -1):
+                x = angles.copy()
+                x[i] += sgn * dh
+                op_i = operating_point_from_angles(params, x[0], x[1], op.tau2)
+                t_i = direct_terms(params, op_i, omega, h)
+                est.append(_solve(t_i, h_cov, theta if weighted else None, balances, params)[0])
+            jac[:, i] = (est[0] - est[1]) / (2 * dh)
+        cov = cov + jac @ op_cov @ jac.T
+    return DirectFit(float(theta[0]), float(theta[1]), cov, chi2, dof, done, scale)

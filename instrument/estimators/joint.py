@@ -1,0 +1,162 @@
+"""c at known k from several frequencies at once (the paper's blocks C-E, jointly).
+
+:func:`joint_damping` fits c by least squares on the amplitudes |W21| or on the phases of
+theta4/theta2, with k's uncertainty carried into the std. Pure functions; c in N s/m.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..equilibrium import OperatingPoint
+from ..inversion import C_BRACKET, Observable, Quantity, response
+from ..params import GripperParams
+from .misfit import mismatch_scale
+
+__all__ = [
+    "JointFit",
+    "joint_damping",
+]
+
+
+@dataclass(frozen=True)
+class JointFit:
+    """c from several frequencies at known k; ``std`` includes k's uncertainty."""
+
+    c: float  # [N s/m]
+    std: float  # [N s/m]
+    chi2: float
+    dof: int
+    ambiguous: bool
+    note: str = ""
+
+
+def _model(params, op, k, omega, c, observable, quantity):
+    z = response(params, op, k, omega[:, None], np.atleast_1d(c)[None, :], quantity)
+    return np.abs(z) if observable == "magnitude" else np.angle(z)
+
+
+def _resid(params, op, k, omega, values, sigma, c, observable, quantity):
+    model = _model(params, op, k, omega, c, observable, quantity)
+    diff = model - values[:, None]
+    if observable == "phase":
+        diff = np.angle(np.exp(1j * diff))
+    return diff / sigma[:, None]
+
+
+def _gauss_newton(params, op, k, omega, values, sigma, lc0, observable, quantity, lo, hi):
+    """Gauss-Newton in log10 c from lc0, kept inside [lo, hi]; returns (lc, jacobian)."""
+    lc = lc0
+    jac = np.zeros(omega.size)
+    for _ in range(30):
+        hstep = 1e-6
+        r0 = _resid(params, op, k, omega, values, sigma, 10.0**lc, observable, quantity)[:, 0]
+        rp = _resid(params, op, k, omega, values, sigma, 10.0 ** (lc + hstep), observable,
+                    quantity)[:, 0]
+        rm = _resid(params, op, k, omega, values, sigma, 10.0 ** (lc - hstep), observable,
+                    quantity)[:, 0]
+        jac = (rp - rm) / (2 * hstep)
+        jj = float(jac @ jac)
+        if jj == 0:
+            break
+        step = -float(jac @ r0) / jj
+        step = max(min(step, 0.5), -0.5)
+        new = min(max(lc + step, lo), hi)
+        # halve the step while it does not reduce chi2
+        f0 = float(r0 @ r0)
+        for _ in range(20):
+            rn = _resid(params, op, k, omega, values, sigma, 10.0**new, observable, quantity)[:, 0]
+            if float(rn @ rn) <= f0:
+                break
+            new = lc + 0.5 * (new - lc)
+        if abs(new - lc) < 1e-14:
+            lc = new
+            break
+        lc = new
+    return lc, jac
+
+
+def joint_damping(
+    params: GripperParams,
+    op: OperatingPoint,
+    k: float,
+    omega,
+    values,
+    stds,
+    *,
+    observable: Observable = "magnitude",
+    quantity: Quantity = "w21",
+    k_std: float = 0.0,
+    hint: float | None = None,
+    bracket: tuple[float, float] = C_BRACKET,
+) -> JointFit:
+    """c minimising sum_j ((f_j(c) - values_j) / stds_j)^2 at known k (Eqs. 41-42).
+
+    ``f_j`` is |W21| (default), |H|, or their phase, at ``omega[j]``. The minimum is located on
+    a log grid over ``bracket`` and refined by Gauss-Newton in log c; its std comes from the
+    Gauss-Newton curvature, plus ``(dc/dk) k_std`` from re-fitting at k +- a step. If another
+    local minimum is within one unit of chi2 of the best, the fit is ``ambiguous``; ``hint``
+    (another estimate of c) then picks the basin nearest to it in log c.
+    """
+    omega = np.atleast_1d(np.asarray(omega, dtype=float))
+    values = np.atleast_1d(np.asarray(values, dtype=float))
+    stds = np.atleast_1d(np.asarray(stds, dtype=float))
+    if not (omega.size == values.size == stds.size) or omega.size == 0:
+        raise ValueError("omega, values and stds must have the same non-zero length")
+    if not (np.all(np.isfinite(values)) and np.all(np.isfinite(omega)) and k > 0):
+        raise ValueError("omega and values must be finite and k > 0")
+    floor = 1e-12 * np.maximum(np.abs(values), 1e-300) if observable == "magnitude" else 1e-12
+    sigma = np.maximum(np.nan_to_num(stds, nan=np.inf), floor)
+    lo, hi = math.log10(bracket[0]), math.log10(bracket[1])
+    grid = np.linspace(lo, hi, int(40 * (hi - lo)) + 1)
+    r = _resid(params, op, k, omega, values, sigma, 10.0**grid, observable, quantity)
+    chi = np.sum(r * r, axis=0)
+    minima = [i for i in range(grid.size)
+              if (i == 0 or chi[i] <= chi[i - 1]) and (i == grid.size - 1 or chi[i] <= chi[i + 1])]
+    fits = []
+    for i in minima:
+        lc, jac = _gauss_newton(params, op, k, omega, values, sigma, grid[i], observable,
+                                quantity, lo, hi)
+        rr = _resid(params, op, k, omega, values, sigma, 10.0**lc, observable, quantity)[:, 0]
+        fits.append((float(rr @ rr), lc, jac))
+    fits.sort(key=lambda f: f[0])
+    # merge minima that converged to the same point
+    distinct = [fits[0]]
+    for f in fits[1:]:
+        if all(abs(f[1] - d[1]) > 1e-6 for d in distinct):
+            distinct.append(f)
+    near = [f for f in distinct if f[0] <= distinct[0][0] + 1.0]
+    ambiguous = len(near) > 1
+    best = near[0]
+    note = ""
+    if ambiguous:
+        if hint is not None and hint > 0:
+            best = min(near, key=lambda f: abs(f[1] - math.log10(hint)))
+            note = f"{len(near)} minima of chi2 within 1; the one nearest {hint:.3g} N s/m taken"
+        else:
+            note = f"{len(near)} minima of chi2 within 1: c is ambiguous"
+    chi2, lc, jac = best
+    c = 10.0**lc
+    jj = float(jac @ jac)
+    var_lc = 1.0 / jj if jj > 0 else math.inf
+    scale = mismatch_scale(chi2, omega.size - 1)
+    var = (c * math.log(10)) ** 2 * var_lc * scale
+    if scale > 1:
+        note = (note + "; " if note else "") + (
+            f"misfit chi2/dof = {chi2 / (omega.size - 1):.3g}: std widened accordingly")
+    if k_std > 0:
+        dk = 1e-4 * k
+        shifted = []
+        for kk in (k + dk, k - dk):
+            lck, _ = _gauss_newton(params, op, kk, omega, values, sigma, lc, observable, quantity,
+                                   lo, hi)
+            shifted.append(10.0**lck)
+        dcdk = (shifted[0] - shifted[1]) / (2 * dk)
+        var += (dcdk * k_std) ** 2
+    if lc <= lo + 1e-9 or lc >= hi - 1e-9:
+        note = (note + "; " if note else "") + "the best c is at the edge of the searched range"
+        var = math.inf
+    return JointFit(c, math.sqrt(var), chi2, omega.size - 1, ambiguous, note)
