@@ -20,8 +20,8 @@ import numpy as np
 
 from instrument.config import ExcitationConfig, NoiseConfig, ProtocolConfig
 from instrument.fisher import cramer_rao
+from instrument.measurement import PROBE_PERIODS, run_measurement
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
-from instrument.session import PROBE_PERIODS, run_measurement
 from instrument.simulator import SimulatedGripper
 
 NOISE = 1e-6

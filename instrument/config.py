@@ -92,7 +92,7 @@ class ExcitationConfig:
     mode ``"reference"``: theta4_ref = theta4^0 + alpha sin(omega t), alpha = ``amplitude`` *
     |theta4^0|, in closed loop. ``frequencies`` [rad/s]; None (the default) lets the protocol
     choose them from the measured stiffness and a coarse probe sweep (see
-    :mod:`instrument.session`); ``DEFAULT_FREQUENCIES`` are the API example's. ``periods``: whole periods
+    :mod:`instrument.measurement`); ``DEFAULT_FREQUENCIES`` are the API example's. ``periods``: whole periods
     acquired per frequency; ``settle_periods``: the least number of periods waited before
     acquiring (more if the response has not yet converged); ``max_settle_periods`` the most.
     """

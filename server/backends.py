@@ -89,7 +89,7 @@ def warm_up(settings: Settings) -> None:
     1 s to load, 20 s or more to compile); doing it once at start-up, in a worker thread,
     keeps that out of the first session and its API requests.
     """
-    import instrument.session  # noqa: F401  (the pipeline and its analysis)
+    import instrument.measurement  # noqa: F401  (the pipeline and its analysis)
     from instrument.device import Drive
     from instrument.simulator import SimulatedGripper
 

@@ -1,7 +1,7 @@
 """The session manager: queues, runs, aborts and follows measurement sessions.
 
 Each session is an asyncio task on the server's event loop; the numerical work
-(:func:`instrument.session.run_measurement`, synchronous) runs in a worker thread whose
+(:func:`instrument.measurement.run_measurement`, synchronous) runs in a worker thread whose
 ``emit`` callback records the raw samples in the store (flushed every
 ``settings.flush_interval`` seconds, from the worker thread, so storage never blocks the
 loop) and forwards the events to the loop thread-safely (``loop.call_soon_threadsafe``),
@@ -194,7 +194,7 @@ class SessionManager:
         ``open_gripper(settings, config) -> Gripper``; :func:`server.backends.open_gripper`.
     runner : callable, optional
         ``runner(gripper, protocol, emit, cancelled) -> MeasurementResult``;
-        :func:`instrument.session.run_measurement` by default.
+        :func:`instrument.measurement.run_measurement` by default.
     """
 
     def __init__(self, store: Store, settings: Settings, *,
@@ -400,7 +400,7 @@ class SessionManager:
 
         try:
             self._status_changed(run)
-            from instrument.session import MeasurementAborted, run_measurement
+            from instrument.measurement import MeasurementAborted, run_measurement
 
             aborted = MeasurementAborted
             runner = self._runner or run_measurement

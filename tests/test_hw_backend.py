@@ -22,8 +22,8 @@ from instrument.device import (
 from instrument.hardware import protocol as P
 from instrument.hardware.backend import HardwareGripper
 from instrument.hardware.emulator import ControllerEmulator, EmulatorThread
+from instrument.measurement import run_measurement
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
-from instrument.session import run_measurement
 from instrument.simulator import SimulatedGripper
 
 SAMPLE = KelvinVoigt(0.01, 0.001)

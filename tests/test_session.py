@@ -9,8 +9,8 @@ import pytest
 from instrument.config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
 from instrument.device import InterlockTripped
 from instrument.events import Frames, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
+from instrument.measurement import MeasurementAborted, run_measurement
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt, OperatingLimits
-from instrument.session import MeasurementAborted, run_measurement
 from instrument.simulator import SimulatedGripper
 
 GRID = list(itertools.product([1e-3, 3e-2, 1.0], [1e-4, 3e-3, 1e-1]))
@@ -34,7 +34,7 @@ def test_noise_free_default_protocol_returns_the_true_sample(k, c):
 def test_the_adaptive_protocol_moves_the_frequencies_to_the_sample():
     """Stiff and barely viscous: high frequencies; soft and very viscous: low ones."""
     from instrument.equilibrium import equilibrium_for_torque
-    from instrument.session import ADAPTIVE_RANGE, choose_frequencies
+    from instrument.measurement import ADAPTIVE_RANGE, choose_frequencies
 
     def chosen(k, c):
         op = equilibrium_for_torque(DEFAULT_GRIPPER, KelvinVoigt(k, c), -2e-9)

@@ -51,8 +51,8 @@ def run(args) -> int:
 
     from ..config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
     from ..events import Status
+    from ..measurement import run_measurement
     from ..params import KelvinVoigt
-    from ..session import run_measurement
     from ..simulator import SimulatedGripper
 
     if not args.k > 0:

@@ -1,0 +1,243 @@
+"""The measurement sequence: grip, settle, stiffness, excitation per frequency, analysis.
+
+One run is a :class:`MeasurementRun`: the state of the measurement as it goes (the
+gripper, the configuration, the reader of blocks, the grip point and what has been measured
+so far), with one method per step. Planning lives in :mod:`.planning`, settling in
+:mod:`.settling`, reading the device in :mod:`.recorder`.
+
+:func:`run_measurement` drives any :class:`~instrument.device.Gripper` (simulated or
+hardware-backed: it cannot tell them apart) through the protocol of the paper (Section 5,
+Figs. 7 and 11) and emits typed events as it goes:
+
+1. **grip** - the regulator gains come from the configuration or from the PID advisor
+   (:func:`instrument.controller.advise_gains`, integral action with a gain margin of 3 over
+   k in [1e-3, 1] N/m). With ``grip.theta4_ref`` the PID takes jaw 4 straight to that
+   angle. Otherwise the torque on jaw 2 ramps quasi-statically to ``grip.tau2`` (the paper's
+   manual grip, default -2e-9 N m) and the PID then holds the theta4 it reached. The grip is
+   *settled* when theta4 stays within ``settle_tolerance`` of its target, and its drift is
+   below it, over ``settle_window`` (detected, not a fixed wait).
+2. **stiffness** - the regulator's mean torque is then held open loop (so that no loop noise
+   or DAC hunting disturbs the jaws); after ten of the plant's slowest time constants (at the
+   rough k of the grip and the most viscous sample of the range, since c is not known yet)
+   ``static_time`` seconds are averaged (block A); Eq. 18 gives k (block B) with its std.
+3. **excitation** - with ``excitation.frequencies = None`` (the default) the protocol first
+   probes at 3, 30 and 300 rad/s (4 periods each), takes a rough c from them, and chooses four
+   frequencies a factor 2 apart around the one where theta4/theta2 carries the most
+   information on c per second (:func:`~instrument.measurement.planning.choose_frequencies`); the probes stay in the fit.
+   Then for each frequency: torque mode, tau2 = tau2^0 + eps sin(omega t) open
+   loop; reference mode, theta4_ref = theta4^0 + alpha sin(omega t) with the PID closed.
+   The response is demodulated period by period until two consecutive estimates of
+   theta4/theta2 agree to within their noise, and for at least ``settle_periods`` and ten of
+   the plant's slowest time constants at the damping estimated so far (at most
+   ``max_settle_periods``); then ``periods`` whole periods are acquired and demodulated.
+4. **analysis** - direct (theta4/theta2) estimate of k and c with covariance, the paper's
+   amplitude and phase inversions beside it (:mod:`instrument.analysis`).
+
+The gripper is stopped (voltages to zero) whatever happens: completion, abort
+(:class:`~instrument.measurement.recorder.MeasurementAborted`), an interlock trip or a device error. Every sample leaves
+through :class:`~instrument.events.Frames` events, in order, so a subscriber that stores them
+keeps the data taken up to a failure.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from .. import analysis
+from ..analysis import FrequencyData, GripData
+from ..config import ProtocolConfig
+from ..controller import advise_gains
+from ..device import Drive, Gripper, RegulatorSettings
+from ..equilibrium import operating_point_from_angles, stiffness_from_angles
+from ..events import Event, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
+from ..params import GripperParams
+from ..results import Estimate, MeasurementResult, OperatingPoint
+from .planning import (
+    PROBE_FREQUENCIES,
+    PROBE_PERIODS,
+    choose_frequencies,
+    excitation_duration,
+    plan_duration,
+)
+from .recorder import BlockReader
+from .settling import (
+    SETTLE_TIME_CONSTANTS,
+    SLOW_C,
+    settle_excitation,
+    settle_grip,
+    slowest_time_constant,
+)
+
+__all__ = ["run_measurement", "MeasurementRun"]
+
+
+@lru_cache(maxsize=8)
+def _advised_ki(params: GripperParams, rate_hz: float) -> float:
+    return advise_gains(params=params, rate_hz=rate_hz).settings.ki
+
+
+def run_measurement(
+    gripper: Gripper,
+    config: ProtocolConfig,
+    emit: Callable[[Event], None] = lambda event: None,
+    cancelled: Callable[[], bool] = lambda: False,
+) -> MeasurementResult:
+    """Run one measurement of k and c on ``gripper``; return the result.
+
+    Raises
+    ------
+    MeasurementAborted
+        ``cancelled()`` turned true (checked between blocks of ``config.block_seconds``).
+    InterlockTripped, DeviceError
+        The device tripped or failed. In every case the gripper is stopped first.
+    ValueError
+        An invalid configuration (before anything is driven).
+    """
+    info = gripper.info
+    config.validate(info.params)
+    run = MeasurementRun.start(gripper, config, emit, cancelled)
+    try:
+        return run.run()
+    finally:
+        gripper.stop()
+
+
+@dataclass
+class MeasurementRun:
+    """One measurement as it goes: the device, its configuration, and what is known so far."""
+
+    gripper: Gripper
+    config: ProtocolConfig
+    reader: BlockReader
+    params: GripperParams
+    rate: float  # [Hz], the device's loop rate
+    op: OperatingPoint | None = None  # the grip point, once the stiffness block is in
+    k_static: Estimate | None = None  # k from the static grip (block B)
+    grip: GripData | None = None  # the held grip's means and covariances
+    measured: list[FrequencyData] = field(default_factory=list)  # one per frequency so far
+    latest: MeasurementResult | None = None  # the analysis of what was measured so far
+
+    @classmethod
+    def start(cls, gripper: Gripper, config: ProtocolConfig,
+              emit: Callable[[Event], None], cancelled: Callable[[], bool]) -> MeasurementRun:
+        info = gripper.info
+        rate = float(info.rate_hz)
+        block_n = max(1, int(round(config.block_seconds * rate)))
+        reader = BlockReader(gripper, emit, cancelled, rate, block_n,
+                             plan_duration(config, config.excitation.frequencies))
+        return cls(gripper, config, reader, info.params, rate)
+
+    # -- the sequence ----------------------------------------------------------------------
+    def run(self) -> MeasurementResult:
+        """Grip, stiffness, excitation, analysis; returns the final result."""
+        tau_hold, window = self.grip_sample()
+        self.measure_stiffness(tau_hold, window)
+        for omega, periods in self.excitation_plan():
+            self.excite(omega, periods)
+        return self.finish()
+
+    def grip_sample(self):
+        """1. Grip (Fig. 7): ramp the torque or regulate to theta4_ref until settled.
+
+        Returns the torque that holds the grip [N m] and the settled window.
+        """
+        ctl, grip, rate, reader = self.config.controller, self.config.grip, self.rate, self.reader
+        ki = ctl.ki if ctl.ki is not None else _advised_ki(self.params, rate)
+        self.gripper.configure(RegulatorSettings(ki=ki, kp=ctl.kp, kd=ctl.kd))
+        reader.status("grip", f"gripping (regulator Ki = {ki:.3g} N m/(rad s))")
+        if grip.theta4_ref is None:
+            self.gripper.drive(Drive("torque", offset=grip.grip_torque, ramp=grip.ramp_time))
+            reader.read(int(round(grip.ramp_time * rate)))
+            win = settle_grip(reader, None, self.config)
+            target = float(np.mean(win.theta4[len(win) // 2:]))
+            self.gripper.drive(Drive("regulate", offset=target))
+        else:
+            target = grip.theta4_ref
+            self.gripper.drive(Drive("regulate", offset=target))
+        win = settle_grip(reader, target, self.config)
+        return float(np.mean(win.tau2[len(win) // 2:])), win
+
+    def measure_stiffness(self, tau_hold: float, window) -> Estimate:
+        """2. Hold the torque open loop, let the sample relax, average (blocks A and B)."""
+        reader, params, rate, grip = self.reader, self.params, self.rate, self.config.grip
+        reader.status("stiffness", "holding the grip and averaging the jaw angles")
+        self.gripper.drive(Drive("torque", offset=tau_hold))
+        th2, th4 = float(np.mean(window.theta2)), float(np.mean(window.theta4))
+        k_rough = float(stiffness_from_angles(params, th2, th4))
+        relax = SETTLE_TIME_CONSTANTS * slowest_time_constant(
+            params, operating_point_from_angles(params, th2, th4, tau_hold), k_rough, SLOW_C)
+        if relax > 0:
+            wait = min(relax, grip.timeout)
+            reader.planned += wait  # the plan did not know the sample yet
+            reader.read(int(round(wait * rate)))
+        static = reader.read(int(round(self.config.static_time * rate)))
+        self.k_static, self.op, self.grip = analysis.analyse_grip(params, static)
+        reader.emit(StiffnessEstimate(self.k_static, self.op))
+        return self.k_static
+
+    def excitation_plan(self):
+        """3. The frequencies and periods to excite, in order (adaptive: probes first)."""
+        ex, reader = self.config.excitation, self.reader
+        freqs = ex.frequencies
+        if freqs is None:
+            # Adaptive protocol: a coarse sweep, a rough c, then the most informative frequencies.
+            for omega in PROBE_FREQUENCIES:
+                reader.status("excitation", f"probing at {omega:g} rad/s to choose the frequencies")
+                yield omega, PROBE_PERIODS
+            damping = self.latest.damping if self.latest is not None else None
+            c_rough = damping.value if damping is not None else math.nan
+            if not math.isfinite(c_rough):  # a nan c would make choose_frequencies pick the lowest
+                c_rough = 1e-3
+            freqs = choose_frequencies(self.params, self.op, self.k_static.value, c_rough)
+            reader.planned = reader.elapsed + excitation_duration(self.config, freqs)
+            reader.status("excitation", "chose " + ", ".join(f"{w:g}" for w in freqs) + " rad/s")
+        for index, omega in enumerate(freqs):
+            reader.status("excitation", f"exciting at {omega:g} rad/s ({index + 1} of {len(freqs)})")
+            yield omega, ex.periods
+
+    def excite(self, omega: float, periods: int) -> MeasurementResult:
+        """Excite at omega, wait for the steady state, acquire ``periods`` periods, analyse.
+
+        Returns the analysis of every frequency so far, this one included.
+        """
+        ex, op, reader, params = self.config.excitation, self.op, self.reader, self.params
+        if ex.mode == "torque":
+            self.gripper.drive(Drive("torque", offset=op.tau2,
+                                     amplitude=ex.amplitude * abs(op.tau2), omega=omega))
+        else:
+            self.gripper.drive(Drive("regulate", offset=op.theta4,
+                                     amplitude=ex.amplitude * abs(op.theta4), omega=omega))
+        index = len(self.measured)
+        c_guess = SLOW_C
+        damping = self.latest.damping if self.latest is not None else None
+        if damping is not None and math.isfinite(damping.value) and damping.value > 0:
+            c_guess = min(SLOW_C, 2 * damping.value + 3 * damping.std)
+        tau_slow = slowest_time_constant(params, op, self.k_static.value, c_guess)
+        least = math.ceil(SETTLE_TIME_CONSTANTS * tau_slow * omega / (2 * math.pi))
+        settled = settle_excitation(reader, params, op, omega, self.k_static.value, self.config,
+                                    index, least)
+        block = reader.read(int(round(periods * 2 * math.pi / omega * reader.rate_hz)))
+        fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode,
+                                           self.k_static.value, settle_periods=settled)
+        reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
+        self.measured.append(fdata)
+        self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
+                                                   grip=self.grip)
+        reader.emit(ResultReady(self.latest, final=False))
+        return self.latest
+
+    def finish(self) -> MeasurementResult:
+        """4. Analysis: every frequency is in the last partial analysis, the final one."""
+        self.gripper.stop()
+        reader = self.reader
+        reader.status("analysis", "estimating k and c")
+        result = self.latest
+        reader.emit(ResultReady(result, final=True))
+        reader.elapsed = reader.planned
+        reader.emit(Status("done", 1.0, "measurement complete"))
+        return result
