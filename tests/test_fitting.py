@@ -1,0 +1,196 @@
+"""Model fits to a complex-stiffness spectrum: exact recovery, calibrated stds, selection."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2 as chi2_dist
+
+from instrument import samples as S
+from instrument.fitting import (
+    BIC_MARGIN,
+    FIT_MODELS,
+    REJECT_P,
+    MeasuredSpectrum,
+    fit_model,
+    fit_models,
+)
+
+OMEGA = np.logspace(0, 3, 19)  # three decades, six points a decade [rad/s]
+REL_NOISE = 0.01  # std of K' and K'' relative to |K*|
+RHO = 0.3  # correlation of the K' and K'' errors
+
+# corners (1/tau) and springpot exponents inside the band: every model distinguishable here
+TRUTHS = [
+    S.KelvinVoigt(0.01, 1e-4),
+    S.Maxwell(0.01, 1e-4),
+    S.Zener(0.008, 0.012, 6e-5),
+    S.GeneralizedMaxwell(0.005, 0.0, [(0.01, 1e-4), (0.01, 1e-2)]),
+    S.FractionalKelvinVoigt(0.01, 1e-3, 0.3),
+    S.PowerLaw(0.01, 0.2, 1.0),
+]
+
+
+def _cov(k):
+    sig = REL_NOISE * np.abs(k)
+    return np.array([[[s**2, RHO * s**2], [RHO * s**2, s**2]] for s in sig])
+
+
+def _spectrum(truth, rng=None, omega=OMEGA):
+    k = truth.complex_stiffness(omega)
+    cov = _cov(k)
+    k_eq = truth.equilibrium_stiffness
+    static = (k_eq, REL_NOISE * k_eq) if k_eq else None
+    if rng is not None:
+        e = np.array([rng.multivariate_normal([0.0, 0.0], c) for c in cov])
+        k = k + e[:, 0] + 1j * e[:, 1]
+        if static:
+            static = (static[0] + rng.normal() * static[1], static[1])
+    return MeasuredSpectrum(omega, k.real, k.imag, cov, static)
+
+
+def _true_values(truth):
+    values = truth.values()
+    return {n: values[n] for n in values if not (truth.name == "generalized-maxwell" and n == "c")}
+
+
+@pytest.mark.parametrize("truth", TRUTHS, ids=lambda m: m.name)
+def test_exact_spectrum_gives_true_parameters_and_model(truth):
+    fits = fit_models(_spectrum(truth))
+    assert fits.selected_model == truth.name
+    best = fits[truth.name]
+    assert best.selected and best.chi2 < 1e-12
+    for name, true in _true_values(truth).items():
+        assert best.value(name) == pytest.approx(true, rel=1e-6), name
+        assert best.std(name) > 0 or name in best.fixed
+    assert sum(f.selected for f in fits.fits) == 1
+    np.testing.assert_allclose(best.sample.complex_stiffness(OMEGA),
+                               truth.complex_stiffness(OMEGA), rtol=1e-7)
+
+
+def test_generalized_maxwell_with_a_dashpot():
+    truth = S.GeneralizedMaxwell(0.005, 2e-6, [(0.01, 1e-4), (0.01, 1e-2)])
+    fit = fit_model(_spectrum(truth), "generalized-maxwell", gm_dashpot=True)
+    for name, true in truth.values().items():
+        assert fit.value(name) == pytest.approx(true, rel=1e-6), name
+
+
+def test_chi2_dof_pvalue_aic_bic():
+    sp = _spectrum(S.Zener(0.008, 0.012, 6e-5), np.random.default_rng(3))
+    fit = fit_model(sp, "zener")
+    n = 2 * OMEGA.size + 1
+    assert fit.dof == n - 3
+    assert fit.p_value == pytest.approx(chi2_dist.sf(fit.chi2, fit.dof), rel=1e-12)
+    assert fit.aic == pytest.approx(fit.chi2 + 6)
+    assert fit.bic == pytest.approx(fit.chi2 + 3 * math.log(n))
+    # the residuals recomputed independently give the same chi2
+    k = fit.sample.complex_stiffness(sp.omega) - sp.values
+    r = np.stack([k.real, k.imag], axis=1)
+    chi2 = sum(float(v @ np.linalg.solve(c, v)) for v, c in zip(r, sp.cov, strict=True))
+    chi2 += ((fit.sample.equilibrium_stiffness - sp.static[0]) / sp.static[1]) ** 2
+    assert fit.chi2 == pytest.approx(chi2, rel=1e-9)
+    corr = fit.correlation
+    assert corr.shape == (3, 3) and np.allclose(corr, corr.T) and np.allclose(np.diag(corr), 1)
+    assert np.all(np.abs(corr) <= 1 + 1e-12)
+
+
+def test_kelvin_voigt_rejected_in_words():
+    sp = _spectrum(S.PowerLaw(0.01, 0.2, 1.0), np.random.default_rng(1))
+    fits = fit_models(sp)
+    kv = fits["kelvin-voigt"]
+    assert kv.rejected and not kv.selected
+    # K' of the selected power law rises (1000)^0.2 - 1 = 299 % over three decades
+    assert "Kelvin–Voigt rejected, p < 1e-300: K′ rises by a factor 4 over the band" in fits.summary
+    sp = _spectrum(S.FractionalKelvinVoigt(0.01, 3e-4, 0.3), np.random.default_rng(1),
+                   omega=np.logspace(1, 2, 6))
+    fits = fit_models(sp, ["kelvin-voigt", "fractional-kelvin-voigt"])
+    expected = float(fits.selected.sample.storage(100.0) / fits.selected.sample.storage(10.0)) - 1
+    assert f"K′ rises {expected * 100:.0f} % over the band" in fits.summary
+    assert fits["kelvin-voigt"].p_value < REJECT_P
+
+
+def test_kelvin_voigt_consistent():
+    fits = fit_models(_spectrum(S.KelvinVoigt(0.01, 1e-4), np.random.default_rng(2)))
+    assert fits.selected_model == "kelvin-voigt"
+    assert "Kelvin–Voigt consistent with the spectrum" in fits.summary
+
+
+def test_every_model_rejected_selects_none():
+    # a spectrum no model describes: K' oscillating across the band
+    omega = np.logspace(0, 3, 19)
+    k = 0.01 * (1 + 0.5 * np.sin(3 * np.log(omega))) + 1j * 1e-4 * omega
+    sp = MeasuredSpectrum(omega, k.real, k.imag, _cov(k))
+    fits = fit_models(sp)
+    assert fits.selected_model is None and fits.selected is None
+    assert "every model rejected" in fits.summary
+
+
+def test_parsimony_margin():
+    # a richer model whose BIC is lower by less than the margin does not replace a simpler one
+    found = 0
+    for seed in range(40):
+        sp = _spectrum(S.KelvinVoigt(0.01, 1e-4), np.random.default_rng(seed))
+        fits = fit_models(sp, ["kelvin-voigt", "fractional-kelvin-voigt"])
+        kv, fkv = fits["kelvin-voigt"], fits["fractional-kelvin-voigt"]
+        if kv.bic - BIC_MARGIN <= fkv.bic < kv.bic:
+            found += 1
+            assert fits.selected_model == "kelvin-voigt"
+        elif fkv.bic < kv.bic - BIC_MARGIN:
+            assert fits.selected_model == "fractional-kelvin-voigt"
+    assert found >= 1
+
+
+def test_more_parameters_than_data_are_skipped():
+    sp = _spectrum(S.Zener(0.008, 0.012, 6e-5), omega=np.array([10.0]))
+    fits = fit_models(sp)
+    assert "generalized-maxwell" in fits.skipped
+    assert {f.model for f in fits.fits} == set(FIT_MODELS) - {"generalized-maxwell"}
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(omega=[1.0, -2.0]), "omega"),
+    (dict(storage=[1.0]), "storage"),
+    (dict(loss=[1.0, math.nan]), "loss"),
+    (dict(cov=np.zeros((2, 2, 2))), "cov"),
+    (dict(cov=np.array([[[1, 2], [2, 1]]] * 2)), "cov"),
+    (dict(static=(0.01, 0.0)), "static"),
+    (dict(omega=np.ones(2000), storage=np.ones(2000), loss=np.ones(2000),
+          cov=np.tile(np.eye(2), (2000, 1, 1))), "omega"),
+])
+def test_bad_spectrum(kwargs, match):
+    base = dict(omega=[1.0, 2.0], storage=[1.0, 1.0], loss=[0.1, 0.2],
+                cov=np.tile(np.eye(2), (2, 1, 1)), static=None)
+    with pytest.raises(ValueError, match=match):
+        MeasuredSpectrum(**{**base, **kwargs})
+
+
+def test_bad_model_names():
+    sp = _spectrum(S.KelvinVoigt(0.01, 1e-4))
+    with pytest.raises(ValueError, match="models"):
+        fit_models(sp, ["kelvin"])
+    with pytest.raises(ValueError, match="models"):
+        fit_models(sp, [])
+    with pytest.raises(ValueError, match="gm_arms"):
+        fit_model(sp, "generalized-maxwell", gm_arms=9)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("truth", TRUTHS, ids=lambda m: m.name)
+def test_parameter_z_scores_are_calibrated(truth):
+    """Over 100 seeds the z-scores (estimate - truth) / std have std in [0.8, 1.25]."""
+    z = []
+    for seed in range(100):
+        fit = fit_model(_spectrum(truth, np.random.default_rng(seed)), truth.name)
+        z.append([(fit.value(n) - v) / fit.std(n) for n, v in _true_values(truth).items()])
+    z = np.array(z)
+    assert np.all(z.std(axis=0) > 0.8) and np.all(z.std(axis=0) < 1.25), z.std(axis=0)
+    assert np.all(np.abs(z.mean(axis=0)) < 0.35), z.mean(axis=0)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("truth", TRUTHS, ids=lambda m: m.name)
+def test_true_model_selected_in_95_percent(truth):
+    """Over 30 seeds at 1 % noise the true model is selected at least 95 % of the time."""
+    chosen = [fit_models(_spectrum(truth, np.random.default_rng(1000 + s))).selected_model
+              for s in range(30)]
+    assert chosen.count(truth.name) >= 0.95 * len(chosen), chosen
