@@ -181,7 +181,8 @@ def test_parameter_z_scores_are_calibrated(truth):
     z = []
     for seed in range(100):
         fit = fit_model(_spectrum(truth, np.random.default_rng(seed)), truth.name)
-        z.append([(fit.value(n) - v) / fit.std(n) for n, v in _true_values(truth).items()])
+        true = _true_values(truth)
+        z.append([(fit.value(n) - true[n]) / fit.std(n) for n in fit.names])
     z = np.array(z)
     assert np.all(z.std(axis=0) > 0.8) and np.all(z.std(axis=0) < 1.25), z.std(axis=0)
     assert np.all(np.abs(z.mean(axis=0)) < 0.35), z.mean(axis=0)
