@@ -72,6 +72,7 @@ from .linearization import geometry_terms
 from .params import GripperParams
 from .readout import sampled_data_factor
 from .results import Estimate, FrequencyResult, MeasurementResult, Ratio
+from .spectroscopy import spectrum_points
 
 __all__ = [
     "GripData",
@@ -327,8 +328,9 @@ def analyse_measurement(
     per_frequency: Sequence[FrequencyData],
     *,
     grip: GripData | None = None,
+    geometry=None,
 ) -> MeasurementResult:
-    """Best k and c with their std and method, every estimate beside them.
+    """Best k and c with their std and method, every estimate beside them, the spectrum.
 
     ``grip`` (from :func:`analyse_grip`) propagates the grip point's uncertainty into the
     direct fit; without it the grip angles are taken as exact.
@@ -336,6 +338,8 @@ def analyse_measurement(
     per = list(per_frequency)
     if not per:
         return MeasurementResult(k_estimate, None, op, [], [k_estimate])
+    spectrum = spectrum_points(params, op, per, grip.angle_cov if grip is not None else None,
+                               geometry)
     omega = np.array([fd.omega for fd in per])
     fit = _direct(params, op, per, grip)
     if fit is not None and grip is not None and grip.creep_sigma > CREEP_SIGMA:
@@ -382,7 +386,8 @@ def analyse_measurement(
         estimates.append(Estimate("damping", float(jf.c), float(jf.std), _method(observable), note))
     if c_best is None:
         c_best = next((e for e in estimates if e.method == "amplitude"), None)
-    return MeasurementResult(best_k, c_best, op, [fd.result for fd in per], estimates)
+    return MeasurementResult(best_k, c_best, op, [fd.result for fd in per], estimates,
+                             spectrum=spectrum)
 
 
 def _creep_corrected(params: GripperParams, grip: GripData, fit: DirectFit, k_estimate: Estimate

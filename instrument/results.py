@@ -38,6 +38,9 @@ __all__ = [
     "Ratio",
     "OperatingPoint",
     "FrequencyResult",
+    "SpectrumPoint",
+    "Parameter",
+    "ModelFitResult",
     "MeasurementResult",
     "from_dict",
 ]
@@ -134,14 +137,75 @@ class FrequencyResult:
 
 
 @dataclass(frozen=True)
+class SpectrumPoint:
+    """The sample's complex stiffness K*(omega) = K' + i K'' at one frequency, model-free.
+
+    ``storage`` K' and ``loss`` K'' in N/m with their stds and covariance [(N/m)^2];
+    ``tan_delta`` = K''/K' with its std. With a sample geometry, the moduli E' and E'' [Pa]
+    with their stds (else None).
+    """
+
+    omega: float  # [rad/s]
+    storage: float  # [N/m]
+    loss: float  # [N/m]
+    storage_std: float  # [N/m]
+    loss_std: float  # [N/m]
+    storage_loss_cov: float  # [(N/m)^2]
+    tan_delta: float  # [-]
+    tan_delta_std: float  # [-]
+    storage_modulus: float | None = None  # [Pa]
+    loss_modulus: float | None = None  # [Pa]
+    storage_modulus_std: float | None = None  # [Pa]
+    loss_modulus_std: float | None = None  # [Pa]
+
+
+@dataclass(frozen=True)
+class Parameter:
+    """A fitted model parameter with its one-sigma uncertainty, in ``unit``."""
+
+    value: float
+    std: float
+    unit: str
+
+
+@dataclass(frozen=True)
+class ModelFitResult:
+    """One sample model fitted to the spectrum (and the static point, where there is one).
+
+    ``parameters`` by name (the model's own names, e.g. ``k_inf``, ``k1``, ``c1``); ``chi2``
+    with ``dof`` degrees of freedom and its ``p_value`` (nan when dof = 0); ``aic`` and
+    ``bic``; ``selected`` for the one model chosen (least BIC among those not rejected).
+    """
+
+    model: str
+    parameters: dict[str, Parameter]
+    chi2: float
+    dof: int
+    p_value: float
+    aic: float
+    bic: float
+    selected: bool = False
+    rejected: bool = False
+
+
+@dataclass(frozen=True)
 class MeasurementResult:
-    """Best estimates of k and c, the operating point, per-frequency data, every estimate."""
+    """Best estimates of k and c, the operating point, per-frequency data, every estimate.
+
+    ``spectrum`` is the model-free K*(omega) at each frequency; ``models`` the sample models
+    fitted to it, ``selected_model`` the one chosen (None if every model is rejected) and
+    ``model_summary`` the verdict in words (e.g. whether Kelvin-Voigt is rejected).
+    """
 
     stiffness: Estimate
     damping: Estimate | None
     operating_point: OperatingPoint
     per_frequency: list[FrequencyResult] = field(default_factory=list)
     estimates: list[Estimate] = field(default_factory=list)  # every estimate, the paper's too
+    spectrum: list[SpectrumPoint] = field(default_factory=list)
+    models: list[ModelFitResult] = field(default_factory=list)
+    selected_model: str | None = None
+    model_summary: str = ""
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -177,6 +241,9 @@ def _convert(tp: Any, value: Any, name: str) -> Any:
         (item,) = get_args(tp)[:1]
         seq = [_convert(item, v, name) for v in (value or [])]
         return seq if origin is list else tuple(seq)
+    if origin is dict:
+        _, item = get_args(tp)
+        return {key: _convert(item, v, str(key)) for key, v in (value or {}).items()}
     if is_dataclass(tp):
         return from_dict(tp, value)
     return value

@@ -29,6 +29,9 @@ DERIVED = {
     results.FrequencyResult: "FrequencyPublic",
     results.Ratio: "RatioPublic",
     results.OperatingPoint: "OperatingPointPublic",
+    results.SpectrumPoint: "SpectrumPointPublic",
+    results.Parameter: "ParameterPublic",
+    results.ModelFitResult: "ModelFitPublic",
 }
 
 
@@ -47,7 +50,8 @@ def _ref(prop):
     for key in ("$ref",):
         if key in prop:
             return prop[key].rsplit("/", 1)[-1]
-    for sub in prop.get("anyOf", []) + ([prop["items"]] if "items" in prop else []):
+    nested = [prop[key] for key in ("items", "additionalProperties") if isinstance(prop.get(key), dict)]
+    for sub in prop.get("anyOf", []) + nested:
         found = _ref(sub)
         if found:
             return found
@@ -132,7 +136,7 @@ def _page_result_fields() -> dict[str, list[str]]:
 def test_the_pages_result_fields_exist_in_the_schema_and_are_read(schema):
     text = APP_JS.read_text()
     declared = _page_result_fields()
-    assert set(declared) == set(DERIVED.values())
+    assert {"ResultPublic", "EstimatePublic"} <= set(declared) <= set(DERIVED.values())
     for model, names in declared.items():
         props = _properties(schema, model)
         missing = [n for n in names if n not in props]

@@ -57,6 +57,7 @@ from ..equilibrium import operating_point_from_angles, stiffness_from_angles
 from ..events import Event, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
 from ..params import GripperParams
 from ..results import Estimate, MeasurementResult, OperatingPoint
+from ..spectroscopy import with_model_fits
 from .planning import (
     PROBE_FREQUENCIES,
     PROBE_PERIODS,
@@ -231,12 +232,22 @@ class MeasurementRun:
         reader.emit(ResultReady(self.latest, final=False))
         return self.latest
 
+    def equilibrium_stiffness(self) -> tuple[float, float] | None:
+        """The static k (value, std) [N/m] if the grip reached an equilibrium, else None."""
+        k, grip = self.k_static, self.grip
+        if k is None or not k.resolved or k.value <= 0:
+            return None
+        if grip is not None and grip.creep_sigma > analysis.CREEP_SIGMA:
+            return None  # still creeping: no equilibrium stiffness was measured
+        return (k.value, k.std)
+
     def finish(self) -> MeasurementResult:
         """4. Analysis: every frequency is in the last partial analysis, the final one."""
         self.gripper.stop()
         reader = self.reader
-        reader.status("analysis", "estimating k and c")
-        result = self.latest
+        reader.status("analysis", "estimating k and c, fitting the sample models")
+        result = with_model_fits(self.latest, static=self.equilibrium_stiffness())
+        self.latest = result
         reader.emit(ResultReady(result, final=True))
         reader.elapsed = reader.planned
         reader.emit(Status("done", 1.0, "measurement complete"))

@@ -43,6 +43,9 @@ def _public_type(tp: Any) -> Any:
     if origin in (list, tuple):
         (item,) = get_args(tp)[:1]
         return list[_public_type(item)]
+    if origin is dict:
+        key, item = get_args(tp)
+        return dict[key, _public_type(item)]
     if dataclasses.is_dataclass(tp):
         return public_model(tp)
     return tp

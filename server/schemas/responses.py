@@ -23,6 +23,9 @@ __all__ = [
     "RatioPublic",
     "FrequencyPublic",
     "OperatingPointPublic",
+    "SpectrumPointPublic",
+    "ParameterPublic",
+    "ModelFitPublic",
     "ResultPublic",
     "SessionConfigPublic",
     "StatusChangePublic",
@@ -47,6 +50,9 @@ EstimatePublic = public_model(results.Estimate, "EstimatePublic", before=_legacy
 RatioPublic = public_model(results.Ratio, "RatioPublic")
 OperatingPointPublic = public_model(results.OperatingPoint, "OperatingPointPublic")
 FrequencyPublic = public_model(results.FrequencyResult, "FrequencyPublic")
+SpectrumPointPublic = public_model(results.SpectrumPoint, "SpectrumPointPublic")
+ParameterPublic = public_model(results.Parameter, "ParameterPublic")
+ModelFitPublic = public_model(results.ModelFitResult, "ModelFitPublic")
 ResultPublic = public_model(results.MeasurementResult, "ResultPublic")
 
 

@@ -1,0 +1,104 @@
+"""The result's spectrum and model fits: K*(omega) model-free, then every sample model fitted.
+
+- :func:`spectrum_points`: the measured theta4/theta2 of each frequency through jaw 4's
+  balance (:func:`instrument.spectrum.complex_stiffness_from_ratio`) gives K*(omega) with its
+  covariance, the grip angles' uncertainty included; as the result's
+  :class:`~instrument.results.SpectrumPoint` list (moduli in Pa when a geometry is known).
+- :func:`with_model_fits`: the sample models of :mod:`instrument.fitting` fitted to that
+  spectrum (and to the static stiffness where the grip has an equilibrium), the one chosen
+  by BIC among those not rejected, and the verdict in words, added to a result.
+
+omega in rad/s, K* in N/m, moduli in Pa.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from .fitting import MeasuredSpectrum, fit_models
+from .moduli import moduli
+from .results import MeasurementResult, ModelFitResult, Parameter, SpectrumPoint
+from .spectrum import complex_stiffness_from_ratio
+
+__all__ = ["spectrum_points", "measured_spectrum", "with_model_fits", "MIN_FIT_FREQUENCIES"]
+
+MIN_FIT_FREQUENCIES = 2  # fewer frequencies cannot tell any two-parameter models apart
+
+
+def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
+                    geometry=None) -> list[SpectrumPoint]:
+    """K*(omega) at each measured frequency (``FrequencyData`` items); [] if undefined.
+
+    ``angle_cov`` is the 2x2 covariance of the grip angles (theta2, theta4) [rad^2];
+    ``geometry`` (an :mod:`instrument.moduli` geometry) adds E', E'' in Pa.
+    """
+    per = list(per_frequency)
+    if not per:
+        return []
+    omega = np.array([fd.omega for fd in per])
+    h = np.array([fd.h for fd in per])
+    h_cov = np.array([fd.h_cov for fd in per])
+    try:
+        sp = complex_stiffness_from_ratio(params, op, omega, h, h_cov, op_cov=angle_cov)
+    except ValueError:
+        return []
+    e = None
+    if geometry is not None:  # a sphere's indentation is the grip's compression
+        e = moduli(geometry, sp.value, sp.cov, indentation=abs(op.u))
+    points = []
+    for j in range(omega.size):
+        extra = {}
+        if e is not None:
+            extra = dict(storage_modulus=float(e.storage[j]), loss_modulus=float(e.loss[j]),
+                         storage_modulus_std=float(e.storage_std[j]),
+                         loss_modulus_std=float(e.loss_std[j]))
+        points.append(SpectrumPoint(
+            omega=float(omega[j]), storage=float(sp.storage[j]), loss=float(sp.loss[j]),
+            storage_std=float(sp.storage_std[j]), loss_std=float(sp.loss_std[j]),
+            storage_loss_cov=float(sp.storage_loss_cov[j]), tan_delta=float(sp.tan_delta[j]),
+            tan_delta_std=float(sp.tan_delta_std[j]), **extra))
+    return points
+
+
+def measured_spectrum(points: Sequence[SpectrumPoint],
+                      static: tuple[float, float] | None = None) -> MeasuredSpectrum:
+    """The result's spectrum as the fitter's input, with an optional static point [N/m]."""
+    omega = np.array([p.omega for p in points])
+    cov = np.array([[[p.storage_std**2, p.storage_loss_cov], [p.storage_loss_cov, p.loss_std**2]]
+                    for p in points])
+    return MeasuredSpectrum(omega, np.array([p.storage for p in points]),
+                            np.array([p.loss for p in points]), cov, static)
+
+
+def with_model_fits(result: MeasurementResult, *, static: tuple[float, float] | None = None,
+                    models: Sequence[str] | None = None) -> MeasurementResult:
+    """``result`` with every model (or ``models``) fitted to its spectrum, one selected.
+
+    ``static`` is the equilibrium stiffness (value, std) [N/m] where the grip has one. The
+    result comes back unchanged when its spectrum has fewer than
+    :data:`MIN_FIT_FREQUENCIES` resolved points.
+    """
+    points = [p for p in result.spectrum
+              if all(math.isfinite(v) for v in (p.storage, p.loss, p.storage_std, p.loss_std))
+              and p.storage_std > 0 and p.loss_std > 0]
+    if len(points) < MIN_FIT_FREQUENCIES:
+        return result
+    if static is not None and not (all(math.isfinite(v) for v in static) and static[1] > 0):
+        static = None
+    try:
+        fits = fit_models(measured_spectrum(points, static), models)
+    except ValueError as exc:
+        return dataclasses.replace(result, model_summary=f"no model could be fitted: {exc}")
+    out = [ModelFitResult(
+        model=f.model,
+        parameters={name: Parameter(float(v), float(s), unit)
+                    for name, (v, s, unit) in f.parameters.items()},
+        chi2=float(f.chi2), dof=int(f.dof), p_value=float(f.p_value), aic=float(f.aic),
+        bic=float(f.bic), selected=bool(f.selected), rejected=bool(f.rejected),
+    ) for f in fits.fits]
+    return dataclasses.replace(result, models=out, selected_model=fits.selected_model,
+                               model_summary=fits.summary)
