@@ -24,9 +24,20 @@ from .moduli import moduli
 from .results import MeasurementResult, ModelFitResult, Parameter, SpectrumPoint
 from .spectrum import complex_stiffness_from_ratio
 
-__all__ = ["spectrum_points", "measured_spectrum", "with_model_fits", "MIN_FIT_FREQUENCIES"]
+__all__ = [
+    "spectrum_points",
+    "measured_spectrum",
+    "with_model_fits",
+    "MIN_FIT_FREQUENCIES",
+    "LINEARISATION_REL",
+]
 
 MIN_FIT_FREQUENCIES = 2  # fewer frequencies cannot tell any two-parameter models apart
+# Type B bound of what the linearized reading of theta4/theta2 leaves out (the O(eps^2)
+# nonlinearity of the four-bar at the default excitation amplitude, the sampled-data
+# approximation): noise-free simulations over k 1e-3..1 N/m, c 1e-4..0.1 N s/m and 5..320
+# rad/s stay below 1e-4 |K*| in K' and K''. Added in quadrature to each component's std.
+LINEARISATION_REL = 2e-4
 
 
 def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
@@ -46,6 +57,12 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
         sp = complex_stiffness_from_ratio(params, op, omega, h, h_cov, op_cov=angle_cov)
     except ValueError:
         return []
+    floor = (LINEARISATION_REL * np.abs(sp.value)) ** 2
+    cov = sp.cov + floor[:, None, None] * np.eye(2)[None]
+    with np.errstate(divide="ignore", invalid="ignore"):  # d tan(delta) / d(K', K'')
+        g = np.stack([-sp.loss / sp.storage**2, 1.0 / sp.storage], axis=1)
+    tan_std = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", g, cov, g), 0.0))
+    sp = dataclasses.replace(sp, cov=cov, tan_delta_std=tan_std)
     e = None
     if geometry is not None:  # a sphere's indentation is the grip's compression
         e = moduli(geometry, sp.value, sp.cov, indentation=abs(op.u))
@@ -87,8 +104,10 @@ def with_model_fits(result: MeasurementResult, *, static: tuple[float, float] | 
               and p.storage_std > 0 and p.loss_std > 0]
     if len(points) < MIN_FIT_FREQUENCIES:
         return result
-    if static is not None and not (all(math.isfinite(v) for v in static) and static[1] > 0):
-        static = None
+    if static is not None:
+        value, std = static
+        std = math.hypot(std, LINEARISATION_REL * abs(value))  # the same type B floor
+        static = (value, std) if math.isfinite(value) and math.isfinite(std) and std > 0 else None
     try:
         fits = fit_models(measured_spectrum(points, static), models)
     except ValueError as exc:

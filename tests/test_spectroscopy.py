@@ -1,0 +1,101 @@
+"""The result's spectrum and model fits (instrument/spectroscopy.py), end to end and in parts."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from instrument.config import ExcitationConfig, ProtocolConfig
+from instrument.equilibrium import equilibrium_for_torque
+from instrument.measurement import run_measurement
+from instrument.moduli import Prism
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.results import Estimate, MeasurementResult, SpectrumPoint
+from instrument.simulator import SimulatedGripper
+from instrument.spectroscopy import MIN_FIT_FREQUENCIES, spectrum_points, with_model_fits
+
+K, C = 0.02, 2e-3
+OMEGAS = (5.0, 20.0, 80.0, 320.0)
+
+
+@pytest.fixture(scope="module")
+def noise_free():
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=OMEGAS, periods=8))
+    return run_measurement(SimulatedGripper(KelvinVoigt(K, C), noise=None), config)
+
+
+def test_a_kelvin_voigt_sample_gives_k_plus_i_omega_c_at_every_frequency(noise_free):
+    """Noise-free, the model-free K* of the nonlinear simulation is k + i omega c."""
+    assert [p.omega for p in noise_free.spectrum] == list(OMEGAS)
+    for p in noise_free.spectrum:
+        assert p.storage == pytest.approx(K, rel=5e-3)
+        assert p.loss == pytest.approx(p.omega * C, rel=5e-3)
+        assert p.tan_delta == pytest.approx(p.omega * C / K, rel=1e-2)
+        assert p.storage_modulus is None  # no geometry given
+
+
+def test_kelvin_voigt_is_selected_with_its_parameters_back(noise_free):
+    assert noise_free.selected_model == "kelvin-voigt"
+    kv = next(m for m in noise_free.models if m.model == "kelvin-voigt")
+    assert kv.selected and not kv.rejected
+    assert kv.parameters["k"].value == pytest.approx(K, rel=5e-3)
+    assert kv.parameters["c"].value == pytest.approx(C, rel=5e-3)
+    assert kv.parameters["k"].unit == "N/m" and kv.parameters["c"].unit == "N s/m"
+    assert sum(m.selected for m in noise_free.models) == 1
+    assert "Kelvin" in noise_free.model_summary
+
+
+def test_the_headline_k_and_c_are_those_of_the_direct_estimator(noise_free):
+    """The spectrum is added beside k and c; it does not replace them."""
+    assert noise_free.stiffness.value == pytest.approx(K, rel=1e-3)
+    assert noise_free.damping.value == pytest.approx(C, rel=5e-3)
+    assert noise_free.damping.method == "direct"
+
+
+def _point(omega, storage, loss, std):
+    return SpectrumPoint(omega, storage, loss, std, std, 0.0, loss / storage, 0.01)
+
+
+def test_a_spectrum_rising_as_a_power_law_rejects_kelvin_voigt():
+    """K* = k0 (i omega)^0.2 over two decades: Kelvin-Voigt is rejected, in words."""
+    omega = np.geomspace(1, 100, 9)
+    kstar = 0.01 * (1j * omega) ** 0.2
+    rng = np.random.default_rng(3)
+    std = 1e-3 * np.abs(kstar)
+    pts = [_point(w, z.real + s * rng.standard_normal(), z.imag + s * rng.standard_normal(), s)
+           for w, z, s in zip(omega, kstar, std, strict=True)]
+    k = Estimate("stiffness", 0.01, 1e-4, "static")
+    op = equilibrium_for_torque(DEFAULT_GRIPPER, KelvinVoigt(0.01, 0.0), -2e-9)
+    result = with_model_fits(MeasurementResult(k, None, op, spectrum=pts))
+    kv = next(m for m in result.models if m.model == "kelvin-voigt")
+    assert kv.rejected and kv.p_value < 1e-6
+    assert result.selected_model in ("power-law", "fractional-kelvin-voigt")
+    assert "rejected" in result.model_summary
+
+
+def test_too_few_frequencies_leave_the_result_without_fits(noise_free):
+    one = dataclasses.replace(noise_free, spectrum=noise_free.spectrum[:MIN_FIT_FREQUENCIES - 1],
+                              models=[], selected_model=None, model_summary="")
+    assert with_model_fits(one) == one
+
+
+def test_a_prism_geometry_gives_moduli_in_pascal():
+    op = equilibrium_for_torque(DEFAULT_GRIPPER, KelvinVoigt(K, C), -2e-9)
+
+    @dataclasses.dataclass
+    class Fake:  # what spectrum_points reads of FrequencyData
+        omega: float
+        h: complex
+        h_cov: np.ndarray
+
+    from instrument.linearization import coefficients, theta_ratio
+
+    co = coefficients(DEFAULT_GRIPPER, KelvinVoigt(K, C), op)
+    per = [Fake(w, complex(theta_ratio(co, w)), np.eye(2) * 1e-14) for w in OMEGAS]
+    geometry = Prism(length=100e-6, area=(50e-6) ** 2)
+    pts = spectrum_points(DEFAULT_GRIPPER, op, per, geometry=geometry)
+    for p in pts:
+        assert p.storage == pytest.approx(K, rel=1e-6)
+        assert p.storage_modulus == pytest.approx(K * 100e-6 / (50e-6) ** 2, rel=1e-6)
+        assert p.loss_modulus == pytest.approx(p.loss * 100e-6 / (50e-6) ** 2, rel=1e-6)
+        assert p.storage_modulus_std > 0
