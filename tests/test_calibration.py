@@ -91,8 +91,8 @@ def _protocol(case: Case):
 def _z(args: tuple[Case, int]) -> tuple[float, float]:
     """(z_k, z_c) of one seeded measurement."""
     from instrument.config import NoiseConfig
+    from instrument.measurement import run_measurement
     from instrument.params import KelvinVoigt
-    from instrument.session import run_measurement
     from instrument.simulator import SimulatedGripper
 
     case, seed = args

@@ -23,10 +23,10 @@ import scipy.linalg
 import scipy.optimize
 from test_reference_values import ROWS, half_unit
 
-from instrument.analysis import sampled_data_factor
 from instrument.device import Drive
 from instrument.dynamics import plant_vector, rhs
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.readout import sampled_data_factor
 from instrument.simulator import SimulatedGripper
 
 G = DEFAULT_GRIPPER
