@@ -88,14 +88,30 @@ def _protocol(case: Case):
     )
 
 
-def _z(args: tuple[Case, int]) -> tuple[float, float]:
-    """(z_k, z_c) of one seeded measurement."""
+def _measure(case: Case, seed: int, *, model_fits: bool = False):
+    """One seeded measurement of ``case``; its MeasurementResult.
+
+    ``model_fits=False`` leaves out the sample-model fits of the final analysis
+    (``spectroscopy.with_model_fits``): they only add the fitted models to the result and
+    cost more than the rest of a short run; k and c and their stds are the same either way
+    (:func:`test_leaving_out_the_model_fits_leaves_k_and_c_alone`).
+    """
+    from unittest import mock
+
+    from instrument.measurement import sequence
+
+    if model_fits:
+        return _run(case, seed)
+    with mock.patch.object(sequence, "with_model_fits", lambda result, **_: result):
+        return _run(case, seed)
+
+
+def _run(case: Case, seed: int):
     from instrument.config import NoiseConfig
     from instrument.measurement import run_measurement
     from instrument.params import KelvinVoigt
     from instrument.simulator import SimulatedGripper
 
-    case, seed = args
     sim = SimulatedGripper(KelvinVoigt(case.k, case.c), noise=NoiseConfig(1e-6),
                            rng=np.random.default_rng(seed))
     if case.hardware:
@@ -106,9 +122,14 @@ def _z(args: tuple[Case, int]) -> tuple[float, float]:
         # buffer deep enough for the host's analysis pauses.
         with EmulatorThread(ControllerEmulator(sim, speed=40.0, buffer_seconds=60.0)) as emu, \
                 HardwareGripper(*emu.address) as gripper:
-            r = run_measurement(gripper, _protocol(case))
-    else:
-        r = run_measurement(sim, _protocol(case))
+            return run_measurement(gripper, _protocol(case))
+    return run_measurement(sim, _protocol(case))
+
+
+def _z(args: tuple[Case, int]) -> tuple[float, float]:
+    """(z_k, z_c) of one seeded measurement."""
+    case, seed = args
+    r = _measure(case, seed)
     return ((r.stiffness.value - case.k) / r.stiffness.std,
             (r.damping.value - case.c) / r.damping.std)
 
@@ -154,6 +175,13 @@ def test_the_calibration_check_catches_a_15_percent_error():
         _assert_calibrated(right * 1.25, "too small")
     with pytest.raises(AssertionError, match="mean"):
         _assert_calibrated(right + 0.3, "biased")
+
+
+def test_leaving_out_the_model_fits_leaves_k_and_c_alone():
+    full = _measure(CASES["stiff"], 7, model_fits=True)
+    short = _measure(CASES["stiff"], 7)
+    assert full.models and not short.models  # the fits did run in one and not the other
+    assert (short.stiffness, short.damping) == (full.stiffness, full.damping)
 
 
 PARAMS = []
