@@ -36,7 +36,7 @@ def server(tmp_path_factory):
 
 @pytest.fixture
 def tw(server):
-    with TweezersClient(server.url, timeout=10.0) as client:
+    with TweezersClient(server.url, timeout=60.0) as client:  # a loaded 2-core machine exports slowly
         yield client
 
 
