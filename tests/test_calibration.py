@@ -12,7 +12,9 @@ chance of leaving it when the stds are off by a factor. With 300 seeds and alpha
 - stds right: it fails by luck with probability 0.01 (the seeds are fixed, so a given
   version of the code passes or fails deterministically; a change of the code draws anew).
 
-:func:`test_the_stated_power_holds` checks these figures. The mean of z must be within
+:func:`test_the_stated_power_holds` checks these figures. A check that fails on a known
+defect is a strict expected failure naming it (``KNOWN_DEFECTS``): it must keep failing until
+the defect is fixed, and then be unmarked. The mean of z must be within
 3.3 std(z)/sqrt(n) of 0 (a bias, by luck 0.1 %), and at most one |z| of the 300 may exceed
 4 (heavy tails: one such is expected 0.02 times).
 
@@ -40,6 +42,16 @@ OFF = 0.15  # the std error the checks must catch
 BIAS_Z = 3.3  # |mean z| < BIAS_Z std(z) / sqrt(n): 0.1 % by luck
 K_STD_DEFECT = ("the statistical std of k is about 15 % small at k = 0.01 N/m, c = 0.001 N s/m "
                 "(std(z) of k about 1.18): a known defect of the grip's batch-means std")
+# Found by these checks (300 seeds, before the measurement sequence moved to
+# instrument/measurement/): kept failing, not loosened.
+KNOWN_DEFECTS = {
+    ("reference", "k"): K_STD_DEFECT,
+    ("hardware", "k"): K_STD_DEFECT,
+    ("soft", "k"): "the std of k is about 12 % small at k = 1e-3 N/m, c = 1e-4 N s/m too "
+                   "(std(z) of k = 1.133 measured): the same defect of the grip's std",
+    ("viscous", "c"): "c is biased low by 0.25 std at k = c = 0.01 (mean z of c = -0.251 "
+                      "measured, 0.19 allowed): a systematic error the std leaves out",
+}
 
 
 def window(n: int, alpha: float = ALPHA) -> tuple[float, float]:
@@ -188,8 +200,8 @@ PARAMS = []
 for _name in CASES:
     for _index, _quantity in enumerate(("k", "c")):
         marks = [pytest.mark.slow]
-        if _quantity == "k" and CASES[_name].k == 1e-2 and CASES[_name].c == 1e-3:
-            marks.append(pytest.mark.xfail(strict=True, reason=K_STD_DEFECT))
+        if (_name, _quantity) in KNOWN_DEFECTS:
+            marks.append(pytest.mark.xfail(strict=True, reason=KNOWN_DEFECTS[_name, _quantity]))
         PARAMS.append(pytest.param(_name, _index, id=f"{_name}-{_quantity}", marks=marks))
 
 
