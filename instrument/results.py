@@ -174,7 +174,9 @@ class ModelFitResult:
 
     ``parameters`` by name (the model's own names, e.g. ``k_inf``, ``k1``, ``c1``); ``chi2``
     with ``dof`` degrees of freedom and its ``p_value`` (nan when dof = 0); ``aic`` and
-    ``bic``; ``selected`` for the one model chosen (least BIC among those not rejected).
+    ``bic``; ``selected`` for the one model chosen (least BIC among those not rejected);
+    ``rejected`` when its p-value is below the rejection level. ``curve_*`` sample the fitted
+    model's K*(omega) over the measured band.
     """
 
     model: str
@@ -186,6 +188,10 @@ class ModelFitResult:
     bic: float
     selected: bool = False
     rejected: bool = False
+    # The fitted model's K*(omega) on a log grid over the measured band (for plots).
+    curve_omega: list[float] = field(default_factory=list)  # [rad/s]
+    curve_storage: list[float] = field(default_factory=list)  # K' [N/m]
+    curve_loss: list[float] = field(default_factory=list)  # K'' [N/m]
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,7 @@ MIN_FIT_FREQUENCIES = 2  # fewer frequencies cannot tell any two-parameter model
 # approximation): noise-free simulations over k 1e-3..1 N/m, c 1e-4..0.1 N s/m and 5..320
 # rad/s stay below 1e-4 |K*| in K' and K''. Added in quadrature to each component's std.
 LINEARISATION_REL = 2e-4
+CURVE_POINTS = 40  # samples of each fitted model's K*(omega) in the result
 
 
 def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
@@ -112,12 +113,18 @@ def with_model_fits(result: MeasurementResult, *, static: tuple[float, float] | 
         fits = fit_models(measured_spectrum(points, static), models)
     except ValueError as exc:
         return dataclasses.replace(result, model_summary=f"no model could be fitted: {exc}")
-    out = [ModelFitResult(
-        model=f.model,
-        parameters={name: Parameter(float(v), float(s), unit)
-                    for name, (v, s, unit) in f.parameters.items()},
-        chi2=float(f.chi2), dof=int(f.dof), p_value=float(f.p_value), aic=float(f.aic),
-        bic=float(f.bic), selected=bool(f.selected), rejected=bool(f.rejected),
-    ) for f in fits.fits]
+    lo, hi = min(p.omega for p in points), max(p.omega for p in points)
+    grid = np.geomspace(lo / 2, hi * 2, CURVE_POINTS)
+    out = []
+    for f in fits.fits:
+        curve = np.asarray(f.sample.complex_stiffness(grid), dtype=complex)
+        out.append(ModelFitResult(
+            model=f.model,
+            parameters={name: Parameter(float(v), float(s), unit)
+                        for name, (v, s, unit) in f.parameters.items()},
+            chi2=float(f.chi2), dof=int(f.dof), p_value=float(f.p_value), aic=float(f.aic),
+            bic=float(f.bic), selected=bool(f.selected), rejected=bool(f.rejected),
+            curve_omega=[float(w) for w in grid], curve_storage=[float(z.real) for z in curve],
+            curve_loss=[float(z.imag) for z in curve]))
     return dataclasses.replace(result, models=out, selected_model=fits.selected_model,
                                model_summary=fits.summary)

@@ -194,6 +194,15 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     assert "virtual sample" in page.text_content("#k-detail")
     assert "amplitude" in page.text_content("#c-detail")  # the paper's estimates beside
     assert "mrad" in page.text_content("#operating-point")
+    # The spectrum: K', K'' per frequency, the sample models fitted, one selected.
+    assert len(result["spectrum"]) == 4 and len(result["models"]) >= 2
+    page.wait_for_function("document.querySelectorAll('#models-table tbody tr').length >= 2")
+    assert page.locator("#models-table tr.selected").count() == 1
+    assert result["selected_model"] == "kelvin-voigt"
+    assert "Kelvin–Voigt" in page.text_content("#models-table tr.selected")
+    assert "Kelvin" in page.text_content("#model-summary")
+    drawn = page.evaluate("window.tweezers.spectrum.plots[0].data[1].filter((v) => v > 0).length")
+    assert drawn == 4  # the four measured K' points are on the plot
     page.wait_for_function("window.tweezers.state.modelKey !== ''")  # model curve requested
     assert page.get_attribute("#export-csv", "href").endswith("/data?format=csv")
     hdf5 = httpx.get(server.url + page.get_attribute("#export-hdf5", "href"), timeout=120)
@@ -207,6 +216,12 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
                 height: b.bottom - a.top + 28};
     }""")
     _shot(page, "dashboard-bode.png", clip=box, full_page=True)
+    box = page.evaluate("""() => {
+        const a = document.getElementById('spectrum-card').getBoundingClientRect();
+        return {x: a.left - 14, y: a.top + window.scrollY - 14, width: a.width + 28,
+                height: a.height + 28};
+    }""")
+    _shot(page, "dashboard-spectrum.png", clip=box, full_page=True)
 
     # The narrow window: one column, nothing wider than the screen.
     page.set_viewport_size({"width": 420, "height": 860})

@@ -7,7 +7,7 @@
 "use strict";
 
 (() => {
-  const { fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots } = window.TweezersPlots;
+  const { fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots, SpectrumPlot } = window.TweezersPlots;
   const $ = (id) => document.getElementById(id);
   const esc = (text) => String(text).replace(/[&<>"']/g, (ch) => `&#${ch.charCodeAt(0)};`);
   const TOKEN = new URLSearchParams(location.search).get("token");
@@ -18,7 +18,10 @@
   // The fields of a session's result this page reads, by the API schema's model name.
   // tests/test_contract.py checks them against the schema derived from instrument/results.py.
   const RESULT_FIELDS = {
-    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates"],
+    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates", "spectrum", "models", "selected_model", "model_summary"],
+    SpectrumPointPublic: ["omega", "storage", "loss", "storage_std", "loss_std", "tan_delta", "tan_delta_std"],
+    ModelFitPublic: ["model", "parameters", "chi2", "dof", "p_value", "bic", "selected", "rejected", "curve_omega", "curve_storage", "curve_loss"],
+    ParameterPublic: ["value", "std", "unit"],
     EstimatePublic: ["quantity", "value", "std", "unit", "method", "note"],
     FrequencyPublic: ["omega", "theta4_over_tau2", "theta4_over_theta2", "damping_from_amplitude", "damping_from_phase"],
     RatioPublic: ["magnitude", "phase"],
@@ -62,11 +65,11 @@
     held: null, // live frames held while the stored traces load
     freq: new Map(), // index -> {result, converged}
     modelKey: "",
-    dirty: { time: false, freq: false, bode: false },
+    dirty: { time: false, freq: false, bode: false, spectrum: false },
     lastTimeDraw: 0,
   };
   const traces = new TraceBuffer();
-  let timePlots, convergence, bode;
+  let timePlots, convergence, bode, spectrum;
 
   // ---------------------------------------------------------------- the form
   const form = $("session-form");
@@ -304,6 +307,7 @@
     $("c-value").innerHTML = c.value;
     $("c-detail").innerHTML = c.detail + othersHtml(result, best.c, "damping");
     if (result && result.operating_point) renderOperatingPoint(result.operating_point);
+    renderSpectrum(result);
     if (result && result.per_frequency && result.per_frequency.length) {
       result.per_frequency.forEach((r, i) => { if (!state.freq.has(i) || state.freq.get(i).result.omega === r.omega) state.freq.set(i, { result: r, converged: true }); });
       state.dirty.freq = true;
@@ -329,6 +333,31 @@
     if (cfg.seed != null) parts.push(`seed ${cfg.seed}`);
     if (cfg.pace) parts.push(cfg.pace === "realtime" ? "real time" : "fast");
     $("session-config").textContent = parts.join(" · ");
+  }
+
+  const MODEL_NAMES = {
+    "kelvin-voigt": "Kelvin–Voigt", maxwell: "Maxwell", zener: "Zener (SLS)",
+    "generalized-maxwell": "generalized Maxwell", "fractional-kelvin-voigt": "fractional Kelvin–Voigt", "power-law": "power law",
+  };
+
+  function renderSpectrum(result) {
+    const points = (result && result.spectrum) || [];
+    const models = (result && result.models) || [];
+    spectrum.set(points, models);
+    state.dirty.spectrum = true;
+    $("model-summary").textContent = (result && result.model_summary) || "";
+    const body = $("models-table").querySelector("tbody");
+    if (!models.length) {
+      body.innerHTML = `<tr><td colspan="6" class="muted">${points.length ? "The models are fitted when the measurement completes." : "No spectrum yet."}</td></tr>`;
+      return;
+    }
+    const params = (m) => Object.entries(m.parameters).map(([name, p]) => `${esc(name)} = ${fmtWithStd(p.value, p.std)} ± ${fmt(p.std, 2)} <span class="unit">${unitText(p.unit)}</span>`).join("<br>");
+    const sorted = [...models].sort((a, b) => (a.bic ?? Infinity) - (b.bic ?? Infinity));
+    body.innerHTML = sorted.map((m) => {
+      const verdict = m.selected ? "<b>selected</b>" : m.rejected ? "rejected" : "";
+      const chi = m.dof > 0 ? fmt(m.chi2 / m.dof, 3) : "—";
+      return `<tr class="${m.selected ? "selected" : ""}${m.rejected ? " rejected" : ""}"><td>${MODEL_NAMES[m.model] || esc(m.model)}</td><td>${params(m)}</td><td>${chi}</td><td>${fmt(m.p_value, 2)}</td><td>${fmt(m.bic, 5)}</td><td>${verdict}</td></tr>`;
+    }).join("");
   }
 
   function renderOperatingPoint(op) {
@@ -363,6 +392,7 @@
     state.modelKey = "";
     bode.setMeasured([]);
     bode.setModel([]);
+    renderSpectrum(null);
     for (const id of ["k-value", "c-value"]) $(id).textContent = "—";
     for (const id of ["k-detail", "c-detail"]) $(id).textContent = "";
     $("operating-point").innerHTML = "<dt>—</dt><dd></dd>";
@@ -603,6 +633,10 @@
       renderFreqTable();
       convergence.draw();
     }
+    if (d.spectrum) {
+      d.spectrum = false;
+      spectrum.draw();
+    }
     if (d.bode) {
       d.bode = false;
       bode.setMeasured([...state.freq.values()].map((f) => f.result));
@@ -615,11 +649,12 @@
     timePlots = new TimePlots($("plot-time"));
     convergence = new ConvergencePlot($("plot-converge"));
     bode = new BodePlots($("plot-bode"));
+    spectrum = new SpectrumPlot($("plot-spectrum"));
     $("window").addEventListener("change", () => { state.dirty.time = true; });
     let resizeTimer = null;
     new ResizeObserver(() => {
       clearTimeout(resizeTimer);
-      resizeTimer = setTimeout(() => { timePlots.resize(); convergence.resize(); bode.resize(); }, 100);
+      resizeTimer = setTimeout(() => { timePlots.resize(); convergence.resize(); bode.resize(); spectrum.resize(); }, 100);
     }).observe(document.querySelector(".content"));
     syncForm();
     loadDevice();
@@ -631,6 +666,6 @@
   }
 
   // For the browser test and for scripting from the console.
-  window.tweezers = { state, traces, openSession, refreshHistory };
+  window.tweezers = { state, traces, openSession, refreshHistory, get spectrum() { return spectrum; } };
   init();
 })();

@@ -1,4 +1,4 @@
-/* Plots of the dashboard (uPlot): raw traces against time, running estimates, Bode.
+/* Plots of the dashboard (uPlot): raw traces against time, running estimates, Bode, K*(ω).
  *
  * Everything here only draws: data arrive through push/set methods, and nothing is drawn
  * until the page's requestAnimationFrame loop calls draw(). Units on screen: angles in mrad,
@@ -299,4 +299,92 @@ class BodePlots {
   resize() { const w = this.cellWidth(); for (const { plot } of this.plots) plot.setSize({ width: w, height: 150 }); }
 }
 
-window.TweezersPlots = { COLORS, fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots };
+/* The complex stiffness K*(ω): K′ and K″ measured (points with ±1σ bars) on log-log axes,
+ * the fitted models' curves (the selected one bold), and tan δ below. */
+class SpectrumPlot {
+  constructor(container) {
+    this.container = container;
+    this.points = [];
+    this.models = [];
+    this.mk = (label, log) => {
+      const el = document.createElement("div");
+      el.className = "plot";
+      container.appendChild(el);
+      return { el, label, log };
+    };
+    this.cells = [this.mk("K′, K″ [N/m]", true), this.mk("tan δ", true)];
+    this.plots = [];
+    this.build();
+  }
+  build() {
+    for (const p of this.plots) p.destroy();
+    this.plots = [];
+    const bars = (key, stdKey) => (u) => {
+      // ±1σ error bars of the measured points (drawn in the series' colour).
+      const ctx = u.ctx;
+      ctx.save();
+      ctx.lineWidth = 1.2 * devicePixelRatio;
+      for (const [name, color] of key) {
+        ctx.strokeStyle = color;
+        for (const pt of this.points) {
+          const v = pt[name], s = pt[stdKey[name]];
+          if (!(v > 0) || !(s >= 0)) continue;
+          const x = u.valToPos(pt.omega, "x", true);
+          const y1 = u.valToPos(Math.max(v - s, v / 1e3), "y", true);
+          const y2 = u.valToPos(v + s, "y", true);
+          ctx.beginPath(); ctx.moveTo(x, y1); ctx.lineTo(x, y2); ctx.stroke();
+        }
+      }
+      ctx.restore();
+    };
+    const stiffSeries = [{}, { label: "K′ measured", stroke: COLORS.theta2, fill: COLORS.theta2, paths: () => null, points: { show: true, size: 7, space: 0, fill: COLORS.theta2 } },
+      { label: "K″ measured", stroke: COLORS.theta4, fill: COLORS.theta4, paths: () => null, points: { show: true, size: 7, space: 0, fill: COLORS.theta4 } }];
+    const tanSeries = [{}, { label: "tan δ measured", stroke: COLORS.phase, fill: COLORS.phase, paths: () => null, points: { show: true, size: 7, space: 0, fill: COLORS.phase } }];
+    for (const m of this.models) {
+      const w = m.selected ? 2.2 : 1;
+      const dash = m.selected ? [] : [4, 4];
+      stiffSeries.push({ label: `K′ ${m.model}`, stroke: m.selected ? COLORS.theta2 : "#94a3b8", width: w, dash, spanGaps: true, points: { show: false } });
+      stiffSeries.push({ label: `K″ ${m.model}`, stroke: m.selected ? COLORS.theta4 : "#cbd5e1", width: w, dash, spanGaps: true, points: { show: false } });
+      if (m.selected) tanSeries.push({ label: `tan δ ${m.model}`, stroke: COLORS.phase, width: 1.5, spanGaps: true, points: { show: false } });
+    }
+    const axes = (label) => [
+      { stroke: "#64748b", grid: { stroke: "#e2e8f0" }, label: "ω [rad/s]", labelSize: 14, size: 34, values: logTicks },
+      { stroke: "#64748b", grid: { stroke: "#e2e8f0" }, label, labelSize: 14, size: 62, values: logTicks },
+    ];
+    const scales = { x: { time: false, distr: 3, range: (u, lo, hi) => logRange(lo, hi, [0.1, 100]) }, y: { distr: 3, range: (u, lo, hi) => logRange(lo, hi, [1e-4, 1]) } };
+    const series = [stiffSeries, tanSeries];
+    const hooks = [bars([["storage", COLORS.theta2], ["loss", COLORS.theta4]], { storage: "storage_std", loss: "loss_std" }), bars([["tan_delta", COLORS.phase]], { tan_delta: "tan_delta_std" })];
+    this.cells.forEach((cell, i) => {
+      cell.el.innerHTML = "";
+      this.plots.push(new uPlot({
+        width: this.cellWidth(), height: i === 0 ? 220 : 150, legend: { show: i === 0 },
+        cursor: { sync: { key: "spectrum" } }, scales, series: series[i], axes: axes(cell.label),
+        hooks: { draw: [hooks[i]] },
+      }, series[i].map(() => []), cell.el));
+    });
+  }
+  cellWidth() { return width(this.container); }
+  set(points, models) {
+    const names = (list) => list.map((m) => `${m.model}:${m.selected}`).join("|");
+    const rebuild = names(models || []) !== names(this.models);
+    this.points = (points || []).filter((p) => Number.isFinite(p.omega));
+    this.models = (models || []).filter((m) => m.curve_omega && m.curve_omega.length);
+    if (rebuild) this.build();
+  }
+  draw() {
+    const xs = [...new Set([...this.points.map((p) => p.omega), ...this.models.flatMap((m) => m.curve_omega)])].sort((a, b) => a - b);
+    const at = (omegas, values) => { const m = new Map(omegas.map((w, i) => [w, values[i]])); return xs.map((x) => { const v = m.get(x); return v > 0 ? v : null; }); };
+    const measured = (key) => at(this.points.map((p) => p.omega), this.points.map((p) => p[key]));
+    const stiff = [xs, measured("storage"), measured("loss")];
+    const tan = [xs, measured("tan_delta")];
+    for (const m of this.models) {
+      stiff.push(at(m.curve_omega, m.curve_storage), at(m.curve_omega, m.curve_loss));
+      if (m.selected) tan.push(at(m.curve_omega, m.curve_omega.map((w, i) => m.curve_loss[i] / m.curve_storage[i])));
+    }
+    this.plots[0].setData(stiff);
+    this.plots[1].setData(tan);
+  }
+  resize() { const w = this.cellWidth(); this.plots.forEach((p, i) => p.setSize({ width: w, height: i === 0 ? 220 : 150 })); }
+}
+
+window.TweezersPlots = { COLORS, fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots, SpectrumPlot };
