@@ -1,26 +1,46 @@
-"""The session store: SQLite (stdlib ``sqlite3``) in WAL mode.
+"""The session store: SQLite (stdlib ``sqlite3``) in WAL mode with incremental vacuum.
 
 Tables:
 
 - ``sessions``: one row per measurement (status, phase, progress, timestamps, the full
   configuration as JSON with the seed and the software version, error, result JSON);
 - ``status_history``: every status or phase change, time-stamped;
-- ``trace_chunks``: the raw samples, appended while the session runs, one row per chunk of
-  consecutive samples of one phase, each trace a little-endian float64 blob.
+- ``trace_blocks``: the raw samples, appended while the session runs, one row per block of at
+  most :data:`MAX_BLOCK` consecutive samples of one phase, the six traces in one compressed
+  blob (:mod:`server.trace_codec`: the time as first index and sample period when it is the
+  device's clock; bit-exact).
 
 Every write commits before it returns, so what the API acknowledged survives a crash; a
 session found ``running`` or ``queued`` when the store opens was cut short by a stopped
 server and is marked ``interrupted`` (its traces up to the last flush are kept).
 Each thread gets its own connection (WAL lets readers run beside the writer).
+
+Space: the database uses ``auto_vacuum=INCREMENTAL``; deleting a session removes its traces
+in short transactions (running sessions keep writing meanwhile), then returns the freed pages
+to the file system (``PRAGMA incremental_vacuum`` and a WAL checkpoint), so the file shrinks.
+A database of schema 1 (one float64 blob per trace and chunk, no incremental vacuum) is
+migrated when it opens: its traces re-encoded session by session, then one ``VACUUM`` when
+the disk has room for it.
+
+Disk full: a write that finds the disk (or the database's page limit) full raises
+:class:`StoreFull` with a plain message, the transaction rolled back; :meth:`Store.disk_status`
+tells the health probe.
 """
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
+import os
+import shutil
 import sqlite3
+import tempfile
 import threading
+import time
 from collections.abc import Iterator, Mapping
-from datetime import UTC, datetime
+from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -28,13 +48,32 @@ import numpy as np
 
 from instrument.device import TRACE_FIELDS
 
-__all__ = ["Store", "SessionRow", "utcnow", "FINISHED", "ACTIVE", "SCHEMA_VERSION"]
+from . import trace_codec
+
+__all__ = [
+    "Store",
+    "StoreFull",
+    "SessionRow",
+    "TraceSummary",
+    "utcnow",
+    "is_disk_full",
+    "FINISHED",
+    "ACTIVE",
+    "SCHEMA_VERSION",
+    "MAX_BLOCK",
+]
+
+log = logging.getLogger(__name__)
 
 FINISHED = ("completed", "failed", "aborted", "interrupted")
 ACTIVE = ("queued", "running")
 _DTYPE = np.dtype("<f8")
 BUSY_TIMEOUT_MS = 10_000  # a writer waits this long for another one
-SCHEMA_VERSION = 1  # PRAGMA user_version of the tables below
+SCHEMA_VERSION = 2  # PRAGMA user_version of the tables below (1: trace_chunks, float64 blobs)
+MAX_BLOCK = 65_536  # samples per stored block at most (6.5 s at 10 kHz; ~1 MB decoded)
+DELETE_BATCH = 64  # blocks removed per transaction when a session is deleted
+VACUUM_STEP = 2048  # pages returned to the file system per incremental_vacuum (8 MB)
+READ_BATCH = 8  # blocks fetched per query when traces are read
 
 SessionRow = dict[str, Any]
 
@@ -65,16 +104,20 @@ CREATE TABLE IF NOT EXISTS status_history (
     message TEXT
 );
 CREATE INDEX IF NOT EXISTS history_session ON status_history (session_id);
-CREATE TABLE IF NOT EXISTS trace_chunks (
-    session_id TEXT NOT NULL REFERENCES sessions (id) ON DELETE CASCADE,
+CREATE TABLE IF NOT EXISTS trace_blocks (
+    session_id TEXT NOT NULL,
     seq INTEGER NOT NULL,
     phase TEXT NOT NULL,
     n INTEGER NOT NULL,
-    t BLOB NOT NULL, theta2 BLOB NOT NULL, theta4 BLOB NOT NULL,
-    tau2 BLOB NOT NULL, v2 BLOB NOT NULL, v4 BLOB NOT NULL,
+    t_index0 INTEGER,
+    t_step REAL,
+    data BLOB NOT NULL,
     PRIMARY KEY (session_id, seq)
 );
-"""
+"""  # trace_blocks has no foreign key: a deleted session's blocks go in batches after its row
+# (short write locks); blocks left by a crash in between are removed when the store opens.
+
+_SCHEMA_1_TRACES = "trace_chunks"  # schema 1's table: (session_id, seq, phase, n, t .. v4)
 
 
 def _lock_exclusively(path: Path):
@@ -105,6 +148,39 @@ def utcnow() -> str:
     return datetime.now(UTC).isoformat()
 
 
+def is_disk_full(exc: BaseException) -> bool:
+    """True if ``exc`` says the disk (or the database's page limit) is full.
+
+    SQLite reports both as ``SQLITE_FULL`` ("database or disk is full"); the operating system
+    as ``ENOSPC`` (no space left) or ``EDQUOT`` (quota exceeded).
+    """
+    if isinstance(exc, StoreFull):
+        return True
+    if isinstance(exc, sqlite3.Error):
+        code = getattr(exc, "sqlite_errorcode", None)
+        return code == sqlite3.SQLITE_FULL or "database or disk is full" in str(exc)
+    if isinstance(exc, OSError):
+        return exc.errno in (errno.ENOSPC, errno.EDQUOT)
+    return False
+
+
+class StoreFull(RuntimeError):
+    """A write found the disk holding the store full; nothing of it was stored."""
+
+
+@dataclass(frozen=True)
+class TraceSummary:
+    """What a session's stored traces hold, up to a fixed block (a snapshot for exports).
+
+    ``samples``: samples in blocks ``0 .. last_seq``; ``last_seq``: the last block's number
+    (-1 when none); ``phases``: the phase names in order of first appearance.
+    """
+
+    samples: int
+    last_seq: int
+    phases: tuple[str, ...]
+
+
 class Store:
     """Sessions, their history and raw traces in one SQLite file.
 
@@ -120,8 +196,17 @@ class Store:
         self._local = threading.local()
         self._connections: list[sqlite3.Connection] = []
         self._lock = threading.Lock()
+        self._reclaiming = threading.Lock()
         self._closed = False
+        self._full_error: str | None = None
         self._lock_file = _lock_exclusively(self.path)
+        try:
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> None:
         conn = self._conn()
         version = conn.execute("PRAGMA user_version").fetchone()[0]
         if version > SCHEMA_VERSION:
@@ -129,9 +214,18 @@ class Store:
                 f"{self.path} was written by a newer version of the software "
                 f"(store schema {version}, this one reads {SCHEMA_VERSION})"
             )
+        tables = self._tables()
+        if "sessions" not in tables:  # a new database: set before the first table exists
+            conn.execute("PRAGMA auto_vacuum=INCREMENTAL")
         with conn:
             conn.executescript(_SCHEMA)
             conn.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        if _SCHEMA_1_TRACES in tables:
+            self._migrate_schema_1()
+        if conn.execute("PRAGMA auto_vacuum").fetchone()[0] != 2:  # 2: incremental
+            self._enable_incremental_vacuum()
+        self._remove_orphan_blocks()
+        self._remove_scratch_files()
         self.recovered = self._mark_interrupted()
 
     # -- connections ---------------------------------------------------------------------
@@ -156,7 +250,19 @@ class Store:
 
     def _tx(self):
         """A transaction on this thread's connection (BEGIN IMMEDIATE ... COMMIT)."""
-        return _Transaction(self._conn())
+        return _Transaction(self._conn(), self)
+
+    def _tables(self) -> set[str]:
+        rows = self._conn().execute("SELECT name FROM sqlite_master WHERE type='table'")
+        return {r[0] for r in rows}
+
+    def _full(self, exc: BaseException) -> StoreFull:
+        """Remember that the disk is full; the plain error to raise."""
+        self._full_error = str(exc)
+        return StoreFull(
+            f"the disk is full: the session store {self.path.name} could not write ({exc}); "
+            "free space on its disk or delete sessions"
+        )
 
     def journal_mode(self) -> str:
         """SQLite's journal mode of this store (``wal``)."""
@@ -169,6 +275,62 @@ class Store:
             return True
         except sqlite3.Error:
             return False
+
+    def disk_status(self, min_free_bytes: int = 0) -> tuple[bool, str]:
+        """Whether the store can keep writing, and why not.
+
+        Parameters
+        ----------
+        min_free_bytes : int
+            Free space [bytes] the store's file system must keep; less counts as full.
+
+        Returns
+        -------
+        (bool, str)
+            ``(True, "")``, or ``(False, detail)`` when the last write of traces found the
+            disk full (until one succeeds or a deletion frees space) or the free space is
+            below ``min_free_bytes``.
+        """
+        try:
+            free: int | None = shutil.disk_usage(self.path.parent).free
+        except OSError:
+            free = None
+        room = "" if free is None else f" ({free / 1e6:.1f} MB free)"
+        if self._full_error is not None:
+            return False, (f"the disk holding the session store is full{room}: sessions cannot "
+                           "record their traces; delete sessions or free space on that disk")
+        if free is not None and free < min_free_bytes:
+            return False, (f"the disk holding the session store is nearly full{room}, below the "
+                           f"{min_free_bytes / 1e6:.1f} MB it keeps free; delete sessions or "
+                           "free space on that disk")
+        return True, ""
+
+    def file_size(self) -> int:
+        """Bytes on disk of the database with its WAL file."""
+        total = 0
+        for suffix in ("", "-wal"):
+            try:
+                total += os.path.getsize(f"{self.path}{suffix}")
+            except OSError:
+                pass
+        return total
+
+    def scratch_file(self, suffix: str = "") -> Path:
+        """A new empty file beside the database for a temporary product (an export).
+
+        The caller removes it; any left by a crash are removed when the store next opens.
+        """
+        fd, name = tempfile.mkstemp(prefix=f"{self.path.name}.tmp-", suffix=suffix,
+                                    dir=self.path.parent)
+        os.close(fd)
+        return Path(name)
+
+    def _remove_scratch_files(self) -> None:
+        for stale in self.path.parent.glob(f"{self.path.name}.tmp-*"):
+            try:
+                stale.unlink()
+            except OSError:
+                log.warning("could not remove the stale temporary file %s", stale)
 
     def close(self) -> None:
         """Close every connection opened by this store."""
@@ -188,6 +350,52 @@ class Store:
         if self._lock_file is not None:
             self._lock_file.close()
             self._lock_file = None
+
+    # -- schema migration ----------------------------------------------------------------
+    def _migrate_schema_1(self) -> None:
+        """Re-encode schema 1's per-trace float64 blobs as compact blocks, then drop them."""
+        conn = self._conn()
+        started = time.monotonic()
+        sessions = [r[0] for r in conn.execute(
+            f"SELECT DISTINCT session_id FROM {_SCHEMA_1_TRACES}")]
+        for sid in sessions:
+            while True:
+                with self._tx() as tx:
+                    rows = tx.execute(
+                        f"SELECT seq, phase, t, theta2, theta4, tau2, v2, v4 FROM "
+                        f"{_SCHEMA_1_TRACES} WHERE session_id=? ORDER BY seq LIMIT ?",
+                        (sid, DELETE_BATCH),
+                    ).fetchall()
+                    if not rows:
+                        break
+                    seq = self._last_seq(tx, sid)
+                    for row in rows:
+                        arrays = {f: np.frombuffer(row[2 + i], dtype=_DTYPE)
+                                  for i, f in enumerate(TRACE_FIELDS)}
+                        seq, _ = self._insert_blocks(tx, sid, seq, row[1], arrays)
+                    tx.execute(f"DELETE FROM {_SCHEMA_1_TRACES} WHERE session_id=? AND seq<=?",
+                               (sid, rows[-1][0]))
+        with self._tx() as tx:
+            tx.execute(f"DROP TABLE {_SCHEMA_1_TRACES}")
+        log.info("store %s: traces of %d session(s) re-encoded in %.1f s", self.path,
+                 len(sessions), time.monotonic() - started)
+
+    def _enable_incremental_vacuum(self) -> None:
+        """Switch an older database to incremental vacuum (one VACUUM) if the disk has room."""
+        conn = self._conn()
+        size = self.file_size()
+        free = shutil.disk_usage(self.path.parent).free
+        if free < 2 * size + 16 * 2**20:  # VACUUM writes a copy through the WAL
+            log.warning("store %s: %.0f MB free, too little to compact %.0f MB; deleted "
+                        "sessions' space is reused but not returned", self.path, free / 1e6,
+                        size / 1e6)
+            return
+        started = time.monotonic()
+        conn.execute("PRAGMA auto_vacuum=INCREMENTAL")
+        conn.execute("VACUUM")
+        conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
+        log.info("store %s compacted from %.1f MB to %.1f MB in %.1f s", self.path, size / 1e6,
+                 self.file_size() / 1e6, time.monotonic() - started)
 
     # -- sessions ------------------------------------------------------------------------
     def _mark_interrupted(self) -> list[str]:
@@ -318,54 +526,213 @@ class Store:
         return [dict(r) for r in rows]
 
     def delete_session(self, session_id: str) -> bool:
-        """Remove a session, its history and its traces; False if it did not exist."""
+        """Remove a session, its history and its traces, and return the space; False if absent.
+
+        The session's row and history go in one transaction; its traces in batches of
+        :data:`DELETE_BATCH` blocks (other sessions' writes interleave); then the freed pages
+        are returned to the file system. Raises :class:`StoreFull` if the disk is too full
+        for even the deletion to be written.
+        """
         with self._tx() as conn:
-            conn.execute("DELETE FROM trace_chunks WHERE session_id=?", (session_id,))
             conn.execute("DELETE FROM status_history WHERE session_id=?", (session_id,))
             cur = conn.execute("DELETE FROM sessions WHERE id=?", (session_id,))
-        return cur.rowcount > 0
+        existed = cur.rowcount > 0
+        self._remove_blocks(session_id)
+        self.reclaim()
+        return existed
+
+    def prune(
+        self,
+        *,
+        older_than: timedelta | None = None,
+        max_samples: int | None = None,
+        now: datetime | None = None,
+    ) -> list[str]:
+        """Delete finished sessions by the retention rules; return their ids, oldest first.
+
+        Parameters
+        ----------
+        older_than : timedelta, optional
+            Finished sessions that ended (or, never started, were created) longer ago go.
+        max_samples : int, optional
+            Then the oldest finished sessions go until all sessions together hold at most
+            this many samples (running and queued ones count but are never deleted).
+        now : datetime, optional
+            The present (UTC); the clock by default.
+        """
+        conn = self._conn()
+        marks = ",".join("?" * len(FINISHED))
+        rows = conn.execute(
+            f"SELECT id, COALESCE(finished_at, created_at), samples FROM sessions "
+            f"WHERE status IN ({marks})", FINISHED,
+        ).fetchall()
+        finished = sorted((datetime.fromisoformat(r[1]), r[0], r[2]) for r in rows)
+        doomed: list[str] = []
+        if older_than is not None:
+            cutoff = (now or datetime.now(UTC)) - older_than
+            doomed = [sid for at, sid, _ in finished if at < cutoff]
+        if max_samples is not None:
+            total = conn.execute("SELECT COALESCE(SUM(samples), 0) FROM sessions").fetchone()[0]
+            total -= sum(n for _, sid, n in finished if sid in set(doomed))
+            for _, sid, n in finished:
+                if total <= max_samples:
+                    break
+                if sid not in doomed:
+                    doomed.append(sid)
+                    total -= n
+        for sid in doomed:
+            with self._tx() as tx:
+                tx.execute("DELETE FROM status_history WHERE session_id=?", (sid,))
+                tx.execute("DELETE FROM sessions WHERE id=?", (sid,))
+            self._remove_blocks(sid)
+        if doomed:
+            self.reclaim()
+        return doomed
+
+    def _remove_blocks(self, session_id: str) -> None:
+        while True:
+            with self._tx() as conn:
+                cur = conn.execute(
+                    "DELETE FROM trace_blocks WHERE rowid IN (SELECT rowid FROM trace_blocks "
+                    "WHERE session_id=? LIMIT ?)", (session_id, DELETE_BATCH),
+                )
+            if cur.rowcount == 0:
+                return
+
+    def _remove_orphan_blocks(self) -> None:
+        """Blocks of sessions that no longer exist (a crash during a deletion)."""
+        orphans = [r[0] for r in self._conn().execute(
+            "SELECT DISTINCT session_id FROM trace_blocks "
+            "WHERE session_id NOT IN (SELECT id FROM sessions)")]
+        for sid in orphans:
+            self._remove_blocks(sid)
+        if orphans:
+            self.reclaim()
+
+    def reclaim(self) -> None:
+        """Return the database's free pages to the file system and truncate the WAL file.
+
+        ``PRAGMA incremental_vacuum`` in steps of :data:`VACUUM_STEP` pages (short write
+        locks), then a ``TRUNCATE`` checkpoint (it gives up quietly while readers hold old
+        pages; the next one finishes the job).
+        """
+        with self._reclaiming:
+            conn = self._conn()
+            try:
+                if conn.execute("PRAGMA auto_vacuum").fetchone()[0] == 2:
+                    free = conn.execute("PRAGMA freelist_count").fetchone()[0]
+                    while free > 0:
+                        # executescript steps the pragma to its end (execute frees one page)
+                        conn.executescript(f"PRAGMA incremental_vacuum({VACUUM_STEP});")
+                        left = conn.execute("PRAGMA freelist_count").fetchone()[0]
+                        if left >= free:
+                            break
+                        free = left
+                conn.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
+            except sqlite3.Error as exc:
+                if is_disk_full(exc):
+                    raise self._full(exc) from exc
+                raise
+            self._full_error = None  # space was freed: let the next write try again
 
     # -- traces --------------------------------------------------------------------------
+    @staticmethod
+    def _last_seq(conn: sqlite3.Connection, session_id: str) -> int:
+        return conn.execute(
+            "SELECT COALESCE(MAX(seq), -1) FROM trace_blocks WHERE session_id=?", (session_id,)
+        ).fetchone()[0]
+
+    @staticmethod
+    def _insert_blocks(conn: sqlite3.Connection, session_id: str, seq: int, phase: str,
+                       arrays: Mapping[str, np.ndarray]) -> tuple[int, int]:
+        """Insert one chunk as blocks of at most MAX_BLOCK samples; (last seq, samples)."""
+        n = len(arrays["t"])
+        for start in range(0, n, MAX_BLOCK):
+            part = {f: arrays[f][start:start + MAX_BLOCK] for f in TRACE_FIELDS}
+            block = trace_codec.encode(part)
+            seq += 1
+            conn.execute(
+                "INSERT INTO trace_blocks (session_id, seq, phase, n, t_index0, t_step, data) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (session_id, seq, phase, block.n, block.t_index0, block.t_step, block.data),
+            )
+        return seq, n
+
     def append_traces(
         self, session_id: str, chunks: list[tuple[str, Mapping[str, np.ndarray]]]
     ) -> int:
-        """Append chunks ``(phase, {field: array})`` in one transaction; return samples added."""
+        """Append chunks ``(phase, {field: array})`` in one transaction; return samples added.
+
+        Raises :class:`StoreFull` (nothing of the chunks stored) when the disk is full.
+        """
+        for _, arrays in chunks:
+            lengths = {len(arrays[f]) for f in TRACE_FIELDS}
+            if len(lengths) != 1:
+                raise ValueError(f"the traces of one chunk differ in length: {sorted(lengths)}")
         added = 0
         with self._tx() as conn:
-            seq = conn.execute(
-                "SELECT COALESCE(MAX(seq), -1) FROM trace_chunks WHERE session_id=?",
-                (session_id,),
-            ).fetchone()[0]
+            seq = self._last_seq(conn, session_id)
             for phase, arrays in chunks:
-                n = len(arrays["t"])
-                if n == 0:
+                if len(arrays["t"]) == 0:
                     continue
-                seq += 1
-                blobs = [np.ascontiguousarray(arrays[f], dtype=_DTYPE).tobytes() for f in TRACE_FIELDS]
-                conn.execute(
-                    "INSERT INTO trace_chunks (session_id, seq, phase, n, t, theta2, theta4, "
-                    "tau2, v2, v4) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                    (session_id, seq, phase, n, *blobs),
-                )
+                seq, n = self._insert_blocks(conn, session_id, seq, phase, arrays)
                 added += n
             if added:
                 conn.execute(
                     "UPDATE sessions SET samples=samples+? WHERE id=?", (added, session_id)
                 )
+        self._full_error = None
         return added
 
-    def iter_trace_chunks(self, session_id: str) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
-        """The session's chunks in order, as ``(phase, {field: float64 array})``."""
-        cur = self._conn().execute(
-            "SELECT phase, t, theta2, theta4, tau2, v2, v4 FROM trace_chunks "
-            "WHERE session_id=? ORDER BY seq",
-            (session_id,),
-        )
-        for row in cur:
-            yield row[0], {f: np.frombuffer(row[i + 1], dtype=_DTYPE) for i, f in enumerate(TRACE_FIELDS)}
+    def trace_summary(self, session_id: str) -> TraceSummary:
+        """The session's stored samples so far, as a snapshot for :meth:`iter_trace_chunks`."""
+        conn = self._conn()
+        last = self._last_seq(conn, session_id)
+        samples = conn.execute(
+            "SELECT COALESCE(SUM(n), 0) FROM trace_blocks WHERE session_id=? AND seq<=?",
+            (session_id, last),
+        ).fetchone()[0]
+        phases = tuple(r[0] for r in conn.execute(
+            "SELECT phase, MIN(seq) AS first FROM trace_blocks WHERE session_id=? AND seq<=? "
+            "GROUP BY phase ORDER BY first", (session_id, last)))
+        return TraceSummary(int(samples), int(last), phases)
+
+    def iter_trace_chunks(
+        self, session_id: str, last_seq: int | None = None
+    ) -> Iterator[tuple[str, dict[str, np.ndarray]]]:
+        """The session's blocks in order, as ``(phase, {field: float64 array})``.
+
+        Parameters
+        ----------
+        session_id : str
+        last_seq : int, optional
+            Stop after this block (a :class:`TraceSummary`'s ``last_seq``); all by default.
+
+        Blocks are fetched :data:`READ_BATCH` at a time by separate queries on the calling
+        thread's connection, so the iterator may be advanced from any thread (as a streamed
+        HTTP response does) and holds at most a few blocks in memory.
+        """
+        after = -1
+        upto = 2**62 if last_seq is None else last_seq
+        while True:
+            rows = self._conn().execute(
+                "SELECT seq, phase, n, t_index0, t_step, data FROM trace_blocks "
+                "WHERE session_id=? AND seq>? AND seq<=? ORDER BY seq LIMIT ?",
+                (session_id, after, upto, READ_BATCH),
+            ).fetchall()
+            if not rows:
+                return
+            for row in rows:
+                after = row[0]
+                yield row[1], trace_codec.decode(
+                    trace_codec.EncodedBlock(row[2], row[3], row[4], row[5]))
 
     def read_traces(self, session_id: str) -> dict[str, np.ndarray]:
-        """Every stored sample: float64 arrays ``t, theta2, theta4, tau2, v2, v4`` and ``phase``."""
+        """Every stored sample: float64 arrays ``t, theta2, theta4, tau2, v2, v4`` and ``phase``.
+
+        All in memory: for plots and small sessions; exports stream with
+        :meth:`iter_trace_chunks` instead.
+        """
         phases: list[np.ndarray] = []
         parts: dict[str, list[np.ndarray]] = {f: [] for f in TRACE_FIELDS}
         for phase, arrays in self.iter_trace_chunks(session_id):
@@ -378,10 +745,15 @@ class Store:
 
 
 class _Transaction:
-    """``with`` block running BEGIN IMMEDIATE ... COMMIT (ROLLBACK on error)."""
+    """``with`` block running BEGIN IMMEDIATE ... COMMIT (ROLLBACK on error).
 
-    def __init__(self, conn: sqlite3.Connection):
-        self.conn = conn
+    SQLite rolls a transaction back by itself when a write finds the disk full; the ROLLBACK
+    is then skipped (it would fail with "no transaction is active" and hide the real error),
+    and the error becomes :class:`StoreFull`.
+    """
+
+    def __init__(self, conn: sqlite3.Connection, store: Store):
+        self.conn, self.store = conn, store
 
     def __enter__(self) -> sqlite3.Connection:
         self.conn.execute("BEGIN IMMEDIATE")
@@ -389,9 +761,24 @@ class _Transaction:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            self.conn.execute("COMMIT")
-        else:
-            self.conn.execute("ROLLBACK")
+            try:
+                self.conn.execute("COMMIT")
+            except sqlite3.Error as err:
+                self._rollback()
+                if is_disk_full(err):
+                    raise self.store._full(err) from err
+                raise
+            return
+        self._rollback()
+        if is_disk_full(exc) and not isinstance(exc, StoreFull):
+            raise self.store._full(exc) from exc
+
+    def _rollback(self) -> None:
+        if self.conn.in_transaction:
+            try:
+                self.conn.execute("ROLLBACK")
+            except sqlite3.Error:  # the original error is the one to report
+                log.exception("rolling back a failed transaction failed")
 
 
 def _decode(row: sqlite3.Row) -> SessionRow:
