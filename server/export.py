@@ -4,8 +4,14 @@ Every format carries the same three things: the traces (one column per signal, i
 order of :data:`COLUMNS`), the unit of every column, and the session's metadata (its
 configuration with the seed and the software version, so the run can be replayed, and its
 result). The writers are pure functions of the session's public dict (as served by
-``GET /api/sessions/{id}``) and a mapping of column name to 1-D numpy array; the readers
-invert them, so a file written here parses back to the same numbers.
+``GET /api/sessions/{id}``) and the traces; the readers invert them, so a file written here
+parses back to the same numbers.
+
+The traces come as a :class:`TraceSource`: blocks of consecutive samples read one at a time
+(from the store, :meth:`TraceSource.from_blocks`, or from arrays in memory,
+:meth:`TraceSource.from_arrays`), so an export of any length holds a few blocks in memory:
+:func:`stream_csv` and :func:`stream_json` yield the file piece by piece, :func:`write_hdf5`
+writes a file chunk by chunk. :func:`export` (whole files as bytes) uses the same writers.
 
 - CSV: a ``#``-commented header (``# key: value`` lines, the structured values as JSON),
   then a header row and one row per sample. ``numpy.genfromtxt(..., comments="#")`` and
@@ -22,9 +28,10 @@ from __future__ import annotations
 import io
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from importlib import metadata as _metadata
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,8 +42,13 @@ __all__ = [
     "FORMATS",
     "MEDIA_TYPES",
     "Traces",
+    "TraceSource",
     "software_version",
     "session_metadata",
+    "stream_csv",
+    "stream_json",
+    "write_hdf5",
+    "stream",
     "traces_csv",
     "traces_json",
     "traces_hdf5",
@@ -161,7 +173,7 @@ def _columns(traces: Mapping[str, Any]) -> dict[str, np.ndarray]:
         if arr.dtype.kind in "OSU":
             arr = arr.astype(str)
         else:
-            arr = arr.astype(np.float64)
+            arr = arr.astype(np.float64, copy=False)
         out[name] = arr
     lengths = {len(a) for a in out.values()}
     if len(lengths) > 1:
@@ -173,44 +185,133 @@ def _unit(name: str) -> str:
     return UNITS.get(name, "")
 
 
+BLOCK = 65_536  # samples per block when traces in memory are cut for the writers
+_ROWS = 16_384  # CSV rows formatted at once (a few MB of text)
+
+Block = dict[str, np.ndarray]
+
+
+@dataclass(frozen=True)
+class TraceSource:
+    """The traces of one export, as blocks of consecutive samples.
+
+    ``columns``: column names in file order; ``samples``: the total number of samples;
+    ``phases``: the phase names present (in order of first appearance); ``blocks()``: a new
+    pass over the data, an iterator of ``{column: 1-D array}`` (float64, ``phase`` as str
+    or object), all together ``samples`` long. JSON is written column by column and reads
+    the blocks once per column.
+    """
+
+    columns: tuple[str, ...]
+    samples: int
+    phases: tuple[str, ...]
+    blocks: Callable[[], Iterable[Block]]
+
+    @classmethod
+    def from_arrays(cls, traces: Mapping[str, object]) -> TraceSource:
+        """Traces in memory: column name to 1-D array, :data:`COLUMNS` first in that order."""
+        cols = _columns(traces)
+        n = len(next(iter(cols.values()))) if cols else 0
+        phases = tuple(dict.fromkeys(cols["phase"].tolist())) if "phase" in cols else ()
+
+        def blocks() -> Iterator[Block]:
+            for start in range(0, n, BLOCK):
+                yield {name: a[start:start + BLOCK] for name, a in cols.items()}
+
+        return cls(tuple(cols), n, phases, blocks)
+
+    @classmethod
+    def from_blocks(
+        cls,
+        samples: int,
+        phases: Iterable[str],
+        chunks: Callable[[], Iterable[tuple[str, Mapping[str, np.ndarray]]]],
+    ) -> TraceSource:
+        """Blocks as the store gives them: ``chunks()`` yields ``(phase, {field: array})``."""
+
+        def blocks() -> Iterator[Block]:
+            for phase, arrays in chunks():
+                n = len(arrays["t"])
+                yield {**{c: arrays[c] for c in COLUMNS[:-1]},
+                       "phase": np.full(n, phase, dtype=object)}
+
+        return cls(COLUMNS, int(samples), tuple(phases), blocks)
+
+    def every(self, step: int) -> TraceSource:
+        """Every ``step``-th sample (the first one kept), for plotting."""
+        if step <= 1:
+            return self
+
+        def blocks() -> Iterator[Block]:
+            offset = 0
+            for block in self.blocks():
+                n = len(next(iter(block.values()))) if block else 0
+                first = -offset % step
+                offset += n
+                if first < n:
+                    yield {name: a[first::step] for name, a in block.items()}
+
+        return TraceSource(self.columns, -(-self.samples // step), self.phases, blocks)
+
+    def at_most(self, max_points: int | None) -> TraceSource:
+        """Every n-th sample so that at most ``max_points`` remain (all when None)."""
+        if max_points is None or self.samples <= max_points:
+            return self
+        return self.every(-(-self.samples // max_points))
+
+
+def _block_columns(source: TraceSource) -> Iterator[dict[str, np.ndarray]]:
+    """The source's blocks with every column checked and typed (float64, phase as str)."""
+    expected = list(source.columns)
+    for block in source.blocks():
+        cols = _columns(block)
+        if list(cols) != expected:
+            raise ValueError(f"a block has columns {list(cols)}, expected {expected}")
+        yield cols
+
+
 # -- CSV -----------------------------------------------------------------------------------
 
 
-def traces_csv(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
-    """The traces as CSV with a ``#``-commented metadata header.
+def stream_csv(session: Mapping[str, Any], source: TraceSource) -> Iterator[bytes]:
+    """The traces as CSV with a ``#``-commented metadata header, piece by piece.
 
     Parameters
     ----------
     session : mapping
         The session's public dict (see :func:`session_metadata`).
-    traces : mapping of str to array_like
-        Column name to 1-D array; the columns of :data:`COLUMNS` first, in that order.
+    source : TraceSource
+        The traces.
 
-    Returns
-    -------
+    Yields
+    ------
     bytes
         UTF-8 text: ``# key: value`` lines (``units``, ``config``, ``result`` and
         ``session`` as one-line JSON), a header row, then one row per sample. Floats are
         written as the shortest text that reads back to the same double.
     """
-    cols = _columns(traces)
     meta = session_metadata(session)
-    out = io.StringIO()
-    out.write(f"# {FORMAT_NAME} v{FORMAT_VERSION}: raw traces of one measurement session\n")
-    out.write(f"# software_version: {meta['software_version']}\n")
-    out.write(f"# seed: {_dumps(meta['seed'])}\n")
-    out.write("# columns: " + ", ".join(f"{c} [{_unit(c)}]" for c in cols) + "\n")
+    head = io.StringIO()
+    head.write(f"# {FORMAT_NAME} v{FORMAT_VERSION}: raw traces of one measurement session\n")
+    head.write(f"# software_version: {meta['software_version']}\n")
+    head.write(f"# seed: {_dumps(meta['seed'])}\n")
+    head.write("# columns: " + ", ".join(f"{c} [{_unit(c)}]" for c in source.columns) + "\n")
     for key in ("units", "config", "result", "session"):
-        out.write(f"# {key}: {_dumps(meta[key])}\n")
-    out.write(",".join(cols) + "\n")
-    n = len(next(iter(cols.values()))) if cols else 0
-    if n:
-        # repr of a Python float is the shortest text that reads back to the same double
-        text = [list(map(repr, a.tolist())) if a.dtype.kind == "f" else a.tolist()
-                for a in cols.values()]
-        out.write("\n".join(map(",".join, zip(*text, strict=True))))
-        out.write("\n")
-    return out.getvalue().encode("utf-8")
+        head.write(f"# {key}: {_dumps(meta[key])}\n")
+    head.write(",".join(source.columns) + "\n")
+    yield head.getvalue().encode("utf-8")
+    for cols in _block_columns(source):
+        n = len(next(iter(cols.values()))) if cols else 0
+        for start in range(0, n, _ROWS):
+            # repr of a Python float is the shortest text that reads back to the same double
+            text = [list(map(repr, a[start:start + _ROWS].tolist())) if a.dtype.kind == "f"
+                    else a[start:start + _ROWS].tolist() for a in cols.values()]
+            yield ("\n".join(map(",".join, zip(*text, strict=True))) + "\n").encode("utf-8")
+
+
+def traces_csv(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
+    """The traces (column name to 1-D array) as one CSV document; see :func:`stream_csv`."""
+    return b"".join(stream_csv(session, TraceSource.from_arrays(traces)))
 
 
 def read_csv(content: bytes | str) -> Traces:
@@ -244,24 +345,36 @@ def read_csv(content: bytes | str) -> Traces:
 # -- JSON ----------------------------------------------------------------------------------
 
 
-def traces_json(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
-    """The traces as one JSON document.
+def stream_json(session: Mapping[str, Any], source: TraceSource) -> Iterator[bytes]:
+    """The traces as one JSON document, piece by piece (one pass over the blocks per column).
 
-    Returns
-    -------
+    Yields
+    ------
     bytes
         ``{"metadata": {...}, "columns": [...], "data": {column: [values]}}`` (UTF-8,
         strict JSON: non-finite samples become ``null``).
     """
-    cols = _columns(traces)
-    doc = {
-        "metadata": session_metadata(session),
-        "columns": list(cols),
-        "data": {
-            name: (a.tolist() if a.dtype.kind != "f" else _float_list(a)) for name, a in cols.items()
-        },
-    }
-    return json.dumps(doc, allow_nan=False, separators=(",", ":")).encode("utf-8")
+    meta = json.dumps(session_metadata(session), allow_nan=False, separators=(",", ":"))
+    columns = json.dumps(list(source.columns), separators=(",", ":"))
+    yield f'{{"metadata":{meta},"columns":{columns},"data":{{'.encode()
+    for j, name in enumerate(source.columns):
+        yield (("," if j else "") + json.dumps(name) + ":[").encode()
+        first = True
+        for cols in _block_columns(source):
+            a = cols[name]
+            if not len(a):
+                continue
+            values = a.tolist() if a.dtype.kind != "f" else _float_list(a)
+            text = json.dumps(values, allow_nan=False, separators=(",", ":"))[1:-1]
+            yield (text if first else "," + text).encode()
+            first = False
+        yield b"]"
+    yield b"}}"
+
+
+def traces_json(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
+    """The traces (column name to 1-D array) as one JSON document; see :func:`stream_json`."""
+    return b"".join(stream_json(session, TraceSource.from_arrays(traces)))
 
 
 def _float_list(a: np.ndarray) -> list:
@@ -290,20 +403,32 @@ def read_json(content: bytes | str) -> Traces:
 _CHUNK = 65_536  # samples per HDF5 chunk (6.5 s at 10 kHz; 512 kB of float64)
 
 
-def traces_hdf5(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
-    """The traces as an HDF5 file (returned as bytes).
+def write_hdf5(session: Mapping[str, Any], source: TraceSource, file: str | Path | io.IOBase
+               ) -> None:
+    """Write the traces as an HDF5 file, :data:`_CHUNK` samples at a time.
 
     Layout: ``/traces/<column>`` datasets (float64, the phase as fixed-length ASCII) with a
     ``units`` attribute, gzip level 4 with shuffle in chunks of :data:`_CHUNK` samples; the
     root group's attributes ``format``, ``format_version``, ``software_version``, ``seed``,
     and ``units``, ``config``, ``result``, ``session`` as JSON strings.
+
+    Parameters
+    ----------
+    session : mapping
+        The session's public dict.
+    source : TraceSource
+        The traces.
+    file : str, Path or binary file object
+        Where to write (created or truncated).
     """
     import h5py  # imported here: only the HDF5 export needs it
 
-    cols = _columns(traces)
     meta = session_metadata(session)
-    buf = io.BytesIO()
-    with h5py.File(buf, "w") as f:
+    n = source.samples
+    width = max((len(p.encode("ascii")) for p in source.phases), default=1)
+    # no chunk cache: whole chunks are written once each (a cache of 1 MB per dataset held
+    # ~50 MB over a 4 M-sample export)
+    with h5py.File(file, "w", rdcc_nbytes=0) as f:
         f.attrs["format"] = meta["format"]
         f.attrs["format_version"] = meta["format_version"]
         f.attrs["software_version"] = meta["software_version"]
@@ -311,16 +436,50 @@ def traces_hdf5(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
         for key in ("units", "config", "result", "session"):
             f.attrs[key] = _dumps(meta[key])
         group = f.create_group("traces")
-        group.attrs["columns"] = _dumps(list(cols))
-        for name, a in cols.items():
-            if a.dtype.kind == "U":
-                a = np.char.encode(a, "ascii") if len(a) else np.zeros(0, dtype="S1")
+        group.attrs["columns"] = _dumps(list(source.columns))
+        datasets = {}
+        for name in source.columns:
+            dtype = np.dtype(f"S{width}") if name == "phase" else np.float64
             kwargs = {}
-            if len(a):
-                kwargs = dict(chunks=(min(len(a), _CHUNK),), compression="gzip",
+            if n:
+                kwargs = dict(chunks=(min(n, _CHUNK),), compression="gzip",
                               compression_opts=4, shuffle=True)
-            ds = group.create_dataset(name, data=a, **kwargs)
-            ds.attrs["units"] = _unit(name)
+            datasets[name] = group.create_dataset(name, shape=(n,), dtype=dtype, **kwargs)
+            datasets[name].attrs["units"] = _unit(name)
+        written = 0
+        pending: list[dict[str, np.ndarray]] = []
+        held = 0
+
+        def put(parts: list[dict[str, np.ndarray]], count: int) -> None:
+            nonlocal written
+            if written + count > n:
+                raise ValueError(f"the traces hold more than the {n} samples announced")
+            for name, ds in datasets.items():
+                column = np.concatenate([p[name] for p in parts])
+                if column.dtype.kind == "U":
+                    column = np.char.encode(column, "ascii").astype(ds.dtype)
+                ds[written:written + count] = column
+            written += count
+
+        for cols in _block_columns(source):
+            pending.append(cols)
+            held += len(cols[source.columns[0]])
+            if held >= _CHUNK:  # whole chunks: each one compressed once
+                whole = held - held % _CHUNK
+                merged = {c: np.concatenate([p[c] for p in pending]) for c in source.columns}
+                put([{c: a[:whole] for c, a in merged.items()}], whole)
+                pending = [{c: a[whole:] for c, a in merged.items()}]
+                held -= whole
+        if held:
+            put(pending, held)
+        if written != n:
+            raise ValueError(f"the traces hold {written} samples, {n} were announced")
+
+
+def traces_hdf5(session: Mapping[str, Any], traces: Mapping[str, Any]) -> bytes:
+    """The traces (column name to 1-D array) as an HDF5 file's bytes; see :func:`write_hdf5`."""
+    buf = io.BytesIO()
+    write_hdf5(session, TraceSource.from_arrays(traces), buf)
     return buf.getvalue()
 
 
@@ -365,6 +524,15 @@ def export(
     if format not in _WRITERS:
         raise ValueError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
     return _WRITERS[format](session, traces), MEDIA_TYPES[format]
+
+
+def stream(format: str, session: Mapping[str, Any], source: TraceSource) -> Iterator[bytes]:
+    """The file of ``format`` (``csv`` or ``json``) piece by piece; HDF5 is written to a file
+    (:func:`write_hdf5`: its index comes last)."""
+    writers = {"csv": stream_csv, "json": stream_json}
+    if format not in writers:
+        raise ValueError(f"format must be csv or json to be streamed, got {format!r}")
+    return writers[format](session, source)
 
 
 def read(content: bytes, format: str) -> Traces:

@@ -8,6 +8,8 @@ lifespan hook and kept on ``app.state``; the API routers come first, then the we
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import importlib.util
 import logging
 from contextlib import asynccontextmanager
@@ -23,6 +25,7 @@ from fastapi_offline import FastAPIOffline
 
 from instrument import __version__
 
+from . import retention
 from .routes import API_ROUTERS
 from .schemas import public_errors
 from .sessions import SessionManager
@@ -60,6 +63,9 @@ async def lifespan(app: FastAPI):
     manager.warm_up()  # numba and the pipeline load in a worker thread; health waits for it
     app.state.store = store
     app.state.manager = manager
+    pruning = None
+    if retention.enabled(settings):
+        pruning = asyncio.create_task(retention.retention_loop(store, settings), name="retention")
     app.state.viewer = None
     if settings.viewer:
         from .viewer import start_viewer
@@ -68,6 +74,10 @@ async def lifespan(app: FastAPI):
     try:
         yield
     finally:
+        if pruning is not None:
+            pruning.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await pruning
         if app.state.viewer is not None:
             app.state.viewer.close()
         await manager.shutdown()

@@ -89,6 +89,21 @@ class Settings(BaseSettings):
     flush_interval: float = Field(
         0.25, gt=0, le=0.5, description="Seconds between writes of raw traces to the store [s]"
     )
+    retention_days: float | None = Field(
+        None, gt=0, le=36_500,
+        description="Finished sessions older than this many days are deleted (checked at start "
+        "and every few minutes); unset keeps every session",
+    )
+    max_stored_samples: int | None = Field(
+        None, ge=1, le=2**62,
+        description="The oldest finished sessions are deleted while all sessions together hold "
+        "more samples than this; unset keeps every session",
+    )
+    min_free_disk_mb: float = Field(
+        64.0, ge=0, le=1e9,
+        description="Free space [MB] the store's disk must keep: below it /api/health answers "
+        "503 (the disk is nearly full)",
+    )
 
     @field_validator("token", mode="before")
     @classmethod

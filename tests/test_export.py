@@ -162,3 +162,61 @@ def test_csv_preserves_any_finite_double(values):
     traces = {"t": np.arange(len(values), dtype=float), "theta4": values}
     back = export.read_csv(export.traces_csv(SESSION, traces))
     np.testing.assert_array_equal(back.data["theta4"], values)
+
+
+# -- streamed from blocks (as the server reads the store) ----------------------------------
+
+
+def _blocks_of(traces, sizes):
+    """``TraceSource.from_blocks`` over ``traces`` cut in blocks of the given sizes."""
+    def chunks():
+        start = 0
+        for size in sizes:
+            part = {f: traces[f][start:start + size] for f in FLOAT_COLUMNS}
+            phases = set(traces["phase"][start:start + size].tolist())
+            assert len(phases) == 1
+            yield phases.pop(), part
+            start += size
+    phases = tuple(dict.fromkeys(traces["phase"].tolist()))
+    return export.TraceSource.from_blocks(sum(sizes), phases, chunks)
+
+
+@pytest.mark.parametrize("fmt", export.FORMATS)
+def test_a_file_streamed_block_by_block_is_the_file_written_at_once(fmt):
+    traces = make_traces(300_003)  # three phases of 100_001 samples
+    sizes = [7, 99_994, 65_536, 34_465, 1, 100_000]  # odd cuts, one across HDF5 chunks
+    source = _blocks_of(traces, sizes)
+    if fmt == "hdf5":
+        buf = io.BytesIO()
+        export.write_hdf5(SESSION, source, buf)
+        streamed = buf.getvalue()
+    else:
+        streamed = b"".join(export.stream(fmt, SESSION, source))
+    whole, _ = export.export(SESSION, traces, fmt)
+    if fmt != "hdf5":
+        assert streamed == whole  # byte for byte
+        return
+    back, expected = export.read(streamed, fmt), export.read(whole, fmt)
+    assert back.columns == expected.columns and back.metadata == expected.metadata
+    for name in back.columns:
+        assert back.data[name].tobytes() == expected.data[name].tobytes(), name
+
+
+@pytest.mark.parametrize("max_points", [2, 999, 10_000, 30_003, 10**6])
+def test_decimation_keeps_every_nth_sample_across_blocks(max_points):
+    traces = make_traces(30_003)  # three phases of 10_001 samples
+    source = _blocks_of(traces, [8_000, 2_001, 3, 9_998, 10_001]).at_most(max_points)
+    step = max(1, -(-30_003 // max_points))
+    back = export.read_json(b"".join(export.stream_json(SESSION, source)))
+    assert len(back) == source.samples <= max_points
+    for name in FLOAT_COLUMNS:
+        np.testing.assert_array_equal(back.data[name], traces[name][::step])
+    assert back.data["phase"].tolist() == traces["phase"][::step].tolist()
+
+
+def test_hdf5_refuses_a_source_shorter_than_announced():
+    traces = make_traces(100)
+    short = export.TraceSource.from_blocks(
+        200, ("grip",), lambda: iter([("grip", {f: traces[f] for f in FLOAT_COLUMNS})]))
+    with pytest.raises(ValueError, match="100 samples, 200 were announced"):
+        export.write_hdf5(SESSION, short, io.BytesIO())

@@ -376,7 +376,7 @@ def test_traces_can_be_read_block_by_block_from_several_threads(store):
     got = []
     while True:
         box = []
-        worker = threading.Thread(target=lambda: box.append(next(blocks, None)))
+        worker = threading.Thread(target=lambda out: out.append(next(blocks, None)), args=(box,))
         worker.start()
         worker.join()
         if box[0] is None:

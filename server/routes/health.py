@@ -1,7 +1,8 @@
 """``/api/health``: 200 when the server, its store and its backend are ready, else 503.
 
-Not ready: the store does not answer, the backend cannot take a session (device link down),
-or the server is still warming up (loading the pipeline, compiling the simulator).
+Not ready: the store does not answer, its disk is full (a write of traces found no space, or
+less than ``min_free_disk_mb`` is free), the backend cannot take a session (device link
+down), or the server is still warming up (loading the pipeline, compiling the simulator).
 """
 
 from __future__ import annotations
@@ -38,17 +39,21 @@ async def _backend_ready(request: Request, settings, busy: bool) -> tuple[bool, 
 @router.get("", response_model=HealthPublic,
             responses={503: {"model": HealthPublic, "description": "Store or backend not ready"}})
 async def health(request: Request, settings: SettingsDep, store: StoreDep, manager: ManagerDep):
-    """Readiness: the store answers and the configured backend can take a session."""
+    """Readiness: the store answers, its disk has room, the backend can take a session."""
     store_ok = store.ping()
+    disk_ok, disk_detail = store.disk_status(int(settings.min_free_disk_mb * 1e6))
     ready, detail = await _backend_ready(request, settings, manager.hardware_busy)
     warming = manager.warm_status()
     if warming is not None:
         ready, detail = False, warming
     running, queued = manager.counts()
+    if not store_ok:
+        detail = "the session store does not answer"
+    elif not disk_ok:
+        detail = disk_detail + (f"; {detail}" if detail else "")
     body = HealthPublic(
-        status="ok" if store_ok and ready else "unavailable",
-        store=store_ok, backend=settings.backend, backend_ready=ready,
-        detail=detail if store_ok else "the session store does not answer",
+        status="ok" if store_ok and disk_ok and ready else "unavailable",
+        store=store_ok, backend=settings.backend, backend_ready=ready, detail=detail,
         version=__version__, running=running, queued=queued,
     )
     if body.status == "ok":

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
-from typing import Annotated, Literal
+import os
+from collections.abc import Iterator
+from typing import Annotated, BinaryIO, Literal
 
 from fastapi import (
     APIRouter,
@@ -16,12 +18,14 @@ from fastapi import (
     status,
 )
 from fastapi.exceptions import RequestValidationError
+from fastapi.responses import StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from .. import export
 from ..deps import ManagerDep, StoreDep, TokenDep, websocket_token_ok
 from ..schemas import SessionCreate, SessionList, SessionPublic, StatusChangePublic
 from ..sessions import SessionBusy, SessionNotFound
+from ..store import Store, StoreFull, is_disk_full
 from ..stream import result_message, session_status_message
 
 __all__ = ["router"]
@@ -30,7 +34,9 @@ log = logging.getLogger(__name__)
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
 
 _NOT_FOUND = {404: {"description": "No session with that id"}}
+_DISK_FULL = {507: {"description": "The disk holding the session store is full"}}
 WS_POLICY_VIOLATION = 1008
+FILE_PIECE = 1 << 20  # [bytes] read and sent at a time from an HDF5 export's temporary file
 
 
 def _not_found(session_id: str) -> HTTPException:
@@ -93,16 +99,28 @@ async def abort_session(session_id: str, manager: ManagerDep, _: TokenDep):
         raise _not_found(session_id) from None
 
 
+def _disk_full(exc: BaseException) -> HTTPException:
+    return HTTPException(status.HTTP_507_INSUFFICIENT_STORAGE, detail=str(exc) if isinstance(
+        exc, StoreFull) else f"the disk is full: {exc}; free space or delete sessions")
+
+
 @router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT,
-               responses={**_NOT_FOUND, 409: {"description": "The session is queued or running"}})
+               responses={**_NOT_FOUND, **_DISK_FULL,
+                          409: {"description": "The session is queued or running"}})
 async def delete_session(session_id: str, manager: ManagerDep, _: TokenDep) -> Response:
-    """Remove a finished session with its history and traces."""
+    """Remove a finished session with its history and traces; its space goes back to the disk.
+
+    The deletion runs in a worker thread (a long session's traces take a while to remove):
+    the server keeps answering meanwhile.
+    """
     try:
-        manager.delete(session_id)
+        await run_in_threadpool(manager.delete, session_id)
     except SessionNotFound:
         raise _not_found(session_id) from None
     except SessionBusy as exc:
         raise HTTPException(status.HTTP_409_CONFLICT, detail=str(exc)) from None
+    except StoreFull as exc:
+        raise _disk_full(exc) from None
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
@@ -111,6 +129,7 @@ async def delete_session(session_id: str, manager: ManagerDep, _: TokenDep) -> R
     response_class=Response,
     responses={
         **_NOT_FOUND,
+        **_DISK_FULL,
         200: {"description": "Raw traces t, theta2, theta4, tau2, v2, v4, phase with metadata",
               "content": {media: {} for media in export.MEDIA_TYPES.values()}},
     },
@@ -124,24 +143,67 @@ async def get_data(
         ge=2, le=10_000_000, description="Keep every n-th sample so that at most this many remain "
         "(for plotting); all samples when absent")] = None,
 ):
-    """The raw traces stored so far, with units, configuration and result."""
+    """The raw traces stored so far, with units, configuration and result.
+
+    Streamed from the store a block at a time (CSV and JSON as they are written; HDF5 written
+    to a temporary file beside the database in a worker thread, then sent): the server's
+    memory does not grow with the session's length and it keeps answering meanwhile. A
+    running session's export holds the samples stored when the request came.
+    """
     try:
         session = manager.get(session_id)
     except SessionNotFound:
         raise _not_found(session_id) from None
+    summary = await run_in_threadpool(store.trace_summary, session_id)
+    source = export.TraceSource.from_blocks(
+        summary.samples, summary.phases,
+        lambda: store.iter_trace_chunks(session_id, summary.last_seq),
+    ).at_most(max_points)
+    headers = {"Content-Disposition": f'attachment; filename="session-{session_id}.{format}"'}
+    media_type = export.MEDIA_TYPES[format]
+    if format != "hdf5":
+        return StreamingResponse(export.stream(format, session, source), media_type=media_type,
+                                 headers=headers)
+    try:
+        file = await run_in_threadpool(_hdf5_file, store, session, source)
+    except OSError as exc:
+        if is_disk_full(exc):
+            raise _disk_full(exc) from None
+        raise
+    headers["Content-Length"] = str(os.fstat(file.fileno()).st_size)
+    return StreamingResponse(_pieces(file), media_type=media_type, headers=headers)
 
-    def build() -> tuple[bytes, str]:
-        traces = store.read_traces(session_id)
-        n = len(traces["t"])
-        if max_points is not None and n > max_points:
-            step = -(-n // max_points)
-            traces = {name: column[::step] for name, column in traces.items()}
-        return export.export(session, traces, format)
 
-    content, media_type = await run_in_threadpool(build)
-    filename = f"session-{session_id}.{format}"
-    return Response(content, media_type=media_type,
-                    headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+def _hdf5_file(store: Store, session: dict, source: export.TraceSource) -> BinaryIO:
+    """Write the HDF5 export to a scratch file beside the database; return it open, unlinked.
+
+    Unlinked at once (POSIX): its space returns to the disk when the response closes it,
+    even if the client goes away or the server dies.
+    """
+    path = store.scratch_file(".h5")
+    try:
+        try:
+            export.write_hdf5(session, source, path)
+        except Exception as exc:
+            if "No space left" in str(exc) and not is_disk_full(exc):  # h5py drops the errno
+                raise OSError(28, f"no space left on the disk writing {path.name}") from exc
+            raise
+        file = open(path, "rb")  # noqa: SIM115 - closed by _pieces
+    finally:
+        try:
+            path.unlink()
+        except OSError:  # pragma: no cover - not on POSIX: removed at the next start
+            log.warning("could not remove %s", path)
+    return file
+
+
+def _pieces(file: BinaryIO) -> Iterator[bytes]:
+    """The file's bytes :data:`FILE_PIECE` at a time (read in a worker thread), then close it."""
+    try:
+        while piece := file.read(FILE_PIECE):
+            yield piece
+    finally:
+        file.close()
 
 
 @router.websocket("/{session_id}/stream")
