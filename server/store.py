@@ -114,8 +114,8 @@ CREATE TABLE IF NOT EXISTS trace_blocks (
     data BLOB NOT NULL,
     PRIMARY KEY (session_id, seq)
 );
-"""  # trace_blocks has no foreign key: a deleted session's blocks go in batches after its row
-# (short write locks); blocks left by a crash in between are removed when the store opens.
+"""  # trace_blocks has no foreign key: a deleted session's blocks go in batches (short write
+# locks) before its row; any left without a session are removed when the store opens.
 
 _SCHEMA_1_TRACES = "trace_chunks"  # schema 1's table: (session_id, seq, phase, n, t .. v4)
 
@@ -528,18 +528,35 @@ class Store:
     def delete_session(self, session_id: str) -> bool:
         """Remove a session, its history and its traces, and return the space; False if absent.
 
-        The session's row and history go in one transaction; its traces in batches of
-        :data:`DELETE_BATCH` blocks (other sessions' writes interleave); then the freed pages
-        are returned to the file system. Raises :class:`StoreFull` if the disk is too full
-        for even the deletion to be written.
+        Its traces go first, newest blocks first, in batches of :data:`DELETE_BATCH` blocks
+        (other sessions' writes interleave); then its row and history in one transaction;
+        then the freed pages are returned to the file system. Raises :class:`StoreFull` if
+        the disk is too full for the deletion to be written: the session is then still
+        there, possibly with only the first part of its traces, and deleting it again
+        (after freeing some space) finishes the job. On a full disk the WAL file is
+        checkpointed and truncated first, which often frees enough room for the deletion.
         """
+        if self.get_session(session_id) is None:
+            return False
+        try:
+            self._delete(session_id)
+        except StoreFull:  # the WAL file's space may be all the disk has left: give it back
+            self._truncate_wal()
+            self._delete(session_id)
+        self.reclaim()
+        return True
+
+    def _truncate_wal(self) -> None:
+        try:
+            self._conn().execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
+        except sqlite3.Error:
+            log.exception("checkpointing the WAL of %s failed", self.path)
+
+    def _delete(self, session_id: str) -> None:
+        self._remove_blocks(session_id)
         with self._tx() as conn:
             conn.execute("DELETE FROM status_history WHERE session_id=?", (session_id,))
-            cur = conn.execute("DELETE FROM sessions WHERE id=?", (session_id,))
-        existed = cur.rowcount > 0
-        self._remove_blocks(session_id)
-        self.reclaim()
-        return existed
+            conn.execute("DELETE FROM sessions WHERE id=?", (session_id,))
 
     def prune(
         self,
@@ -581,10 +598,7 @@ class Store:
                     doomed.append(sid)
                     total -= n
         for sid in doomed:
-            with self._tx() as tx:
-                tx.execute("DELETE FROM status_history WHERE session_id=?", (sid,))
-                tx.execute("DELETE FROM sessions WHERE id=?", (sid,))
-            self._remove_blocks(sid)
+            self._delete(sid)
         if doomed:
             self.reclaim()
         return doomed
@@ -592,9 +606,9 @@ class Store:
     def _remove_blocks(self, session_id: str) -> None:
         while True:
             with self._tx() as conn:
-                cur = conn.execute(
+                cur = conn.execute(  # newest first: what a cut-short deletion leaves is a prefix
                     "DELETE FROM trace_blocks WHERE rowid IN (SELECT rowid FROM trace_blocks "
-                    "WHERE session_id=? LIMIT ?)", (session_id, DELETE_BATCH),
+                    "WHERE session_id=? ORDER BY seq DESC LIMIT ?)", (session_id, DELETE_BATCH),
                 )
             if cur.rowcount == 0:
                 return
