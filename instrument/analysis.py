@@ -45,6 +45,7 @@ from typing import Literal
 
 import numpy as np
 
+from .batch_means import batch_trend
 from .demodulation import (
     Demodulated,
     demodulate_many,
@@ -66,10 +67,12 @@ from .estimators import (
     static_balance,
     static_stiffness,
 )
-from .events import Estimate, FrequencyResult, MeasurementResult, Ratio
 from .inversion import DampingInversion, damping_from_magnitude, damping_from_phase, response
 from .linearization import geometry_terms
 from .params import GripperParams
+from .readout import sampled_data_factor
+from .results import Estimate, FrequencyResult, MeasurementResult, Ratio
+from .spectroscopy import spectrum_points
 
 __all__ = [
     "GripData",
@@ -78,15 +81,8 @@ __all__ = [
     "analyse_frequency",
     "analyse_measurement",
     "ratio",
-    "batch_mean_cov",
-    "sampled_data_factor",
-    "batch_trend",
-    "K_UNIT",
-    "C_UNIT",
 ]
 
-K_UNIT = "N/m"
-C_UNIT = "N*s/m"
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
 CREEP_SIGMA = 4.0  # a static-block drift of du/dt beyond this many std counts as creep
 TREND_DEGREE = 3  # lock-in trend polynomial (blocks of >= 4 periods; else linear): slow creep
@@ -143,66 +139,11 @@ class FrequencyData:
     balance: Balance | None = None  # mean force balance of jaw 4 over the block (Eq. 15)
 
 
-# --------------------------------------------------------------------------- ratios and batch means
+# --------------------------------------------------------------------------- ratios
 
 
-def batch_trend(t, data: np.ndarray, batches: int = 32):
-    """Means, linear-trend slopes and their covariances by batch means.
-
-    ``data`` has shape (m, n), ``t`` shape (n,). The block is cut into ``batches`` contiguous
-    batches (the oldest samples that do not fill one are dropped); a straight line is fitted to
-    the batch means, and the scatter of the batch means about it (``batches - 2`` degrees of
-    freedom) gives the covariances: honest when the samples are correlated over less than a
-    batch, and not inflated by a slow drift.
-
-    Returns
-    -------
-    mean, slope : numpy.ndarray, shape (m,)
-        The means (at the batches' mean time) and the slopes [unit/s].
-    mean_cov, slope_cov : numpy.ndarray, shape (m, m)
-    """
-    data = np.atleast_2d(np.asarray(data, dtype=float))
-    t = np.asarray(t, dtype=float)
-    n = data.shape[1]
-    if batches < 3 or n < 2 * batches:
-        raise ValueError(f"need at least {2 * batches} samples for {batches} batches, got {n}")
-    size = n // batches
-    start = n - size * batches
-    means = data[:, start:].reshape(data.shape[0], batches, size).mean(axis=2)
-    tb = t[start:].reshape(batches, size).mean(axis=1)
-    dtb = tb - tb.mean()
-    sxx = float(dtb @ dtb)
-    mean = means.mean(axis=1)
-    slope = means @ dtb / sxx
-    resid = means - mean[:, None] - slope[:, None] * dtb[None, :]
-    scatter = np.atleast_2d(resid @ resid.T) / (batches - 2)
-    return mean, slope, scatter / batches, scatter / sxx
 
 
-def sampled_data_factor(omega: float, dt: float) -> complex:
-    """theta_recorded / tau_recorded over the continuous W21 at omega, for a sample time dt.
-
-    The device holds a recorded torque over the interval that follows its sample (zero-order
-    hold: the torque's fundamental lags by dt/2 and shrinks by sinc(omega dt/2)), and a
-    recorded angle is the mean over the interval that precedes its sample (an integrating
-    capacitance-to-digital converter: the same lag and factor again). So the recorded ratio
-    is W21(i omega) sinc^2(omega dt / 2) e^{-i omega dt}; H = theta4/theta2 is unaffected.
-    """
-    x = 0.5 * omega * dt
-    sinc = math.sin(x) / x if x != 0 else 1.0
-    return complex(sinc * sinc * np.exp(-2j * x))
-
-
-def batch_mean_cov(data: np.ndarray, batches: int = 32) -> np.ndarray:
-    """Covariance of the means of the rows of ``data`` (shape (m, n)) by batch means."""
-    data = np.atleast_2d(np.asarray(data, dtype=float))
-    n = data.shape[1]
-    if batches < 2 or n < 2 * batches:
-        raise ValueError(f"need at least {2 * batches} samples for {batches} batches, got {n}")
-    size = n // batches
-    trimmed = data[:, n - size * batches:]  # drop the oldest samples that do not fill a batch
-    means = trimmed.reshape(data.shape[0], batches, size).mean(axis=2)
-    return np.atleast_2d(np.cov(means, ddof=1)) / batches
 
 
 def ratio(num: complex, den: complex, cov: np.ndarray) -> tuple[complex, np.ndarray]:
@@ -262,7 +203,7 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = 32
     if creep > CREEP_SIGMA:
         note = _join(note, f"the grip still creeps (du/dt = {udot:.3g} m/s, {creep:.0f} std): "
                      "Eq. 18 is biased; the final result corrects it with the measured c")
-    estimate = Estimate(st.k, st.std, K_UNIT, "static", note)
+    estimate = Estimate("stiffness", st.k, st.std, "static", note)
     grip = GripData((float(mean[0]), float(mean[1]), float(mean[2])), cov, data.shape[1], batches,
                     (float(slope[0]), float(slope[1])), slope_cov[:2, :2].copy(), float(creep))
     return estimate, op, grip
@@ -387,15 +328,18 @@ def analyse_measurement(
     per_frequency: Sequence[FrequencyData],
     *,
     grip: GripData | None = None,
+    geometry=None,
 ) -> MeasurementResult:
-    """Best k and c with their std and method, every estimate beside them.
+    """Best k and c with their std and method, every estimate beside them, the spectrum.
 
     ``grip`` (from :func:`analyse_grip`) propagates the grip point's uncertainty into the
     direct fit; without it the grip angles are taken as exact.
     """
     per = list(per_frequency)
     if not per:
-        return MeasurementResult(k_estimate, None, op.to_dict(), [], [k_estimate])
+        return MeasurementResult(k_estimate, None, op, [], [k_estimate])
+    spectrum = spectrum_points(params, op, per, grip.angle_cov if grip is not None else None,
+                               geometry)
     omega = np.array([fd.omega for fd in per])
     fit = _direct(params, op, per, grip)
     if fit is not None and grip is not None and grip.creep_sigma > CREEP_SIGMA:
@@ -404,18 +348,18 @@ def analyse_measurement(
     best_k = k_estimate
     c_best = None
     if fit is not None:
-        k_dir = Estimate(fit.k, fit.k_std, K_UNIT, "direct", _k_note(params, fit.k, fit.k_std))
+        k_dir = Estimate("stiffness", fit.k, fit.k_std, "direct", _k_note(params, fit.k, fit.k_std))
         misfit = (f"misfit chi2/dof = {fit.chi2 / fit.dof:.3g}: std widened accordingly"
                   if fit.scale > 1 else "")
-        k_dir = Estimate(fit.k, fit.k_std, K_UNIT, "direct",
+        k_dir = Estimate("stiffness", fit.k, fit.k_std, "direct",
                          _join(k_dir.note, misfit))
-        c_dir = Estimate(fit.c, fit.c_std, C_UNIT, "direct",
+        c_dir = Estimate("damping", fit.c, fit.c_std, "direct",
                          _join(_c_note(fit.k, fit.c, fit.c_std, omega), misfit))
         estimates += [k_dir, c_dir]
         static_ok = math.isfinite(k_estimate.value) and k_estimate.value > 0
         if not static_ok or (math.isfinite(fit.k_std) and fit.k_std < k_estimate.std):
             why = "more precise than" if static_ok else "taken instead of"
-            best_k = Estimate(fit.k, fit.k_std, K_UNIT, "direct",
+            best_k = Estimate("stiffness", fit.k, fit.k_std, "direct",
                               _join(k_dir.note, f"{why} the static estimate "
                                     f"({k_estimate.value:.4g} +- {k_estimate.std:.2g} N/m)"))
         c_best = c_dir
@@ -429,20 +373,21 @@ def analyse_measurement(
          [fd.result.theta4_over_theta2.phase_std for fd in per]),
     ):
         if not k_ok:
-            estimates.append(Estimate(math.nan, math.inf, C_UNIT, _method(observable),
+            estimates.append(Estimate("damping", math.nan, math.inf, _method(observable),
                                       "needs a positive static k"))
             continue
         try:
             jf = joint_damping(params, op, k_estimate.value, omega, values, stds,
                                observable=observable, quantity=quantity, k_std=k_std, hint=hint)
         except ValueError as exc:
-            estimates.append(Estimate(math.nan, math.inf, C_UNIT, _method(observable), str(exc)))
+            estimates.append(Estimate("damping", math.nan, math.inf, _method(observable), str(exc)))
             continue
         note = _join(jf.note, _c_note(k_estimate.value, jf.c, jf.std, omega))
-        estimates.append(Estimate(float(jf.c), float(jf.std), C_UNIT, _method(observable), note))
+        estimates.append(Estimate("damping", float(jf.c), float(jf.std), _method(observable), note))
     if c_best is None:
         c_best = next((e for e in estimates if e.method == "amplitude"), None)
-    return MeasurementResult(best_k, c_best, op.to_dict(), [fd.result for fd in per], estimates)
+    return MeasurementResult(best_k, c_best, op, [fd.result for fd in per], estimates,
+                             spectrum=spectrum)
 
 
 def _creep_corrected(params: GripperParams, grip: GripData, fit: DirectFit, k_estimate: Estimate
@@ -460,7 +405,7 @@ def _creep_corrected(params: GripperParams, grip: GripData, fit: DirectFit, k_es
     note = _join(_k_note(params, st.k, st.std),
                  f"corrected for the creep of the grip with c = {fit.c:.3g} N s/m "
                  f"(Eq. 18 alone gave {k_estimate.value:.4g} N/m)")
-    return Estimate(st.k, st.std, K_UNIT, "static", note)
+    return Estimate("stiffness", st.k, st.std, "static", note)
 
 
 def _method(observable: str) -> str:
