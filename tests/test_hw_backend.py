@@ -225,13 +225,13 @@ class FakeController:
 def _honest(line: str) -> bytes:
     header = line.split(" ")[0]
     replies = {
-        "*IDN?": "OK ACME,Box,1,1.0", "SYST:VERS?": "OK 1.0", "SYST:RATE?": "OK 10000.0",
+        "*IDN?": "OK TWEEZERS,CB-1 box,1,1.1", "SYST:VERS?": "OK 1.1", "SYST:RATE?": "OK 10000.0",
         "SYST:PAR?": P.format_ok(*P.params_to_fields(DEFAULT_GRIPPER)), "STAT:TRIP?": "OK 0",
-        "DATA:IND?": "OK 0",
+        "DATA:IND?": "OK 0", "SYST:LOCK": "OK",
     }
     if header == "DATA?":
         return _block_reply()
-    return (replies.get(header, "OK 0.0") + "\n").encode()
+    return (replies.get(header, "OK 0.0,1") + "\n").encode()
 
 
 def _block_reply(**values) -> bytes:
@@ -240,13 +240,15 @@ def _block_reply(**values) -> bytes:
               "tau2": np.zeros(n), "v2": np.zeros(n), "v4": np.zeros(n), **values}
     from instrument.device import SampleBlock
 
-    return (P.encode_block(0, SampleBlock(*arrays.values())) + "\n").encode()
+    return (P.encode_block(0, SampleBlock(*arrays.values()), 1) + "\n").encode()
 
 
 HOSTILE = {
     "binary reply": lambda line: b"\xde\xad\xbe\xef\x00\n",
     "endless reply": lambda line: b"OK " + b"9" * (P.MAX_REPLY_LINE + 10),
     "wrong version": lambda line: b"OK 7.3\n" if line == "SYST:VERS?" else _honest(line),
+    "older minor version": lambda line: b"OK 1.0\n" if line == "SYST:VERS?" else _honest(line),
+    "another maker": lambda line: b"OK ACME,Box,1,1.0\n" if line == "*IDN?" else _honest(line),
     "absurd rate": lambda line: b"OK 1e300\n" if line == "SYST:RATE?" else _honest(line),
     "bad parameters": lambda line: b"OK jaw_length=-3\n" if line == "SYST:PAR?" else _honest(line),
     "silence": lambda line: b"",
@@ -284,7 +286,8 @@ def test_hostile_sample_blocks_give_a_device_error(reply):
         fake.close()
 
 
-@pytest.mark.parametrize("reply", [b"OK soon\n", b"OK -5.0\n", b"OK 1e300\n", b"OK 1,2\n",
+@pytest.mark.parametrize("reply", [b"OK soon\n", b"OK -5.0\n", b"OK 1e300,1\n", b"OK 1,2,3\n",
+                                   b"OK 1.0\n", b"OK 1.0,2.5\n",
                                    b"ERR 201,\"over-voltage\"\n"])
 def test_hostile_drive_replies_give_a_device_error(reply):
     fake = FakeController(lambda line: reply if line.startswith("DRIV:") else _honest(line))
@@ -311,7 +314,8 @@ def test_the_fake_device_is_honest_unless_told_otherwise():
         fake.close()
 
 
-_HEADERS = ["*IDN?", "SYST:VERS?", "SYST:RATE?", "SYST:PAR?", "ABOR", "STAT:TRIP?", "*CLS",
+_HEADERS = ["*IDN?", "SYST:VERS?", "SYST:RATE?", "SYST:PAR?", "SYST:LOCK", "ABOR", "STAT:TRIP?",
+            "*CLS",
             "DATA:IND?", "REG:GAIN", "DRIV:TORQ", "DATA?"]
 
 
@@ -404,3 +408,97 @@ def test_noise_free_traces_equal_those_of_the_simulated_gripper_sample_for_sampl
     for name in ("theta2", "theta4", "tau2", "v2"):
         assert np.allclose(getattr(got, name), getattr(expected, name), rtol=1e-9, atol=1e-18)
     assert np.ptp(got.theta4) > 1e-5  # the comparison is not of two flat lines
+
+
+# ---- control of the device ---------------------------------------------------------------
+def _side(emulator):
+    from instrument.hardware.backend import LineLink
+
+    return LineLink(*emulator.address, timeout=5.0)
+
+
+def _ask(link, line: str):
+    link.send(line)
+    return P.parse_reply(link.read_line(5.0))
+
+
+@pytest.mark.parametrize("line", ["DRIV:TORQ -4e-9,0,0,0", "*RST", "*CLS", "DRIV:OFF",
+                                  "REG:GAIN 1e-3,0,0", "SYST:LOCK"])
+def test_a_side_connection_cannot_drive_or_reset_while_a_host_holds_the_device(emulator, line):
+    gripper = HardwareGripper(*emulator.address)
+    gripper.drive(GRIP)
+    gripper.read(500)
+    side = _side(emulator)
+    try:
+        refused = _ask(side, line)
+        assert not refused.ok and refused.code == 204, refused
+        assert "locked by another connection" in refused.message
+        assert _ask(side, "SYST:LOCK?").fields == ("other",)
+        assert _ask(side, "DRIV?").fields[:2] == ("torque", "-2e-09")  # still the host's drive
+        block = gripper.read(2000)  # and the host drives on, unaware of the attempt
+        assert block.trip is None and block.v2[-1] > 20
+        gains = emulator.call(lambda: emulator.emulator._gains)
+        assert gains == RegulatorSettings()  # REG:GAIN from the side changed nothing
+    finally:
+        side.close()
+        gripper.close()
+    assert _wait_zero_volts(emulator)
+
+
+def test_the_lock_goes_with_the_host_and_a_held_device_is_refused_at_open(emulator):
+    side = _side(emulator)
+    assert _ask(side, "SYST:LOCK").ok and _ask(side, "SYST:LOCK?").fields == ("this",)
+    with pytest.raises(DeviceError, match="controlled by another connection"):
+        HardwareGripper(*emulator.address, connect_retries=0)
+    assert _ask(side, "SYST:LOCK:REL").ok and _ask(side, "SYST:LOCK?").fields == ("free",)
+    with HardwareGripper(*emulator.address) as gripper:
+        assert _ask(side, "SYST:LOCK?").fields == ("other",)
+        assert _ask(side, "SYST:LOCK:REL").code == 204  # only the holder releases it
+        gripper.drive(GRIP)
+        assert gripper.read(100).v2[-1] > 0
+    assert _ask(side, "SYST:LOCK?").fields == ("free",)  # released when the host closed
+    side.close()
+
+
+def test_a_drive_lost_to_an_emergency_stop_from_elsewhere_fails_the_read_at_once(emulator):
+    gripper = HardwareGripper(*emulator.address)
+    gripper.drive(GRIP)
+    gripper.read(1000)
+    side = _side(emulator)
+    stopped = _ask(side, "ABOR")  # any connection may stop the device: that is its safety
+    assert stopped.ok
+    t_stop = stopped.numbers()[0]
+    side.close()
+    t = time.monotonic()
+    with pytest.raises(DeviceError) as err:
+        for _ in range(20):  # before: 2 s more of samples at zero volts, read as if driven
+            gripper.read(1000)
+    assert time.monotonic() - t < 1.5  # within the first block after the stop
+    message = str(err.value)
+    assert "drive was lost" in message and "ABOR from connection" in message, message
+    assert f"t = {t_stop:.4f} s" in message
+    gripper.close()
+
+
+def test_a_reset_on_the_box_during_a_drive_fails_the_read_at_once(emulator):
+    gripper = HardwareGripper(*emulator.address)
+    gripper.drive(GRIP)
+    gripper.read(500)
+    emulator.call(emulator.emulator._clear, "reset on the front panel")  # not over the link
+    with pytest.raises(DeviceError, match="drive was lost.*reset on the front panel"):
+        for _ in range(20):
+            gripper.read(1000)
+    gripper.close()
+
+
+def test_changes_the_host_makes_itself_are_not_a_lost_drive(emulator):
+    gripper = HardwareGripper(*emulator.address)
+    for drive in (GRIP, Drive("regulate", offset=-1e-4), Drive("off"), GRIP):
+        gripper.drive(drive)
+        assert len(gripper.read(1500)) == 1500
+    gripper.stop()
+    assert len(gripper.read(500)) == 500  # stopped by the host: its own change
+    gripper.reset()
+    gripper.drive(GRIP)
+    assert gripper.read(500).v2[-1] > 0
+    gripper.close()

@@ -51,7 +51,7 @@ def test_identity_version_rate_and_parameters(emulator):
     link = _link(emulator)
     idn = ask(link, "*IDN?")
     assert idn.ok and idn.fields[0] == "TWEEZERS" and len(idn.fields) == 4
-    assert ask(link, "SYST:VERS?").fields == ("1.0",)
+    assert ask(link, "SYST:VERS?").fields == ("1.1",)
     assert ask(link, "SYST:RATE?").numbers(1) == (RATE,)
     assert any(f.startswith("jaw_length=") for f in ask(link, "SYST:PAR?").fields)
     link.close()
@@ -61,7 +61,7 @@ def test_pipelined_lines_get_one_reply_each_in_order(emulator):
     link = _link(emulator)
     link.send("SYST:VERS?\nBOGUS\nREG:GAIN 3e-5,0,0\nREG:GAIN?\nSYST:ERR?\nSYST:ERR?")
     replies = [parse_reply(link.read_line(5.0)) for _ in range(6)]
-    assert replies[0].fields == ("1.0",)
+    assert replies[0].fields == ("1.1",)
     assert not replies[1].ok and replies[1].code == -113
     assert replies[2].ok and replies[2].fields == ()
     assert replies[3].numbers(4)[:3] == (3e-5, 0.0, 0.0)
@@ -112,7 +112,7 @@ def test_abort_acts_at_once_even_while_a_data_request_waits(emulator):
     assert ask(other, "EMU:VOLT?").numbers(2) == (0.0, 0.0)  # long before the data is done
     data, stop = parse_reply(link.read_line(5.0)), parse_reply(link.read_line(5.0))
     _, block = decode_block(data, rate_hz=RATE)
-    t_stop = stop.numbers(1)[0]
+    t_stop = stop.numbers(2)[0]
     assert len(block) == 8000 and block.t[0] < t_stop < block.t[-1]
     assert np.all(block.v2[block.t > t_stop] == 0) and block.v2[0] > 20
     link.close()
@@ -223,10 +223,10 @@ def test_fuzz_hostile_lines_over_tcp_never_break_the_emulator(emulator, lines):
 def test_drive_state_is_queryable_and_reset_restores_the_defaults(emulator):
     link = _link(emulator)
     assert ask(link, "REG:GAIN 4e-5,1e-7,0,50").ok
-    t0 = ask(link, "DRIV:REG -4e-4,1e-5,10,0.5").numbers(1)[0]
+    t0, seq = ask(link, "DRIV:REG -4e-4,1e-5,10,0.5").numbers(2)
     state = ask(link, "DRIV?")
     assert state.fields[0] == "regulate"
-    assert state.fields[1:] == ("-0.0004", "1e-05", "10.0", "0.5", repr(t0))
+    assert state.fields[1:] == ("-0.0004", "1e-05", "10.0", "0.5", repr(t0), str(int(seq)))
     assert ask(link, "*RST").ok
     assert ask(link, "DRIV?").fields[0] == "off"
     assert ask(link, "REG:GAIN?").numbers(4) == (2e-5, 0.0, 0.0, 100.0)

@@ -167,8 +167,8 @@ def test_sample_blocks_round_trip_bit_exact(n):
 
 
 def test_every_single_character_change_of_a_block_is_detected():
-    line = P.encode_block(10, _block(3, start=10))
-    payload_at = line.rindex(",") + 1
+    line = P.encode_block(10, _block(3, start=10), 7, "DRIV:TORQ from connection 1")
+    payload_at = line.index(",", line.index('"') + 1) + 1  # the payload and the drive fields
     rng = np.random.default_rng(1)
     for i in rng.choice(np.arange(payload_at, len(line)), 40, replace=False):
         for repl in "AB/+=":
@@ -181,7 +181,7 @@ def test_every_single_character_change_of_a_block_is_detected():
 
 def _with_fields(line: str, **changes) -> str:
     fields = P.parse_reply(line).fields
-    names = ["start", "count", "crc", "trip", "payload"]
+    names = ["start", "count", "crc", "trip", "payload", "drive", "event"]
     new = [changes.get(n, f) for n, f in zip(names, fields, strict=True)]
     return P.format_ok(*new)
 
@@ -194,6 +194,9 @@ def test_inconsistent_blocks_are_rejected():
         _with_fields(good, crc="zz"),
         _with_fields(good, payload="!!!!"),
         _with_fields(good, trip="unquoted"),
+        _with_fields(good, drive="1"),  # the checksum covers the drive number
+        _with_fields(good, drive="x"),
+        _with_fields(good, event='"DRIV:OFF from connection 9"'),  # ... and the event
         P.encode_block(100, _block(5, start=200)),  # time stamps do not match the indices
     ]
     for line in cases:

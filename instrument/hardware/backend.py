@@ -15,6 +15,13 @@ Robustness:
   read is repeated after a reconnection without losing or duplicating samples;
 - device errors become :class:`DeviceError`, interlock trips :class:`InterlockTripped`, with
   the controller's own explanation;
+- the host takes the device's lock when it opens it (``SYSTem:LOCK``): no other connection
+  can drive, reset or retune it meanwhile; a device that another connection controls is
+  refused at open;
+- a drive the host did not order (another connection's emergency stop, a reset on the box,
+  any change of the drive sequence number that sample blocks carry) fails the read at once
+  with the controller's own account of what changed, instead of leaving the measurement
+  running on a drive that is no longer there;
 - the device samples all the time, the host reads what it buffered; after a drive command
   the next sample read is the first one the command acts on (samples the host never asked
   for before it are skipped, and ``t`` shows the gap), exactly as on the simulated gripper;
@@ -41,18 +48,20 @@ from ..device import (
     SampleBlock,
 )
 from .protocol import (
+    DEVICE_MAKER,
+    DEVICE_MODEL,
     MAX_BLOCK_SAMPLES,
     MAX_REPLY_LINE,
     PROTOCOL_VERSION,
     ProtocolError,
     Reply,
-    decode_block,
+    decode_data,
     format_command,
     params_from_fields,
     parse_reply,
 )
 
-__all__ = ["HardwareGripper", "LineLink", "DEFAULT_TIMEOUT"]
+__all__ = ["HardwareGripper", "LineLink", "DEFAULT_TIMEOUT", "check_identity", "check_version"]
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +106,31 @@ class LineLink:
             self._sock.close()
         except OSError:
             pass
+
+
+def check_identity(fields: tuple[str, ...]) -> None:
+    """Refuse an ``*IDN?`` reply that is not a tweezers controller's (``ProtocolError``)."""
+    maker = fields[0] if fields else ""
+    model = fields[1] if len(fields) > 1 else ""
+    if maker != DEVICE_MAKER or not model.startswith(DEVICE_MODEL):
+        raise ProtocolError(-224, f"*IDN? names {maker[:40]!r} {model[:40]!r}, not a "
+                            f"{DEVICE_MAKER} {DEVICE_MODEL} controller")
+
+
+def check_version(fields: tuple[str, ...]) -> str:
+    """The device's protocol version if this host can speak it, else ``ProtocolError``.
+
+    Same major version, and at least this host's minor version (1.1 added the lock and the
+    drive sequence number in every sample block, which the host relies on).
+    """
+    text = fields[0] if fields else "?"
+    major, _, minor = text.partition(".")
+    want_major, _, want_minor = PROTOCOL_VERSION.partition(".")
+    if not (major.isdigit() and minor.isdigit()) or int(major) != int(want_major) \
+            or int(minor) < int(want_minor):
+        raise ProtocolError(-224, f"the device speaks protocol version {text[:20]}; this host "
+                            f"needs {want_major}.{want_minor} or a later {want_major}.x")
+    return text
 
 
 class HardwareGripper:
@@ -145,6 +179,7 @@ class HardwareGripper:
         self._closed = False
         self._serial = ""
         self._resyncing = False
+        self._driving: int | None = None  # drive sequence number of the drive this host runs
         self.device_state: dict = {}  # what opening or the last resynchronisation found
         with self._io:
             self._connect()
@@ -161,6 +196,7 @@ class HardwareGripper:
     def _open(self) -> None:
         """Identify the device and bring it to a clean state (io lock held)."""
         self._info = self._identify()
+        self._lock()
         # Opening the device starts from a clean state, like a freshly built simulated
         # gripper: nothing driven, a trip left by an earlier run recorded and cleared.
         self._ask("ABOR")
@@ -171,6 +207,15 @@ class HardwareGripper:
                         self.address, trip.string(1))
         self._ask("*CLS")
         self._next = int(self._ask("DATA:IND?").numbers(1)[0])
+
+    def _lock(self) -> None:
+        """Take the device's lock (io lock held): this host alone drives it from now on."""
+        reply = self._transaction("SYST:LOCK", retry=False)
+        if not reply.ok and reply.code == 204:
+            self._drop_link()
+            raise DeviceError(f"the controller at {self.address} is controlled by another "
+                              f"connection ({reply.message}); close that one first")
+        self._raise_for(reply, "SYST:LOCK")
 
     @property
     def address(self) -> str:
@@ -199,12 +244,16 @@ class HardwareGripper:
             raise ValueError(f"drive mode must be 'off', 'torque' or 'regulate', got "
                              f"{command.mode!r}")
         with self._io:
+            self._driving = None
             reply = self._transaction(line, retry=command.mode == "off")
             self._raise_for(reply, line)
             try:
-                t0 = reply.numbers(1)[0]
+                t0 = reply.numbers(2)[0]
                 if not 0 <= t0 < 2**53 / self._info.rate_hz:
                     raise ProtocolError(-222, f"t0 = {t0} s is not a device time")
+                if not reply.fields[1].isdigit() or len(reply.fields[1]) > 16:
+                    raise ProtocolError(-104, "the drive sequence number is not a whole number")
+                seq = int(reply.fields[1])
             except ProtocolError as exc:
                 self._drop_link()
                 raise DeviceError(f"the controller at {self.address} answered {line!r} with "
@@ -212,6 +261,7 @@ class HardwareGripper:
             # The device kept sampling while the host was busy; like the simulated gripper,
             # the next sample read is the first one the command acts on.
             self._next = max(self._next, int(round(t0 * self._info.rate_hz)))
+            self._driving = seq if command.mode != "off" else None
         return t0
 
     def read(self, n: int) -> SampleBlock:
@@ -228,7 +278,8 @@ class HardwareGripper:
                 reply = self._transaction(line, wait=count / rate, retry=True)
                 self._raise_for(reply, line)
                 try:
-                    _, block = decode_block(reply, rate_hz=rate, start=start, max_count=count)
+                    data = decode_data(reply, rate_hz=rate, start=start, max_count=count)
+                    block = data.block
                     if len(block) < count and block.trip is None:
                         raise ProtocolError(-222, f"{len(block)} samples sent, {count} asked")
                 except ProtocolError as exc:
@@ -238,6 +289,12 @@ class HardwareGripper:
                         f"({exc.message}); the link was closed, so the controller stops the "
                         "drive") from None
                 self._next = start + len(block)
+                driving = self._driving
+                if block.trip is None and driving is not None and data.drive != driving:
+                    self._driving = None
+                    raise DeviceError(
+                        f"the drive was lost: the controller at {self.address} no longer runs "
+                        f"this host's drive ({data.event}); the measurement cannot go on")
             blocks.append(block)
             remaining -= len(block)
             if block.trip is not None:
@@ -247,6 +304,7 @@ class HardwareGripper:
     def stop(self) -> None:
         if self._closed:
             return
+        self._driving = None  # from here on a change of the drive is this host's own
         try:
             if self._io.acquire(blocking=False):
                 try:
@@ -273,6 +331,7 @@ class HardwareGripper:
         self._abort_on_new_connection()
 
     def reset(self) -> None:
+        self._driving = None
         self._command("*CLS", retry=True)
 
     def close(self) -> None:
@@ -331,11 +390,8 @@ class HardwareGripper:
     def _identify(self) -> DeviceInfo:
         try:
             idn = self._ask("*IDN?")
-            version = self._ask("SYST:VERS?").fields
-            if not version or version[0].split(".")[0] != PROTOCOL_VERSION.split(".")[0]:
-                raise DeviceError(
-                    f"the controller at {self.address} speaks protocol version "
-                    f"{version[0] if version else '?'}; this host needs {PROTOCOL_VERSION}")
+            check_identity(idn.fields)
+            check_version(self._ask("SYST:VERS?").fields)
             rate = self._ask("SYST:RATE?").numbers(1)[0]
             if not 0 < rate <= 1e7:
                 raise ProtocolError(-222, f"loop rate {rate} Hz is implausible")
@@ -358,6 +414,7 @@ class HardwareGripper:
         self._resyncing = True
         try:
             self._identify()
+            self._lock()
             trip = self._ask("STAT:TRIP?")
             drive = self._ask("DRIV?")
         finally:

@@ -7,9 +7,16 @@ samples, waiting for them as a real device would. Connections are served with as
 streams; commands of one connection run in order, except ``ABORt``/``STOP``, which act the
 moment their line arrives (even while a ``DATA?`` is waiting) and are answered in order.
 
+One connection controls the device: the one holding its lock (``SYSTem:LOCK``, or the first
+to send a command that changes the device while nobody holds it). Every other connection
+may query and read samples, and send ``ABORt``; a command that would drive, reset or retune
+the device from there is refused with error 204. Every change of the drive (a drive
+command, an emergency stop, a reset, a trip) increments the drive sequence number that each
+sample block carries, so the host sees at once when its drive is no longer in force.
+
 Like a real box, the emulator stops the drive by itself when the host that commands it
-goes away: if the connection that sent the last drive command closes while the drive is
-on, it zeroes both voltages and trips ("link to the host lost"). Faults are injected with
+goes away: if the controlling connection closes while the drive is on, it zeroes both
+voltages and trips ("link to the host lost"). Faults are injected with
 ``EMUlate:FAULt`` or from the command line (see :data:`instrument.hardware.faults.FAULT_HELP`); each arms once and fires
 after the given seconds of active drive.
 """
@@ -33,6 +40,8 @@ from ..params import KelvinVoigt
 from ..simulator import SimulatedGripper
 from .faults import FaultSchedule, corrupt_line
 from .protocol import (
+    DEVICE_MAKER,
+    DEVICE_MODEL,
     MAX_COMMAND_LINE,
     PROTOCOL_VERSION,
     Command,
@@ -55,6 +64,8 @@ COMMAND_QUEUE = 64  # pending commands per connection before -350
 REPLY_BACKLOG = 4096  # unsent replies after which a connection is closed
 TICK = 0.005  # [s] between two advances of the simulation
 MAX_CATCH_UP = 0.5  # [s] of samples computed at most in one tick (else the clock is rebased)
+DRIVE_HISTORY = 256  # drive changes remembered (to tell the drive in force at a buffered sample)
+CONTROL_COMMANDS = frozenset({"*RST", "*CLS", "REG:GAIN", "DRIV:OFF", "DRIV:TORQ", "DRIV:REG"})
 
 
 @dataclass(eq=False)
@@ -65,6 +76,7 @@ class _Connection:
     writer: asyncio.StreamWriter
     stalled: bool = False
     corrupt_next: bool = False
+    cursor: int = 0  # next sample index a DATA? without start returns on this connection
 
     def drop(self) -> None:
         self.writer.transport.abort()
@@ -142,7 +154,10 @@ class ControllerEmulator:
         self._cap = max(int(buffer_seconds * self._rate), 1)
         self._ring = np.zeros((len(TRACE_FIELDS), self._cap))
         self._produced = 0  # samples computed so far (index of the next one)
-        self._cursor = 0  # next sample index a DATA? without start returns
+        self._drive_seq = 0  # drive sequence number: +1 at every change of the drive
+        # (first sample index, sequence number, what changed it) of the recent drive changes
+        self._drive_log: deque[tuple[int, int, str]] = deque([(0, 0, "device started")],
+                                                            maxlen=DRIVE_HISTORY)
         self._trip: str | None = None
         self._trip_index: int | None = None  # index of the sample at which the trip happened
         self._drive = Drive("off")
@@ -193,16 +208,34 @@ class ControllerEmulator:
         self._trip = reason
         self._trip_index = index
         self._drive = Drive("off")
+        self._drive_changed(index + 1, f"interlock tripped: {reason}")
         log.warning("interlock tripped: %s", reason)
 
-    def _stop(self) -> float:
+    def _drive_changed(self, index: int, what: str) -> int:
+        """Record a change of the drive acting from sample ``index``; the new sequence number."""
+        index = max(index, self._drive_log[-1][0])
+        self._drive_seq += 1
+        self._drive_log.append((index, self._drive_seq, f"{what} at t = {index / self._rate:.4f} s"))
+        return self._drive_seq
+
+    def _drive_at(self, index: int) -> tuple[int, str]:
+        """Drive sequence number and the change that started it, in force at sample ``index``."""
+        for first, seq, what in reversed(self._drive_log):
+            if first <= index:
+                return seq, what
+        first, seq, what = self._drive_log[0]  # older than the history: the oldest known
+        return seq, what
+
+    def _stop(self, what: str = "drive stopped") -> float:
         """Both voltages to zero from the next sample on; the device time of that sample."""
         self._sim.stop()
         self._drive = Drive("off")
+        self._drive_changed(self._produced, what)
         return self._produced / self._rate
 
-    def _clear(self) -> None:
+    def _clear(self, what: str = "device cleared") -> None:
         self._sim.reset()
+        self._drive_changed(self._produced, what)
         self._drive = Drive("off")
         self._trip = None
         self._trip_index = None
@@ -277,7 +310,7 @@ class ControllerEmulator:
         self._connections.discard(conn)
         if conn is not self._controller:
             return
-        self._controller = None
+        self._controller = None  # the lock goes with the connection
         if self._driving():
             self._set_trip(
                 f"link to the host lost at t = {self._produced / self._rate:.3f} s while "
@@ -285,17 +318,47 @@ class ControllerEmulator:
             )
 
     # -- commands --------------------------------------------------------------------------
+    def _take_control(self, conn: _Connection) -> None:
+        """Give ``conn`` the lock if nobody holds it; refuse (204) if another connection does."""
+        if self._controller is None:
+            self._controller = conn
+        elif self._controller is not conn:
+            raise ProtocolError(
+                204, f"locked by another connection (connection {self._controller.ident} "
+                "controls the device; this one may only query, read and ABORt)")
+
+    def _lock_state(self, conn: _Connection) -> str:
+        if self._controller is None:
+            return "free"
+        return "this" if self._controller is conn else "other"
+
     async def _execute(self, cmd: Command, conn: _Connection) -> str:
         h, a = cmd.header, cmd.args
+        if h in CONTROL_COMMANDS:
+            self._take_control(conn)
         if h == "*IDN?":
-            return format_ok("TWEEZERS", "CB-1 controller (emulated)", self._serial, FIRMWARE)
+            return format_ok(DEVICE_MAKER, f"{DEVICE_MODEL} controller (emulated)", self._serial,
+                             FIRMWARE)
+        if h == "SYST:LOCK":
+            self._take_control(conn)
+            return format_ok()
+        if h == "SYST:LOCK?":
+            return format_ok(self._lock_state(conn))
+        if h == "SYST:LOCK:REL":
+            if self._controller is conn:
+                if self._drive.mode != "off":
+                    self._stop(f"control released by connection {conn.ident}")
+                self._controller = None
+            elif self._controller is not None:
+                self._take_control(conn)  # raises: another connection holds the lock
+            return format_ok()
         if h == "*RST":
-            self._clear()
+            self._clear(f"*RST from connection {conn.ident}")
             self._gains = RegulatorSettings()
             self._sim.configure(self._gains)
             return format_ok()
         if h == "*CLS":
-            self._clear()
+            self._clear(f"*CLS from connection {conn.ident}")
             return format_ok()
         if h == "SYST:VERS?":
             return format_ok(PROTOCOL_VERSION)
@@ -319,9 +382,10 @@ class ControllerEmulator:
             return self._drive_command(cmd, conn)
         if h == "DRIV?":
             d = self._drive
-            return format_ok(d.mode, d.offset, d.amplitude, d.omega, d.ramp, self._t0)
+            return format_ok(d.mode, d.offset, d.amplitude, d.omega, d.ramp, self._t0,
+                             self._drive_seq)
         if h == "DATA?":
-            return await self._data(int(a[0]), None if len(a) < 2 else int(a[1]))
+            return await self._data(conn, int(a[0]), None if len(a) < 2 else int(a[1]))
         if h == "DATA:IND?":
             return format_ok(self._produced)
         if h == "STAT:TRIP?":
@@ -347,10 +411,10 @@ class ControllerEmulator:
         raise ProtocolError(-113, f"{h} is not served here")  # pragma: no cover
 
     def _drive_command(self, cmd: Command, conn: _Connection) -> str:
+        """A drive command of the controlling connection (the caller checked the lock)."""
         if cmd.header == "DRIV:OFF":
-            self._t0 = self._stop()
-            self._controller = conn
-            return format_ok(self._t0)
+            self._t0 = self._stop(f"DRIV:OFF from connection {conn.ident}")
+            return format_ok(self._t0, self._drive_seq)
         if self._trip is not None:
             raise InterlockTripped(self._trip)
         mode = "torque" if cmd.header == "DRIV:TORQ" else "regulate"
@@ -358,12 +422,13 @@ class ControllerEmulator:
         drive = Drive(mode, offset, amplitude, omega, ramp)
         self._t0 = self._sim.drive(drive)
         self._drive = drive
-        self._controller = conn
-        return format_ok(self._t0)
+        seq = self._drive_changed(int(round(self._t0 * self._rate)),
+                                  f"{cmd.header} from connection {conn.ident}")
+        return format_ok(self._t0, seq)
 
-    async def _data(self, count: int, start: int | None) -> str:
+    async def _data(self, conn: _Connection, count: int, start: int | None) -> str:
         if start is None:
-            start = self._cursor
+            start = conn.cursor
         if start < self._produced - self._cap:
             raise ProtocolError(
                 202, f"samples from index {start} are no longer buffered (the device keeps "
@@ -383,8 +448,9 @@ class ControllerEmulator:
             await event.wait()
         idx = np.arange(start, end) % self._cap
         data = self._ring[:, idx]
-        self._cursor = max(self._cursor, end)
-        return encode_block(start, SampleBlock(*data, trip=trip))
+        conn.cursor = max(conn.cursor, end)
+        seq, event = self._drive_at(end - 1)
+        return encode_block(start, SampleBlock(*data, trip=trip), seq, event)
 
     # -- connections -----------------------------------------------------------------------
     async def _handle(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
@@ -424,8 +490,9 @@ class ControllerEmulator:
                     self._push_error(exc.code, exc.message)
                     answer_now(format_error(exc.code, exc.message))
                     continue
-                if cmd.header in ("ABOR", "STOP"):
-                    answer_now(format_ok(self._stop()))  # acts at once, answered in order
+                if cmd.header in ("ABOR", "STOP"):  # acts at once, answered in order
+                    t = self._stop(f"{cmd.header} from connection {conn.ident}")
+                    answer_now(format_ok(t, self._drive_seq))
                 elif commands.qsize() >= COMMAND_QUEUE:
                     self._push_error(-350, "Queue overflow")
                     answer_now(format_error(-350, "too many pending commands"))
@@ -458,7 +525,7 @@ class ControllerEmulator:
                 reply = format_error(-224, str(exc))
             except Exception as exc:  # noqa: BLE001 - a device fault is reported, not fatal
                 log.exception("device fault while executing %s", cmd.header)
-                self._stop()
+                self._stop(f"device fault while executing {cmd.header}")
                 self._push_error(203, f"device fault: {exc}")
                 reply = format_error(203, f"device fault: {exc}")
             fut.set_result(reply)
@@ -517,7 +584,7 @@ class ControllerEmulator:
 
     async def stop_serving(self) -> None:
         """Stop the drive, close every connection and the listening socket."""
-        self._stop()
+        self._stop("emulator shut down")
         if self._ticker is not None:
             self._ticker.cancel()
         for conn in list(self._connections):

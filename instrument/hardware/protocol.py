@@ -1,4 +1,4 @@
-"""The line protocol between the host and the tweezers' controller box (version 1.0).
+"""The line protocol between the host and the tweezers' controller box (version 1.1).
 
 SCPI-style ASCII over TCP, in the manner of instrument vendors' raw-socket interfaces and
 PyVISA's message-based resources: one command per line, terminated by ``\\n``, headers made
@@ -8,9 +8,12 @@ reply line, in order: ``OK`` (optionally followed by comma-separated fields) or
 ``ERR <code>,"<message>"``. A lock-step exchange gives every command a definite outcome and
 lets the host resynchronise after any fault without ``*OPC?`` polling.
 
-Sample blocks travel as one reply line, ``OK <start>,<count>,<crc32>,"<trip>",<base64>``:
-the six traces of :data:`instrument.device.TRACE_FIELDS` as little-endian float64, channel
-after channel, base64-encoded; the CRC-32 covers the binary payload followed by the trip text. float64 keeps the readout bit-exact
+Sample blocks travel as one reply line,
+``OK <start>,<count>,<crc32>,"<trip>",<base64>,<drive>,"<event>"``: the six traces of
+:data:`instrument.device.TRACE_FIELDS` as little-endian float64, channel after channel,
+base64-encoded, then the drive sequence number in force at the block's last sample and the
+drive change that started it; the CRC-32 covers the binary payload followed by the trip
+text, the drive number and the event text. float64 keeps the readout bit-exact
 (the hardware backend then returns exactly what the device measured, like the simulated
 one), base64 costs 4/3 of the binary size where decimal text would cost about 3 times and
 need rounding rules, and the line stays 7-bit ASCII, so a corrupted or truncated block is
@@ -62,14 +65,24 @@ __all__ = [
     "decode_block",
     "params_to_fields",
     "params_from_fields",
+    "DataReply",
+    "decode_data",
+    "DEVICE_MAKER",
+    "DEVICE_MODEL",
+    "LOCK_STATES",
+    "MAX_TEXT",
 ]
 
-PROTOCOL_VERSION = "1.0"
+PROTOCOL_VERSION = "1.1"
+DEVICE_MAKER = "TWEEZERS"  # first field of *IDN? on every controller box of the instrument
+DEVICE_MODEL = "CB-1"  # the second field of *IDN? starts with this
+LOCK_STATES = ("free", "this", "other")  # SYSTem:LOCK? replies
 DEFAULT_PORT = 5025  # the customary port of SCPI raw sockets
 MAX_COMMAND_LINE = 256  # bytes, terminator included
 MAX_BLOCK_SAMPLES = 10_000  # per DATA? request (1 s at 10 kHz)
 _BLOCK_BYTES = MAX_BLOCK_SAMPLES * len(TRACE_FIELDS) * 8
 MAX_REPLY_LINE = 4 * (_BLOCK_BYTES // 3 + 1) + 512  # a full data block and its header
+MAX_TEXT = 200  # characters of a trip reason or drive event in a data block (the header fits 512 B)
 _UINT53 = 2**53  # largest sample index (exact in float64)
 
 # Error codes: negative ones are SCPI's standard codes, positive ones the device's own.
@@ -88,6 +101,7 @@ ERRORS: dict[int, str] = {
     201: "Interlock tripped",
     202: "Data overrun",
     203: "Device fault",
+    204: "Locked",
 }
 
 
@@ -162,6 +176,10 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("SYSTem:ERRor?", summary="oldest queued error, or 0,\"No error\""),
     CommandSpec("SYSTem:RATE?", summary="real-time loop rate [Hz]"),
     CommandSpec("SYSTem:PARameters?", summary="gripper parameters as name=value fields"),
+    CommandSpec("SYSTem:LOCK", summary="take control of the device (refused while another "
+                "connection holds it)"),
+    CommandSpec("SYSTem:LOCK?", summary="who controls the device: free, this or other"),
+    CommandSpec("SYSTem:LOCK:RELease", summary="give up control (the drive goes off first)"),
     CommandSpec(
         "REGulator:GAIN",
         (
@@ -173,12 +191,12 @@ COMMANDS: tuple[CommandSpec, ...] = (
         "regulator gains and derivative filter cutoff",
     ),
     CommandSpec("REGulator:GAIN?", summary="ki,kp,kd,cutoff"),
-    CommandSpec("DRIVe:OFF", summary="both voltages to zero; reply: t0"),
+    CommandSpec("DRIVe:OFF", summary="both voltages to zero; reply: t0,drive"),
     CommandSpec("DRIVe:TORQue", (_OFFSET_T, _AMP_T, _OMEGA, _RAMP),
-                "open-loop torque waveform on jaw 2; reply: t0"),
+                "open-loop torque waveform on jaw 2; reply: t0,drive"),
     CommandSpec("DRIVe:REGulate", (_OFFSET_R, _AMP_R, _OMEGA, _RAMP),
-                "PID on theta4 with a reference waveform; reply: t0"),
-    CommandSpec("DRIVe?", summary="mode,offset,amplitude,omega,ramp,t0"),
+                "PID on theta4 with a reference waveform; reply: t0,drive"),
+    CommandSpec("DRIVe?", summary="mode,offset,amplitude,omega,ramp,t0,drive"),
     CommandSpec(
         "DATA?",
         (
@@ -189,7 +207,7 @@ COMMANDS: tuple[CommandSpec, ...] = (
     ),
     CommandSpec("DATA:INDex?", summary="index of the next sample the device will produce"),
     CommandSpec("STATus:TRIP?", summary="0, or 1,\"reason\" while tripped"),
-    CommandSpec("ABORt", summary="emergency stop: both voltages to zero at once; reply: t"),
+    CommandSpec("ABORt", summary="emergency stop: both voltages to zero at once; reply: t,drive"),
     CommandSpec("STOP", summary="same as ABORt"),
     CommandSpec("EMUlate:SAMPle", (Param("k", low=0.0, high=1e3, unit="N/m"),
                                    Param("c", low=0.0, high=1e3, unit="N s/m")),
@@ -428,15 +446,42 @@ _N_CH = len(TRACE_FIELDS)
 _BOUNDS = {"theta2": 1.0, "theta4": 1.0, "tau2": 1e-3, "v2": 1e4, "v4": 1e4}
 
 
-def encode_block(start: int, block: SampleBlock) -> str:
-    """The ``DATA?`` reply carrying ``block``, whose first sample has index ``start``."""
+def _block_crc(data: bytes, trip: str, drive: int, event: str) -> int:
+    """CRC-32 of a block: the payload, then the trip text, the drive number and the event."""
+    return zlib.crc32(data + trip.encode("ascii") + str(int(drive)).encode("ascii")
+                      + event.encode("ascii"))
+
+
+def encode_block(start: int, block: SampleBlock, drive: int = 0, event: str = "") -> str:
+    """The ``DATA?`` reply carrying ``block``, whose first sample has index ``start``.
+
+    ``drive`` is the drive sequence number in force at the block's last sample and ``event``
+    the drive change that started it (who changed the drive, how and when).
+    """
     data = np.ascontiguousarray(
         np.stack([np.asarray(getattr(block, n), dtype="<f8") for n in TRACE_FIELDS])
     ).tobytes()
-    trip = _printable(block.trip or "")
-    crc = zlib.crc32(data + trip.encode("ascii"))
+    trip = _printable(block.trip or "")[:MAX_TEXT]
+    event = _printable(event)[:MAX_TEXT]
+    crc = _block_crc(data, trip, drive, event)
     payload = base64.b64encode(data).decode("ascii")
-    return format_ok(int(start), len(block), f"{crc:08x}", quote(trip), payload)
+    return format_ok(int(start), len(block), f"{crc:08x}", quote(trip), payload, int(drive),
+                     quote(event))
+
+
+@dataclass(frozen=True)
+class DataReply:
+    """A checked ``DATA?`` reply: the samples and the drive state they were taken under.
+
+    ``drive`` is the drive sequence number in force at the last sample of ``block`` (every
+    drive change on the device, from any connection or from an interlock, increments it);
+    ``event`` describes the change that started it.
+    """
+
+    start: int
+    block: SampleBlock
+    drive: int
+    event: str
 
 
 def decode_block(
@@ -444,17 +489,29 @@ def decode_block(
 ) -> tuple[int, SampleBlock]:
     """Check and decode a ``DATA?`` reply into ``(start index, block)``.
 
+    The same checks as :func:`decode_data`, which also returns the drive state.
+    """
+    data = decode_data(reply, rate_hz=rate_hz, start=start, max_count=max_count)
+    return data.start, data.block
+
+
+def decode_data(
+    reply: Reply, *, rate_hz: float, start: int | None = None, max_count: int = MAX_BLOCK_SAMPLES
+) -> DataReply:
+    """Check and decode a ``DATA?`` reply.
+
     The count, checksum, payload size, value ranges and time stamps (``t = n / rate_hz``)
     are all verified; ``start`` if given is the index the host asked for.
     """
     if not reply.ok:
         raise ProtocolError(-102, "not a data reply")
-    if len(reply.fields) != 5:
-        raise ProtocolError(-102, f"data reply needs 5 fields, got {len(reply.fields)}")
-    first, count, crc_text, trip_field, payload = reply.fields
-    if not (_INT_RE.fullmatch(first) and _INT_RE.fullmatch(count)):
-        raise ProtocolError(-104, "data reply: start and count must be whole numbers")
-    first_i, count_i = int(first), int(count)
+    if len(reply.fields) != 7:
+        raise ProtocolError(-102, f"data reply needs 7 fields, got {len(reply.fields)}")
+    first, count, crc_text, trip_field, payload, drive_text, event_field = reply.fields
+    if not (_INT_RE.fullmatch(first) and _INT_RE.fullmatch(count)
+            and _INT_RE.fullmatch(drive_text)):
+        raise ProtocolError(-104, "data reply: start, count and drive must be whole numbers")
+    first_i, count_i, drive = int(first), int(count), int(drive_text)
     if start is not None and first_i != start:
         raise ProtocolError(-222, f"data reply starts at sample {first_i}, asked for {start}")
     if not 0 <= count_i <= max_count:
@@ -462,6 +519,7 @@ def decode_block(
     if not re.fullmatch(r"[0-9a-f]{8}", crc_text):
         raise ProtocolError(-104, "data reply: malformed checksum")
     trip = _unquote(trip_field) or None
+    event = _unquote(event_field)
     if not _BASE64_RE.fullmatch(payload) or len(payload) != 4 * -(-count_i * _N_CH * 8 // 3):
         raise ProtocolError(-102, "data reply: payload length does not match the count")
     try:
@@ -470,7 +528,7 @@ def decode_block(
         raise ProtocolError(-102, "data reply: payload is not valid base64") from None
     if len(data) != count_i * _N_CH * 8:
         raise ProtocolError(-102, "data reply: payload length does not match the count")
-    if zlib.crc32(data + (trip or "").encode("ascii")) != int(crc_text, 16):
+    if _block_crc(data, trip or "", drive, event) != int(crc_text, 16):
         raise ProtocolError(-102, "data reply: checksum mismatch (corrupted in transit)")
     arrays = np.frombuffer(data, dtype="<f8").reshape(_N_CH, count_i).astype(float)
     if not np.all(np.isfinite(arrays)):
@@ -484,7 +542,8 @@ def decode_block(
         first_i + count_i
     ) / rate_hz:
         raise ProtocolError(-222, "data reply: time stamps do not match the sample indices")
-    return first_i, SampleBlock(*(channels[n].copy() for n in TRACE_FIELDS), trip=trip)
+    block = SampleBlock(*(channels[n].copy() for n in TRACE_FIELDS), trip=trip)
+    return DataReply(first_i, block, drive, event)
 
 
 # ---- gripper parameters ------------------------------------------------------------------
