@@ -4,26 +4,36 @@
 sample, loop rate, readout noise, seeded generator and pacing. ``hardware``: the device at
 the configured address, :class:`instrument.hardware.backend.HardwareGripper` (imported only
 when a hardware session starts, so the server runs without it).
+
+What the device is: :func:`describe_device` gives the gripper a backend drives (the simulated
+gripper's parameters, or those the hardware controller reports with ``SYSTem:PARameters?``),
+for ``/api/device`` and ``/api/model``; :func:`backend_ready` identifies a hardware device
+(``*IDN?``) for ``/api/health``, so that another service on its port is not taken for it.
 """
 
 from __future__ import annotations
 
 import importlib.util
-import socket
+import threading
+import time
 from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from instrument.config import NoiseConfig
 from instrument.device import Gripper
-from instrument.params import KelvinVoigt
+from instrument.params import DEFAULT_GRIPPER, GripperParams, KelvinVoigt
 
 from .settings import Settings
 
-__all__ = ["open_gripper", "backend_ready", "warm_up", "HARDWARE_PROBE_TIMEOUT"]
+__all__ = ["open_gripper", "backend_ready", "warm_up", "describe_device", "DeviceDescription",
+           "DeviceCache", "HARDWARE_PROBE_TIMEOUT", "SIMULATED_GRIPPER", "SIMULATED_MODEL"]
 
-HARDWARE_PROBE_TIMEOUT = 0.5  # [s], TCP connect of the health check
+HARDWARE_PROBE_TIMEOUT = 0.5  # [s], connection and each reply of the device's identification
+SIMULATED_GRIPPER = DEFAULT_GRIPPER  # the gripper of the simulated backend (Table 1)
+SIMULATED_MODEL = "MEMS tweezers (simulated)"
 
 
 def open_gripper(settings: Settings, config: Mapping[str, Any]) -> Gripper:
@@ -49,6 +59,7 @@ def open_gripper(settings: Settings, config: Mapping[str, Any]) -> Gripper:
             KelvinVoigt(float(sample["k"]), float(sample["c"])),
             rate_hz=rate_hz,
             noise=None if noise is None else NoiseConfig(**noise),
+            params=SIMULATED_GRIPPER,
             rng=np.random.default_rng(int(config["seed"])),
             pace=config.get("pace", "fast"),
         )
@@ -64,7 +75,9 @@ def backend_ready(settings: Settings, *, hardware_busy: bool = False) -> tuple[b
     """Whether the configured backend can take a session, and why not.
 
     The simulated backend is ready when its module imports; the hardware one when its
-    module exists and its address accepts a TCP connection (or it is running a session).
+    module exists and the device at its address identifies itself as a tweezers controller
+    of a protocol version this host speaks (or it is running a session). Another service
+    listening there is reported as such.
     """
     if settings.backend == "simulated":
         if importlib.util.find_spec("instrument.simulator") is None:
@@ -74,12 +87,76 @@ def backend_ready(settings: Settings, *, hardware_busy: bool = False) -> tuple[b
         return False, "the hardware backend is not installed"
     if hardware_busy:
         return True, "busy with a session"
+    from instrument.device import DeviceError
+    from instrument.hardware.identify import identify
+
     host, port = settings.hardware_host_port
     try:
-        with socket.create_connection((host, port), timeout=HARDWARE_PROBE_TIMEOUT):
-            return True, ""
-    except OSError as exc:
-        return False, f"the device at {settings.hardware_address} does not answer: {exc}"
+        identity = identify(host, port, timeout=HARDWARE_PROBE_TIMEOUT)
+    except DeviceError as exc:
+        return False, str(exc)
+    return True, identity.name
+
+
+@dataclass(frozen=True)
+class DeviceDescription:
+    """The gripper a backend drives: its model name and parameters.
+
+    ``params`` is None when the hardware device cannot tell (``detail`` says why).
+    """
+
+    backend: str
+    model: str
+    params: GripperParams | None
+    detail: str | None = None
+
+
+def describe_device(settings: Settings) -> DeviceDescription:
+    """The gripper the configured backend drives (a hardware device is asked over the link).
+
+    Blocking (up to a few :data:`HARDWARE_PROBE_TIMEOUT` for a hardware device): call it from
+    a worker thread.
+    """
+    if settings.backend != "hardware":
+        return DeviceDescription(settings.backend, SIMULATED_MODEL, SIMULATED_GRIPPER)
+    from instrument.device import DeviceError
+    from instrument.hardware.identify import identify
+
+    host, port = settings.hardware_host_port
+    try:
+        identity = identify(host, port, timeout=HARDWARE_PROBE_TIMEOUT)
+    except DeviceError as exc:
+        return DeviceDescription("hardware", "MEMS tweezers", None, str(exc))
+    return DeviceDescription("hardware", f"{identity.maker} {identity.model}", identity.params)
+
+
+class DeviceCache:
+    """:func:`describe_device`, asked at most once per ``ttl`` seconds (a failure: retried).
+
+    Parameters
+    ----------
+    ttl : float
+        Seconds a description is reused [s].
+    clock : callable
+        Monotonic clock [s].
+    """
+
+    def __init__(self, ttl: float = 10.0, clock=time.monotonic):
+        self._ttl = float(ttl)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._entry: tuple[float, str, DeviceDescription] | None = None
+
+    def get(self, settings: Settings) -> DeviceDescription:
+        key = f"{settings.backend}|{settings.hardware_address}"
+        with self._lock:
+            entry = self._entry
+            if entry is not None and entry[1] == key and self._clock() - entry[0] < self._ttl:
+                return entry[2]
+        found = describe_device(settings)
+        with self._lock:
+            self._entry = (self._clock(), key, found) if found.params is not None else None
+        return found
 
 
 def warm_up(settings: Settings) -> None:

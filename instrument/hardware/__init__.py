@@ -3,6 +3,7 @@ speaks it, and an emulator of the box for testing that path end to end without t
 """
 
 from .backend import HardwareGripper
+from .identify import DeviceIdentity, identify
 from .protocol import PROTOCOL_VERSION, ProtocolError
 
-__all__ = ["HardwareGripper", "ProtocolError", "PROTOCOL_VERSION"]
+__all__ = ["HardwareGripper", "DeviceIdentity", "identify", "ProtocolError", "PROTOCOL_VERSION"]

@@ -47,12 +47,10 @@ from ..device import (
     RegulatorSettings,
     SampleBlock,
 )
+from .identify import check_identity, check_version
 from .protocol import (
-    DEVICE_MAKER,
-    DEVICE_MODEL,
     MAX_BLOCK_SAMPLES,
     MAX_REPLY_LINE,
-    PROTOCOL_VERSION,
     ProtocolError,
     Reply,
     decode_data,
@@ -61,7 +59,7 @@ from .protocol import (
     parse_reply,
 )
 
-__all__ = ["HardwareGripper", "LineLink", "DEFAULT_TIMEOUT", "check_identity", "check_version"]
+__all__ = ["HardwareGripper", "LineLink", "DEFAULT_TIMEOUT"]
 
 log = logging.getLogger(__name__)
 
@@ -106,31 +104,6 @@ class LineLink:
             self._sock.close()
         except OSError:
             pass
-
-
-def check_identity(fields: tuple[str, ...]) -> None:
-    """Refuse an ``*IDN?`` reply that is not a tweezers controller's (``ProtocolError``)."""
-    maker = fields[0] if fields else ""
-    model = fields[1] if len(fields) > 1 else ""
-    if maker != DEVICE_MAKER or not model.startswith(DEVICE_MODEL):
-        raise ProtocolError(-224, f"*IDN? names {maker[:40]!r} {model[:40]!r}, not a "
-                            f"{DEVICE_MAKER} {DEVICE_MODEL} controller")
-
-
-def check_version(fields: tuple[str, ...]) -> str:
-    """The device's protocol version if this host can speak it, else ``ProtocolError``.
-
-    Same major version, and at least this host's minor version (1.1 added the lock and the
-    drive sequence number in every sample block, which the host relies on).
-    """
-    text = fields[0] if fields else "?"
-    major, _, minor = text.partition(".")
-    want_major, _, want_minor = PROTOCOL_VERSION.partition(".")
-    if not (major.isdigit() and minor.isdigit()) or int(major) != int(want_major) \
-            or int(minor) < int(want_minor):
-        raise ProtocolError(-224, f"the device speaks protocol version {text[:20]}; this host "
-                            f"needs {want_major}.{want_minor} or a later {want_major}.x")
-    return text
 
 
 class HardwareGripper:

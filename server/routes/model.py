@@ -1,7 +1,9 @@
 """``/api/model``: the gripper's model, for planning a measurement and checking one.
 
 Steady state of the grip (paper, Eqs. 17-18) and the linearized frequency response at that
-grip (Eqs. 41-42), from :mod:`instrument.equilibrium` and :mod:`instrument.linearization`.
+grip (Eqs. 41-42), from :mod:`instrument.equilibrium` and :mod:`instrument.linearization`,
+for the gripper of the backend in use (a hardware device's own parameters; 503 if it cannot
+tell them).
 """
 
 from __future__ import annotations
@@ -9,13 +11,14 @@ from __future__ import annotations
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, Depends, HTTPException, Query, status
 
 from instrument.equilibrium import OperatingPoint, equilibrium_for_theta4, equilibrium_for_torque
 from instrument.linearization import coefficients, theta_ratio, w21
-from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.params import GripperParams, KelvinVoigt
 
 from ..schemas import FrequencyResponsePublic, SteadyStatePublic
+from .device import device_params
 
 __all__ = ["router"]
 
@@ -27,35 +30,40 @@ _C = Query(ge=0, le=1e3, allow_inf_nan=False, description="Sample damping [N s/m
 _TAU2 = Query(lt=0, ge=-1e-6, allow_inf_nan=False, description="Grip torque [N m], < 0")
 _THETA4 = Query(lt=0, ge=-0.05, allow_inf_nan=False,
                 description="Grip angle theta4 [rad] held by the regulator, instead of tau2")
-_BAD_INPUT = {422: {"description": "Non-physical input (named in the message)"}}
+_BAD_INPUT = {422: {"description": "Non-physical input (named in the message)"},
+              503: {"description": "The hardware device cannot tell its gripper's parameters"}}
+ParamsDep = Annotated[GripperParams, Depends(device_params)]
 
 
-def _grip(k: float, c: float, tau2: float | None, theta4: float | None) -> OperatingPoint:
+def _grip(params: GripperParams, k: float, c: float, tau2: float | None,
+          theta4: float | None) -> OperatingPoint:
     if (tau2 is None) == (theta4 is None):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
                             detail="give exactly one of tau2 [N m] or theta4 [rad]")
     sample = KelvinVoigt(k, c)
     try:
         if tau2 is not None:
-            return equilibrium_for_torque(DEFAULT_GRIPPER, sample, tau2)  # Eqs. 17-18
-        return equilibrium_for_theta4(DEFAULT_GRIPPER, sample, theta4)  # Eqs. 17-18
+            return equilibrium_for_torque(params, sample, tau2)  # Eqs. 17-18
+        return equilibrium_for_theta4(params, sample, theta4)  # Eqs. 17-18
     except ValueError as exc:
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=str(exc)) from None
 
 
 @router.get("/steady-state", response_model=SteadyStatePublic, responses=_BAD_INPUT)
 async def steady_state(
+    params: ParamsDep,
     k: Annotated[float, _K],
     tau2: Annotated[float | None, _TAU2] = None,
     theta4: Annotated[float | None, _THETA4] = None,
 ):
     """The grip point reached with torque ``tau2`` (or holding ``theta4``), tau4 = 0."""
-    return _grip(k, 0.0, tau2, theta4).to_dict()
+    return _grip(params, k, 0.0, tau2, theta4).to_dict()
 
 
 @router.get("/frequency-response", response_model=list[FrequencyResponsePublic],
             responses=_BAD_INPUT)
 async def frequency_response(
+    params: ParamsDep,
     k: Annotated[float, _K],
     c: Annotated[float, _C],
     omega: Annotated[list[float], Query(min_length=1, max_length=MAX_OMEGAS,
@@ -68,8 +76,8 @@ async def frequency_response(
     if not np.all(np.isfinite(w)) or np.any(w <= 0) or np.any(w > 1e7):
         raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
                             detail="omega: every frequency must be finite, > 0 and <= 1e7 rad/s")
-    op = _grip(k, c, tau2, theta4)
-    co = coefficients(DEFAULT_GRIPPER, KelvinVoigt(k, c), op)
+    op = _grip(params, k, c, tau2, theta4)
+    co = coefficients(params, KelvinVoigt(k, c), op)
     g = w21(co, w)  # Eqs. 41-42
     h = theta_ratio(co, w)  # second row of Eq. 38
     return [

@@ -154,7 +154,9 @@ class DevicePublic(BaseModel):
     model: str
     hardware_address: str | None = None
     max_simulated_sessions: int
-    params: dict[str, Any] = Field(description="Gripper parameters (Table 1 and derived values)")
+    params: dict[str, Any] = Field(description="Gripper parameters (Table 1 and derived values, "
+                                   "or those the hardware device reports; empty if unknown)")
+    detail: str | None = Field(None, description="Why the parameters are unknown (device down)")
     version: str
 
 
