@@ -4,17 +4,58 @@ The emulated device holds a virtual sample (``--k``, ``--c``, or ``EMUlate:SAMPl
 link) and runs in real time at its loop rate, with sensor noise, reply latency and faults
 injected from the command line (``--fault drop@2`` fires 2 s into the first drive) or with
 ``EMUlate:FAULt`` on the link. The hardware-backed gripper and the server with
-``backend=hardware`` connect to it like to the real box.
+``backend=hardware`` connect to it like to the real box. ``--params FILE`` runs another
+gripper than the paper's (a JSON object of GripperParams fields, nested ones as objects, as in
+the ``params`` of ``/api/device``); the emulator reports it with ``SYSTem:PARameters?``.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import logging
 import math
+from pathlib import Path
 
-__all__ = ["register", "parse_fault", "run"]
+__all__ = ["register", "parse_fault", "load_params", "run"]
+
+MAX_PARAMS_FILE = 65_536  # [bytes]
+
+
+def load_params(path: str | Path):
+    """The GripperParams of a JSON file (``derived`` values are ignored); ``ValueError``."""
+    from ..hardware.protocol import ProtocolError, format_number, params_from_fields
+
+    path = Path(path)
+    try:
+        if path.stat().st_size > MAX_PARAMS_FILE:
+            raise ValueError(f"--params {path}: larger than {MAX_PARAMS_FILE} bytes")
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"--params {path}: cannot read a JSON object ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--params {path}: expected a JSON object of gripper parameters")
+
+    def text(name: str, value) -> str:
+        if value is None:
+            return f"{name}=none"
+        if not isinstance(value, int | float):  # bool is an int: sent as 1 or 0
+            raise ValueError(f"--params {path}: {name} must be a number, got {value!r}")
+        return f"{name}={format_number(value)}"
+
+    fields = []
+    for name, value in data.items():
+        if name == "derived":
+            continue
+        if isinstance(value, dict):
+            fields += [text(f"{name}.{inner}", v) for inner, v in value.items()]
+        else:
+            fields.append(text(name, value))
+    try:
+        return params_from_fields(fields)
+    except ProtocolError as exc:
+        raise ValueError(f"--params {path}: {exc.message}") from None
 
 
 def _positive(text: str) -> float:
@@ -66,6 +107,8 @@ def register(subparsers) -> None:
                    metavar="NAME[@S]",
                    help="inject a fault S seconds (default 1) into the drive: drop, stall, "
                    "corrupt, trip or drift; repeatable")
+    p.add_argument("--params", metavar="FILE", default=None,
+                   help="gripper parameters as JSON (default: the paper's gripper, Table 1)")
     p.add_argument("--quiet", action="store_true", help="do not log faults and trips")
     p.set_defaults(func=run)
 
@@ -75,17 +118,19 @@ def run(args: argparse.Namespace) -> int:
 
     from ..config import NoiseConfig
     from ..hardware.emulator import ControllerEmulator
-    from ..params import KelvinVoigt
+    from ..params import DEFAULT_GRIPPER, KelvinVoigt
     from ..simulator import SimulatedGripper
 
     if not 0 <= args.port < 65536:
         raise ValueError(f"--port must be in 0..65535, got {args.port}")
     if not (math.isfinite(args.speed) and 0 < args.speed <= 100):
         raise ValueError(f"--speed must be in (0, 100], got {args.speed}")
+    params = DEFAULT_GRIPPER if args.params is None else load_params(args.params)
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING,
                         format="%(asctime)s %(message)s")
     gripper = SimulatedGripper(
         KelvinVoigt(k=args.k, c=args.c),
+        params=params,
         rate_hz=args.rate,
         noise=NoiseConfig(angle_std=args.noise) if args.noise > 0 else None,
         rng=np.random.default_rng(args.seed),
@@ -96,8 +141,10 @@ def run(args: argparse.Namespace) -> int:
 
     async def main() -> None:
         host, port = await emulator.start(args.host, args.port)
+        gripper_name = "the paper's gripper" if params == DEFAULT_GRIPPER else args.params
         print(f"emulated tweezers controller listening on {host}:{port} "
-              f"(k = {args.k:g} N/m, c = {args.c:g} N s/m, {args.rate:g} Hz)", flush=True)
+              f"(k = {args.k:g} N/m, c = {args.c:g} N s/m, {args.rate:g} Hz, "
+              f"{gripper_name})", flush=True)
         try:
             await asyncio.Event().wait()
         finally:
