@@ -103,3 +103,64 @@ def test_each_fault_fails_the_session_readably_keeps_data_and_the_next_session_r
         after = _run(client, {"backend": "hardware", "protocol": PROTOCOL})
     assert after["status"] == "completed", after["error"]
     assert abs(after["result"]["stiffness"]["value"] - SAMPLE.k) < 0.02 * SAMPLE.k
+
+
+def _driving(client: httpx.Client, emulator, body: dict, after: float = 0.5) -> str:
+    """Create a session and return its id once it has driven the device for ``after`` s."""
+    created = client.post("/api/sessions", json=body)
+    assert created.status_code == 201, created.text
+    sid = created.json()["id"]
+    deadline = time.monotonic() + 60
+    while _volts(emulator)[0] < 1.0:  # the grip has begun
+        assert time.monotonic() < deadline, client.get(f"/api/sessions/{sid}").json()
+        time.sleep(0.02)
+    time.sleep(after)
+    return sid
+
+
+def _wait(client: httpx.Client, sid: str, timeout: float = 60.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while (session := client.get(f"/api/sessions/{sid}").json())["status"] not in FINISHED:
+        assert time.monotonic() < deadline, session
+        time.sleep(0.1)
+    return session
+
+
+def test_a_side_connection_cannot_take_the_device_from_a_running_session(hardware_server,
+                                                                        emulator):
+    from instrument.hardware.backend import LineLink
+    from instrument.hardware.protocol import parse_reply
+
+    with httpx.Client(base_url=hardware_server.url, timeout=10) as client:
+        sid = _driving(client, emulator, {"backend": "hardware", "protocol": PROTOCOL})
+        side = LineLink(*emulator.address, timeout=5.0)
+        replies = []
+        for line in ("DRIV:TORQ -4e-9,0,0,0", "*RST", "DRIV:OFF"):
+            side.send(line)
+            replies.append(parse_reply(side.read_line(5.0)))
+        side.close()
+        session = _wait(client, sid)
+    assert all(not r.ok and r.code == 204 for r in replies), replies  # before: all accepted
+    assert session["status"] == "completed", session["error"]
+    assert abs(session["result"]["stiffness"]["value"] - SAMPLE.k) < 0.02 * SAMPLE.k
+
+
+def test_a_session_whose_drive_is_stopped_from_elsewhere_fails_at_once_with_the_reason(
+        hardware_server, emulator):
+    from instrument.hardware.backend import LineLink
+    from instrument.hardware.protocol import parse_reply
+
+    with httpx.Client(base_url=hardware_server.url, timeout=10) as client:
+        sid = _driving(client, emulator, {"backend": "hardware", "protocol": PROTOCOL})
+        side = LineLink(*emulator.address, timeout=5.0)
+        side.send("ABOR")  # an emergency stop is every connection's right
+        assert parse_reply(side.read_line(5.0)).ok
+        side.close()
+        t = time.monotonic()
+        session = _wait(client, sid)
+        took = time.monotonic() - t
+        data = client.get(f"/api/sessions/{sid}/data", params={"format": "json"})
+    assert session["status"] == "failed", session
+    assert "drive was lost" in session["error"] and "ABOR from connection" in session["error"]
+    assert took < 5.0, took  # before: the session ran on undriven for the rest of its plan
+    assert data.status_code == 200 and len(data.json()["data"]["t"]) > 3_000  # data kept
