@@ -114,4 +114,5 @@ class Device:
     hardware_address: str | None = None
     max_simulated_sessions: int | None = None
     params: dict[str, Any] = field(default_factory=dict)
+    detail: str | None = None  # why ``params`` is empty (a hardware device that cannot tell)
     raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
