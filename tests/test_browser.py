@@ -142,7 +142,9 @@ def test_measure_a_virtual_sample_reopen_it_and_abort_another(browser, server):
     page = _page(browser)
     errors = _errors(page, server.url)
     page.goto(server.url + "/")
-    page.wait_for_function("document.getElementById('device-text').textContent.includes('ready')")
+    # The first start compiles the simulator (about 30 s idle, longer on a loaded machine).
+    page.wait_for_function("document.getElementById('device-text').textContent.includes('ready')",
+                           timeout=240_000)
 
     # A refused field: the API's 422 message appears beside it, and nothing starts.
     page.fill('[name="excitation.amplitude"]', "1.5")
