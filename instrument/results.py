@@ -34,6 +34,7 @@ __all__ = [
     "TERMINAL_STATUSES",
     "UNITS",
     "SYMBOLS",
+    "BudgetEntry",
     "Estimate",
     "Ratio",
     "OperatingPoint",
@@ -60,14 +61,39 @@ SYMBOLS: dict[str, str] = {"stiffness": "k", "damping": "c"}
 
 
 @dataclass(frozen=True)
+class BudgetEntry:
+    """One line of an uncertainty budget (GUM, JCGM 100:2008, Section 5 and Table H.1).
+
+    An input quantity (a parameter of the gripper, e.g. ``hinge_stiffness``) with its standard
+    uncertainty ``u`` in ``input_unit``, the sensitivity coefficient of the estimate to it
+    (``sensitivity`` = d estimate / d input) and its contribution |sensitivity| u, in the
+    estimate's unit.
+    """
+
+    source: str
+    value: float  # the input's value used [input_unit]
+    u: float  # its standard uncertainty [input_unit]
+    input_unit: str
+    sensitivity: float  # [estimate unit / input_unit]
+    contribution: float  # [estimate unit]
+    kind: Literal["A", "B"] = "B"
+
+
+@dataclass(frozen=True)
 class Estimate:
-    """One estimated quantity with its one-sigma uncertainty.
+    """One estimated quantity with its one-sigma uncertainties.
 
     ``value`` and ``std`` are in ``unit`` (derived from ``quantity`` when not given);
     ``method`` says which estimator gave it (``static``: Eq. 18 at the grip; ``direct``: the
     fit of theta4/theta2 and jaw 4's force balance; ``amplitude`` / ``phase``: the paper's
     inversions of |theta4/tau2| and arg(theta4/theta2)); ``note`` why the uncertainty is large
     or what was done (empty when there is nothing to say).
+
+    Uncertainties (GUM vocabulary): ``std`` is the statistical (type A) standard uncertainty
+    of this measurement; ``calibration_std`` the part due to the gripper's own parameters
+    (type B: Table 1's digits, fabrication tolerances, or the last self-calibration), with
+    its ``budget``; ``combined_std`` their quadrature sum (the combined standard uncertainty);
+    ``crb`` the Cramér-Rao bound of ``std`` for the design actually used (None: not computed).
     """
 
     quantity: Quantity
@@ -76,12 +102,18 @@ class Estimate:
     method: Method
     note: str = ""
     unit: str = ""
+    calibration_std: float = 0.0
+    combined_std: float | None = None
+    crb: float | None = None
+    budget: list[BudgetEntry] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.quantity not in UNITS:
             raise ValueError(f"quantity must be one of {sorted(UNITS)}, got {self.quantity!r}")
         if not self.unit:
             object.__setattr__(self, "unit", UNITS[self.quantity])
+        if self.combined_std is None:
+            object.__setattr__(self, "combined_std", math.hypot(self.std, self.calibration_std))
 
     @property
     def symbol(self) -> str:

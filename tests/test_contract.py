@@ -26,6 +26,7 @@ APP_JS = Path(__file__).resolve().parents[1] / "web" / "app.js"
 DERIVED = {
     results.MeasurementResult: "ResultPublic",
     results.Estimate: "EstimatePublic",
+    results.BudgetEntry: "BudgetEntryPublic",
     results.FrequencyResult: "FrequencyPublic",
     results.Ratio: "RatioPublic",
     results.OperatingPoint: "OperatingPointPublic",

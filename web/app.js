@@ -18,7 +18,7 @@
   // The fields of a session's result this page reads, by the API schema's model name.
   // tests/test_contract.py checks them against the schema derived from instrument/results.py.
   const RESULT_FIELDS = {
-    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates", "spectrum", "models", "selected_model", "model_summary"],
+    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates", "spectrum", "models", "model_summary"],
     SpectrumPointPublic: ["omega", "storage", "loss", "storage_std", "loss_std", "tan_delta", "tan_delta_std"],
     ModelFitPublic: ["model", "parameters", "chi2", "dof", "p_value", "bic", "selected", "rejected", "curve_omega", "curve_storage", "curve_loss"],
     ParameterPublic: ["value", "std", "unit"],

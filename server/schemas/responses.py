@@ -20,6 +20,7 @@ from .requests import ControllerIn, NoiseIn, ProtocolIn, SampleIn
 
 __all__ = [
     "EstimatePublic",
+    "BudgetEntryPublic",
     "RatioPublic",
     "FrequencyPublic",
     "OperatingPointPublic",
@@ -46,6 +47,7 @@ def _legacy_estimate(data: Any) -> Any:
     return data
 
 
+BudgetEntryPublic = public_model(results.BudgetEntry, "BudgetEntryPublic")
 EstimatePublic = public_model(results.Estimate, "EstimatePublic", before=_legacy_estimate)
 RatioPublic = public_model(results.Ratio, "RatioPublic")
 OperatingPointPublic = public_model(results.OperatingPoint, "OperatingPointPublic")
