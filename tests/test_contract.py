@@ -20,7 +20,9 @@ from server.main import create_app
 from server.schemas import finite_or_none
 from server.settings import Settings
 
-APP_JS = Path(__file__).resolve().parents[1] / "web" / "app.js"
+WEB = Path(__file__).resolve().parents[1] / "web"
+APP_JS = WEB / "app.js"
+PAGE_SCRIPTS = (WEB / "app.js", WEB / "plots.js")
 
 # The result's dataclasses and the names of the API models derived from them.
 DERIVED = {
@@ -135,14 +137,14 @@ def _page_result_fields() -> dict[str, list[str]]:
 
 
 def test_the_pages_result_fields_exist_in_the_schema_and_are_read(schema):
-    text = APP_JS.read_text()
+    text = "\n".join(p.read_text() for p in PAGE_SCRIPTS)
     declared = _page_result_fields()
     assert {"ResultPublic", "EstimatePublic"} <= set(declared) <= set(DERIVED.values())
     for model, names in declared.items():
         props = _properties(schema, model)
         missing = [n for n in names if n not in props]
         assert not missing, f"web/app.js reads {model}.{missing}, which the API does not have"
-        unread = [n for n in names if not re.search(rf"\.{n}\b", text)]
+        unread = [n for n in names if not re.search(rf"\.{n}\b|[\"']{n}[\"']", text)]
         assert not unread, f"web/app.js declares {model}.{unread} but never reads it"
 
 
@@ -153,6 +155,7 @@ def test_every_snake_case_field_the_page_reads_is_in_the_schema(schema):
     known |= {"queue_position", "operating_point"}
     params = DEFAULT_GRIPPER.to_dict()  # /api/device's params, with their derived values
     known |= set(params) | set(params["derived"])
-    read = set(re.findall(r"\.([a-z][a-z0-9]*_[a-z0-9_]+)\b", APP_JS.read_text()))
+    text = "\n".join(p.read_text() for p in PAGE_SCRIPTS)
+    read = set(re.findall(r"\.([a-z][a-z0-9]*_[a-z0-9_]+)\b", text))
     assert read, "the scan finds the page's field reads"
     assert read <= known, f"web/app.js reads fields no schema has: {sorted(read - known)}"
