@@ -403,12 +403,33 @@ def read_json(content: bytes | str) -> Traces:
 _CHUNK = 65_536  # samples per HDF5 chunk (6.5 s at 10 kHz; 512 kB of float64)
 
 
+SPECTRUM_UNITS = {
+    "omega": "rad/s", "storage": "N/m", "loss": "N/m", "storage_std": "N/m", "loss_std": "N/m",
+    "storage_loss_cov": "(N/m)^2", "tan_delta": "1", "tan_delta_std": "1",
+    "storage_modulus": "Pa", "loss_modulus": "Pa", "storage_modulus_std": "Pa",
+    "loss_modulus_std": "Pa",
+}
+
+
+def _write_spectrum(f, result: Mapping[str, Any] | None) -> None:
+    """``/spectrum/<column>``: the result's K*(omega) as float64 columns (null: nan)."""
+    points = (result or {}).get("spectrum") or []
+    if not points:
+        return
+    group = f.create_group("spectrum")
+    for name, unit in SPECTRUM_UNITS.items():
+        values = [p.get(name) for p in points]
+        column = np.array([np.nan if v is None else v for v in values], dtype=np.float64)
+        group.create_dataset(name, data=column).attrs["units"] = unit
+    group.attrs["selected_model"] = _dumps((result or {}).get("selected_model"))
+
+
 def write_hdf5(session: Mapping[str, Any], source: TraceSource, file: str | Path | io.IOBase
                ) -> None:
     """Write the traces as an HDF5 file, :data:`_CHUNK` samples at a time.
 
     Layout: ``/traces/<column>`` datasets (float64, the phase as fixed-length ASCII) with a
-    ``units`` attribute, gzip level 4 with shuffle in chunks of :data:`_CHUNK` samples; the
+    ``units`` attribute (and ``/spectrum/<column>``, the result's K*(omega), when it has one), gzip level 4 with shuffle in chunks of :data:`_CHUNK` samples; the
     root group's attributes ``format``, ``format_version``, ``software_version``, ``seed``,
     and ``units``, ``config``, ``result``, ``session`` as JSON strings.
 
@@ -435,6 +456,7 @@ def write_hdf5(session: Mapping[str, Any], source: TraceSource, file: str | Path
         f.attrs["seed"] = _dumps(meta["seed"])
         for key in ("units", "config", "result", "session"):
             f.attrs[key] = _dumps(meta[key])
+        _write_spectrum(f, meta.get("result"))
         group = f.create_group("traces")
         group.attrs["columns"] = _dumps(list(source.columns))
         datasets = {}

@@ -220,3 +220,22 @@ def test_hdf5_refuses_a_source_shorter_than_announced():
         200, ("grip",), lambda: iter([("grip", {f: traces[f] for f in FLOAT_COLUMNS})]))
     with pytest.raises(ValueError, match="100 samples, 200 were announced"):
         export.write_hdf5(SESSION, short, io.BytesIO())
+
+
+def test_hdf5_holds_the_spectrum_as_columns_with_units():
+    point = {"omega": 5.0, "storage": 0.01, "loss": 0.005, "storage_std": 1e-6, "loss_std": 2e-6,
+             "storage_loss_cov": 1e-13, "tan_delta": 0.5, "tan_delta_std": 1e-4,
+             "storage_modulus": None, "loss_modulus": None, "storage_modulus_std": None,
+             "loss_modulus_std": None}
+    session = {**SESSION, "result": {**SESSION["result"], "selected_model": "zener",
+                                     "spectrum": [point, {**point, "omega": 10.0}]}}
+    content = export.traces_hdf5(session, make_traces(100))
+    with h5py.File(io.BytesIO(content), "r") as f:
+        spec = f["spectrum"]
+        assert list(spec["omega"][:]) == [5.0, 10.0]
+        assert spec["storage"].attrs["units"] == "N/m" and spec["omega"].attrs["units"] == "rad/s"
+        assert np.isnan(spec["storage_modulus"][:]).all()  # no geometry: null moduli
+        assert json.loads(spec.attrs["selected_model"]) == "zener"
+    plain = export.traces_hdf5(SESSION, make_traces(100))
+    with h5py.File(io.BytesIO(plain), "r") as f:
+        assert "spectrum" not in f  # a result without a spectrum writes none
