@@ -1,8 +1,9 @@
 """Configuration of one measurement: grip, excitation, regulator, sensing, pacing.
 
 Plain frozen dataclasses with units and documented defaults; the server's request schema
-maps onto them one to one (``server/schemas.py``). ``validate()`` raises ``ValueError``
-naming the field for anything out of range.
+maps onto them one to one (``server/schemas/requests.py``). ``validate()`` raises
+:class:`ConfigError` (a ``ValueError``) for anything out of range: its ``loc`` is the field's
+path as data (``("excitation", "amplitude")``), its message names the field in words too.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Literal
 from .params import DEFAULT_GRIPPER, GripperParams
 
 __all__ = [
+    "ConfigError",
     "GripConfig",
     "ExcitationConfig",
     "ControllerConfig",
@@ -27,9 +29,35 @@ DEFAULT_GRIP_TORQUE = -2e-9  # [N m], the paper's grip torque (reference values 
 DEFAULT_FREQUENCIES = (2.0, 5.0, 10.0, 20.0)  # [rad/s]
 
 
+class ConfigError(ValueError):
+    """A configuration value out of range, with the field's location as data.
+
+    Parameters
+    ----------
+    loc : tuple of str or int
+        Path of the field within the configuration, e.g. ``("grip", "tau2")``; ``()`` for
+        the configuration as a whole.
+    msg : str
+        What is wrong, in words that name the field (``str(error)`` is this message).
+    """
+
+    def __init__(self, loc: tuple[str | int, ...], msg: str):
+        super().__init__(msg)
+        self.loc = tuple(loc)
+        self.msg = msg
+
+    def within(self, *prefix: str | int) -> ConfigError:
+        """The same error located under ``prefix`` (the enclosing configuration's path)."""
+        return ConfigError((*prefix, *self.loc), self.msg)
+
+
+def _path(name: str) -> tuple[str, ...]:
+    return tuple(name.split("."))
+
+
 def _finite(name: str, value: float) -> None:
     if not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
+        raise ConfigError(_path(name), f"{name} must be a finite number, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -56,19 +84,21 @@ class GripConfig:
     timeout: float = 60.0
 
     def validate(self, max_torque: float = math.inf) -> None:
-        """Raise ``ValueError`` naming the field; ``max_torque`` [N m] is the drive's limit."""
+        """Raise :class:`ConfigError` at the field; ``max_torque`` [N m] is the drive's limit."""
         if self.theta4_ref is not None and self.tau2 is not None:
-            raise ValueError("grip: give theta4_ref or tau2, not both")
+            raise ConfigError(("grip",), "grip: give theta4_ref or tau2, not both")
         if self.theta4_ref is not None:
             _finite("grip.theta4_ref", self.theta4_ref)
             if self.theta4_ref >= 0:
-                raise ValueError("grip.theta4_ref must be < 0: compression pushes jaw 4 open")
+                raise ConfigError(("grip", "theta4_ref"),
+                                  "grip.theta4_ref must be < 0: compression pushes jaw 4 open")
         if self.tau2 is not None:
             _finite("grip.tau2", self.tau2)
             if self.tau2 >= 0:
-                raise ValueError("grip.tau2 must be < 0: comb drive 2 only closes jaw 2")
+                raise ConfigError(("grip", "tau2"), "grip.tau2 must be < 0: comb drive 2 only closes jaw 2")
             if -self.tau2 > max_torque:
-                raise ValueError(
+                raise ConfigError(
+                    ("grip", "tau2"),
                     f"grip.tau2 must be >= {-max_torque:.3g} N m: comb drive 2 reaches at most "
                     f"{max_torque:.3g} N m at its voltage limit"
                 )
@@ -76,7 +106,7 @@ class GripConfig:
             v = getattr(self, name)
             _finite(f"grip.{name}", v)
             if v <= 0:
-                raise ValueError(f"grip.{name} must be > 0")
+                raise ConfigError(("grip", name), f"grip.{name} must be > 0")
 
     @property
     def grip_torque(self) -> float:
@@ -106,32 +136,38 @@ class ExcitationConfig:
 
     def validate(self, rate_hz: float = 10_000.0) -> None:
         if self.mode not in ("torque", "reference"):
-            raise ValueError(f"excitation.mode must be 'torque' or 'reference', got {self.mode!r}")
+            raise ConfigError(("excitation", "mode"),
+                              f"excitation.mode must be 'torque' or 'reference', got {self.mode!r}")
         _finite("excitation.amplitude", self.amplitude)
         if not 0 < self.amplitude < 1:
-            raise ValueError(
+            raise ConfigError(
+                ("excitation", "amplitude"),
                 "excitation.amplitude must be in (0, 1): a larger one would reverse the "
                 "one-sided comb-drive torque"
             )
         if self.frequencies is not None:
             if len(self.frequencies) == 0:
-                raise ValueError("excitation.frequencies must not be empty")
+                raise ConfigError(("excitation", "frequencies"), "excitation.frequencies must not be empty")
             nyquist_safe = 2 * math.pi * rate_hz / 20  # at least 20 samples per period
-            for w in self.frequencies:
-                _finite("excitation.frequencies", w)
+            for i, w in enumerate(self.frequencies):
+                where = ("excitation", "frequencies", i)
+                if not isinstance(w, int | float) or not math.isfinite(w):
+                    raise ConfigError(where, f"excitation.frequencies must be finite, got {w!r}")
                 if w <= 0:
-                    raise ValueError("excitation.frequencies must be > 0 rad/s")
+                    raise ConfigError(where, "excitation.frequencies must be > 0 rad/s")
                 if w > nyquist_safe:
-                    raise ValueError(
+                    raise ConfigError(
+                        where,
                         f"excitation.frequencies: {w} rad/s is above {nyquist_safe:.0f} rad/s, "
                         f"the highest the {rate_hz:.0f} Hz controller samples 20 times a period"
                     )
         for name in ("periods", "settle_periods", "max_settle_periods"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
-                raise ValueError(f"excitation.{name} must be a positive integer")
+                raise ConfigError(("excitation", name), f"excitation.{name} must be a positive integer")
         if self.max_settle_periods < self.settle_periods:
-            raise ValueError("excitation.max_settle_periods must be >= settle_periods")
+            raise ConfigError(("excitation", "max_settle_periods"),
+                              "excitation.max_settle_periods must be >= settle_periods")
 
 
 @dataclass(frozen=True)
@@ -144,16 +180,20 @@ class ControllerConfig:
     rate_hz: float = 10_000.0  # [Hz]
 
     def validate(self) -> None:
+        """Raise :class:`ConfigError` located at the field."""
         for name in ("kp", "kd", "rate_hz"):
             _finite(f"controller.{name}", getattr(self, name))
         if self.ki is not None:
             _finite("controller.ki", self.ki)
             if self.ki <= 0:
-                raise ValueError("controller.ki must be > 0 (integral action holds the grip)")
-        if self.kp < 0 or self.kd < 0:
-            raise ValueError("controller.kp and controller.kd must be >= 0")
+                raise ConfigError(("controller", "ki"),
+                                  "controller.ki must be > 0 (integral action holds the grip)")
+        for name in ("kp", "kd"):
+            if getattr(self, name) < 0:
+                raise ConfigError(("controller", name), f"controller.{name} must be >= 0")
         if not 100 <= self.rate_hz <= 1e6:
-            raise ValueError("controller.rate_hz must be between 100 and 1e6 Hz")
+            raise ConfigError(("controller", "rate_hz"),
+                              "controller.rate_hz must be between 100 and 1e6 Hz")
 
 
 @dataclass(frozen=True)
@@ -172,7 +212,7 @@ class NoiseConfig:
             v = getattr(self, name)
             _finite(f"noise.{name}", v)
             if v < 0:
-                raise ValueError(f"noise.{name} must be >= 0")
+                raise ConfigError(("noise", name), f"noise.{name} must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -186,16 +226,16 @@ class ProtocolConfig:
     block_seconds: float = 0.05  # [s] of samples per read (frames and abort granularity)
 
     def validate(self, params: GripperParams = DEFAULT_GRIPPER) -> None:
-        """Raise ``ValueError`` naming the field; ``params`` gives the drive's torque limit."""
+        """Raise :class:`ConfigError` at the field; ``params`` gives the drive's torque limit."""
         self.grip.validate(params.comb.torque_constant * params.limits.max_voltage**2)
         self.controller.validate()
         self.excitation.validate(self.controller.rate_hz)
         _finite("static_time", self.static_time)
         if not 0.01 <= self.static_time <= 600:
-            raise ValueError("static_time must be between 0.01 and 600 s")
+            raise ConfigError(("static_time",), "static_time must be between 0.01 and 600 s")
         _finite("block_seconds", self.block_seconds)
         if not 0 < self.block_seconds <= 1:
-            raise ValueError("block_seconds must be in (0, 1]")
+            raise ConfigError(("block_seconds",), "block_seconds must be in (0, 1]")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -1,4 +1,4 @@
-"""From a session's stored configuration to a gripper that the pipeline can drive.
+"""From a session's :class:`~server.spec.SessionSpec` to a gripper that the pipeline can drive.
 
 ``simulated``: :class:`instrument.simulator.SimulatedGripper` with the request's virtual
 sample, loop rate, readout noise, seeded generator and pacing. ``hardware``: the device at
@@ -10,54 +10,43 @@ from __future__ import annotations
 
 import importlib.util
 import socket
-from collections.abc import Mapping
-from typing import Any
 
 import numpy as np
 
-from instrument.config import NoiseConfig
 from instrument.device import Gripper
 from instrument.params import KelvinVoigt
 
 from .settings import Settings
+from .spec import SessionSpec
 
 __all__ = ["open_gripper", "backend_ready", "warm_up", "HARDWARE_PROBE_TIMEOUT"]
 
 HARDWARE_PROBE_TIMEOUT = 0.5  # [s], TCP connect of the health check
 
 
-def open_gripper(settings: Settings, config: Mapping[str, Any]) -> Gripper:
-    """Open the gripper a session's ``config`` (the stored, normalised request) asks for.
+def open_gripper(settings: Settings, spec: SessionSpec) -> Gripper:
+    """Open the gripper a session's spec asks for.
 
     Raises
     ------
-    ValueError
-        If the configuration names an unknown backend or lacks the simulated sample.
     instrument.device.DeviceError
         If the hardware cannot be reached.
     """
-    backend = config["backend"]
-    rate_hz = float(config["controller"]["rate_hz"])
-    if backend == "simulated":
+    if spec.backend == "simulated":
         from instrument.simulator import SimulatedGripper
 
-        sample = config.get("sample")
-        if not sample:
-            raise ValueError("sample: required with backend 'simulated'")
-        noise = config.get("noise")
+        assert spec.sample is not None  # SessionSpec's rule: a simulated session has one
         return SimulatedGripper(
-            KelvinVoigt(float(sample["k"]), float(sample["c"])),
-            rate_hz=rate_hz,
-            noise=None if noise is None else NoiseConfig(**noise),
-            rng=np.random.default_rng(int(config["seed"])),
-            pace=config.get("pace", "fast"),
+            spec.sample,
+            rate_hz=spec.rate_hz,
+            noise=spec.noise,
+            rng=np.random.default_rng(spec.seed),
+            pace=spec.pace,
         )
-    if backend == "hardware":
-        from instrument.hardware.backend import HardwareGripper
+    from instrument.hardware.backend import HardwareGripper
 
-        host, port = settings.hardware_host_port
-        return HardwareGripper(host, port)
-    raise ValueError(f"backend must be 'simulated' or 'hardware', got {backend!r}")
+    host, port = settings.hardware_host_port
+    return HardwareGripper(host, port)
 
 
 def backend_ready(settings: Settings, *, hardware_busy: bool = False) -> tuple[bool, str]:

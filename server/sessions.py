@@ -10,7 +10,10 @@ messages per second per session (a live view: the store keeps every sample).
 
 Scheduling: at most ``settings.max_simulated_sessions`` simulated sessions run at once and
 hardware sessions strictly one at a time; the others wait in a FIFO queue per backend
-(their ``queue_position`` is public). Abort sets the session's ``threading.Event``, which
+(their ``queue_position`` is public), at most ``settings.max_queued`` in all (beyond,
+:class:`QueueFull`). A request is validated once into a :class:`~server.spec.SessionSpec`
+(bounded by ``settings.session_limits``); a running session whose device time or sample
+count reaches those bounds is stopped and ends ``failed`` with its data. Abort sets the session's ``threading.Event``, which
 the pipeline reads between blocks of samples; the session then ends ``aborted`` with its data
 kept. An exception ends the session ``failed`` with the message; the server carries on.
 
@@ -34,14 +37,13 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
-from instrument import __version__
-from instrument.config import ProtocolConfig
 from instrument.device import DeviceError, InterlockTripped, SampleBlock
 from instrument.events import Frames, ResultReady, Status
 
 from . import backends
 from .schemas import SessionCreate, finite_or_none
 from .settings import Settings
+from .spec import SessionLimits, SessionSpec
 from .store import FINISHED, SessionRow, Store
 from .stream import (
     ClientQueue,
@@ -52,7 +54,15 @@ from .stream import (
     session_status_message,
 )
 
-__all__ = ["SessionManager", "SessionUpdate", "SessionNotFound", "SessionBusy", "Listener"]
+__all__ = [
+    "SessionManager",
+    "SessionUpdate",
+    "SessionNotFound",
+    "SessionBusy",
+    "QueueFull",
+    "LimitReached",
+    "Listener",
+]
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +70,7 @@ FRAME_INTERVAL = 0.04  # [s] of wall time between two frame messages: below one 
 # so a real-time session streams every block as it comes (at most 25 messages a second)
 STATUS_INTERVAL = 0.1  # [s] of wall time between two progress messages of one phase
 SHUTDOWN_GRACE = 5.0  # [s] a stopping server waits for running sessions to end
-SERVER_SEED_BITS = 32  # seeds the server draws when the request gives none
+QUEUE_RETRY_AFTER = 30  # [s] a client refused by a full queue is told to wait
 
 
 @dataclass(frozen=True)
@@ -82,14 +92,24 @@ class SessionBusy(RuntimeError):
     """The session is queued or running (it cannot be deleted yet)."""
 
 
+class QueueFull(RuntimeError):
+    """``settings.max_queued`` sessions already wait; ``retry_after`` [s] is a hint."""
+
+    def __init__(self, message: str, retry_after: int = QUEUE_RETRY_AFTER):
+        super().__init__(message)
+        self.retry_after = retry_after
+
+
+class LimitReached(RuntimeError):
+    """A running session reached the server's device-time or sample bound."""
+
+
 @dataclass(eq=False)
 class _Run:
     """Live state of a queued or running session."""
 
     id: str
-    backend: str
-    config: dict[str, Any]
-    protocol: ProtocolConfig
+    spec: SessionSpec
     cancel: threading.Event = field(default_factory=threading.Event)
     subscribers: set[ClientQueue] = field(default_factory=set)
     status: str = "queued"
@@ -100,15 +120,25 @@ class _Run:
     task: asyncio.Task | None = None
     recorder: _Recorder | None = None
 
+    @property
+    def backend(self) -> str:
+        return self.spec.backend
+
 
 class _Recorder:
     """The worker thread's ``emit``: stores samples in chunks and forwards events to the loop."""
 
     def __init__(self, store: Store, run: _Run, flush_interval: float,
                  forward: Callable[[object, Message | None], None], stream_step: int = 1,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic,
+                 limits: SessionLimits | None = None):
         self.store, self.run, self.flush_interval = store, run, flush_interval
         self.forward, self.stream_step, self.clock = forward, stream_step, clock
+        limits = limits or SessionLimits()
+        self.max_samples = min(limits.max_samples,
+                               math.ceil(limits.max_device_seconds * run.spec.rate_hz))
+        self.limits = limits
+        self.samples = 0
         self.phase: str | None = None
         self.progress = 0.0
         self.partial: dict[str, Any] | None = None
@@ -120,6 +150,15 @@ class _Recorder:
     def emit(self, event: object) -> None:
         now = self.clock()
         if isinstance(event, Frames):
+            self.samples += len(event.block)
+            if self.samples > self.max_samples:
+                # Raised in the pipeline's read: the gripper is stopped, the data kept.
+                raise LimitReached(
+                    f"stopped at {self.samples / self.run.spec.rate_hz:.4g} s of device time "
+                    f"({self.samples} samples): this server's limit is "
+                    f"{self.limits.max_device_seconds:g} s (TWEEZERS_MAX_DEVICE_SECONDS) and "
+                    f"{self.limits.max_samples} samples (TWEEZERS_MAX_SAMPLES)"
+                )
             if self._to_stream and self._to_stream[-1].phase != event.phase:
                 self._forward_frames()
             self._to_store.append((event.phase, event.block))
@@ -191,14 +230,14 @@ class SessionManager:
     settings : Settings
         Limits, backend, flush interval.
     open_gripper : callable
-        ``open_gripper(settings, config) -> Gripper``; :func:`server.backends.open_gripper`.
+        ``open_gripper(settings, spec) -> Gripper``; :func:`server.backends.open_gripper`.
     runner : callable, optional
         ``runner(gripper, protocol, emit, cancelled) -> MeasurementResult``;
         :func:`instrument.session.run_measurement` by default.
     """
 
     def __init__(self, store: Store, settings: Settings, *,
-                 open_gripper: Callable[[Settings, dict], Any] = backends.open_gripper,
+                 open_gripper: Callable[[Settings, SessionSpec], Any] = backends.open_gripper,
                  runner: Callable[..., Any] | None = None):
         self.store = store
         self.settings = settings
@@ -316,27 +355,38 @@ class SessionManager:
     def create(self, request: SessionCreate) -> dict[str, Any]:
         """Store a new session (committed before this returns) and queue it; its public dict.
 
-        Raises ``ValueError`` naming the field if the request does not fit the server.
+        Raises
+        ------
+        instrument.config.ConfigError
+            The request does not fit the instrument or the server's bounds (``loc`` is the
+            field's path in the request body).
+        QueueFull
+            ``settings.max_queued`` sessions already wait for a backend.
+        RuntimeError
+            The server is shutting down.
         """
-        backend = request.backend or self.settings.backend
-        if backend == "simulated" and request.sample is None:
-            raise ValueError("sample: required with backend 'simulated' (k and c of the virtual sample)")
-        if backend == "hardware" and request.sample is not None:
-            raise ValueError("sample: must be absent with backend 'hardware' (the device holds it)")
-        if backend == "hardware" and not self.settings.hardware_configured:
-            raise ValueError("backend: this server has no hardware gripper configured (start it "
-                             "with --backend hardware --hardware-address HOST:PORT)")
+        spec = SessionSpec.from_request(
+            request, default_backend=self.settings.backend,
+            hardware_configured=self.settings.hardware_configured,
+            limits=self.settings.session_limits,
+        )
+        return self.submit(spec)
+
+    def submit(self, spec: SessionSpec) -> dict[str, Any]:
+        """Store and queue a validated spec; its public dict (see :meth:`create`)."""
         if self._closing:
             raise RuntimeError("the server is shutting down")
-        protocol = request.protocol_config()
-        config = request.model_dump(mode="json")
-        config["backend"] = backend
-        if config["seed"] is None:
-            config["seed"] = secrets.randbits(SERVER_SEED_BITS)
-        config["software_version"] = __version__
+        backend = spec.backend
+        if len(self._running[backend]) >= self.limits[backend]:
+            queued = self.counts()[1]
+            if queued >= self.settings.max_queued:
+                raise QueueFull(
+                    f"the queue is full: {queued} sessions wait for a backend (at most "
+                    f"{self.settings.max_queued}, TWEEZERS_MAX_QUEUED); retry later"
+                )
         session_id = secrets.token_hex(8)
-        row = self.store.create_session(session_id, request.name, backend, config)
-        run = _Run(session_id, backend, config, protocol)
+        row = self.store.create_session(session_id, spec.name, backend, spec.to_config())
+        run = _Run(session_id, spec)
         self._runs[session_id] = run
         self._queues[backend].append(run)
         self._schedule()
@@ -389,12 +439,14 @@ class SessionManager:
             loop.call_soon_threadsafe(self._notify, run, event, message)
 
         def work(gripper, runner):
-            rate_hz = float(run.config["controller"]["rate_hz"])
-            recorder = _Recorder(self.store, run, self.settings.flush_interval, forward,
-                                 stream_step=math.ceil(rate_hz / self.settings.stream_rate))
+            recorder = _Recorder(
+                self.store, run, self.settings.flush_interval, forward,
+                stream_step=math.ceil(run.spec.rate_hz / self.settings.stream_rate),
+                limits=self.settings.session_limits,
+            )
             run.recorder = recorder
             try:
-                return runner(gripper, run.protocol, recorder.emit, run.cancel.is_set)
+                return runner(gripper, run.spec.protocol, recorder.emit, run.cancel.is_set)
             finally:
                 recorder.close()
 
@@ -405,7 +457,7 @@ class SessionManager:
             aborted = MeasurementAborted
             runner = self._runner or run_measurement
             gripper = await loop.run_in_executor(self._executor, self._open_gripper,
-                                                 self.settings, run.config)
+                                                 self.settings, run.spec)
             if run.cancel.is_set():
                 raise MeasurementAborted("aborted before the measurement started")
             measured = await loop.run_in_executor(self._executor, work, gripper, runner)
@@ -414,6 +466,8 @@ class SessionManager:
             status, error = "failed", f"interlock tripped: {exc.reason}"
         except DeviceError as exc:
             status, error = "failed", f"device error: {exc}"
+        except LimitReached as exc:
+            status, error = "failed", str(exc)
         except Exception as exc:  # any failure ends this session only; the server carries on
             if (aborted is not None and isinstance(exc, aborted)) or run.cancel.is_set():
                 # aborted, or failed while stopping on the user's request: the user's word counts

@@ -1,8 +1,10 @@
 """Configuration of the instrument server, from ``TWEEZERS_*`` environment variables.
 
 One pydantic-settings class; its validators refuse unsafe configurations (a server reachable
-from other machines without a token, wildcard CORS). Command-line options of
-``tweezers serve`` override the environment.
+from other machines without a token, wildcard CORS). It also holds the bounds of what one
+request may ask for (device time, loop rate, samples, queue length, body size) and the
+``Host`` header names the server answers to. Command-line options of ``tweezers serve``
+override the environment.
 """
 
 from __future__ import annotations
@@ -15,7 +17,14 @@ from typing import Annotated, Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-__all__ = ["Settings", "default_database_path", "is_loopback", "parse_address"]
+__all__ = [
+    "Settings",
+    "default_database_path",
+    "is_loopback",
+    "is_wildcard",
+    "parse_address",
+    "LOOPBACK_NAMES",
+]
 
 DATABASE_NAME = "tweezers.sqlite3"
 
@@ -47,6 +56,21 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def is_wildcard(host: str) -> bool:
+    """True if ``host`` is an any-address bind (``0.0.0.0``, ``::``, empty)."""
+    if host in ("", "*"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_unspecified
+    except ValueError:
+        return False
+
+
+# Host header names of this machine seen from itself; "testserver" is the name the in-process
+# test client (Starlette's TestClient) sends.
+LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1", "testserver")
+
+
 def parse_address(address: str) -> tuple[str, int]:
     """Split ``host:port`` (``[v6]:port`` for IPv6); ``ValueError`` if malformed."""
     host, sep, port = address.rpartition(":")
@@ -54,6 +78,23 @@ def parse_address(address: str) -> tuple[str, int]:
     if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
         raise ValueError(f"hardware address must be host:port, got {address!r}")
     return host, int(port)
+
+
+def _machine_names() -> list[str]:
+    """This machine's host name, fully qualified name and interface addresses."""
+    import socket
+
+    names = {socket.gethostname(), socket.getfqdn()}
+    try:
+        import psutil
+
+        for addresses in psutil.net_if_addrs().values():
+            for address in addresses:
+                if address.family in (socket.AF_INET, socket.AF_INET6):
+                    names.add(address.address.split("%", 1)[0])
+    except Exception:  # no interface list: the names above and an explicit setting remain
+        pass
+    return [n.lower() for n in names if n]
 
 
 class Settings(BaseSettings):
@@ -89,13 +130,38 @@ class Settings(BaseSettings):
     flush_interval: float = Field(
         0.25, gt=0, le=0.5, description="Seconds between writes of raw traces to the store [s]"
     )
+    max_device_seconds: float = Field(
+        600.0, gt=0, le=86_400,
+        description="Longest planned device time of one session [s]; a running session is "
+        "stopped (failed, data kept) when its device time reaches it",
+    )
+    max_rate_hz: float = Field(
+        20_000.0, ge=100, le=1e6, description="Highest controller.rate_hz a session may ask [Hz]"
+    )
+    max_samples: int = Field(
+        12_000_000, ge=1000, le=10**10,
+        description="Most raw samples one session may store (planned, and enforced while it runs)",
+    )
+    max_queued: int = Field(
+        100, ge=0, le=100_000,
+        description="Sessions waiting for a backend, at most; more answer 503 with Retry-After",
+    )
+    max_body_bytes: int = Field(
+        1_000_000, ge=1000, le=100_000_000, description="Largest request body [bytes] (413 beyond)"
+    )
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=list,
+        description="Host header names the server answers to, comma-separated ('*': any); "
+        "empty: localhost, 127.0.0.1, ::1, the bound host and, on an any-address bind, this "
+        "machine's names and addresses. Others get a 400 (DNS rebinding)",
+    )
 
     @field_validator("token", mode="before")
     @classmethod
     def _empty_token_is_none(cls, value):
         return None if value in ("", None) else value
 
-    @field_validator("cors_origins", mode="before")
+    @field_validator("cors_origins", "allowed_hosts", mode="before")
     @classmethod
     def _split_origins(cls, value):
         if isinstance(value, str):
@@ -126,6 +192,26 @@ class Settings(BaseSettings):
                 "(TWEEZERS_TOKEN or --token) to bind it"
             )
         return self
+
+    @property
+    def session_limits(self):
+        """The bounds of one session, as :class:`server.spec.SessionLimits`."""
+        from .spec import SessionLimits
+
+        return SessionLimits(max_device_seconds=self.max_device_seconds,
+                             max_rate_hz=self.max_rate_hz, max_samples=self.max_samples)
+
+    def host_names(self) -> list[str] | None:
+        """The Host header names accepted (lower case, no port); None: any."""
+        if self.allowed_hosts:
+            names = [h.strip().lower().strip("[]") for h in self.allowed_hosts]
+            return None if "*" in names else names
+        names = list(LOOPBACK_NAMES)
+        if not is_wildcard(self.host):
+            names.append(self.host.lower().strip("[]"))
+        else:
+            names.extend(_machine_names())
+        return sorted(set(names))
 
     @property
     def hardware_configured(self) -> bool:

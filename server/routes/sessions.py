@@ -18,10 +18,18 @@ from fastapi import (
 from fastapi.exceptions import RequestValidationError
 from starlette.concurrency import run_in_threadpool
 
+from instrument.config import ConfigError
+
 from .. import export
-from ..deps import ManagerDep, StoreDep, TokenDep, websocket_token_ok
-from ..schemas import SessionCreate, SessionList, SessionPublic, StatusChangePublic
-from ..sessions import SessionBusy, SessionNotFound
+from ..deps import RETRY_AFTER, WRITE_RESPONSES, ManagerDep, StoreDep, TokenDep, websocket_token_ok
+from ..schemas import (
+    ErrorPublic,
+    SessionCreate,
+    SessionList,
+    SessionPublic,
+    StatusChangePublic,
+)
+from ..sessions import QueueFull, SessionBusy, SessionNotFound
 from ..stream import result_message, session_status_message
 
 __all__ = ["router"]
@@ -29,7 +37,7 @@ __all__ = ["router"]
 log = logging.getLogger(__name__)
 router = APIRouter(prefix="/api/sessions", tags=["sessions"])
 
-_NOT_FOUND = {404: {"description": "No session with that id"}}
+_NOT_FOUND = {404: {"model": ErrorPublic, "description": "No session with that id"}}
 WS_POLICY_VIOLATION = 1008
 
 
@@ -37,17 +45,28 @@ def _not_found(session_id: str) -> HTTPException:
     return HTTPException(status.HTTP_404_NOT_FOUND, detail=f"no session {session_id!r}")
 
 
-@router.post("", response_model=SessionPublic, status_code=status.HTTP_201_CREATED,
-             responses={401: {"description": "Token missing or wrong"}})
+@router.post(
+    "", response_model=SessionPublic, status_code=status.HTTP_201_CREATED,
+    responses={
+        **WRITE_RESPONSES,
+        413: {"model": ErrorPublic, "description": "Body larger than TWEEZERS_MAX_BODY_BYTES"},
+        422: {"description": "A field out of range or beyond the server's bounds (named in loc)"},
+        503: {"model": ErrorPublic, "headers": RETRY_AFTER,
+              "description": "The queue is full (TWEEZERS_MAX_QUEUED; retry after Retry-After "
+                             "seconds) or the server is shutting down"},
+    },
+)
 async def create_session(body: SessionCreate, manager: ManagerDep, _: TokenDep):
     """Start a measurement session (queued if its backend is busy); stored before 201."""
     try:
         return manager.create(body)
-    except ValueError as exc:
-        field = str(exc).split(":", 1)[0].split(".")[0] if ":" in str(exc) else "body"
+    except ConfigError as exc:
         raise RequestValidationError(
-            [{"loc": ("body", field), "msg": str(exc), "type": "value_error", "input": None}]
+            [{"loc": ("body", *exc.loc), "msg": exc.msg, "type": "value_error", "input": None}]
         ) from None
+    except QueueFull as exc:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(exc),
+                            headers={"Retry-After": str(exc.retry_after)}) from None
     except RuntimeError as exc:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, detail=str(exc)) from None
 
@@ -84,7 +103,7 @@ async def get_history(session_id: str, store: StoreDep):
 
 
 @router.post("/{session_id}/abort", response_model=SessionPublic,
-             status_code=status.HTTP_202_ACCEPTED, responses=_NOT_FOUND)
+             status_code=status.HTTP_202_ACCEPTED, responses={**_NOT_FOUND, **WRITE_RESPONSES})
 async def abort_session(session_id: str, manager: ManagerDep, _: TokenDep):
     """Stop driving the device now; the session ends ``aborted`` and keeps its data."""
     try:
@@ -94,7 +113,8 @@ async def abort_session(session_id: str, manager: ManagerDep, _: TokenDep):
 
 
 @router.delete("/{session_id}", status_code=status.HTTP_204_NO_CONTENT,
-               responses={**_NOT_FOUND, 409: {"description": "The session is queued or running"}})
+               responses={**_NOT_FOUND, **WRITE_RESPONSES,
+                          409: {"description": "The session is queued or running"}})
 async def delete_session(session_id: str, manager: ManagerDep, _: TokenDep) -> Response:
     """Remove a finished session with its history and traces."""
     try:

@@ -1,17 +1,17 @@
 """Request models of the REST API: everything a client sends, validated (the contract is API.md).
 
-Request models (``...Create``, ``...In``) validate everything a client sends and convert it
-to the dataclasses of :mod:`instrument.config`; their range checks reuse
-``ProtocolConfig.validate`` so the server and the command line refuse the same things, and
-a refusal is a 422 whose message names the field.
+Request models (``...Create``, ``...In``) check the shape of what a client sends (types,
+finite numbers, no unknown field, text that can be stored) and convert it to the dataclasses
+of :mod:`instrument.config`. The range checks are not restated here: :mod:`server.spec`
+applies ``ProtocolConfig.validate`` (so the server and the command line refuse the same
+things) and the server's bounds, once, and a refusal is a 422 whose ``loc`` is the field.
 """
 
 from __future__ import annotations
 
-import re
-from typing import Any, Literal
+from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field
 
 from instrument.config import (
     DEFAULT_FREQUENCIES,
@@ -23,7 +23,7 @@ from instrument.config import (
 )
 from instrument.params import KelvinVoigt
 
-from .common import MAX_FREQUENCIES, MAX_SEED, Backend, finite_or_none
+from .common import MAX_FREQUENCIES, MAX_SEED, Backend, Text
 
 __all__ = [
     "SampleIn",
@@ -33,26 +33,13 @@ __all__ = [
     "ControllerIn",
     "NoiseIn",
     "SessionCreate",
-    "public_errors",
 ]
-
 
 
 class _Strict(BaseModel):
     """Unknown fields and non-finite numbers are refused (422)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
-def _checked(build):
-    """Run ``build()``; its ``ValueError`` (naming the field) becomes the validation error."""
-    try:
-        value = build()
-        if hasattr(value, "validate"):
-            value.validate()
-        return value
-    except (TypeError, ValueError) as exc:
-        raise ValueError(str(exc)) from None
 
 
 class SampleIn(_Strict):
@@ -140,13 +127,13 @@ class NoiseIn(_Strict):
     resolution: float = Field(NoiseConfig.resolution, description="Quantisation step [rad]")
 
     def to_config(self) -> NoiseConfig:
-        return _checked(lambda: NoiseConfig(**self.model_dump()))
+        return NoiseConfig(**self.model_dump())
 
 
 class SessionCreate(_Strict):
     """Body of ``POST /api/sessions``: one measurement."""
 
-    name: str = Field("", max_length=200, description="Free label")
+    name: Text = Field("", max_length=200, description="Free label")
     backend: Backend | None = Field(
         None, description="simulated or hardware; null: the server's configured backend"
     )
@@ -164,58 +151,3 @@ class SessionCreate(_Strict):
     pace: Literal["fast", "realtime"] = Field(
         "fast", description="fast: as fast as possible; realtime: simulated time runs with the clock"
     )
-
-    @model_validator(mode="after")
-    def _consistent(self) -> SessionCreate:
-        self.protocol_config()  # raises ValueError naming the field
-        if self.noise is not None:
-            self.noise.to_config()
-        if self.backend == "hardware" and self.sample is not None:
-            raise ValueError("sample: must be absent with backend 'hardware' (the device holds it)")
-        if self.backend == "simulated" and self.sample is None:
-            raise ValueError("sample: required with backend 'simulated' (k and c of the virtual sample)")
-        return self
-
-    def protocol_config(self) -> ProtocolConfig:
-        """The :class:`instrument.config.ProtocolConfig` this request asks for (validated)."""
-        return _checked(
-            lambda: ProtocolConfig(
-                grip=self.protocol.grip.to_config(),
-                excitation=self.protocol.excitation.to_config(),
-                controller=self.controller.to_config(),
-                block_seconds=self.protocol.block_seconds,
-            )
-        )
-
-
-# Where a field named by instrument.config's messages sits in the request body.
-_FIELD_PATHS = {
-    "grip": ("protocol", "grip"),
-    "excitation": ("protocol", "excitation"),
-    "block_seconds": ("protocol", "block_seconds"),
-    "controller": ("controller",),
-    "noise": ("noise",),
-    "sample": ("sample",),
-}
-_NAMED = re.compile(r"(?:Value error, )?([a-z_]+)(?:\.([a-z0-9_]+))?\b")
-
-
-def public_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Validation errors fit for JSON: the field named in a message becomes its ``loc``.
-
-    A range check of the whole body (``ProtocolConfig.validate``) reports ``loc = ["body"]``
-    and names the field in its message ("excitation.amplitude must be ..."); the location is
-    refined to ``["body", "protocol", "excitation", "amplitude"]``. Non-finite inputs are
-    echoed as null (JSON has no NaN).
-    """
-    out = []
-    for err in errors:
-        err = dict(err)
-        match = _NAMED.match(str(err.get("msg", "")))
-        if tuple(err.get("loc", ())) == ("body",) and match and match.group(1) in _FIELD_PATHS:
-            sub = (match.group(2),) if match.group(2) and match.group(1) != "block_seconds" else ()
-            err["loc"] = ["body", *_FIELD_PATHS[match.group(1)], *sub]
-        err.pop("ctx", None)  # holds the exception object; the message says it all
-        out.append(finite_or_none(err))
-    return out
-

@@ -1,0 +1,327 @@
+"""The typed specification of one session, validated once; what the manager and backends take.
+
+:meth:`SessionSpec.from_request` turns a :class:`~server.schemas.SessionCreate` (the shape of
+the body, already checked by pydantic) into a :class:`SessionSpec`: the backend resolved,
+the rules of :mod:`instrument.config` applied, the server's bounds (:class:`SessionLimits`,
+from the settings) checked, the seed drawn. Every refusal is a
+:class:`~instrument.config.ConfigError` whose ``loc`` is the field's path in the request body
+(``("protocol", "excitation", "periods")``): the route turns it into a 422 without reading
+the message.
+
+:meth:`SessionSpec.to_config` is the JSON stored with the session (the request as normalised:
+post it back, without ``software_version``, to replay the session);
+:meth:`SessionSpec.from_config` reads a stored one back, rows of older versions included
+(missing fields take their defaults).
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, replace
+from typing import Any, Literal
+
+from instrument import __version__
+from instrument.config import (
+    ConfigError,
+    ControllerConfig,
+    ExcitationConfig,
+    GripConfig,
+    NoiseConfig,
+    ProtocolConfig,
+)
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+
+__all__ = ["SessionSpec", "SessionLimits", "body_location", "MAX_PERIODS", "SERVER_SEED_BITS"]
+
+SERVER_SEED_BITS = 32  # seeds the server draws when the request gives none
+MAX_PERIODS = 100_000  # periods, settle_periods, max_settle_periods: more is never useful
+
+Pace = Literal["fast", "realtime"]
+
+# Where a field of instrument.config's ProtocolConfig sits in the request body.
+_BODY_PATHS: dict[str, tuple[str, ...]] = {
+    "grip": ("protocol", "grip"),
+    "excitation": ("protocol", "excitation"),
+    "block_seconds": ("protocol", "block_seconds"),
+    "static_time": ("protocol", "static_time"),
+    "controller": ("controller",),
+    "noise": ("noise",),
+    "sample": ("sample",),
+}
+
+
+def body_location(error: ConfigError) -> ConfigError:
+    """``error`` located in the request body (its ``loc`` was relative to ProtocolConfig)."""
+    head = error.loc[0] if error.loc else None
+    prefix = _BODY_PATHS.get(head) if isinstance(head, str) else None
+    if prefix is None:
+        return error
+    return ConfigError((*prefix, *error.loc[1:]), error.msg)
+
+
+@dataclass(frozen=True)
+class SessionLimits:
+    """What one session may ask of the server (from the settings).
+
+    Parameters
+    ----------
+    max_device_seconds : float
+        Longest planned device time [s], and the device time at which a running session is
+        stopped (settling may extend a plan).
+    max_rate_hz : float
+        Highest loop rate [Hz] (each sample is stored: about 2 kB/s per kHz).
+    max_samples : int
+        Most raw samples one session may store.
+    """
+
+    max_device_seconds: float = 600.0
+    max_rate_hz: float = 20_000.0
+    max_samples: int = 12_000_000
+
+
+@dataclass(frozen=True)
+class SessionSpec:
+    """One measurement session, as the server runs and stores it.
+
+    Parameters
+    ----------
+    backend : {"simulated", "hardware"}
+        Where it runs.
+    protocol : instrument.config.ProtocolConfig
+        Grip, excitation, regulator and loop rate (``protocol.controller.rate_hz`` [Hz]).
+    sample : instrument.params.KelvinVoigt or None
+        The virtual sample (simulated backend only; the device holds the real one).
+    noise : instrument.config.NoiseConfig or None
+        The simulated readout noise; None: noise-free.
+    seed : int
+        Seed of the simulation's noise.
+    pace : {"fast", "realtime"}
+        Simulated time as fast as possible, or with the clock.
+    name : str
+        Free label.
+    software_version : str
+        Version of the software that ran (or runs) the session.
+    """
+
+    backend: Literal["simulated", "hardware"]
+    protocol: ProtocolConfig
+    sample: KelvinVoigt | None
+    noise: NoiseConfig | None
+    seed: int
+    pace: Pace = "fast"
+    name: str = ""
+    software_version: str = __version__
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("simulated", "hardware"):
+            raise ConfigError(("backend",), f"backend must be 'simulated' or 'hardware', "
+                                            f"got {self.backend!r}")
+        # The one place of the sample/backend rule.
+        if self.backend == "hardware" and self.sample is not None:
+            raise ConfigError(("sample",), "sample: must be absent with backend 'hardware' "
+                                           "(the device holds it)")
+        if self.backend == "simulated" and self.sample is None:
+            raise ConfigError(("sample",), "sample: required with backend 'simulated' (k and c "
+                                           "of the virtual sample)")
+
+    @property
+    def rate_hz(self) -> float:
+        """The device loop's rate [Hz]."""
+        return self.protocol.controller.rate_hz
+
+    # -- from a request ------------------------------------------------------------------
+    @classmethod
+    def from_request(
+        cls,
+        request: Any,
+        *,
+        default_backend: str,
+        hardware_configured: bool,
+        limits: SessionLimits,
+        draw_seed: Callable[[], int] = lambda: secrets.randbits(SERVER_SEED_BITS),
+    ) -> SessionSpec:
+        """Validate a :class:`~server.schemas.SessionCreate` into a spec.
+
+        Raises
+        ------
+        instrument.config.ConfigError
+            Located in the request body, for the first field that is wrong.
+        """
+        backend = request.backend or default_backend
+        sample = request.sample.to_sample() if request.sample is not None else None
+        protocol = ProtocolConfig(
+            grip=request.protocol.grip.to_config(),
+            excitation=request.protocol.excitation.to_config(),
+            controller=request.controller.to_config(),
+            block_seconds=request.protocol.block_seconds,
+        )
+        noise = request.noise.to_config() if request.noise is not None else None
+        spec = cls(backend=backend, protocol=protocol, sample=sample, noise=noise,
+                   seed=draw_seed() if request.seed is None else int(request.seed),
+                   pace=request.pace, name=request.name)
+        if backend == "hardware" and not hardware_configured:
+            raise ConfigError(("backend",), "backend: this server has no hardware gripper "
+                              "configured (start it with --backend hardware --hardware-address "
+                              "HOST:PORT)")
+        spec.validate(limits)
+        return spec
+
+    def validate(self, limits: SessionLimits) -> None:
+        """Apply the instrument's rules and the server's bounds; ``ConfigError`` in body terms."""
+        try:
+            self.protocol.validate(DEFAULT_GRIPPER)
+            if self.noise is not None:
+                self.noise.validate()
+        except ConfigError as exc:
+            raise body_location(exc) from None
+        check_limits(self.protocol, limits)
+
+    # -- stored form ---------------------------------------------------------------------
+    def to_config(self) -> dict[str, Any]:
+        """The JSON-ready configuration stored with the session (the request, normalised)."""
+        p = self.protocol
+        ex = p.excitation
+        return {
+            "name": self.name,
+            "backend": self.backend,
+            "sample": None if self.sample is None else {
+                "k": self.sample.k, "c": self.sample.c, "model": "kelvin-voigt"},
+            "protocol": {
+                "grip": {
+                    "theta4_ref": p.grip.theta4_ref, "tau2": p.grip.tau2,
+                    "ramp_time": p.grip.ramp_time, "settle_tolerance": p.grip.settle_tolerance,
+                    "settle_window": p.grip.settle_window, "timeout": p.grip.timeout,
+                },
+                "excitation": {
+                    "mode": ex.mode, "amplitude": ex.amplitude,
+                    "frequencies": None if ex.frequencies is None else list(ex.frequencies),
+                    "periods": ex.periods, "settle_periods": ex.settle_periods,
+                    "max_settle_periods": ex.max_settle_periods,
+                },
+                "block_seconds": p.block_seconds,
+            },
+            "controller": {"ki": p.controller.ki, "kp": p.controller.kp,
+                           "kd": p.controller.kd, "rate_hz": p.controller.rate_hz},
+            "noise": None if self.noise is None else {
+                "angle_std": self.noise.angle_std, "resolution": self.noise.resolution},
+            "seed": self.seed,
+            "pace": self.pace,
+            "software_version": self.software_version,
+        }
+
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> SessionSpec:
+        """Read a stored configuration back (missing fields take their defaults).
+
+        No bound is applied: a row stored under other limits still loads.
+        """
+        protocol_in = config.get("protocol") or {}
+        grip = _fields(GripConfig, protocol_in.get("grip"))
+        excitation = _fields(ExcitationConfig, protocol_in.get("excitation"))
+        if excitation.get("frequencies") is not None:
+            excitation["frequencies"] = tuple(float(w) for w in excitation["frequencies"])
+        protocol = ProtocolConfig(
+            grip=GripConfig(**grip), excitation=ExcitationConfig(**excitation),
+            controller=ControllerConfig(**_fields(ControllerConfig, config.get("controller"))),
+            **({"block_seconds": float(protocol_in["block_seconds"])}
+               if "block_seconds" in protocol_in else {}),
+        )
+        sample = config.get("sample")
+        noise = config.get("noise", {})
+        return cls(
+            backend=config.get("backend", "simulated"),
+            protocol=protocol,
+            sample=None if not sample else KelvinVoigt(float(sample["k"]), float(sample["c"])),
+            noise=None if noise is None else NoiseConfig(**_fields(NoiseConfig, noise)),
+            seed=int(config.get("seed") or 0),
+            pace=config.get("pace", "fast"),
+            name=str(config.get("name", "")),
+            software_version=str(config.get("software_version", "")),
+        )
+
+
+def _fields(kind: type, data: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The entries of ``data`` that are fields of the dataclass ``kind``."""
+    names = kind.__dataclass_fields__
+    return {k: v for k, v in (data or {}).items() if k in names}
+
+
+# -- the server's bounds -------------------------------------------------------------------
+_LIMIT_HINTS = {
+    ("excitation", "periods"): "fewer periods",
+    ("excitation", "settle_periods"): "fewer settle_periods",
+    ("excitation", "frequencies"): "higher frequencies (each takes settle_periods + periods "
+                                   "of its periods)",
+    ("grip", "ramp_time"): "a shorter ramp_time",
+    ("grip", "settle_window"): "a shorter settle_window",
+}
+
+
+def _planned(protocol: ProtocolConfig) -> float:
+    from instrument.session import plan_duration
+
+    return plan_duration(protocol, protocol.excitation.frequencies)
+
+
+def _culprit(protocol: ProtocolConfig, fits: Callable[[ProtocolConfig], bool]) -> tuple[str, str]:
+    """The field whose default alone would make ``protocol`` fit, else the excitation."""
+    defaults = {"excitation": ExcitationConfig(), "grip": GripConfig()}
+    for part, name in _LIMIT_HINTS:
+        current = getattr(protocol, part)
+        default = getattr(defaults[part], name)
+        if getattr(current, name) == default:
+            continue
+        trial = replace(protocol, **{part: replace(current, **{name: default})})
+        if fits(trial):
+            return part, name
+    return "excitation", "frequencies" if protocol.excitation.frequencies else "periods"
+
+
+def check_limits(protocol: ProtocolConfig, limits: SessionLimits) -> None:
+    """Refuse what would drive the device or fill the store beyond ``limits``.
+
+    Raises
+    ------
+    instrument.config.ConfigError
+        Located in the request body: ``controller.rate_hz`` above ``max_rate_hz``, a
+        ``grip.timeout`` longer than ``max_device_seconds``, more than :data:`MAX_PERIODS`
+        periods, a planned device time (:func:`instrument.session.plan_duration`) above
+        ``max_device_seconds`` or planned samples above ``max_samples`` (located at the field
+        whose default alone would fit).
+    """
+    rate = protocol.controller.rate_hz
+    if rate > limits.max_rate_hz:
+        raise ConfigError(("controller", "rate_hz"),
+                          f"controller.rate_hz must be <= {limits.max_rate_hz:g} Hz on this "
+                          "server (TWEEZERS_MAX_RATE_HZ)")
+    for name in ("periods", "settle_periods", "max_settle_periods"):
+        if getattr(protocol.excitation, name) > MAX_PERIODS:
+            raise ConfigError(("protocol", "excitation", name),
+                              f"excitation.{name} must be <= {MAX_PERIODS}")
+    if protocol.grip.timeout > limits.max_device_seconds:
+        raise ConfigError(("protocol", "grip", "timeout"),
+                          f"grip.timeout must be <= {limits.max_device_seconds:g} s on this "
+                          "server (TWEEZERS_MAX_DEVICE_SECONDS)")
+    planned = _planned(protocol)
+    if not math.isfinite(planned) or planned > limits.max_device_seconds:
+        part, name = _culprit(protocol, lambda p: _planned(p) <= limits.max_device_seconds)
+        raise ConfigError(
+            ("protocol", part, name),
+            f"{part}.{name}: the planned device time is {planned:.4g} s, above this server's "
+            f"limit of {limits.max_device_seconds:g} s (TWEEZERS_MAX_DEVICE_SECONDS); ask "
+            f"for {_LIMIT_HINTS[(part, name)]}",
+        )
+    samples = planned * rate
+    if samples > limits.max_samples:
+        if rate > ControllerConfig.rate_hz and planned * ControllerConfig.rate_hz <= limits.max_samples:
+            where, what = ("controller", "rate_hz"), "controller.rate_hz"
+        else:
+            part, name = _culprit(protocol, lambda p: _planned(p) * rate <= limits.max_samples)
+            where, what = ("protocol", part, name), f"{part}.{name}"
+        raise ConfigError(
+            where,
+            f"{what}: the plan stores {samples:.3g} samples, above this server's limit of "
+            f"{limits.max_samples:.3g} (TWEEZERS_MAX_SAMPLES)",
+        )
