@@ -423,3 +423,290 @@ def test_api_docs_work_offline(client):
     assert page.status_code == 200 and "cdn." not in page.text
     scripts = re.findall(r'src="([^"]+\.js)"', page.text)
     assert scripts and all(client.get(src).status_code == 200 for src in scripts)
+
+
+# -- typed seams: one validation, locations as data ------------------------------------------
+
+def test_configuration_errors_carry_their_location_as_data():
+    from instrument.config import ConfigError, ExcitationConfig, GripConfig, ProtocolConfig
+
+    with pytest.raises(ConfigError) as caught:
+        ProtocolConfig(excitation=ExcitationConfig(frequencies=(5.0, 5000.0))).validate()
+    assert caught.value.loc == ("excitation", "frequencies", 1)
+    assert "excitation.frequencies" in str(caught.value)
+    with pytest.raises(ConfigError) as caught:
+        ProtocolConfig(grip=GripConfig(tau2=1e-9)).validate()
+    assert caught.value.loc == ("grip", "tau2") and isinstance(caught.value, ValueError)
+
+
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [
+        ({"protocol": {"excitation": {"frequencies": [5, 5000]}}},
+         ["body", "protocol", "excitation", "frequencies", 1]),
+        ({"controller": {"kd": -1.0}}, ["body", "controller", "kd"]),
+        ({"noise": {"resolution": -1.0}}, ["body", "noise", "resolution"]),
+        ({"protocol": {"block_seconds": 2.0}}, ["body", "protocol", "block_seconds"]),
+        ({"protocol": {"grip": {"theta4_ref": -4e-4, "tau2": -2e-9}}},
+         ["body", "protocol", "grip"]),
+    ],
+)
+def test_range_errors_are_located_without_reading_the_message(client, body, loc):
+    r = client.post("/api/sessions", json={"sample": SAMPLE, **body})
+    assert r.status_code == 422, r.text
+    assert [e["loc"] for e in r.json()["detail"]] == [loc]
+
+
+def test_stored_config_is_the_spec_and_replays(client):
+    from server.schemas import SessionConfigPublic, SessionCreate
+    from server.spec import SessionLimits, SessionSpec
+
+    body = {"name": "replay", "sample": SAMPLE, "seed": 7, "noise": None,
+            "protocol": {"excitation": {"frequencies": [20.0, 40.0], "periods": 3}},
+            "controller": {"rate_hz": 5000.0}}
+    created = client.post("/api/sessions", json=body).json()
+    client.post(f"/api/sessions/{created['id']}/abort")
+    stored = created["config"]
+    SessionConfigPublic.model_validate(stored)
+    spec = SessionSpec.from_config(stored)
+    assert spec.protocol.excitation.frequencies == (20.0, 40.0) and spec.rate_hz == 5000.0
+    assert spec.seed == 7 and spec.noise is None and spec.sample.k == 0.01
+    assert spec.to_config() == stored
+    replay = {k: v for k, v in stored.items() if k != "software_version"}
+    again = SessionSpec.from_request(SessionCreate.model_validate(replay),
+                                     default_backend="simulated", hardware_configured=False,
+                                     limits=SessionLimits())
+    assert again.to_config() == stored
+
+
+def test_a_row_stored_by_an_older_version_still_loads(tmp_path):
+    """No bound applies to what is stored: a row of 1e9 periods without pace still reads."""
+    from server.spec import SessionSpec
+    from server.store import Store
+
+    old = {"name": "old", "backend": "simulated", "sample": {"k": 0.01, "c": 0.001},
+           "protocol": {"grip": {}, "excitation": {"periods": 10**9}}, "controller": {},
+           "noise": {"angle_std": 1e-6, "resolution": 0.0}, "seed": 3,
+           "software_version": "0.1.0"}
+    store = Store(tmp_path / "db.sqlite3")
+    store.create_session("00ff00ff00ff00ff", "old", "simulated", old)
+    store.set_status("00ff00ff00ff00ff", "completed")
+    store.close()
+    assert SessionSpec.from_config(old).protocol.excitation.periods == 10**9
+    with _client(tmp_path) as c:
+        r = c.get("/api/sessions/00ff00ff00ff00ff")
+        assert r.status_code == 200, r.text
+        assert r.json()["config"]["protocol"]["excitation"]["periods"] == 10**9
+
+
+# -- bounds ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [
+        ({"protocol": {"excitation": {"periods": 10**9}}},
+         ["body", "protocol", "excitation", "periods"]),
+        ({"protocol": {"excitation": {"periods": 2000}}},
+         ["body", "protocol", "excitation", "periods"]),
+        ({"protocol": {"excitation": {"frequencies": [1e-9]}}},
+         ["body", "protocol", "excitation", "frequencies"]),
+        ({"protocol": {"grip": {"timeout": 1e300}}}, ["body", "protocol", "grip", "timeout"]),
+        ({"protocol": {"grip": {"ramp_time": 1e4}}}, ["body", "protocol", "grip", "ramp_time"]),
+        ({"controller": {"rate_hz": 1e6}}, ["body", "controller", "rate_hz"]),
+        ({"protocol": {"excitation": {"max_settle_periods": 10**7}}},
+         ["body", "protocol", "excitation", "max_settle_periods"]),
+    ],
+)
+def test_sessions_beyond_the_servers_bounds_are_422_naming_the_field(client, body, loc):
+    r = client.post("/api/sessions", json={"sample": SAMPLE, **body})
+    assert r.status_code == 422, r.text
+    assert [e["loc"] for e in r.json()["detail"]] == [loc]
+    assert client.get("/api/sessions").json()["total"] == 0
+
+
+def test_sample_bound_and_settings_move_the_limits(tmp_path):
+    body = {"sample": SAMPLE, "protocol": {"excitation": {"frequencies": [1.0], "periods": 40}},
+            "controller": {"rate_hz": 20_000}}  # about 290 s at 20 kHz: 5.8 M samples
+    with _client(tmp_path, max_samples=4_000_000) as c:  # 2.9 M at the default 10 kHz
+        r = c.post("/api/sessions", json=body)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "controller",
+                                                                         "rate_hz"]
+        assert "TWEEZERS_MAX_SAMPLES" in r.json()["detail"][0]["msg"]
+    with _client(tmp_path, max_device_seconds=100) as c:
+        r = c.post("/api/sessions", json=body)
+        assert r.status_code == 422 and "TWEEZERS_MAX_DEVICE_SECONDS" in _messages(r)
+
+
+def test_a_running_session_stops_at_the_device_time_limit(tmp_path):
+    # Planned about 10 s (the relaxation wait after the grip is not in the plan): accepted,
+    # then stopped when its device time reaches 12 s, failed, with its data.
+    body = {**SHORT, "protocol": {**SHORT["protocol"], "grip": {"timeout": 10}}}
+    with _client(tmp_path, max_device_seconds=12) as c:
+        r = c.post("/api/sessions", json=body)
+        assert r.status_code == 201, r.text
+        session = _wait(c, r.json()["id"], lambda s: s["status"] not in ("queued", "running"))
+    assert session["status"] == "failed", session
+    assert "TWEEZERS_MAX_DEVICE_SECONDS" in session["error"]
+    rate = session["config"]["controller"]["rate_hz"]
+    assert 12 * rate <= session["samples"] <= 13 * rate
+
+
+def test_a_full_queue_answers_503_with_retry_after(tmp_path):
+    with _client(tmp_path, max_simulated_sessions=1, max_queued=1) as c:
+        first, second = (c.post("/api/sessions", json=LONG) for _ in range(2))
+        assert first.status_code == 201 and second.status_code == 201
+        full = c.post("/api/sessions", json=LONG)
+        assert full.status_code == 503, full.text
+        assert int(full.headers["retry-after"]) > 0
+        assert "queue is full" in full.json()["detail"]
+        assert c.get("/api/sessions").json()["total"] == 2  # the refused one was not stored
+        for r in (second, first):
+            c.post(f"/api/sessions/{r.json()['id']}/abort")
+        _wait(c, first.json()["id"], lambda s: s["status"] == "aborted")
+
+
+# -- input that cannot be read --------------------------------------------------------------
+
+@pytest.mark.parametrize(
+    ("raw", "loc"),
+    [
+        ('{"name": "\\ud800", "sample": {"k": 0.01, "c": 0.001}}', ["body", "name"]),
+        ('{"pace": "\\udfff", "sample": {"k": 0.01, "c": 0.001}}', ["body", "pace"]),
+        ('{"\\ud800": 1, "sample": {"k": 0.01, "c": 0.001}}', ["body"]),  # a key
+    ],
+)
+def test_a_lone_surrogate_is_a_422_naming_the_field(client, raw, loc):
+    r = client.post("/api/sessions", content=raw.encode(),
+                    headers={"Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"] == loc
+    assert client.get("/api/sessions").json()["total"] == 0
+
+
+def test_a_body_that_is_not_utf8_is_a_422_on_the_body(client):
+    r = client.post("/api/sessions", content=b'{"name": "\xff\xfe", "sample": {}}',
+                    headers={"Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+    (error,) = r.json()["detail"]
+    assert error["loc"] == ["body", 10] and "UTF-8" in error["msg"]
+
+
+def test_a_body_beyond_the_size_limit_is_413(tmp_path):
+    with _client(tmp_path, max_body_bytes=10_000) as c:
+        r = c.post("/api/sessions", json={"sample": SAMPLE, "name": "x" * 20_000})
+        assert r.status_code == 413, r.text
+        assert c.post("/api/sessions", json={"sample": SAMPLE, "name": "x" * 200,
+                                             "protocol": {"excitation": {"frequencies": [20],
+                                                                         "periods": 2}}},
+                      ).status_code == 201
+
+
+def test_too_many_omegas_is_a_422_naming_omega(client):
+    from server.routes.model import MAX_OMEGAS
+
+    params = {"k": 0.01, "c": 0.001, "tau2": -2e-9}
+    r = client.get("/api/model/frequency-response",
+                   params={**params, "omega": [1.0] * (MAX_OMEGAS + 1)})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "omega"]
+    r = client.get("/api/model/frequency-response", params={**params, "omega": [5, -1]})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "omega", 1]
+    r = client.get("/api/model/steady-state", params={"k": 0.01})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "tau2"]
+
+
+def test_the_longest_omega_list_fits_the_http_layer(live_server):
+    """MAX_OMEGAS values of the longest float text still reach the app over real HTTP."""
+    import httpx
+
+    from server.routes.model import MAX_OMEGAS
+
+    omegas = [float(f"1.{'1' * 15}e+0{i % 4}") for i in range(MAX_OMEGAS)]
+    r = httpx.get(f"{live_server.url}/api/model/frequency-response", timeout=30,
+                  params={"k": 0.01, "c": 0.001, "tau2": -2.0000000000000001e-09,
+                          "omega": [repr(w) + "0" * (32 - len(repr(w))) for w in omegas]})
+    assert r.status_code == 200, r.text[:300]
+    assert len(r.json()) == MAX_OMEGAS
+
+
+# -- who may reach the API -------------------------------------------------------------------
+
+@pytest.mark.parametrize(("host", "status"), [
+    ("evil.example", 400), ("evil.example:8000", 400), ("127.0.0.1.evil.example", 400),
+    ("localhost:8000", 200), ("127.0.0.1", 200), ("[::1]:8000", 200), ("testserver", 200),
+])
+def test_a_foreign_host_header_is_400(client, host, status):
+    r = client.get("/api/sessions", headers={"Host": host})
+    assert r.status_code == status, r.text
+    if status == 400:
+        assert "TWEEZERS_ALLOWED_HOSTS" in r.json()["detail"]
+
+
+def test_allowed_hosts_setting(tmp_path):
+    with _client(tmp_path, allowed_hosts="lab-pc.example") as c:
+        assert c.get("/api/health", headers={"Host": "lab-pc.example:8000"}).status_code in (
+            200, 503)
+        assert c.get("/api/health", headers={"Host": "localhost"}).status_code == 400
+    with _client(tmp_path, allowed_hosts="*") as c:
+        assert c.get("/api/sessions", headers={"Host": "anything.example"}).status_code == 200
+
+
+def test_without_a_token_writes_come_over_loopback_only(tmp_path):
+    app = create_app(Settings(database=tmp_path / "db.sqlite3", viewer=False, allowed_hosts="*"))
+    body = {"sample": SAMPLE, "protocol": {"excitation": {"frequencies": [20], "periods": 2}}}
+    with TestClient(app, client=("192.0.2.7", 40000)) as remote:
+        r = remote.post("/api/sessions", json=body)
+        assert r.status_code == 403 and "TWEEZERS_TOKEN" in r.json()["detail"]
+        assert remote.get("/api/sessions").status_code == 200  # reads stay open
+    with TestClient(app, base_url="http://192.0.2.1:8000", client=("127.0.0.1", 40000)) as c:
+        assert c.post("/api/sessions", json=body).status_code == 403  # a public server address
+    with TestClient(app, client=("127.0.0.1", 40000)) as local:
+        assert local.post("/api/sessions", json=body).status_code == 201
+
+
+def test_uvicorn_on_a_public_address_without_a_token_refuses_to_start(tmp_path):
+    """``python -m uvicorn server.main:app --host 0.0.0.0``: exits before serving."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import httpx
+
+    port = free_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("TWEEZERS_")}
+    env.update(TWEEZERS_DATABASE=str(tmp_path / "db.sqlite3"), TWEEZERS_VIEWER="false")
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "server.main:app", "--host",
+                             "0.0.0.0", "--port", str(port)], cwd=root, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        out, _ = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode != 0
+    assert "refusing to start" in out.decode() and "TWEEZERS_TOKEN" in out.decode()
+    with pytest.raises(httpx.TransportError):
+        httpx.post(f"http://127.0.0.1:{port}/api/sessions", json={"sample": SAMPLE}, timeout=2)
+    # With a token it starts, and a write without the token is refused.
+    env["TWEEZERS_TOKEN"] = TOKEN
+    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "server.main:app", "--host",
+                             "0.0.0.0", "--port", str(port)], cwd=root, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        import time
+
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                r = httpx.post(f"http://127.0.0.1:{port}/api/sessions",
+                               json={"sample": SAMPLE}, timeout=2)
+                break
+            except httpx.TransportError:
+                assert time.monotonic() < deadline and proc.poll() is None
+                time.sleep(0.2)
+        assert r.status_code == 401
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)

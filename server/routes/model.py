@@ -9,7 +9,8 @@ from __future__ import annotations
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, Query
+from fastapi.exceptions import RequestValidationError
 
 from instrument.equilibrium import OperatingPoint, equilibrium_for_theta4, equilibrium_for_torque
 from instrument.linearization import coefficients, theta_ratio, w21
@@ -21,26 +22,31 @@ __all__ = ["router"]
 
 router = APIRouter(prefix="/api/model", tags=["model"])
 
-MAX_OMEGAS = 1000
+# At most this many frequencies a request: 200 values of up to 32 characters keep the query
+# string well below the HTTP layer's 16 kB limit on a request head (which answers a bare 400).
+MAX_OMEGAS = 200
 _K = Query(gt=0, le=1e3, allow_inf_nan=False, description="Sample stiffness [N/m]")
 _C = Query(ge=0, le=1e3, allow_inf_nan=False, description="Sample damping [N s/m]")
 _TAU2 = Query(lt=0, ge=-1e-6, allow_inf_nan=False, description="Grip torque [N m], < 0")
 _THETA4 = Query(lt=0, ge=-0.05, allow_inf_nan=False,
                 description="Grip angle theta4 [rad] held by the regulator, instead of tau2")
-_BAD_INPUT = {422: {"description": "Non-physical input (named in the message)"}}
+_BAD_INPUT = {422: {"description": "Non-physical input (the field is named in loc)"}}
+
+
+def _invalid(loc: tuple[str, ...], msg: str) -> RequestValidationError:
+    return RequestValidationError([{"loc": loc, "msg": msg, "type": "value_error"}])
 
 
 def _grip(k: float, c: float, tau2: float | None, theta4: float | None) -> OperatingPoint:
     if (tau2 is None) == (theta4 is None):
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
-                            detail="give exactly one of tau2 [N m] or theta4 [rad]")
+        raise _invalid(("query", "tau2"), "give exactly one of tau2 [N m] or theta4 [rad]")
     sample = KelvinVoigt(k, c)
     try:
         if tau2 is not None:
             return equilibrium_for_torque(DEFAULT_GRIPPER, sample, tau2)  # Eqs. 17-18
         return equilibrium_for_theta4(DEFAULT_GRIPPER, sample, theta4)  # Eqs. 17-18
     except ValueError as exc:
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT, detail=str(exc)) from None
+        raise _invalid(("query", "tau2" if tau2 is not None else "theta4"), str(exc)) from None
 
 
 @router.get("/steady-state", response_model=SteadyStatePublic, responses=_BAD_INPUT)
@@ -58,16 +64,18 @@ async def steady_state(
 async def frequency_response(
     k: Annotated[float, _K],
     c: Annotated[float, _C],
-    omega: Annotated[list[float], Query(min_length=1, max_length=MAX_OMEGAS,
-                                        description="Frequencies [rad/s], repeated")],
+    omega: Annotated[list[float], Query(
+        min_length=1, max_length=MAX_OMEGAS,
+        description=f"Frequencies [rad/s], repeated (at most {MAX_OMEGAS})")],
     tau2: Annotated[float | None, _TAU2] = None,
     theta4: Annotated[float | None, _THETA4] = None,
 ):
     """W21 = theta4/tau2 [rad/(N m)] and H = theta4/theta2 [-] of the linearized model."""
     w = np.asarray(omega, dtype=float)
-    if not np.all(np.isfinite(w)) or np.any(w <= 0) or np.any(w > 1e7):
-        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT,
-                            detail="omega: every frequency must be finite, > 0 and <= 1e7 rad/s")
+    bad = np.flatnonzero(~np.isfinite(w) | (w <= 0) | (w > 1e7))
+    if len(bad):
+        raise _invalid(("query", "omega", int(bad[0])),
+                       "omega: every frequency must be finite, > 0 and <= 1e7 rad/s")
     op = _grip(k, c, tau2, theta4)
     co = coefficients(DEFAULT_GRIPPER, KelvinVoigt(k, c), op)
     g = w21(co, w)  # Eqs. 41-42
