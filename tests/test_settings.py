@@ -119,3 +119,43 @@ def test_serve_refuses_a_database_it_cannot_write(tmp_path):
         _check_database(blocker / "sub" / "db.sqlite3")
     _check_database(tmp_path / "new" / "db.sqlite3")
     assert (tmp_path / "new").is_dir()
+
+
+def test_bounds_have_sane_defaults_and_come_from_the_environment(monkeypatch):
+    s = Settings()
+    assert (s.max_device_seconds, s.max_rate_hz, s.max_samples) == (600.0, 20_000.0, 12_000_000)
+    assert s.max_queued == 100 and s.max_body_bytes == 1_000_000
+    limits = s.session_limits
+    assert limits.max_device_seconds == 600.0 and limits.max_samples == 12_000_000
+    monkeypatch.setenv("TWEEZERS_MAX_DEVICE_SECONDS", "60")
+    monkeypatch.setenv("TWEEZERS_MAX_RATE_HZ", "5000")
+    monkeypatch.setenv("TWEEZERS_MAX_QUEUED", "3")
+    s = Settings()
+    assert s.session_limits.max_device_seconds == 60 and s.session_limits.max_rate_hz == 5000
+    assert s.max_queued == 3
+    with pytest.raises(ValidationError, match="max_rate_hz"):
+        Settings(max_rate_hz=1e9)
+
+
+def test_host_names_default_to_this_machine_and_follow_the_setting(monkeypatch):
+    names = Settings().host_names()
+    assert {"localhost", "127.0.0.1", "::1", "testserver"} <= set(names)
+    assert "lab-pc" not in names
+    assert "10.1.2.3" in Settings(host="10.1.2.3", token="t").host_names()
+    public = Settings(host="0.0.0.0", token="t").host_names()
+    import socket
+
+    assert socket.gethostname().lower() in public  # a wildcard bind: this machine's names
+    monkeypatch.setenv("TWEEZERS_ALLOWED_HOSTS", "Lab-PC.example, [fd00::5]")
+    assert Settings().host_names() == ["lab-pc.example", "fd00::5"]
+    monkeypatch.setenv("TWEEZERS_ALLOWED_HOSTS", "*")
+    assert Settings().host_names() is None
+
+
+def test_the_bind_check_refuses_public_addresses_without_a_token():
+    from server.main import UnsafeBind, check_bind
+
+    check_bind(Settings(), [("127.0.0.1", 8000), ("::1", 8000)])
+    with pytest.raises(UnsafeBind, match=r"0\.0\.0\.0:8000.*TWEEZERS_TOKEN"):
+        check_bind(Settings(), [("127.0.0.1", 8080), ("0.0.0.0", 8000)])
+    check_bind(Settings(token="t"), [("0.0.0.0", 8000)])
