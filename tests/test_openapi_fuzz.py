@@ -1,8 +1,9 @@
 """Fuzz the API from its own OpenAPI schema (schemathesis) against a real uvicorn server.
 
 For every operation of ``/openapi.json``, schemathesis generates requests, valid and
-invalid, from the schema; every response must be no 5xx, have a documented content type,
-and match the response schema documented for its status code.
+invalid, from the schema; every response must be no 5xx, have a status code the schema
+documents for that operation, a documented content type and headers, and match the response
+schema documented for its status code.
 
 The sessions the fuzzer creates are real simulations: the server runs at most one at a
 time (``max_simulated_sessions=1``) and every session a ``POST /api/sessions`` creates is
@@ -21,11 +22,14 @@ from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
+    response_headers_conformance,
     response_schema_conformance,
+    status_code_conformance,
 )
 
 MAX_EXAMPLES = 25  # per operation and mode: about a minute for the whole API
-CHECKS = [not_a_server_error, response_schema_conformance, content_type_conformance]
+CHECKS = [not_a_server_error, status_code_conformance, response_schema_conformance,
+          content_type_conformance, response_headers_conformance]
 
 # Every operation of the API (the last test checks that the schema has no other), in the
 # order they are fuzzed: DELETE last, so that the known session is deleted last.
@@ -136,3 +140,22 @@ def test_the_fuzzed_operations_are_the_whole_api(api_schema):
                          ("GET", "/api/sessions/{session_id}/data"),
                          ("GET", "/api/model/steady-state"),
                          ("GET", "/api/model/frequency-response")}
+
+
+def test_refusals_outside_the_generated_inputs_are_documented(api_schema, http, fuzzed_server):
+    """A foreign Host (400), a body that is not UTF-8 (422), a full body limit (413), a write
+    from elsewhere (401/403): each code answered is one the operation documents."""
+    raw = api_schema.raw_schema["paths"]
+    foreign = http.get("/api/sessions", headers={"Host": "rebound.example"})
+    assert foreign.status_code == 400 and "400" in raw["/api/sessions"]["get"]["responses"]
+    binary = http.post("/api/sessions", content=b'{"name": "\xff"}',
+                       headers={"Content-Type": "application/json"})
+    assert binary.status_code == 422, binary.text
+    big = http.post("/api/sessions", content=b" " * 2_000_000,
+                    headers={"Content-Type": "application/json"})
+    assert big.status_code == 413
+    documented = raw["/api/sessions"]["post"]["responses"]
+    assert {"400", "401", "403", "413", "422", "503"} <= set(documented)
+    for path, method in [("/api/sessions/{session_id}/abort", "post"),
+                         ("/api/sessions/{session_id}", "delete")]:
+        assert {"401", "403", "404"} <= set(raw[path][method]["responses"])
