@@ -8,6 +8,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel
 
+from instrument.results import Phase, SessionStatus
+
 __all__ = [
     "SessionStatus",
     "PhaseName",
@@ -20,8 +22,7 @@ __all__ = [
     "without_surrogates",
 ]
 
-SessionStatus = Literal["queued", "running", "completed", "failed", "aborted", "interrupted"]
-PhaseName = Literal["grip", "stiffness", "excitation", "analysis", "done"]
+PhaseName = Phase  # the status words are defined once, in instrument.results
 Backend = Literal["simulated", "hardware"]
 MAX_FREQUENCIES = 64
 MAX_SEED = 2**53 - 1  # exact in every JSON reader (JavaScript numbers)
