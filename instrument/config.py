@@ -46,10 +46,6 @@ class ConfigError(ValueError):
         self.loc = tuple(loc)
         self.msg = msg
 
-    def within(self, *prefix: str | int) -> ConfigError:
-        """The same error located under ``prefix`` (the enclosing configuration's path)."""
-        return ConfigError((*prefix, *self.loc), self.msg)
-
 
 def _path(name: str) -> tuple[str, ...]:
     return tuple(name.split("."))

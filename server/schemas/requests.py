@@ -61,7 +61,8 @@ class GripIn(_Strict):
     ramp_time: float = Field(GripConfig.ramp_time, description="Torque ramp duration [s]")
     settle_tolerance: float = Field(GripConfig.settle_tolerance, description="Settled band [rad]")
     settle_window: float = Field(GripConfig.settle_window, description="Settled time [s]")
-    timeout: float = Field(GripConfig.timeout, description="Longest grip time [s]")
+    timeout: float = Field(GripConfig.timeout, description="Longest grip time [s]; at most "
+                           "the server's TWEEZERS_MAX_DEVICE_SECONDS (600 s by default)")
 
     def to_config(self) -> GripConfig:
         return GripConfig(**self.model_dump())
@@ -83,7 +84,8 @@ class ExcitationIn(_Strict):
         "them from the static k and a probe sweep at 3, 30 and 300 rad/s",
         examples=[list(DEFAULT_FREQUENCIES)],
     )
-    periods: int = Field(ExcitationConfig.periods, description="Periods acquired per frequency")
+    periods: int = Field(ExcitationConfig.periods, description="Periods acquired per frequency "
+                         "(the whole plan must fit TWEEZERS_MAX_DEVICE_SECONDS, 600 s by default)")
     settle_periods: int = Field(ExcitationConfig.settle_periods, description="Least periods waited")
     max_settle_periods: int = Field(
         ExcitationConfig.max_settle_periods, description="Most periods waited"
@@ -114,7 +116,8 @@ class ControllerIn(_Strict):
     )
     kp: float = Field(ControllerConfig.kp, description="Proportional gain [N m/rad]")
     kd: float = Field(ControllerConfig.kd, description="Derivative gain [N m s/rad]")
-    rate_hz: float = Field(ControllerConfig.rate_hz, description="Loop rate [Hz]")
+    rate_hz: float = Field(ControllerConfig.rate_hz, description="Loop rate [Hz], 100 to the "
+                           "server's TWEEZERS_MAX_RATE_HZ (20 kHz by default)")
 
     def to_config(self) -> ControllerConfig:
         return ControllerConfig(**self.model_dump())
