@@ -260,7 +260,7 @@ _LIMIT_HINTS = {
 
 
 def _planned(protocol: ProtocolConfig) -> float:
-    from instrument.session import plan_duration
+    from instrument.measurement.planning import plan_duration
 
     return plan_duration(protocol, protocol.excitation.frequencies)
 
@@ -287,7 +287,7 @@ def check_limits(protocol: ProtocolConfig, limits: SessionLimits) -> None:
     instrument.config.ConfigError
         Located in the request body: ``controller.rate_hz`` above ``max_rate_hz``, a
         ``grip.timeout`` longer than ``max_device_seconds``, more than :data:`MAX_PERIODS`
-        periods, a planned device time (:func:`instrument.session.plan_duration`) above
+        periods, a planned device time (:func:`instrument.measurement.planning.plan_duration`) above
         ``max_device_seconds`` or planned samples above ``max_samples`` (located at the field
         whose default alone would fit).
     """
