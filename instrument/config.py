@@ -220,6 +220,10 @@ class ProtocolConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     static_time: float = 2.0  # [s] of the held grip averaged for the stiffness (block A)
     block_seconds: float = 0.05  # [s] of samples per read (frames and abort granularity)
+    # The sample's geometry (instrument.moduli.Prism or Sphere): the spectrum's moduli in Pa.
+    geometry: object | None = None
+    # The sample models fitted to the spectrum (names of instrument.fitting.FIT_MODELS); None: all.
+    fit_models: tuple[str, ...] | None = None
 
     def validate(self, params: GripperParams = DEFAULT_GRIPPER) -> None:
         """Raise :class:`ConfigError` at the field; ``params`` gives the drive's torque limit."""

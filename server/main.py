@@ -41,6 +41,7 @@ from instrument import __version__
 from . import retention
 from .routes import API_ROUTERS
 from .schemas import ErrorPublic, finite_or_none, without_surrogates
+from .schemas.samples import untagged
 from .sessions import SessionManager
 from .settings import Settings, is_loopback
 from .store import Store
@@ -159,6 +160,7 @@ def public_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for err in errors:
         err = dict(err)
         err.pop("ctx", None)  # holds the exception object; the message says it all
+        err["loc"] = untagged(err.get("loc", ()), err.get("type", ""))  # no union tag between "sample" and its field
         out.append(finite_or_none(without_surrogates(err)))
     return out
 

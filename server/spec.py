@@ -22,7 +22,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from typing import Any, Literal
 
-from instrument import __version__
+from instrument import __version__, moduli, samples
 from instrument.config import (
     ConfigError,
     ControllerConfig,
@@ -107,7 +107,7 @@ class SessionSpec:
 
     backend: Literal["simulated", "hardware"]
     protocol: ProtocolConfig
-    sample: KelvinVoigt | None
+    sample: samples.SampleModel | KelvinVoigt | None
     noise: NoiseConfig | None
     seed: int
     pace: Pace = "fast"
@@ -156,6 +156,8 @@ class SessionSpec:
             excitation=request.protocol.excitation.to_config(),
             controller=request.controller.to_config(),
             block_seconds=request.protocol.block_seconds,
+            geometry=None if request.geometry is None else request.geometry.to_geometry(),
+            fit_models=None if request.models is None else tuple(request.models),
         )
         noise = request.noise.to_config() if request.noise is not None else None
         spec = cls(backend=backend, protocol=protocol, sample=sample, noise=noise,
@@ -165,7 +167,15 @@ class SessionSpec:
             raise ConfigError(("backend",), "backend: this server has no hardware gripper "
                               "configured (start it with --backend hardware --hardware-address "
                               "HOST:PORT)")
-        spec.validate(limits)
+        try:
+            spec.validate(limits)
+        except ConfigError as exc:
+            sweep = request.protocol.excitation.sweep
+            if sweep is not None and exc.loc[:3] == ("protocol", "excitation", "frequencies"):
+                # the frequencies came from the sweep: its end is what to change
+                raise ConfigError(("protocol", "excitation", "sweep", "stop"),
+                                  f"excitation.sweep: {exc.msg}") from None
+            raise
         return spec
 
     def validate(self, limits: SessionLimits) -> None:
@@ -186,8 +196,10 @@ class SessionSpec:
         return {
             "name": self.name,
             "backend": self.backend,
-            "sample": None if self.sample is None else {
-                "k": self.sample.k, "c": self.sample.c, "model": "kelvin-voigt"},
+            "sample": None if self.sample is None else samples.sample_from_dict(
+                _sample_dict(self.sample)).to_dict(),
+            "geometry": _geometry_dict(p.geometry),
+            "models": None if p.fit_models is None else list(p.fit_models),
             "protocol": {
                 "grip": {
                     "theta4_ref": p.grip.theta4_ref, "tau2": p.grip.tau2,
@@ -199,6 +211,7 @@ class SessionSpec:
                     "frequencies": None if ex.frequencies is None else list(ex.frequencies),
                     "periods": ex.periods, "settle_periods": ex.settle_periods,
                     "max_settle_periods": ex.max_settle_periods,
+                    "sweep": None,  # a sweep is stored as the frequencies it gave
                 },
                 "block_seconds": p.block_seconds,
             },
@@ -227,19 +240,44 @@ class SessionSpec:
             controller=ControllerConfig(**_fields(ControllerConfig, config.get("controller"))),
             **({"block_seconds": float(protocol_in["block_seconds"])}
                if "block_seconds" in protocol_in else {}),
+            geometry=_geometry_from(config.get("geometry")),
+            fit_models=None if not config.get("models") else tuple(config["models"]),
         )
         sample = config.get("sample")
         noise = config.get("noise", {})
         return cls(
             backend=config.get("backend", "simulated"),
             protocol=protocol,
-            sample=None if not sample else KelvinVoigt(float(sample["k"]), float(sample["c"])),
+            sample=None if not sample else samples.sample_from_dict(sample),
             noise=None if noise is None else NoiseConfig(**_fields(NoiseConfig, noise)),
             seed=int(config.get("seed") or 0),
             pace=config.get("pace", "fast"),
             name=str(config.get("name", "")),
             software_version=str(config.get("software_version", "")),
         )
+
+
+def _sample_dict(sample) -> dict[str, Any]:
+    """A sample model's dict (the instrument's own ``to_dict``; a bare KelvinVoigt too)."""
+    if hasattr(sample, "to_dict"):
+        return sample.to_dict()
+    return {"model": samples.KelvinVoigt.name, "k": sample.k, "c": sample.c}
+
+
+def _geometry_dict(geometry) -> dict[str, Any] | None:
+    if geometry is None:
+        return None
+    if isinstance(geometry, moduli.Prism):
+        return {"kind": "prism", "length": geometry.length, "area": geometry.area}
+    return {"kind": "sphere", "radius": geometry.radius, "poisson": geometry.poisson}
+
+
+def _geometry_from(data: Mapping[str, Any] | None):
+    if not data:
+        return None
+    if data.get("kind") == "prism":
+        return moduli.Prism(float(data["length"]), float(data["area"]))
+    return moduli.Sphere(float(data["radius"]), float(data.get("poisson", 0.5)))
 
 
 def _fields(kind: type, data: Mapping[str, Any] | None) -> dict[str, Any]:

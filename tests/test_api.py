@@ -72,7 +72,7 @@ def _messages(response) -> str:
         ({"sample": SAMPLE, "pace": "slow"}, "pace"),
         ({"sample": SAMPLE, "seed": -3}, "seed"),
         ({"sample": SAMPLE, "colour": "red"}, "colour"),
-        ({"sample": {**SAMPLE, "model": "maxwell"}}, "sample.model"),
+        ({"sample": {**SAMPLE, "model": "jelly"}}, "sample.model"),
     ],
 )
 def test_bad_session_requests_are_422_naming_the_field(client, body, names):

@@ -228,7 +228,7 @@ class MeasurementRun:
         reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
         self.measured.append(fdata)
         self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
-                                                   grip=self.grip)
+                                                   grip=self.grip, geometry=self.config.geometry)
         reader.emit(ResultReady(self.latest, final=False))
         return self.latest
 
@@ -246,7 +246,8 @@ class MeasurementRun:
         self.gripper.stop()
         reader = self.reader
         reader.status("analysis", "estimating k and c, fitting the sample models")
-        result = with_model_fits(self.latest, static=self.equilibrium_stiffness())
+        result = with_model_fits(self.latest, static=self.equilibrium_stiffness(),
+                                 models=self.config.fit_models)
         self.latest = result
         reader.emit(ResultReady(result, final=True))
         reader.elapsed = reader.planned

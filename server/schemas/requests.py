@@ -9,9 +9,11 @@ things) and the server's bounds, once, and a refusal is a 422 whose ``loc`` is t
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from instrument.config import (
     DEFAULT_FREQUENCIES,
@@ -21,9 +23,10 @@ from instrument.config import (
     NoiseConfig,
     ProtocolConfig,
 )
-from instrument.params import KelvinVoigt
+from instrument.fitting import FIT_MODELS
 
 from .common import MAX_FREQUENCIES, MAX_SEED, Backend, Text
+from .samples import GeometryIn, SampleIn
 
 __all__ = [
     "SampleIn",
@@ -40,17 +43,6 @@ class _Strict(BaseModel):
     """Unknown fields and non-finite numbers are refused (422)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
-class SampleIn(_Strict):
-    """The virtual sample of a simulated session (Kelvin-Voigt: spring k, dashpot c)."""
-
-    k: float = Field(gt=0, le=1e3, description="Stiffness [N/m]", examples=[0.01])
-    c: float = Field(ge=0, le=1e3, description="Damping [N s/m]", examples=[0.001])
-    model: Literal["kelvin-voigt"] = Field("kelvin-voigt", description="Sample model")
-
-    def to_sample(self) -> KelvinVoigt:
-        return KelvinVoigt(k=self.k, c=self.c)
 
 
 class GripIn(_Strict):
@@ -90,12 +82,45 @@ class ExcitationIn(_Strict):
     max_settle_periods: int = Field(
         ExcitationConfig.max_settle_periods, description="Most periods waited"
     )
+    sweep: SweepIn | None = Field(
+        None, description="A log-spaced sweep instead of a list of frequencies (not both)"
+    )
+
+    @model_validator(mode="after")
+    def _one_way(self) -> ExcitationIn:
+        if self.sweep is not None and self.frequencies is not None:
+            raise ValueError("give excitation.frequencies or excitation.sweep, not both")
+        return self
 
     def to_config(self) -> ExcitationConfig:
-        data = self.model_dump()
-        if data["frequencies"] is not None:
+        data = self.model_dump(exclude={"sweep"})
+        if self.sweep is not None:
+            data["frequencies"] = self.sweep.frequencies()
+        elif data["frequencies"] is not None:
             data["frequencies"] = tuple(data["frequencies"])
         return ExcitationConfig(**data)
+
+
+class SweepIn(_Strict):
+    """Log-spaced frequencies from ``start`` to ``stop`` [rad/s], ``points_per_decade`` of them."""
+
+    start: float = Field(gt=0, le=1e5, description="First frequency [rad/s]")
+    stop: float = Field(gt=0, le=1e5, description="Last frequency [rad/s]")
+    points_per_decade: float = Field(5.0, gt=0, le=50, description="Frequencies per decade")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SweepIn:
+        if self.start >= self.stop:
+            raise ValueError("sweep.start must be below sweep.stop")
+        if len(self.frequencies()) > MAX_FREQUENCIES:
+            raise ValueError(f"sweep: at most {MAX_FREQUENCIES} frequencies (fewer points_per_decade)")
+        return self
+
+    def frequencies(self) -> tuple[float, ...]:
+        """The sweep's frequencies [rad/s], both ends included, 4 significant digits."""
+        decades = math.log10(self.stop / self.start)
+        n = max(2, int(round(decades * self.points_per_decade)) + 1)
+        return tuple(float(f"{w:.4g}") for w in np.geomspace(self.start, self.stop, n))
 
 
 class ProtocolIn(_Strict):
@@ -141,7 +166,8 @@ class SessionCreate(_Strict):
         None, description="simulated or hardware; null: the server's configured backend"
     )
     sample: SampleIn | None = Field(
-        None, description="The virtual sample (simulated backend only)"
+        None, description="The virtual sample (simulated backend only): a sample model, "
+        "Kelvin-Voigt {k, c} when 'model' is absent"
     )
     protocol: ProtocolIn = Field(default_factory=ProtocolIn)
     controller: ControllerIn = Field(default_factory=ControllerIn)
@@ -153,4 +179,12 @@ class SessionCreate(_Strict):
     )
     pace: Literal["fast", "realtime"] = Field(
         "fast", description="fast: as fast as possible; realtime: simulated time runs with the clock"
+    )
+    geometry: GeometryIn | None = Field(
+        None, description="The sample's geometry (either backend): the spectrum's moduli E', E'' "
+        "in Pa; null: stiffness only"
+    )
+    models: list[Literal[FIT_MODELS]] | None = Field(  # type: ignore[valid-type]
+        None, min_length=1, max_length=len(FIT_MODELS),
+        description="The sample models fitted to the spectrum; null: every one"
     )
