@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .spectrum import ComplexSpectrum
+
 __all__ = ["Prism", "Sphere", "Moduli", "moduli"]
 
 
@@ -102,30 +104,10 @@ class Sphere:
 
 
 @dataclass(frozen=True, eq=False)
-class Moduli:
+class Moduli(ComplexSpectrum):
     """E*(omega) = E' + i E'' [Pa] with the 2x2 covariance of (E', E'') [Pa^2]."""
 
-    value: np.ndarray  # (n,) complex [Pa]
-    cov: np.ndarray  # (n, 2, 2) [Pa^2]
-    factor: float  # g [1/m]
-
-    @property
-    def storage(self) -> np.ndarray:
-        """E' [Pa]."""
-        return self.value.real
-
-    @property
-    def loss(self) -> np.ndarray:
-        """E'' [Pa]."""
-        return self.value.imag
-
-    @property
-    def storage_std(self) -> np.ndarray:
-        return np.sqrt(self.cov[:, 0, 0])
-
-    @property
-    def loss_std(self) -> np.ndarray:
-        return np.sqrt(self.cov[:, 1, 1])
+    factor: float = 1.0  # g [1/m]
 
 
 def moduli(geometry: Prism | Sphere, k_star, k_cov, *, indentation: float | None = None,

@@ -50,23 +50,21 @@ __all__ = [
 
 
 @dataclass(frozen=True, eq=False)
-class StiffnessSpectrum:
-    """K*(omega) at n frequencies with the 2x2 covariance of (K', K'') and tan delta."""
+class ComplexSpectrum:
+    """A complex quantity at n frequencies with the 2x2 covariance of its (real, imaginary) parts.
 
-    omega: np.ndarray  # (n,) [rad/s]
-    value: np.ndarray  # (n,) complex K* [N/m]
-    cov: np.ndarray  # (n, 2, 2) [(N/m)^2]
-    tan_delta: np.ndarray  # (n,) K''/K' [-]
-    tan_delta_std: np.ndarray  # (n,) [-]
+    ``storage`` and ``loss`` are the parts (K', K'' or E', E''), with their stds.
+    """
+
+    value: np.ndarray  # (n,) complex
+    cov: np.ndarray  # (n, 2, 2)
 
     @property
     def storage(self) -> np.ndarray:
-        """K' [N/m]."""
         return self.value.real
 
     @property
     def loss(self) -> np.ndarray:
-        """K'' [N/m]."""
         return self.value.imag
 
     @property
@@ -80,6 +78,15 @@ class StiffnessSpectrum:
     @property
     def storage_loss_cov(self) -> np.ndarray:
         return self.cov[:, 0, 1]
+
+
+@dataclass(frozen=True, eq=False)
+class StiffnessSpectrum(ComplexSpectrum):
+    """K*(omega) [N/m] at the frequencies ``omega`` [rad/s], with (K', K'') covariance and tan delta."""
+
+    omega: np.ndarray = None  # (n,) [rad/s]
+    tan_delta: np.ndarray = None  # (n,) K''/K' [-]
+    tan_delta_std: np.ndarray = None  # (n,) [-]
 
     def to_measured(self, static: tuple[float, float] | None = None) -> MeasuredSpectrum:
         """The spectrum for :func:`instrument.fitting.fit_models`, with an optional static point."""
@@ -198,4 +205,5 @@ def complex_stiffness_from_ratio(params: GripperParams, op: OperatingPoint, omeg
         tan = loss / storage
         g = np.stack([-loss / storage**2, 1.0 / storage], axis=1)  # d tan / d(K', K'')
     tan_var = np.einsum("ni,nij,nj->n", g, cov, g)
-    return StiffnessSpectrum(omega, k, cov, tan, np.sqrt(np.maximum(tan_var, 0.0)))
+    return StiffnessSpectrum(value=k, cov=cov, omega=omega, tan_delta=tan,
+                             tan_delta_std=np.sqrt(np.maximum(tan_var, 0.0)))
