@@ -1,7 +1,9 @@
 """The paper's simulation figures (Figs. 8-10, 12-18), regenerated from the model.
 
 Each figure is computed by a pure function returning its data (``*_data``), then drawn by
-:func:`write_all` as a PNG with the same data beside it as a CSV whose header gives the units.
+:func:`write_all` as an image (PNG at a given resolution, or vector SVG or PDF) with the same
+data beside it as a CSV whose header gives the units. Titles and labels use the paper's
+symbols (θ, ω, τ); the contour labels of the maps sit inline, inside the axes.
 Conventions of the figures:
 
 - the grip is a constant torque ``tau2 = -2e-9 N m`` on jaw 2 (``tau4 = 0``), the operating
@@ -18,7 +20,7 @@ Drawing uses matplotlib's object API on the Agg canvas (no pyplot, no global sta
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +44,8 @@ __all__ = [
     "map_c_k",
     "grip_points",
     "write_all",
+    "FORMATS",
+    "DEFAULT_DPI",
 ]
 
 GRIP_TORQUE = -2e-9  # [N m], grip on jaw 2 (MODEL.md's operating point)
@@ -49,6 +53,9 @@ K_FIXED = 1e-2  # [N/m], sample stiffness when a figure does not vary k
 OMEGA_FIXED = 10.0  # [rad/s], excitation of the (c, k) maps (paper: c dominates above 5 rad/s)
 INTEGRAL_GAIN = 2e-5  # [N m/(rad s)], integral-only grip regulator (stable for k in [1e-3, 1])
 C_CURVES = (1e-4, 1e-3, 1e-2, 1e-1)  # [N s/m], the c values of Figs. 8-10
+FORMATS = ("png", "svg", "pdf")  # image formats written (svg and pdf are vector)
+DEFAULT_DPI = 150.0  # [dots per inch] of PNG images
+MAX_DPI = 1200.0  # a 6.4 in figure at 1200 dpi is 7680 px wide: enough for any print
 
 
 @dataclass(frozen=True)
@@ -197,22 +204,35 @@ def _figure(title: str, ncols: int = 1, nrows: int = 1, size=(6.4, 4.6)):
     return fig, axes
 
 
-def _save(fig, table: Table, out: Path, stem: str, written: list[Path]) -> None:
-    png, data = out / f"{stem}.png", out / f"{stem}.csv"
-    fig.savefig(png, dpi=110)
+@dataclass(frozen=True)
+class _Output:
+    """Where and how the figures are written."""
+
+    folder: Path
+    fmt: str = "png"
+    dpi: float = DEFAULT_DPI  # [dots per inch], PNG only
+    written: list[Path] = field(default_factory=list)  # paths written, in order
+
+
+def _save(fig, table: Table, out: _Output, stem: str) -> None:
+    image, data = out.folder / f"{stem}.{out.fmt}", out.folder / f"{stem}.csv"
+    # svg/pdf: no creation date, so the same model writes the same file
+    metadata = {"Date": None} if out.fmt in ("svg", "pdf") else None
+    fig.savefig(image, dpi=out.dpi, format=out.fmt, metadata=metadata)
     table.write_csv(data)
-    written += [png, data]
+    out.written.extend([image, data])
 
 
-def _steady_figures(g: GripperParams, out: Path, written: list[Path]) -> None:
+def _steady_figures(g: GripperParams, out: _Output) -> None:
     ks = np.geomspace(1e-3, 1.0, 40)
     data = steady_state_data(g, ks)
-    labels = {"theta4": (8, "theta4,ss", r"$\theta_{4,ss}$"),
-              "theta2": (9, "theta2,ss", r"$\theta_{2,ss}$"),
-              "theta3": (10, "delta theta3,ss", r"$\Delta\theta_{3,ss}$")}
+    # (figure, symbol in the title, in the axis label, in the CSV header)
+    labels = {"theta4": (8, "θ4,ss", r"$\theta_{4,ss}$", "theta4,ss"),
+              "theta2": (9, "θ2,ss", r"$\theta_{2,ss}$", "theta2,ss"),
+              "theta3": (10, "Δθ3,ss", r"$\Delta\theta_{3,ss}$", "delta theta3,ss")}
     styles = ["-", "--", ":", "-."]
-    for name, (num, plain, tex) in labels.items():
-        fig, ax = _figure(f"Fig. {num}: steady {plain} against k (grip torque -2 nN m)")
+    for name, (num, title, tex, plain) in labels.items():
+        fig, ax = _figure(f"Fig. {num}: steady {title} against k (grip torque τ2 = −2 nN m)")
         a = ax[0, 0]
         for i, c in enumerate(data["c"]):
             a.semilogx(ks, data[name][i], styles[i % 4], lw=2.5 - 0.5 * i, label=f"c = {c:g} N s/m")
@@ -221,10 +241,10 @@ def _steady_figures(g: GripperParams, out: Path, written: list[Path]) -> None:
         a.grid(True, which="both", alpha=0.3)
         a.legend(title="curves coincide: no c dependence", fontsize=8)
         names = ["k [N/m]"] + [f"{plain} [rad] at c={c:g} N s/m" for c in data["c"]]
-        _save(fig, Table(tuple(names), (ks, *data[name])), out, f"fig{num:02d}_{name}_ss", written)
+        _save(fig, Table(tuple(names), (ks, *data[name])), out, f"fig{num:02d}_{name}_ss")
 
 
-def _time_figure(g: GripperParams, out: Path, written: list[Path]) -> None:
+def _time_figure(g: GripperParams, out: _Output) -> None:
     d = time_history_data(g, KelvinVoigt(K_FIXED, 1e-3))
     fig, ax = _figure(
         f"Fig. 12: grip (integral regulator) then torque sine, k = {K_FIXED:g} N/m, c = 1e-3 N s/m",
@@ -241,16 +261,48 @@ def _time_figure(g: GripperParams, out: Path, written: list[Path]) -> None:
     b.set_ylabel(r"$\tau_2$ [nN m]")
     b.set_xlabel("time t [s]")
     b.grid(True, alpha=0.3)
-    b.set_title(f"omega = {d['omega']:g} rad/s, eps = {d['eps'] * 1e9:.2f} nN m", fontsize=9)
+    b.set_title(f"ω = {d['omega']:g} rad/s, ε = {d['eps'] * 1e9:.2f} nN m", fontsize=9)
     table = Table(("t [s]", "theta2 [rad]", "theta4 [rad]", "tau2 [N m]",
                    "theta4 linear prediction [rad]"),
                   (d["t"], d["theta2"], d["theta4"], d["tau2"], d["theta4_linear"]))
-    _save(fig, table, out, "fig12_time_history", written)
+    _save(fig, table, out, "fig12_time_history")
+
+
+def _level_text(level: float) -> str:
+    """A contour level of a log map as ``3e5``, ``1e6`` (``%g`` would write ``300000``)."""
+    mantissa, _, exponent = f"{level:.0e}".partition("e")
+    return f"{mantissa}e{int(exponent)}"
+
+
+def _label_points(cs, x, y, margin: float = 0.12) -> list[tuple[float, float]]:
+    """A point on each contour level's line for its label: the vertex nearest the middle of
+    the log-log axes, among those at least ``margin`` (fraction of each span) from the frame."""
+    lx, ly = np.log10([np.min(x), np.max(x)]), np.log10([np.min(y), np.max(y)])
+    centre = np.array([lx.mean(), ly.mean()])
+    span = np.array([lx[1] - lx[0], ly[1] - ly[0]])
+    points = []
+    for segments in cs.allsegs:
+        v = np.concatenate([seg for seg in segments if len(seg)] or [np.empty((0, 2))])
+        v = v[np.all(v > 0, axis=1)]
+        if not len(v):
+            continue
+        u = (np.log10(v) - [lx[0], ly[0]]) / span  # position in the axes, 0..1
+        inside = np.all((u > margin) & (u < 1 - margin), axis=1)
+        if not inside.any():
+            continue
+        d = np.linalg.norm((np.log10(v[inside]) - centre) / span, axis=1)
+        points.append(tuple(v[inside][np.argmin(d)]))
+    return points
 
 
 def _map(a, x, y, z, *, log_color: bool, label: str, fig, contours=None):
     from matplotlib.colors import LogNorm
 
+    # the log scales and limits first: the inline labels cut their lines in screen space
+    a.set_xscale("log")
+    a.set_yscale("log")
+    a.set_xlim(np.min(x), np.max(x))
+    a.set_ylim(np.min(y), np.max(y))
     mesh = a.pcolormesh(x, y, z, shading="auto", cmap="viridis",
                         norm=LogNorm() if log_color else None)
     if contours is None and log_color:
@@ -259,13 +311,14 @@ def _map(a, x, y, z, *, log_color: bool, label: str, fig, contours=None):
                     for m in (1, 3) if lo < np.log10(m * 10.0**e) < hi]
     if contours is not None:
         cs = a.contour(x, y, z, levels=contours, colors="w", linewidths=0.6)
-        a.clabel(cs, fontsize=7, fmt="%g")
-    a.set_xscale("log")
-    a.set_yscale("log")
+        # one inline label per level, at the point of its line nearest the middle of the
+        # axes (in log coordinates): never on the frame, where it would be cut
+        a.clabel(cs, inline=True, inline_spacing=3, fontsize=7, fmt=_level_text if log_color else "%g",
+                 manual=_label_points(cs, x, y))
     fig.colorbar(mesh, ax=a, label=label)
 
 
-def _map_figures(g: GripperParams, out: Path, written: list[Path]) -> None:
+def _map_figures(g: GripperParams, out: _Output) -> None:
     cs = np.geomspace(1e-4, 1e-1, 90)
     omegas = np.geomspace(0.1, 1e3, 120)  # below the 4898 rad/s jaw resonance
     ks = np.geomspace(1e-3, 1.0, 90)
@@ -274,29 +327,29 @@ def _map_figures(g: GripperParams, out: Path, written: list[Path]) -> None:
     c_col_o, o_col = np.meshgrid(cs, omegas, indexing="ij")
     c_col_k, k_col = np.meshgrid(cs, ks, indexing="ij")
     specs = [
-        (13, "abs_w21_c_omega", "|theta4/tau2| against c and omega", np.abs(w_co), True,
+        (13, "abs_w21_c_omega", "|θ4/τ2| against c and ω", np.abs(w_co), True,
          r"$|\theta_4/\tau_2|$ [rad/(N m)]", "abs theta4/tau2 [rad/(N m)]", "omega"),
-        (14, "abs_w21_c_k", "|theta4/tau2| against c and k", np.abs(w_ck), True,
+        (14, "abs_w21_c_k", "|θ4/τ2| against c and k", np.abs(w_ck), True,
          r"$|\theta_4/\tau_2|$ [rad/(N m)]", "abs theta4/tau2 [rad/(N m)]", "k"),
-        (15, "abs_h_c_omega", "|theta4/theta2| against c and omega", np.abs(h_co), True,
+        (15, "abs_h_c_omega", "|θ4/θ2| against c and ω", np.abs(h_co), True,
          r"$|\theta_4/\theta_2|$ [-]", "abs theta4/theta2 [-]", "omega"),
-        (16, "abs_h_c_k", "|theta4/theta2| against c and k", np.abs(h_ck), True,
+        (16, "abs_h_c_k", "|θ4/θ2| against c and k", np.abs(h_ck), True,
          r"$|\theta_4/\theta_2|$ [-]", "abs theta4/theta2 [-]", "k"),
-        (17, "phase_h_c_omega", "phase of theta4 relative to theta2 against c and omega",
+        (17, "phase_h_c_omega", "phase of θ4 relative to θ2 against c and ω",
          np.angle(h_co), False, r"$\Delta\varphi_{\theta_4,\theta_2}$ [rad]",
          "phase theta4 - theta2 [rad]", "omega"),
-        (18, "phase_h_c_k", "phase of theta4 relative to theta2 against c and k",
+        (18, "phase_h_c_k", "phase of θ4 relative to θ2 against c and k",
          np.angle(h_ck), False, r"$\Delta\varphi_{\theta_4,\theta_2}$ [rad]",
          "phase theta4 - theta2 [rad]", "k"),
     ]
     for num, stem, what, z, log_color, label, column, axis in specs:
         if axis == "omega":
             title = f"Fig. {num}: {what}, k = {K_FIXED:g} N/m"
-            x, xlabel = omegas, "excitation frequency omega [rad/s]"
+            x, xlabel = omegas, "excitation frequency ω [rad/s]"
             cols = (c_col_o, o_col)
             names = ("c [N s/m]", "omega [rad/s]", column)
         else:
-            title = f"Fig. {num}: {what}, omega = {OMEGA_FIXED:g} rad/s"
+            title = f"Fig. {num}: {what}, ω = {OMEGA_FIXED:g} rad/s"
             x, xlabel = ks, "sample stiffness k [N/m]"
             cols = (c_col_k, k_col)
             names = ("c [N s/m]", "k [N/m]", column)
@@ -306,20 +359,37 @@ def _map_figures(g: GripperParams, out: Path, written: list[Path]) -> None:
         _map(a, x, cs, z, log_color=log_color, label=label, fig=fig, contours=levels)
         a.set_xlabel(xlabel)
         a.set_ylabel("sample damping c [N s/m]")
-        _save(fig, Table(names, (*cols, z)), out, f"fig{num:02d}_{stem}", written)
+        _save(fig, Table(names, (*cols, z)), out, f"fig{num:02d}_{stem}")
 
 
-def write_all(out_dir, gripper: GripperParams = DEFAULT_GRIPPER) -> list[Path]:
-    """Compute and write every figure (PNG + CSV) into ``out_dir``; return the paths written.
+def write_all(out_dir, gripper: GripperParams = DEFAULT_GRIPPER, *, fmt: str = "png",
+              dpi: float = DEFAULT_DPI) -> list[Path]:
+    """Compute and write every figure (image + CSV) into ``out_dir``; return the paths written.
 
-    Raises ``ValueError`` if ``out_dir`` exists and is not a directory.
+    Parameters
+    ----------
+    out_dir : path
+        Folder to write into (created if missing).
+    gripper : GripperParams
+        The device (Table 1).
+    fmt : {"png", "svg", "pdf"}
+        Image format; svg and pdf are vector.
+    dpi : float
+        Resolution of PNG images [dots per inch], in (0, 1200].
+
+    Raises ``ValueError`` if ``out_dir`` exists and is not a directory, or for an unknown
+    format or a resolution out of range.
     """
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {str(out)!r} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    written: list[Path] = []
-    _steady_figures(gripper, out, written)
-    _map_figures(gripper, out, written)
-    _time_figure(gripper, out, written)
-    return written
+    if fmt not in FORMATS:
+        raise ValueError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    if not 0 < dpi <= MAX_DPI:
+        raise ValueError(f"--dpi must be in (0, {MAX_DPI:g}], got {dpi!r}")
+    folder = Path(out_dir)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"--out {str(folder)!r} exists and is not a directory")
+    folder.mkdir(parents=True, exist_ok=True)
+    out = _Output(folder, fmt, float(dpi))
+    _steady_figures(gripper, out)
+    _map_figures(gripper, out)
+    _time_figure(gripper, out)
+    return list(out.written)

@@ -5,7 +5,7 @@ import argparse
 import pytest
 from pydantic import ValidationError
 
-from server.commands.serve import register, settings_from_args
+from server.cli.serve import register, settings_from_args
 from server.settings import Settings, default_database_path, is_loopback, parse_address
 
 
@@ -111,7 +111,7 @@ def test_serve_refuses_public_host_without_token_with_a_clear_message():
 
 
 def test_serve_refuses_a_database_it_cannot_write(tmp_path):
-    from server.commands.serve import _check_database
+    from server.cli.serve import _check_database
 
     blocker = tmp_path / "file"
     blocker.write_text("")

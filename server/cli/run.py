@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from pathlib import Path
@@ -25,6 +24,15 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from instrument.cli.options import add_noise, add_protocol, add_sample, add_seed
+from instrument.formatting import (
+    estimate_line,
+    format_number,
+    format_std,
+    format_unit,
+    format_value,
+)
+
 from ..client import ClientError, Estimate, ServerUnreachable, Session, TweezersClient
 
 __all__ = ["register", "run", "build_request", "data_format"]
@@ -32,30 +40,6 @@ __all__ = ["register", "run", "build_request", "data_format"]
 EXIT_OK, EXIT_SESSION, EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 
 _EXTENSIONS = {".csv": "csv", ".json": "json", ".h5": "hdf5", ".hdf5": "hdf5", ".hdf": "hdf5"}
-
-
-def _frequencies(text: str) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"frequencies must be comma-separated numbers in rad/s, like 2,5,10: got {text!r}"
-        ) from None
-    if not values:
-        raise argparse.ArgumentTypeError("frequencies must list at least one value in rad/s")
-    return values
-
-
-def _noise(text: str) -> float | None:
-    if text.strip().lower() in ("none", "off", "0"):
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"noise must be an angle std in rad (like 1e-6) or 'none': got {text!r}"
-        ) from None
-    return value
 
 
 def data_format(path: str | Path) -> str:
@@ -77,33 +61,24 @@ def register(subparsers) -> None:
         description="Create a measurement session on a running server, follow its progress, "
         "print k and c with their uncertainties, the paper's estimates and the true values "
         "beside them; optionally save the session (--out) and the raw traces (--data).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
-    p.add_argument("--url", default="http://127.0.0.1:8000", help="the server's URL")
+    p.add_argument("--url", default="http://127.0.0.1:8000",
+                   help="the server's URL (default http://127.0.0.1:8000)")
     p.add_argument("--token", default=argparse.SUPPRESS,
                    help="the server's token (default: $TWEEZERS_TOKEN)")
-    p.add_argument("--k", type=float, help="true stiffness of the simulated sample [N/m]")
-    p.add_argument("--c", type=float, help="true damping of the simulated sample [N s/m]")
+    add_sample(p, required=False)
     p.add_argument("--backend", choices=("simulated", "hardware"), default=None,
                    help="backend (default: simulated when --k is given, else the server's)")
     p.add_argument("--name", default="", help="a label for the session")
-    p.add_argument("--frequencies", type=_frequencies, default=None,
-                   help="excitation frequencies [rad/s], comma-separated (default: chosen by "
-                   "the protocol from the static k and a probe sweep)")
-    p.add_argument("--mode", choices=("torque", "reference"), default=None,
-                   help="excitation of the torque or of the theta4 reference")
-    p.add_argument("--amplitude", type=float, default=None,
-                   help="relative excitation amplitude, in (0, 1)")
-    p.add_argument("--periods", type=int, default=None, help="periods acquired per frequency")
-    p.add_argument("--noise", type=_noise, default=argparse.SUPPRESS,
-                   help="angle readout noise std [rad], or 'none' (default: the server's)")
-    p.add_argument("--seed", type=int, default=None, help="seed of the simulated noise")
-    p.add_argument("--pace", choices=("fast", "realtime"), default=None,
-                   help="fast, or simulated time running with the wall clock")
-    p.add_argument("--out", type=Path, default=None, help="save the session and result as JSON")
-    p.add_argument("--data", type=Path, default=None,
-                   help="save the raw traces (.csv, .json, .h5)")
-    p.add_argument("--timeout", type=float, default=None, help="give up after this many seconds")
+    add_protocol(p, defaults="the server's")
+    add_noise(p, shown="the server's")
+    add_seed(p, shown="drawn by the server")
+    p.add_argument("--out", type=Path, default=None, metavar="FILE",
+                   help="save the session (configuration, seed, version) and result as JSON")
+    p.add_argument("--data", type=Path, default=None, metavar="FILE",
+                   help="save the raw traces; .csv, .json or .h5 chooses the format")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="give up (and abort the session) after S seconds (default: wait)")
     p.add_argument("--stream", action="store_true",
                    help="follow the progress over the WebSocket instead of polling")
     p.set_defaults(func=run)
@@ -144,30 +119,6 @@ def build_request(args: argparse.Namespace) -> dict:
     return body
 
 
-def _fmt(value: float | None, digits: int = 5) -> str:
-    if value is None or not math.isfinite(value):
-        return "-"
-    return f"{value:.{digits}g}"
-
-
-def _digits(value: float | None, std: float | None) -> int:
-    """Significant digits of ``value`` that its ``std`` resolves (two digits of the std)."""
-    if value is None or std is None or not value or not std > 0:
-        return 5
-    if not (math.isfinite(value) and math.isfinite(std)):
-        return 5
-    return max(2, min(12, math.floor(math.log10(abs(value))) - math.floor(math.log10(std)) + 2))
-
-
-def _estimate_line(symbol: str, est: Estimate | None) -> str:
-    if est is None or not math.isfinite(est.value):
-        return f"{symbol} = not resolved"
-    std = f" ± {_fmt(est.std, 2)}" if math.isfinite(est.std) else " ± unknown"
-    note = f"  ({est.note})" if est.note else ""
-    value = _fmt(est.value, _digits(est.value, est.std))
-    return f"{symbol} = {value}{std} {est.unit}  ({est.method}){note}"
-
-
 def _truth_for(est: Estimate, truth: dict) -> float | None:
     return truth.get(est.symbol)
 
@@ -177,36 +128,40 @@ def print_result(console: Console, session: Session) -> None:
     result = session.result
     backend = session.config.get("backend", "?")
     sample = session.config.get("sample") or {}
-    where = (f"simulated gripper, virtual sample k = {sample.get('k')} N/m, c = {sample.get('c')} N s/m"
+    where = (f"simulated gripper, virtual sample k = {sample.get('k')} N/m, "
+             f"c = {sample.get('c')} N·s/m"
              if backend == "simulated" else f"{backend} gripper")
+    seed = session.config.get("seed")
     console.print(f"session {session.id} {session.status} on the {where}"
+                  + (f", seed {seed}" if seed is not None else "")
                   + (f": {session.error}" if session.error else ""), markup=False)
     if result is None:
         console.print("no result")
         return
-    console.print(_estimate_line("k", result.stiffness), markup=False)
-    console.print(_estimate_line("c", result.damping), markup=False)
+    console.print(estimate_line("stiffness", result.stiffness, unicode=True), markup=False)
+    console.print(estimate_line("damping", result.damping, unicode=True), markup=False)
     truth = session.config.get("sample") or {}
     table = Table(title="All estimates (the paper's methods beside the best ones)")
     for col in ("quantity", "value", "± std", "unit", "method", "true value", "note"):
         table.add_column(col, justify="right" if col in ("value", "± std", "true value") else "left")
     estimates = list(result.estimates) or [e for e in (result.stiffness, result.damping) if e]
     for est in estimates:
-        table.add_row(est.symbol, _fmt(est.value, _digits(est.value, est.std)), _fmt(est.std, 2),
-                      est.unit, escape(est.method), _fmt(_truth_for(est, truth)),
-                      escape(est.note))
+        table.add_row(est.symbol, format_value(est), format_std(est),
+                      format_unit(est.unit, unicode=True), escape(est.method),
+                      format_number(_truth_for(est, truth)), escape(est.note))
     console.print(table)
     if result.per_frequency:
         freq = Table(title=escape("Per frequency: ω [rad/s], |θ4/τ2| [rad/(N m)], phases [rad], "
-                                  "c from the paper's amplitude and phase inversions [N s/m]"))
+                                  "c from the paper's amplitude and phase inversions [N·s/m]"))
         for col in ("ω", "|θ4/τ2|", "∠θ4/τ2", "|θ4/θ2|", "∠θ4/θ2", "c (ampl.)", "c (phase)"):
             freq.add_column(col, justify="right")
         for fp in result.per_frequency:
-                freq.add_row(_fmt(fp.omega), _fmt(fp.theta4_over_tau2.magnitude, 4),
-                         _fmt(fp.theta4_over_tau2.phase, 4),
-                         _fmt(fp.theta4_over_theta2.magnitude, 4),
-                         _fmt(fp.theta4_over_theta2.phase, 4),
-                         _fmt(fp.damping_from_amplitude, 4), _fmt(fp.damping_from_phase, 4))
+            freq.add_row(format_number(fp.omega), format_number(fp.theta4_over_tau2.magnitude, 4),
+                         format_number(fp.theta4_over_tau2.phase, 4),
+                         format_number(fp.theta4_over_theta2.magnitude, 4),
+                         format_number(fp.theta4_over_theta2.phase, 4),
+                         format_number(fp.damping_from_amplitude, 4),
+                         format_number(fp.damping_from_phase, 4))
         console.print(freq)
 
 

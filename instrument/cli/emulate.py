@@ -13,15 +13,11 @@ import argparse
 import asyncio
 import logging
 import math
+import secrets
+
+from .options import add_noise, add_sample, add_seed, non_negative, positive
 
 __all__ = ["register", "parse_fault", "run"]
-
-
-def _positive(text: str) -> float:
-    value = float(text)
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
 
 
 def parse_fault(text: str) -> tuple[str, float]:
@@ -53,14 +49,14 @@ def register(subparsers) -> None:
     p.add_argument("--port", type=int, default=DEFAULT_PORT,
                    help=f"TCP port (default {DEFAULT_PORT}; 0 picks a free one)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--k", type=_positive, default=0.01, help="sample stiffness [N/m]")
-    p.add_argument("--c", type=_positive, default=0.001, help="sample damping [N s/m]")
-    p.add_argument("--noise", type=_positive, default=1e-6,
-                   help="angle readout noise per sample [rad] (0: none)")
-    p.add_argument("--seed", type=int, default=None, help="seed of the sensor noise")
-    p.add_argument("--latency", type=_positive, default=0.0, help="reply latency [ms]")
-    p.add_argument("--rate", type=float, default=10_000.0, help="device loop rate [Hz]")
-    p.add_argument("--speed", type=float, default=1.0,
+    add_sample(p, required=False, default_k=0.01, default_c=0.001)
+    add_noise(p, default=1e-6, shown="1e-06 rad")
+    add_seed(p, shown="drawn at random")
+    p.add_argument("--latency", type=non_negative, default=0.0,
+                   help="reply latency [ms] (default 0)")
+    p.add_argument("--rate", type=positive, default=10_000.0,
+                   help="device loop rate [Hz] (default 10000)")
+    p.add_argument("--speed", type=positive, default=1.0,
                    help="device seconds per wall-clock second (default 1: real time)")
     p.add_argument("--fault", type=parse_fault, action="append", default=[],
                    metavar="NAME[@S]",
@@ -84,11 +80,12 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--speed must be in (0, 100], got {args.speed}")
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING,
                         format="%(asctime)s %(message)s")
+    seed = secrets.randbits(32) if args.seed is None else args.seed
     gripper = SimulatedGripper(
         KelvinVoigt(k=args.k, c=args.c),
         rate_hz=args.rate,
-        noise=NoiseConfig(angle_std=args.noise) if args.noise > 0 else None,
-        rng=np.random.default_rng(args.seed),
+        noise=None if args.noise is None else NoiseConfig(angle_std=args.noise),
+        rng=np.random.default_rng(seed),
         pace="fast",
     )
     emulator = ControllerEmulator(gripper, latency=args.latency / 1000.0, faults=args.fault,
@@ -97,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     async def main() -> None:
         host, port = await emulator.start(args.host, args.port)
         print(f"emulated tweezers controller listening on {host}:{port} "
-              f"(k = {args.k:g} N/m, c = {args.c:g} N s/m, {args.rate:g} Hz)", flush=True)
+              f"(k = {args.k:g} N/m, c = {args.c:g} N s/m, {args.rate:g} Hz, seed {seed})", flush=True)
         try:
             await asyncio.Event().wait()
         finally:

@@ -1,0 +1,63 @@
+"""The ``tweezers`` command tree: the instrument's commands, and the parser they share.
+
+Each subcommand lives in its own module exposing ``register(subparsers)``, which adds an
+``argparse`` parser whose ``func(args) -> int`` runs it. This package holds the commands that
+need only the instrument (``measure``, ``advise``, ``figures``, ``emulate``); the web layer
+adds its own (``serve``, ``run``) through :func:`build_parser`'s ``commands`` and
+:mod:`server.cli` is the ``tweezers`` entry point. Options that mean the same thing have the
+same name and help in every command (:mod:`instrument.cli.options`).
+
+Exit status of every command: 0 done; 1 the measurement or session failed; 2 an option or a
+request was refused (the message says which); 130 interrupted from the keyboard.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from .. import __version__
+
+__all__ = ["INSTRUMENT_COMMANDS", "build_parser", "main", "EXIT_USAGE", "EXIT_INTERRUPTED"]
+
+# Subcommand modules of the instrument, in the order ``--help`` lists them.
+INSTRUMENT_COMMANDS = (
+    "instrument.cli.measure",
+    "instrument.cli.advise",
+    "instrument.cli.figures",
+    "instrument.cli.emulate",
+)
+EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
+
+
+def build_parser(commands: Sequence[str] = INSTRUMENT_COMMANDS) -> argparse.ArgumentParser:
+    """The ``tweezers`` parser with the subcommands of the modules named in ``commands``."""
+    parser = argparse.ArgumentParser(
+        prog="tweezers",
+        description="MEMS tweezers: measure the stiffness k [N/m] and the damping c [N s/m] "
+        "of soft samples, on a simulated gripper or on the device.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in commands:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None, commands: Sequence[str] = INSTRUMENT_COMMANDS) -> int:
+    """Parse ``argv`` and run the command; return its exit status."""
+    args = build_parser(commands).parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,1 +1,0 @@
-"""Command-line subcommands of the instrument library (no web layer needed)."""

@@ -1,0 +1,28 @@
+"""The ``tweezers`` entry point: the instrument's command tree plus the server's commands.
+
+:mod:`instrument.cli` holds the parser and the commands that need only the instrument
+(``measure``, ``advise``, ``figures``, ``emulate``); this package adds those that need the
+web layer: ``serve`` (the server) and ``run`` (the headless client). ``python -m server.cli``
+is the same as ``tweezers``.
+"""
+
+from __future__ import annotations
+
+from instrument.cli import INSTRUMENT_COMMANDS
+from instrument.cli import build_parser as _build_parser
+from instrument.cli import main as _main
+
+__all__ = ["COMMANDS", "build_parser", "main"]
+
+# Every subcommand, in the order ``tweezers --help`` lists them.
+COMMANDS = ("server.cli.serve", "server.cli.run", *INSTRUMENT_COMMANDS)
+
+
+def build_parser():
+    """The whole ``tweezers`` parser."""
+    return _build_parser(COMMANDS)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``tweezers`` with ``argv`` (the process's arguments when None)."""
+    return _main(argv, COMMANDS)
