@@ -1,12 +1,20 @@
-"""Live 3D view of the tweezers in viser: frame, jaws, comb drives and the sample.
+"""Live 3D view of the tweezers in viser: the GUI panel, the session events and the replay.
 
 :class:`Viewer` runs a viser server beside the web server. It listens to the session
 manager's events (:meth:`Viewer.on_event`), keeps only the newest sample, and redraws at a
 bounded rate (``fps``) in its own thread, so a measurement never waits for the view. Real
 rotations are around 1e-3 rad: the view draws them magnified by a factor chosen in its GUI
-panel (see :mod:`server.viewer_geometry` for the convention). The panel also shows the phase,
-the live amplitude and phase at the current frequency, the result, and replays the motion
-of a stored session.
+panel (the scene itself is :mod:`server.viewer_scene`, the panel's text
+:mod:`server.viewer_text`). The panel also shows the phase, the live amplitude and phase at
+the current frequency, the result, and replays the motion of a stored session.
+
+The view is **shared**: viser sends the same scene to every browser, so a replay started by
+one viewer is seen by all, and any viewer can stop it (the panel says so). Its controls are
+bounded (speed in [:data:`MIN_SPEED`, :data:`MAX_SPEED`], a replay lasts at most
+:data:`MAX_REPLAY_SECONDS`) so that nobody can hold the view.
+
+viser has no authentication: a server bound beyond loopback serves the view on loopback only
+(:func:`viewer_host`); it is reached from another machine through an SSH tunnel.
 """
 
 from __future__ import annotations
@@ -16,7 +24,6 @@ import math
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass
 
 import numpy as np
 import viser
@@ -33,103 +40,29 @@ from instrument.params import DEFAULT_GRIPPER, GripperParams
 from .sessions import SessionUpdate
 from .settings import is_loopback
 from .store import FINISHED
-from .viewer_geometry import (
-    JAW_WIDTH,
-    MAX_MAGNIFICATION,
-    SAMPLE_WIDTH,
-    SCENE_SCALE,
-    Pose,
-    auto_magnification,
-    comb_arcs,
-    lift,
-    pose,
-    quat_z,
-    strain_color,
-)
+from .viewer_geometry import MAX_MAGNIFICATION, Pose, auto_magnification, pose
+from .viewer_scene import Scene, ViewState
+from .viewer_text import as_result, estimate_md, result_md, stiffness_md, stored_md
 
-__all__ = ["Viewer", "DEFAULT_MAGNIFICATION", "start_viewer"]
+__all__ = ["Viewer", "DEFAULT_MAGNIFICATION", "MIN_SPEED", "MAX_SPEED", "MAX_REPLAY_SECONDS",
+           "SHARED_NOTE", "start_viewer", "viewer_host"]
 
 log = logging.getLogger(__name__)
 
 DEFAULT_MAGNIFICATION = 10.0
 NO_SESSION = "(none)"
-JAW2_RGB = (37, 99, 235)  # the page's colour for theta2
-JAW4_RGB = (234, 88, 12)  # the page's colour for theta4
-FRAME_RGB = (71, 85, 105)
-STATOR_RGB = (148, 163, 184)
+MIN_SPEED, MAX_SPEED = 0.05, 20.0  # replay speed, times the session's own time
+MAX_REPLAY_SECONDS = 600.0  # [s] of wall time a replay may last (faster if it would be longer)
+SHARED_NOTE = ("The view is shared: every browser sees the same replay, and anyone can stop "
+               "it.")
 
 
-@dataclass(frozen=True)
-class _State:
-    """The newest sample the view should show."""
-
-    theta2: float = 0.0  # [rad]
-    theta4: float = 0.0  # [rad]
-    tau2: float = 0.0  # [N m]
-    v2: float = 0.0  # [V], drive voltage of comb 2
-    t: float = 0.0  # [s], device time
-    source: str = ""
-
-
-def _digits(value: float, std: float) -> int:
-    """Significant digits that show two digits of the uncertainty."""
-    if not (math.isfinite(value) and math.isfinite(std)) or std <= 0 or value == 0:
-        return 4
-    return int(np.clip(math.ceil(math.log10(abs(value) / std)) + 2, 2, 8))
-
-
-def _fmt(e: Mapping | None, with_method: bool = True) -> str:
-    """``value ± std unit (method)`` of an estimate (as a dict), digits set by the std."""
-    if not e or e.get("value") is None:
-        return "—"
-    value, std = float(e["value"]), float(e.get("std") or 0.0)
-    text = f"{value:#.{_digits(value, std)}g} ± {std:.2g} {str(e.get('unit', '')).replace(' ', '·')}"
-    return f"{text} ({e.get('method', '')})" if with_method else text
-
-
-def _estimate_md(r: Mapping, converged: bool) -> str:
-    """Markdown of one frequency's result (a dict of :class:`FrequencyResult`)."""
-    a, b = r.get("theta4_over_theta2") or {}, r.get("theta4_over_tau2") or {}
-    state = "converged" if converged else "converging…"
-
-    def num(x, spec):
-        return "—" if x is None else format(x, spec)
-
-    lines = [
-        f"**ω = {r['omega']:g} rad/s** ({state})",
-        "",
-        f"|θ4/θ2| = {num(a.get('magnitude'), '.4g')}, ∠ = {num(a.get('phase'), '.4f')} rad",
-        "",
-        f"|θ4/τ2| = {num(b.get('magnitude'), '.4g')} rad/(N·m), "
-        f"∠ = {num(b.get('phase'), '.4f')} rad",
-    ]
-    if r.get("amplitude_theta4"):
-        lines += ["", f"θ4 amplitude = {r['amplitude_theta4'] * 1e6:.3g} µrad"]
-    return "\n".join(lines)
-
-
-def _stored_md(per_frequency: Sequence[Mapping]) -> str:
-    """One line per frequency of a stored result: |θ4/θ2| and its phase."""
-    lines = []
-    for r in per_frequency:
-        a = r.get("theta4_over_theta2") or {}
-        if a.get("magnitude") is None or a.get("phase") is None:
-            continue
-        lines.append(f"ω = {r['omega']:g} rad/s: |θ4/θ2| = {a['magnitude']:.4g}, "
-                     f"∠ = {a['phase']:.4f} rad")
-    return ("**Stored result**  \n" + "  \n".join(lines)) if lines else "—"
-
-
-def _result_md(r: Mapping, final: bool) -> str:
-    """Markdown of a result (a dict of :class:`MeasurementResult`): best k and c, then the rest."""
-    best = [e for e in (r.get("stiffness"), r.get("damping")) if e]
-    lines = [("**Final**" if final else "*Partial*"), "", f"k = {_fmt(r.get('stiffness'))}", "",
-             f"c = {_fmt(r.get('damping'))}"]
-    for e in r.get("estimates") or []:
-        if not any(e.get("method") == b.get("method") and e.get("unit") == b.get("unit")
-                   for b in best):
-            lines += ["", f"{e.get('method')}: {_fmt(e, with_method=False)}"]
-    return "\n".join(lines)
+def viewer_host(host: str) -> str:
+    """Where the view listens for a server bound to ``host``: there if it is loopback, else
+    on loopback (viser has no authentication; reach it through an SSH tunnel)."""
+    if is_loopback(host):
+        return host
+    return "::1" if ":" in host else "127.0.0.1"
 
 
 class Viewer:
@@ -181,7 +114,7 @@ class Viewer:
         self._results = results
         self._clock = clock
         self._lock = threading.Lock()
-        self._state = _State()
+        self._state = ViewState()
         self._dirty = True
         self._live: str | None = None  # the session the view follows
         self._live_done = False  # ... has finished: the next session to speak takes the view
@@ -189,8 +122,9 @@ class Viewer:
         self._replay_stop = threading.Event()
         self._replay_thread: threading.Thread | None = None
         self.server = viser.ViserServer(host=host, port=port, label="MEMS tweezers", verbose=False)
-        self.nodes: dict[str, object] = {}
-        self._build_scene()
+        self.scene = Scene(self.server, gripper)
+        self.nodes = self.scene.nodes
+        self.tunnel_hint = ""  # how to reach the view from elsewhere, when it is loopback-only
         self._build_gui()
         self.redraw()
         self._thread = threading.Thread(target=self._render_loop, name="viewer", daemon=True)
@@ -229,57 +163,6 @@ class Viewer:
         self._gui["magnification"].value = float(np.clip(value, 1.0, MAX_MAGNIFICATION))
         self.mark_dirty()
 
-    # -- the scene -----------------------------------------------------------------------
-    def _build_scene(self) -> None:
-        g, sc = self.gripper, self.server.scene
-        h = g.comb.thickness
-        sc.set_up_direction("+y")
-        cam = self.server.initial_camera
-        cam.position = (0.62, 0.3, 2.3)  # the mechanism left of the GUI panel
-        cam.look_at = (0.62, 0.3, 0.0)
-        cam.up = (0.0, 1.0, 0.0)
-        n = self.nodes
-        d = g.frame_length * SCENE_SCALE
-        n["frame"] = sc.add_box(
-            "/frame", color=FRAME_RGB, dimensions=(d, 0.08, h * SCENE_SCALE),
-            position=(d / 2, -0.05, -h * SCENE_SCALE),
-        )
-        for name, x in (("A", 0.0), ("D", g.frame_length)):
-            n[f"pivot_{name}"] = sc.add_icosphere(
-                f"/pivot_{name}", radius=0.045, color=(30, 41, 59), position=lift([x, 0.0]),
-            )
-            n[f"label_{name}"] = sc.add_label(
-                f"/label_{name}", name, position=lift([x, -0.07e-3]), anchor="top-center",
-            )
-        for j, rgb in ((2, JAW2_RGB), (4, JAW4_RGB)):
-            n[f"jaw{j}"] = sc.add_box(
-                f"/jaw{j}", color=rgb,
-                dimensions=(g.jaw_length * SCENE_SCALE, JAW_WIDTH * SCENE_SCALE, h * SCENE_SCALE),
-            )
-            rotor, stator = comb_arcs(g, j)
-            pivot = [0.0, 0.0] if j == 2 else [g.frame_length, 0.0]
-            n[f"comb{j}_stator"] = sc.add_line_segments(
-                f"/comb{j}_stator", lift(stator), STATOR_RGB, thickness=1.2,
-                thickness_units="screen", position=lift(pivot),
-            )
-            # The rotor turns about its pivot with its jaw: a frame carries its fingers.
-            n[f"comb{j}_rotor"] = sc.add_frame(
-                f"/comb{j}_rotor", show_axes=False, position=lift(pivot),
-            )
-            sc.add_line_segments(
-                f"/comb{j}_rotor/fingers", lift(rotor), rgb, thickness=1.2,
-                thickness_units="screen",
-            )
-        n["sample"] = sc.add_box(
-            "/sample", color=strain_color(0.0),
-            dimensions=(g.rest_length * SCENE_SCALE, SAMPLE_WIDTH * SCENE_SCALE,
-                        h * SCENE_SCALE),
-        )
-        for key, anchor in (("theta2", "center-right"), ("theta4", "center-left"),
-                            ("u", "bottom-center"), ("tau2", "top-center"),
-                            ("B", "center-right"), ("C", "center-left")):
-            n[f"label_{key}"] = sc.add_label(f"/label_{key}", "", anchor=anchor)
-
     def _build_gui(self) -> None:
         gui = self.server.gui
         w: dict[str, object] = {}
@@ -303,11 +186,13 @@ class Viewer:
             w["result"] = gui.add_markdown("—")
         with gui.add_folder("Replay"):
             w["session"] = gui.add_dropdown("Session", (NO_SESSION,), initial_value=NO_SESSION)
-            w["speed"] = gui.add_number("Speed ×", 1.0, min=0.01, max=1000.0, step=0.01)
+            w["speed"] = gui.add_number("Speed ×", 1.0, min=MIN_SPEED, max=MAX_SPEED, step=0.05,
+                                        hint=f"Between {MIN_SPEED:g} and {MAX_SPEED:g}")
             w["refresh"] = gui.add_button("Refresh the list")
             w["play"] = gui.add_button("Play", icon="player-play")
             w["stop"] = gui.add_button("Stop", icon="player-stop")
             w["replay"] = gui.add_markdown("")
+            w["shared"] = gui.add_markdown(f"*{SHARED_NOTE}*")
         self._gui = w
 
         @w["magnification"].on_update
@@ -326,14 +211,7 @@ class Viewer:
 
         @w["play"].on_click
         def _(_event) -> None:
-            sid = w["session"].value
-            if sid == NO_SESSION:
-                w["replay"].content = "Choose a stored session first."
-                return
-            try:
-                self.replay(sid, float(w["speed"].value))
-            except (ValueError, KeyError, LookupError) as exc:
-                w["replay"].content = f"Cannot replay {sid}: {exc}"
+            self.play()
 
         @w["stop"].on_click
         def _(_event) -> None:
@@ -341,39 +219,23 @@ class Viewer:
 
         self.refresh_sessions()
 
-    def draw(self, state: _State) -> Pose:
+    def play(self) -> None:
+        """The Play button: replay the chosen session at the panel's speed, or say why not."""
+        w = self._gui
+        sid = w["session"].value
+        if sid == NO_SESSION:
+            w["replay"].content = "Choose a stored session first."
+            return
+        try:
+            self.replay(sid, float(w["speed"].value))
+        except (ValueError, TypeError, KeyError, LookupError) as exc:
+            w["replay"].content = f"Cannot replay {sid}: {exc}"
+
+    def draw(self, state: ViewState) -> Pose:
         """Move the scene to ``state`` (now, in the caller's thread); return the drawn pose."""
-        g, n = self.gripper, self.nodes
         m = self.magnification
-        p = pose(state.theta2, state.theta4, g, m)
-        mid_b = (p.a + p.b) / 2
-        mid_c = (p.d + p.c) / 2
-        mid_s = (p.b + p.c) / 2
-        with self.server.atomic():
-            n["jaw2"].position = lift(mid_b)
-            n["jaw2"].wxyz = quat_z(p.th2t)
-            n["jaw4"].position = lift(mid_c)
-            n["jaw4"].wxyz = quat_z(p.th4t)
-            n["comb2_rotor"].wxyz = quat_z(p.th2t - g.theta2_hat)
-            n["comb4_rotor"].wxyz = quat_z(p.th4t - g.theta4_hat)
-            sample = n["sample"]
-            sample.position = lift(mid_s)
-            sample.wxyz = quat_z(p.theta3)
-            sample.dimensions = (max(p.length, 1e-9) * SCENE_SCALE, SAMPLE_WIDTH * SCENE_SCALE,
-                                 g.comb.thickness * SCENE_SCALE)
-            sample.color = strain_color(p.strain)
-            n["label_theta2"].position = lift(mid_b + [-0.07e-3, 0.0])
-            n["label_theta2"].text = f"θ2 = {state.theta2 * 1e3:+.3f} mrad"
-            n["label_theta4"].position = lift(mid_c + [0.07e-3, 0.0])
-            n["label_theta4"].text = f"θ4 = {state.theta4 * 1e3:+.3f} mrad"
-            n["label_u"].position = lift(mid_s + [0.0, 0.11e-3])
-            n["label_u"].text = f"u = {p.u * 1e6:+.3f} µm ({p.strain * 100:+.2f} %)"
-            n["label_tau2"].position = lift([-0.55e-3, -1.0e-3])
-            n["label_tau2"].text = f"τ2 = {state.tau2 * 1e9:+.3f} nN·m  (v2 = {state.v2:.2f} V)"
-            n["label_B"].position = lift(p.b + [-0.045e-3, -0.01e-3])
-            n["label_B"].text = "B"
-            n["label_C"].position = lift(p.c + [0.045e-3, -0.01e-3])
-            n["label_C"].text = "C"
+        p = self.scene.draw(state, m)
+        g = self.gripper
         where = f"{state.source} · t = {state.t:.3f} s" if state.source else "rest configuration"
         self._gui["scale"].content = (
             f"Drawn ×{m:.3g}: sample drawn {p.length * 1e6:.1f} µm long "
@@ -387,7 +249,7 @@ class Viewer:
         """Ask for the jaws at rotations ``theta2``, ``theta4`` [rad], torque ``tau2`` [N m]
         and drive voltage ``v2`` [V] at the next redraw."""
         with self._lock:
-            self._state = _State(float(theta2), float(theta4), float(tau2), float(v2), float(t),
+            self._state = ViewState(float(theta2), float(theta4), float(tau2), float(v2), float(t),
                                  source)
             self._dirty = True
 
@@ -433,15 +295,15 @@ class Viewer:
             w["status"].content = text + (f"  \n{event.message}" if event.message else "")
             w["progress"].value = float(np.clip(event.progress * 100, 0, 100))
         elif isinstance(event, FrequencyEstimate):
-            w["estimate"].content = _estimate_md(asdict(event.result), event.converged)
+            w["estimate"].content = estimate_md(event.result, event.converged)
         elif isinstance(event, StiffnessEstimate):
-            w["result"].content = f"k = {_fmt(asdict(event.stiffness))}"
+            w["result"].content = stiffness_md(event.stiffness)
             op = event.operating_point
             if w["auto"].value:
                 strain = pose(op.theta2, op.theta4, self.gripper).strain
                 self.magnification = auto_magnification(strain)
         elif isinstance(event, ResultReady):
-            w["result"].content = _result_md(event.result.to_dict(), event.final)
+            w["result"].content = result_md(event.result, event.final)
 
     # -- replay --------------------------------------------------------------------------
     def refresh_sessions(self) -> list[str]:
@@ -459,11 +321,16 @@ class Viewer:
         return ids
 
     def replay(self, session_id: str, speed: float = 1.0) -> threading.Thread:
-        """Play the stored motion of ``session_id`` at ``speed`` times its own time."""
+        """Play the stored motion of ``session_id`` at ``speed`` times its own time.
+
+        ``speed`` must lie in [:data:`MIN_SPEED`, :data:`MAX_SPEED`]; a session that would take
+        longer than :data:`MAX_REPLAY_SECONDS` is played faster, to last that long.
+        """
         if self._traces is None:
             raise ValueError("this viewer has no session store to replay from")
-        if not math.isfinite(speed) or speed <= 0:
-            raise ValueError(f"speed must be > 0, got {speed!r}")
+        if not (math.isfinite(speed) and MIN_SPEED <= speed <= MAX_SPEED):
+            raise ValueError(f"speed must be between {MIN_SPEED:g} and {MAX_SPEED:g}, "
+                             f"got {speed!r}")
         data = self._traces(session_id)
         t = np.asarray(data["t"], dtype=float)
         if t.size == 0:
@@ -471,14 +338,14 @@ class Viewer:
         th2, th4, tau2 = (np.asarray(data[k], dtype=float) for k in ("theta2", "theta4", "tau2"))
         v2 = np.asarray(data["v2"], dtype=float) if "v2" in data else np.zeros_like(t)
         phases = list(data["phase"]) if "phase" in data else None
+        speed = max(speed, float(t[-1] - t[0]) / MAX_REPLAY_SECONDS)
         self.stop_replay()
         stop = self._replay_stop = threading.Event()
         self._gui["replay"].content = f"Playing {session_id} at ×{speed:g}…"
         self._gui["status"].content = f"**Replay** of session {session_id}"
-        result = self._results(session_id) if self._results is not None else None
-        self._gui["result"].content = _result_md(result, True) if result else "—"
-        per_frequency = (result or {}).get("per_frequency") or []
-        self._gui["estimate"].content = _stored_md(per_frequency)
+        result = as_result(self._results(session_id) if self._results is not None else None)
+        self._gui["result"].content = result_md(result, True) if result else "—"
+        self._gui["estimate"].content = stored_md(result.per_frequency if result else [])
 
         def run() -> None:
             start = self._clock()
@@ -557,16 +424,20 @@ def start_viewer(settings, store, manager) -> Viewer | None:
         row = store.get_session(session_id)
         return None if row is None else row.get("result")
 
+    host = viewer_host(settings.host)
     try:
-        viewer = Viewer(host=settings.host, port=settings.viewer_port, traces=store.read_traces,
+        viewer = Viewer(host=host, port=settings.viewer_port, traces=store.read_traces,
                         sessions=finished, results=result)
     except (OSError, RuntimeError) as exc:
-        log.error("the 3D view could not start on %s:%s: %s", settings.host,
-                  settings.viewer_port, exc)
+        log.error("the 3D view could not start on %s:%s: %s", host, settings.viewer_port, exc)
         return None
     manager.add_listener(viewer.on_event)
     log.info("3D view at %s", viewer.url)
-    if not is_loopback(settings.host):
-        log.warning("the 3D view at %s has no token: it shows the sessions (read-only) to "
-                    "anyone who can reach it", viewer.url)
+    if host != settings.host:
+        viewer.tunnel_hint = (
+            f"the 3D view has no authentication: it listens on {viewer.url} only; from another "
+            f"machine open a tunnel (ssh -L {viewer.port}:127.0.0.1:{viewer.port} USER@SERVER) "
+            f"and browse http://127.0.0.1:{viewer.port}"
+        )
+        log.warning(viewer.tunnel_hint)
     return viewer

@@ -15,6 +15,7 @@
   const TIME_REDRAW_MS = 80; // the trace plots redraw at most this often
   const MODEL_POINTS = 60; // ω samples of the model curve
   const HISTORY_POLL_MS = 10000; // the list of sessions reloads this often
+  const WARMING_POLL_MS = 2000; // health is asked again this often while the server warms up
   // The fields of a session's result this page reads, by the API schema's model name.
   // tests/test_contract.py checks them against the schema derived from instrument/results.py.
   const RESULT_FIELDS = {
@@ -568,12 +569,30 @@
       state.restLength = device.params && device.params.derived ? device.params.derived.rest_length : null;
       $("device-text").textContent = `${device.model || device.backend} · ${health.status === "ok" ? "ready" : health.detail || "not ready"}`;
       $("health-dot").dataset.ok = health.status === "ok" ? "yes" : "no";
+      showWarming(typeof health.detail === "string" && health.detail.startsWith("warming up"));
       if (device.backend) field("backend").value = device.backend;
       syncForm();
     } catch (err) {
       $("device-text").textContent = `server not reachable: ${err.message}`;
       $("health-dot").dataset.ok = "no";
     }
+  }
+
+  // The first start compiles the simulator (about 30 s): /api/health says "warming up" until
+  // it is done. A banner says so, and health is asked again until the server is ready.
+  function showWarming(on) {
+    let banner = $("warming-banner");
+    if (on && !banner) {
+      banner = document.createElement("div");
+      banner.id = "warming-banner";
+      banner.setAttribute("role", "status");
+      banner.style.cssText = "padding:6px 16px;background:#fef3c7;color:#78350f;border-bottom:1px solid #fcd34d;font-size:14px";
+      banner.textContent = "Warming up: the server is compiling the simulator (first start only, about 30 s). " +
+        "A session started now begins when it is ready.";
+      document.querySelector(".topbar").after(banner);
+    }
+    if (banner) banner.hidden = !on;
+    if (on) setTimeout(loadDevice, WARMING_POLL_MS);
   }
 
   async function loadViewer() {

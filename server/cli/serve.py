@@ -1,13 +1,28 @@
-"""``tweezers serve``: run the instrument server (REST, WebSocket, web page) with uvicorn."""
+"""``tweezers serve``: run the instrument server (REST, WebSocket, web page) with uvicorn.
+
+The HTTP port is bound before anything is printed: a port in use is one error line and exit
+status 2, with no URL. Once the app has started (store open, 3D view bound) the command
+prints the URLs; while the simulator compiles (numba, on the first start only, about 30 s;
+later starts load it from numba's on-disk cache in about a second) it says so, then prints
+``ready`` when ``/api/health`` would answer 200.
+"""
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import os
+import socket
+import sys
+import time
 
 from pydantic import ValidationError
 
-__all__ = ["register", "run", "settings_from_args"]
+__all__ = ["register", "run", "settings_from_args", "bind", "READY", "COMPILING"]
+
+COMPILING = "compiling the simulator (first start only, about 30 s)…"
+READY = "ready"
+WARM_POLL = 0.2  # [s] between two looks at the warm-up
 
 
 def register(subparsers) -> None:
@@ -19,6 +34,8 @@ def register(subparsers) -> None:
     )
     p.add_argument("--host", help="address to bind (default 127.0.0.1; others need --token)")
     p.add_argument("--port", type=int, help="HTTP port (default 8000)")
+    p.add_argument("--viewer-port", type=int,
+                   help="port of the live 3D view (default 8080; $TWEEZERS_VIEWER_PORT)")
     p.add_argument("--db", dest="database", help="SQLite file of the session store")
     p.add_argument("--backend", choices=["simulated", "hardware"], help="default backend")
     p.add_argument("--hardware-address", help="host:port of the device (default 127.0.0.1:5025)")
@@ -36,7 +53,7 @@ def settings_from_args(args: argparse.Namespace):
     """The :class:`~server.settings.Settings` of the environment, overridden by the options."""
     from server.settings import Settings
 
-    names = ("host", "port", "database", "backend", "hardware_address", "token",
+    names = ("host", "port", "viewer_port", "database", "backend", "hardware_address", "token",
              "max_simulated_sessions", "viewer")
     overrides = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
     try:
@@ -60,6 +77,76 @@ def _check_database(path) -> None:
         raise ValueError(f"database: {path} is not writable")
 
 
+def bind(host: str, port: int, what: str) -> socket.socket:
+    """A listening TCP socket on ``host:port``; ``ValueError`` naming the port if it is busy.
+
+    ``what`` names the option in the message (e.g. ``--port``).
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+        sock.listen(2048)
+    except OSError as exc:
+        sock.close()
+        reason = "is in use" if exc.errno in (98, 48, 10048) else f"cannot be bound: {exc.strerror}"
+        raise ValueError(f"{what}: {host}:{port} {reason}; choose another with {what}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
+def _check_free(host: str, port: int, what: str) -> None:
+    """``ValueError`` if ``host:port`` cannot be bound now (the 3D view binds it later)."""
+    bind(host, port, what).close()
+
+
+def _shown(host: str) -> str:
+    shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+    return f"[{shown}]" if ":" in shown else shown
+
+
+def _server_class(app):
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        """uvicorn's server that prints the URLs once the app has started, then the warm-up."""
+
+        async def startup(self, sockets=None) -> None:
+            await super().startup(sockets=sockets)
+            if self.should_exit:  # the lifespan failed: uvicorn has logged why
+                return
+            _announce(app)
+            self._warm_task = asyncio.get_running_loop().create_task(_follow_warm_up(app))
+
+    return Server
+
+
+def _announce(app) -> None:
+    settings = app.state.settings
+    print(f"MEMS tweezers: open http://{_shown(settings.host)}:{settings.port}/  "
+          f"(API docs: /docs; store: {settings.database})", flush=True)
+    viewer = getattr(app.state, "viewer", None)
+    if viewer is not None:
+        print(f"3D view: {viewer.url}", flush=True)
+        tunnel = getattr(viewer, "tunnel_hint", "")
+        if tunnel:
+            print(tunnel, flush=True)
+
+
+async def _follow_warm_up(app) -> None:
+    manager = app.state.manager
+    start = time.monotonic()
+    if manager.warm_status() is not None and manager.warm_status().startswith("warming"):
+        print(COMPILING, flush=True)
+    while (status := manager.warm_status()) is not None and status.startswith("warming"):
+        await asyncio.sleep(WARM_POLL)
+    if status is None:
+        print(f"{READY} ({time.monotonic() - start:.1f} s)", flush=True)
+    else:
+        print(f"error: {status}", file=sys.stderr, flush=True)
+
+
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -67,14 +154,17 @@ def run(args: argparse.Namespace) -> int:
 
     settings = settings_from_args(args)
     _check_database(settings.database)
-    app = create_app(settings)
-    shown = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
-    if ":" in shown:
-        shown = f"[{shown}]"
-    print(f"MEMS tweezers: open http://{shown}:{settings.port}/  (API docs: /docs; "
-          f"store: {settings.database})", flush=True)
-    # Frames are already decimated JSON; compressing them per message costs the event loop
-    # more than it saves on a lab network (measured with bench/server.py: half the CPU).
-    uvicorn.run(app, host=settings.host, port=settings.port, log_level=args.log_level,
-                ws_per_message_deflate=False)
+    sock = bind(settings.host, settings.port, "--port")
+    try:
+        if settings.viewer:
+            from server.viewer import viewer_host
+
+            _check_free(viewer_host(settings.host), settings.viewer_port, "--viewer-port")
+        app = create_app(settings)
+        # Frames are already decimated JSON; compressing them per message costs the event
+        # loop more than it saves on a lab network (bench/server.py: half the CPU).
+        config = uvicorn.Config(app, log_level=args.log_level, ws_per_message_deflate=False)
+        _server_class(app)(config).run(sockets=[sock])
+    finally:
+        sock.close()
     return 0
