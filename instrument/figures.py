@@ -23,6 +23,7 @@ import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 from scipy.integrate import solve_ivp
 
@@ -218,7 +219,9 @@ def _save(fig, table: Table, out: _Output, stem: str) -> None:
     image, data = out.folder / f"{stem}.{out.fmt}", out.folder / f"{stem}.csv"
     # svg/pdf: no creation date, so the same model writes the same file
     metadata = {"Date": None} if out.fmt in ("svg", "pdf") else None
-    fig.savefig(image, dpi=out.dpi, format=out.fmt, metadata=metadata)
+    # svg keeps its text as text (searchable, editable), not as glyph outlines
+    with matplotlib.rc_context({"svg.fonttype": "none"}):
+        fig.savefig(image, dpi=out.dpi, format=out.fmt, metadata=metadata)
     table.write_csv(data)
     out.written.extend([image, data])
 
@@ -303,7 +306,8 @@ def _map(a, x, y, z, *, log_color: bool, label: str, fig, contours=None):
     a.set_yscale("log")
     a.set_xlim(np.min(x), np.max(x))
     a.set_ylim(np.min(y), np.max(y))
-    mesh = a.pcolormesh(x, y, z, shading="auto", cmap="viridis",
+    # the mesh is rasterized in vector output (thousands of cells); lines and text stay vector
+    mesh = a.pcolormesh(x, y, z, shading="auto", cmap="viridis", rasterized=True,
                         norm=LogNorm() if log_color else None)
     if contours is None and log_color:
         lo, hi = np.log10(np.nanmin(z)), np.log10(np.nanmax(z))

@@ -8,7 +8,8 @@ unit string.
 Conventions
 -----------
 - The value shows the significant digits that two digits of its std resolve (at least 2, at
-  most 12); trailing zeros that are significant are kept (``0.0100000``).
+  most 12); trailing zeros that are significant are kept (``0.0100000``); without a usable
+  std it shows 5 digits, trailing zeros dropped.
 - The std has two significant digits; an infinite std reads ``± unknown``; a value that is
   not finite reads ``not resolved``.
 - ``unicode=True`` writes units with a middle dot (``N·s/m``) for rich output and the 3D
@@ -72,7 +73,9 @@ def format_value(est: Estimate) -> str:
     """The estimate's value with the digits its std resolves (significant zeros kept)."""
     if not math.isfinite(est.value):
         return NOT_RESOLVED
-    text = f"{est.value:#.{significant_digits(est.value, est.std)}g}"
+    # significant zeros are kept only when a std says they are significant
+    measured = math.isfinite(est.std) and est.std > 0
+    text = f"{est.value:{'#' if measured else ''}.{significant_digits(est.value, est.std)}g}"
     mantissa, e, exponent = text.partition("e")
     return mantissa.rstrip(".") + e + exponent
 

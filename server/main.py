@@ -41,12 +41,12 @@ DESCRIPTION = (
 
 
 def web_directory() -> Path | None:
-    """The ``web`` package's folder (the page), or None if it is not there."""
-    spec = importlib.util.find_spec("web")
-    if spec is not None and spec.submodule_search_locations:
-        folder = Path(next(iter(spec.submodule_search_locations)))
-    else:
-        folder = Path(__file__).resolve().parents[1] / "web"
+    """The page's folder (``web/`` beside this package, installed or not), or None if absent.
+
+    Resolved from this file's own location, never by import: a ``web/`` folder in the
+    working directory must not replace the instrument's page.
+    """
+    folder = Path(__file__).resolve().parents[1] / "web"
     return folder if (folder / "index.html").is_file() else None
 
 

@@ -19,6 +19,8 @@ viser has no authentication: a server bound beyond loopback serves the view on l
 
 from __future__ import annotations
 
+import contextlib
+import io
 import logging
 import math
 import threading
@@ -121,7 +123,11 @@ class Viewer:
         self._stop = threading.Event()
         self._replay_stop = threading.Event()
         self._replay_thread: threading.Thread | None = None
-        self.server = viser.ViserServer(host=host, port=port, label="MEMS tweezers", verbose=False)
+        # viser prints a banner of its own whatever ``verbose`` says; the server prints the
+        # view's URL itself, once it is bound (``tweezers serve``)
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.server = viser.ViserServer(host=host, port=port, label="MEMS tweezers",
+                                            verbose=False)
         self.scene = Scene(self.server, gripper)
         self.nodes = self.scene.nodes
         self.tunnel_hint = ""  # how to reach the view from elsewhere, when it is loopback-only

@@ -238,7 +238,7 @@ def test_run_command_prints_k_and_c_and_saves(server, tmp_path):
                    "--data", str(data))
     assert proc.returncode == 0, proc.stdout + proc.stderr
     k = re.search(r"^k = ([0-9.e+-]+) ± ([0-9.e+-]+) N/m", proc.stdout, re.M)
-    c = re.search(r"^c = ([0-9.e+-]+) ± ([0-9.e+-]+) N s/m", proc.stdout, re.M)
+    c = re.search(r"^c = ([0-9.e+-]+) ± ([0-9.e+-]+) N·s/m", proc.stdout, re.M)
     assert k and c, proc.stdout
     assert float(k[1]) == pytest.approx(0.02, rel=0.01)
     assert float(c[1]) == pytest.approx(0.002, rel=0.01)

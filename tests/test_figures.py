@@ -3,11 +3,13 @@
 import contextlib
 import csv
 import io
+import re
 
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
 
+from instrument import figures
 from instrument.equilibrium import equilibrium_for_torque
 from instrument.figures import GRIP_TORQUE, K_FIXED, OMEGA_FIXED, time_history_data
 from instrument.linearization import coefficients, theta_ratio, w21
@@ -113,3 +115,51 @@ def test_time_history_rejects_bad_timing():
         time_history_data(G, KelvinVoigt(K_FIXED, 1e-3), t_grip=3.0, t_end=2.0)
     with pytest.raises(ValueError, match="rel_amplitude"):
         time_history_data(G, KelvinVoigt(K_FIXED, 1e-3), rel_amplitude=1.5)
+
+
+def test_png_resolution_is_150_dpi_by_default(out):
+    img = mpimg.imread(out / "fig13_abs_w21_c_omega.png")
+    assert img.shape[:2] == (round(4.6 * 150), round(6.4 * 150))  # 6.4 x 4.6 in at 150 dpi
+
+
+def test_vector_output_keeps_unicode_titles_as_text(tmp_path, capsys):
+    assert main(["figures", "--out", str(tmp_path), "--format", "svg"]) == 0
+    svg = (tmp_path / "fig13_abs_w21_c_omega.svg").read_text()
+    assert svg.lstrip().startswith("<?xml") and "<svg" in svg
+    texts = re.findall(r"<text[^>]*>([^<]*)</text>", svg)
+    assert "Fig. 13: |θ4/τ2| against c and ω, k = 0.01 N/m" in texts
+    assert not any("theta" in t or "omega" in t for t in texts), texts
+    assert (tmp_path / "fig13_abs_w21_c_omega.csv").exists()  # the data beside it
+    assert not list(tmp_path.glob("*.png"))
+
+
+def test_bad_format_and_resolution_are_refused(tmp_path, capsys):
+    for args in (["--format", "jpg"], ["--dpi", "0"], ["--dpi", "nan"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["figures", "--out", str(tmp_path), *args])
+        assert exc.value.code == 2
+        assert args[0] in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--dpi"):
+        figures.write_all(tmp_path, dpi=1e5)
+
+
+@pytest.mark.parametrize("log_color, levels", [(True, None), (False, [0.2, 0.5, 1.0, 1.5])])
+def test_contour_labels_lie_inside_the_axes(log_color, levels):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    cs, omegas = np.geomspace(1e-4, 1e-1, 90), np.geomspace(0.1, 1e3, 120)
+    w, h = figures.map_c_omega(G, cs, omegas)
+    z = np.abs(w) if log_color else np.angle(h)
+    fig = Figure(figsize=(6.4, 4.6), layout="constrained")
+    canvas = FigureCanvasAgg(fig)
+    a = fig.subplots()
+    figures._map(a, omegas, cs, z, log_color=log_color, label="z", fig=fig, contours=levels)
+    canvas.draw()
+    box = a.get_window_extent()
+    labels = [t for t in a.texts if t.get_text()]
+    assert len(labels) >= 2
+    for label in labels:  # inside, with at least twice its own height to the frame
+        ext = label.get_window_extent()
+        gap = min(ext.x0 - box.x0, box.x1 - ext.x1, ext.y0 - box.y0, box.y1 - ext.y1)
+        assert gap >= 2 * min(ext.height, ext.width), (label.get_text(), ext, box)

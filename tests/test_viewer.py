@@ -6,6 +6,7 @@ import threading
 import httpx
 import numpy as np
 import pytest
+from conftest import free_port
 
 from instrument.device import SampleBlock
 from instrument.events import (
@@ -219,3 +220,68 @@ def test_viewer_url_for_the_page():
 def test_bad_fps_is_refused():
     with pytest.raises(ValueError, match="fps"):
         Viewer(fps=0)
+
+
+def _stored_viewer(duration: float = 2.0, clock=None):
+    t = np.linspace(0.0, duration, 2001)
+    traces = {"t": t, "theta2": -1e-3 * np.ones_like(t), "theta4": -1e-4 * np.ones_like(t),
+              "tau2": -1e-9 * np.ones_like(t)}
+    kwargs = {"clock": clock} if clock is not None else {}
+    return Viewer(port=0, traces=lambda sid: traces, sessions=lambda: ["abc"], **kwargs)
+
+
+def test_replay_speed_is_bounded_in_the_api_and_the_panel():
+    v = _stored_viewer()
+    try:
+        for speed in (1e-300, 0.01, 21.0, float("nan")):
+            with pytest.raises(ValueError, match="between 0.05 and 20"):
+                v.replay("abc", speed=speed)
+        v._gui["session"].value = "abc"
+        v._gui["speed"].value = 1e-300  # what a browser may send: the panel's bounds are hints
+        v.play()
+        assert "Cannot replay abc" in v._gui["replay"].content
+        assert v._replay_thread is None  # nothing holds the view
+        v.replay("abc", speed=20.0).join(timeout=10)  # the bounds themselves are allowed
+        assert "finished" in v._gui["replay"].content
+    finally:
+        v.close()
+
+
+def test_a_long_replay_is_played_faster_to_last_at_most_the_limit():
+    from server.viewer import MAX_REPLAY_SECONDS
+
+    v = _stored_viewer(duration=1e5)  # a 28 h session at x0.05 would hold the view 23 days
+    try:
+        v.replay("abc", speed=0.05)
+        assert f"×{1e5 / MAX_REPLAY_SECONDS:g}" in v._gui["replay"].content
+        v.stop_replay()
+    finally:
+        v.close()
+
+
+def test_the_panel_says_the_view_is_shared(viewer):
+    from server.viewer import SHARED_NOTE
+
+    assert "shared" in SHARED_NOTE and SHARED_NOTE in viewer._gui["shared"].content
+
+
+def test_beyond_loopback_the_view_listens_on_loopback_only(tmp_path):
+    from server.sessions import SessionManager
+    from server.settings import Settings
+    from server.store import Store
+    from server.viewer import start_viewer, viewer_host
+
+    assert viewer_host("127.0.0.1") == "127.0.0.1" and viewer_host("::1") == "::1"
+    assert viewer_host("0.0.0.0") == "127.0.0.1" and viewer_host("192.0.2.5") == "127.0.0.1"
+    assert viewer_host("::") == "::1"
+    settings = Settings(host="0.0.0.0", token="s3cret", database=tmp_path / "v.sqlite3",
+                        viewer_port=free_port())
+    store = Store(settings.database)
+    viewer = start_viewer(settings, store, SessionManager(store, settings))
+    try:
+        assert viewer is not None
+        assert viewer.host == "127.0.0.1"  # viser has no authentication: not on the LAN
+        assert "ssh -L" in viewer.tunnel_hint
+    finally:
+        viewer.close()
+        store.close()
