@@ -174,3 +174,14 @@ def test_the_page_is_the_packages_own_whatever_the_working_directory_holds(tmp_p
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def test_the_compile_message_is_for_a_first_start_only(tmp_path, monkeypatch):
+    from server.cli.serve import simulator_cached
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    assert not simulator_cached()
+    index = tmp_path / "instrument_0123" / "simulator._run-133.py311.nbi"
+    index.parent.mkdir()
+    index.write_bytes(b"")
+    assert simulator_cached()

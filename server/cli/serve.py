@@ -2,23 +2,26 @@
 
 The HTTP port is bound before anything is printed: a port in use is one error line and exit
 status 2, with no URL. Once the app has started (store open, 3D view bound) the command
-prints the URLs; while the simulator compiles (numba, on the first start only, about 30 s;
-later starts load it from numba's on-disk cache in about a second) it says so, then prints
-``ready`` when ``/api/health`` would answer 200.
+prints the URLs; when the simulator must be compiled (numba, on the first start only: about
+30 s, longer on a busy machine; later starts load it from numba's on-disk cache in about a
+second) it says so; then it prints ``ready`` once ``/api/health`` answers 200.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib.util
 import os
 import socket
 import sys
 import time
+from pathlib import Path
 
 from pydantic import ValidationError
 
-__all__ = ["register", "run", "settings_from_args", "bind", "READY", "COMPILING"]
+__all__ = ["register", "run", "settings_from_args", "bind", "simulator_cached", "READY",
+           "COMPILING"]
 
 COMPILING = "compiling the simulator (first start only, about 30 s)…"
 READY = "ready"
@@ -109,6 +112,8 @@ def _shown(host: str) -> str:
 def _server_class(app):
     import uvicorn
 
+    cached = simulator_cached()  # before the warm-up writes the cache
+
     class Server(uvicorn.Server):
         """uvicorn's server that prints the URLs once the app has started, then the warm-up."""
 
@@ -117,7 +122,8 @@ def _server_class(app):
             if self.should_exit:  # the lifespan failed: uvicorn has logged why
                 return
             _announce(app)
-            self._warm_task = asyncio.get_running_loop().create_task(_follow_warm_up(app))
+            self._warm_task = asyncio.get_running_loop().create_task(
+                _follow_warm_up(app, cached))
 
     return Server
 
@@ -134,10 +140,25 @@ def _announce(app) -> None:
             print(tunnel, flush=True)
 
 
-async def _follow_warm_up(app) -> None:
+def simulator_cached() -> bool:
+    """Whether numba's on-disk cache holds the simulator's compiled loop (a later start).
+
+    Looks where numba writes it: ``$NUMBA_CACHE_DIR``, else the ``__pycache__`` folder beside
+    :mod:`instrument.simulator`, else the user's cache folder (when that one is read-only).
+    """
+    spec = importlib.util.find_spec("instrument.simulator")
+    folders = [Path(os.environ["NUMBA_CACHE_DIR"])] if os.environ.get("NUMBA_CACHE_DIR") else [
+        Path(spec.origin).parent / "__pycache__",
+        Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "numba",
+    ]
+    return any(next(f.rglob("simulator._run-*.nbi"), None) for f in folders if f.is_dir())
+
+
+async def _follow_warm_up(app, cached: bool) -> None:
     manager = app.state.manager
     start = time.monotonic()
-    if manager.warm_status() is not None and manager.warm_status().startswith("warming"):
+    warming = manager.warm_status()
+    if not cached and warming is not None and warming.startswith("warming"):
         print(COMPILING, flush=True)
     while (status := manager.warm_status()) is not None and status.startswith("warming"):
         await asyncio.sleep(WARM_POLL)
