@@ -66,8 +66,8 @@ def run(args) -> int:
     from ..config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
     from ..events import Status
     from ..formatting import estimate_line, format_estimate
+    from ..measurement import run_measurement
     from ..params import KelvinVoigt
-    from ..session import run_measurement
     from ..simulator import SimulatedGripper
 
     seed = secrets.randbits(SEED_BITS) if args.seed is None else args.seed
