@@ -361,7 +361,7 @@ def analyse_measurement(
             why = "more precise than" if static_ok else "taken instead of"
             best_k = Estimate("stiffness", fit.k, fit.k_std, "direct",
                               _join(k_dir.note, f"{why} the static estimate "
-                                    f"({k_estimate.value:.4g} +- {k_estimate.std:.2g} N/m)"))
+                                    f"({k_estimate.value:.4g} ± {k_estimate.std:.2g} N/m)"))
         c_best = c_dir
     hint = fit.c if fit is not None and fit.c > 0 else None
     k_std = k_estimate.std if math.isfinite(k_estimate.std) else 0.0

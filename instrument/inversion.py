@@ -234,7 +234,7 @@ def _select(candidates, branches, monotone, extrema, hint, hint_std, bracket) ->
         decisive = abs(candidates[second] - hint) > 3 * hint_std and (
             abs(candidates[best] - hint) < abs(candidates[second] - hint)
         )
-        why = f"the side information {hint:.3g} +- {hint_std:.2g} N s/m"
+        why = f"the side information {hint:.3g} ± {hint_std:.2g} N s/m"
     else:
         decisive = dist[best] < 0.5 * dist[second]
         why = f"the side information {hint:.3g} N s/m (nearest in log c)"
