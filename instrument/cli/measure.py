@@ -67,9 +67,14 @@ def run(args) -> int:
     from ..events import Status
     from ..formatting import estimate_line, format_estimate
     from ..measurement import run_measurement
-    from ..params import KelvinVoigt
     from ..simulator import SimulatedGripper
+    from .options import chosen_sample
 
+    try:
+        sample = chosen_sample(args, required=True)
+    except ValueError as exc:
+        print(f"tweezers measure: {exc}", file=sys.stderr)
+        return 2
     seed = secrets.randbits(SEED_BITS) if args.seed is None else args.seed
     noise = None if args.noise is None else NoiseConfig(float(args.noise))
     given = {"mode": args.mode, "amplitude": args.amplitude, "periods": args.periods,
@@ -79,7 +84,7 @@ def run(args) -> int:
                             excitation=excitation)
     config.validate()
     pace = args.pace or "fast"
-    gripper = SimulatedGripper(KelvinVoigt(args.k, args.c), noise=noise,
+    gripper = SimulatedGripper(sample, noise=noise,
                                rng=np.random.default_rng(seed), pace=pace)
     console = Console(stderr=True)
     with Progress(TextColumn("{task.description:<44}"), BarColumn(),
@@ -103,19 +108,52 @@ def run(args) -> int:
                                                             "resolution": noise.resolution},
                        "pace": pace, "backend": "simulated"},
             "software_version": __version__,
-            "truth": {"model": "kelvin-voigt", "k": args.k, "c": args.c},
+            "truth": sample.to_dict(),
         }
         json.dump(strict_json(record), sys.stdout, indent=2, allow_nan=False)
         print()
         return 0
     out = Console(soft_wrap=True)
-    truth = {"stiffness": args.k, "damping": args.c}
+    truth = {"stiffness": getattr(sample, "k", None), "damping": getattr(sample, "c", None)}
+    if sample.name != "kelvin-voigt":
+        truth = {}
+        out.print(f"virtual sample: {sample.name} "
+                  + ", ".join(f"{k} = {v:g}" for k, v in sample.values().items()), markup=False)
     for quantity, est in (("stiffness", result.stiffness), ("damping", result.damping)):
-        out.print(f"{estimate_line(quantity, est, unicode=True)}   true {truth[quantity]:g}",
-                  markup=False)
+        true = f"   true {truth[quantity]:g}" if truth.get(quantity) is not None else ""
+        out.print(f"{estimate_line(quantity, est, unicode=True)}{true}", markup=False)
     out.print(f"seed {seed} (--seed {seed} replays this run)", markup=False)
     out.print("every estimate:", markup=False)
     for e in result.estimates:
         out.print(f"  {e.symbol} {e.method:>10s}: {format_estimate(e, method=False, unicode=True)}",
                   markup=False)
+    print_spectrum(out, result)
     return 0
+
+
+def print_spectrum(out, result) -> None:
+    """The spectrum K*(omega) and the fitted models, the selected one marked."""
+    from rich.table import Table
+
+    if not result.spectrum:
+        return
+    table = Table(title="Spectrum K*(ω) = K′ + i K″ [N/m]")
+    for col in ("ω [rad/s]", "K′", "± std", "K″", "± std", "tan δ"):
+        table.add_column(col, justify="right")
+    for p in result.spectrum:
+        table.add_row(f"{p.omega:.4g}", f"{p.storage:.5g}", f"{p.storage_std:.2g}",
+                      f"{p.loss:.5g}", f"{p.loss_std:.2g}", f"{p.tan_delta:.4g}")
+    out.print(table)
+    if result.models:
+        models = Table(title="Sample models fitted to the spectrum")
+        for col in ("model", "parameters", "χ²/dof", "p", "BIC", ""):
+            models.add_column(col)
+        for m in sorted(result.models, key=lambda m: m.bic):
+            params = ", ".join(f"{k} = {v.value:.4g} ± {v.std:.2g} {v.unit}"
+                               for k, v in m.parameters.items())
+            chi = f"{m.chi2 / m.dof:.3g}" if m.dof > 0 else "—"
+            verdict = "selected" if m.selected else "rejected" if m.rejected else ""
+            models.add_row(m.model, params, chi, f"{m.p_value:.2g}", f"{m.bic:.5g}", verdict)
+        out.print(models)
+    if result.model_summary:
+        out.print(result.model_summary, markup=False)

@@ -18,6 +18,8 @@ __all__ = [
     "positive",
     "non_negative",
     "add_sample",
+    "chosen_sample",
+    "sample_spec",
     "add_protocol",
     "add_noise",
     "add_seed",
@@ -77,13 +79,51 @@ def noise(text: str) -> float | None:
 
 def add_sample(p: argparse.ArgumentParser, *, required: bool, default_k=None,
                default_c=None) -> None:
-    """``--k`` [N/m] and ``--c`` [N s/m]: the virtual sample (a Kelvin-Voigt solid)."""
+    """``--k`` [N/m] and ``--c`` [N s/m] (a Kelvin-Voigt solid), or ``--sample MODEL:P=V,...``.
+
+    ``required`` is checked by :func:`chosen_sample` (argparse cannot say "one of two ways").
+    """
     tail = "" if default_k is None else f" (default {default_k:g})"
-    p.add_argument("--k", type=positive, required=required, default=default_k,
+    p.set_defaults(_default_k=default_k)
+    p.add_argument("--k", type=positive, required=False, default=default_k,
                    help=f"stiffness of the virtual sample [N/m]{tail}")
     tail = "" if default_c is None else f" (default {default_c:g})"
-    p.add_argument("--c", type=non_negative, required=required, default=default_c,
+    p.add_argument("--c", type=non_negative, required=False, default=default_c,
                    help=f"damping of the virtual sample [N s/m]{tail}")
+    p.add_argument("--sample", type=sample_spec, default=None, metavar="MODEL:P=V,...",
+                   help="any sample model instead of --k/--c, e.g. "
+                   "zener:k_inf=0.008,k1=0.012,c1=6e-4 or power-law:k0=0.01,alpha=0.2 "
+                   "(models and parameters: docs/samples.md)")
+
+
+def sample_spec(text: str):
+    """A sample model from ``MODEL:p=v,...`` (argparse type; a clear message when wrong)."""
+    from ..samples import parse_sample
+
+    try:
+        return parse_sample(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def chosen_sample(args, *, required: bool):
+    """The sample the options describe: ``--sample``, or ``--k`` with ``--c``; None if neither.
+
+    Raises ``ValueError`` (a message for the command line) when they are mixed or incomplete.
+    """
+    from ..samples import KelvinVoigt
+
+    if args.sample is not None:
+        if args.k is not None and args.k != getattr(args, "_default_k", None):
+            raise ValueError("give --sample or --k/--c, not both")
+        return args.sample
+    if args.k is None and args.c is None:
+        if required:
+            raise ValueError("the virtual sample: give --k [N/m] and --c [N s/m], or --sample")
+        return None
+    if args.k is None or args.c is None:
+        raise ValueError("a Kelvin-Voigt sample needs both --k [N/m] and --c [N s/m]")
+    return KelvinVoigt(args.k, args.c)
 
 
 def add_protocol(p: argparse.ArgumentParser, *, defaults: str | Mapping[str, str]) -> None:

@@ -24,7 +24,8 @@ from rich.markup import escape
 from rich.progress import BarColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from instrument.cli.options import add_noise, add_protocol, add_sample, add_seed
+from instrument.cli.measure import print_spectrum
+from instrument.cli.options import add_noise, add_protocol, add_sample, add_seed, chosen_sample
 from instrument.formatting import (
     estimate_line,
     format_number,
@@ -86,18 +87,21 @@ def register(subparsers) -> None:
 
 def build_request(args: argparse.Namespace) -> dict:
     """The ``POST /api/sessions`` body for the command's options (only those given)."""
-    backend = args.backend or ("simulated" if args.k is not None or args.c is not None else None)
+    sample = chosen_sample(args, required=False)
+    backend = args.backend or ("simulated" if sample is not None else None)
     body: dict = {}
     if args.name:
         body["name"] = args.name
     if backend:
         body["backend"] = backend
     if backend == "simulated":
-        if args.k is None or args.c is None:
-            raise ValueError("a simulated session needs the sample's --k [N/m] and --c [N s/m]")
-        body["sample"] = {"k": args.k, "c": args.c}
-    elif args.k is not None or args.c is not None:
-        raise ValueError("--k and --c describe a simulated sample: not with --backend hardware")
+        if sample is None:
+            raise ValueError("a simulated session needs its sample: --k [N/m] and --c [N s/m], "
+                             "or --sample")
+        body["sample"] = sample.to_dict()
+    elif sample is not None:
+        raise ValueError("--k/--c and --sample describe a simulated sample: not with "
+                         "--backend hardware")
     excitation = {
         key: value
         for key, value in (
@@ -128,8 +132,8 @@ def print_result(console: Console, session: Session) -> None:
     result = session.result
     backend = session.config.get("backend", "?")
     sample = session.config.get("sample") or {}
-    where = (f"simulated gripper, virtual sample k = {sample.get('k')} N/m, "
-             f"c = {sample.get('c')} N·s/m"
+    described = ", ".join(f"{k} = {v}" for k, v in sample.items() if k not in ("model", "arms"))
+    where = (f"simulated gripper, virtual sample {sample.get('model', 'kelvin-voigt')} {described}"
              if backend == "simulated" else f"{backend} gripper")
     seed = session.config.get("seed")
     console.print(f"session {session.id} {session.status} on the {where}"
@@ -163,6 +167,7 @@ def print_result(console: Console, session: Session) -> None:
                          format_number(fp.damping_from_amplitude, 4),
                          format_number(fp.damping_from_phase, 4))
         console.print(freq)
+    print_spectrum(console, result)
 
 
 def run(args: argparse.Namespace) -> int:
