@@ -7,7 +7,7 @@
 "use strict";
 
 (() => {
-  const { fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots } = window.TweezersPlots;
+  const { fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots, SpectrumPlot } = window.TweezersPlots;
   const $ = (id) => document.getElementById(id);
   const esc = (text) => String(text).replace(/[&<>"']/g, (ch) => `&#${ch.charCodeAt(0)};`);
   const TOKEN = new URLSearchParams(location.search).get("token");
@@ -15,6 +15,18 @@
   const TIME_REDRAW_MS = 80; // the trace plots redraw at most this often
   const MODEL_POINTS = 60; // ω samples of the model curve
   const HISTORY_POLL_MS = 10000; // the list of sessions reloads this often
+  // The fields of a session's result this page reads, by the API schema's model name.
+  // tests/test_contract.py checks them against the schema derived from instrument/results.py.
+  const RESULT_FIELDS = {
+    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates", "spectrum", "models", "model_summary"],
+    SpectrumPointPublic: ["omega", "storage", "loss", "storage_std", "loss_std", "tan_delta", "tan_delta_std"],
+    ModelFitPublic: ["model", "parameters", "chi2", "dof", "p_value", "bic", "selected", "rejected", "curve_omega", "curve_storage", "curve_loss"],
+    ParameterPublic: ["value", "std", "unit"],
+    EstimatePublic: ["quantity", "value", "std", "unit", "method", "note"],
+    FrequencyPublic: ["omega", "theta4_over_tau2", "theta4_over_theta2", "damping_from_amplitude", "damping_from_phase"],
+    RatioPublic: ["magnitude", "phase"],
+    OperatingPointPublic: ["theta2", "theta4", "theta3", "u", "tau2"],
+  };
 
   // ---------------------------------------------------------------- the API
   function withToken(url) {
@@ -49,14 +61,15 @@
     session: null,
     result: null,
     ws: null,
-    lastT: 0,
+    lastT: null, // time of the last sample shown [s]
+    held: null, // live frames held while the stored traces load
     freq: new Map(), // index -> {result, converged}
     modelKey: "",
-    dirty: { time: false, freq: false, bode: false },
+    dirty: { time: false, freq: false, bode: false, spectrum: false },
     lastTimeDraw: 0,
   };
   const traces = new TraceBuffer();
-  let timePlots, convergence, bode;
+  let timePlots, convergence, bode, spectrum;
 
   // ---------------------------------------------------------------- the form
   const form = $("session-form");
@@ -254,7 +267,7 @@
     phase: "phase of θ₄/θ₂ (paper, Figs. 17–18)",
   };
   const methodName = (m) => METHOD_NAMES[m] || esc(m);
-  const unitText = (u) => (u || "").replace(/\*/g, "·");
+  const unitText = (u) => (u || "").replace(/[* ]/g, "·"); // "N s/m" reads "N·s/m"
 
   function estimateHtml(e, trueValue) {
     if (!e || e.value == null) return { value: "—", detail: e && e.note ? e.note : "" };
@@ -269,8 +282,8 @@
     return { value, detail: parts.join("<br>") };
   }
 
-  function othersHtml(result, best, unit) {
-    const others = ((result && result.estimates) || []).filter((e) => e.unit === unit && e.value != null && !(best && e.method === best.method));
+  function othersHtml(result, best, quantity) {
+    const others = ((result && result.estimates) || []).filter((e) => e.quantity === quantity && e.value != null && !(best && e.method === best.method));
     if (!others.length) return "";
     return `<div class="others">${others.map((e) => `<span>${methodName(e.method)}: <b>${fmtWithStd(e.value, e.std)}</b> ± ${fmt(e.std, 2)}</span>`).join("")}</div>`;
   }
@@ -290,10 +303,11 @@
       else c.detail = `<i>${count} measured so far</i>`;
     }
     $("k-value").innerHTML = k.value;
-    $("k-detail").innerHTML = k.detail + othersHtml(result, best.k, "N/m");
+    $("k-detail").innerHTML = k.detail + othersHtml(result, best.k, "stiffness");
     $("c-value").innerHTML = c.value;
-    $("c-detail").innerHTML = c.detail + othersHtml(result, best.c, "N*s/m");
+    $("c-detail").innerHTML = c.detail + othersHtml(result, best.c, "damping");
     if (result && result.operating_point) renderOperatingPoint(result.operating_point);
+    renderSpectrum(result);
     if (result && result.per_frequency && result.per_frequency.length) {
       result.per_frequency.forEach((r, i) => { if (!state.freq.has(i) || state.freq.get(i).result.omega === r.omega) state.freq.set(i, { result: r, converged: true }); });
       state.dirty.freq = true;
@@ -319,6 +333,31 @@
     if (cfg.seed != null) parts.push(`seed ${cfg.seed}`);
     if (cfg.pace) parts.push(cfg.pace === "realtime" ? "real time" : "fast");
     $("session-config").textContent = parts.join(" · ");
+  }
+
+  const MODEL_NAMES = {
+    "kelvin-voigt": "Kelvin–Voigt", maxwell: "Maxwell", zener: "Zener (SLS)",
+    "generalized-maxwell": "generalized Maxwell", "fractional-kelvin-voigt": "fractional Kelvin–Voigt", "power-law": "power law",
+  };
+
+  function renderSpectrum(result) {
+    const points = (result && result.spectrum) || [];
+    const models = (result && result.models) || [];
+    spectrum.set(points, models);
+    state.dirty.spectrum = true;
+    $("model-summary").textContent = (result && result.model_summary) || "";
+    const body = $("models-table").querySelector("tbody");
+    if (!models.length) {
+      body.innerHTML = `<tr><td colspan="6" class="muted">${points.length ? "The models are fitted when the measurement completes." : "No spectrum yet."}</td></tr>`;
+      return;
+    }
+    const params = (m) => Object.entries(m.parameters).map(([name, p]) => `${esc(name)} = ${fmtWithStd(p.value, p.std)} ± ${fmt(p.std, 2)} <span class="unit">${unitText(p.unit)}</span>`).join("<br>");
+    const sorted = [...models].sort((a, b) => (a.bic ?? Infinity) - (b.bic ?? Infinity));
+    body.innerHTML = sorted.map((m) => {
+      const verdict = m.selected ? "<b>selected</b>" : m.rejected ? "rejected" : "";
+      const chi = m.dof > 0 ? fmt(m.chi2 / m.dof, 3) : "—";
+      return `<tr class="${m.selected ? "selected" : ""}${m.rejected ? " rejected" : ""}"><td>${MODEL_NAMES[m.model] || esc(m.model)}</td><td>${params(m)}</td><td>${chi}</td><td>${fmt(m.p_value, 2)}</td><td>${fmt(m.bic, 5)}</td><td>${verdict}</td></tr>`;
+    }).join("");
   }
 
   function renderOperatingPoint(op) {
@@ -348,10 +387,12 @@
     convergence.clear();
     state.freq.clear();
     state.result = null;
-    state.lastT = 0;
+    state.lastT = null;
+    state.held = null;
     state.modelKey = "";
     bode.setMeasured([]);
     bode.setModel([]);
+    renderSpectrum(null);
     for (const id of ["k-value", "c-value"]) $(id).textContent = "—";
     for (const id of ["k-detail", "c-detail"]) $(id).textContent = "";
     $("operating-point").innerHTML = "<dt>—</dt><dd></dd>";
@@ -372,10 +413,31 @@
     if (session.result) renderResult(session.result);
     $("converge-note").hidden = ACTIVE.has(session.status);
     if (ACTIVE.has(session.status)) {
-      // A running session: what it stored so far first, then the live stream appends to it.
-      if (session.status === "running") await loadStored(id);
-      if (state.id === id) connect(id);
+      // A live session: open the stream first and hold its frames, load what the store has
+      // so far, then append the held frames that come after it: nothing is missed between
+      // the two (the plot starts at t = 0 however late the page opened the session).
+      state.held = [];
+      connect(id);
+      await loadStored(id);
+      if (state.id !== id) return;
+      const held = state.held || [];
+      state.held = null;
+      for (const msg of held) pushFrame(msg);
     } else await loadStored(id);
+  }
+
+  const TRACE_NAMES = ["t", "theta2", "theta4", "tau2", "v2", "v4"];
+
+  /* Append a live frame, without the samples the stored traces already hold. */
+  function pushFrame(msg) {
+    const last = state.lastT == null ? -Infinity : state.lastT;
+    const from = msg.t.findIndex((t) => t > last);
+    if (from < 0) return;
+    const part = from === 0 ? msg : Object.assign({}, msg, Object.fromEntries(
+      TRACE_NAMES.filter((f) => msg[f]).map((f) => [f, msg[f].slice(from)])));
+    traces.push(part);
+    state.lastT = part.t[part.t.length - 1];
+    state.dirty.time = true;
   }
 
   async function loadStored(id) {
@@ -383,7 +445,10 @@
       const data = await api(`/api/sessions/${id}/data?format=json&max_points=${traces.capacity}`);
       if (state.id !== id) return;
       const columns = data.data || data;
-      if (columns && columns.t) traces.load(columns);
+      if (columns && columns.t) {
+        traces.load(columns);
+        if (columns.t.length) state.lastT = columns.t[columns.t.length - 1];
+      }
       state.dirty.time = true;
     } catch (err) {
       setMessage(`${$("session-message").textContent} (traces not available: ${err.message})`);
@@ -437,9 +502,8 @@
       }
       case "frame":
         if (msg.trip) setMessage(`Interlock tripped: ${msg.trip}`, "error");
-        traces.push(msg);
-        if (msg.t.length) state.lastT = msg.t[msg.t.length - 1];
-        state.dirty.time = true;
+        if (state.held) state.held.push(msg); // the stored traces are still loading
+        else pushFrame(msg);
         break;
       case "estimate":
         if (msg.kind === "stiffness") {
@@ -448,7 +512,7 @@
           if (!partial.damping) $("c-detail").innerHTML = "<i>from the excitation: it appears once the first frequency is measured</i>";
         } else if (msg.kind === "frequency") {
           state.freq.set(msg.index, { result: msg.result, converged: msg.converged });
-          convergence.push(state.lastT, msg.index, msg.result);
+          convergence.push(state.lastT ?? 0, msg.index, msg.result);
           state.dirty.freq = true;
           state.dirty.bode = true;
         }
@@ -569,6 +633,10 @@
       renderFreqTable();
       convergence.draw();
     }
+    if (d.spectrum) {
+      d.spectrum = false;
+      spectrum.draw();
+    }
     if (d.bode) {
       d.bode = false;
       bode.setMeasured([...state.freq.values()].map((f) => f.result));
@@ -581,11 +649,12 @@
     timePlots = new TimePlots($("plot-time"));
     convergence = new ConvergencePlot($("plot-converge"));
     bode = new BodePlots($("plot-bode"));
+    spectrum = new SpectrumPlot($("plot-spectrum"));
     $("window").addEventListener("change", () => { state.dirty.time = true; });
     let resizeTimer = null;
     new ResizeObserver(() => {
       clearTimeout(resizeTimer);
-      resizeTimer = setTimeout(() => { timePlots.resize(); convergence.resize(); bode.resize(); }, 100);
+      resizeTimer = setTimeout(() => { timePlots.resize(); convergence.resize(); bode.resize(); spectrum.resize(); }, 100);
     }).observe(document.querySelector(".content"));
     syncForm();
     loadDevice();
@@ -597,6 +666,6 @@
   }
 
   // For the browser test and for scripting from the console.
-  window.tweezers = { state, traces, openSession, refreshHistory };
+  window.tweezers = { state, traces, openSession, refreshHistory, get spectrum() { return spectrum; } };
   init();
 })();
