@@ -370,3 +370,42 @@ def test_bode_plots_take_any_positive_data(browser, server):
     assert done == 200
     assert errors == []
     page.close()
+
+
+def test_the_sample_model_picker_builds_its_fields_from_the_schema(browser, server):
+    """Every sample model of the API's schema is offered, with its own parameters and units."""
+    page = _page(browser)
+    errors = _errors(page, server.url)
+    page.goto(server.url + "/")
+    page.wait_for_function("document.querySelectorAll('#sample-model option').length === 6",
+                           timeout=240_000)
+    page.select_option("#sample-model", "zener")
+    for name in ("k_inf", "k1", "c1"):
+        assert page.locator(f'[name="sample.{name}"]').count() == 1
+    assert page.locator('[name="sample.k"]').count() == 0
+    assert "N/m" in page.text_content("#sample-params")
+    page.fill('[name="sample.k_inf"]', "0.008")
+    page.fill('[name="sample.k1"]', "-1")  # refused by the API, shown beside the field
+    page.click("#start")
+    err = page.locator('.err[data-for="sample.k1"]')
+    err.wait_for(state="visible")
+    assert "greater than 0" in err.text_content()
+    page.fill('[name="sample.k1"]', "0.012")
+    page.select_option('[name="geometry.kind"]', "prism")
+    page.fill('[name="name"]', "zener-picker")
+    before = httpx.get(server.url + "/api/sessions").json()["total"]
+    page.click("#start")
+    page.wait_for_function(
+        f"fetch('/api/sessions').then(r => r.json()).then(j => j.total > {before})")
+    sessions = httpx.get(server.url + "/api/sessions").json()["items"]
+    made = next(s for s in sessions if s["name"] == "zener-picker")
+    assert made["config"]["sample"] == {"model": "zener", "k_inf": 0.008, "k1": 0.012,
+                                        "c1": 6e-4}
+    assert made["config"]["geometry"]["kind"] == "prism"
+    httpx.post(f"{server.url}/api/sessions/{made['id']}/abort")
+    page.select_option("#sample-model", "generalized-maxwell")
+    assert page.locator('[name="sample.arms"]').count() == 1
+    page.select_option("#sample-model", "kelvin-voigt")
+    assert page.locator('[name="sample.k"]').count() == 1
+    assert errors == []
+    page.close()

@@ -117,8 +117,89 @@
       seed: numberOrNull("seed"),
       pace: field("pace").value,
     };
-    if (backend === "simulated") body.sample = { k: numberOrNull("sample.k"), c: numberOrNull("sample.c") };
+    if (backend === "simulated") body.sample = readSample();
+    const shape = field("geometry.kind").value;
+    if (shape === "prism") body.geometry = { kind: "prism", length: numberOrNull("geometry.a"), area: numberOrNull("geometry.b") };
+    else if (shape === "sphere") body.geometry = { kind: "sphere", radius: numberOrNull("geometry.a"), poisson: numberOrNull("geometry.b") };
     return body;
+  }
+
+  // ---------------------------------------------------------------- the sample model picker
+  // The models, their parameters, units and bounds come from the API's schema (derived from
+  // instrument/samples.py): the page restates none of them.
+  const SAMPLE_DEFAULTS = { k: 0.01, c: 0.001, k_inf: 0.008, k1: 0.012, c1: 6e-4, c_alpha: 2e-3, alpha: 0.2, k0: 0.01, omega0: 1 };
+  let sampleSchemas = {};
+
+  async function loadSampleModels() {
+    try {
+      const schema = await api("/openapi.json");
+      const all = schema.components.schemas;
+      const refs = [];
+      (function walk(node) {
+        if (!node || typeof node !== "object") return;
+        if (node.$ref) refs.push(node.$ref.split("/").pop());
+        for (const v of Object.values(node)) walk(v);
+      })(all.SessionCreate.properties.sample);
+      sampleSchemas = {};
+      for (const name of refs) {
+        const s = all[name];
+        const model = s && s.properties && s.properties.model && (s.properties.model.const || s.properties.model.default);
+        if (model) sampleSchemas[model] = s;
+      }
+      const select = $("sample-model");
+      const current = select.value;
+      select.innerHTML = Object.keys(sampleSchemas).map((m) => `<option value="${esc(m)}">${MODEL_NAMES[m] || esc(m)}</option>`).join("");
+      select.value = sampleSchemas[current] ? current : "kelvin-voigt";
+      renderSampleParams();
+    } catch (err) {
+      $("sample-model-note").textContent = `sample models not available: ${err.message}`;
+    }
+  }
+
+  function renderSampleParams() {
+    const model = $("sample-model").value;
+    const s = sampleSchemas[model];
+    if (!s) return;
+    $("sample-model-note").textContent = s.description || "";
+    const required = new Set(s.required || []);
+    const html = [];
+    for (const [name, prop] of Object.entries(s.properties)) {
+      if (name === "model") continue;
+      if (name === "arms") {
+        html.push(`<label class="field wide"><span class="lbl">arms <span class="unit">k/c; k/c … (N/m / N·s/m)</span></span>
+          <input name="sample.arms" type="text" value="0.02/2e-4; 0.01/1e-2" required>
+          <small class="err" data-for="sample.arms"></small></label>`);
+        continue;
+      }
+      const unit = /\[([^\]]+)\]/.exec(prop.description || "");
+      const value = prop.default ?? SAMPLE_DEFAULTS[name] ?? "";
+      html.push(`<label class="field" title="${esc(prop.description || "")}"><span class="lbl">${esc(name)} <span class="unit">${unit ? unitText(unit[1]) : ""}</span></span>
+        <input name="sample.${esc(name)}" type="number" step="any" value="${value}"${required.has(name) ? " required" : ""}>
+        <small class="err" data-for="sample.${esc(name)}"></small></label>`);
+    }
+    $("sample-params").innerHTML = html.join("");
+  }
+
+  function readSample() {
+    const model = $("sample-model").value;
+    const out = { model };
+    for (const input of $("sample-params").querySelectorAll("input")) {
+      const name = input.name.slice("sample.".length);
+      if (name === "arms") {
+        out.arms = input.value.split(";").map((a) => a.trim()).filter(Boolean).map((a) => {
+          const [k, c] = a.split("/").map((x) => Number(x.trim()));
+          return { k, c };
+        });
+      } else out[name] = numberOrNull(input.name);
+    }
+    return out;
+  }
+
+  function describeSample(sample) {
+    const name = MODEL_NAMES[sample.model || "kelvin-voigt"] || sample.model;
+    const values = Object.entries(sample).filter(([k]) => k !== "model" && k !== "arms").map(([k, v]) => `${k} = ${v}`);
+    if (sample.arms) values.push(`${sample.arms.length} arm${sample.arms.length === 1 ? "" : "s"}`);
+    return `virtual sample: ${name}, ${values.join(", ")}`;
   }
 
   function clearErrors() {
@@ -174,13 +255,18 @@
     const ampUnit = form.querySelector('[name="excitation.amplitude"]').parentElement.querySelector(".unit");
     ampUnit.textContent = field("excitation.mode").value === "torque" ? "× |τ₂⁰|" : "× |θ₄⁰|";
     field("noise.angle_std").disabled = field("noise.off").checked;
+    const shape = field("geometry.kind").value;
+    field("geometry.a").disabled = field("geometry.b").disabled = !shape;
+    $("geometry-a-label").innerHTML = shape === "sphere" ? 'radius <span class="unit">m</span>' : 'length <span class="unit">m</span>';
+    $("geometry-b-label").innerHTML = shape === "sphere" ? 'Poisson ratio <span class="unit"></span>' : 'area <span class="unit">m²</span>';
   }
 
   field("grip.kind").addEventListener("change", () => {
     field("grip.value").value = field("grip.kind").value === "tau2" ? "-2e-9" : "-4e-4";
     syncForm();
   });
-  for (const name of ["backend", "excitation.mode", "noise.off"]) field(name).addEventListener("change", syncForm);
+  for (const name of ["backend", "excitation.mode", "noise.off", "geometry.kind"]) field(name).addEventListener("change", syncForm);
+  $("sample-model").addEventListener("change", renderSampleParams);
 
   form.addEventListener("submit", async (event) => {
     event.preventDefault();
@@ -256,9 +342,10 @@
     else if (s.status === "interrupted") setMessage("Interrupted: the server stopped during this session.", "warn");
   }
 
-  function truth() {
+  function truth() {  // the virtual sample's k and c, where it is a Kelvin-Voigt one
     const cfg = state.session && state.session.config;
-    return cfg && cfg.sample ? cfg.sample : null;
+    const s = cfg && cfg.sample;
+    return s && (s.model || "kelvin-voigt") === "kelvin-voigt" ? s : null;
   }
 
   const METHOD_NAMES = {
@@ -321,7 +408,7 @@
     const cfg = session && session.config;
     if (!cfg) { $("session-config").textContent = ""; return; }
     const parts = [];
-    if (cfg.sample) parts.push(`virtual sample k = ${cfg.sample.k} N/m, c = ${cfg.sample.c} N·s/m`);
+    if (cfg.sample) parts.push(describeSample(cfg.sample));
     else parts.push(`${cfg.backend || "hardware"} backend`);
     const p = cfg.protocol || {};
     const g = p.grip || {};
@@ -677,6 +764,7 @@
     }).observe(document.querySelector(".content"));
     syncForm();
     loadDevice();
+    loadSampleModels();
     loadViewer();
     refreshHistory();
     // Sessions started elsewhere (another tab, a script) appear without a reload.
