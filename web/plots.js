@@ -357,7 +357,7 @@ class SpectrumPlot {
     this.cells.forEach((cell, i) => {
       cell.el.innerHTML = "";
       this.plots.push(new uPlot({
-        width: this.cellWidth(), height: i === 0 ? 220 : 150, legend: { show: i === 0 },
+        width: this.cellWidth(), height: i === 0 ? 220 : 150, legend: { show: false },
         cursor: { sync: { key: "spectrum" } }, scales, series: series[i], axes: axes(cell.label),
         hooks: { draw: [hooks[i]] },
       }, series[i].map(() => []), cell.el));
