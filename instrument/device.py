@@ -2,7 +2,8 @@
 
 A gripper is the device side of the instrument: the two comb drives with their
 high-voltage drivers, the capacitive readout of both jaw angles, and a real-time loop at
-``rate_hz`` that runs the regulator (PID on theta4) or plays a torque waveform. The host
+``rate_hz`` that runs the regulator (PID on theta4), holds jaw 2's position (PID on theta2)
+or plays a torque waveform. The host
 never computes a control update: it sends :class:`Drive` commands and reads time-stamped
 :class:`SampleBlock` s. :class:`~instrument.simulator.SimulatedGripper` and
 :class:`~instrument.hardware.backend.HardwareGripper` implement this protocol with the
@@ -24,6 +25,7 @@ from .params import GripperParams
 
 __all__ = [
     "Drive",
+    "DRIVE_MODES",
     "RegulatorSettings",
     "SampleBlock",
     "DeviceInfo",
@@ -34,6 +36,7 @@ __all__ = [
 ]
 
 TRACE_FIELDS = ("t", "theta2", "theta4", "tau2", "v2", "v4")
+DRIVE_MODES = ("off", "torque", "regulate", "position")
 
 
 class DeviceError(RuntimeError):
@@ -50,16 +53,31 @@ class InterlockTripped(DeviceError):
 
 @dataclass(frozen=True)
 class RegulatorSettings:
-    """Gains of the device's discrete PID on theta4 (error = theta4_ref - theta4).
+    """Gains of the device's discrete PIDs: on theta4 (error = theta4_ref - theta4) for the
+    ``regulate`` drive, on theta2 (error = theta2_ref - theta2) for the ``position`` drive.
 
     The output is tau2 [N m], one-sided (<= 0) and limited by the voltage limit, with
-    anti-windup (conditional integration) on the integrator.
+    anti-windup (conditional integration) on the integrator; both PIDs share the
+    derivative filter's cutoff.
+
+    The position gains hold jaw 2's own angle. Its plant tau2 -> theta2 has a static gain
+    between 1/k2 = 3.3e6 rad/(N m) (no sample, or a fluid at rest) and 1.8e6 rad/(N m) (a
+    1 N/m sample; jaw 4 follows) and the lightly damped mode of the jaws near 5e3 rad/s;
+    integral action alone with ``position_ki = 2e-5`` has a gain margin of at least 3.5 over
+    Kelvin-Voigt samples of k in [0, 1] N/m at the 10 kHz loop (its computation delay
+    included), with a gain crossover of 35 to 65 rad/s. A Maxwell body or a springpot
+    looks like no sample at low frequency and like a spring of at most its arms' stiffness
+    at high frequency, inside the same range. A proportional term would have to stay below
+    about k2 / (Q GM) = 2e-9 N m/rad (the mode's Q is about 50) and is not used.
     """
 
     ki: float = 2e-5  # [N m/(rad s)]
     kp: float = 0.0  # [N m/rad]
     kd: float = 0.0  # [N m s/rad]
     derivative_cutoff_hz: float = 100.0  # first-order filter on the derivative term
+    position_ki: float = 2e-5  # [N m/(rad s)], PID on theta2
+    position_kp: float = 0.0  # [N m/rad]
+    position_kd: float = 0.0  # [N m s/rad]
 
 
 @dataclass(frozen=True)
@@ -70,12 +88,18 @@ class Drive:
     mode ``"torque"``: open loop, tau2(t) = offset + amplitude sin(omega (t - t0)) [N m].
     mode ``"regulate"``: PID on theta4 with theta4_ref(t) = offset + amplitude sin(omega (t - t0))
     [rad]; the integrator starts from the torque being applied (bumpless transfer).
+    mode ``"position"``: PID on theta2 (jaw 2's own angle, the position gains of
+    :class:`RegulatorSettings`) with theta2_ref(t) = offset + amplitude sin(omega (t - t0))
+    [rad], bumpless likewise, with the same one-sided torque, voltage limit and saturation
+    interlock. The drive for a sample without an equilibrium stiffness (a fluid, a
+    springpot): under a constant torque such a sample flows, under a held position its
+    force relaxes.
     ``ramp``: seconds over which the offset moves linearly from its current value to the new
     one (0: a step). ``t0`` is the device time at which the command takes effect (returned by
     :meth:`Gripper.drive`).
     """
 
-    mode: Literal["off", "torque", "regulate"]
+    mode: Literal["off", "torque", "regulate", "position"]
     offset: float = 0.0
     amplitude: float = 0.0
     omega: float = 0.0  # [rad/s]

@@ -6,11 +6,20 @@
 
     I_4 \\ddot\\theta_4 = \\tau_4 + F l \\sin(\\tilde\\theta_4 - \\theta_3) - c_4 \\dot\\theta_4 - k_4 \\theta_4
 
-with the Kelvin-Voigt sample force F = k u + c du/dt (tension positive), sample inertia
-neglected. The state is ``x = [theta2, dtheta2/dt, theta4, dtheta4/dt]`` (rad, rad/s), the
-input ``u = [tau2, tau4]`` (N m). The parameters travel as one flat float vector (see
-:func:`plant_vector`) so that the same right-hand side runs in numpy, in numba and in
-python-control's ``NonlinearIOSystem``.
+with the sample force (tension positive, sample inertia neglected)
+
+.. math::
+
+    F = k_\\infty u + c \\dot u + \\sum_i f_i, \\qquad
+    \\dot f_i = k_i \\dot u - (k_i / c_i) f_i
+
+where u is the change of the sample's length from the four-bar closure (Eqs. 9-13) and each
+Maxwell arm (k_i in series with c_i) carries its force f_i as an internal state: the
+realisation of :mod:`instrument.samples` (a Kelvin-Voigt sample has k_inf = k, c and no
+arm). The state is ``x = [theta2, dtheta2/dt, theta4, dtheta4/dt, f_1, ..., f_m]`` (rad,
+rad/s, N), the input ``u = [tau2, tau4]`` (N m). The parameters travel as one flat float
+vector (see :func:`plant_vector`) so that the same right-hand side runs in numpy, in numba and
+in python-control's ``NonlinearIOSystem``.
 """
 
 from __future__ import annotations
@@ -20,50 +29,102 @@ from numba.extending import register_jitable
 
 from .kinematics import closure
 from .params import GripperParams, KelvinVoigt
+from .samples import DEFAULT_BAND, MAX_ARMS, Realisation
 
 __all__ = [
     "P_TH2HAT", "P_TH4HAT", "P_D", "P_L", "P_I", "P_KH", "P_CH", "P_UHAT", "P_K", "P_C",
+    "P_NARMS", "P_ARMS", "N_JAW_STATES",
+    "realise",
     "plant_vector",
+    "n_states",
     "rhs",
     "energy",
+    "sample_force",
     "nonlinear_system",
 ]
 
-# Layout of the flat parameter vector.
-P_TH2HAT, P_TH4HAT, P_D, P_L, P_I, P_KH, P_CH, P_UHAT, P_K, P_C = range(10)
+# Layout of the flat parameter vector: the gripper, the sample's spring k_inf [N/m] and
+# parallel dashpot c [N s/m], the number of Maxwell arms m, then (k_i [N/m], k_i/c_i [1/s])
+# for each arm.
+P_TH2HAT, P_TH4HAT, P_D, P_L, P_I, P_KH, P_CH, P_UHAT, P_K, P_C, P_NARMS, P_ARMS = range(12)
+N_JAW_STATES = 4  # theta2, w2, theta4, w4; the arms' forces follow
 
 
-def plant_vector(gripper: GripperParams, sample: KelvinVoigt) -> np.ndarray:
-    """Flat parameter vector ``p`` for :func:`rhs` (layout: the ``P_*`` constants)."""
+def realise(sample, band=DEFAULT_BAND) -> Realisation:
+    """The spring, dashpot and Maxwell arms that stand for ``sample`` in the time domain.
+
+    Parameters
+    ----------
+    sample : instrument.samples model, instrument.params.KelvinVoigt or Realisation
+        Any sample model (its ``realisation(band)``: exact for Kelvin-Voigt, Maxwell, Zener
+        and generalized Maxwell bodies, a Prony fit for the springpots), the plain
+        Kelvin-Voigt of :mod:`instrument.params` (k, c, no arm) or a realisation itself.
+    band : (float, float)
+        Band [rad/s] of the springpots' Prony fit (default 1e-2 to 1e4 rad/s).
+
+    Raises
+    ------
+    ValueError
+        A realisation with more than :data:`instrument.samples.MAX_ARMS` arms.
+    """
+    if isinstance(sample, Realisation):
+        real = sample
+    elif hasattr(sample, "realisation"):
+        real = sample.realisation(band)
+    elif isinstance(sample, KelvinVoigt):
+        real = Realisation(float(sample.k), float(sample.c), (), tuple(band), exact=True)
+    else:
+        raise TypeError(f"not a sample model: {sample!r}")
+    if len(real.arms) > MAX_ARMS:
+        raise ValueError(f"the sample's realisation has {len(real.arms)} Maxwell arms, "
+                         f"more than the {MAX_ARMS} the simulator integrates")
+    return real
+
+
+def plant_vector(gripper: GripperParams, sample, band=DEFAULT_BAND) -> np.ndarray:
+    """Flat parameter vector ``p`` for :func:`rhs` (layout: the ``P_*`` constants).
+
+    ``sample`` is anything :func:`realise` takes; its Maxwell arms set the number of
+    internal states (:func:`n_states`).
+    """
     g = gripper
+    real = realise(sample, band)
+    arms = [v for ki, ci in real.arms for v in (ki, ki / ci)]
     return np.array(
         [
             g.theta2_hat, g.theta4_hat, g.frame_length, g.jaw_length, g.inertia,
-            g.hinge_stiffness, g.hinge_damping, g.rest_length, sample.k, sample.c,
+            g.hinge_stiffness, g.hinge_damping, g.rest_length, real.k_inf, real.c,
+            len(real.arms), *arms,
         ],
         dtype=float,
     )
 
 
+def n_states(p) -> int:
+    """Length of the state vector for the parameter vector ``p``: 4 + the number of arms."""
+    return N_JAW_STATES + int(p[P_NARMS])
+
+
 @register_jitable
 def rhs(t, x, u, p):
-    """State derivative dx/dt of the nonlinear plant (Eqs. 13-15).
+    """State derivative dx/dt of the nonlinear plant (Eqs. 13-15) with the sample's arms.
 
     Parameters
     ----------
     t : float
         Time [s] (unused: the plant is time invariant).
-    x : array, shape (4,)
-        ``[theta2, w2, theta4, w4]``.
+    x : array, shape (4 + m,)
+        ``[theta2, w2, theta4, w4, f_1, ..., f_m]`` [rad, rad/s, rad, rad/s, N].
     u : array, shape (2,)
         ``[tau2, tau4]`` [N m].
     p : array
-        Parameter vector from :func:`plant_vector`.
+        Parameter vector from :func:`plant_vector` (m = ``p[P_NARMS]`` arms).
 
     Returns
     -------
-    dxdt : ndarray, shape (4,)
+    dxdt : ndarray, shape (4 + m,)
     """
+    m = int(p[P_NARMS])
     l = p[P_L]
     th2t = p[P_TH2HAT] + x[0]
     th4t = p[P_TH4HAT] + x[2]
@@ -71,8 +132,12 @@ def rhs(t, x, u, p):
     s2 = np.sin(th2t - th3)
     s4 = np.sin(th4t - th3)
     udot = x[1] * l * s2 - x[3] * l * s4  # Eq. 13
-    force = p[P_K] * (u_t - p[P_UHAT]) + p[P_C] * udot  # Kelvin-Voigt, tension positive
-    out = np.empty(4)
+    force = p[P_K] * (u_t - p[P_UHAT]) + p[P_C] * udot  # spring and dashpot, tension positive
+    out = np.empty(4 + m)
+    for i in range(m):
+        f = x[4 + i]
+        force += f  # F = k_inf u + c du/dt + sum_i f_i
+        out[4 + i] = p[P_ARMS + 2 * i] * udot - p[P_ARMS + 2 * i + 1] * f  # Maxwell arm
     out[0] = x[1]
     out[1] = (u[0] - force * l * s2 - p[P_CH] * x[1] - p[P_KH] * x[0]) / p[P_I]  # Eq. 14
     out[2] = x[3]
@@ -80,29 +145,51 @@ def rhs(t, x, u, p):
     return out
 
 
+def sample_force(x, p) -> float:
+    """The sample's force F along BC [N] (tension positive) in state ``x``."""
+    l = p[P_L]
+    th2t = p[P_TH2HAT] + x[0]
+    th4t = p[P_TH4HAT] + x[2]
+    u_t, th3 = closure(th2t, th4t, p[P_D], l)  # Eqs. 9-10
+    udot = x[1] * l * np.sin(th2t - th3) - x[3] * l * np.sin(th4t - th3)  # Eq. 13
+    m = int(p[P_NARMS])
+    return float(p[P_K] * (u_t - p[P_UHAT]) + p[P_C] * udot + np.sum(x[4:4 + m]))
+
+
 def energy(x, p):
-    """Stored energy [J]: kinetic + hinge springs + sample spring (Lagrangian of Eqs. 14-15)."""
+    """Stored energy [J]: kinetic + hinge springs + sample spring + the arms' springs.
+
+    The Lagrangian of Eqs. 14-15; an arm holding force f_i stores f_i^2 / (2 k_i).
+    """
     th2t = p[P_TH2HAT] + x[0]
     th4t = p[P_TH4HAT] + x[2]
     u_t, _ = closure(th2t, th4t, p[P_D], p[P_L])
     du = u_t - p[P_UHAT]
-    return (
+    stored = (
         0.5 * p[P_I] * (x[1] ** 2 + x[3] ** 2)
         + 0.5 * p[P_KH] * (x[0] ** 2 + x[2] ** 2)
         + 0.5 * p[P_K] * du**2
     )
+    for i in range(int(p[P_NARMS])):
+        stored = stored + 0.5 * x[4 + i] ** 2 / p[P_ARMS + 2 * i]
+    return stored
 
 
-def nonlinear_system(gripper: GripperParams, sample: KelvinVoigt, name: str = "tweezers"):
-    """The plant as a python-control ``NonlinearIOSystem`` (inputs tau2, tau4; outputs angles)."""
+def nonlinear_system(gripper: GripperParams, sample, name: str = "tweezers",
+                     band=DEFAULT_BAND):
+    """The plant as a python-control ``NonlinearIOSystem`` (inputs tau2, tau4; outputs angles).
+
+    States theta2, w2, theta4, w4 and, for a sample with Maxwell arms, their forces f1..fm.
+    """
     import control
 
-    p = plant_vector(gripper, sample)
+    p = plant_vector(gripper, sample, band)
+    arms = [f"f{i + 1}" for i in range(int(p[P_NARMS]))]
     return control.nlsys(
         lambda t, x, u, params: rhs(t, x, u, p),
         lambda t, x, u, params: np.array([x[0], x[2]]),
         inputs=["tau2", "tau4"],
         outputs=["theta2", "theta4"],
-        states=["theta2", "w2", "theta4", "w4"],
+        states=["theta2", "w2", "theta4", "w4", *arms],
         name=name,
     )

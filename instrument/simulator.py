@@ -8,11 +8,18 @@ second order in its nonlinearity by the exponential Euler (exponential Rosenbroc
 
 where ``f`` is the exact nonlinear right-hand side (:func:`instrument.dynamics.rhs`) and ``A``
 its Jacobian, refreshed whenever the jaws have moved by more than ``JACOBIAN_REFRESH_RAD``.
+The state holds the jaws' angles and rates and, for a viscoelastic sample, the force of each
+Maxwell arm of its realisation (:func:`instrument.dynamics.realise`; springpots by a Prony
+fit over 1e-2 to 1e4 rad/s by default, ``band``): the arms are linear in their forces, so the
+step stays exact for the linear part whatever the sample, and a Kelvin-Voigt sample (no
+arm) runs exactly the four-state loop.
 The step is exact for a linear plant and stable whatever the stiffness (the sample's damping
 against the jaws' inertia gives eigenvalues down to -1e10 1/s, an explicit integrator would
 need 1e6 times more steps). The whole loop (sensing noise and resolution, the PID of
 :func:`instrument.controller.pid_step`, the square-root pre-distortion of the drive voltage,
-its limit and DAC quantisation, the interlocks) runs compiled by numba.
+its limit and DAC quantisation, the interlocks) runs compiled by numba. Besides the open-loop
+torque and the PID on theta4 the loop holds jaw 2's own angle (``Drive("position")``, a PID
+on theta2 with its own gains), the drive for samples without an equilibrium stiffness.
 
 Every run is replayable: the sensor noise comes from the ``rng`` passed in, time is the
 sample counter, and the wall clock (``clock``, ``sleep``) is used for ``realtime`` pacing only.
@@ -30,10 +37,23 @@ import numpy as np
 
 from .config import NoiseConfig
 from .controller import pid_step
-from .device import DeviceInfo, Drive, InterlockTripped, RegulatorSettings, SampleBlock
-from .dynamics import P_D, P_L, P_TH2HAT, P_TH4HAT, P_UHAT, plant_vector, rhs
+from .device import DRIVE_MODES, DeviceInfo, Drive, InterlockTripped, RegulatorSettings, SampleBlock
+from .dynamics import (
+    N_JAW_STATES,
+    P_D,
+    P_L,
+    P_TH2HAT,
+    P_TH4HAT,
+    P_UHAT,
+    n_states,
+    plant_vector,
+    realise,
+    rhs,
+    sample_force,
+)
 from .kinematics import closure
-from .params import DEFAULT_GRIPPER, GripperParams, KelvinVoigt
+from .params import DEFAULT_GRIPPER, GripperParams
+from .samples import DEFAULT_BAND, Realisation
 
 __all__ = ["SimulatedGripper", "DAC_BITS", "JACOBIAN_REFRESH_RAD"]
 
@@ -43,16 +63,20 @@ JACOBIAN_REFRESH_STEPS = 4096  # ... or after this many steps
 DEFAULT_NOISE = NoiseConfig()  # 1e-6 rad per sample
 TAYLOR_ORDER = 12  # of exp and phi1 after scaling to norm <= 1/2
 
-MODE_OFF, MODE_TORQUE, MODE_REGULATE = 0, 1, 2
-_MODES = {"off": MODE_OFF, "torque": MODE_TORQUE, "regulate": MODE_REGULATE}
+MODE_OFF, MODE_TORQUE, MODE_REGULATE, MODE_POSITION = 0, 1, 2, 3
+_MODES = {"off": MODE_OFF, "torque": MODE_TORQUE, "regulate": MODE_REGULATE,
+          "position": MODE_POSITION}
+assert set(_MODES) == set(DRIVE_MODES)
+FORCE_STEP = 1e-9  # [N], central-difference step of the arms' forces (rhs is linear in them)
 
 TRIP_NONE, TRIP_VOLTAGE, TRIP_ANGLE, TRIP_STRAIN, TRIP_SATURATION = range(5)
 
-# Layout of the loop's persistent state vector.
-S_X = 0  # 4 entries: theta2, w2, theta4, w4
+# Layout of the loop's persistent state vector (the plant's own state is a separate array).
 (S_INTEG, S_DFILT, S_PREV, S_SATTIME, S_TAU, S_MEAS4, S_XREF2, S_XREF4, S_AGE, S_TRIPVAL,
- S_AVG2, S_AVG4) = range(4, 16)
-N_STATE = 16
+ S_AVG2, S_AVG4, S_PREV2, S_MEAS2) = range(14)
+N_STATE = 14
+# Regulator vector: theta4 PID (ki, kp, kd, derivative pole), theta2 PID (the same four).
+C_THETA4, C_THETA2 = 0, 4
 # Drive vector: mode, offset, amplitude, omega, t0, ramp_from, ramp_time.
 D_MODE, D_OFFSET, D_AMP, D_OMEGA, D_T0, D_FROM, D_RAMP = range(7)
 # Limits vector: K_T, v_max, v_lsb, max angle, max strain, saturation timeout, resolution, h,
@@ -101,19 +125,22 @@ def _phis(x):
 def _step_matrices(x, u, p, h, phi, psi):
     """Fill phi = h phi1(h A) and psi = h phi2(h A), A the Jacobian of rhs at (x, u).
 
-    The Jacobian is taken by central differences. With them one step is
-    x(t + h) = x + phi f(x) and the mean of x over the step is x + psi f(x).
+    The Jacobian is taken by central differences (exact up to round-off in the arms'
+    forces, in which rhs is linear). With them one step is x(t + h) = x + phi f(x) and the
+    mean of x over the step is x + psi f(x).
     """
-    jac = np.empty((4, 4))
-    scale = np.array([1e-8, 1e-4, 1e-8, 1e-4])
-    for j in range(4):
+    n = x.shape[0]
+    jac = np.empty((n, n))
+    scale = np.full(n, FORCE_STEP)
+    scale[0], scale[1], scale[2], scale[3] = 1e-8, 1e-4, 1e-8, 1e-4
+    for j in range(n):
         xp = x.copy()
         xm = x.copy()
         xp[j] += scale[j]
         xm[j] -= scale[j]
         fp = rhs(0.0, xp, u, p)
         fm = rhs(0.0, xm, u, p)
-        for i in range(4):
+        for i in range(n):
             jac[i, j] = (fp[i] - fm[i]) / (2.0 * scale[j])
     p1, p2 = _phis(h * jac)
     phi[:, :] = h * p1
@@ -131,8 +158,10 @@ def _waveform(dv, t):
 
 
 @numba.njit(cache=True, nogil=True)
-def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
+def _run(n0, n, xs, st, phi, psi, p, dv, ctrl, lim, noise, out):
     """Advance the device loop by n samples from sample index n0.
+
+    ``xs`` is the plant's state (jaws, then the arms' forces), updated in place.
 
     The readout of sample i is the mean of the jaw angles over the interval that ends at it
     (an integrating capacitance-to-digital converter) when ``lim[L_INTEG]`` is 1, the
@@ -147,7 +176,8 @@ def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
     vlsb = lim[L_VLSB]
     res = lim[L_RES]
     tau_min = -kt * vmax * vmax
-    x = st[0:4].copy()
+    x = xs.copy()
+    dim = x.shape[0]
     u = np.zeros(2)
     for i in range(n):
         t = (n0 + i) * h
@@ -174,13 +204,27 @@ def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
             ref = _waveform(dv, t)
             tau, st[S_INTEG], st[S_DFILT], sat = pid_step(
                 ref, m4, st[S_INTEG], st[S_DFILT], st[S_PREV],
-                ctrl[0], ctrl[1], ctrl[2], ctrl[3], h, tau_min,
+                ctrl[C_THETA4], ctrl[C_THETA4 + 1], ctrl[C_THETA4 + 2], ctrl[C_THETA4 + 3],
+                h, tau_min,
+            )
+            st[S_SATTIME] = st[S_SATTIME] + h if sat == -1 else 0.0
+            if st[S_SATTIME] > lim[L_SATT]:
+                trip = TRIP_SATURATION
+                st[S_TRIPVAL] = st[S_SATTIME]
+        elif mode == MODE_POSITION:
+            # Jaw 2 holds its own angle: the same PID on theta2, with its own gains.
+            ref = _waveform(dv, t)
+            tau, st[S_INTEG], st[S_DFILT], sat = pid_step(
+                ref, m2, st[S_INTEG], st[S_DFILT], st[S_PREV2],
+                ctrl[C_THETA2], ctrl[C_THETA2 + 1], ctrl[C_THETA2 + 2], ctrl[C_THETA2 + 3],
+                h, tau_min,
             )
             st[S_SATTIME] = st[S_SATTIME] + h if sat == -1 else 0.0
             if st[S_SATTIME] > lim[L_SATT]:
                 trip = TRIP_SATURATION
                 st[S_TRIPVAL] = st[S_SATTIME]
         st[S_PREV] = m4
+        st[S_PREV2] = m2
         # Interlocks on what the device measures.
         if max(abs(m2), abs(m4)) > lim[L_ANGLE]:
             trip = TRIP_ANGLE
@@ -205,6 +249,7 @@ def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
         out[5, i] = 0.0
         st[S_TAU] = tau_applied
         st[S_MEAS4] = m4
+        st[S_MEAS2] = m2
         if trip != TRIP_NONE:
             dv[D_MODE] = MODE_OFF
         # Plant over one sample with the voltage held (exponential Euler).
@@ -221,15 +266,23 @@ def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
             st[S_AGE] = 0.0
         fx = rhs(t, x, u, p)
         # Mean state over the step (what the converter integrates) and the next state, as
-        # explicit 4x4 products (no temporary arrays in the hot loop).
-        st[S_AVG2] = x[0] + psi[0, 0] * fx[0] + psi[0, 1] * fx[1] + psi[0, 2] * fx[2] + psi[0, 3] * fx[3]
-        st[S_AVG4] = x[2] + psi[2, 0] * fx[0] + psi[2, 1] * fx[1] + psi[2, 2] * fx[2] + psi[2, 3] * fx[3]
-        for r in range(4):
-            x[r] += phi[r, 0] * fx[0] + phi[r, 1] * fx[1] + phi[r, 2] * fx[2] + phi[r, 3] * fx[3]
+        # explicit products summed left to right (no temporary arrays in the hot loop).
+        a2 = x[0]
+        a4 = x[2]
+        for j in range(dim):
+            a2 += psi[0, j] * fx[j]
+            a4 += psi[2, j] * fx[j]
+        st[S_AVG2] = a2
+        st[S_AVG4] = a4
+        for r in range(dim):
+            acc = phi[r, 0] * fx[0]
+            for j in range(1, dim):
+                acc += phi[r, j] * fx[j]
+            x[r] += acc
         if trip != TRIP_NONE:
-            st[0:4] = x
+            xs[:] = x
             return i + 1, trip
-    st[0:4] = x
+    xs[:] = x
     return n, TRIP_NONE
 
 
@@ -239,8 +292,12 @@ class SimulatedGripper:
 
     Parameters
     ----------
-    sample : KelvinVoigt
-        The virtual sample between the jaws (unstressed at theta2 = theta4 = 0).
+    sample : sample model
+        The virtual sample between the jaws, unstressed at theta2 = theta4 = 0: any model of
+        :mod:`instrument.samples` (Kelvin-Voigt, Maxwell, Zener, generalized Maxwell,
+        fractional Kelvin-Voigt, power law), the plain :class:`instrument.params.KelvinVoigt`,
+        or a :class:`~instrument.samples.Realisation`. Its Maxwell arms (at most
+        :data:`instrument.samples.MAX_ARMS`) become states of the plant.
     params : GripperParams
         Device parameters (Table 1, comb geometry, interlock limits).
     rate_hz : float
@@ -264,11 +321,15 @@ class SimulatedGripper:
         anti-aliasing filter: without it the jaws' inertial response to the drive's voltage
         steps aliases onto the excitation frequency and biases the phase of theta4/theta2 by
         about 2e-7 s x omega at 10 kHz), or the angle at the sample instant.
+    band : (float, float)
+        Band [rad/s] over which a springpot (fractional Kelvin-Voigt, power law) is realised
+        by Maxwell arms (default :data:`instrument.samples.DEFAULT_BAND`, 1e-2 to 1e4 rad/s;
+        the error of the realisation is its ``magnitude_error`` and ``phase_error``).
     """
 
     def __init__(
         self,
-        sample: KelvinVoigt,
+        sample,
         *,
         params: GripperParams = DEFAULT_GRIPPER,
         rate_hz: float = 10_000.0,
@@ -279,6 +340,7 @@ class SimulatedGripper:
         sleep: Callable[[float], None] = time.sleep,
         dac_bits: int = DAC_BITS,
         readout: Literal["integrating", "instantaneous"] = "integrating",
+        band: tuple[float, float] = DEFAULT_BAND,
     ):
         if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
@@ -304,14 +366,12 @@ class SimulatedGripper:
             noise.resolution if noise is not None else 0.0, self._h,
             1.0 if readout == "integrating" else 0.0,
         ])
-        self._p = plant_vector(params, sample)
-        self._sample = sample
+        self._band = band
         self._st = np.zeros(N_STATE)
-        self._st[S_XREF2] = self._st[S_XREF4] = math.inf  # force a first linearization
-        self._phi = np.zeros((4, 4))
-        self._psi = np.zeros((4, 4))
+        self._xs = np.zeros(N_JAW_STATES)
         self._dv = np.zeros(7)
-        self._ctrl = np.zeros(4)
+        self._ctrl = np.zeros(8)
+        self.set_sample(sample)
         self.configure(RegulatorSettings())
         self._n = 0
         self._trip: str | None = None
@@ -327,8 +387,14 @@ class SimulatedGripper:
             v = getattr(regulator, name)
             if not math.isfinite(v) or v < 0:
                 raise ValueError(f"regulator.{name} must be finite and >= 0, got {v!r}")
+        for name in ("position_ki", "position_kp", "position_kd"):
+            v = getattr(regulator, name)
+            if not math.isfinite(v) or v < 0:
+                raise ValueError(f"regulator.{name} must be finite and >= 0, got {v!r}")
         alpha = math.exp(-2 * math.pi * regulator.derivative_cutoff_hz * self._h)
-        self._ctrl[:] = (regulator.ki, regulator.kp, regulator.kd, alpha)
+        self._ctrl[:] = (regulator.ki, regulator.kp, regulator.kd, alpha,
+                         regulator.position_ki, regulator.position_kp, regulator.position_kd,
+                         alpha)
 
     def drive(self, command: Drive) -> float:
         if self._trip is not None:
@@ -346,14 +412,16 @@ class SimulatedGripper:
         old_mode = int(self._dv[D_MODE])
         if mode == MODE_TORQUE:
             start = self._st[S_TAU]
-        elif mode == MODE_REGULATE:
-            if old_mode == MODE_REGULATE:
+        elif mode in (MODE_REGULATE, MODE_POSITION):
+            meas = self._st[S_MEAS4] if mode == MODE_REGULATE else self._st[S_MEAS2]
+            if old_mode == mode:
                 start = _waveform(self._dv, t0)
             else:
-                start = self._st[S_MEAS4]
+                start = meas
                 self._st[S_INTEG] = self._st[S_TAU]  # bumpless transfer
                 self._st[S_DFILT] = 0.0
                 self._st[S_PREV] = self._st[S_MEAS4]
+                self._st[S_PREV2] = self._st[S_MEAS2]
             self._st[S_SATTIME] = 0.0
         else:
             start = 0.0
@@ -371,8 +439,8 @@ class SimulatedGripper:
         else:
             noise = np.zeros((2, n))
         out = np.empty((6, n))
-        count, trip = _run(self._n, n, self._st, self._phi, self._psi, self._p, self._dv,
-                           self._ctrl, self._lim, noise, out)
+        count, trip = _run(self._n, n, self._xs, self._st, self._phi, self._psi, self._p,
+                           self._dv, self._ctrl, self._lim, noise, out)
         self._n += count
         reason = self._trip_reason(trip) if trip != TRIP_NONE else None
         if reason is not None:
@@ -396,19 +464,49 @@ class SimulatedGripper:
 
     # -- simulator extras -----------------------------------------------------------------
     @property
-    def sample(self) -> KelvinVoigt:
+    def sample(self):
+        """The sample model between the jaws (as given)."""
         return self._sample
 
-    def set_sample(self, sample: KelvinVoigt) -> None:
-        """Put another virtual sample between the jaws (takes effect at the next sample)."""
+    @property
+    def realisation(self) -> Realisation:
+        """The spring, dashpot and Maxwell arms integrated for the sample."""
+        return self._realisation
+
+    def set_sample(self, sample) -> None:
+        """Put another virtual sample between the jaws (takes effect at the next sample).
+
+        The jaws keep their state; the new sample's length at rest is still the closure at
+        theta2 = theta4 = 0, and its Maxwell arms start relaxed (zero force) at the
+        present length.
+        """
+        real = realise(sample, self._band)
+        p = plant_vector(self._params, real)
+        dim = n_states(p)
+        xs = np.zeros(dim)
+        xs[:N_JAW_STATES] = self._xs[:N_JAW_STATES]
         self._sample = sample
-        self._p = plant_vector(self._params, sample)
-        self._st[S_XREF2] = math.inf
+        self._realisation = real
+        self._p = p
+        self._xs = xs
+        self._phi = np.zeros((dim, dim))
+        self._psi = np.zeros((dim, dim))
+        self._st[S_XREF2] = self._st[S_XREF4] = math.inf  # force a new linearization
 
     @property
     def state(self) -> np.ndarray:
         """True plant state [theta2, w2, theta4, w4] (not visible to a real device's host)."""
-        return self._st[0:4].copy()
+        return self._xs[:N_JAW_STATES].copy()
+
+    @property
+    def arm_forces(self) -> np.ndarray:
+        """Forces f_i [N] of the sample's Maxwell arms (tension positive; empty without arms)."""
+        return self._xs[N_JAW_STATES:].copy()
+
+    @property
+    def sample_force(self) -> float:
+        """The sample's force along BC [N], tension positive (a gripped sample pushes: < 0)."""
+        return sample_force(self._xs, self._p)
 
     @property
     def voltages(self) -> tuple[float, float]:
