@@ -98,3 +98,72 @@ def test_python_control_system_uses_the_same_rhs():
     u = np.array([-1e-9, 0.0])
     np.testing.assert_array_equal(sys.dynamics(0.0, x, u), rhs(0.0, x, u, plant_vector(G, s)))
     np.testing.assert_array_equal(sys.output(0.0, x, u), [x[0], x[2]])
+
+
+def test_arms_only_dissipate_power_balance():
+    """With undamped jaws and no input, dE/dt = -c du/dt^2 - sum_i f_i^2 / c_i (each arm's
+    dashpot dissipates; its spring stores f_i^2 / (2 k_i))."""
+    from instrument.dynamics import P_ARMS, n_states
+    from instrument.samples import GeneralizedMaxwell
+
+    g = GripperParams(damping=0.0)
+    sample = GeneralizedMaxwell(k_inf=0.01, c=1e-3, arms=[(0.02, 2e-4), (0.005, 5e-2)])
+    p = plant_vector(g, sample)
+    assert n_states(p) == 6
+    rng = np.random.default_rng(3)
+    steps = [1e-7, 1e-3, 1e-7, 1e-3, 1e-10, 1e-10]
+    for _ in range(10):
+        x = np.array([rng.uniform(-1e-2, 0), rng.uniform(-5, 5), rng.uniform(-1e-3, 1e-3),
+                      rng.uniform(-5, 5), rng.uniform(-1e-7, 1e-7), rng.uniform(-1e-7, 1e-7)])
+        f = rhs(0.0, x, ZERO, p)
+        de_dt = _grad(lambda y: energy(y, p), x, steps) @ f
+        l = G.jaw_length
+        from instrument.kinematics import closure
+
+        _, th3 = closure(G.theta2_hat + x[0], G.theta4_hat + x[2], G.frame_length, l)
+        udot = x[1] * l * np.sin(G.theta2_hat + x[0] - th3) - x[3] * l * np.sin(
+            G.theta4_hat + x[2] - th3)
+        rates = p[P_ARMS + 1::2]  # k_i / c_i
+        ks = p[P_ARMS::2]
+        dissipated = 1e-3 * udot**2 + np.sum(x[4:] ** 2 * rates / ks)
+        assert de_dt == pytest.approx(-dissipated, rel=1e-5)
+
+
+def test_kelvin_voigt_models_give_the_same_parameter_vector():
+    from instrument.samples import GeneralizedMaxwell
+    from instrument.samples import KelvinVoigt as ModelKelvinVoigt
+
+    p = plant_vector(G, KelvinVoigt(1e-2, 1e-3))
+    np.testing.assert_array_equal(plant_vector(G, ModelKelvinVoigt(1e-2, 1e-3)), p)
+    assert p.size == 11 and p[-1] == 0.0  # no arm
+    arms = plant_vector(G, GeneralizedMaxwell(1e-2, 1e-3, arms=[(0.02, 2e-4)]))
+    np.testing.assert_array_equal(arms[:11], np.append(p[:10], 1.0))
+    np.testing.assert_allclose(arms[11:], [0.02, 0.02 / 2e-4])
+
+
+def test_python_control_linearization_of_a_zener_gives_the_spectrum_theory():
+    """control.linearize of the five-state nlsys (jaws and one arm) at the grip point: its
+    theta4/theta2 is the one instrument.spectrum predicts from the exact K* (Eq. 38)."""
+    import control
+
+    from instrument.equilibrium import operating_point_from_angles
+    from instrument.samples import Zener
+    from instrument.spectrum import theta_ratio_for_stiffness
+
+    sample = Zener(k_inf=0.008, k1=0.012, c1=6e-3)
+    op = equilibrium_for_torque(G, KelvinVoigt(sample.k_inf, 0.0), -2e-9)
+    sys = nonlinear_system(G, sample)
+    assert sys.nstates == 5
+    x0 = np.array([op.theta2, 0.0, op.theta4, 0.0, 0.0])  # the arm relaxed at the grip
+    u0 = np.array([op.tau2, 0.0])
+    assert np.max(np.abs(sys.dynamics(0.0, x0, u0)[[1, 3]])) < 1e-9 * 2e-9 / G.inertia
+    lin = control.linearize(sys, x0, u0)
+    a, b, c = (np.asarray(m) for m in (lin.A, lin.B, lin.C))
+    omega = np.array([1.0, 10.0, 100.0, 1000.0])
+    h = []
+    for w in omega:
+        y = c @ np.linalg.solve(1j * w * np.eye(5) - a, b[:, 0])
+        h.append(y[1] / y[0])
+    op = operating_point_from_angles(G, op.theta2, op.theta4, op.tau2)
+    expected = theta_ratio_for_stiffness(G, op, omega, sample.complex_stiffness(omega))
+    np.testing.assert_allclose(np.array(h), expected, rtol=1e-4)
