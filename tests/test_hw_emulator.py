@@ -19,6 +19,7 @@ from instrument.hardware.emulator import ControllerEmulator, EmulatorThread
 from instrument.hardware.faults import FaultSchedule, corrupt_line
 from instrument.hardware.protocol import (
     MAX_COMMAND_LINE,
+    PROTOCOL_VERSION,
     ProtocolError,
     decode_block,
     encode_block,
@@ -51,7 +52,7 @@ def test_identity_version_rate_and_parameters(emulator):
     link = _link(emulator)
     idn = ask(link, "*IDN?")
     assert idn.ok and idn.fields[0] == "TWEEZERS" and len(idn.fields) == 4
-    assert ask(link, "SYST:VERS?").fields == ("1.0",)
+    assert ask(link, "SYST:VERS?").fields == (PROTOCOL_VERSION,)
     assert ask(link, "SYST:RATE?").numbers(1) == (RATE,)
     assert any(f.startswith("jaw_length=") for f in ask(link, "SYST:PAR?").fields)
     link.close()
@@ -61,7 +62,7 @@ def test_pipelined_lines_get_one_reply_each_in_order(emulator):
     link = _link(emulator)
     link.send("SYST:VERS?\nBOGUS\nREG:GAIN 3e-5,0,0\nREG:GAIN?\nSYST:ERR?\nSYST:ERR?")
     replies = [parse_reply(link.read_line(5.0)) for _ in range(6)]
-    assert replies[0].fields == ("1.0",)
+    assert replies[0].fields == (PROTOCOL_VERSION,)
     assert not replies[1].ok and replies[1].code == -113
     assert replies[2].ok and replies[2].fields == ()
     assert replies[3].numbers(4)[:3] == (3e-5, 0.0, 0.0)

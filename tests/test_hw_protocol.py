@@ -29,6 +29,9 @@ def _valid_args(spec: P.CommandSpec):
             parts.append(st.sampled_from(param.choices))
         elif param.kind == "int":
             parts.append(st.integers(int(param.low), int(min(param.high, 2**53))))
+        elif param.kind == "string":  # printable ASCII, quotes and commas included
+            parts.append(st.text(st.characters(min_codepoint=0x20, max_codepoint=0x7E),
+                                 max_size=100))
         else:
             parts.append(st.floats(param.low, param.high, allow_nan=False, allow_infinity=False))
     return st.tuples(*parts)

@@ -145,6 +145,7 @@ class HardwareGripper:
         self._closed = False
         self._serial = ""
         self._resyncing = False
+        self._no_position = False  # set when a protocol 1.0 controller refuses REG:POS
         self.device_state: dict = {}  # what opening or the last resynchronisation found
         with self._io:
             self._connect()
@@ -187,17 +188,32 @@ class HardwareGripper:
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"regulator.{name} must be finite and >= 0, got {v!r}")
         self._command(self._line("REG:GAIN", *values), retry=True)
+        position = (regulator.position_ki, regulator.position_kp, regulator.position_kd)
+        for name, v in zip(("position_ki", "position_kp", "position_kd"), position, strict=True):
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"regulator.{name} must be finite and >= 0, got {v!r}")
+        line = self._line("REG:POS", *position)
+        with self._io:
+            reply = self._transaction(line, retry=True)
+        if not reply.ok and reply.code == -113:
+            self._no_position = True  # a protocol 1.0 controller: no position drive
+            return
+        self._raise_for(reply, line)
 
     def drive(self, command: Drive) -> float:
         if command.mode == "off":
             line = "DRIV:OFF"
-        elif command.mode in ("torque", "regulate"):
-            header = "DRIV:TORQ" if command.mode == "torque" else "DRIV:REG"
+        elif command.mode in ("torque", "regulate", "position"):
+            if command.mode == "position" and self._no_position:
+                raise DeviceError(f"the controller at {self.address} has no position drive "
+                                  "(protocol 1.0; DRIVe:POSition came with 1.1)")
+            header = {"torque": "DRIV:TORQ", "regulate": "DRIV:REG",
+                      "position": "DRIV:POS"}[command.mode]
             line = self._line(header, command.offset, command.amplitude, command.omega,
                               command.ramp)
         else:
-            raise ValueError(f"drive mode must be 'off', 'torque' or 'regulate', got "
-                             f"{command.mode!r}")
+            raise ValueError(f"drive mode must be 'off', 'torque', 'regulate' or 'position', "
+                             f"got {command.mode!r}")
         with self._io:
             reply = self._transaction(line, retry=command.mode == "off")
             self._raise_for(reply, line)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
 import threading
@@ -30,6 +31,7 @@ import numpy as np
 
 from ..device import TRACE_FIELDS, Drive, InterlockTripped, RegulatorSettings, SampleBlock
 from ..params import KelvinVoigt
+from ..samples import GeneralizedMaxwell, parse_sample
 from ..simulator import SimulatedGripper
 from .faults import FaultSchedule, corrupt_line
 from .protocol import (
@@ -45,7 +47,7 @@ from .protocol import (
     quote,
 )
 
-__all__ = ["ControllerEmulator", "EmulatorThread", "FIRMWARE"]
+__all__ = ["ControllerEmulator", "EmulatorThread", "FIRMWARE", "sample_spec"]
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +57,17 @@ COMMAND_QUEUE = 64  # pending commands per connection before -350
 REPLY_BACKLOG = 4096  # unsent replies after which a connection is closed
 TICK = 0.005  # [s] between two advances of the simulation
 MAX_CATCH_UP = 0.5  # [s] of samples computed at most in one tick (else the clock is rebased)
+
+
+def sample_spec(sample) -> str:
+    """The ``name:p=v,...`` text of a sample (what :func:`instrument.samples.parse_sample`
+    reads back); a plain :class:`instrument.params.KelvinVoigt` is ``kelvin-voigt``."""
+    if not hasattr(sample, "name"):
+        return f"kelvin-voigt:k={sample.k!r},c={sample.c!r}"
+    if isinstance(sample, GeneralizedMaxwell):
+        arms = ";".join(f"{arm.k!r}/{arm.c!r}" for arm in sample.arms)
+        return f"{sample.name}:k_inf={sample.k_inf!r},c={sample.c!r},arms={arms}"
+    return sample.name + ":" + ",".join(f"{k}={v!r}" for k, v in sample.values().items())
 
 
 @dataclass(eq=False)
@@ -308,14 +321,24 @@ class ControllerEmulator:
             return format_ok(*params_to_fields(self._sim.info.params))
         if h == "REG:GAIN":
             cutoff = a[3] if len(a) > 3 else self._gains.derivative_cutoff_hz
-            gains = RegulatorSettings(ki=a[0], kp=a[1], kd=a[2], derivative_cutoff_hz=cutoff)
+            gains = dataclasses.replace(self._gains, ki=a[0], kp=a[1], kd=a[2],
+                                        derivative_cutoff_hz=cutoff)
             self._sim.configure(gains)
             self._gains = gains
             return format_ok()
         if h == "REG:GAIN?":
             g = self._gains
             return format_ok(g.ki, g.kp, g.kd, g.derivative_cutoff_hz)
-        if h in ("DRIV:OFF", "DRIV:TORQ", "DRIV:REG"):
+        if h == "REG:POS":
+            gains = dataclasses.replace(self._gains, position_ki=a[0], position_kp=a[1],
+                                        position_kd=a[2])
+            self._sim.configure(gains)
+            self._gains = gains
+            return format_ok()
+        if h == "REG:POS?":
+            g = self._gains
+            return format_ok(g.position_ki, g.position_kp, g.position_kd)
+        if h in ("DRIV:OFF", "DRIV:TORQ", "DRIV:REG", "DRIV:POS"):
             return self._drive_command(cmd, conn)
         if h == "DRIV?":
             d = self._drive
@@ -330,7 +353,20 @@ class ControllerEmulator:
             self._sim.set_sample(KelvinVoigt(k=a[0], c=a[1]))
             return format_ok()
         if h == "EMU:SAMP?":
-            return format_ok(self._sim.sample.k, self._sim.sample.c)
+            sample = self._sim.sample
+            if not isinstance(sample, KelvinVoigt):
+                raise ProtocolError(-224, f"the sample is a {sample.name} body, not "
+                                          "Kelvin-Voigt; ask EMUlate:SAMPle:MODel?")
+            return format_ok(sample.k, sample.c)
+        if h == "EMU:SAMP:MOD":
+            try:
+                sample = parse_sample(str(a[0]))
+                self._sim.set_sample(sample)
+            except ValueError as exc:
+                raise ProtocolError(-224, str(exc)) from None
+            return format_ok()
+        if h == "EMU:SAMP:MOD?":
+            return format_ok(quote(sample_spec(self._sim.sample)))
         if h == "EMU:FAUL":
             self.arm_fault(str(a[0]), float(a[1]) if len(a) > 1 else 0.0)
             return format_ok()
@@ -353,7 +389,7 @@ class ControllerEmulator:
             return format_ok(self._t0)
         if self._trip is not None:
             raise InterlockTripped(self._trip)
-        mode = "torque" if cmd.header == "DRIV:TORQ" else "regulate"
+        mode = {"DRIV:TORQ": "torque", "DRIV:REG": "regulate", "DRIV:POS": "position"}[cmd.header]
         offset, amplitude, omega, ramp = (float(v) for v in cmd.args)
         drive = Drive(mode, offset, amplitude, omega, ramp)
         self._t0 = self._sim.drive(drive)

@@ -1,4 +1,4 @@
-"""The line protocol between the host and the tweezers' controller box (version 1.0).
+"""The line protocol between the host and the tweezers' controller box (version 1.1).
 
 SCPI-style ASCII over TCP, in the manner of instrument vendors' raw-socket interfaces and
 PyVISA's message-based resources: one command per line, terminated by ``\\n``, headers made
@@ -64,7 +64,7 @@ __all__ = [
     "params_from_fields",
 ]
 
-PROTOCOL_VERSION = "1.0"
+PROTOCOL_VERSION = "1.1"  # 1.1: the position drive, its gains, general emulated samples
 DEFAULT_PORT = 5025  # the customary port of SCPI raw sockets
 MAX_COMMAND_LINE = 256  # bytes, terminator included
 MAX_BLOCK_SAMPLES = 10_000  # per DATA? request (1 s at 10 kHz)
@@ -114,7 +114,7 @@ class Param:
     """One argument of a command: its kind and the range the device accepts."""
 
     name: str
-    kind: Literal["float", "int", "name"] = "float"
+    kind: Literal["float", "int", "name", "string"] = "float"
     low: float = -math.inf
     high: float = math.inf
     choices: tuple[str, ...] = ()
@@ -153,6 +153,12 @@ _AMP_R = Param("amplitude", low=0.0, high=0.5, unit="rad")
 _OMEGA = Param("omega", low=0.0, high=1e5, unit="rad/s")
 _RAMP = Param("ramp", low=0.0, high=3600.0, unit="s")
 FAULTS = ("drop", "stall", "corrupt", "trip", "drift", "none")
+MAX_STRING = 200  # characters of a quoted string argument
+_GAINS = (
+    Param("ki", low=0.0, high=1.0, unit="N m/(rad s)"),
+    Param("kp", low=0.0, high=1.0, unit="N m/rad"),
+    Param("kd", low=0.0, high=1.0, unit="N m s/rad"),
+)
 
 COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("*IDN?", summary="identity: maker, model, serial, firmware"),
@@ -164,20 +170,21 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("SYSTem:PARameters?", summary="gripper parameters as name=value fields"),
     CommandSpec(
         "REGulator:GAIN",
-        (
-            Param("ki", low=0.0, high=1.0, unit="N m/(rad s)"),
-            Param("kp", low=0.0, high=1.0, unit="N m/rad"),
-            Param("kd", low=0.0, high=1.0, unit="N m s/rad"),
-            Param("cutoff", low=0.1, high=1e5, optional=True, unit="Hz"),
-        ),
+        (*_GAINS, Param("cutoff", low=0.1, high=1e5, optional=True, unit="Hz")),
         "regulator gains and derivative filter cutoff",
     ),
     CommandSpec("REGulator:GAIN?", summary="ki,kp,kd,cutoff"),
+    CommandSpec("REGulator:POSition", _GAINS,
+                "gains of the PID on theta2 (position drive), since 1.1"),
+    CommandSpec("REGulator:POSition?", summary="ki,kp,kd of the position PID, since 1.1"),
     CommandSpec("DRIVe:OFF", summary="both voltages to zero; reply: t0"),
     CommandSpec("DRIVe:TORQue", (_OFFSET_T, _AMP_T, _OMEGA, _RAMP),
                 "open-loop torque waveform on jaw 2; reply: t0"),
     CommandSpec("DRIVe:REGulate", (_OFFSET_R, _AMP_R, _OMEGA, _RAMP),
                 "PID on theta4 with a reference waveform; reply: t0"),
+    CommandSpec("DRIVe:POSition", (_OFFSET_R, _AMP_R, _OMEGA, _RAMP),
+                "PID on theta2 (jaw 2 holds its angle) with a reference waveform; reply: t0; "
+                "since 1.1"),
     CommandSpec("DRIVe?", summary="mode,offset,amplitude,omega,ramp,t0"),
     CommandSpec(
         "DATA?",
@@ -195,6 +202,9 @@ COMMANDS: tuple[CommandSpec, ...] = (
                                    Param("c", low=0.0, high=1e3, unit="N s/m")),
                 "emulator only: the virtual sample between the jaws"),
     CommandSpec("EMUlate:SAMPle?", summary="emulator only: k,c"),
+    CommandSpec("EMUlate:SAMPle:MODel", (Param("spec", "string"),),
+                "emulator only: any sample model, \"name:p=v,...\"; since 1.1"),
+    CommandSpec("EMUlate:SAMPle:MODel?", summary="emulator only: the sample as a spec"),
     CommandSpec("EMUlate:FAULt", (Param("name", "name", choices=FAULTS),
                                   Param("delay", low=0.0, high=3600.0, optional=True, unit="s")),
                 "emulator only: inject a fault after delay seconds of active drive"),
@@ -284,6 +294,11 @@ def _split_fields(text: str) -> list[str]:
 
 
 def _number(text: str, param: Param) -> float | int | str:
+    if param.kind == "string":
+        value = _unquote(text)
+        if len(value) > MAX_STRING:
+            raise ProtocolError(-222, f"{param.name} is longer than {MAX_STRING} characters")
+        return value
     if param.kind == "name":
         if not _NAME_RE.fullmatch(text) or text.lower() not in param.choices:
             raise ProtocolError(-224, f"{param.name} must be one of {', '.join(param.choices)}")
@@ -342,8 +357,16 @@ def format_number(value: float | int) -> str:
 
 
 def format_command(header: str, *args: float | int | str) -> str:
-    """A command line (without terminator); checks it against the grammar."""
-    parts = [a if isinstance(a, str) else format_number(a) for a in args]
+    """A command line (without terminator); checks it against the grammar.
+
+    Arguments of kind ``string`` are quoted here; names and numbers are sent as they are.
+    """
+    kinds = [p.kind for p in _lookup(header).params]
+    parts = [
+        (quote(a) if i < len(kinds) and kinds[i] == "string" else a) if isinstance(a, str)
+        else format_number(a)
+        for i, a in enumerate(args)
+    ]
     line = header + (" " + ",".join(parts) if parts else "")
     parse_command(line)  # never send what the device would reject as malformed
     return line
