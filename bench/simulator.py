@@ -9,6 +9,13 @@ two samples. Prints the real-time factor of both, their ratio and the largest an
 difference over the common window.
 
     python bench/simulator.py [--seconds 2] [--full 30]
+    python bench/simulator.py --arms 10      # a generalized Maxwell body with 10 arms
+    python bench/simulator.py --sample "zener:k_inf=0.008,k1=0.012,c1=6e-4"
+
+The sample is Kelvin-Voigt (``--k``, ``--c``) unless ``--sample`` gives any model of
+``instrument.samples`` or ``--arms N`` asks for a generalized Maxwell body of k_inf = k and N
+arms of 2e-3 N/m with relaxation times log-spaced from 1e-4 to 10 s; its arms are states of
+the plant in both the candidate and the baseline.
 """
 
 from __future__ import annotations
@@ -22,8 +29,9 @@ from scipy.integrate import solve_ivp
 
 from instrument.controller import pid_step
 from instrument.device import Drive, RegulatorSettings
-from instrument.dynamics import plant_vector, rhs
+from instrument.dynamics import n_states, plant_vector, rhs
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.samples import GeneralizedMaxwell, parse_sample
 from instrument.simulator import SimulatedGripper
 
 RATE = 10_000.0
@@ -33,7 +41,7 @@ TAU_GRIP = -2e-9
 REF, REF_AMP, REF_OMEGA = -4.1e-4, 2e-5, 10.0
 
 
-def candidate(seconds: float, sample: KelvinVoigt):
+def candidate(seconds: float, sample):
     sim = SimulatedGripper(sample, noise=None, rate_hz=RATE, readout="instantaneous")
     sim.configure(RegulatorSettings(ki=KI))
     sim.drive(Drive("torque", offset=TAU_GRIP, ramp=RAMP))
@@ -49,13 +57,13 @@ def candidate(seconds: float, sample: KelvinVoigt):
     return wall, np.concatenate([a.theta2, b.theta2]), np.concatenate([a.theta4, b.theta4])
 
 
-def baseline(seconds: float, sample: KelvinVoigt):
+def baseline(seconds: float, sample):
     p = plant_vector(DEFAULT_GRIPPER, sample)
     h = 1.0 / RATE
     kt = DEFAULT_GRIPPER.comb.torque_constant
     tau_min = -kt * DEFAULT_GRIPPER.limits.max_voltage ** 2
     n = int(round(seconds * RATE))
-    x = np.zeros(4)
+    x = np.zeros(n_states(p))
     th2, th4 = np.empty(n), np.empty(n)
     integ = dfilt = 0.0
     prev = 0.0
@@ -88,8 +96,18 @@ def main() -> None:
                     help="simulated seconds for the candidate's own real-time factor")
     ap.add_argument("--k", type=float, default=0.01)
     ap.add_argument("--c", type=float, default=0.001)
+    ap.add_argument("--sample", help='any sample model, e.g. "power-law:k0=0.01,alpha=0.2"')
+    ap.add_argument("--arms", type=int, default=0,
+                    help="a generalized Maxwell body with this many arms")
     args = ap.parse_args()
-    sample = KelvinVoigt(args.k, args.c)
+    if args.sample:
+        sample = parse_sample(args.sample)
+    elif args.arms:
+        taus = np.geomspace(1e-4, 10.0, args.arms)
+        sample = GeneralizedMaxwell(args.k, 0.0, [(2e-3, 2e-3 * tau) for tau in taus])
+    else:
+        sample = KelvinVoigt(args.k, args.c)
+    arms = n_states(plant_vector(DEFAULT_GRIPPER, sample)) - 4
 
     wall_c, c2, c4 = candidate(args.seconds, sample)
     wall_b, b2, b4 = baseline(args.seconds, sample)
@@ -98,7 +116,7 @@ def main() -> None:
     rtf_c = args.seconds / wall_c
     rtf_full = args.full / wall_full
     rtf_b = args.seconds / wall_b
-    print(f"sample k = {args.k} N/m, c = {args.c} N s/m; loop at {RATE:.0f} Hz, Ki = {KI}")
+    print(f"sample {sample}; {arms} Maxwell arm(s); loop at {RATE:.0f} Hz, Ki = {KI}")
     print(f"{'':28s}{'wall [s]':>10s}{'sim [s]':>10s}{'x real time':>14s}")
     print(f"{'baseline solve_ivp LSODA':28s}{wall_b:10.3f}{args.seconds:10.2f}{rtf_b:14.3f}")
     print(f"{'SimulatedGripper (window)':28s}{wall_c:10.4f}{args.seconds:10.2f}{rtf_c:14.1f}")
