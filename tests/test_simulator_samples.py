@@ -264,3 +264,39 @@ def test_kelvin_voigt_through_the_arm_path_equals_the_plain_path():
     for name in ("theta2", "theta4"):
         np.testing.assert_allclose(b[name], a[name], rtol=0, atol=1e-12)
     np.testing.assert_allclose(b["tau2"], a["tau2"], rtol=0, atol=1e-20)
+
+
+def _position_loop_gain_margin(ki, k, c):
+    """Gain margin of ki/s G22(s) e^{-1.5 s h}, G22 = theta2/tau2 linearized at the grip."""
+    from instrument.equilibrium import equilibrium_for_torque
+    from instrument.linearization import state_space
+
+    sample = PlainKelvinVoigt(k, c)
+    ss = state_space(DEFAULT_GRIPPER, sample, equilibrium_for_torque(DEFAULT_GRIPPER, sample,
+                                                                     GRIP))
+    a, b, cm = (np.asarray(m) for m in (ss.A, ss.B, ss.C))
+    omega = np.logspace(0, math.log10(math.pi * RATE), 20_000)
+    g22 = np.array([(cm[0] @ np.linalg.solve(1j * w * np.eye(4) - a, b[:, 0])) for w in omega])
+    loop = ki / (1j * omega) * g22 * np.exp(-1.5j * omega / RATE)
+    phase = np.unwrap(np.angle(loop))
+    crossings = np.nonzero(np.diff(np.floor((phase + np.pi) / (2 * np.pi))))[0]
+    return float(1.0 / np.max(np.abs(loop[crossings])))
+
+
+@pytest.mark.parametrize("k, c", [(1e-6, 1e-6), (1e-2, 1e-3), (1.0, 1e-2), (1.0, 1e-4)])
+def test_default_position_gain_has_the_documented_margin(k, c):
+    """RegulatorSettings: gain margin >= 3.5 for samples of 0 to 1 N/m (the docstring)."""
+    assert _position_loop_gain_margin(RegulatorSettings().position_ki, k, c) >= 3.5
+
+
+@pytest.mark.parametrize("sample", [KelvinVoigt(1e-3, 1e-4), KelvinVoigt(1.0, 1e-2),
+                                    Maxwell(1.0, 1e-3), SAMPLES["power-law"]],
+                         ids=["soft", "stiff", "stiff-fluid", "power-law"])
+def test_position_step_settles_without_ringing_on_soft_and_stiff_samples(sample):
+    sim = SimulatedGripper(sample, noise=None)
+    sim.drive(Drive("position", offset=-3e-3))
+    block = sim.read(2 * RATE)
+    assert block.trip is None
+    error = np.abs(block.theta2 + 3e-3)
+    assert np.min(block.theta2) > -3e-3 * 1.5  # overshoot below 50 %
+    assert np.max(error[-RATE // 2:]) < 1e-3 * 3e-3  # settled to 0.1 % in the last 0.5 s
