@@ -1,4 +1,4 @@
-"""Protocol 1.1 over real TCP: the position drive, its gains, and general emulated samples."""
+"""Protocol 1.2 over real TCP: the position drive, its gains, and general emulated samples."""
 
 from __future__ import annotations
 
@@ -38,8 +38,8 @@ def _ask(link: LineLink, line: str):
     return P.parse_reply(link.read_line(5.0))
 
 
-def test_version_1_1_parses_the_new_commands():
-    assert P.PROTOCOL_VERSION == "1.1"
+def test_version_1_2_parses_the_new_commands():
+    assert P.PROTOCOL_VERSION == "1.2"
     assert P.parse_command("DRIVE:POSITION -3e-3,1e-5,10,0.5").args == (-3e-3, 1e-5, 10.0, 0.5)
     assert P.parse_command("REG:POS 2e-5,0,0").header == "REG:POS"
     cmd = P.parse_command('EMU:SAMP:MOD "zener:k_inf=0.008,k1=0.012,c1=6e-4"')
@@ -102,19 +102,20 @@ def test_hardware_gripper_holds_jaw_2_while_a_fluid_relaxes(emulator):
 
 
 def _old_controller(line: str) -> bytes:
-    """A protocol 1.0 controller: no REG:POS, no DRIV:POS."""
+    """A protocol 1.1 controller: no REG:POS, no DRIV:POS."""
     header = line.split(" ")[0]
     replies = {
-        "*IDN?": "OK ACME,Box,1,1.0", "SYST:VERS?": "OK 1.0", "SYST:RATE?": "OK 10000.0",
+        "*IDN?": "OK TWEEZERS,CB-1 box,1,1.1", "SYST:VERS?": "OK 1.1",
+        "SYST:RATE?": "OK 10000.0", "DRIV:TORQ": "OK 0.0,1", "SYST:LOCK": "OK",
         "SYST:PAR?": P.format_ok(*P.params_to_fields(DEFAULT_GRIPPER)), "STAT:TRIP?": "OK 0",
         "DATA:IND?": "OK 0",
     }
     if header in ("REG:POS", "DRIV:POS"):
         return (P.format_error(-113, f"undefined header {header!r}") + "\n").encode()
-    return (replies.get(header, "OK 0.0") + "\n").encode()
+    return (replies.get(header, "OK 0.0,1") + "\n").encode()
 
 
-def test_a_1_0_controller_is_used_without_the_position_drive():
+def test_a_1_1_controller_is_used_without_the_position_drive():
     server = socket.create_server(("127.0.0.1", 0))
     sent: list[str] = []
 
@@ -135,7 +136,7 @@ def test_a_1_0_controller_is_used_without_the_position_drive():
     threading.Thread(target=serve, daemon=True).start()
     try:
         gripper = HardwareGripper(*server.getsockname(), timeout=1.0, connect_retries=0)
-        gripper.configure(RegulatorSettings())  # the 1.0 gains go through
+        gripper.configure(RegulatorSettings())  # the 1.1 gains go through
         with pytest.raises(DeviceError, match="no position drive"):
             gripper.drive(Drive("position", offset=-1e-3))
         assert not any(line.startswith("DRIV:POS") for line in sent)

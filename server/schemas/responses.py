@@ -20,6 +20,7 @@ from .requests import ControllerIn, NoiseIn, ProtocolIn, SampleIn
 
 __all__ = [
     "EstimatePublic",
+    "BudgetEntryPublic",
     "RatioPublic",
     "FrequencyPublic",
     "OperatingPointPublic",
@@ -46,6 +47,7 @@ def _legacy_estimate(data: Any) -> Any:
     return data
 
 
+BudgetEntryPublic = public_model(results.BudgetEntry, "BudgetEntryPublic")
 EstimatePublic = public_model(results.Estimate, "EstimatePublic", before=_legacy_estimate)
 RatioPublic = public_model(results.Ratio, "RatioPublic")
 OperatingPointPublic = public_model(results.OperatingPoint, "OperatingPointPublic")
@@ -131,7 +133,9 @@ class DevicePublic(BaseModel):
     model: str
     hardware_address: str | None = None
     max_simulated_sessions: int
-    params: dict[str, Any] = Field(description="Gripper parameters (Table 1 and derived values)")
+    params: dict[str, Any] = Field(description="Gripper parameters (Table 1 and derived values, "
+                                   "or those the hardware device reports; empty if unknown)")
+    detail: str | None = Field(None, description="Why the parameters are unknown (device down)")
     version: str
 
 
