@@ -50,9 +50,9 @@ def candidate(seconds: float, sample):
     sim.configure(RegulatorSettings(ki=KI))
     t0 = time.perf_counter()
     sim.drive(Drive("torque", offset=TAU_GRIP, ramp=RAMP))
-    a = sim.read(int(RAMP * RATE))
+    a = sim.read(round(RAMP * RATE))
     sim.drive(Drive("regulate", offset=REF, amplitude=REF_AMP, omega=REF_OMEGA))
-    b = sim.read(int((seconds - RAMP) * RATE))
+    b = sim.read(round((seconds - RAMP) * RATE))
     wall = time.perf_counter() - t0
     return wall, np.concatenate([a.theta2, b.theta2]), np.concatenate([a.theta4, b.theta4])
 
@@ -67,7 +67,7 @@ def baseline(seconds: float, sample):
     th2, th4 = np.empty(n), np.empty(n)
     integ = dfilt = 0.0
     prev = 0.0
-    t_switch = int(RAMP * RATE)
+    t_switch = round(RAMP * RATE)
     t0 = time.perf_counter()
     for i in range(n):
         t = i * h
