@@ -195,3 +195,26 @@ def test_bad_arguments_are_refused():
         sim.drive(Drive("torque", offset=float("nan")))
     with pytest.raises(ValueError, match="positive number of samples"):
         sim.read(0)
+
+
+def test_every_drive_mode_of_the_protocol_is_served():
+    from instrument.device import DRIVE_MODES
+
+    sim = SimulatedGripper(SAMPLE, noise=None)
+    for mode in DRIVE_MODES:
+        assert sim.drive(Drive(mode, offset=0.0)) >= 0.0
+        assert sim.read(10).trip is None
+    with pytest.raises(ValueError, match="position"):  # the message lists the modes
+        sim.drive(Drive("hold"))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="amplitude"):
+        sim.drive(Drive("position", amplitude=float("inf")))
+
+
+def test_a_regulate_drive_after_a_position_drive_is_bumpless():
+    sim = SimulatedGripper(SAMPLE, noise=None)
+    _grip(sim, seconds=3.0)
+    sim.drive(Drive("position", offset=float(sim.state[0])))
+    held = sim.read(5000)
+    sim.drive(Drive("regulate", offset=float(held.theta4[-1])))
+    after = sim.read(10)
+    assert np.max(np.abs(after.tau2 - held.tau2[-1])) < 1e-4 * 2e-9
