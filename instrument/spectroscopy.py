@@ -21,7 +21,7 @@ import numpy as np
 
 from .fitting import MeasuredSpectrum, fit_models
 from .moduli import moduli
-from .results import MeasurementResult, ModelFitResult, Parameter, SpectrumPoint
+from .results import Estimate, MeasurementResult, ModelFitResult, Parameter, SpectrumPoint
 from .spectrum import complex_stiffness_from_ratio
 
 __all__ = [
@@ -30,6 +30,9 @@ __all__ = [
     "with_model_fits",
     "MIN_FIT_FREQUENCIES",
     "LINEARISATION_REL",
+    "FLUID_MODELS",
+    "flows",
+    "without_equilibrium_stiffness",
 ]
 
 MIN_FIT_FREQUENCIES = 2  # fewer frequencies cannot tell any two-parameter models apart
@@ -126,5 +129,39 @@ def with_model_fits(result: MeasurementResult, *, static: tuple[float, float] | 
             bic=float(f.bic), selected=bool(f.selected), rejected=bool(f.rejected),
             curve_omega=[float(w) for w in grid], curve_storage=[float(z.real) for z in curve],
             curve_loss=[float(z.imag) for z in curve]))
-    return dataclasses.replace(result, models=out, selected_model=fits.selected_model,
-                               model_summary=fits.summary)
+    result = dataclasses.replace(result, models=out, selected_model=fits.selected_model,
+                                 model_summary=fits.summary)
+    return without_equilibrium_stiffness(result)
+
+
+FLUID_MODELS = ("maxwell", "power-law")  # models that carry no static force at all
+
+
+def flows(fit: ModelFitResult) -> bool:
+    """True when the fitted model has no equilibrium stiffness (a fluid or a creeping solid).
+
+    Maxwell and power-law samples never hold a static force; a generalized Maxwell body or a
+    Zener whose equilibrium spring ``k_inf`` is not resolved from zero (below 2 of its stds)
+    does not either.
+    """
+    if fit.model in FLUID_MODELS:
+        return True
+    k_inf = fit.parameters.get("k_inf")
+    return k_inf is not None and not k_inf.value > 2 * k_inf.std
+
+
+def without_equilibrium_stiffness(result: MeasurementResult) -> MeasurementResult:
+    """The headline stiffness replaced by "no equilibrium stiffness" when the sample flows.
+
+    The static k of Eq. 18 assumes a force that stays; a fluid sample's grip relaxes, so its
+    value would depend on how long the grip was held. The Kelvin-Voigt estimates stay among
+    ``estimates``; K*(omega) is in the spectrum.
+    """
+    chosen = next((m for m in result.models if m.selected), None)
+    if chosen is None or not flows(chosen):
+        return result
+    stiffness = Estimate(
+        "stiffness", math.nan, math.inf, "static",
+        f"no equilibrium stiffness: the spectrum is a fluid's ({chosen.model} selected), so "
+        "the sample holds no static force; K*(omega) is in the spectrum")
+    return dataclasses.replace(result, stiffness=stiffness)

@@ -99,3 +99,25 @@ def test_a_prism_geometry_gives_moduli_in_pascal():
         assert p.storage_modulus == pytest.approx(K * 100e-6 / (50e-6) ** 2, rel=1e-6)
         assert p.loss_modulus == pytest.approx(p.loss * 100e-6 / (50e-6) ** 2, rel=1e-6)
         assert p.storage_modulus_std > 0
+
+
+@pytest.mark.parametrize("name, sample", [
+    ("maxwell", "maxwell:k=0.01,c=1e-3"),
+    ("power-law", "power-law:k0=0.01,alpha=0.2"),
+])
+def test_a_fluid_completes_with_its_spectrum_and_no_equilibrium_stiffness(name, sample):
+    """A Maxwell fluid and a power-law springpot: nothing trips, K* is right, k is not a number."""
+    from instrument.config import GripConfig
+    from instrument.samples import parse_sample
+
+    truth = parse_sample(sample)
+    config = ProtocolConfig(grip=GripConfig(timeout=8.0),
+                            excitation=ExcitationConfig(frequencies=OMEGAS, periods=6))
+    result = run_measurement(SimulatedGripper(truth, noise=None), config)
+    for p in result.spectrum:
+        exact = complex(truth.complex_stiffness(p.omega))
+        assert abs(complex(p.storage, p.loss) - exact) <= 5e-3 * abs(exact)
+    assert result.selected_model == name
+    assert np.isnan(result.stiffness.value)
+    assert "no equilibrium stiffness" in result.stiffness.note
+    assert any(e.quantity == "stiffness" and e.method == "direct" for e in result.estimates)
