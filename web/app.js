@@ -7,7 +7,7 @@
 "use strict";
 
 (() => {
-  const { fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots } = window.TweezersPlots;
+  const { fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots, SpectrumPlot } = window.TweezersPlots;
   const $ = (id) => document.getElementById(id);
   const esc = (text) => String(text).replace(/[&<>"']/g, (ch) => `&#${ch.charCodeAt(0)};`);
   const TOKEN = new URLSearchParams(location.search).get("token");
@@ -15,10 +15,14 @@
   const TIME_REDRAW_MS = 80; // the trace plots redraw at most this often
   const MODEL_POINTS = 60; // ω samples of the model curve
   const HISTORY_POLL_MS = 10000; // the list of sessions reloads this often
+  const WARMING_POLL_MS = 2000; // health is asked again this often while the server warms up
   // The fields of a session's result this page reads, by the API schema's model name.
   // tests/test_contract.py checks them against the schema derived from instrument/results.py.
   const RESULT_FIELDS = {
-    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates"],
+    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates", "spectrum", "models", "model_summary"],
+    SpectrumPointPublic: ["omega", "storage", "loss", "storage_std", "loss_std", "tan_delta", "tan_delta_std"],
+    ModelFitPublic: ["model", "parameters", "chi2", "dof", "p_value", "bic", "selected", "rejected", "curve_omega", "curve_storage", "curve_loss"],
+    ParameterPublic: ["value", "std", "unit"],
     EstimatePublic: ["quantity", "value", "std", "unit", "method", "note"],
     FrequencyPublic: ["omega", "theta4_over_tau2", "theta4_over_theta2", "damping_from_amplitude", "damping_from_phase"],
     RatioPublic: ["magnitude", "phase"],
@@ -62,11 +66,11 @@
     held: null, // live frames held while the stored traces load
     freq: new Map(), // index -> {result, converged}
     modelKey: "",
-    dirty: { time: false, freq: false, bode: false },
+    dirty: { time: false, freq: false, bode: false, spectrum: false },
     lastTimeDraw: 0,
   };
   const traces = new TraceBuffer();
-  let timePlots, convergence, bode;
+  let timePlots, convergence, bode, spectrum;
 
   // ---------------------------------------------------------------- the form
   const form = $("session-form");
@@ -113,8 +117,89 @@
       seed: numberOrNull("seed"),
       pace: field("pace").value,
     };
-    if (backend === "simulated") body.sample = { k: numberOrNull("sample.k"), c: numberOrNull("sample.c") };
+    if (backend === "simulated") body.sample = readSample();
+    const shape = field("geometry.kind").value;
+    if (shape === "prism") body.geometry = { kind: "prism", length: numberOrNull("geometry.a"), area: numberOrNull("geometry.b") };
+    else if (shape === "sphere") body.geometry = { kind: "sphere", radius: numberOrNull("geometry.a"), poisson: numberOrNull("geometry.b") };
     return body;
+  }
+
+  // ---------------------------------------------------------------- the sample model picker
+  // The models, their parameters, units and bounds come from the API's schema (derived from
+  // instrument/samples.py): the page restates none of them.
+  const SAMPLE_DEFAULTS = { k: 0.01, c: 0.001, k_inf: 0.008, k1: 0.012, c1: 6e-4, c_alpha: 2e-3, alpha: 0.2, k0: 0.01, omega0: 1 };
+  let sampleSchemas = {};
+
+  async function loadSampleModels() {
+    try {
+      const schema = await api("/openapi.json");
+      const all = schema.components.schemas;
+      const refs = [];
+      (function walk(node) {
+        if (!node || typeof node !== "object") return;
+        if (node.$ref) refs.push(node.$ref.split("/").pop());
+        for (const v of Object.values(node)) walk(v);
+      })(all.SessionCreate.properties.sample);
+      sampleSchemas = {};
+      for (const name of refs) {
+        const s = all[name];
+        const model = s && s.properties && s.properties.model && (s.properties.model.const || s.properties.model.default);
+        if (model) sampleSchemas[model] = s;
+      }
+      const select = $("sample-model");
+      const current = select.value;
+      select.innerHTML = Object.keys(sampleSchemas).map((m) => `<option value="${esc(m)}">${MODEL_NAMES[m] || esc(m)}</option>`).join("");
+      select.value = sampleSchemas[current] ? current : "kelvin-voigt";
+      renderSampleParams();
+    } catch (err) {
+      $("sample-model-note").textContent = `sample models not available: ${err.message}`;
+    }
+  }
+
+  function renderSampleParams() {
+    const model = $("sample-model").value;
+    const s = sampleSchemas[model];
+    if (!s) return;
+    $("sample-model-note").textContent = s.description || "";
+    const required = new Set(s.required || []);
+    const html = [];
+    for (const [name, prop] of Object.entries(s.properties)) {
+      if (name === "model") continue;
+      if (name === "arms") {
+        html.push(`<label class="field wide"><span class="lbl">arms <span class="unit">k/c; k/c … (N/m / N·s/m)</span></span>
+          <input name="sample.arms" type="text" value="0.02/2e-4; 0.01/1e-2" required>
+          <small class="err" data-for="sample.arms"></small></label>`);
+        continue;
+      }
+      const unit = /\[([^\]]+)\]/.exec(prop.description || "");
+      const value = prop.default ?? SAMPLE_DEFAULTS[name] ?? "";
+      html.push(`<label class="field" title="${esc(prop.description || "")}"><span class="lbl">${esc(name)} <span class="unit">${unit ? unitText(unit[1]) : ""}</span></span>
+        <input name="sample.${esc(name)}" type="number" step="any" value="${value}"${required.has(name) ? " required" : ""}>
+        <small class="err" data-for="sample.${esc(name)}"></small></label>`);
+    }
+    $("sample-params").innerHTML = html.join("");
+  }
+
+  function readSample() {
+    const model = $("sample-model").value;
+    const out = { model };
+    for (const input of $("sample-params").querySelectorAll("input")) {
+      const name = input.name.slice("sample.".length);
+      if (name === "arms") {
+        out.arms = input.value.split(";").map((a) => a.trim()).filter(Boolean).map((a) => {
+          const [k, c] = a.split("/").map((x) => Number(x.trim()));
+          return { k, c };
+        });
+      } else out[name] = numberOrNull(input.name);
+    }
+    return out;
+  }
+
+  function describeSample(sample) {
+    const name = MODEL_NAMES[sample.model || "kelvin-voigt"] || sample.model;
+    const values = Object.entries(sample).filter(([k]) => k !== "model" && k !== "arms").map(([k, v]) => `${k} = ${v}`);
+    if (sample.arms) values.push(`${sample.arms.length} arm${sample.arms.length === 1 ? "" : "s"}`);
+    return `virtual sample: ${name}, ${values.join(", ")}`;
   }
 
   function clearErrors() {
@@ -170,13 +255,18 @@
     const ampUnit = form.querySelector('[name="excitation.amplitude"]').parentElement.querySelector(".unit");
     ampUnit.textContent = field("excitation.mode").value === "torque" ? "× |τ₂⁰|" : "× |θ₄⁰|";
     field("noise.angle_std").disabled = field("noise.off").checked;
+    const shape = field("geometry.kind").value;
+    field("geometry.a").disabled = field("geometry.b").disabled = !shape;
+    $("geometry-a-label").innerHTML = shape === "sphere" ? 'radius <span class="unit">m</span>' : 'length <span class="unit">m</span>';
+    $("geometry-b-label").innerHTML = shape === "sphere" ? 'Poisson ratio <span class="unit"></span>' : 'area <span class="unit">m²</span>';
   }
 
   field("grip.kind").addEventListener("change", () => {
     field("grip.value").value = field("grip.kind").value === "tau2" ? "-2e-9" : "-4e-4";
     syncForm();
   });
-  for (const name of ["backend", "excitation.mode", "noise.off"]) field(name).addEventListener("change", syncForm);
+  for (const name of ["backend", "excitation.mode", "noise.off", "geometry.kind"]) field(name).addEventListener("change", syncForm);
+  $("sample-model").addEventListener("change", renderSampleParams);
 
   form.addEventListener("submit", async (event) => {
     event.preventDefault();
@@ -252,9 +342,10 @@
     else if (s.status === "interrupted") setMessage("Interrupted: the server stopped during this session.", "warn");
   }
 
-  function truth() {
+  function truth() {  // the virtual sample's k and c, where it is a Kelvin-Voigt one
     const cfg = state.session && state.session.config;
-    return cfg && cfg.sample ? cfg.sample : null;
+    const s = cfg && cfg.sample;
+    return s && (s.model || "kelvin-voigt") === "kelvin-voigt" ? s : null;
   }
 
   const METHOD_NAMES = {
@@ -304,6 +395,7 @@
     $("c-value").innerHTML = c.value;
     $("c-detail").innerHTML = c.detail + othersHtml(result, best.c, "damping");
     if (result && result.operating_point) renderOperatingPoint(result.operating_point);
+    renderSpectrum(result);
     if (result && result.per_frequency && result.per_frequency.length) {
       result.per_frequency.forEach((r, i) => { if (!state.freq.has(i) || state.freq.get(i).result.omega === r.omega) state.freq.set(i, { result: r, converged: true }); });
       state.dirty.freq = true;
@@ -316,7 +408,7 @@
     const cfg = session && session.config;
     if (!cfg) { $("session-config").textContent = ""; return; }
     const parts = [];
-    if (cfg.sample) parts.push(`virtual sample k = ${cfg.sample.k} N/m, c = ${cfg.sample.c} N·s/m`);
+    if (cfg.sample) parts.push(describeSample(cfg.sample));
     else parts.push(`${cfg.backend || "hardware"} backend`);
     const p = cfg.protocol || {};
     const g = p.grip || {};
@@ -329,6 +421,31 @@
     if (cfg.seed != null) parts.push(`seed ${cfg.seed}`);
     if (cfg.pace) parts.push(cfg.pace === "realtime" ? "real time" : "fast");
     $("session-config").textContent = parts.join(" · ");
+  }
+
+  const MODEL_NAMES = {
+    "kelvin-voigt": "Kelvin–Voigt", maxwell: "Maxwell", zener: "Zener (SLS)",
+    "generalized-maxwell": "generalized Maxwell", "fractional-kelvin-voigt": "fractional Kelvin–Voigt", "power-law": "power law",
+  };
+
+  function renderSpectrum(result) {
+    const points = (result && result.spectrum) || [];
+    const models = (result && result.models) || [];
+    spectrum.set(points, models);
+    state.dirty.spectrum = true;
+    $("model-summary").textContent = (result && result.model_summary) || "";
+    const body = $("models-table").querySelector("tbody");
+    if (!models.length) {
+      body.innerHTML = `<tr><td colspan="6" class="muted">${points.length ? "The models are fitted when the measurement completes." : "No spectrum yet."}</td></tr>`;
+      return;
+    }
+    const params = (m) => Object.entries(m.parameters).map(([name, p]) => `${esc(name)} = ${fmtWithStd(p.value, p.std)} ± ${fmt(p.std, 2)} <span class="unit">${unitText(p.unit)}</span>`).join("<br>");
+    const sorted = [...models].sort((a, b) => (a.bic ?? Infinity) - (b.bic ?? Infinity));
+    body.innerHTML = sorted.map((m) => {
+      const verdict = m.selected ? "<b>selected</b>" : m.rejected ? "rejected" : "";
+      const chi = m.dof > 0 ? fmt(m.chi2 / m.dof, 3) : "—";
+      return `<tr class="${m.selected ? "selected" : ""}${m.rejected ? " rejected" : ""}"><td>${MODEL_NAMES[m.model] || esc(m.model)}</td><td>${params(m)}</td><td>${chi}</td><td>${fmt(m.p_value, 2)}</td><td>${fmt(m.bic, 5)}</td><td>${verdict}</td></tr>`;
+    }).join("");
   }
 
   function renderOperatingPoint(op) {
@@ -363,6 +480,7 @@
     state.modelKey = "";
     bode.setMeasured([]);
     bode.setModel([]);
+    renderSpectrum(null);
     for (const id of ["k-value", "c-value"]) $(id).textContent = "—";
     for (const id of ["k-detail", "c-detail"]) $(id).textContent = "";
     $("operating-point").innerHTML = "<dt>—</dt><dd></dd>";
@@ -568,12 +686,30 @@
       state.restLength = device.params && device.params.derived ? device.params.derived.rest_length : null;
       $("device-text").textContent = `${device.model || device.backend} · ${health.status === "ok" ? "ready" : health.detail || "not ready"}`;
       $("health-dot").dataset.ok = health.status === "ok" ? "yes" : "no";
+      showWarming(typeof health.detail === "string" && health.detail.startsWith("warming up"));
       if (device.backend) field("backend").value = device.backend;
       syncForm();
     } catch (err) {
       $("device-text").textContent = `server not reachable: ${err.message}`;
       $("health-dot").dataset.ok = "no";
     }
+  }
+
+  // The first start compiles the simulator (about 30 s): /api/health says "warming up" until
+  // it is done. A banner says so, and health is asked again until the server is ready.
+  function showWarming(on) {
+    let banner = $("warming-banner");
+    if (on && !banner) {
+      banner = document.createElement("div");
+      banner.id = "warming-banner";
+      banner.setAttribute("role", "status");
+      banner.style.cssText = "padding:6px 16px;background:#fef3c7;color:#78350f;border-bottom:1px solid #fcd34d;font-size:14px";
+      banner.textContent = "Warming up: the server is compiling the simulator (first start only, about 30 s). " +
+        "A session started now begins when it is ready.";
+      document.querySelector(".topbar").after(banner);
+    }
+    if (banner) banner.hidden = !on;
+    if (on) setTimeout(loadDevice, WARMING_POLL_MS);
   }
 
   async function loadViewer() {
@@ -603,6 +739,10 @@
       renderFreqTable();
       convergence.draw();
     }
+    if (d.spectrum) {
+      d.spectrum = false;
+      spectrum.draw();
+    }
     if (d.bode) {
       d.bode = false;
       bode.setMeasured([...state.freq.values()].map((f) => f.result));
@@ -615,14 +755,16 @@
     timePlots = new TimePlots($("plot-time"));
     convergence = new ConvergencePlot($("plot-converge"));
     bode = new BodePlots($("plot-bode"));
+    spectrum = new SpectrumPlot($("plot-spectrum"));
     $("window").addEventListener("change", () => { state.dirty.time = true; });
     let resizeTimer = null;
     new ResizeObserver(() => {
       clearTimeout(resizeTimer);
-      resizeTimer = setTimeout(() => { timePlots.resize(); convergence.resize(); bode.resize(); }, 100);
+      resizeTimer = setTimeout(() => { timePlots.resize(); convergence.resize(); bode.resize(); spectrum.resize(); }, 100);
     }).observe(document.querySelector(".content"));
     syncForm();
     loadDevice();
+    loadSampleModels();
     loadViewer();
     refreshHistory();
     // Sessions started elsewhere (another tab, a script) appear without a reload.
@@ -631,6 +773,6 @@
   }
 
   // For the browser test and for scripting from the console.
-  window.tweezers = { state, traces, openSession, refreshHistory };
+  window.tweezers = { state, traces, openSession, refreshHistory, get spectrum() { return spectrum; } };
   init();
 })();
