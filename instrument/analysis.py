@@ -26,6 +26,7 @@ Signatures (stable)::
   ``noise``: how the phasor covariance is estimated, "white" (residual variance; exact for
   open-loop sensor noise) or "local" (the residual spectrum around omega: coloured noise, as in
   closed loop); None picks "white" in torque mode and "local" in reference mode.
+- :func:`with_crb`: the result with the Cramér-Rao bound of the design used on each k and c.
 - :func:`analyse_measurement`: the final result. The direct estimator over every frequency
   (k and c jointly from H and from jaw 4's mean force balance over the static block and every
   excitation block, with the grip point's uncertainty propagated); best k is the static
@@ -40,15 +41,18 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
+from scipy import stats
 
-from .batch_means import batch_trend
+from .batch_means import BATCHES, batch_trend, line_fit, residual_cov
 from .demodulation import (
+    LOCAL_BINS,
     Demodulated,
     demodulate_many,
+    lockin_regressors,
     peak_amplitude,
     periods_in,
     polar_std,
@@ -64,12 +68,14 @@ from .estimators import (
     creep_corrected_stiffness,
     direct_estimate,
     joint_damping,
+    linearisation_error,
     static_balance,
     static_stiffness,
 )
+from .fisher import cramer_rao
 from .inversion import DampingInversion, damping_from_magnitude, damping_from_phase, response
 from .linearization import geometry_terms
-from .params import GripperParams
+from .params import GripperParams, KelvinVoigt
 from .readout import sampled_data_factor
 from .results import Estimate, FrequencyResult, MeasurementResult, Ratio
 from .spectroscopy import spectrum_points
@@ -81,19 +87,22 @@ __all__ = [
     "analyse_frequency",
     "analyse_measurement",
     "ratio",
+    "with_crb",
 ]
 
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
 CREEP_SIGMA = 4.0  # a static-block drift of du/dt beyond this many std counts as creep
+MODEL_ERROR_FACTOR = 4.0  # model-error std / the describing function's change of (k, c)
 TREND_DEGREE = 3  # lock-in trend polynomial (blocks of >= 4 periods; else linear): slow creep
 
 
 @dataclass(frozen=True)
 class GripData:
-    """The settled grip: means and their covariance (batch means).
+    """The settled grip: means and their covariance.
 
     ``mean`` is (theta2, theta4, tau2) [rad, rad, N m]; ``cov`` the 3x3 covariance of those
-    means; ``n`` samples cut in ``batches`` batches.
+    means (from all the residuals about a line, or from ``batches`` batch means); ``n``
+    samples.
     """
 
     mean: tuple[float, float, float]
@@ -102,7 +111,7 @@ class GripData:
     batches: int
     rates: tuple[float, float] = (0.0, 0.0)  # d theta2/dt, d theta4/dt [rad/s], linear trend
     rate_cov: np.ndarray | None = None  # 2x2 covariance of the rates [rad^2/s^2]
-    creep_sigma: float = 0.0  # |du/dt| over its std: > CREEP_SIGMA means the grip still creeps
+    creep_sigma: float = 0.0  # |du/dt| over its std (normal-equivalent): > CREEP_SIGMA = creeps
 
     @property
     def angle_cov(self) -> np.ndarray:
@@ -174,8 +183,14 @@ def _check_block(block: SampleBlock, name: str) -> None:
 # --------------------------------------------------------------------------- grip
 
 
-def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = 32):
+def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = BATCHES,
+                 noise: Literal["white", "batch"] = "white"):
     """Blocks A and B: the grip point and k from the settled static block.
+
+    ``noise``: "white" (the default: the static block is held open loop, where the noise is
+    the readout's own, white) takes the covariances from all the residuals about a straight
+    line (n - 2 degrees of freedom); "batch" from ``batches`` batch means (correlated noise,
+    ``batches - 2`` degrees of freedom, the creep test then uses the t quantile).
 
     Returns
     -------
@@ -189,7 +204,14 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = 32
     _check_block(block, "analyse_grip")
     data = np.vstack([block.theta2, block.theta4, block.tau2])
     # Block A: averaging filter, with a linear trend to see whether the grip still creeps.
-    mean, slope, cov, slope_cov = batch_trend(block.t, data, batches)
+    if noise == "white":
+        mean, slope, cov, slope_cov = line_fit(block.t, data)
+        dof = float(data.shape[1] - 2)
+    elif noise == "batch":
+        mean, slope, cov, slope_cov = batch_trend(block.t, data, batches)
+        dof = float(batches - 2)
+    else:
+        raise ValueError(f"noise must be 'white' or 'batch', got {noise!r}")
     op = operating_point_from_angles(params, mean[0], mean[1], mean[2])
     st = static_stiffness(params, mean[0], mean[1], cov[:2, :2])  # block B, Eq. 18
     gt = geometry_terms(params, mean[0], mean[1])
@@ -198,7 +220,7 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = 32
     udot_std = math.sqrt(max(float(du @ slope_cov[:2, :2] @ du), 0.0))
     duration = float(block.t[-1] - block.t[0]) if len(block) > 1 else 0.0
     floor = 1e-9 * abs(op.u) / duration if duration > 0 else math.inf  # round-off level
-    creep = abs(udot) / max(udot_std, floor)
+    creep = _normal_equivalent(abs(udot) / max(udot_std, floor), dof)
     note = _k_note(params, st.k, st.std)
     if creep > CREEP_SIGMA:
         note = _join(note, f"the grip still creeps (du/dt = {udot:.3g} m/s, {creep:.0f} std): "
@@ -207,6 +229,13 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = 32
     grip = GripData((float(mean[0]), float(mean[1]), float(mean[2])), cov, data.shape[1], batches,
                     (float(slope[0]), float(slope[1])), slope_cov[:2, :2].copy(), float(creep))
     return estimate, op, grip
+
+
+def _normal_equivalent(t_value: float, dof: float) -> float:
+    """The normal deviate with the same two-sided p-value as ``t_value`` with ``dof`` dof."""
+    if not math.isfinite(t_value) or dof > 1e4:
+        return t_value
+    return float(stats.norm.isf(stats.t.sf(t_value, dof)))
 
 
 def _k_note(params: GripperParams, k: float, std: float) -> str:
@@ -283,31 +312,37 @@ def analyse_frequency(
         settle_periods=int(settle_periods),
     )
     return FrequencyData(
-        balance=_block_balance(params, block, omega, x2, x4),
+        balance=_block_balance(params, block, omega, x2, x4, noise),
         omega=float(omega), mode=mode, result=result, phasors=(x2, x4, xt), cov=cov,
         h=complex(h), h_cov=h_cov, w21=complex(w), w21_cov=w_cov, eps=float(eps),
         amplitude_peak=peak_amplitude(block.theta4),
         amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
         amplitude_inversion=amp, phase_inversion=ph,
-        extra={"noise": noise, "damping_from_amplitude_std": hint_std},
+        extra={"noise": noise, "damping_from_amplitude_std": hint_std,
+               "noise_dof": float(len(block) - 3 - degree) if noise == "white"
+               else float(2 * LOCAL_BINS)},
     )
 
 
 def _block_balance(params: GripperParams, block: SampleBlock, omega: float, x2: Demodulated,
-                   x4: Demodulated, batches: int = 32) -> Balance | None:
-    """Jaw 4's mean force balance over the block; None if the block is too short for it."""
+                   x4: Demodulated, noise: str, batches: int = BATCHES) -> Balance | None:
+    """Jaw 4's mean force balance over the block; None if the block is too short for it.
+
+    The noise behind it is estimated from all the lock-in residuals (``noise="white"``: open
+    loop) or from their batch means with the degrees of freedom the lock-in left them
+    (``"local"``: correlated closed-loop noise); :func:`block_balance` propagates it.
+    """
     t = np.asarray(block.t, float)
     if t.size < 2 * batches:
         return None
-    e = np.exp(1j * omega * t)
-    fits, rates = [], []
-    for d in (x2, x4):
-        fits.append(d.baseline(t) + np.real(d.phasor * e))
-        rates.append(d.baseline_rate(t) + np.real(1j * omega * d.phasor * e))
-    resid = np.vstack([block.theta2 - fits[0], block.theta4 - fits[1]])
-    _, _, mean_cov, rate_cov = batch_trend(t, resid, batches)
-    return block_balance(params, block.theta2, block.theta4, fits[0], fits[1], rates[0],
-                         rates[1], mean_cov, rate_cov)
+    degree = len(x2.trend)
+    design = lockin_regressors(t, omega, degree)
+    rate_design = lockin_regressors(t, omega, degree, derivative=True)
+    coefs = [np.array([d.offset, d.phasor.real, -d.phasor.imag, *d.trend]) for d in (x2, x4)]
+    resid = np.vstack([block.theta2 - coefs[0] @ design, block.theta4 - coefs[1] @ design])
+    noise_cov, _ = residual_cov(resid, design, "white" if noise == "white" else "batch", batches)
+    return block_balance(params, block.theta2, block.theta4, coefs[0], coefs[1], design,
+                         rate_design, noise_cov)
 
 
 def _magnitude_slope(params, op, k, omega, c) -> float:
@@ -342,6 +377,8 @@ def analyse_measurement(
                                geometry)
     omega = np.array([fd.omega for fd in per])
     fit = _direct(params, op, per, grip)
+    if fit is not None:
+        fit = _with_model_error(params, op, per, grip, fit)
     if fit is not None and grip is not None and grip.creep_sigma > CREEP_SIGMA:
         k_estimate = _creep_corrected(params, grip, fit, k_estimate)
     estimates = [k_estimate]
@@ -390,6 +427,45 @@ def analyse_measurement(
                              spectrum=spectrum)
 
 
+def with_crb(result: MeasurementResult, params: GripperParams, config,
+             per_frequency: Sequence[FrequencyData], grip: GripData | None, rate_hz: float
+             ) -> MeasurementResult:
+    """``result`` with the Cramér-Rao bound of the design actually used on each k and c.
+
+    The bound (:func:`instrument.fisher.cramer_rao`, torque amplitudes unknown) is computed at
+    the estimated (k, c), for the frequencies, whole periods and torque amplitudes measured,
+    the static block's length, and the readout noise per sample estimated from the static
+    block's residuals (held open loop: the readout's own white noise) — the same for a
+    simulated and a hardware device. Without an estimate of c, a positive k, a static block or
+    any noise (an ideal, noise-free device) the result is returned unchanged (``crb`` None).
+    """
+    k, c = result.stiffness, result.damping
+    per = list(per_frequency)
+    if (grip is None or c is None or not per or not (k.resolved and c.resolved)
+            or k.value <= 0 or c.value <= 0):
+        return result
+    noise_var = float(np.mean(np.diag(grip.angle_cov))) * grip.n  # per sample [rad^2]
+    if not (math.isfinite(noise_var) and noise_var > 0):
+        return result
+    omega = [fd.omega for fd in per]
+    periods = [fd.phasors[0].n * fd.omega / (2 * math.pi * rate_hz) for fd in per]
+    try:
+        bound = cramer_rao(params, KelvinVoigt(k.value, c.value), config, math.sqrt(noise_var),
+                           rate_hz=rate_hz, grip_torque=result.operating_point.tau2,
+                           frequencies=omega, periods=periods,
+                           amplitudes=[fd.eps for fd in per], static_samples=grip.n)
+    except (ValueError, np.linalg.LinAlgError):
+        return result
+    crb = {"stiffness": float(math.sqrt(max(bound[0, 0], 0.0))),
+           "damping": float(math.sqrt(max(bound[1, 1], 0.0)))}
+
+    def fill(e: Estimate | None) -> Estimate | None:
+        return None if e is None else replace(e, crb=crb[e.quantity])
+
+    return replace(result, stiffness=fill(k), damping=fill(c),
+                   estimates=[fill(e) for e in result.estimates])
+
+
 def _creep_corrected(params: GripperParams, grip: GripData, fit: DirectFit, k_estimate: Estimate
                      ) -> Estimate:
     """The static k of a creeping grip, corrected with the direct c (Eqs. 13, 15)."""
@@ -412,11 +488,39 @@ def _method(observable: str) -> str:
     return "amplitude" if observable == "magnitude" else "phase"
 
 
-def _direct(params, op, per, grip) -> DirectFit | None:
+def _with_model_error(params, op, per, grip, fit: DirectFit) -> DirectFit:
+    """The fit with the linearization's error added to its covariance (in quadrature).
+
+    The change of (k, c) when H is corrected by :func:`linearisation_error` (an O(eps^2)
+    estimate of the describing function's departure from the linear H), times
+    MODEL_ERROR_FACTOR, is the model-error std; its outer product is added to the covariance.
+    """
+    omega = np.array([fd.omega for fd in per])
+    try:
+        dh = linearisation_error(params, op, fit.k, fit.c, omega,
+                                 [fd.phasors[0].phasor for fd in per],
+                                 [fd.phasors[1].phasor for fd in per])
+    except (ValueError, FloatingPointError):
+        return fit
+    if not np.all(np.isfinite(dh)):
+        return fit
+    shifted = _direct(params, op, per, grip, h_shift=dh)
+    if shifted is None:
+        return fit
+    delta = MODEL_ERROR_FACTOR * np.array([shifted.k - fit.k, shifted.c - fit.c])
+    model_cov = np.outer(delta, delta)
+    return replace(fit, cov=fit.cov + model_cov, model_cov=model_cov)
+
+
+def _direct(params, op, per, grip, h_shift=None) -> DirectFit | None:
     """The direct fit: jaw 4's equation at every frequency (H) and at zero (the mean balances
-    of the static block and of every excitation block)."""
+    of the static block and of every excitation block). ``h_shift`` is subtracted from the
+    measured H (the linearization's error, :func:`_with_model_error`)."""
     omega = np.array([fd.omega for fd in per])
     h = np.array([fd.h for fd in per])
+    if h_shift is not None:
+        h = h - np.asarray(h_shift, dtype=complex)
+    noise_dof = min((fd.extra.get("noise_dof", math.inf) for fd in per), default=math.inf)
     h_cov = np.array([fd.h_cov for fd in per])
     balances = [fd.balance for fd in per if fd.balance is not None]
     if grip is not None:
@@ -426,7 +530,7 @@ def _direct(params, op, per, grip) -> DirectFit | None:
     try:
         return direct_estimate(params, op, omega, h, h_cov,
                                op_cov=None if grip is None else grip.angle_cov,
-                               balances=tuple(balances))
+                               balances=tuple(balances), noise_dof=noise_dof)
     except (ValueError, np.linalg.LinAlgError):
         return None
 

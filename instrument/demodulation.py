@@ -47,6 +47,7 @@ __all__ = [
     "rms_amplitude",
     "amplitude_ratio",
     "polar_std",
+    "lockin_regressors",
 ]
 
 NoiseModel = Literal["white", "local"]
@@ -219,13 +220,7 @@ def demodulate_many(
     p = 3 + degree
     if n <= p:
         raise ValueError("too few samples for the fit")
-    a = np.empty((p, n))  # regressors as rows: 1, cos, sin, P1..Pd of the reduced time
-    a[0] = 1.0
-    np.cos(omega * t, out=a[1])
-    np.sin(omega * t, out=a[2])
-    if degree:
-        tau = (t - tm) / half
-        a[3:] = np.polynomial.legendre.legvander(tau, degree)[:, 1:].T
+    a = lockin_regressors(t, omega, degree)
     centre = x.mean(axis=1)  # fit the centred signals: smaller dynamic range
     xc = x - centre[:, None]
     # Normal equations: the regressors are nearly orthogonal over whole periods (cond ~ 3).
@@ -258,6 +253,39 @@ def demodulate_many(
             )
         )
     return out, cov
+
+
+def lockin_regressors(t, omega: float, degree: int, *, derivative: bool = False) -> np.ndarray:
+    """The lock-in's regressors as rows: 1, cos wt, sin wt, P1..Pd of the reduced time.
+
+    The reduced time is tau = (t - t_mid) / half_span over the window of ``t``, as in
+    :func:`demodulate_many`. With ``derivative`` the rows are the regressors' time
+    derivatives [1/s] instead (what a fitted trajectory's rate is made of).
+
+    Returns
+    -------
+    numpy.ndarray, shape (3 + degree, n)
+    """
+    t = np.asarray(t, dtype=float)
+    tm = 0.5 * (t[0] + t[-1])
+    half = 0.5 * (t[-1] - t[0])
+    a = np.empty((3 + degree, t.size))
+    tau = (t - tm) / half
+    if derivative:
+        a[0] = 0.0
+        a[1] = -omega * np.sin(omega * t)
+        a[2] = omega * np.cos(omega * t)
+        for j in range(1, degree + 1):
+            coef = np.zeros(j + 1)
+            coef[j] = 1.0
+            a[2 + j] = np.polynomial.legendre.legval(tau, np.polynomial.legendre.legder(coef)) / half
+        return a
+    a[0] = 1.0
+    np.cos(omega * t, out=a[1])
+    np.sin(omega * t, out=a[2])
+    if degree:
+        a[3:] = np.polynomial.legendre.legvander(tau, degree)[:, 1:].T
+    return a
 
 
 def _local_cov(t: np.ndarray, resid: np.ndarray, omega: float) -> np.ndarray | None:

@@ -44,14 +44,19 @@ def _responses(params: GripperParams, k: float, c: float, tau0: float, omega: np
 def cramer_rao(
     params: GripperParams, sample: KelvinVoigt, config: ProtocolConfig, noise_std: float, *,
     rate_hz: float = 10_000.0, grip_torque: float = -2e-9, torque_known: bool = False,
-    frequencies=None, periods=None,
+    frequencies=None, periods=None, amplitudes=None, static_samples: float | None = None,
 ) -> np.ndarray:
     """2x2 Cramér-Rao covariance bound of (k, c) for the protocol ``config``.
 
     ``grip_torque`` is the torque that holds the grip [N m]; the excitation's amplitude is
     ``config.excitation.amplitude`` times its magnitude (torque mode). ``frequencies`` [rad/s]
     and ``periods`` (one count per frequency) default to the configuration's; give them for
-    the adaptive protocol, whose frequencies depend on the sample.
+    the adaptive protocol, whose frequencies depend on the sample. ``amplitudes`` [N m] (one
+    per frequency) are the torque amplitudes actually applied (e.g. the measured ones in
+    reference mode; default: ``config.excitation.amplitude * |grip_torque|``);
+    ``static_samples`` the number of samples of the static block (default:
+    ``config.static_time * rate_hz``). ``noise_std`` [rad] is the white readout noise per
+    sample on each angle.
     """
     if noise_std <= 0:
         raise ValueError("noise_std must be > 0")
@@ -64,15 +69,16 @@ def cramer_rao(
     omega = np.asarray(frequencies, dtype=float)
     cycles = np.broadcast_to(np.asarray(ex.periods if periods is None else periods, float),
                              omega.shape)
-    n_static = config.static_time * rate_hz
+    n_static = config.static_time * rate_hz if static_samples is None else float(static_samples)
     n_freq = cycles * 2 * math.pi / omega * rate_hz
-    eps = ex.amplitude * abs(grip_torque)
     m = len(omega)
+    eps = np.broadcast_to(np.asarray(ex.amplitude * abs(grip_torque) if amplitudes is None
+                                     else amplitudes, float), omega.shape)
 
     def observe(theta: np.ndarray) -> np.ndarray:
         k, c, tau0 = theta[:3]
         if torque_known:
-            u = np.full(m, -1j * eps)  # tau = eps sin(wt) = Re(-i eps e^{iwt})
+            u = -1j * eps  # tau = eps sin(wt) = Re(-i eps e^{iwt})
         else:
             u = theta[3::2] + 1j * theta[4::2]
         op, w11, w21 = _responses(params, k, c, tau0, omega)
@@ -89,10 +95,10 @@ def cramer_rao(
 
     theta = [sample.k, sample.c, grip_torque]
     if not torque_known:
-        for _ in range(m):
-            theta += [0.0, -eps]
+        for j in range(m):
+            theta += [0.0, -eps[j]]
     theta = np.array(theta)
-    scale = np.abs(theta) + np.r_[0, 0, 0, [eps] * (len(theta) - 3)]
+    scale = np.abs(theta) + np.r_[0, 0, 0, np.repeat(eps, 2) if not torque_known else []]
     jac = np.empty((len(observe(theta)), len(theta)))
     for i in range(len(theta)):
         d = np.zeros_like(theta)

@@ -19,6 +19,8 @@
   exact for the nonlinear plant), adds one row per block and carries most of the
   information on k. A misfit
   larger than noise explains widens the covariance (:func:`mismatch_scale`).
+- :func:`linearisation_error`: an O(eps^2) estimate of the linearization's error on
+  theta4/theta2 (the quasi-static describing function over the measured orbit).
 - :func:`joint_damping`: c at known k from several frequencies at once, by least squares on
   the amplitudes |W21| (the paper's blocks C-E, jointly) or on the phases.
 
@@ -31,7 +33,9 @@ from .joint import *  # noqa: F403
 from .joint import __all__ as _joint
 from .misfit import *  # noqa: F403
 from .misfit import __all__ as _misfit
+from .model_error import *  # noqa: F403
+from .model_error import __all__ as _model_error
 from .static import *  # noqa: F403
 from .static import __all__ as _static
 
-__all__ = [*_static, *_direct, *_joint, *_misfit]
+__all__ = [*_static, *_direct, *_joint, *_misfit, *_model_error]

@@ -106,6 +106,7 @@ class DirectFit:
     dof: int
     iterations: int
     scale: float = 1.0  # factor applied to cov for a significant misfit (see mismatch_scale)
+    model_cov: np.ndarray | None = None  # the linearization's part of cov, if one was added
 
     @property
     def k_std(self) -> float:
@@ -123,24 +124,19 @@ class Balance:
     With tau4 = 0, Eq. 15 averaged over a block in steady state (whole periods, or a static
     grip) is exactly ``k <u l s4> + c <du/dt l s4> = <k4 theta4 + c4 dtheta4/dt + I4 theta4''>``
     (s4 = sin(theta4~ - theta3)), the nonlinear form of Eq. 18: no linearization, no torque.
-    ``a_grad`` is dA/d(mean theta2, mean theta4) [m^2/rad], ``mean_cov`` the covariance of the
-    block's mean angles; ``b_grad`` dB/d(rate2, rate4) [m^2/rad], ``rate_cov`` the covariance
-    of the block's mean angular rates. The inertia term averages to zero and is left out.
+    The inertia term averages to zero and is left out. ``cov`` is the 3x3 covariance of
+    (A, B, R) [m^4, m^4/s, N m^3; ...], propagated from the noise of the block's samples.
     """
 
     A: float  # <u l s4> [m^2]
     B: float  # <du/dt l s4> [m^2/s]
     R: float  # <k4 theta4 + c4 dtheta4/dt> [N m]
-    a_grad: np.ndarray
-    mean_cov: np.ndarray
-    b_grad: np.ndarray
-    rate_cov: np.ndarray
+    cov: np.ndarray  # 3x3 covariance of (A, B, R)
 
     def variance(self, params: GripperParams, k: float, c: float) -> float:
         """Variance of the residual k A + c B - R at (k, c) [N^2 m^2]."""
-        w_mean = k * self.a_grad - np.array([0.0, params.hinge_stiffness])
-        w_rate = c * self.b_grad - np.array([0.0, params.hinge_damping])
-        return float(w_mean @ self.mean_cov @ w_mean + w_rate @ self.rate_cov @ w_rate)
+        v = np.array([k, c, -1.0])
+        return float(v @ self.cov @ v)
 
 
 def _arm(params: GripperParams, theta2, theta4):
@@ -149,52 +145,112 @@ def _arm(params: GripperParams, theta2, theta4):
     return gt.u0 * gt.l * gt.s4, gt
 
 
-def _arm_grad(params: GripperParams, theta2: float, theta4: float) -> np.ndarray:
-    grad = np.zeros(2)
+def _arm_grad(params: GripperParams, theta2, theta4) -> np.ndarray:
+    """d(u l s4)/d(theta2, theta4) [m^2/rad], shape (2,) + shape of the rotations."""
+    x = [np.asarray(theta2, dtype=float), np.asarray(theta4, dtype=float)]
+    grad = []
     for i in range(2):
-        x = np.array([theta2, theta4], dtype=float)
-        h = 1e-6 * abs(x[i]) + 1e-12
-        xp, xm = x.copy(), x.copy()
-        xp[i] += h
-        xm[i] -= h
-        grad[i] = (float(_arm(params, *xp)[0]) - float(_arm(params, *xm)[0])) / (2 * h)
-    return grad
+        h = 1e-6 * np.abs(x[i]) + 1e-12
+        xp, xm = list(x), list(x)
+        xp[i] = x[i] + h
+        xm[i] = x[i] - h
+        grad.append((_arm(params, *xp)[0] - _arm(params, *xm)[0]) / (2 * h))
+    return np.array(grad, dtype=float)
+
+
+def _rate_arm(params: GripperParams, theta2, theta4) -> np.ndarray:
+    """l s4 (U2, U4): du/dt l s4 = that . (dtheta2/dt, dtheta4/dt) (Eq. 13), shape (2, ...)."""
+    gt = geometry_terms(params, theta2, theta4)
+    return np.array([gt.l * gt.s4 * gt.U2, gt.l * gt.s4 * gt.U4], dtype=float)
 
 
 def static_balance(params: GripperParams, theta2: float, theta4: float, rate2: float, rate4: float,
                    mean_cov: np.ndarray, rate_cov: np.ndarray) -> Balance:
-    """:class:`Balance` of a held grip from its mean angles and rates (Eqs. 13, 15, 18)."""
+    """:class:`Balance` of a held grip from its mean angles and rates (Eqs. 13, 15, 18).
+
+    ``mean_cov`` is the 2x2 covariance of the mean angles [rad^2], ``rate_cov`` that of the
+    rates [rad^2/s^2]; the two are taken as uncorrelated (true of a line's mean and slope).
+    """
     arm, gt = _arm(params, theta2, theta4)
-    b_grad = gt.l * float(gt.s4) * np.array([float(gt.U2), float(gt.U4)])  # Eq. 13
+    b_grad = _rate_arm(params, theta2, theta4)  # Eq. 13
+    a_grad = _arm_grad(params, theta2, theta4)
+    # (A, B, R) = (arm(mean), b_grad . rates, k4 theta4 + c4 rate4) to first order
+    jm = np.array([a_grad, [0.0, 0.0], [0.0, params.hinge_stiffness]])
+    jr = np.array([[0.0, 0.0], b_grad, [0.0, params.hinge_damping]])
+    cov = jm @ np.asarray(mean_cov, float) @ jm.T + jr @ np.asarray(rate_cov, float) @ jr.T
     return Balance(
         A=float(arm), B=float(b_grad @ np.array([rate2, rate4])),
-        R=params.hinge_stiffness * theta4 + params.hinge_damping * rate4,
-        a_grad=_arm_grad(params, theta2, theta4), mean_cov=np.asarray(mean_cov, float),
-        b_grad=b_grad, rate_cov=np.asarray(rate_cov, float),
+        R=params.hinge_stiffness * theta4 + params.hinge_damping * rate4, cov=cov,
     )
 
 
-def block_balance(params: GripperParams, theta2, theta4, fitted2, fitted4, rates2, rates4,
-                  mean_cov: np.ndarray, rate_cov: np.ndarray) -> Balance:
-    """:class:`Balance` of a block of samples in periodic steady state.
+def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, rate_design,
+                  noise_cov: np.ndarray) -> Balance:
+    """:class:`Balance` of a block of samples in periodic steady state, with its covariance.
 
     ``theta2``, ``theta4``: the measured samples (A and R are their exact means);
-    ``fitted2``, ``fitted4`` and ``rates2``, ``rates4``: the fitted (noise-free) trajectories
-    and their time derivatives, used for B = <du/dt l s4> (a derivative of the raw samples
-    would be all noise). Covariances as in :class:`Balance`.
+    ``coef2``, ``coef4``: the lock-in coefficients of each angle on the regressors
+    ``design`` (p, n) whose time derivatives are ``rate_design`` (p, n)
+    (:func:`~instrument.demodulation.lockin_regressors`): the fitted (noise-free) trajectories
+    and their rates, used for B = <du/dt l s4> (a derivative of the raw samples would be all
+    noise). ``noise_cov`` is the 2x2 (long-run) covariance per sample of the angles' noise.
+
+    The covariance of (A, B, R) is propagated to first order from the samples' noise: each of
+    A, B, R is a linear functional sum_t w(t) e(t) of the noise e of each angle (B through the
+    least-squares coefficients, (A^T A)^-1 A e), so cov = sum_ij S_ij <w_i, w_j>: the rate's
+    variance is that of the regression actually fitted (cubic trend and sinusoid), and the
+    rate-dependent part of the orbit's mean (the area its loop encloses) is included.
     """
-    arm, _ = _arm(params, np.asarray(theta2, float), np.asarray(theta4, float))
-    _, gtf = _arm(params, np.asarray(fitted2, float), np.asarray(fitted4, float))
-    udot = gtf.U2 * np.asarray(rates2, float) + gtf.U4 * np.asarray(rates4, float)  # Eq. 13
-    m2, m4 = float(np.mean(theta2)), float(np.mean(theta4))
-    _, gt = _arm(params, m2, m4)
-    b_grad = gt.l * float(gt.s4) * np.array([float(gt.U2), float(gt.U4)])
-    return Balance(
-        A=float(np.mean(arm)), B=float(np.mean(udot * gtf.l * gtf.s4)),
-        R=params.hinge_stiffness * m4 + params.hinge_damping * float(np.mean(rates4)),
-        a_grad=_arm_grad(params, m2, m4), mean_cov=np.asarray(mean_cov, float),
-        b_grad=b_grad, rate_cov=np.asarray(rate_cov, float),
-    )
+    th = [np.asarray(theta2, float), np.asarray(theta4, float)]
+    a = np.asarray(design, float)
+    da = np.asarray(rate_design, float)
+    coefs = [np.asarray(coef2, float), np.asarray(coef4, float)]
+    n = th[0].size
+    fit = [cf @ a for cf in coefs]
+    rate = [cf @ da for cf in coefs]
+    arm, _ = _arm(params, th[0], th[1])
+    rarm = _rate_arm(params, fit[0], fit[1])  # l s4 U_i on the fitted orbit (Eq. 13)
+    big_a = float(np.mean(arm))
+    big_b = float(np.mean(rarm[0] * rate[0] + rarm[1] * rate[1]))
+    big_r = params.hinge_stiffness * float(np.mean(th[1])) + params.hinge_damping * float(
+        np.mean(rate[1]))
+    # Linear functionals: A = mean(arm(theta)), R = k4 mean(theta4) + c4 mean(rate4) on raw
+    # samples / coefficients; B on the coefficients (dB/dcoef), mapped to the samples by
+    # the least-squares solution coef = G^-1 a e.
+    gram = a @ a.T
+    ga = _arm_grad(params, fit[0], fit[1])  # (2, n)
+    h = 1e-6 * np.array([np.max(np.abs(fit[0])), np.max(np.abs(fit[1]))]) + 1e-12
+    w_coef = []  # per angle i: (3, p) weights on the coefficients, plus the direct sample part
+    w_samp = []
+    g_rate = da.mean(axis=1)  # d mean(rate)/d coef
+    for i in range(2):
+        xp, xm = list(fit), list(fit)
+        xp[i] = fit[i] + h[i]
+        xm[i] = fit[i] - h[i]
+        drarm = (_rate_arm(params, *xp) - _rate_arm(params, *xm)) / (2 * h[i])  # (2, n)
+        # dB/dcoef_i = mean(d(l s4 U)/dtheta_i . rate * a + l s4 U_i * da)
+        db = a @ (drarm[0] * rate[0] + drarm[1] * rate[1]) / n + da @ rarm[i] / n
+        dr = params.hinge_damping * g_rate if i == 1 else np.zeros_like(g_rate)
+        w_coef.append(np.vstack([np.zeros_like(db), db, dr]))
+        samp = np.zeros((3, n))
+        samp[0] = ga[i] / n
+        if i == 1:
+            samp[2] = params.hinge_stiffness / n
+        w_samp.append(samp)
+    cov = np.zeros((3, 3))
+    ginv = np.linalg.inv(gram)
+    s = np.asarray(noise_cov, float)
+    for i in range(2):
+        for j in range(2):
+            if s[i, j] == 0:
+                continue
+            # <w_i, w_j> with w = samp + a^T G^-1 wc^T: samp.samp + samp a^T G^-1 wc + ... + wc G^-1 wc
+            sa_i = w_samp[i] @ a.T  # (3, p)
+            sa_j = w_samp[j] @ a.T
+            inner = (w_samp[i] @ w_samp[j].T + sa_i @ ginv @ w_coef[j].T
+                     + w_coef[i] @ ginv @ sa_j.T + w_coef[i] @ ginv @ w_coef[j].T)
+            cov += s[i, j] * inner
+    return Balance(A=big_a, B=big_b, R=big_r, cov=0.5 * (cov + cov.T))
 
 
 def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None,
@@ -244,6 +300,7 @@ def direct_estimate(
     op_cov: np.ndarray | None = None,
     balances: tuple[Balance, ...] = (),
     iterations: int = 3,
+    noise_dof: float = math.inf,
 ) -> DirectFit:
     """k and c jointly from H = delta theta4 / delta theta2 at one or several frequencies.
 
@@ -266,6 +323,9 @@ def direct_estimate(
         They carry most of the information on k; the H rows most of it on c.
     iterations : int
         Reweighting passes after the first unweighted solve.
+    noise_dof : float
+        Degrees of freedom of the variances behind the weights (inf: known), for the misfit
+        test (:func:`mismatch_scale`).
 
     Returns
     -------
@@ -294,7 +354,7 @@ def direct_estimate(
     else:
         cov = np.zeros((2, 2))
         chi2 = 0.0
-    scale = mismatch_scale(chi2, dof)
+    scale = mismatch_scale(chi2, dof, noise_dof)
     cov = cov * scale
     if op_cov is not None:
         op_cov = np.asarray(op_cov, dtype=float)

@@ -4,18 +4,40 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["mismatch_scale"]
+from scipy import stats
+
+__all__ = ["MISFIT_LEVEL", "misfit_p_value", "mismatch_scale"]
+
+MISFIT_LEVEL = 0.01  # p-value below which the misfit is significant
 
 
-def mismatch_scale(chi2: float, dof: int) -> float:
-    """Variance factor for a fit whose misfit is significant (Birge ratio), else 1.
+def misfit_p_value(chi2: float, dof: int, noise_dof: float = math.inf) -> float:
+    """p-value of a weighted residual sum ``chi2`` with ``dof`` degrees of freedom.
 
-    ``chi2 / dof`` when chi2 exceeds ``dof + 3 sqrt(2 dof)`` (pure noise does so about 1 % of
-    the time): the residuals then say the model does not describe the data to within the
-    noise (nonlinearity, drift, a wrong noise model), and the std is widened to match.
+    With weights from known variances chi2 follows the chi-square law with ``dof`` degrees of
+    freedom; with variances estimated on ``noise_dof`` degrees of freedom, chi2 / dof follows
+    the F law F(dof, noise_dof) (which tends to the former as ``noise_dof`` grows).
     """
     if dof <= 0 or not math.isfinite(chi2):
+        return math.nan
+    if math.isfinite(noise_dof) and noise_dof < 1e6:
+        return float(stats.f.sf(chi2 / dof, dof, noise_dof))
+    return float(stats.chi2.sf(chi2, dof))
+
+
+def mismatch_scale(chi2: float, dof: int, noise_dof: float = math.inf,
+                   level: float = MISFIT_LEVEL) -> float:
+    """Variance factor for a fit whose misfit is significant (Birge ratio), else 1.
+
+    ``chi2 / dof`` when the misfit's p-value (:func:`misfit_p_value`) is below ``level``
+    (pure noise does so a fraction ``level`` of the time): the residuals then say the model
+    does not describe the data to within the noise (nonlinearity, drift, a wrong noise model),
+    and the std is widened to match. Never with ``dof <= 2``: so few residuals cannot tell a
+    misfit from noise (chi2 / dof of a 2-dof fit is above 4.6 one time in a hundred by chance,
+    and would inflate the variance of the std itself).
+    """
+    if dof <= 2 or not math.isfinite(chi2):
         return 1.0
-    if chi2 > dof + 3.0 * math.sqrt(2.0 * dof):
-        return chi2 / dof
+    if misfit_p_value(chi2, dof, noise_dof) < level:
+        return max(chi2 / dof, 1.0)
     return 1.0

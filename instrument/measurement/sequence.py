@@ -247,6 +247,8 @@ class MeasurementRun:
         reader = self.reader
         reader.status("analysis", "estimating k and c, fitting the sample models")
         result = with_model_fits(self.latest, static=self.equilibrium_stiffness())
+        result = analysis.with_crb(result, self.params, self.config, self.measured, self.grip,
+                                   self.rate)
         self.latest = result
         reader.emit(ResultReady(result, final=True))
         reader.elapsed = reader.planned
