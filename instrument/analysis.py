@@ -202,6 +202,8 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = BA
         Means and their covariance, for :func:`analyse_measurement`.
     """
     _check_block(block, "analyse_grip")
+    if len(block) < 2 * batches:
+        raise ValueError(f"analyse_grip: need at least {2 * batches} samples, got {len(block)}")
     data = np.vstack([block.theta2, block.theta4, block.tau2])
     # Block A: averaging filter, with a linear trend to see whether the grip still creeps.
     if noise == "white":

@@ -75,6 +75,7 @@ def _rectification(k, c, w, n, t0):
     Noise-free trajectories of the block (the same for every seed, hence cached); the
     balance is affine in d to round-off, so a few secant steps converge.
     """
+    from instrument.demodulation import lockin_regressors
     from instrument.estimators import block_balance
 
     sample = KelvinVoigt(k, c)
@@ -86,11 +87,14 @@ def _rectification(k, c, w, n, t0):
     x2 = x4 / complex(theta_ratio(co, w))
     e = np.exp(1j * w * t)
     th2, th4 = op.theta2 + np.real(x2 * e), op.theta4 + np.real(x4 * e)
-    w2, w4 = np.real(1j * w * x2 * e), np.real(1j * w * x4 * e)
+    design = lockin_regressors(t, w, 0)
+    rates = lockin_regressors(t, w, 0, derivative=True)
     zero = np.zeros((2, 2))
 
     def residual(d):
-        b = block_balance(G, th2, th4 + d, th2, th4 + d, w2, w4, zero, zero)
+        c2 = np.array([op.theta2, x2.real, -x2.imag])
+        c4 = np.array([op.theta4 + d, x4.real, -x4.imag])
+        b = block_balance(G, th2, th4 + d, c2, c4, design, rates, zero)
         return k * b.A + c * b.B - b.R
 
     d0, d1 = 0.0, 1e-9

@@ -41,6 +41,9 @@ __all__ = [
 ]
 
 
+COV_POINTS = 4000  # samples of a block on which its balance's covariance is summed
+
+
 def complex_matrix(z: complex) -> np.ndarray:
     """The real 2x2 matrix of multiplication by ``z`` on (Re, Im)."""
     return np.array([[z.real, -z.imag], [z.imag, z.real]])
@@ -218,25 +221,33 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     # samples / coefficients; B on the coefficients (dB/dcoef), mapped to the samples by
     # the least-squares solution coef = G^-1 a e.
     gram = a @ a.T
-    ga = _arm_grad(params, fit[0], fit[1])  # (2, n)
+    g_rate = da.mean(axis=1)  # d mean(rate)/d coef
+    # The weights are smooth along the orbit: their sums are taken on every ``stride``-th
+    # sample (at least ~ COV_POINTS of them), which changes the covariance by far less than
+    # its own precision and keeps long blocks cheap.
+    stride = max(1, n // COV_POINTS)
+    sub = slice(0, None, stride)
+    fs, rs, a_s, da_s = [f[sub] for f in fit], [r[sub] for r in rate], a[:, sub], da[:, sub]
+    ga = _arm_grad(params, fs[0], fs[1])  # (2, n / stride)
+    rarm_s = rarm[:, sub]
     h = 1e-6 * np.array([np.max(np.abs(fit[0])), np.max(np.abs(fit[1]))]) + 1e-12
     w_coef = []  # per angle i: (3, p) weights on the coefficients, plus the direct sample part
     w_samp = []
-    g_rate = da.mean(axis=1)  # d mean(rate)/d coef
     for i in range(2):
-        xp, xm = list(fit), list(fit)
-        xp[i] = fit[i] + h[i]
-        xm[i] = fit[i] - h[i]
-        drarm = (_rate_arm(params, *xp) - _rate_arm(params, *xm)) / (2 * h[i])  # (2, n)
+        xp, xm = list(fs), list(fs)
+        xp[i] = fs[i] + h[i]
+        xm[i] = fs[i] - h[i]
+        drarm = (_rate_arm(params, *xp) - _rate_arm(params, *xm)) / (2 * h[i])  # (2, n/stride)
         # dB/dcoef_i = mean(d(l s4 U)/dtheta_i . rate * a + l s4 U_i * da)
-        db = a @ (drarm[0] * rate[0] + drarm[1] * rate[1]) / n + da @ rarm[i] / n
+        db = stride * (a_s @ (drarm[0] * rs[0] + drarm[1] * rs[1]) + da_s @ rarm_s[i]) / n
         dr = params.hinge_damping * g_rate if i == 1 else np.zeros_like(g_rate)
         w_coef.append(np.vstack([np.zeros_like(db), db, dr]))
-        samp = np.zeros((3, n))
+        samp = np.zeros((3, fs[0].size))  # the sample weights / sqrt(stride): sums scale right
         samp[0] = ga[i] / n
         if i == 1:
             samp[2] = params.hinge_stiffness / n
-        w_samp.append(samp)
+        w_samp.append(samp * math.sqrt(stride))
+    a = a_s * math.sqrt(stride)  # so that samp @ a.T is the full sum
     cov = np.zeros((3, 3))
     ginv = np.linalg.inv(gram)
     s = np.asarray(noise_cov, float)
