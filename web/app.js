@@ -22,7 +22,7 @@
     SpectrumPointPublic: ["omega", "storage", "loss", "storage_std", "loss_std", "tan_delta", "tan_delta_std"],
     ModelFitPublic: ["model", "parameters", "chi2", "dof", "p_value", "bic", "selected", "rejected", "curve_omega", "curve_storage", "curve_loss"],
     ParameterPublic: ["value", "std", "unit"],
-    EstimatePublic: ["quantity", "value", "std", "unit", "method", "note"],
+    EstimatePublic: ["quantity", "value", "std", "unit", "method", "note", "crb"],
     FrequencyPublic: ["omega", "theta4_over_tau2", "theta4_over_theta2", "damping_from_amplitude", "damping_from_phase"],
     RatioPublic: ["magnitude", "phase"],
     OperatingPointPublic: ["theta2", "theta4", "theta3", "u", "tau2"],
@@ -272,7 +272,8 @@
   function estimateHtml(e, trueValue) {
     if (!e || e.value == null) return { value: "—", detail: e && e.note ? e.note : "" };
     const value = `${fmtWithStd(e.value, e.std)} <span class="unit">${unitText(e.unit)}</span>`;
-    const parts = [`± ${fmt(e.std, 2)} (1σ) · ${methodName(e.method)}`];
+    const efficiency = e.crb != null && e.crb > 0 && e.std != null ? ` · std/CRB ${(e.std / e.crb).toFixed(2)}` : "";
+    const parts = [`± ${fmt(e.std, 2)} (1σ)${efficiency} · ${methodName(e.method)}`];
     if (e.note) parts.push(`<span class="note">${esc(e.note)}</span>`);
     if (trueValue != null && trueValue !== 0) {
       const rel = (e.value - trueValue) / trueValue;
