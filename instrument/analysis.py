@@ -204,25 +204,19 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = BA
     _check_block(block, "analyse_grip")
     if len(block) < 2 * batches:
         raise ValueError(f"analyse_grip: need at least {2 * batches} samples, got {len(block)}")
+    if noise not in ("white", "batch"):
+        raise ValueError(f"noise must be 'white' or 'batch', got {noise!r}")
     data = np.vstack([block.theta2, block.theta4, block.tau2])
     # Block A: averaging filter, with a linear trend to see whether the grip still creeps.
-    if noise == "white":
-        mean, slope, cov, slope_cov = line_fit(block.t, data)
-        dof = float(data.shape[1] - 2)
-    elif noise == "batch":
-        mean, slope, cov, slope_cov = batch_trend(block.t, data, batches)
-        dof = float(batches - 2)
-    else:
-        raise ValueError(f"noise must be 'white' or 'batch', got {noise!r}")
+    mean, slope, cov, slope_cov, creep, dof = _static_trend(params, block, data, noise, batches)
+    if noise == "white" and creep > CREEP_SIGMA:
+        # A creeping grip's residuals about the line are the creep's curvature, not noise:
+        # batch means count it as correlated noise (conservative for the corrected k).
+        mean, slope, cov, slope_cov, creep, dof = _static_trend(params, block, data, "batch",
+                                                                batches)
     op = operating_point_from_angles(params, mean[0], mean[1], mean[2])
     st = static_stiffness(params, mean[0], mean[1], cov[:2, :2])  # block B, Eq. 18
-    gt = geometry_terms(params, mean[0], mean[1])
-    du = np.array([float(gt.U2), float(gt.U4)])  # Eqs. 33-34: du/dt = U2 w2 + U4 w4
-    udot = float(du @ slope[:2])
-    udot_std = math.sqrt(max(float(du @ slope_cov[:2, :2] @ du), 0.0))
-    duration = float(block.t[-1] - block.t[0]) if len(block) > 1 else 0.0
-    floor = 1e-9 * abs(op.u) / duration if duration > 0 else math.inf  # round-off level
-    creep = _normal_equivalent(abs(udot) / max(udot_std, floor), dof)
+    udot = _udot(params, mean, slope)
     note = _k_note(params, st.k, st.std)
     if creep > CREEP_SIGMA:
         note = _join(note, f"the grip still creeps (du/dt = {udot:.3g} m/s, {creep:.0f} std): "
@@ -231,6 +225,31 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = BA
     grip = GripData((float(mean[0]), float(mean[1]), float(mean[2])), cov, data.shape[1], batches,
                     (float(slope[0]), float(slope[1])), slope_cov[:2, :2].copy(), float(creep))
     return estimate, op, grip
+
+
+def _udot(params: GripperParams, mean, slope) -> float:
+    gt = geometry_terms(params, mean[0], mean[1])
+    return float(gt.U2) * float(slope[0]) + float(gt.U4) * float(slope[1])  # Eqs. 33-34
+
+
+def _static_trend(params: GripperParams, block: SampleBlock, data: np.ndarray, noise: str,
+                  batches: int):
+    """Means, slopes, their covariances, the creep statistic and its dof of the static block."""
+    if noise == "white":
+        mean, slope, cov, slope_cov = line_fit(block.t, data)
+        dof = float(data.shape[1] - 2)
+    else:
+        mean, slope, cov, slope_cov = batch_trend(block.t, data, batches)
+        dof = float(batches - 2)
+    gt = geometry_terms(params, mean[0], mean[1])
+    du = np.array([float(gt.U2), float(gt.U4)])  # Eqs. 33-34: du/dt = U2 w2 + U4 w4
+    udot = float(du @ slope[:2])
+    udot_std = math.sqrt(max(float(du @ slope_cov[:2, :2] @ du), 0.0))
+    duration = float(block.t[-1] - block.t[0])
+    op = operating_point_from_angles(params, mean[0], mean[1], mean[2])
+    floor = 1e-9 * abs(op.u) / duration if duration > 0 else math.inf  # round-off level
+    creep = _normal_equivalent(abs(udot) / max(udot_std, floor), dof)
+    return mean, slope, cov, slope_cov, creep, dof
 
 
 def _normal_equivalent(t_value: float, dof: float) -> float:

@@ -201,3 +201,31 @@ def test_simulated_instrument_reports_honest_stds_above_the_bound():
     z, ratio = np.array(z), np.array(ratio)
     assert np.all(np.abs(np.std(z, axis=0, ddof=1) - 1) < 0.25), np.std(z, axis=0)
     assert np.min(ratio) >= 0.97, ratio.min(axis=0)
+
+
+def _noise_free(k, c):
+    from instrument.config import ProtocolConfig
+    from instrument.measurement import run_measurement
+    from instrument.simulator import SimulatedGripper
+
+    sim = SimulatedGripper(KelvinVoigt(k, c), noise=None, rng=np.random.default_rng(1))
+    return run_measurement(sim, ProtocolConfig())
+
+
+def _assert_covers(result, k, c):
+    dc = abs(result.damping.value - c)
+    assert dc > 1e-7 * c  # the linearization's bias is there (a few 1e-6 relative)...
+    assert dc <= 2 * result.damping.combined_std, (dc / c, result.damping.combined_std / c)
+    assert abs(result.stiffness.value - k) <= max(2 * result.stiffness.combined_std, 1e-12 * k)
+
+
+def test_noise_free_uncertainty_covers_the_linearisation_bias():
+    """Without noise the statistical std is ~1e-17: only the model-error term covers c's bias."""
+    k, c = 1e-3, 1e-4
+    _assert_covers(_noise_free(k, c), k, c)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("k", "c"), [(0.01, 0.001), (0.1, 0.01), (1.0, 0.1), (1e-3, 0.1)])
+def test_noise_free_uncertainty_covers_the_bias_across_the_range(k, c):
+    _assert_covers(_noise_free(k, c), k, c)
