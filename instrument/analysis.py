@@ -92,7 +92,7 @@ __all__ = [
 
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
 CREEP_SIGMA = 4.0  # a static-block drift of du/dt beyond this many std counts as creep
-MODEL_ERROR_FACTOR = 4.0  # model-error std / the describing function's change of (k, c)
+MODEL_ERROR_FACTOR = 2.0  # model-error std / the describing function's change of (k, c)
 TREND_DEGREE = 3  # lock-in trend polynomial (blocks of >= 4 periods; else linear): slow creep
 
 
