@@ -1,16 +1,18 @@
 """Request models of the REST API: everything a client sends, validated (the contract is API.md).
 
-Request models (``...Create``, ``...In``) validate everything a client sends and convert it
-to the dataclasses of :mod:`instrument.config`; their range checks reuse
-``ProtocolConfig.validate`` so the server and the command line refuse the same things, and
-a refusal is a 422 whose message names the field.
+Request models (``...Create``, ``...In``) check the shape of what a client sends (types,
+finite numbers, no unknown field, text that can be stored) and convert it to the dataclasses
+of :mod:`instrument.config`. The range checks are not restated here: :mod:`server.spec`
+applies ``ProtocolConfig.validate`` (so the server and the command line refuse the same
+things) and the server's bounds, once, and a refusal is a 422 whose ``loc`` is the field.
 """
 
 from __future__ import annotations
 
-import re
-from typing import Any, Literal
+import math
+from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from instrument.config import (
@@ -21,9 +23,10 @@ from instrument.config import (
     NoiseConfig,
     ProtocolConfig,
 )
-from instrument.params import KelvinVoigt
+from instrument.fitting import FIT_MODELS
 
-from .common import MAX_FREQUENCIES, MAX_SEED, Backend, finite_or_none
+from .common import MAX_FREQUENCIES, MAX_SEED, Backend, Text
+from .samples import GeometryIn, SampleIn
 
 __all__ = [
     "SampleIn",
@@ -33,37 +36,13 @@ __all__ = [
     "ControllerIn",
     "NoiseIn",
     "SessionCreate",
-    "public_errors",
 ]
-
 
 
 class _Strict(BaseModel):
     """Unknown fields and non-finite numbers are refused (422)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
-def _checked(build):
-    """Run ``build()``; its ``ValueError`` (naming the field) becomes the validation error."""
-    try:
-        value = build()
-        if hasattr(value, "validate"):
-            value.validate()
-        return value
-    except (TypeError, ValueError) as exc:
-        raise ValueError(str(exc)) from None
-
-
-class SampleIn(_Strict):
-    """The virtual sample of a simulated session (Kelvin-Voigt: spring k, dashpot c)."""
-
-    k: float = Field(gt=0, le=1e3, description="Stiffness [N/m]", examples=[0.01])
-    c: float = Field(ge=0, le=1e3, description="Damping [N s/m]", examples=[0.001])
-    model: Literal["kelvin-voigt"] = Field("kelvin-voigt", description="Sample model")
-
-    def to_sample(self) -> KelvinVoigt:
-        return KelvinVoigt(k=self.k, c=self.c)
 
 
 class GripIn(_Strict):
@@ -74,7 +53,8 @@ class GripIn(_Strict):
     ramp_time: float = Field(GripConfig.ramp_time, description="Torque ramp duration [s]")
     settle_tolerance: float = Field(GripConfig.settle_tolerance, description="Settled band [rad]")
     settle_window: float = Field(GripConfig.settle_window, description="Settled time [s]")
-    timeout: float = Field(GripConfig.timeout, description="Longest grip time [s]")
+    timeout: float = Field(GripConfig.timeout, description="Longest grip time [s]; at most "
+                           "the server's TWEEZERS_MAX_DEVICE_SECONDS (600 s by default)")
 
     def to_config(self) -> GripConfig:
         return GripConfig(**self.model_dump())
@@ -96,17 +76,51 @@ class ExcitationIn(_Strict):
         "them from the static k and a probe sweep at 3, 30 and 300 rad/s",
         examples=[list(DEFAULT_FREQUENCIES)],
     )
-    periods: int = Field(ExcitationConfig.periods, description="Periods acquired per frequency")
+    periods: int = Field(ExcitationConfig.periods, description="Periods acquired per frequency "
+                         "(the whole plan must fit TWEEZERS_MAX_DEVICE_SECONDS, 600 s by default)")
     settle_periods: int = Field(ExcitationConfig.settle_periods, description="Least periods waited")
     max_settle_periods: int = Field(
         ExcitationConfig.max_settle_periods, description="Most periods waited"
     )
+    sweep: SweepIn | None = Field(
+        None, description="A log-spaced sweep instead of a list of frequencies (not both)"
+    )
+
+    @model_validator(mode="after")
+    def _one_way(self) -> ExcitationIn:
+        if self.sweep is not None and self.frequencies is not None:
+            raise ValueError("give excitation.frequencies or excitation.sweep, not both")
+        return self
 
     def to_config(self) -> ExcitationConfig:
-        data = self.model_dump()
-        if data["frequencies"] is not None:
+        data = self.model_dump(exclude={"sweep"})
+        if self.sweep is not None:
+            data["frequencies"] = self.sweep.frequencies()
+        elif data["frequencies"] is not None:
             data["frequencies"] = tuple(data["frequencies"])
         return ExcitationConfig(**data)
+
+
+class SweepIn(_Strict):
+    """Log-spaced frequencies from ``start`` to ``stop`` [rad/s], ``points_per_decade`` of them."""
+
+    start: float = Field(gt=0, le=1e5, description="First frequency [rad/s]")
+    stop: float = Field(gt=0, le=1e5, description="Last frequency [rad/s]")
+    points_per_decade: float = Field(5.0, gt=0, le=50, description="Frequencies per decade")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> SweepIn:
+        if self.start >= self.stop:
+            raise ValueError("sweep.start must be below sweep.stop")
+        if len(self.frequencies()) > MAX_FREQUENCIES:
+            raise ValueError(f"sweep: at most {MAX_FREQUENCIES} frequencies (fewer points_per_decade)")
+        return self
+
+    def frequencies(self) -> tuple[float, ...]:
+        """The sweep's frequencies [rad/s], both ends included, 4 significant digits."""
+        decades = math.log10(self.stop / self.start)
+        n = max(2, int(round(decades * self.points_per_decade)) + 1)
+        return tuple(float(f"{w:.4g}") for w in np.geomspace(self.start, self.stop, n))
 
 
 class ProtocolIn(_Strict):
@@ -127,7 +141,8 @@ class ControllerIn(_Strict):
     )
     kp: float = Field(ControllerConfig.kp, description="Proportional gain [N m/rad]")
     kd: float = Field(ControllerConfig.kd, description="Derivative gain [N m s/rad]")
-    rate_hz: float = Field(ControllerConfig.rate_hz, description="Loop rate [Hz]")
+    rate_hz: float = Field(ControllerConfig.rate_hz, description="Loop rate [Hz], 100 to the "
+                           "server's TWEEZERS_MAX_RATE_HZ (20 kHz by default)")
 
     def to_config(self) -> ControllerConfig:
         return ControllerConfig(**self.model_dump())
@@ -140,18 +155,19 @@ class NoiseIn(_Strict):
     resolution: float = Field(NoiseConfig.resolution, description="Quantisation step [rad]")
 
     def to_config(self) -> NoiseConfig:
-        return _checked(lambda: NoiseConfig(**self.model_dump()))
+        return NoiseConfig(**self.model_dump())
 
 
 class SessionCreate(_Strict):
     """Body of ``POST /api/sessions``: one measurement."""
 
-    name: str = Field("", max_length=200, description="Free label")
+    name: Text = Field("", max_length=200, description="Free label")
     backend: Backend | None = Field(
         None, description="simulated or hardware; null: the server's configured backend"
     )
     sample: SampleIn | None = Field(
-        None, description="The virtual sample (simulated backend only)"
+        None, description="The virtual sample (simulated backend only): a sample model, "
+        "Kelvin-Voigt {k, c} when 'model' is absent"
     )
     protocol: ProtocolIn = Field(default_factory=ProtocolIn)
     controller: ControllerIn = Field(default_factory=ControllerIn)
@@ -164,58 +180,11 @@ class SessionCreate(_Strict):
     pace: Literal["fast", "realtime"] = Field(
         "fast", description="fast: as fast as possible; realtime: simulated time runs with the clock"
     )
-
-    @model_validator(mode="after")
-    def _consistent(self) -> SessionCreate:
-        self.protocol_config()  # raises ValueError naming the field
-        if self.noise is not None:
-            self.noise.to_config()
-        if self.backend == "hardware" and self.sample is not None:
-            raise ValueError("sample: must be absent with backend 'hardware' (the device holds it)")
-        if self.backend == "simulated" and self.sample is None:
-            raise ValueError("sample: required with backend 'simulated' (k and c of the virtual sample)")
-        return self
-
-    def protocol_config(self) -> ProtocolConfig:
-        """The :class:`instrument.config.ProtocolConfig` this request asks for (validated)."""
-        return _checked(
-            lambda: ProtocolConfig(
-                grip=self.protocol.grip.to_config(),
-                excitation=self.protocol.excitation.to_config(),
-                controller=self.controller.to_config(),
-                block_seconds=self.protocol.block_seconds,
-            )
-        )
-
-
-# Where a field named by instrument.config's messages sits in the request body.
-_FIELD_PATHS = {
-    "grip": ("protocol", "grip"),
-    "excitation": ("protocol", "excitation"),
-    "block_seconds": ("protocol", "block_seconds"),
-    "controller": ("controller",),
-    "noise": ("noise",),
-    "sample": ("sample",),
-}
-_NAMED = re.compile(r"(?:Value error, )?([a-z_]+)(?:\.([a-z0-9_]+))?\b")
-
-
-def public_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Validation errors fit for JSON: the field named in a message becomes its ``loc``.
-
-    A range check of the whole body (``ProtocolConfig.validate``) reports ``loc = ["body"]``
-    and names the field in its message ("excitation.amplitude must be ..."); the location is
-    refined to ``["body", "protocol", "excitation", "amplitude"]``. Non-finite inputs are
-    echoed as null (JSON has no NaN).
-    """
-    out = []
-    for err in errors:
-        err = dict(err)
-        match = _NAMED.match(str(err.get("msg", "")))
-        if tuple(err.get("loc", ())) == ("body",) and match and match.group(1) in _FIELD_PATHS:
-            sub = (match.group(2),) if match.group(2) and match.group(1) != "block_seconds" else ()
-            err["loc"] = ["body", *_FIELD_PATHS[match.group(1)], *sub]
-        err.pop("ctx", None)  # holds the exception object; the message says it all
-        out.append(finite_or_none(err))
-    return out
-
+    geometry: GeometryIn | None = Field(
+        None, description="The sample's geometry (either backend): the spectrum's moduli E', E'' "
+        "in Pa; null: stiffness only"
+    )
+    models: list[Literal[FIT_MODELS]] | None = Field(  # type: ignore[valid-type]
+        None, min_length=1, max_length=len(FIT_MODELS),
+        description="The sample models fitted to the spectrum; null: every one"
+    )
