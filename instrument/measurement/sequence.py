@@ -248,6 +248,8 @@ class MeasurementRun:
         reader.status("analysis", "estimating k and c, fitting the sample models")
         result = with_model_fits(self.latest, static=self.equilibrium_stiffness(),
                                  models=self.config.fit_models)
+        result = analysis.with_crb(result, self.params, self.config, self.measured, self.grip,
+                                   self.rate)
         self.latest = result
         reader.emit(ResultReady(result, final=True))
         reader.elapsed = reader.planned
