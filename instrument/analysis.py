@@ -6,7 +6,8 @@ Signatures (stable)::
         -> tuple[Estimate, OperatingPoint, GripData]
     analyse_frequency(params: GripperParams, op: OperatingPoint, block: SampleBlock, omega: float,
                       mode: "torque" | "reference", k_static: float, *,
-                      noise: "white" | "local" | None = None, settle_periods: int = 0)
+                      noise: "white" | "local" | None = None, settle_periods: int = 0,
+                      readout: ReadoutConventions = INTEGRATING)
         -> FrequencyData            # FrequencyData.result is the FrequencyResult
     analyse_measurement(params: GripperParams, k_estimate: Estimate, op: OperatingPoint,
                         per_frequency: Sequence[FrequencyData], *, grip: GripData | None = None)
@@ -70,7 +71,7 @@ from .estimators import (
 from .inversion import DampingInversion, damping_from_magnitude, damping_from_phase, response
 from .linearization import geometry_terms
 from .params import GripperParams
-from .readout import sampled_data_factor
+from .readout import INTEGRATING, ReadoutConventions, sampled_data_factor
 from .results import Estimate, FrequencyResult, MeasurementResult, Ratio
 from .spectroscopy import spectrum_points
 
@@ -235,8 +236,13 @@ def analyse_frequency(
     *,
     noise: Literal["white", "local"] | None = None,
     settle_periods: int = 0,
+    readout: ReadoutConventions = INTEGRATING,
 ) -> FrequencyData:
-    """Lock-in, ratios and the paper's blocks C-E at one frequency (see the module docstring)."""
+    """Lock-in, ratios and the paper's blocks C-E at one frequency (see the module docstring).
+
+    ``readout``: the device's conventions (:mod:`instrument.readout`), which undo the
+    sampled-data factor of theta4/tau2.
+    """
     _check_block(block, "analyse_frequency")
     if mode not in ("torque", "reference"):
         raise ValueError(f"mode must be 'torque' or 'reference', got {mode!r}")
@@ -255,7 +261,8 @@ def analyse_frequency(
     h, h_cov = ratio(x4.phasor, x2.phasor, cov[np.ix_(idx_h, idx_h)])
     w, w_cov = ratio(x4.phasor, xt.phasor, cov[np.ix_(idx_w, idx_w)])
     if len(block) > 1:  # back to the continuous-time W21 (H needs no correction)
-        undo = complex_matrix(1.0 / sampled_data_factor(omega, float(np.median(np.diff(block.t)))))
+        dt = float(np.median(np.diff(block.t)))
+        undo = complex_matrix(1.0 / sampled_data_factor(omega, dt, readout))
         w = complex(np.array([w.real, w.imag]) @ undo.T @ np.array([1.0, 1j]))
         w_cov = undo @ w_cov @ undo.T
     eps = xt.amplitude  # torque amplitude (exactly eps in torque mode)

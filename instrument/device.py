@@ -20,7 +20,8 @@ from typing import Literal, Protocol, runtime_checkable
 
 import numpy as np
 
-from .params import GripperParams
+from .params import DEFAULT_TOLERANCES, CalibrationUncertainty, GripperParams, Tolerances
+from .readout import INTEGRATING, ReadoutConventions
 
 __all__ = [
     "Drive",
@@ -120,13 +121,24 @@ class SampleBlock:
 
 @dataclass(frozen=True)
 class DeviceInfo:
-    """Identity of a gripper backend."""
+    """Identity of a gripper backend and what the host knows of it.
+
+    ``params`` are the gripper's parameters as the host knows them (the nominal drawing or
+    the last self-calibration: never a fabricated device's truth); ``tolerances`` their
+    standard uncertainties when nominal, ``calibration`` those of the calibration in use
+    (None: not calibrated); ``readout`` the conventions of the recorded samples;
+    ``calibration_id`` the stored calibration the params come from ("" if none).
+    """
 
     backend: str  # "simulated" or "hardware"
     model: str  # e.g. "MEMS tweezers (simulated)"
     rate_hz: float  # real-time loop rate [Hz]
     params: GripperParams = field(default_factory=GripperParams)
     firmware: str = ""
+    readout: ReadoutConventions = INTEGRATING
+    tolerances: Tolerances = DEFAULT_TOLERANCES
+    calibration: CalibrationUncertainty | None = None
+    calibration_id: str = ""
 
 
 @runtime_checkable

@@ -20,9 +20,15 @@ __all__ = [
     "GripperParams",
     "KelvinVoigt",
     "OperatingLimits",
+    "Tolerances",
+    "CalibrationUncertainty",
     "check_positive",
     "DEFAULT_GRIPPER",
+    "DEFAULT_TOLERANCES",
+    "SILICON_DENSITY",
 ]
+
+SILICON_DENSITY = 2329.0  # [kg/m^3], crystalline silicon at 25 degC (known to < 0.01 %)
 
 
 def check_positive(obj: object, *names: str, allow_zero: bool = False) -> None:
@@ -87,6 +93,9 @@ class CombDrive:
     overlap: float = 0.2  # chi [rad], finger overlap angle at rest
     thickness: float = 40e-6  # h [m], device layer thickness
     permittivity: float = 8.854e-12  # eps0 [F/m]
+    # K_T [N m/V^2] when it is known better than Eq. 16 predicts it (a self-calibration, or
+    # a fabricated device's own value); None: Eq. 16 from the geometry above.
+    measured_torque_constant: float | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.fingers, int) or self.fingers < 1:
@@ -94,6 +103,8 @@ class CombDrive:
         check_positive(
             self, "gap", "finger_width", "inner_radius", "overlap", "thickness", "permittivity"
         )
+        if self.measured_torque_constant is not None:
+            check_positive(self, "measured_torque_constant")
 
     @property
     def outer_radius(self) -> float:
@@ -115,7 +126,12 @@ class CombDrive:
 
     @property
     def torque_constant(self) -> float:
-        """K_T [N m/V^2]: torque magnitude T = K_T v^2 = R_hat n eps0 h v^2 / g (paper, Eq. 16)."""
+        """K_T [N m/V^2]: torque magnitude T = K_T v^2 = R_hat n eps0 h v^2 / g (paper, Eq. 16).
+
+        ``measured_torque_constant`` instead, when it is set.
+        """
+        if self.measured_torque_constant is not None:
+            return self.measured_torque_constant
         return self.equivalent_radius * self.fingers * self.permittivity * self.thickness / self.gap
 
     @property
@@ -232,4 +248,96 @@ class KelvinVoigt:
         check_positive(self, "k", "c", allow_zero=True)
 
 
+@dataclass(frozen=True)
+class Tolerances:
+    """Standard uncertainties of the gripper's parameters (GUM type B), with their sources.
+
+    Two kinds (``docs/uncertainty.md``):
+
+    - *Table 1's digits*: a value printed to a last digit is known to half a unit of that
+      digit, a rectangular distribution of half-width a, so u = a / sqrt(3) (GUM 4.3.7).
+      ``theta_hat`` (1.44, 1.70 rad: a = 0.005 rad), ``frame_length`` (5.47e-4 m: a = 5e-7 m),
+      ``jaw_length`` (1.496e-3 m: a = 5e-7 m), ``inertia_digits`` (1.25e-14 kg m^2: a =
+      5e-17), ``hinge_stiffness_digits`` (0.30e-6 N m/rad: a = 5e-9), ``damping_digits``
+      (1.24e-12 N m s/rad: a = 5e-15). These describe what is known of the paper's device;
+      a virtual device built to Table 1 does not deviate by them.
+    - *Fabrication and models* (normal, standard uncertainty): a fabricated device differs
+      from its drawing by these. DRIE etches a line width to about +-0.1 um (a sidewall bias
+      that varies over a wafer), so ``hinge_width`` u = 0.1 um on the CSFH beam's b = 5 um;
+      the CSFH's torsional stiffness goes as E h b^3 / (r_b beta), i.e. as the cube of its
+      width (2 % in b is 6 % in k2, k4). ``hinge_radius``: the beam radius r_b = 62.5 um
+      (its length r_b beta) to 0.1 um (lithography: the mask, not the etch, sets it).
+      ``comb_gap``: the fingers' gap g = 3 um widens by the same etch bias, u = 0.1 um,
+      into K_T through Eq. 16. ``torque_constant_model``: Eq. 16 leaves out fringe fields,
+      relative u = 5 %. ``handle_gap``: the buried oxide z0 = 2 um to 0.05 um, and
+      ``damping_model``: the slide-film model against the real flow (Knudsen correction
+      alone moves c2 by 6 %), relative u = 5 %; c2 = mu J_p / z0. ``inertia_fabrication``:
+      J of a jaw of solid silicon (density :data:`SILICON_DENSITY`) whose mm-size outline is
+      etched to 0.1 um on features >= 20 um wide: relative u = 0.1 %; J is the best-known
+      quantity of the device, and a self-calibration takes its absolute scale from it.
+
+    Every tolerance must be > 0 (a zero would claim a perfectly known parameter).
+    """
+
+    theta_hat: float = 0.005 / math.sqrt(3)  # [rad], each of theta2_hat, theta4_hat
+    frame_length: float = 5e-7 / math.sqrt(3)  # [m], d
+    jaw_length: float = 5e-7 / math.sqrt(3)  # [m], l
+    inertia_digits: float = 5e-17 / math.sqrt(3)  # [kg m^2], I2 = I4
+    hinge_stiffness_digits: float = 5e-9 / math.sqrt(3)  # [N m/rad], k2 = k4
+    damping_digits: float = 5e-15 / math.sqrt(3)  # [N m s/rad], c2 = c4
+    hinge_width: float = 0.1e-6  # [m], CSFH beam width b (DRIE sidewall bias)
+    hinge_width_nominal: float = 5e-6  # [m], b (docs/MODEL.md)
+    hinge_radius: float = 0.1e-6  # [m], CSFH beam radius r_b
+    hinge_radius_nominal: float = 62.5e-6  # [m], r_b (Table 1)
+    comb_gap: float = 0.1e-6  # [m], comb finger gap g
+    torque_constant_model: float = 0.05  # [-], relative, Eq. 16's fringe-field omission
+    handle_gap: float = 0.05e-6  # [m], device-handle gap z0
+    handle_gap_nominal: float = 2e-6  # [m], z0 (Table 1)
+    damping_model: float = 0.05  # [-], relative, slide-film air damping model
+    inertia_fabrication: float = 1e-3  # [-], relative, J from geometry and silicon's density
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"Tolerances.{f.name} must be a finite number > 0 (a standard "
+                                 f"uncertainty), got {value!r}")
+
+    @property
+    def hinge_stiffness_rel(self) -> float:
+        """Relative standard uncertainty of a fabricated k2 = k4 [-] (b^3 / r_b)."""
+        return math.hypot(3 * self.hinge_width / self.hinge_width_nominal,
+                          self.hinge_radius / self.hinge_radius_nominal)
+
+    @property
+    def damping_rel(self) -> float:
+        """Relative standard uncertainty of a fabricated c2 = c4 [-] (model, 1 / z0)."""
+        return math.hypot(self.damping_model, self.handle_gap / self.handle_gap_nominal)
+
+    def to_dict(self) -> dict:
+        """Plain-data view, field by field."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class CalibrationUncertainty:
+    """What a self-calibration leaves uncertain (see :mod:`instrument.calibration`).
+
+    ``*_std`` are the calibration's statistical standard uncertainties of k2 = k4
+    [N m/rad], c2 = c4 [N m s/rad] and K_T [N m/V^2] at a fixed inertia; ``inertia_std``
+    [kg m^2] is the uncertainty of the J that sets their common absolute scale (each of them
+    is proportional to J).
+    """
+
+    hinge_stiffness_std: float
+    damping_std: float
+    torque_constant_std: float
+    inertia_std: float
+
+    def __post_init__(self) -> None:
+        check_positive(self, "hinge_stiffness_std", "damping_std", "torque_constant_std",
+                       "inertia_std")
+
+
 DEFAULT_GRIPPER = GripperParams()
+DEFAULT_TOLERANCES = Tolerances()

@@ -189,15 +189,23 @@ class SpectrumPoint:
     loss_modulus: float | None = None  # [Pa]
     storage_modulus_std: float | None = None  # [Pa]
     loss_modulus_std: float | None = None  # [Pa]
+    # The parts of the stds due to the gripper's parameters (type B, instrument.uncertainty).
+    storage_calibration_std: float = 0.0  # [N/m]
+    loss_calibration_std: float = 0.0  # [N/m]
 
 
 @dataclass(frozen=True)
 class Parameter:
-    """A fitted model parameter with its one-sigma uncertainty, in ``unit``."""
+    """A fitted model parameter with its one-sigma uncertainty, in ``unit``.
+
+    ``std`` is statistical (type A); ``calibration_std`` the part due to the gripper's
+    parameters (type B, :mod:`instrument.uncertainty`).
+    """
 
     value: float
     std: float
     unit: str
+    calibration_std: float = 0.0
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ from .device import DeviceInfo, Drive, InterlockTripped, RegulatorSettings, Samp
 from .dynamics import P_D, P_L, P_TH2HAT, P_TH4HAT, P_UHAT, plant_vector, rhs
 from .kinematics import closure
 from .params import DEFAULT_GRIPPER, GripperParams, KelvinVoigt
+from .readout import ReadoutConventions
 
 __all__ = ["SimulatedGripper", "DAC_BITS", "JACOBIAN_REFRESH_RAD"]
 
@@ -56,8 +57,8 @@ N_STATE = 16
 # Drive vector: mode, offset, amplitude, omega, t0, ramp_from, ramp_time.
 D_MODE, D_OFFSET, D_AMP, D_OMEGA, D_T0, D_FROM, D_RAMP = range(7)
 # Limits vector: K_T, v_max, v_lsb, max angle, max strain, saturation timeout, resolution, h,
-# integrating readout (1) or instantaneous (0).
-L_KT, L_VMAX, L_VLSB, L_ANGLE, L_STRAIN, L_SATT, L_RES, L_H, L_INTEG = range(9)
+# integrating readout (1) or instantaneous (0), the plant's true K_T (L_KT is the device's).
+L_KT, L_VMAX, L_VLSB, L_ANGLE, L_STRAIN, L_SATT, L_RES, L_H, L_INTEG, L_KT_TRUE = range(10)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -208,7 +209,7 @@ def _run(n0, n, st, phi, psi, p, dv, ctrl, lim, noise, out):
         if trip != TRIP_NONE:
             dv[D_MODE] = MODE_OFF
         # Plant over one sample with the voltage held (exponential Euler).
-        u[0] = tau_applied
+        u[0] = -lim[L_KT_TRUE] * v2 * v2  # the torque the plant feels (Eq. 16)
         st[S_AGE] += 1.0
         if (
             abs(x[0] - st[S_XREF2]) > JACOBIAN_REFRESH_RAD
@@ -264,6 +265,10 @@ class SimulatedGripper:
         anti-aliasing filter: without it the jaws' inertial response to the drive's voltage
         steps aliases onto the excitation frequency and biases the phase of theta4/theta2 by
         about 2e-7 s x omega at 10 kHz), or the angle at the sample instant.
+    torque_constant : float or None
+        The K_T [N m/V^2] the device's firmware believes: it pre-distorts the voltage with it
+        and records tau2 = -K_T v^2 with it, while the plant feels ``params``' own K_T (a
+        fabricated device's truth). None: the two are the same.
     """
 
     def __init__(
@@ -279,6 +284,7 @@ class SimulatedGripper:
         sleep: Callable[[float], None] = time.sleep,
         dac_bits: int = DAC_BITS,
         readout: Literal["integrating", "instantaneous"] = "integrating",
+        torque_constant: float | None = None,
     ):
         if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be a positive number, got {rate_hz!r}")
@@ -297,12 +303,17 @@ class SimulatedGripper:
         self._clock = clock
         self._sleep = sleep
         lim = params.limits
+        kt_true = params.comb.torque_constant
+        kt_dev = kt_true if torque_constant is None else float(torque_constant)
+        if not (math.isfinite(kt_dev) and kt_dev > 0):
+            raise ValueError(f"torque_constant must be a positive number, got {torque_constant!r}")
+        self._readout = readout
         self._lim = np.array([
-            params.comb.torque_constant, lim.max_voltage,
+            kt_dev, lim.max_voltage,
             lim.max_voltage / (2**dac_bits - 1) if dac_bits > 0 and noise is not None else 0.0,
             lim.max_jaw_angle, lim.max_compression_strain, lim.saturation_timeout,
             noise.resolution if noise is not None else 0.0, self._h,
-            1.0 if readout == "integrating" else 0.0,
+            1.0 if readout == "integrating" else 0.0, kt_true,
         ])
         self._p = plant_vector(params, sample)
         self._sample = sample
@@ -320,7 +331,8 @@ class SimulatedGripper:
     # -- the Gripper protocol -------------------------------------------------------------
     @property
     def info(self) -> DeviceInfo:
-        return DeviceInfo("simulated", "MEMS tweezers (simulated)", self._rate, self._params)
+        return DeviceInfo("simulated", "MEMS tweezers (simulated)", self._rate, self._params,
+                          readout=ReadoutConventions(self._readout))
 
     def configure(self, regulator: RegulatorSettings) -> None:
         for name in ("ki", "kp", "kd", "derivative_cutoff_hz"):
@@ -413,7 +425,7 @@ class SimulatedGripper:
     @property
     def voltages(self) -> tuple[float, float]:
         """Drive voltages (v2, v4) being applied now [V]."""
-        kt = self._params.comb.torque_constant
+        kt = self._lim[L_KT]  # S_TAU is the recorded torque, K_T(device) v^2
         return math.sqrt(max(-self._st[S_TAU], 0.0) / kt), 0.0
 
     @property

@@ -58,6 +58,7 @@ from ..events import Event, FrequencyEstimate, ResultReady, Status, StiffnessEst
 from ..params import GripperParams
 from ..results import Estimate, MeasurementResult, OperatingPoint
 from ..spectroscopy import with_model_fits
+from ..uncertainty import Recorded, device_inputs, with_budget
 from .planning import (
     PROBE_FREQUENCIES,
     PROBE_PERIODS,
@@ -224,7 +225,8 @@ class MeasurementRun:
                                     index, least)
         block = reader.read(int(round(periods * 2 * math.pi / omega * reader.rate_hz)))
         fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode,
-                                           self.k_static.value, settle_periods=settled)
+                                           self.k_static.value, settle_periods=settled,
+                                           readout=self.gripper.info.readout)
         reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
         self.measured.append(fdata)
         self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
@@ -247,6 +249,10 @@ class MeasurementRun:
         reader = self.reader
         reader.status("analysis", "estimating k and c, fitting the sample models")
         result = with_model_fits(self.latest, static=self.equilibrium_stiffness())
+        if self.grip is not None and self.measured:  # the uncertainty budget (GUM)
+            creeping = self.grip.creep_sigma > analysis.CREEP_SIGMA
+            recorded = Recorded(self.params, self.grip, tuple(self.measured), creeping)
+            result = with_budget(result, recorded, device_inputs(self.gripper.info))
         self.latest = result
         reader.emit(ResultReady(result, final=True))
         reader.elapsed = reader.planned

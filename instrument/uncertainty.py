@@ -1,0 +1,437 @@
+"""The uncertainty budget (GUM): the gripper's parameters propagated into k, c and the spectrum.
+
+Every estimate of the result depends on the gripper's parameters (k4 above all: Eq. 18 makes
+k proportional to it). Their standard uncertainties (:class:`~instrument.params.Tolerances`,
+or the last self-calibration) are propagated to first order (GUM, JCGM 100:2008, Eq. 10)
+
+.. math::  u_c^2(y) = \\sum_i (\\partial y / \\partial x_i)^2\\, u^2(x_i)
+
+with each sensitivity computed, not derived by hand: the final analysis
+(:func:`instrument.analysis.analyse_measurement` and
+:func:`instrument.spectroscopy.with_model_fits`) is run again on the same recorded data
+(:class:`Recorded`: the grip's means, each frequency's phasors and balance) with the input
+moved by +-u (a central difference over the input's own standard uncertainty, GUM 5.1.3
+note 2). Inputs are independent; an input that moves several parameters at once (the
+inertia of a calibrated device, which scales every calibrated parameter) is one input.
+
+- :func:`tolerance_inputs`: the inputs of a device known by its drawing (Table 1's digits,
+  fabrication and model tolerances).
+- :func:`calibrated_inputs`: the inputs of a self-calibrated device (the calibration's own
+  statistical uncertainties at fixed J, J's uncertainty, and the geometry's digits).
+- :func:`reanalyse`: the final analysis of :class:`Recorded` data with other parameters.
+- :func:`with_budget`: the result with ``calibration_std``, ``combined_std`` and ``budget``
+  on every estimate, and the calibration parts on the spectrum and the fitted parameters.
+
+Units: SI; each input's own unit is in its :class:`Input`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import analysis
+from .analysis import FrequencyData, GripData
+from .equilibrium import operating_point_from_angles
+from .estimators import static_stiffness
+from .estimators.direct import block_balance
+from .params import DEFAULT_TOLERANCES, CalibrationUncertainty, GripperParams, Tolerances
+from .results import BudgetEntry, Estimate, MeasurementResult, Ratio
+from .spectroscopy import LINEARISATION_REL, measured_spectrum, with_model_fits
+
+__all__ = [
+    "Input",
+    "CalibrationUncertainty",
+    "Recorded",
+    "tolerance_inputs",
+    "calibrated_inputs",
+    "device_inputs",
+    "reanalyse",
+    "sensitivities",
+    "model_sensitivities",
+    "with_budget",
+    "apply_input",
+]
+
+BALANCE_GRID = 64  # points per period on which a frequency's balance is re-evaluated
+
+
+@dataclass(frozen=True)
+class Input:
+    """An input quantity of the budget: a parameter (or a cause of several) with its u.
+
+    ``shift(params, delta)`` returns the parameters with this input moved by ``delta`` (in
+    ``unit``) from ``value``.
+    """
+
+    source: str
+    value: float
+    u: float
+    unit: str
+    shift: Callable[[GripperParams, float], GripperParams]
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.u) and self.u > 0):
+            raise ValueError(f"input {self.source!r}: u must be a finite number > 0, got {self.u!r}")
+
+
+def _replace(params: GripperParams, **changes) -> GripperParams:
+    return dataclasses.replace(params, **changes)
+
+
+def _with_torque_constant(params: GripperParams, kt: float) -> GripperParams:
+    return _replace(params, comb=dataclasses.replace(params.comb, measured_torque_constant=kt))
+
+
+def _geometry_inputs(params: GripperParams, tol: Tolerances) -> list[Input]:
+    """Table 1's digits of the four-bar's geometry."""
+    return [
+        Input("theta2_hat (Table 1 digits)", params.theta2_hat, tol.theta_hat, "rad",
+              lambda p, d: _replace(p, theta2_hat=p.theta2_hat + d)),
+        Input("theta4_hat (Table 1 digits)", params.theta4_hat, tol.theta_hat, "rad",
+              lambda p, d: _replace(p, theta4_hat=p.theta4_hat + d)),
+        Input("frame_length (Table 1 digits)", params.frame_length, tol.frame_length, "m",
+              lambda p, d: _replace(p, frame_length=p.frame_length + d)),
+        Input("jaw_length (Table 1 digits)", params.jaw_length, tol.jaw_length, "m",
+              lambda p, d: _replace(p, jaw_length=p.jaw_length + d)),
+    ]
+
+
+def tolerance_inputs(params: GripperParams, tol: Tolerances = DEFAULT_TOLERANCES) -> list[Input]:
+    """The budget's inputs for a device known by its drawing and Table 1.
+
+    The hinge stiffness goes as b^3 / r_b (CSFH beam width b, radius r_b), c2 as 1 / z0,
+    K_T through Eq. 16's gap; the model tolerances are relative inputs (unit "1").
+    """
+    b, r, z0 = tol.hinge_width_nominal, tol.hinge_radius_nominal, tol.handle_gap_nominal
+    return _geometry_inputs(params, tol) + [
+        Input("inertia (Table 1 digits)", params.inertia, tol.inertia_digits, "kg m^2",
+              lambda p, d: _replace(p, inertia=p.inertia + d)),
+        Input("inertia (fabrication)", 1.0, tol.inertia_fabrication, "1",
+              lambda p, d: _replace(p, inertia=p.inertia * (1 + d))),
+        Input("hinge_stiffness (Table 1 digits)", params.hinge_stiffness,
+              tol.hinge_stiffness_digits, "N m/rad",
+              lambda p, d: _replace(p, hinge_stiffness=p.hinge_stiffness + d)),
+        Input("hinge width b (DRIE)", b, tol.hinge_width, "m",  # k2 ~ b^3
+              lambda p, d: _replace(p, hinge_stiffness=p.hinge_stiffness * ((b + d) / b) ** 3)),
+        Input("hinge radius r_b", r, tol.hinge_radius, "m",  # k2 ~ 1 / (r_b beta)
+              lambda p, d: _replace(p, hinge_stiffness=p.hinge_stiffness * r / (r + d))),
+        Input("damping (Table 1 digits)", params.hinge_damping, tol.damping_digits, "N m s/rad",
+              lambda p, d: _replace(p, damping=p.hinge_damping + d)),
+        Input("handle gap z0", z0, tol.handle_gap, "m",  # c2 = mu J_p / z0
+              lambda p, d: _replace(p, damping=p.hinge_damping * z0 / (z0 + d))),
+        Input("damping (air model)", 1.0, tol.damping_model, "1",
+              lambda p, d: _replace(p, damping=p.hinge_damping * (1 + d))),
+        Input("comb gap g (DRIE)", params.comb.gap, tol.comb_gap, "m",
+              lambda p, d: _with_torque_constant(
+                  p, p.comb.torque_constant * _gap_factor(p, d))),
+        Input("torque constant (Eq. 16 model)", 1.0, tol.torque_constant_model, "1",
+              lambda p, d: _with_torque_constant(p, p.comb.torque_constant * (1 + d))),
+    ]
+
+
+def _gap_factor(params: GripperParams, delta: float) -> float:
+    """K_T(g + delta) / K_T(g) by Eq. 16 with the comb's geometry."""
+    comb = dataclasses.replace(params.comb, measured_torque_constant=None)
+    moved = dataclasses.replace(comb, gap=comb.gap + delta)
+    return moved.torque_constant / comb.torque_constant
+
+
+def calibrated_inputs(params: GripperParams, cal: CalibrationUncertainty,
+                      tol: Tolerances = DEFAULT_TOLERANCES) -> list[Input]:
+    """The budget's inputs for a self-calibrated device (``params`` holds the calibration).
+
+    The inertia is one input that scales J, k2, c2 and K_T together (the calibration took
+    their absolute scale from J); the calibration's statistical parts are the others.
+    """
+    return _geometry_inputs(params, tol) + [
+        Input("inertia (scale of the calibration)", params.inertia, cal.inertia_std, "kg m^2",
+              lambda p, d: _scaled(p, (p.inertia + d) / p.inertia)),
+        Input("hinge_stiffness (calibration)", params.hinge_stiffness, cal.hinge_stiffness_std,
+              "N m/rad", lambda p, d: _replace(p, hinge_stiffness=p.hinge_stiffness + d)),
+        Input("damping (calibration)", params.hinge_damping, cal.damping_std, "N m s/rad",
+              lambda p, d: _replace(p, damping=p.hinge_damping + d)),
+        Input("torque constant (calibration)", params.comb.torque_constant,
+              cal.torque_constant_std, "N m/V^2",
+              lambda p, d: _with_torque_constant(p, p.comb.torque_constant + d)),
+    ]
+
+
+def device_inputs(info) -> list[Input]:
+    """The budget's inputs for a device (a :class:`~instrument.device.DeviceInfo`).
+
+    A calibrated device (``info.calibration`` set) gives :func:`calibrated_inputs`, else
+    :func:`tolerance_inputs` of ``info.tolerances``.
+    """
+    if info.calibration is not None:
+        return calibrated_inputs(info.params, info.calibration, info.tolerances)
+    return tolerance_inputs(info.params, info.tolerances)
+
+
+def _scaled(params: GripperParams, ratio: float) -> GripperParams:
+    out = _replace(params, inertia=params.inertia * ratio,
+                   hinge_stiffness=params.hinge_stiffness * ratio,
+                   damping=params.hinge_damping * ratio)
+    return _with_torque_constant(out, params.comb.torque_constant * ratio)
+
+
+def apply_input(params: GripperParams, item: Input, delta: float) -> GripperParams:
+    """``params`` with ``item`` moved by ``delta`` (in the input's unit)."""
+    return item.shift(params, delta)
+
+
+# --------------------------------------------------------------------------- re-analysis
+
+
+@dataclass(frozen=True)
+class Recorded:
+    """What the final analysis needs of a measurement, independent of the gripper's parameters.
+
+    ``params`` are the parameters the measurement was analysed with; ``grip`` the held
+    grip's means and covariances; ``per_frequency`` each frequency's data
+    (:class:`~instrument.analysis.FrequencyData`); ``creeping`` whether the grip had no
+    equilibrium (then no static point enters the model fits).
+    """
+
+    params: GripperParams
+    grip: GripData
+    per_frequency: tuple[FrequencyData, ...]
+    creeping: bool = False
+
+
+def _fitted(d, t):
+    """The demodulated (noise-free) trajectory and its rate at times ``t``."""
+    e = np.exp(1j * d.omega * t)
+    return d.baseline(t) + np.real(d.phasor * e), d.baseline_rate(t) + np.real(1j * d.omega * d.phasor * e)
+
+
+def _rebalance(fd: FrequencyData, old: GripperParams, new: GripperParams):
+    """Jaw 4's block balance of ``fd`` for the parameters ``new`` (first order in new - old).
+
+    The balance's means are over the raw samples, which are not kept; the fitted trajectory
+    (whose mean equals the samples' mean: the lock-in regression has a constant) is
+    re-evaluated on a grid of whole periods with both parameter sets, and the difference
+    added to the recorded balance.
+    """
+    bal = fd.balance
+    if bal is None:
+        return None
+    x2, x4 = fd.phasors[0], fd.phasors[1]
+    periods = max(1, int(round(2 * x2.half_span * x2.omega / (2 * math.pi))))
+    t = x2.t_mid + x2.half_span * np.linspace(-1.0, 1.0, BALANCE_GRID * periods, endpoint=False)
+    f2, r2 = _fitted(x2, t)
+    f4, r4 = _fitted(x4, t)
+    ref = block_balance(old, f2, f4, f2, f4, r2, r4, bal.mean_cov, bal.rate_cov)
+    mov = block_balance(new, f2, f4, f2, f4, r2, r4, bal.mean_cov, bal.rate_cov)
+    return dataclasses.replace(bal, A=bal.A + mov.A - ref.A, B=bal.B + mov.B - ref.B,
+                               R=bal.R + mov.R - ref.R, a_grad=mov.a_grad, b_grad=mov.b_grad)
+
+
+def _retorqued(fd: FrequencyData, scale: float) -> FrequencyData:
+    """``fd`` with the recorded torque rescaled: W21 = theta4 / tau2 divided by ``scale``."""
+    if scale == 1.0:
+        return fd
+    w = fd.result.theta4_over_tau2
+    ratio = Ratio(w.magnitude / scale, w.phase, w.magnitude_std / scale, w.phase_std)
+    return dataclasses.replace(fd, result=dataclasses.replace(fd.result, theta4_over_tau2=ratio),
+                               w21=fd.w21 / scale, w21_cov=fd.w21_cov / scale**2)
+
+
+def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True) -> MeasurementResult:
+    """The final analysis of the recorded data with the gripper's parameters ``params``.
+
+    With ``params == rec.params`` this is the measurement's own final result (to round-off).
+    A different torque constant means the recorded torques (the device's K_T v^2) were in
+    truth scaled by K_T' / K_T. ``models=False`` leaves out the model fits (the budget
+    propagates into them by their linearization instead, :func:`with_budget`).
+    """
+    grip = rec.grip
+    m2, m4, tau = grip.mean
+    op = operating_point_from_angles(params, m2, m4, tau)
+    st = static_stiffness(params, m2, m4, grip.angle_cov)  # Eq. 18
+    k_static = Estimate("stiffness", st.k, st.std, "static")
+    scale = params.comb.torque_constant / rec.params.comb.torque_constant
+    per = [_retorqued(dataclasses.replace(fd, balance=_rebalance(fd, rec.params, params)), scale)
+           for fd in rec.per_frequency]
+    result = analysis.analyse_measurement(params, k_static, op, per, grip=grip)
+    if not models:
+        return result
+    static = None
+    k = k_static
+    if k.resolved and k.value > 0 and not rec.creeping:
+        static = (k.value, k.std)
+    return with_model_fits(result, static=static)
+
+
+# --------------------------------------------------------------------------- the budget
+
+
+def _values(result: MeasurementResult) -> dict[str, float]:
+    """Every propagated output of a result, by a stable key."""
+    out: dict[str, float] = {}
+    for name, est in (("best:stiffness", result.stiffness), ("best:damping", result.damping)):
+        if est is not None:
+            out[name] = est.value
+    for est in result.estimates:
+        out[f"{est.quantity}:{est.method}"] = est.value
+    for j, p in enumerate(result.spectrum):
+        out[f"spectrum:{j}:storage"] = p.storage
+        out[f"spectrum:{j}:loss"] = p.loss
+    for fit in result.models:
+        for name, par in fit.parameters.items():
+            out[f"model:{fit.model}:{name}"] = par.value
+    return out
+
+
+def sensitivities(rec: Recorded, inputs: Sequence[Input]
+                  ) -> tuple[dict[str, float], list[dict[str, float]]]:
+    """The outputs at the recorded parameters and d output / d input for each input.
+
+    The outputs are the estimates and the spectrum (the model fits are propagated by
+    :func:`model_sensitivities`). Central differences over +-u of each input (GUM 5.1.3); an output missing or not finite
+    in either re-analysis gets a nan sensitivity.
+    """
+    base = _values(reanalyse(rec, rec.params, models=False))
+    sens = []
+    for item in inputs:
+        plus = _values(reanalyse(rec, item.shift(rec.params, item.u), models=False))
+        minus = _values(reanalyse(rec, item.shift(rec.params, -item.u), models=False))
+        row = {}
+        for key in base:
+            a, b = plus.get(key, math.nan), minus.get(key, math.nan)
+            row[key] = (a - b) / (2 * item.u) if math.isfinite(a) and math.isfinite(b) else math.nan
+        sens.append(row)
+    return base, sens
+
+
+def _usable(p) -> bool:
+    """The filter of :func:`instrument.spectroscopy.with_model_fits` on spectrum points."""
+    return (all(math.isfinite(v) for v in (p.storage, p.loss, p.storage_std, p.loss_std))
+            and p.storage_std > 0 and p.loss_std > 0)
+
+
+def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: list[dict]
+                        ) -> dict[str, list[float]]:
+    """d parameter / d input of one fitted model, by the fit's linearization.
+
+    At the weighted least-squares optimum of r(p) = W (K*(p) - y) (and the static point's
+    (k_eq(p) - k_static) / u), a change dy of the data moves the parameters by
+    dp = J^+ W dy, J = dr/dp (numerical, at the fitted p); dy is each input's sensitivity of
+    the spectrum points (and of the static k). Returns, per parameter name, one sensitivity
+    per input (nan where the fit has no model to rebuild).
+    """
+    from . import fitting  # the fitted model's parametrisation
+
+    # in the fitter's order (it sorts the points by frequency)
+    index = sorted((j for j, p in enumerate(result.spectrum) if _usable(p)),
+                   key=lambda j: result.spectrum[j].omega)
+    if not index:
+        return {}
+    points = [result.spectrum[j] for j in index]
+    static = None
+    k = result.estimate("stiffness", "static")
+    if k is not None and k.resolved and k.value > 0 and not rec.creeping:
+        static = (k.value, math.hypot(k.std, LINEARISATION_REL * abs(k.value)))
+    sp = measured_spectrum(points, static)
+    w = sp.whitening()
+    omega0 = fit.parameters["omega0"].value if "omega0" in fit.parameters else 1.0
+    try:
+        spec = fitting._spec(fit.model, gm_arms=2, gm_dashpot=False, omega0=omega0)
+        p0 = np.array([fit.parameters[name].value for name in spec.names], float)
+    except (ValueError, KeyError):
+        return {}
+
+    def model(p):
+        m = spec.build(p)
+        z = m.complex_stiffness(sp.omega)
+        out = np.einsum("nij,nj->ni", w, np.stack([z.real, z.imag], axis=1)).reshape(-1)
+        if static is not None:
+            out = np.append(out, (m.equilibrium_stiffness or 0.0) / static[1])
+        return out
+
+    jac = np.empty((sp.n_data, p0.size))
+    try:
+        for i in range(p0.size):
+            h = 1e-6 * abs(p0[i]) if p0[i] != 0 else 1e-9
+            pp, pm = p0.copy(), p0.copy()
+            pp[i] += h
+            pm[i] -= h
+            jac[:, i] = (model(pp) - model(pm)) / (2 * h)
+    except ValueError:
+        return {}
+    pinv = np.linalg.pinv(jac)
+    rows: dict[str, list[float]] = {name: [] for name in spec.names}
+    for row in sens:
+        dy = np.array([[row.get(f"spectrum:{j}:storage", math.nan),
+                        row.get(f"spectrum:{j}:loss", math.nan)] for j in index])
+        dw = np.einsum("nij,nj->ni", w, dy).reshape(-1)
+        if static is not None:
+            dw = np.append(dw, row.get("stiffness:static", math.nan) / static[1])
+        dp = pinv @ dw if np.all(np.isfinite(dw)) else np.full(p0.size, math.nan)
+        for name, value in zip(spec.names, dp, strict=True):
+            rows[name].append(float(value))
+    return rows
+
+
+def _entries(key: str, inputs: Sequence[Input], sens: list[dict[str, float]]) -> list[BudgetEntry]:
+    out = []
+    for item, row in zip(inputs, sens, strict=True):
+        c = row.get(key, math.nan)
+        out.append(BudgetEntry(source=item.source, value=float(item.value), u=float(item.u),
+                               input_unit=item.unit, sensitivity=float(c),
+                               contribution=abs(c) * item.u if math.isfinite(c) else math.inf))
+    out.sort(key=lambda e: -e.contribution if math.isfinite(e.contribution) else -math.inf)
+    return out
+
+
+def _calibration_std(entries: Sequence[BudgetEntry]) -> float:
+    return math.sqrt(sum(e.contribution**2 for e in entries))  # GUM Eq. 10
+
+
+def _with(est: Estimate | None, key: str, inputs, sens) -> Estimate | None:
+    if est is None:
+        return None
+    entries = _entries(key, inputs, sens)
+    cal = _calibration_std(entries) if est.resolved else math.inf
+    return dataclasses.replace(est, calibration_std=cal, combined_std=None, budget=entries)
+
+
+def with_budget(result: MeasurementResult, rec: Recorded, inputs: Sequence[Input]
+                ) -> MeasurementResult:
+    """``result`` with the uncertainty budget of ``inputs`` on every estimate.
+
+    Each estimate gets its ``budget`` (one :class:`~instrument.results.BudgetEntry` per
+    input, largest contribution first), ``calibration_std`` (their quadrature sum) and
+    ``combined_std`` = hypot(std, calibration_std); each spectrum point its
+    ``storage_calibration_std`` and ``loss_calibration_std``; each fitted parameter its
+    ``calibration_std``. The values themselves are not changed.
+    """
+    inputs = list(inputs)
+    _, sens = sensitivities(rec, inputs)
+
+    def cal_of(key: str) -> float:
+        if key.startswith("model:") and all(key not in row for row in sens):
+            return 0.0  # a parameter the model holds fixed
+        return _calibration_std(_entries(key, inputs, sens))
+
+    estimates = [_with(e, f"{e.quantity}:{e.method}", inputs, sens) for e in result.estimates]
+    spectrum = [dataclasses.replace(p, storage_calibration_std=cal_of(f"spectrum:{j}:storage"),
+                                    loss_calibration_std=cal_of(f"spectrum:{j}:loss"))
+                for j, p in enumerate(result.spectrum)]
+    for fit in result.models:
+        for name, row in model_sensitivities(result, rec, fit, sens).items():
+            for j, value in enumerate(row):
+                sens[j][f"model:{fit.model}:{name}"] = value
+    models = [dataclasses.replace(fit, parameters={
+        name: dataclasses.replace(par, calibration_std=cal_of(f"model:{fit.model}:{name}"))
+        for name, par in fit.parameters.items()}) for fit in result.models]
+    return dataclasses.replace(
+        result,
+        stiffness=_with(result.stiffness, "best:stiffness", inputs, sens),
+        damping=_with(result.damping, "best:damping", inputs, sens),
+        estimates=estimates, spectrum=spectrum, models=models)
+
