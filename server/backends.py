@@ -13,20 +13,25 @@ for ``/api/device`` and ``/api/model``; :func:`backend_ready` identifies a hardw
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from instrument.device import Gripper
+from instrument.config import NoiseConfig
+from instrument.device import DeviceInfo, Gripper
 from instrument.params import DEFAULT_GRIPPER, GripperParams, KelvinVoigt
 
 from .settings import Settings
 from .spec import SessionSpec
 
-__all__ = ["open_gripper", "backend_ready", "warm_up", "describe_device", "DeviceDescription",
+__all__ = ["open_gripper", "open_calibration_gripper", "device_key", "device_record",
+           "simulated_device", "known_device", "backend_ready", "warm_up", "describe_device", "DeviceDescription",
            "DeviceCache", "HARDWARE_PROBE_TIMEOUT", "SIMULATED_GRIPPER", "SIMULATED_MODEL"]
 
 HARDWARE_PROBE_TIMEOUT = 0.5  # [s], connection and each reply of the device's identification
@@ -34,8 +39,69 @@ SIMULATED_GRIPPER = DEFAULT_GRIPPER  # the gripper of the simulated backend (Tab
 SIMULATED_MODEL = "MEMS tweezers (simulated)"
 
 
+def device_key(settings: Settings, backend: str | None = None) -> str:
+    """The name calibrations of the server's device are stored under.
+
+    ``simulated:nominal`` or ``simulated:seed-N`` (a fabricated device,
+    ``TWEEZERS_SIM_DEVICE_SEED``), ``hardware:HOST:PORT``.
+    """
+    backend = backend or settings.backend
+    if backend == "hardware":
+        return f"hardware:{settings.hardware_address}"
+    seed = settings.sim_device_seed
+    return "simulated:nominal" if seed is None else f"simulated:seed-{seed}"
+
+
+def device_record(store, settings: Settings, backend: str | None = None) -> dict[str, Any]:
+    """What a session records of its device: the key and the latest calibration it uses."""
+    key = device_key(settings, backend)
+    row = store.latest_calibration(key)
+    return {"key": key, "calibration_id": None if row is None else row["id"],
+            "calibration_version": None if row is None else row["version"],
+            "calibration": None if row is None else row["result"]}
+
+
+def simulated_device(settings: Settings) -> GripperParams:
+    """The true parameters of the simulated gripper (fabricated from the device seed)."""
+    if settings.sim_device_seed is None:
+        return SIMULATED_GRIPPER
+    from instrument.fabrication import fabricate
+
+    return fabricate(settings.sim_device_seed, SIMULATED_GRIPPER).true
+
+
+def known_device(info: DeviceInfo, calibration: Mapping[str, Any] | None,
+                 calibration_id: str | None = None) -> DeviceInfo:
+    """``info`` as the host knows the device: its drawing, or the calibration's values."""
+    if not calibration:
+        return info
+    from instrument.calibration import Calibration
+
+    cal = Calibration.from_dict(dict(calibration))
+    return dataclasses.replace(info, params=cal.params(info.params), calibration=cal.uncertainty,
+                               calibration_id=calibration_id or "")
+
+
+def _simulated(settings: Settings, sample: KelvinVoigt, device: Mapping[str, Any] | None, *,
+               rate_hz: float, noise, seed: int, pace: str) -> Gripper:
+    """The simulated gripper (its true parameters) behind what the host knows of it."""
+    from instrument.fabrication import HostView
+    from instrument.simulator import SimulatedGripper
+
+    device = device or {}
+    nominal = DeviceInfo("simulated", SIMULATED_MODEL, float(rate_hz), SIMULATED_GRIPPER)
+    known = known_device(nominal, device.get("calibration"), device.get("calibration_id"))
+    true = simulated_device(settings)
+    sim = SimulatedGripper(
+        sample, rate_hz=rate_hz, noise=noise, rng=np.random.default_rng(seed), params=true,
+        pace=pace, torque_constant=known.params.comb.torque_constant)  # the firmware's K_T
+    if known is nominal and true is SIMULATED_GRIPPER:
+        return sim
+    return HostView(sim, dataclasses.replace(known, readout=sim.info.readout))
+
+
 def open_gripper(settings: Settings, spec: SessionSpec) -> Gripper:
-    """Open the gripper a session's spec asks for.
+    """Open the gripper a session's spec asks for (with its device's latest calibration).
 
     Raises
     ------
@@ -43,21 +109,33 @@ def open_gripper(settings: Settings, spec: SessionSpec) -> Gripper:
         If the hardware cannot be reached.
     """
     if spec.backend == "simulated":
-        from instrument.simulator import SimulatedGripper
-
         assert spec.sample is not None  # SessionSpec's rule: a simulated session has one
-        return SimulatedGripper(
-            spec.sample,
-            rate_hz=spec.rate_hz,
-            noise=spec.noise,
-            rng=np.random.default_rng(spec.seed),
-            params=SIMULATED_GRIPPER,
-            pace=spec.pace,
-        )
+        return _simulated(settings, spec.sample, spec.device, rate_hz=spec.rate_hz,
+                          noise=spec.noise, seed=spec.seed, pace=spec.pace)
+    return _hardware(settings, spec.device)
+
+
+def _hardware(settings: Settings, device: Mapping[str, Any] | None) -> Gripper:
+    from instrument.fabrication import HostView
     from instrument.hardware.backend import HardwareGripper
 
     host, port = settings.hardware_host_port
-    return HardwareGripper(host, port)
+    gripper = HardwareGripper(host, port)
+    device = device or {}
+    if not device.get("calibration"):
+        return gripper
+    return HostView(gripper, known_device(gripper.info, device["calibration"],
+                                          device.get("calibration_id")))
+
+
+def open_calibration_gripper(settings: Settings, device: Mapping[str, Any], *,
+                             sample: KelvinVoigt | None = None, seed: int = 0) -> Gripper:
+    """The server's device for a calibration: empty (or with the simulated ``sample`` a
+    request left between the jaws), as the host knows it (its last calibration)."""
+    if settings.backend == "hardware":
+        return _hardware(settings, device)
+    return _simulated(settings, sample or KelvinVoigt(0.0, 0.0), device, rate_hz=10_000.0,
+                      noise=NoiseConfig(), seed=seed, pace="fast")
 
 
 def backend_ready(settings: Settings, *, hardware_busy: bool = False) -> tuple[bool, str]:

@@ -132,6 +132,7 @@ async def lifespan(app: FastAPI):
     manager.warm_up()  # numba and the pipeline load in a worker thread; health waits for it
     app.state.store = store
     app.state.manager = manager
+    app.state.calibrations = None  # created on the first /api/calibrations request
     pruning = None
     if retention.enabled(settings):
         pruning = asyncio.create_task(retention.retention_loop(store, settings), name="retention")
@@ -149,6 +150,9 @@ async def lifespan(app: FastAPI):
                 await pruning
         if app.state.viewer is not None:
             app.state.viewer.close()
+        calibrations = getattr(app.state, "calibrations", None)
+        if calibrations is not None:
+            await calibrations.shutdown()
         await manager.shutdown()
         store.close()
 

@@ -26,6 +26,7 @@ WebSocket client its own :class:`~server.stream.ClientQueue` of encoded messages
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import math
 import secrets
@@ -324,6 +325,10 @@ class SessionManager:
         return (sum(len(s) for s in self._running.values()),
                 sum(len(q) for q in self._queues.values()))
 
+    def busy(self, backend: str) -> bool:
+        """Whether a session of ``backend`` runs or waits."""
+        return bool(self._running[backend]) or bool(self._queues[backend])
+
     @property
     def hardware_busy(self) -> bool:
         return bool(self._running["hardware"])
@@ -377,6 +382,8 @@ class SessionManager:
         if self._closing:
             raise RuntimeError("the server is shutting down")
         backend = spec.backend
+        spec = dataclasses.replace(spec, device=backends.device_record(self.store, self.settings,
+                                                                       backend))
         if len(self._running[backend]) >= self.limits[backend]:
             queued = self.counts()[1]
             if queued >= self.settings.max_queued:

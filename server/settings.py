@@ -161,6 +161,12 @@ class Settings(BaseSettings):
         100, ge=0, le=100_000,
         description="Sessions waiting for a backend, at most; more answer 503 with Retry-After",
     )
+    sim_device_seed: int | None = Field(
+        None, ge=0, le=2**63 - 1,
+        description="The simulated backend runs a fabricated gripper drawn from the tolerances "
+        "with this device seed (instrument.fabrication); unset: the nominal gripper. The "
+        "pipeline knows only the nominal values or the device's last calibration",
+    )
     max_body_bytes: int = Field(
         1_000_000, ge=1000, le=100_000_000, description="Largest request body [bytes] (413 beyond)"
     )

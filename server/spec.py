@@ -103,6 +103,9 @@ class SessionSpec:
         Free label.
     software_version : str
         Version of the software that ran (or runs) the session.
+    device : dict or None
+        The device the session runs on and the calibration it uses (set by the session
+        manager: ``{"key", "calibration_id", "calibration_version"}``), stored with it.
     """
 
     backend: Literal["simulated", "hardware"]
@@ -113,6 +116,7 @@ class SessionSpec:
     pace: Pace = "fast"
     name: str = ""
     software_version: str = __version__
+    device: dict | None = None
 
     def __post_init__(self) -> None:
         if self.backend not in ("simulated", "hardware"):
@@ -209,6 +213,7 @@ class SessionSpec:
             "seed": self.seed,
             "pace": self.pace,
             "software_version": self.software_version,
+            "device": self.device,
         }
 
     @classmethod

@@ -62,7 +62,10 @@ __all__ = [
     "ACTIVE",
     "SCHEMA_VERSION",
     "MAX_BLOCK",
+    "CalibrationRow",
 ]
+
+CalibrationRow = dict[str, Any]
 
 log = logging.getLogger(__name__)
 
@@ -115,7 +118,21 @@ CREATE TABLE IF NOT EXISTS trace_blocks (
     data BLOB NOT NULL,
     PRIMARY KEY (session_id, seq)
 );
-"""  # trace_blocks has no foreign key: a deleted session's blocks go in batches (short write
+CREATE TABLE IF NOT EXISTS calibrations (
+    id TEXT PRIMARY KEY,
+    device TEXT NOT NULL,
+    version INTEGER NOT NULL,
+    status TEXT NOT NULL,
+    created_at TEXT NOT NULL,
+    finished_at TEXT,
+    config TEXT NOT NULL,
+    error TEXT,
+    result TEXT,
+    flagged INTEGER NOT NULL DEFAULT 0,
+    UNIQUE (device, version)
+);
+"""  # calibrations: the self-calibrations of each device, numbered per device (a store of an
+# older version gains the table when it opens). trace_blocks has no foreign key: a deleted session's blocks go in batches (short write
 # locks) before its row; any left without a session are removed when the store opens.
 
 _SCHEMA_1_TRACES = "trace_chunks"  # schema 1's table: (session_id, seq, phase, n, t .. v4)
@@ -228,6 +245,7 @@ class Store:
         self._remove_orphan_blocks()
         self._remove_scratch_files()
         self.recovered = self._mark_interrupted()
+        self.interrupt_calibrations()
 
     # -- connections ---------------------------------------------------------------------
     def _conn(self) -> sqlite3.Connection:
@@ -517,6 +535,68 @@ class Store:
         total = conn.execute("SELECT COUNT(*) FROM sessions").fetchone()[0]
         return [_decode(r) for r in rows], total
 
+    # -- calibrations ----------------------------------------------------------------------
+    def create_calibration(self, calibration_id: str, device: str,
+                           config: Mapping[str, Any]) -> CalibrationRow:
+        """Insert a ``running`` calibration of ``device`` with the next version; its row."""
+        with self._tx() as conn:
+            last = conn.execute("SELECT MAX(version) FROM calibrations WHERE device=?",
+                                (device,)).fetchone()[0]
+            conn.execute(
+                "INSERT INTO calibrations (id, device, version, status, created_at, config) "
+                "VALUES (?, ?, ?, 'running', ?, ?)",
+                (calibration_id, device, (last or 0) + 1, utcnow(),
+                 json.dumps(config, allow_nan=False)),
+            )
+        row = self.get_calibration(calibration_id)
+        assert row is not None
+        return row
+
+    def finish_calibration(self, calibration_id: str, status: str, *, error: str | None = None,
+                           result: Mapping[str, Any] | None = None, flagged: bool = False) -> None:
+        """Record a calibration's end (``completed`` with its result, or ``failed``)."""
+        with self._tx() as conn:
+            conn.execute(
+                "UPDATE calibrations SET status=?, finished_at=?, error=?, result=?, flagged=? "
+                "WHERE id=?",
+                (status, utcnow(), error,
+                 None if result is None else json.dumps(result, allow_nan=False),
+                 int(flagged), calibration_id),
+            )
+
+    def get_calibration(self, calibration_id: str) -> CalibrationRow | None:
+        """The calibration's row (config and result decoded), or None."""
+        row = self._conn().execute("SELECT * FROM calibrations WHERE id=?",
+                                   (calibration_id,)).fetchone()
+        return None if row is None else _decode_calibration(row)
+
+    def list_calibrations(self, device: str | None = None, limit: int = 50, offset: int = 0
+                          ) -> tuple[list[CalibrationRow], int]:
+        """A page of calibrations (of ``device``, or all), newest first, and the total count."""
+        where, args = ("WHERE device=?", (device,)) if device is not None else ("", ())
+        conn = self._conn()
+        rows = conn.execute(
+            f"SELECT * FROM calibrations {where} ORDER BY created_at DESC, rowid DESC "
+            "LIMIT ? OFFSET ?", (*args, limit, offset)).fetchall()
+        total = conn.execute(f"SELECT COUNT(*) FROM calibrations {where}", args).fetchone()[0]
+        return [_decode_calibration(r) for r in rows], total
+
+    def latest_calibration(self, device: str) -> CalibrationRow | None:
+        """The completed calibration of ``device`` with the highest version, or None."""
+        row = self._conn().execute(
+            "SELECT * FROM calibrations WHERE device=? AND status='completed' "
+            "ORDER BY version DESC LIMIT 1", (device,)).fetchone()
+        return None if row is None else _decode_calibration(row)
+
+    def interrupt_calibrations(self) -> int:
+        """Mark calibrations left ``running`` by a stopped server ``interrupted``; how many."""
+        with self._tx() as conn:
+            cur = conn.execute(
+                "UPDATE calibrations SET status='interrupted', finished_at=?, "
+                "error='the server stopped during the calibration' WHERE status='running'",
+                (utcnow(),))
+        return cur.rowcount
+
     def history(self, session_id: str) -> list[dict[str, Any]]:
         """The session's status changes, oldest first."""
         rows = self._conn().execute(
@@ -794,6 +874,12 @@ class _Transaction:
                 self.conn.execute("ROLLBACK")
             except sqlite3.Error:  # the original error is the one to report
                 log.exception("rolling back a failed transaction failed")
+
+
+def _decode_calibration(row: sqlite3.Row) -> CalibrationRow:
+    out = _decode(row)
+    out["flagged"] = bool(out["flagged"])
+    return out
 
 
 def _decode(row: sqlite3.Row) -> SessionRow:
