@@ -1,0 +1,209 @@
+"""The uncertainty budget: tolerances, sensitivities by re-analysis, Monte Carlo, readout modes."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from instrument.calibration import rotor_response
+from instrument.config import ExcitationConfig, ProtocolConfig
+from instrument.inversion import response
+from instrument.measurement import run_measurement
+from instrument.params import DEFAULT_GRIPPER, CalibrationUncertainty, KelvinVoigt, Tolerances
+from instrument.readout import INSTANTANEOUS, INTEGRATING, ReadoutConventions, sampled_data_factor
+from instrument.simulator import SimulatedGripper
+from instrument import uncertainty as U
+import instrument.measurement.sequence as sequence
+
+K, C = 0.01, 0.001
+QUICK = ProtocolConfig(excitation=ExcitationConfig(frequencies=(10.0, 40.0, 160.0), periods=4,
+                                                   settle_periods=2))
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    """A quick measurement with its final result and the data the budget re-analyses."""
+    grabbed = {}
+    original = sequence.with_budget
+
+    def grab(result, rec, inputs):
+        grabbed["rec"], grabbed["inputs"] = rec, list(inputs)
+        return original(result, rec, inputs)
+
+    sequence.with_budget = grab
+    try:
+        gripper = SimulatedGripper(KelvinVoigt(K, C), rng=np.random.default_rng(4))
+        result = run_measurement(gripper, QUICK)
+    finally:
+        sequence.with_budget = original
+    return result, grabbed["rec"], grabbed["inputs"]
+
+
+# --------------------------------------------------------------------------- tolerances
+
+
+@pytest.mark.parametrize("name", ["hinge_width", "comb_gap", "theta_hat", "inertia_fabrication"])
+@pytest.mark.parametrize("bad", [0.0, -1e-7, math.nan, math.inf])
+def test_a_tolerance_that_is_not_positive_is_refused_by_name(name, bad):
+    with pytest.raises(ValueError, match=f"Tolerances.{name} must be a finite number > 0"):
+        Tolerances(**{name: bad})
+
+
+def test_hinge_tolerance_follows_the_cube_of_its_width():
+    tol = Tolerances()
+    # 0.1 um on 5 um is 2 % in width, 6 % in stiffness (with the radius' 0.16 % beside it)
+    assert tol.hinge_stiffness_rel == pytest.approx(math.hypot(0.06, 0.1 / 62.5), rel=1e-12)
+    assert Tolerances().theta_hat == pytest.approx(0.005 / math.sqrt(3))  # half a last digit
+
+
+def test_calibration_uncertainty_refuses_a_zero_std():
+    with pytest.raises(ValueError, match="inertia_std"):
+        CalibrationUncertainty(1e-9, 1e-15, 1e-15, 0.0)
+
+
+# --------------------------------------------------------------------------- the budget
+
+
+def test_reanalysis_with_the_same_parameters_reproduces_the_result(recorded):
+    result, rec, _ = recorded
+    again = U.reanalyse(rec, rec.params)
+    assert again.stiffness.value == pytest.approx(result.stiffness.value, rel=1e-12)
+    assert again.damping.value == pytest.approx(result.damping.value, rel=1e-12)
+    assert [p.storage for p in again.spectrum] == pytest.approx(
+        [p.storage for p in result.spectrum], rel=1e-12)
+
+
+def test_every_estimate_carries_its_budget(recorded):
+    result, _, inputs = recorded
+    assert len(inputs) == len(U.tolerance_inputs(DEFAULT_GRIPPER))
+    for est in [result.stiffness, result.damping, *result.estimates]:
+        if not est.resolved:
+            continue
+        assert len(est.budget) == len(inputs)
+        total = math.sqrt(sum(e.contribution**2 for e in est.budget))
+        assert est.calibration_std == pytest.approx(total, rel=1e-12)
+        assert est.combined_std == pytest.approx(math.hypot(est.std, est.calibration_std))
+        contributions = [e.contribution for e in est.budget]
+        assert contributions == sorted(contributions, reverse=True)
+    # k is proportional to k4 (Eq. 18): the hinge width's 6 % leads k's budget
+    top = result.stiffness.budget[0]
+    assert top.source.startswith("hinge width")
+    assert top.contribution == pytest.approx(0.06 * result.stiffness.value, rel=0.02)
+    for point in result.spectrum:  # at least the hinge's scale; where c omega >> k the
+        # geometry's digits rotate some of K'' into K' as well
+        assert point.storage_calibration_std >= 0.059 * point.storage
+        if point.omega * C < K:
+            assert point.storage_calibration_std == pytest.approx(0.06 * point.storage, rel=0.05)
+    kv = next(m for m in result.models if m.model == "kelvin-voigt")
+    assert kv.parameters["k"].calibration_std == pytest.approx(
+        result.stiffness.calibration_std, rel=0.02)
+
+
+def test_model_parameters_follow_a_refit_of_the_moved_spectrum(recorded):
+    """The linearized propagation into the fitted parameters equals refitting (to 1 %)."""
+    result, rec, inputs = recorded
+    item = next(i for i in inputs if i.source.startswith("hinge width"))
+    _, sens = U.sensitivities(rec, [item])
+    kv = next(m for m in result.models if m.model == "kelvin-voigt")
+    linear = U.model_sensitivities(result, rec, kv, sens)
+    moved = [next(m for m in U.reanalyse(rec, item.shift(rec.params, s * item.u)).models
+                  if m.model == "kelvin-voigt") for s in (1, -1)]
+    for name in ("k", "c"):
+        refit = (moved[0].parameters[name].value - moved[1].parameters[name].value) / (2 * item.u)
+        assert linear[name][0] == pytest.approx(refit, rel=1e-2)
+
+
+def _draw(rng, inputs, params):
+    """One Monte Carlo draw of every input (rectangular for Table 1's digits)."""
+    p = params
+    for item in inputs:
+        if "digits" in item.source:
+            half = math.sqrt(3) * item.u
+            delta = rng.uniform(-half, half)
+        else:
+            delta = rng.normal(0.0, item.u)
+        p = item.shift(p, delta)
+    return p
+
+
+def test_linear_propagation_agrees_with_monte_carlo(recorded):
+    """Draw the gripper's parameters, re-analyse the same data, compare the spread (GUM S1)."""
+    result, rec, inputs = recorded
+    rng = np.random.default_rng(11)
+    draws = 300
+    k, c = [], []
+    for _ in range(draws):
+        res = U.reanalyse(rec, _draw(rng, inputs, rec.params), models=False)
+        k.append(res.stiffness.value)
+        c.append(res.damping.value)
+    # the std of a std from 300 draws is 4 %: 15 % is a generous margin, a missing input is not
+    assert np.std(k, ddof=1) == pytest.approx(result.stiffness.calibration_std, rel=0.15)
+    assert np.std(c, ddof=1) == pytest.approx(result.damping.calibration_std, rel=0.15)
+    assert np.mean(k) == pytest.approx(result.stiffness.value, abs=0.2 * np.std(k))
+
+
+def test_calibrated_inputs_scale_with_the_inertia():
+    cal = CalibrationUncertainty(1e-12, 1e-17, 1e-17, 3e-17)
+    inputs = U.calibrated_inputs(DEFAULT_GRIPPER, cal)
+    scale = next(i for i in inputs if i.source.startswith("inertia"))
+    moved = scale.shift(DEFAULT_GRIPPER, 0.01 * DEFAULT_GRIPPER.inertia)
+    for name in ("inertia", "hinge_stiffness", "hinge_damping"):
+        assert getattr(moved, name) == pytest.approx(1.01 * getattr(DEFAULT_GRIPPER, name))
+    assert moved.comb.torque_constant == pytest.approx(1.01 * DEFAULT_GRIPPER.comb.torque_constant)
+
+
+# --------------------------------------------------------------------------- readout
+
+
+@pytest.mark.parametrize("readout", [INTEGRATING, INSTANTANEOUS,
+                                     ReadoutConventions("integrating", latency=3e-5)])
+def test_sampled_data_factor_is_the_exact_sampled_response_of_a_slow_plant(readout):
+    """For a plant slow next to the loop, the exact sampled response is W(i w) times the
+    factor (aliasing is negligible); the factor is the device's convention, not a guess."""
+    a, b, q, dt = 2000.0**2, 40.0, 1e8, 1e-4
+    for w in (50.0, 300.0, 1000.0):
+        exact = complex(rotor_response([w], a, b, q, dt, readout)[0])
+        continuous = q / (a - w * w + 1j * b * w)
+        factor = sampled_data_factor(w, dt, readout)
+        assert exact / continuous == pytest.approx(factor, abs=2e-3 * abs(factor))
+    x = 0.5 * 1000.0 * dt
+    assert sampled_data_factor(1000.0, dt, INSTANTANEOUS) != pytest.approx(
+        sampled_data_factor(1000.0, dt, INTEGRATING), abs=0.5 * x)
+
+
+def test_readout_conventions_are_validated():
+    with pytest.raises(ValueError, match="sampling"):
+        ReadoutConventions("averaged")
+    with pytest.raises(ValueError, match="latency"):
+        ReadoutConventions(latency=-1e-6)
+
+
+@pytest.mark.parametrize("readout", ["integrating", "instantaneous"])
+def test_the_recorded_theta4_over_tau2_is_corrected_for_either_readout(readout):
+    """Noise-free: W21 after the correction is the continuous one, phase within 5 % of the
+    sampled-data lag the other convention would leave."""
+    omega = 600.0
+    gripper = SimulatedGripper(KelvinVoigt(K, C), noise=None, readout=readout)
+    assert gripper.info.readout.sampling == readout
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(omega,), periods=20,
+                                                        settle_periods=5))
+    result = run_measurement(gripper, config)
+    measured = result.per_frequency[0].theta4_over_tau2
+    model = complex(response(DEFAULT_GRIPPER, result.operating_point, K, omega, C))
+    lag = 0.5 * omega / gripper.info.rate_hz  # what one sample interval's convention moves
+    assert abs(measured.phase - math.atan2(model.imag, model.real)) < 0.05 * lag
+    assert measured.magnitude == pytest.approx(abs(model), rel=1e-3)
+
+
+def test_a_device_without_a_budget_input_cannot_be_built():
+    with pytest.raises(ValueError, match="u must be a finite number > 0"):
+        U.Input("x", 1.0, 0.0, "1", lambda p, d: p)
+
+
+def test_with_budget_leaves_the_values_alone(recorded):
+    result, rec, inputs = recorded
+    bare = dataclasses.replace(result, stiffness=dataclasses.replace(result.stiffness, budget=[]))
+    again = U.with_budget(bare, rec, inputs[:2])
+    assert again.stiffness.value == result.stiffness.value
+    assert len(again.stiffness.budget) == 2
