@@ -6,6 +6,8 @@ import math
 import numpy as np
 import pytest
 
+import instrument.measurement.sequence as sequence
+from instrument import uncertainty as U
 from instrument.calibration import rotor_response
 from instrument.config import ExcitationConfig, ProtocolConfig
 from instrument.inversion import response
@@ -13,8 +15,6 @@ from instrument.measurement import run_measurement
 from instrument.params import DEFAULT_GRIPPER, CalibrationUncertainty, KelvinVoigt, Tolerances
 from instrument.readout import INSTANTANEOUS, INTEGRATING, ReadoutConventions, sampled_data_factor
 from instrument.simulator import SimulatedGripper
-from instrument import uncertainty as U
-import instrument.measurement.sequence as sequence
 
 K, C = 0.01, 0.001
 QUICK = ProtocolConfig(excitation=ExcitationConfig(frequencies=(10.0, 40.0, 160.0), periods=4,

@@ -18,7 +18,7 @@ import logging
 import math
 from pathlib import Path
 
-__all__ = ["register", "parse_fault", "load_params", "run"]
+__all__ = ["register", "parse_fault", "load_params", "run", "emulated_gripper"]
 
 MAX_PARAMS_FILE = 65_536  # [bytes]
 
@@ -109,8 +109,30 @@ def register(subparsers) -> None:
                    "corrupt, trip or drift; repeatable")
     p.add_argument("--params", metavar="FILE", default=None,
                    help="gripper parameters as JSON (default: the paper's gripper, Table 1)")
+    p.add_argument("--device-seed", type=int, default=None, metavar="N",
+                   help="emulate a fabricated gripper drawn from the tolerances with this seed "
+                   "(instrument.fabrication); SYSTem:PARameters? still reports the drawing")
     p.add_argument("--quiet", action="store_true", help="do not log faults and trips")
     p.set_defaults(func=run)
+
+
+def emulated_gripper(params, sample, *, rate_hz, noise, rng, device_seed=None):
+    """The emulator's simulated gripper: ``params``, or a device fabricated from them.
+
+    A fabricated device (``device_seed``) runs its true parameters while the controller
+    reports the drawing (its firmware's K_T is the drawing's too), as a real box would.
+    """
+    import dataclasses
+
+    from ..fabrication import HostView, fabricate
+    from ..simulator import SimulatedGripper
+
+    true = params if device_seed is None else fabricate(device_seed, params).true
+    sim = SimulatedGripper(sample, params=true, rate_hz=rate_hz, noise=noise, rng=rng,
+                           pace="fast", torque_constant=params.comb.torque_constant)
+    if device_seed is None:
+        return sim
+    return HostView(sim, dataclasses.replace(sim.info, params=params))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -119,7 +141,6 @@ def run(args: argparse.Namespace) -> int:
     from ..config import NoiseConfig
     from ..hardware.emulator import ControllerEmulator
     from ..params import DEFAULT_GRIPPER, KelvinVoigt
-    from ..simulator import SimulatedGripper
 
     if not 0 <= args.port < 65536:
         raise ValueError(f"--port must be in 0..65535, got {args.port}")
@@ -128,14 +149,10 @@ def run(args: argparse.Namespace) -> int:
     params = DEFAULT_GRIPPER if args.params is None else load_params(args.params)
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING,
                         format="%(asctime)s %(message)s")
-    gripper = SimulatedGripper(
-        KelvinVoigt(k=args.k, c=args.c),
-        params=params,
-        rate_hz=args.rate,
+    gripper = emulated_gripper(
+        params, KelvinVoigt(k=args.k, c=args.c), rate_hz=args.rate,
         noise=NoiseConfig(angle_std=args.noise) if args.noise > 0 else None,
-        rng=np.random.default_rng(args.seed),
-        pace="fast",
-    )
+        rng=np.random.default_rng(args.seed), device_seed=args.device_seed)
     emulator = ControllerEmulator(gripper, latency=args.latency / 1000.0, faults=args.fault,
                                   speed=args.speed)
 

@@ -47,6 +47,7 @@ from ..device import (
     RegulatorSettings,
     SampleBlock,
 )
+from ..readout import INTEGRATING
 from .identify import check_identity, check_version
 from .protocol import (
     MAX_BLOCK_SAMPLES,
@@ -57,6 +58,7 @@ from .protocol import (
     format_command,
     params_from_fields,
     parse_reply,
+    readout_from_fields,
 )
 
 __all__ = ["HardwareGripper", "LineLink", "DEFAULT_TIMEOUT"]
@@ -364,11 +366,14 @@ class HardwareGripper:
         try:
             idn = self._ask("*IDN?")
             check_identity(idn.fields)
-            check_version(self._ask("SYST:VERS?").fields)
+            version = check_version(self._ask("SYST:VERS?").fields)
             rate = self._ask("SYST:RATE?").numbers(1)[0]
             if not 0 < rate <= 1e7:
                 raise ProtocolError(-222, f"loop rate {rate} Hz is implausible")
             params = params_from_fields(self._ask("SYST:PAR?").fields)
+            readout = INTEGRATING  # protocol 1.1's documented convention
+            if int(version.partition(".")[2]) >= 2:
+                readout = readout_from_fields(self._ask("SYST:READ?").fields)
         except ProtocolError as exc:
             self._drop_link()
             raise DeviceError(f"the device at {self.address} does not answer like a tweezers "
@@ -380,7 +385,7 @@ class HardwareGripper:
                               f"{self._serial!r}) answered at {self.address}")
         self._serial = fields[2]
         return DeviceInfo("hardware", f"{fields[0]} {fields[1]}".strip(), rate, params,
-                          firmware=fields[3])
+                          firmware=fields[3], readout=readout)
 
     def _resync(self) -> None:
         """After a reconnection: same device, and what state it is in."""

@@ -52,6 +52,7 @@ from .protocol import (
     params_to_fields,
     parse_command,
     quote,
+    readout_to_fields,
 )
 
 __all__ = ["ControllerEmulator", "EmulatorThread", "FIRMWARE"]
@@ -369,6 +370,8 @@ class ControllerEmulator:
             return format_ok(self._rate)
         if h == "SYST:PAR?":
             return format_ok(*params_to_fields(self._sim.info.params))
+        if h == "SYST:READ?":
+            return format_ok(*readout_to_fields(self._sim.info.readout))
         if h == "REG:GAIN":
             cutoff = a[3] if len(a) > 3 else self._gains.derivative_cutoff_hz
             gains = RegulatorSettings(ki=a[0], kp=a[1], kd=a[2], derivative_cutoff_hz=cutoff)

@@ -16,7 +16,7 @@ from ..params import GripperParams
 from .protocol import (
     DEVICE_MAKER,
     DEVICE_MODEL,
-    PROTOCOL_VERSION,
+    MIN_PROTOCOL_VERSION,
     ProtocolError,
     Reply,
     params_from_fields,
@@ -61,12 +61,13 @@ def check_identity(fields: tuple[str, ...]) -> None:
 def check_version(fields: tuple[str, ...]) -> str:
     """The device's protocol version if this host can speak it, else ``ProtocolError``.
 
-    Same major version, and at least this host's minor version (1.1 added the lock and the
-    drive sequence number in every sample block, which the host relies on).
+    Same major version, and at least :data:`MIN_PROTOCOL_VERSION`'s minor version (1.1
+    added the lock and the drive sequence number in every sample block, which the host
+    relies on; 1.2's readout query is asked only of a 1.2 device).
     """
     text = fields[0] if fields else "?"
     major, _, minor = text.partition(".")
-    want_major, _, want_minor = PROTOCOL_VERSION.partition(".")
+    want_major, _, want_minor = MIN_PROTOCOL_VERSION.partition(".")
     if not (major.isdigit() and minor.isdigit()) or int(major) != int(want_major) \
             or int(minor) < int(want_minor):
         raise ProtocolError(-224, f"the device speaks protocol version {text[:20]}; this host "

@@ -43,6 +43,9 @@ from ..params import GripperParams
 
 __all__ = [
     "PROTOCOL_VERSION",
+    "MIN_PROTOCOL_VERSION",
+    "readout_to_fields",
+    "readout_from_fields",
     "DEFAULT_PORT",
     "MAX_COMMAND_LINE",
     "MAX_REPLY_LINE",
@@ -73,7 +76,8 @@ __all__ = [
     "MAX_TEXT",
 ]
 
-PROTOCOL_VERSION = "1.1"
+PROTOCOL_VERSION = "1.2"  # 1.2 added SYSTem:READout? (the readout's conventions)
+MIN_PROTOCOL_VERSION = "1.1"  # the oldest device this host drives (readout then: integrating)
 DEVICE_MAKER = "TWEEZERS"  # first field of *IDN? on every controller box of the instrument
 DEVICE_MODEL = "CB-1"  # the second field of *IDN? starts with this
 LOCK_STATES = ("free", "this", "other")  # SYSTem:LOCK? replies
@@ -176,6 +180,8 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("SYSTem:ERRor?", summary="oldest queued error, or 0,\"No error\""),
     CommandSpec("SYSTem:RATE?", summary="real-time loop rate [Hz]"),
     CommandSpec("SYSTem:PARameters?", summary="gripper parameters as name=value fields"),
+    CommandSpec("SYSTem:READout?", summary="readout conventions: sampling (integrating or "
+                "instantaneous), hold (zero-order), latency [s] (since 1.2)"),
     CommandSpec("SYSTem:LOCK", summary="take control of the device (refused while another "
                 "connection holds it)"),
     CommandSpec("SYSTem:LOCK?", summary="who controls the device: free, this or other"),
@@ -547,6 +553,24 @@ def decode_data(
 
 
 # ---- gripper parameters ------------------------------------------------------------------
+def readout_to_fields(readout) -> list[str]:
+    """``SYSTem:READout?``'s reply fields: sampling, hold, latency [s]."""
+    return [readout.sampling, readout.hold, format_number(readout.latency)]
+
+
+def readout_from_fields(fields):
+    """The :class:`~instrument.readout.ReadoutConventions` of a ``SYSTem:READout?`` reply."""
+    from ..readout import ReadoutConventions
+
+    if len(fields) != 3:
+        raise ProtocolError(-109, f"SYST:READ? gave {len(fields)} fields, expected 3")
+    try:
+        latency = float(fields[2])
+        return ReadoutConventions(fields[0], fields[1], latency)
+    except ValueError as exc:
+        raise ProtocolError(-222, f"SYST:READ?: {exc}") from None
+
+
 def params_to_fields(params: GripperParams) -> list[str]:
     """``name=value`` fields of every scalar parameter (nested ones as ``comb.fingers``)."""
     out = []
