@@ -14,6 +14,7 @@ import sys
 COMMANDS = [
     "server.commands.serve",
     "server.commands.run",
+    "server.commands.calibrate",
     "instrument.commands.measure",
     "instrument.commands.advise",
     "instrument.commands.figures",

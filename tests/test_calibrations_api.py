@@ -112,3 +112,13 @@ def test_calibration_requests_are_validated(live_server):
         assert bad.json()["detail"][0]["loc"] == ["body", "seed"]
         assert client.post("/api/calibrations", json={"what": 1}).status_code == 422
         assert client.get("/api/calibrations/nope").status_code == 404
+
+
+def test_tweezers_calibrate_prints_the_calibration(fabricated_server, capsys):
+    from server.cli import main
+
+    assert main(["calibrate", "--url", fabricated_server.url, "--seed", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "k2 = k4" in out and "version 1" in out and "completed" in out
+    assert main(["calibrate", "--url", fabricated_server.url, "--list"]) == 0
+    assert f"simulated:seed-{SEED}" in capsys.readouterr().out
