@@ -71,6 +71,12 @@ def test_a_calibration_is_stored_versioned_and_used_by_the_next_session(fabricat
         assert abs(k_after["value"] / 0.01 - 1) < 3e-3
         assert abs(k_after["value"] - 0.01) < 2 * k_after["combined_std"]
         assert k_after["combined_std"] < 0.2 * k_before["combined_std"]
+        # the export carries the budget and the calibration the session used
+        exported = client.get(f"/api/sessions/{sid}/data", params={"format": "json"}).json()
+        k_export = exported["metadata"]["result"]["stiffness"]
+        assert k_export["calibration_std"] == k_after["calibration_std"]
+        assert any(e["source"].startswith("inertia (scale") for e in k_export["budget"])
+        assert exported["metadata"]["config"]["device"]["calibration_id"] == cal["id"]
 
         again = client.post("/api/calibrations", json={}).json()["id"]
         assert wait(client, f"/api/calibrations/{again}")["version"] == 2

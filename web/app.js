@@ -22,7 +22,8 @@
     SpectrumPointPublic: ["omega", "storage", "loss", "storage_std", "loss_std", "tan_delta", "tan_delta_std"],
     ModelFitPublic: ["model", "parameters", "chi2", "dof", "p_value", "bic", "selected", "rejected", "curve_omega", "curve_storage", "curve_loss"],
     ParameterPublic: ["value", "std", "unit"],
-    EstimatePublic: ["quantity", "value", "std", "unit", "method", "note"],
+    EstimatePublic: ["quantity", "value", "std", "unit", "method", "note", "calibration_std", "combined_std", "budget"],
+    BudgetEntryPublic: ["source", "contribution"],
     FrequencyPublic: ["omega", "theta4_over_tau2", "theta4_over_theta2", "damping_from_amplitude", "damping_from_phase"],
     RatioPublic: ["magnitude", "phase"],
     OperatingPointPublic: ["theta2", "theta4", "theta3", "u", "tau2"],
@@ -273,6 +274,12 @@
     if (!e || e.value == null) return { value: "—", detail: e && e.note ? e.note : "" };
     const value = `${fmtWithStd(e.value, e.std)} <span class="unit">${unitText(e.unit)}</span>`;
     const parts = [`± ${fmt(e.std, 2)} (1σ) · ${methodName(e.method)}`];
+    if (e.combined_std != null && e.calibration_std) {
+      // GUM: the statistical std and the gripper's parameters' part, combined in quadrature
+      parts.push(`combined ± ${fmt(e.combined_std, 2)} (calibration ± ${fmt(e.calibration_std, 2)})`);
+      const top = (e.budget || []).filter((b) => b.contribution > 0).slice(0, 3);
+      if (top.length) parts.push(`<span class="note">budget: ${top.map((b) => `${esc(b.source)} ${fmt(b.contribution, 2)}`).join(" · ")}</span>`);
+    }
     if (e.note) parts.push(`<span class="note">${esc(e.note)}</span>`);
     if (trueValue != null && trueValue !== 0) {
       const rel = (e.value - trueValue) / trueValue;
