@@ -51,7 +51,7 @@ def test_identity_version_rate_and_parameters(emulator):
     link = _link(emulator)
     idn = ask(link, "*IDN?")
     assert idn.ok and idn.fields[0] == "TWEEZERS" and len(idn.fields) == 4
-    assert ask(link, "SYST:VERS?").fields == ("1.1",)
+    assert ask(link, "SYST:VERS?").fields == ("1.2",)
     assert ask(link, "SYST:RATE?").numbers(1) == (RATE,)
     assert any(f.startswith("jaw_length=") for f in ask(link, "SYST:PAR?").fields)
     link.close()
@@ -61,7 +61,7 @@ def test_pipelined_lines_get_one_reply_each_in_order(emulator):
     link = _link(emulator)
     link.send("SYST:VERS?\nBOGUS\nREG:GAIN 3e-5,0,0\nREG:GAIN?\nSYST:ERR?\nSYST:ERR?")
     replies = [parse_reply(link.read_line(5.0)) for _ in range(6)]
-    assert replies[0].fields == ("1.1",)
+    assert replies[0].fields == ("1.2",)
     assert not replies[1].ok and replies[1].code == -113
     assert replies[2].ok and replies[2].fields == ()
     assert replies[3].numbers(4)[:3] == (3e-5, 0.0, 0.0)
