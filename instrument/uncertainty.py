@@ -194,13 +194,15 @@ class Recorded:
     ``params`` are the parameters the measurement was analysed with; ``grip`` the held
     grip's means and covariances; ``per_frequency`` each frequency's data
     (:class:`~instrument.analysis.FrequencyData`); ``creeping`` whether the grip had no
-    equilibrium (then no static point enters the model fits).
+    equilibrium (then no static point enters the model fits); ``models`` the sample models
+    fitted (None: all).
     """
 
     params: GripperParams
     grip: GripData
     per_frequency: tuple[FrequencyData, ...]
     creeping: bool = False
+    models: tuple[str, ...] | None = None
 
 
 def _fitted(d, t):
@@ -264,7 +266,7 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True) -> M
     k = k_static
     if k.resolved and k.value > 0 and not rec.creeping:
         static = (k.value, k.std)
-    return with_model_fits(result, static=static)
+    return with_model_fits(result, static=static, models=rec.models)
 
 
 # --------------------------------------------------------------------------- the budget

@@ -41,6 +41,7 @@ from instrument import __version__
 from . import retention
 from .routes import API_ROUTERS
 from .schemas import ErrorPublic, finite_or_none, without_surrogates
+from .schemas.samples import untagged
 from .sessions import SessionManager
 from .settings import Settings, is_loopback
 from .store import Store
@@ -65,12 +66,12 @@ DESCRIPTION = (
 
 
 def web_directory() -> Path | None:
-    """The ``web`` package's folder (the page), or None if it is not there."""
-    spec = importlib.util.find_spec("web")
-    if spec is not None and spec.submodule_search_locations:
-        folder = Path(next(iter(spec.submodule_search_locations)))
-    else:
-        folder = Path(__file__).resolve().parents[1] / "web"
+    """The page's folder (``web/`` beside this package, installed or not), or None if absent.
+
+    Resolved from this file's own location, never by import: a ``web/`` folder in the
+    working directory must not replace the instrument's page.
+    """
+    folder = Path(__file__).resolve().parents[1] / "web"
     return folder if (folder / "index.html").is_file() else None
 
 
@@ -163,6 +164,7 @@ def public_errors(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
     for err in errors:
         err = dict(err)
         err.pop("ctx", None)  # holds the exception object; the message says it all
+        err["loc"] = untagged(err.get("loc", ()), err.get("type", ""))  # no union tag between "sample" and its field
         out.append(finite_or_none(without_surrogates(err)))
     return out
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from instrument.calibration import run_calibration
-from instrument.commands.emulate import emulated_gripper
+from instrument.cli.emulate import emulated_gripper
 from instrument.config import NoiseConfig
 from instrument.fabrication import fabricate
 from instrument.hardware import protocol as P

@@ -230,7 +230,7 @@ class MeasurementRun:
         reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
         self.measured.append(fdata)
         self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
-                                                   grip=self.grip)
+                                                   grip=self.grip, geometry=self.config.geometry)
         reader.emit(ResultReady(self.latest, final=False))
         return self.latest
 
@@ -248,10 +248,12 @@ class MeasurementRun:
         self.gripper.stop()
         reader = self.reader
         reader.status("analysis", "estimating k and c, fitting the sample models")
-        result = with_model_fits(self.latest, static=self.equilibrium_stiffness())
+        result = with_model_fits(self.latest, static=self.equilibrium_stiffness(),
+                                 models=self.config.fit_models)
         if self.grip is not None and self.measured:  # the uncertainty budget (GUM)
             creeping = self.grip.creep_sigma > analysis.CREEP_SIGMA
-            recorded = Recorded(self.params, self.grip, tuple(self.measured), creeping)
+            recorded = Recorded(self.params, self.grip, tuple(self.measured), creeping,
+                                self.config.fit_models)
             result = with_budget(result, recorded, device_inputs(self.gripper.info))
         self.latest = result
         reader.emit(ResultReady(result, final=True))
