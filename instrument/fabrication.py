@@ -106,12 +106,18 @@ class HostView:
     """A gripper as the host knows it: every call goes to ``gripper``, ``info`` is ``info``.
 
     The simulator of a fabricated device runs its true parameters; the pipeline must see
-    only the nominal ones or the last calibration's, as on a real device.
+    only the nominal ones or the last calibration's, as on a real device. ``torque_scale``
+    g = K_T,calibrated / K_T,firmware corrects a device whose firmware still holds another
+    torque constant than the calibration found: the host's torque is g times the recorded
+    one (tau2 of every block), and a torque drive asks the device for tau / g.
     """
 
-    def __init__(self, gripper, info: DeviceInfo):
+    def __init__(self, gripper, info: DeviceInfo, torque_scale: float = 1.0):
+        if not (math.isfinite(torque_scale) and torque_scale > 0):
+            raise ValueError(f"torque_scale must be a positive number, got {torque_scale!r}")
         self._gripper = gripper
         self._info = info
+        self._scale = float(torque_scale)
 
     @property
     def info(self) -> DeviceInfo:
@@ -126,10 +132,16 @@ class HostView:
         self._gripper.configure(regulator)
 
     def drive(self, command: Drive) -> float:
+        if command.mode == "torque" and self._scale != 1.0:
+            command = dataclasses.replace(command, offset=command.offset / self._scale,
+                                          amplitude=command.amplitude / self._scale)
         return self._gripper.drive(command)
 
     def read(self, n: int) -> SampleBlock:
-        return self._gripper.read(n)
+        block = self._gripper.read(n)
+        if self._scale != 1.0:
+            block = dataclasses.replace(block, tau2=block.tau2 * self._scale)
+        return block
 
     def stop(self) -> None:
         self._gripper.stop()

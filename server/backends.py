@@ -124,8 +124,10 @@ def _hardware(settings: Settings, device: Mapping[str, Any] | None) -> Gripper:
     device = device or {}
     if not device.get("calibration"):
         return gripper
-    return HostView(gripper, known_device(gripper.info, device["calibration"],
-                                          device.get("calibration_id")))
+    known = known_device(gripper.info, device["calibration"], device.get("calibration_id"))
+    # the controller's firmware keeps its own K_T: the host rescales its torques
+    scale = known.params.comb.torque_constant / gripper.info.params.comb.torque_constant
+    return HostView(gripper, known, torque_scale=scale)
 
 
 def open_calibration_gripper(settings: Settings, device: Mapping[str, Any], *,

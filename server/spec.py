@@ -259,6 +259,7 @@ class SessionSpec:
             pace=config.get("pace", "fast"),
             name=str(config.get("name", "")),
             software_version=str(config.get("software_version", "")),
+            device=config.get("device"),
         )
 
 

@@ -472,11 +472,13 @@ def test_stored_config_is_the_spec_and_replays(client):
     assert spec.protocol.excitation.frequencies == (20.0, 40.0) and spec.rate_hz == 5000.0
     assert spec.seed == 7 and spec.noise is None and spec.sample.k == 0.01
     assert spec.to_config() == stored
-    replay = {k: v for k, v in stored.items() if k != "software_version"}
+    # what the server recorded (its version, the device and its calibration) is not a request
+    assert stored["device"]["key"] == "simulated:nominal"
+    replay = {k: v for k, v in stored.items() if k not in ("software_version", "device")}
     again = SessionSpec.from_request(SessionCreate.model_validate(replay),
                                      default_backend="simulated", hardware_configured=False,
                                      limits=SessionLimits())
-    assert again.to_config() == stored
+    assert again.to_config() == {**stored, "device": None}
 
 
 def test_a_row_stored_by_an_older_version_still_loads(tmp_path):

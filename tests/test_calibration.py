@@ -13,6 +13,7 @@ from instrument.calibration import (
 )
 from instrument.config import ExcitationConfig, ProtocolConfig
 from instrument.fabrication import HostView, fabricate
+from instrument.inversion import response
 from instrument.measurement import run_measurement
 from instrument.params import DEFAULT_GRIPPER, DEFAULT_TOLERANCES, KelvinVoigt
 from instrument.simulator import SimulatedGripper
@@ -153,3 +154,27 @@ def test_self_calibration_removes_the_hinge_bias_on_five_hidden_samples():
         print(f"k {sample.k:.4g}: before {before.value / sample.k - 1:+.4%} +- "
               f"{before.combined_std / sample.k:.2%}, after {after.value / sample.k - 1:+.4%} +- "
               f"{after.combined_std / sample.k:.3%}")
+
+
+def test_a_firmware_torque_constant_off_the_calibration_is_corrected_by_the_host_view():
+    """The device records tau2 with its firmware's K_T; the host scales by K_T,cal / K_T,fw,
+    so theta4/tau2 (the amplitude method's input) is the true one."""
+    fab = fabricate(4)  # K_T 4.8 % above Eq. 16's
+    cal = run_calibration(empty_device(fab))
+    known = cal.params(DEFAULT_GRIPPER)
+    sample = KelvinVoigt(0.01, 0.001)
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(20.0,), periods=4,
+                                                        settle_periods=2))
+
+    def w21(scale):
+        sim = SimulatedGripper(sample, params=fab.true, noise=None,
+                               torque_constant=DEFAULT_GRIPPER.comb.torque_constant)
+        view = HostView(sim, dataclasses.replace(sim.info, params=known), torque_scale=scale)
+        result = run_measurement(view, config)
+        model = complex(response(known, result.operating_point, 0.01, 20.0, 0.001))
+        return result.per_frequency[0].theta4_over_tau2.magnitude / abs(model) - 1
+
+    g = cal.torque_constant / DEFAULT_GRIPPER.comb.torque_constant
+    assert abs(g - 1) > 0.03
+    assert abs(w21(g)) < 2e-3
+    assert abs(w21(1.0) - (g - 1)) < 2e-3  # uncorrected: tau2 recorded low by 1 / g

@@ -72,6 +72,9 @@ class SessionConfigPublic(BaseModel):
     seed: int = Field(description="Seed of the simulation's noise (drawn by the server if absent)")
     pace: Literal["fast", "realtime"] = "fast"
     software_version: str = Field(description="Version of the software that ran the session")
+    device: dict[str, Any] | None = Field(
+        None, description="The device it ran on (key) and the calibration it used (id, version, "
+        "result); recorded by the server, not part of a request")
 
 
 class StatusChangePublic(BaseModel):
