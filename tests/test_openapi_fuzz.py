@@ -44,6 +44,9 @@ OPERATIONS = [
     ("GET", "/api/sessions/{session_id}/history"),
     ("GET", "/api/sessions/{session_id}/data"),
     ("POST", "/api/sessions/{session_id}/abort"),
+    ("POST", "/api/calibrations"),
+    ("GET", "/api/calibrations"),
+    ("GET", "/api/calibrations/{calibration_id}"),
     ("DELETE", "/api/sessions/{session_id}"),
     ("GET", "/api/viewer"),
 ]
@@ -137,6 +140,7 @@ def test_the_fuzzed_operations_are_the_whole_api(api_schema):
     negatable = {(op.method.upper(), op.path)
                  for op in (r.ok() for r in api_schema.get_all_operations()) if _negatable(op)}
     assert negatable == {("POST", "/api/sessions"), ("GET", "/api/sessions"),
+                         ("POST", "/api/calibrations"), ("GET", "/api/calibrations"),
                          ("GET", "/api/sessions/{session_id}/data"),
                          ("GET", "/api/model/steady-state"),
                          ("GET", "/api/model/frequency-response")}
