@@ -128,6 +128,51 @@ def test_direct_estimate_covariance_calibrated():
     assert np.all(np.abs(np.mean(z, axis=0)) < 0.2)
 
 
+def _propagated_cov(op, h, covs, step=1e-7):
+    """J cov(H) J^T with J = d(k, c)/d(Re H, Im H) of the estimator, by central differences."""
+    jac = np.zeros((2, 2 * len(h)))
+    for j in range(len(h)):
+        for part, unit in enumerate((1.0, 1j)):
+            dz = step * abs(h[j]) * unit
+            hp, hm = h.copy(), h.copy()
+            hp[j] += dz
+            hm[j] -= dz
+            fp = direct_estimate(G, op, OMEGAS, hp, covs)
+            fm = direct_estimate(G, op, OMEGAS, hm, covs)
+            jac[:, 2 * j + part] = (np.array([fp.k, fp.c]) - np.array([fm.k, fm.c])) / (
+                2 * step * abs(h[j]))
+    big = np.zeros((2 * len(h), 2 * len(h)))
+    for j, cov in enumerate(covs):
+        big[2 * j:2 * j + 2, 2 * j:2 * j + 2] = cov
+    return jac @ big @ jac.T
+
+
+@pytest.mark.parametrize("k, c", [(1e-2, 1e-3), (1.0, 1e-1), (1e-3, 1e-1)])
+def test_direct_estimate_covariance_is_the_propagated_covariance(k, c):
+    """The reported cov equals J cov(H) J^T of the estimator itself (weights right: GLS).
+
+    With anisotropic, correlated errors in H, rotated from one frequency to the next, a fit
+    weighted by anything but the inverse covariance of its equations' errors reports a cov
+    that is not what its own sensitivity to H propagates (deterministic, no draws).
+    """
+    op, co = _case(k, c)
+    h = theta_ratio(co, OMEGAS)
+    covs = []
+    for j, z in enumerate(h):
+        s = 1e-4 * abs(z)
+        rot = np.array([[np.cos(0.7 * j), -np.sin(0.7 * j)], [np.sin(0.7 * j), np.cos(0.7 * j)]])
+        covs.append(rot @ np.diag([s**2, 0.01 * s**2]) @ rot.T)
+    covs = np.array(covs)
+    fit = direct_estimate(G, op, OMEGAS, h, covs)
+    assert fit.scale == 1.0  # exact data: no misfit widening
+    expected = _propagated_cov(op, h, covs)
+    for i in range(2):
+        assert fit.cov[i, i] == pytest.approx(expected[i, i], rel=1e-3), (fit.cov, expected)
+    corr = fit.cov[0, 1] / math.sqrt(fit.cov[0, 0] * fit.cov[1, 1])
+    assert corr == pytest.approx(expected[0, 1] / math.sqrt(expected[0, 0] * expected[1, 1]),
+                                 abs=1e-3)
+
+
 def test_direct_estimate_propagates_the_operating_point():
     rng = np.random.default_rng(12)
     k, c = 1e-2, 1e-3
@@ -243,6 +288,23 @@ def test_creep_correction_reduces_to_eq18_and_recovers_k():
     assert moving.std > 0
     with pytest.raises(ValueError, match="5x5"):
         creep_corrected_stiffness(G, th2, th4, 0.0, w4, c, np.eye(2))
+
+
+def test_creep_corrected_std_matches_monte_carlo():
+    """The creep-corrected k's std against the spread of k over draws of its five inputs."""
+    rng = np.random.default_rng(12)
+    k, c = 1e-3, 0.1
+    op, _ = _case(k, c)
+    x0 = np.array([op.theta2, 1.05 * op.theta4, 2e-7, 5e-7, c])
+    # Correlated angles, noisy rates, c known to 2 %: every input contributes.
+    cov = np.diag([4e-16, 2e-16, 1e-14, 4e-14, (0.02 * c) ** 2])
+    cov[0, 1] = cov[1, 0] = 1e-16
+    st = creep_corrected_stiffness(G, *x0, cov)
+    draws = rng.multivariate_normal(x0, cov, size=3000)
+    ks = np.array([creep_corrected_stiffness(G, *d).k for d in draws])
+    # 3000 draws: the sample std is within 4 % of the truth with probability > 0.99.
+    assert np.std(ks) == pytest.approx(st.std, rel=0.05)
+    assert st.std > 1e-3 * abs(st.k)  # a spread the check can see
 
 
 def test_static_balance_is_eq18_and_sharpens_k():

@@ -19,6 +19,7 @@ from instrument.hardware.emulator import ControllerEmulator, EmulatorThread
 from instrument.hardware.faults import FaultSchedule, corrupt_line
 from instrument.hardware.protocol import (
     MAX_COMMAND_LINE,
+    PROTOCOL_VERSION,
     ProtocolError,
     decode_block,
     encode_block,
@@ -51,7 +52,7 @@ def test_identity_version_rate_and_parameters(emulator):
     link = _link(emulator)
     idn = ask(link, "*IDN?")
     assert idn.ok and idn.fields[0] == "TWEEZERS" and len(idn.fields) == 4
-    assert ask(link, "SYST:VERS?").fields == ("1.2",)
+    assert ask(link, "SYST:VERS?").fields == (PROTOCOL_VERSION,)
     assert ask(link, "SYST:RATE?").numbers(1) == (RATE,)
     assert any(f.startswith("jaw_length=") for f in ask(link, "SYST:PAR?").fields)
     link.close()
@@ -61,7 +62,7 @@ def test_pipelined_lines_get_one_reply_each_in_order(emulator):
     link = _link(emulator)
     link.send("SYST:VERS?\nBOGUS\nREG:GAIN 3e-5,0,0\nREG:GAIN?\nSYST:ERR?\nSYST:ERR?")
     replies = [parse_reply(link.read_line(5.0)) for _ in range(6)]
-    assert replies[0].fields == ("1.2",)
+    assert replies[0].fields == (PROTOCOL_VERSION,)
     assert not replies[1].ok and replies[1].code == -113
     assert replies[2].ok and replies[2].fields == ()
     assert replies[3].numbers(4)[:3] == (3e-5, 0.0, 0.0)
@@ -93,9 +94,11 @@ def test_data_arrives_in_real_time_with_contiguous_time_stamps(emulator):
     start = int(ask(link, "DATA:IND?").numbers(1)[0])
     t_wall = time.monotonic()
     first, a = decode_block(ask(link, f"DATA? 1000,{start}"), rate_hz=RATE, start=start)
-    _, b = decode_block(ask(link, f"DATA? 2000,{start + 1000}"), rate_hz=RATE)
+    _, b = decode_block(ask(link, f"DATA? 9000,{start + 1000}"), rate_hz=RATE)
     elapsed = time.monotonic() - t_wall
-    assert 0.25 < elapsed < 1.5  # 0.3 s of device time, delivered as it happens
+    # 1 s of device time, delivered as it happens: never sooner than the device samples it,
+    # and not at half speed (2 s) either; the 1.5 s above real time is a loaded machine's.
+    assert 0.9 < elapsed < 2.5, elapsed
     t = np.concatenate([a.t, b.t])
     assert np.allclose(np.diff(t), 1 / RATE) and t[0] == pytest.approx(start / RATE)
     link.close()

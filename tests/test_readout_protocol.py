@@ -1,4 +1,4 @@
-"""The readout's conventions come from the device: protocol 1.2's SYSTem:READout? over TCP,
+"""The readout's conventions come from the device: protocol 1.3's SYSTem:READout? over TCP,
 and the emulator of a fabricated device (``tweezers emulate --device-seed``)."""
 
 import numpy as np
@@ -22,7 +22,7 @@ def test_the_host_reads_the_devices_readout_conventions(readout):
     sim = SimulatedGripper(KelvinVoigt(0.01, 0.001), readout=readout)
     with EmulatorThread(ControllerEmulator(sim)) as running:
         host, port = running.address
-        assert identify(host, port).version == P.PROTOCOL_VERSION == "1.2"
+        assert identify(host, port).version == P.PROTOCOL_VERSION == "1.3"
         gripper = HardwareGripper(host, port)
         try:
             assert gripper.info.readout == ReadoutConventions(readout)
