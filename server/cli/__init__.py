@@ -15,7 +15,7 @@ from instrument.cli import main as _main
 __all__ = ["COMMANDS", "build_parser", "main"]
 
 # Every subcommand, in the order ``tweezers --help`` lists them.
-COMMANDS = ("server.cli.serve", "server.cli.run", *INSTRUMENT_COMMANDS)
+COMMANDS = ("server.cli.serve", "server.cli.run", "server.cli.calibrate", *INSTRUMENT_COMMANDS)
 
 
 def build_parser():
