@@ -38,7 +38,7 @@ from . import analysis
 from .analysis import FrequencyData, GripData
 from .equilibrium import operating_point_from_angles
 from .estimators import static_stiffness
-from .estimators.direct import block_balance
+from .estimators.direct import balance_terms
 from .params import DEFAULT_TOLERANCES, CalibrationUncertainty, GripperParams, Tolerances
 from .results import BudgetEntry, Estimate, MeasurementResult, Ratio
 from .spectroscopy import LINEARISATION_REL, measured_spectrum, with_model_fits
@@ -227,10 +227,9 @@ def _rebalance(fd: FrequencyData, old: GripperParams, new: GripperParams):
     t = x2.t_mid + x2.half_span * np.linspace(-1.0, 1.0, BALANCE_GRID * periods, endpoint=False)
     f2, r2 = _fitted(x2, t)
     f4, r4 = _fitted(x4, t)
-    ref = block_balance(old, f2, f4, f2, f4, r2, r4, bal.mean_cov, bal.rate_cov)
-    mov = block_balance(new, f2, f4, f2, f4, r2, r4, bal.mean_cov, bal.rate_cov)
-    return dataclasses.replace(bal, A=bal.A + mov.A - ref.A, B=bal.B + mov.B - ref.B,
-                               R=bal.R + mov.R - ref.R, a_grad=mov.a_grad, b_grad=mov.b_grad)
+    a0, b0, r0 = balance_terms(old, f2, f4, r2, r4)
+    a1, b1, r1 = balance_terms(new, f2, f4, r2, r4)
+    return dataclasses.replace(bal, A=bal.A + a1 - a0, B=bal.B + b1 - b0, R=bal.R + r1 - r0)
 
 
 def _retorqued(fd: FrequencyData, scale: float) -> FrequencyData:

@@ -37,6 +37,7 @@ __all__ = [
     "Balance",
     "static_balance",
     "block_balance",
+    "balance_terms",
     "direct_estimate",
 ]
 
@@ -185,6 +186,20 @@ def static_balance(params: GripperParams, theta2: float, theta4: float, rate2: f
         A=float(arm), B=float(b_grad @ np.array([rate2, rate4])),
         R=params.hinge_stiffness * theta4 + params.hinge_damping * rate4, cov=cov,
     )
+
+
+def balance_terms(params: GripperParams, theta2, theta4, rate2, rate4) -> tuple[float, float, float]:
+    """(A, B, R) of :class:`Balance` on a trajectory of jaw rotations and their rates (Eq. 15).
+
+    A = <u l s4>, B = <du/dt l s4>, R = <k4 theta4 + c4 dtheta4/dt>, the means over the
+    samples given (whole periods of a steady orbit).
+    """
+    arm, _ = _arm(params, np.asarray(theta2, float), np.asarray(theta4, float))
+    rarm = _rate_arm(params, np.asarray(theta2, float), np.asarray(theta4, float))
+    big_b = float(np.mean(rarm[0] * np.asarray(rate2) + rarm[1] * np.asarray(rate4)))
+    big_r = params.hinge_stiffness * float(np.mean(theta4)) + params.hinge_damping * float(
+        np.mean(rate4))
+    return float(np.mean(arm)), big_b, big_r
 
 
 def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, rate_design,
