@@ -164,6 +164,20 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         1_000_000, ge=1000, le=100_000_000, description="Largest request body [bytes] (413 beyond)"
     )
+    dask_scheduler: str | None = Field(
+        None, max_length=500,
+        description="Address of the Dask scheduler campaigns run on (tcp://host:8786); unset: "
+        "a local cluster of worker processes, started on the first campaign",
+    )
+    dask_workers: int | None = Field(
+        None, ge=1, le=1024, description="Workers of the local Dask cluster (default: the cores)"
+    )
+    dask_connect_timeout: float = Field(
+        10.0, gt=0, le=300, description="Seconds to reach the Dask scheduler [s]"
+    )
+    max_campaign_cells: int = Field(
+        10_000, ge=1, le=1_000_000, description="Most cells (sessions) one campaign may have"
+    )
     allowed_hosts: Annotated[list[str], NoDecode] = Field(
         default_factory=list,
         description="Host header names the server answers to, comma-separated ('*': any); "

@@ -1,7 +1,7 @@
 """The API's routers, one per resource."""
 
-from . import device, health, model, sessions
+from . import campaigns, device, health, model, sessions
 
-__all__ = ["device", "health", "model", "sessions", "API_ROUTERS"]
+__all__ = ["campaigns", "device", "health", "model", "sessions", "API_ROUTERS"]
 
-API_ROUTERS = (sessions.router, model.router, device.router, health.router)
+API_ROUTERS = (sessions.router, campaigns.router, model.router, device.router, health.router)
