@@ -14,6 +14,7 @@ import sys
 COMMANDS = [
     "server.commands.serve",
     "server.commands.run",
+    "server.commands.campaign",
     "instrument.commands.measure",
     "instrument.commands.advise",
     "instrument.commands.figures",

@@ -86,6 +86,7 @@ def build_dataset(
     records : sequence of dict
         One per cell: ``index``, ``axes`` ({path: value}), ``status``, ``error``,
         ``result`` (the session result dict, or None), ``truth`` ({"k", "c"}), ``seed``,
+        ``crb`` ({"k", "c"}: the bounds of the cell's design, used where the result has none),
         ``wall_seconds`` [s], ``device_seconds`` [s]. Cells not yet run may be absent
         (their status is ``pending``).
     axes : sequence of (path, values)
@@ -127,6 +128,11 @@ def build_dataset(
             data[f"{symbol}_{name}"] = (dims, column(
                 lambda r, q=quantity, n=name: _number(_estimate(r.get("result"), q).get(n))),
                 {"units": unit})
+        # The session's own bound where it reports one, else the cell's (record "crb").
+        own = data[f"{symbol}_crb"][1]
+        cell = column(lambda r, s=symbol: _number((r.get("crb") or {}).get(s)))
+        data[f"{symbol}_crb"] = (dims, np.where(np.isfinite(own), own, cell),
+                                 {"units": unit, "long_name": "Cramér-Rao bound of the std"})
         data[f"{symbol}_true"] = (dims, truth, {"units": unit,
                                                 "long_name": f"{quantity} of the virtual sample"})
         with np.errstate(divide="ignore", invalid="ignore"):

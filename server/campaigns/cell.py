@@ -17,12 +17,12 @@ from typing import Any
 
 from instrument.device import DeviceError, InterlockTripped
 
-from ..backends import open_gripper
+from ..backends import SIMULATED_GRIPPER, open_gripper
 from ..schemas.common import finite_or_none
 from ..settings import Settings
 from ..spec import SessionSpec
 
-__all__ = ["run_cell", "warm_worker"]
+__all__ = ["run_cell", "cell_crb", "warm_worker"]
 
 # open_gripper reads the settings for the hardware backend only; a cell is simulated.
 _SIMULATED = Settings.model_construct(backend="simulated")
@@ -66,11 +66,44 @@ def run_cell(config: dict[str, Any]) -> dict[str, Any]:
     return {
         "status": status,
         "result": result,
+        "crb": cell_crb(spec, result),
         "error": error,
         "wall_seconds": time.perf_counter() - start,
         "device_seconds": samples / spec.rate_hz,
         "worker": f"{socket.gethostname()}:{os.getpid()}",
     }
+
+
+def cell_crb(spec: SessionSpec, result: dict[str, Any] | None) -> dict[str, float] | None:
+    """The Cramér-Rao bounds of k and c [N/m, N s/m] for the design the cell used.
+
+    From :func:`instrument.fisher.cramer_rao` at the virtual sample, the readout noise, the
+    grip torque and the frequencies the measurement used (the adaptive protocol's probes
+    with their :data:`~instrument.measurement.PROBE_PERIODS`), the torque amplitudes
+    unknown (what an estimator from the angles alone can reach). None without a result or
+    without noise.
+    """
+    import math
+
+    from instrument.fisher import cramer_rao
+    from instrument.measurement import PROBE_PERIODS
+
+    if result is None or spec.noise is None or spec.noise.angle_std <= 0 or spec.sample is None:
+        return None
+    omegas = [f["omega"] for f in result.get("per_frequency") or []]
+    tau2 = (result.get("operating_point") or {}).get("tau2")
+    if not omegas or tau2 is None or not math.isfinite(tau2):
+        return None
+    ex = spec.protocol.excitation
+    planned = len(ex.frequencies) if ex.frequencies is not None else len(omegas)
+    periods = [PROBE_PERIODS] * (len(omegas) - planned) + [ex.periods] * planned
+    try:
+        cov = cramer_rao(SIMULATED_GRIPPER, spec.sample, spec.protocol, spec.noise.angle_std,
+                         rate_hz=spec.rate_hz, grip_torque=tau2, frequencies=omegas,
+                         periods=periods)
+    except (ValueError, ArithmeticError):  # a degenerate design: no bound
+        return None
+    return {"k": float(math.sqrt(cov[0, 0])), "c": float(math.sqrt(cov[1, 1]))}
 
 
 def warm_worker() -> str:

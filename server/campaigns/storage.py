@@ -3,7 +3,7 @@
 - ``campaigns``: one row per campaign (status as for sessions, the request and its plan as
   JSON, the counts of cells, the scheduler, timestamps, error);
 - ``campaign_cells``: one row per cell (its axes' values, its session configuration, status
-  ``pending`` / ``completed`` / ``failed``, the session result, its error, timings, how many
+  ``pending`` / ``completed`` / ``failed``, the session result, its error, timings, the Cramér-Rao bounds of its design, how many
   times it was submitted), written as each cell finishes.
 
 The tables are created when a :class:`CampaignStore` is opened on a :class:`~server.store.Store`
@@ -54,6 +54,7 @@ CREATE TABLE IF NOT EXISTS campaign_cells (
     wall_seconds REAL,
     device_seconds REAL,
     worker TEXT,
+    crb TEXT,
     submitted INTEGER NOT NULL DEFAULT 0,
     finished_at TEXT,
     PRIMARY KEY (campaign_id, idx)
@@ -135,13 +136,14 @@ class CampaignStore:
         with self.store._tx() as conn:
             cur = conn.execute(
                 "UPDATE campaign_cells SET status=?, error=?, result=?, wall_seconds=?, "
-                "device_seconds=?, worker=?, finished_at=? "
+                "device_seconds=?, worker=?, crb=?, finished_at=? "
                 "WHERE campaign_id=? AND idx=? AND status='pending'",
                 (outcome["status"], outcome.get("error"),
                  None if outcome.get("result") is None
                  else json.dumps(outcome["result"], allow_nan=False),
                  outcome.get("wall_seconds"), outcome.get("device_seconds"),
-                 outcome.get("worker"), utcnow(), campaign_id, int(index)),
+                 outcome.get("worker"),
+                 None if outcome.get("crb") is None else json.dumps(outcome["crb"]), utcnow(), campaign_id, int(index)),
             )
             return cur.rowcount == 1
 
@@ -213,5 +215,6 @@ class CampaignStore:
             cell["axes"] = json.loads(cell["axes"])
             cell["config"] = json.loads(cell["config"])
             cell["result"] = json.loads(cell["result"]) if cell["result"] else None
+            cell["crb"] = json.loads(cell["crb"]) if cell["crb"] else None
             out.append(cell)
         return out
