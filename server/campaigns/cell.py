@@ -80,15 +80,18 @@ def cell_crb(spec: SessionSpec, result: dict[str, Any] | None) -> dict[str, floa
     From :func:`instrument.fisher.cramer_rao` at the virtual sample, the readout noise, the
     grip torque and the frequencies the measurement used (the adaptive protocol's probes
     with their :data:`~instrument.measurement.PROBE_PERIODS`), the torque amplitudes
-    unknown (what an estimator from the angles alone can reach). None without a result or
-    without noise.
+    unknown (what an estimator from the angles alone can reach). None without a result,
+    without noise, or for a sample model other than Kelvin-Voigt.
     """
     import math
 
     from instrument.fisher import cramer_rao
     from instrument.measurement import PROBE_PERIODS
 
-    if result is None or spec.noise is None or spec.noise.angle_std <= 0 or spec.sample is None:
+    from instrument.params import KelvinVoigt
+
+    if result is None or spec.noise is None or spec.noise.angle_std <= 0 \
+            or not isinstance(spec.sample, KelvinVoigt):  # the bound is of (k, c)
         return None
     omegas = [f["omega"] for f in result.get("per_frequency") or []]
     tau2 = (result.get("operating_point") or {}).get("tau2")

@@ -40,6 +40,7 @@ from instrument.config import ConfigError
 
 from ..schemas.common import MAX_SEED, Text
 from ..schemas.requests import SessionCreate
+from ..schemas.samples import SAMPLE_MODELS
 from ..spec import SERVER_SEED_BITS, SessionLimits, SessionSpec
 
 __all__ = [
@@ -195,29 +196,36 @@ class CampaignPlan:
     cells: list[dict[str, Any]] = field(default_factory=list)
 
 
-def _model_of(annotation: Any) -> type[BaseModel] | None:
-    """The pydantic model in an annotation (``SampleIn | None`` gives ``SampleIn``)."""
+def _models_of(annotation: Any) -> list[type[BaseModel]]:
+    """The pydantic models in an annotation (``SampleIn | None``, a tagged union of models)."""
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
-        return annotation
+        return [annotation]
     origin = typing.get_origin(annotation)
+    if origin is typing.Annotated:
+        return _models_of(typing.get_args(annotation)[0])
     if origin in (typing.Union, types.UnionType):
-        for arg in typing.get_args(annotation):
-            found = _model_of(arg)
-            if found is not None:
-                return found
-    return None
+        return [m for arg in typing.get_args(annotation) for m in _models_of(arg)]
+    return []
 
 
 def request_paths(model: type[BaseModel] = SessionCreate, prefix: str = "") -> list[str]:
-    """Every leaf field path of a session request (``sample.k``, ``protocol.grip.tau2``, ...)."""
-    out = []
+    """Every leaf field path of a session request (``sample.k``, ``protocol.grip.tau2``, ...).
+
+    A field that is one of several models (the sample models, the geometries) has the
+    leaves of all of them.
+    """
+    out: dict[str, None] = {}
+    try:
+        hints = typing.get_type_hints(model, include_extras=True)
+    except (NameError, TypeError):  # unresolvable annotations: pydantic's own
+        hints = {}
     for name, info in model.model_fields.items():
-        sub = _model_of(info.annotation)
-        if sub is None:
-            out.append(prefix + name)
-        else:
-            out.extend(request_paths(sub, f"{prefix}{name}."))
-    return out
+        subs = _models_of(hints.get(name, info.annotation))
+        if not subs:
+            out[prefix + name] = None
+        for sub in subs:
+            out.update(dict.fromkeys(request_paths(sub, f"{prefix}{name}.")))
+    return list(out)
 
 
 def _check_path(index: int, path: str) -> None:
@@ -239,6 +247,16 @@ def _value_loc(index: int, axis: AxisIn, value: Any) -> tuple:
     kind = next(k for k in ("values", "linear", "log", "range", "random")
                 if getattr(axis, k) is not None)
     return ("axes", index, kind)
+
+
+_TAGS = frozenset({*SAMPLE_MODELS, "prism", "sphere"})  # union tags pydantic puts in a loc
+
+
+def _untagged(loc: tuple) -> tuple:
+    """``loc`` without the tag of a tagged union (``sample.kelvin-voigt.c`` is ``sample.c``)."""
+    if len(loc) > 1 and loc[0] in ("sample", "geometry") and loc[1] in _TAGS:
+        return (loc[0], *loc[2:])
+    return tuple(loc)
 
 
 def _culprit(loc: tuple, request: CampaignCreate, cell: dict[str, Any]) -> tuple | None:
@@ -323,7 +341,7 @@ def plan_campaign(
             session = SessionCreate.model_validate(body)
         except ValidationError as exc:
             first = exc.errors()[0]
-            raise _refuse(request, cell, tuple(first["loc"]), first["msg"]) from None
+            raise _refuse(request, cell, _untagged(tuple(first["loc"])), first["msg"]) from None
         if known is None:
             try:
                 known = SessionSpec.from_request(session, default_backend="simulated",
