@@ -183,9 +183,9 @@ def test_bad_campaigns_are_refused_and_nothing_is_stored(server_factory):
     unknown = refused({"base": BASE, "axes": [{"path": "sample.kk", "values": [1]}]})
     assert unknown[0]["loc"] == ["body", "axes", 0, "path"] and "sample.kk" in unknown[0]["msg"]
     bad = refused({"base": BASE, "axes": [{"path": "seed", "values": [1, 2]},
-                                          {"path": "sample.k", "values": [0.01, 0]}]})
+                                          {"path": "sample.k", "values": [0.01, -1.0]}]})
     assert bad[0]["loc"] == ["body", "axes", 1, "values", 1]
-    assert "sample.k = 0" in bad[0]["msg"]
+    assert "sample.k = -1.0" in bad[0]["msg"]
     many = refused({"base": BASE, "axes": [{"path": "seed", "range": {"stop": 7}}]})
     assert many[0]["loc"] == ["body", "axes"] and "limit of 6" in many[0]["msg"]
     shape = refused({"base": BASE, "axes": [{"path": "seed"}]})
