@@ -23,12 +23,18 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from pathlib import Path
 
-from instrument.campaigns.run import CellRun, connect, disconnect
-from server.campaigns.cell import run_cell, warm_worker
-from server.campaigns.spec import CampaignCreate, plan_campaign
-from server.spec import SessionLimits
+# Run as a script, this folder comes first on sys.path, and bench/server.py would shadow the
+# server package (the Dask workers, spawned, inherit the path).
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+from instrument.campaigns.run import CellRun, connect, disconnect  # noqa: E402
+from server.campaigns.cell import run_cell, warm_worker  # noqa: E402
+from server.campaigns.spec import CampaignCreate, plan_campaign  # noqa: E402
+from server.spec import SessionLimits  # noqa: E402
 
 SHORT = {"sample": {"k": 0.01, "c": 0.001},
          "protocol": {"excitation": {"frequencies": [10, 20], "periods": 4}}}

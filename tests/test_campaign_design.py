@@ -84,3 +84,9 @@ def test_cell_seeds_are_reproducible_distinct_and_32_bit():
     assert len(set(seeds)) == 1000
     assert all(0 <= s < 2**32 for s in seeds)
     assert cell_seed(8, 0) != cell_seed(7, 0)
+
+
+def test_a_range_too_fine_to_count_is_counted_as_too_long():
+    axis = Axis("seed", "range", start=0, stop=1, step=1e-300)
+    assert axis.length > 10**12
+    assert count_cells([axis], "grid", None) > 10**12

@@ -45,6 +45,14 @@ OPERATIONS = [
     ("GET", "/api/sessions/{session_id}/data"),
     ("POST", "/api/sessions/{session_id}/abort"),
     ("DELETE", "/api/sessions/{session_id}"),
+    ("POST", "/api/campaigns"),
+    ("GET", "/api/campaigns"),
+    ("GET", "/api/campaigns/{campaign_id}"),
+    ("POST", "/api/campaigns/{campaign_id}/abort"),
+    ("POST", "/api/campaigns/{campaign_id}/resume"),
+    ("GET", "/api/campaigns/{campaign_id}/results"),
+    ("GET", "/api/campaigns/{campaign_id}/map"),
+    ("DELETE", "/api/campaigns/{campaign_id}"),
     ("GET", "/api/viewer"),
 ]
 
@@ -53,7 +61,11 @@ OPERATIONS = [
 def fuzzed_server(tmp_path_factory):
     folder = tmp_path_factory.mktemp("fuzz-server")
     live = LiveServer(folder / "tweezers.sqlite3", folder / "server.log",
-                      {"max_simulated_sessions": 1}).start()
+                      {"max_simulated_sessions": 1,
+                       # campaigns: validated in full, then refused with a 503 (no cluster
+                       # answers there), so that fuzzing starts no Dask cluster
+                       "max_campaign_cells": 50, "dask_connect_timeout": 0.5,
+                       "dask_scheduler": "tcp://127.0.0.1:9"}).start()
     yield live
     live.stop()
 

@@ -48,6 +48,7 @@ __all__ = [
 ]
 
 Design = Literal["grid", "latin-hypercube"]
+MAX_LENGTH = 10**12  # values an axis is counted up to (more: reported as MAX_LENGTH + 1)
 Kind = Literal["values", "linear", "log", "range", "random"]
 
 
@@ -101,8 +102,10 @@ class Axis:
         if self.kind in ("linear", "log"):
             return int(self.num)
         if self.kind == "range":
-            n = math.ceil((self.stop - self.start) / self.step) if self.step else 0
-            return max(int(n), 0)
+            n = (self.stop - self.start) / self.step if self.step else 0.0
+            if not math.isfinite(n) or n > MAX_LENGTH:  # a step too small to count
+                return MAX_LENGTH + 1
+            return max(math.ceil(n), 0)
         return int(self.size)
 
     @property

@@ -87,7 +87,6 @@ def cell_crb(spec: SessionSpec, result: dict[str, Any] | None) -> dict[str, floa
 
     from instrument.fisher import cramer_rao
     from instrument.measurement import PROBE_PERIODS
-
     from instrument.params import KelvinVoigt
 
     if result is None or spec.noise is None or spec.noise.angle_std <= 0 \

@@ -62,6 +62,7 @@ class CampaignManager:
         self.settings = settings
         self.folder = Path(settings.database).parent / "campaigns"
         self._client = None
+        self._dashboard: str | None = None  # asked once per connection, not per request
         self._client_lock = threading.Lock()
         self._lock = threading.Lock()
         self._controls: dict[str, RunControl] = {}
@@ -93,12 +94,12 @@ class CampaignManager:
                                        n_workers=self.settings.dask_workers,
                                        timeout=self.settings.dask_connect_timeout,
                                        warm=warm_worker)
+                self._dashboard = dashboard_link(self._client)
             return self._client
 
     def dashboard_link(self) -> str | None:
         """The Dask dashboard's URL, once a client is connected and the scheduler serves one."""
-        client = self._client
-        return None if client is None else dashboard_link(client)
+        return self._dashboard if self._client is not None else None
 
     # -- commands (blocking: call them from a worker thread) ------------------------------
     def create(self, request: CampaignCreate) -> CampaignRow:
