@@ -15,6 +15,8 @@ no-op tasks); and an *extrapolation* to a 100-worker cluster: 100 x the per-work
 throughput x the measured efficiency, valid while the scheduler's task rate stays far above
 what the workers ask of it (stated with the numbers). The same cells run in every pass, so
 the comparison is fair even though a cell's cost varies with its seed (the model fits).
+"Workers busy" is the cells' own time over n x the wall time: what the distribution
+controls, whatever else loads the machine (other processes slow each cell, not Dask).
 
     python bench/campaign.py [--cells 12] [--workers 1,2] [--default-protocol]
 """
@@ -79,7 +81,8 @@ def main() -> None:
     payloads = cells(args.cells, DEFAULT if args.default_protocol else SHORT)
     load = os.getloadavg()[0]
     print(f"{args.cells} cells, {'default' if args.default_protocol else 'short'} protocol, "
-          f"{os.cpu_count()} cores, load average {load:.1f} at start")
+          f"{os.cpu_count()} cores, load average {load:.1f} at start (a load above the "
+          "cores slows every cell: compare 'workers busy', which Dask controls)")
 
     warm_worker()
     run_cell(payloads[0])  # this process warm too
@@ -93,9 +96,10 @@ def main() -> None:
     for n in (int(w) for w in args.workers.split(",")):
         elapsed, own, per_task = on_cluster(payloads, n)
         timings[n] = elapsed
+        busy = sum(own) / (n * elapsed)
         print(f"{f'{n} worker' + ('s' if n > 1 else ''):>10s}: {elapsed:7.1f} s  "
-              f"{60 * args.cells / elapsed:6.1f} /min  (cells in workers {sum(own):.1f} s; "
-              f"scheduler {1e3 * per_task:.2f} ms/task)")
+              f"{60 * args.cells / elapsed:6.1f} /min  (cells in workers {sum(own):.1f} s, "
+              f"workers busy {busy:.0%} of the time; scheduler {1e3 * per_task:.2f} ms/task)")
     if 1 in timings:
         t1 = timings[1]
         print(f"overhead of the distribution per cell (1 worker vs bare): "
