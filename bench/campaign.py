@@ -111,11 +111,12 @@ def main() -> None:
         efficiency = t1 / (best * timings[best]) if best > 1 else 1.0
         per_worker = 60 * args.cells / t1
         rate_needed = 100 / (bare / args.cells)  # tasks/s 100 workers ask of the scheduler
-        print(f"extrapolation (not measured): 100 workers ~ {100 * per_worker * efficiency:.0f} "
-              f"measurements/min at the measured efficiency {efficiency:.2f}; they ask "
-              f"{rate_needed:.0f} tasks/s of a scheduler that took "
-              f"{1e3 * per_task:.2f} ms per task here")
-
+        print(f"extrapolation to 100 workers (not measured): {100 * per_worker * busy:.0f} "
+              f"measurements/min with a core per worker, at {per_worker:.1f}/min per worker "
+              f"and the workers busy {busy:.0%} of the time; {100 * per_worker * efficiency:.0f}"
+              f"/min at this machine's scaling {efficiency:.2f}; the workers ask "
+              f"{rate_needed:.0f} tasks/s of a scheduler that took {1e3 * per_task:.2f} ms "
+              "per task here")
 
 if __name__ == "__main__":
     main()
