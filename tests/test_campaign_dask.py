@@ -62,6 +62,16 @@ def test_local_cluster_cells_equal_sessions_run_one_by_one(local_client):
         assert got["crb"]["c"] > 0
 
 
+def test_the_local_cluster_serves_its_dashboard(local_client):
+    import httpx
+
+    from instrument.campaigns.run import dashboard_link
+
+    link = dashboard_link(local_client)
+    assert link is not None and link.endswith("/status")
+    assert httpx.get(link, follow_redirects=True, timeout=60).status_code == 200
+
+
 def test_cancel_stops_the_cells_not_started(local_client):
     plan = plan_campaign(CampaignCreate.model_validate(
         {"base": BASE, "axes": [{"path": "seed", "range": {"start": 2, "stop": 14}}]}),
