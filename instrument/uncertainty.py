@@ -38,7 +38,7 @@ from . import analysis
 from .analysis import FrequencyData, GripData
 from .equilibrium import operating_point_from_angles
 from .estimators import static_stiffness
-from .estimators.direct import block_balance
+from .estimators.direct import _arm, _rate_arm
 from .params import DEFAULT_TOLERANCES, CalibrationUncertainty, GripperParams, Tolerances
 from .results import BudgetEntry, Estimate, MeasurementResult, Ratio
 from .spectroscopy import LINEARISATION_REL, measured_spectrum, with_model_fits
@@ -211,13 +211,21 @@ def _fitted(d, t):
     return d.baseline(t) + np.real(d.phasor * e), d.baseline_rate(t) + np.real(1j * d.omega * d.phasor * e)
 
 
+def _balance_terms(params: GripperParams, f2, f4, r2, r4) -> tuple[float, float, float]:
+    """(A, B, R) of jaw 4's block balance on a trajectory (Eqs. 13, 15)."""
+    arm, _ = _arm(params, f2, f4)
+    rarm = _rate_arm(params, f2, f4)
+    return (float(np.mean(arm)), float(np.mean(rarm[0] * r2 + rarm[1] * r4)),
+            params.hinge_stiffness * float(np.mean(f4)) + params.hinge_damping * float(np.mean(r4)))
+
+
 def _rebalance(fd: FrequencyData, old: GripperParams, new: GripperParams):
     """Jaw 4's block balance of ``fd`` for the parameters ``new`` (first order in new - old).
 
     The balance's means are over the raw samples, which are not kept; the fitted trajectory
-    (whose mean equals the samples' mean: the lock-in regression has a constant) is
-    re-evaluated on a grid of whole periods with both parameter sets, and the difference
-    added to the recorded balance.
+    (whose mean equals the samples': the lock-in regression has a constant) is evaluated on a
+    grid of whole periods with both parameter sets, and the difference added to the recorded
+    balance. Its covariance (the noise's) is kept: it moves only to second order.
     """
     bal = fd.balance
     if bal is None:
@@ -227,10 +235,10 @@ def _rebalance(fd: FrequencyData, old: GripperParams, new: GripperParams):
     t = x2.t_mid + x2.half_span * np.linspace(-1.0, 1.0, BALANCE_GRID * periods, endpoint=False)
     f2, r2 = _fitted(x2, t)
     f4, r4 = _fitted(x4, t)
-    ref = block_balance(old, f2, f4, f2, f4, r2, r4, bal.mean_cov, bal.rate_cov)
-    mov = block_balance(new, f2, f4, f2, f4, r2, r4, bal.mean_cov, bal.rate_cov)
-    return dataclasses.replace(bal, A=bal.A + mov.A - ref.A, B=bal.B + mov.B - ref.B,
-                               R=bal.R + mov.R - ref.R, a_grad=mov.a_grad, b_grad=mov.b_grad)
+    ref = _balance_terms(old, f2, f4, r2, r4)
+    mov = _balance_terms(new, f2, f4, r2, r4)
+    return dataclasses.replace(bal, A=bal.A + mov[0] - ref[0], B=bal.B + mov[1] - ref[1],
+                               R=bal.R + mov[2] - ref[2])
 
 
 def _retorqued(fd: FrequencyData, scale: float) -> FrequencyData:
