@@ -211,13 +211,15 @@ def _fitted(d, t):
     return d.baseline(t) + np.real(d.phasor * e), d.baseline_rate(t) + np.real(1j * d.omega * d.phasor * e)
 
 
+
+
 def _rebalance(fd: FrequencyData, old: GripperParams, new: GripperParams):
     """Jaw 4's block balance of ``fd`` for the parameters ``new`` (first order in new - old).
 
     The balance's means are over the raw samples, which are not kept; the fitted trajectory
-    (whose mean equals the samples' mean: the lock-in regression has a constant) is
-    re-evaluated on a grid of whole periods with both parameter sets, and the difference
-    added to the recorded balance.
+    (whose mean equals the samples': the lock-in regression has a constant) is evaluated on a
+    grid of whole periods with both parameter sets, and the difference added to the recorded
+    balance. Its covariance (the noise's) is kept: it moves only to second order.
     """
     bal = fd.balance
     if bal is None:
