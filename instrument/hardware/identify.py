@@ -63,7 +63,8 @@ def check_version(fields: tuple[str, ...]) -> str:
 
     Same major version, and at least the host's minimum minor version (1.1 added the lock and
     the drive sequence number in every sample block, which the host relies on; a 1.1 device
-    is driven without the position drive of 1.2).
+    is driven without the position drive of 1.2, and a device before 1.3 is taken to read
+    its angles integrating).
     """
     text = fields[0] if fields else "?"
     major, _, minor = text.partition(".")

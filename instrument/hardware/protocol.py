@@ -44,6 +44,8 @@ from ..params import GripperParams
 __all__ = [
     "PROTOCOL_VERSION",
     "HOST_MINIMUM_VERSION",
+    "readout_to_fields",
+    "readout_from_fields",
     "DEFAULT_PORT",
     "MAX_COMMAND_LINE",
     "MAX_REPLY_LINE",
@@ -74,8 +76,10 @@ __all__ = [
     "MAX_TEXT",
 ]
 
-PROTOCOL_VERSION = "1.2"  # 1.1: lock, drive numbers; 1.2: position drive, any emulated sample
-HOST_MINIMUM_VERSION = "1.1"  # the oldest device this host drives (1.1 without the position drive)
+# 1.1: lock, drive numbers; 1.2: position drive, any emulated sample; 1.3: SYSTem:READout?
+PROTOCOL_VERSION = "1.3"
+HOST_MINIMUM_VERSION = "1.1"  # the oldest device this host drives (1.1 without the position
+# drive; before 1.3 the readout is taken as integrating, zero-order hold, no latency)
 DEVICE_MAKER = "TWEEZERS"  # first field of *IDN? on every controller box of the instrument
 DEVICE_MODEL = "CB-1"  # the second field of *IDN? starts with this
 LOCK_STATES = ("free", "this", "other")  # SYSTem:LOCK? replies
@@ -184,6 +188,8 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("SYSTem:ERRor?", summary="oldest queued error, or 0,\"No error\""),
     CommandSpec("SYSTem:RATE?", summary="real-time loop rate [Hz]"),
     CommandSpec("SYSTem:PARameters?", summary="gripper parameters as name=value fields"),
+    CommandSpec("SYSTem:READout?", summary="readout conventions: sampling (integrating or "
+                "instantaneous), hold (zero-order), latency [s] (since 1.3)"),
     CommandSpec("SYSTem:LOCK", summary="take control of the device (refused while another "
                 "connection holds it)"),
     CommandSpec("SYSTem:LOCK?", summary="who controls the device: free, this or other"),
@@ -572,6 +578,24 @@ def decode_data(
 
 
 # ---- gripper parameters ------------------------------------------------------------------
+def readout_to_fields(readout) -> list[str]:
+    """``SYSTem:READout?``'s reply fields: sampling, hold, latency [s]."""
+    return [readout.sampling, readout.hold, format_number(readout.latency)]
+
+
+def readout_from_fields(fields):
+    """The :class:`~instrument.readout.ReadoutConventions` of a ``SYSTem:READout?`` reply."""
+    from ..readout import ReadoutConventions
+
+    if len(fields) != 3:
+        raise ProtocolError(-109, f"SYST:READ? gave {len(fields)} fields, expected 3")
+    try:
+        latency = float(fields[2])
+        return ReadoutConventions(fields[0], fields[1], latency)
+    except ValueError as exc:
+        raise ProtocolError(-222, f"SYST:READ?: {exc}") from None
+
+
 def params_to_fields(params: GripperParams) -> list[str]:
     """``name=value`` fields of every scalar parameter (nested ones as ``comb.fingers``)."""
     out = []

@@ -2,7 +2,8 @@
 
 :mod:`instrument.cli` holds the parser and the commands that need only the instrument
 (``measure``, ``advise``, ``figures``, ``emulate``); this package adds those that need the
-web layer: ``serve`` (the server) and ``run`` (the headless client). ``python -m server.cli``
+web layer: ``serve`` (the server), ``run`` (the headless client) and ``campaign`` (campaigns
+of virtual sessions on Dask). ``python -m server.cli``
 is the same as ``tweezers``.
 """
 
@@ -15,7 +16,8 @@ from instrument.cli import main as _main
 __all__ = ["COMMANDS", "build_parser", "main"]
 
 # Every subcommand, in the order ``tweezers --help`` lists them.
-COMMANDS = ("server.cli.serve", "server.cli.run", *INSTRUMENT_COMMANDS)
+COMMANDS = ("server.cli.serve", "server.cli.run", "server.cli.calibrate", "server.cli.campaign",
+            *INSTRUMENT_COMMANDS)
 
 
 def build_parser():
