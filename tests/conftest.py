@@ -10,6 +10,7 @@ the same database). ``live_server`` is one default server; ``server_url`` its ba
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import socket
@@ -146,3 +147,24 @@ def live_server(server_factory) -> LiveServer:
 def server_url(live_server) -> str:
     """Base URL of ``live_server``, e.g. ``http://127.0.0.1:54321``."""
     return live_server.url
+
+
+def same_result(a, b, rel: float = 1e-9, path: str = "result") -> None:
+    """Assert two JSON results are the same: equal structure and text, numbers to ``rel``.
+
+    The same seed gives the same measurement; a Dask worker runs its numpy with one BLAS
+    thread, whose sums round differently in the last bits from a multi-threaded process, so
+    numbers are compared to 1e-9 relative rather than bit for bit.
+    """
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert set(a) == set(b), f"{path}: keys {sorted(set(a) ^ set(b))}"
+        for key in a:
+            same_result(a[key], b[key], rel, f"{path}.{key}")
+    elif isinstance(a, list) and isinstance(b, list):
+        assert len(a) == len(b), f"{path}: {len(a)} items against {len(b)}"
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            same_result(x, y, rel, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert math.isclose(a, b, rel_tol=rel, abs_tol=1e-300), f"{path}: {a!r} != {b!r}"
+    else:
+        assert a == b, f"{path}: {a!r} != {b!r}"

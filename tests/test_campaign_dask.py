@@ -12,6 +12,7 @@ import time
 
 import pytest
 import xarray as xr
+from conftest import same_result
 
 from instrument.campaigns.run import CellRun, ClusterUnavailable, connect, disconnect
 from instrument.measurement import run_measurement
@@ -57,7 +58,7 @@ def test_local_cluster_cells_equal_sessions_run_one_by_one(local_client):
     assert len({o["worker"] for o in outcomes.values()}) == 2  # both processes took cells
     for cell in plan.cells:
         got = outcomes[cell["index"]]
-        assert got["result"] == one_by_one(cell["config"]), cell["axes"]
+        same_result(got["result"], one_by_one(cell["config"]), path=str(cell["axes"]))
         assert got["device_seconds"] > 10 and got["wall_seconds"] > 0
         assert got["crb"]["c"] > 0
 

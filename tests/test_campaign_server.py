@@ -22,7 +22,7 @@ import time
 import httpx
 import pytest
 import xarray as xr
-from conftest import ROOT
+from conftest import ROOT, same_result
 
 BASE = {"sample": {"k": 0.01, "c": 0.001},
         "protocol": {"excitation": {"frequencies": [10, 20], "periods": 4}}}
@@ -133,7 +133,7 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
     # the same sessions, one by one, through POST /api/sessions: identical results
     for cell in results["cells"]:
         config = {k: v for k, v in json.loads(after[cell["index"]]["config"]).items()
-                  if k != "software_version"}
+                  if k not in ("software_version", "device")}
         session = httpx.post(f"{server.url}/api/sessions", json=config, timeout=30).json()
         deadline = time.monotonic() + RUN_TIMEOUT
         while session["status"] in ("queued", "running"):
@@ -141,7 +141,7 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
             time.sleep(0.2)
             session = httpx.get(f"{server.url}/api/sessions/{session['id']}", timeout=10).json()
         assert session["status"] == "completed"
-        assert session["result"] == cell["result"], cell["axes"]
+        same_result(session["result"], cell["result"], path=str(cell["axes"]))
 
     netcdf = httpx.get(f"{server.url}/api/campaigns/{cid}/results",
                        params={"format": "netcdf"}, timeout=60)
