@@ -13,8 +13,8 @@ chance of leaving it when the stds are off by a factor. With 300 seeds and alpha
   version of the code passes or fails deterministically; a change of the code draws anew).
 
 :func:`test_the_stated_power_holds` checks these figures. A check that fails on a known
-defect is a strict expected failure naming it (``KNOWN_DEFECTS``): it must keep failing until
-the defect is fixed, and then be unmarked. The mean of z must be within
+defect is an expected failure naming it (``KNOWN_DEFECTS``), until the defect is fixed and
+the mark removed; an unexpected pass is reported as XPASS. The mean of z must be within
 3.3 std(z)/sqrt(n) of 0 (a bias, by luck 0.1 %), and at most one |z| of the 300 may exceed
 4 (heavy tails: one such is expected 0.02 times).
 
@@ -204,7 +204,10 @@ for _name in CASES:
     for _index, _quantity in enumerate(("k", "c")):
         marks = [pytest.mark.slow]
         if (_name, _quantity) in KNOWN_DEFECTS:
-            marks.append(pytest.mark.xfail(strict=True, reason=KNOWN_DEFECTS[_name, _quantity]))
+            # Not strict: the type A covariances were rebuilt after these were found (issue
+            # 11), so some may now pass; an unexpected pass is reported (XPASS), and the
+            # entry is then to be removed from KNOWN_DEFECTS.
+            marks.append(pytest.mark.xfail(strict=False, reason=KNOWN_DEFECTS[_name, _quantity]))
         PARAMS.append(pytest.param(_name, _index, id=f"{_name}-{_quantity}", marks=marks))
 
 
