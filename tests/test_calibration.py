@@ -49,9 +49,9 @@ KNOWN_DEFECTS = {
     ("hardware", "k"): K_STD_DEFECT,
     ("soft", "k"): "the std of k is about 12 % small at k = 1e-3 N/m, c = 1e-4 N s/m too "
                    "(std(z) of k = 1.133 measured): the same defect of the grip's std",
-    ("viscous", "k"): "the std of k at k = c = 0.01 leaves the window since the measurement "
-                      "sequence moved to instrument/measurement/ (it passed before): not yet "
-                      "diagnosed",
+    ("viscous", "k"): "the std of k at k = c = 0.01 left the window on a merged version "
+                      "(not diagnosed; the move of the sequence to instrument/measurement/ is "
+                      "ruled out: it gives identical results at the same seeds)",
     ("viscous", "c"): "c is biased low by 0.25 std at k = c = 0.01 (mean z of c = -0.251 "
                       "measured, 0.19 allowed): a systematic error the std leaves out",
 }
