@@ -151,7 +151,10 @@ def test_the_fuzzed_operations_are_the_whole_api(api_schema):
     assert negatable == {("POST", "/api/sessions"), ("GET", "/api/sessions"),
                          ("GET", "/api/sessions/{session_id}/data"),
                          ("GET", "/api/model/steady-state"),
-                         ("GET", "/api/model/frequency-response")}
+                         ("GET", "/api/model/frequency-response"),
+                         ("POST", "/api/campaigns"), ("GET", "/api/campaigns"),
+                         ("GET", "/api/campaigns/{campaign_id}/results"),
+                         ("GET", "/api/campaigns/{campaign_id}/map")}
 
 
 def test_refusals_outside_the_generated_inputs_are_documented(api_schema, http, fuzzed_server):
