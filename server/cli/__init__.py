@@ -16,7 +16,8 @@ from instrument.cli import main as _main
 __all__ = ["COMMANDS", "build_parser", "main"]
 
 # Every subcommand, in the order ``tweezers --help`` lists them.
-COMMANDS = ("server.cli.serve", "server.cli.run", "server.cli.campaign", *INSTRUMENT_COMMANDS)
+COMMANDS = ("server.cli.serve", "server.cli.run", "server.cli.calibrate", "server.cli.campaign",
+            *INSTRUMENT_COMMANDS)
 
 
 def build_parser():

@@ -1,7 +1,8 @@
 """The API's routers, one per resource."""
 
-from . import campaigns, device, health, model, sessions
+from . import calibrations, campaigns, device, health, model, sessions
 
-__all__ = ["campaigns", "device", "health", "model", "sessions", "API_ROUTERS"]
+__all__ = ["calibrations", "campaigns", "device", "health", "model", "sessions", "API_ROUTERS"]
 
-API_ROUTERS = (sessions.router, campaigns.router, model.router, device.router, health.router)
+API_ROUTERS = (sessions.router, calibrations.router, campaigns.router, model.router, device.router,
+               health.router)
