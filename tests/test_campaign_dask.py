@@ -14,14 +14,10 @@ import pytest
 import xarray as xr
 
 from instrument.campaigns.run import CellRun, ClusterUnavailable, connect, disconnect
-from instrument.measurement import run_measurement
-from server.backends import open_gripper
 from server.campaigns.cell import run_cell, warm_worker
 from server.campaigns.spec import CampaignCreate, plan_campaign
 from server.cli import main as cli
-from server.schemas import finite_or_none
-from server.settings import Settings
-from server.spec import SessionLimits, SessionSpec
+from server.spec import SessionLimits
 
 BASE = {"sample": {"k": 0.01, "c": 0.001},
         "protocol": {"excitation": {"frequencies": [10, 20], "periods": 4}}}
@@ -37,14 +33,39 @@ def local_client():
     disconnect(client)
 
 
-def one_by_one(config: dict) -> dict:
-    """The cell's session run here, the way the session manager runs it."""
+# Dask starts its workers with one BLAS thread (distributed.nanny.pre-spawn-environ); a
+# multi-threaded BLAS sums in another order and changes the last bits, so the sessions run one
+# by one for the comparison run with the same setting, in a process of their own.
+ONE_BLAS_THREAD = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+ONE_BY_ONE = """
+import json, sys
+from instrument.measurement import run_measurement
+from server.backends import open_gripper
+from server.schemas import finite_or_none
+from server.settings import Settings
+from server.spec import SessionSpec
+out = []
+for config in json.load(sys.stdin):
     spec = SessionSpec.from_config(config)
     gripper = open_gripper(Settings.model_construct(backend="simulated"), spec)
     try:
-        return finite_or_none(run_measurement(gripper, spec.protocol).to_dict())
+        out.append(finite_or_none(run_measurement(gripper, spec.protocol).to_dict()))
     finally:
         gripper.close()
+print(json.dumps(out))
+"""
+
+
+def one_by_one(configs: list[dict]) -> list[dict]:
+    """The cells' sessions run one after another, the way the session manager runs them."""
+    import os
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", ONE_BY_ONE], input=json.dumps(configs),
+                          capture_output=True, text=True, check=True, timeout=900,
+                          env={**os.environ, **ONE_BLAS_THREAD})
+    return json.loads(done.stdout)
 
 
 def test_local_cluster_cells_equal_sessions_run_one_by_one(local_client):
@@ -55,9 +76,10 @@ def test_local_cluster_cells_equal_sessions_run_one_by_one(local_client):
     assert sorted(outcomes) == list(range(8))
     assert {o["status"] for o in outcomes.values()} == {"completed"}
     assert len({o["worker"] for o in outcomes.values()}) == 2  # both processes took cells
-    for cell in plan.cells:
+    expected = one_by_one([cell["config"] for cell in plan.cells])
+    for cell, result in zip(plan.cells, expected, strict=True):
         got = outcomes[cell["index"]]
-        assert got["result"] == one_by_one(cell["config"]), cell["axes"]
+        assert got["result"] == result, cell["axes"]
         assert got["device_seconds"] > 10 and got["wall_seconds"] > 0
         assert got["crb"]["c"] > 0
 

@@ -24,6 +24,8 @@ import pytest
 import xarray as xr
 from conftest import ROOT
 
+from server.schemas import SessionCreate
+
 BASE = {"sample": {"k": 0.01, "c": 0.001},
         "protocol": {"excitation": {"frequencies": [10, 20], "periods": 4}}}
 EIGHT = {"name": "eight", "base": BASE, "seed": 11,
@@ -102,7 +104,12 @@ def _cells(database) -> dict[int, dict]:
 
 
 def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_cluster,
-                                                                   server_factory):
+                                                                   server_factory,
+                                                                   monkeypatch):
+    # Dask's workers run with one BLAS thread; the server's own sessions, run below for the
+    # comparison, do too (a multi-threaded BLAS changes the last bits of the fits)
+    for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        monkeypatch.setenv(name, "1")
     server = server_factory(dask_scheduler=dask_cli_cluster, dask_connect_timeout=30)
     created = httpx.post(f"{server.url}/api/campaigns", json=EIGHT, timeout=60)
     assert created.status_code == 201, created.text
@@ -133,7 +140,7 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
     # the same sessions, one by one, through POST /api/sessions: identical results
     for cell in results["cells"]:
         config = {k: v for k, v in json.loads(after[cell["index"]]["config"]).items()
-                  if k != "software_version"}
+                  if k in SessionCreate.model_fields}  # the stored form, as a request
         session = httpx.post(f"{server.url}/api/sessions", json=config, timeout=30).json()
         deadline = time.monotonic() + RUN_TIMEOUT
         while session["status"] in ("queued", "running"):
