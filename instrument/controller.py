@@ -14,7 +14,8 @@ real-time loop calls this very function.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property, lru_cache
 
 import numpy as np
 from numba.extending import register_jitable
@@ -25,7 +26,11 @@ from .equilibrium import equilibrium_for_torque
 from .linearization import coefficients, w21
 from .params import DEFAULT_GRIPPER, GripperParams, KelvinVoigt
 
-__all__ = ["pid_step", "Advice", "advise_gains", "loop_margins"]
+#: Largest condition number of the closed loop's eigenvectors for which the step response is
+#: computed from the eigendecomposition (about 1e-9 from the matrix exponential at 3e5).
+EIG_COND_MAX = 1e8
+
+__all__ = ["pid_step", "Advice", "advise_gains", "loop_margins", "predicted_step"]
 
 
 @register_jitable
@@ -93,15 +98,34 @@ def loop_margins(
 
 @dataclass(frozen=True)
 class Advice:
-    """Gains proposed by :func:`advise_gains`, with what they give over the k range."""
+    """Gains proposed by :func:`advise_gains`, with what they give over the k range.
+
+    The predicted step response (:attr:`step_time`, :attr:`step_theta4`) is computed on first
+    access only: it costs hundreds of matrix exponentials that a measurement never uses.
+    """
 
     settings: RegulatorSettings
     gain_margin: float  # worst over the k range [-]
     phase_margin: float  # worst over the k range [rad]
     crossover: tuple[float, float]  # gain crossover [rad/s], softest and stiffest sample
     k_range: tuple[float, float]  # [N/m]
-    step_time: np.ndarray  # [s], predicted closed-loop step response at the softest k
-    step_theta4: np.ndarray  # [-], theta4 / theta4_ref
+    params: GripperParams = field(default=DEFAULT_GRIPPER, repr=False)
+    grip_torque: float = -2e-9  # [N m], the grip point of the predictions
+
+    @cached_property
+    def _step(self) -> tuple[np.ndarray, np.ndarray]:
+        return predicted_step(self.settings.ki, self.k_range[0], params=self.params,
+                              grip_torque=self.grip_torque)
+
+    @property
+    def step_time(self) -> np.ndarray:
+        """Time grid of the predicted closed-loop step response at the softest k [s]."""
+        return self._step[0]
+
+    @property
+    def step_theta4(self) -> np.ndarray:
+        """Predicted closed-loop step response theta4 / theta4_ref at the softest k [-]."""
+        return self._step[1]
 
 
 def advise_gains(
@@ -113,27 +137,36 @@ def advise_gains(
     With integral action only the loop gain scales with Ki, so the largest Ki with gain margin
     ``target_gain_margin`` for every k in the range is Ki_1 * min_k GM(Ki_1, k) / target.
     A proportional term makes soft samples unstable (MODEL.md) and is not proposed.
+
+    The advice is a pure function of its arguments and is cached per (params, k range, target,
+    rate, grip torque): a second call with the same arguments costs nothing.
     """
     if target_gain_margin <= 1:
         raise ValueError("target_gain_margin must be > 1")
     lo, hi = k_range
     if not 0 < lo <= hi:
         raise ValueError("k_range must be (k_min, k_max) with 0 < k_min <= k_max")
+    return _advise(params, float(lo), float(hi), float(target_gain_margin), float(rate_hz),
+                   float(grip_torque))
+
+
+@lru_cache(maxsize=32)
+def _advise(params: GripperParams, lo: float, hi: float, target_gain_margin: float,
+            rate_hz: float, grip_torque: float) -> Advice:
     ks = np.geomspace(lo, hi, 13)
     gms = [loop_margins(1.0, 0.0, 0.0, k, params=params, grip_torque=grip_torque,
                         rate_hz=rate_hz)[0] for k in ks]
     ki = float(min(gms) / target_gain_margin)
     margins = [loop_margins(ki, 0.0, 0.0, k, params=params, grip_torque=grip_torque,
                             rate_hz=rate_hz) for k in ks]
-    step_t, step_y = predicted_step(ki, lo, params=params, grip_torque=grip_torque)
     return Advice(
         settings=RegulatorSettings(ki=ki),
         gain_margin=float(min(m[0] for m in margins)),
         phase_margin=float(min(m[1] for m in margins)),
         crossover=(margins[0][2], margins[-1][2]),
-        k_range=(float(lo), float(hi)),
-        step_time=step_t,
-        step_theta4=step_y,
+        k_range=(lo, hi),
+        params=params,
+        grip_torque=grip_torque,
     )
 
 
@@ -160,5 +193,11 @@ def predicted_step(ki: float, k: float, *, params: GripperParams = DEFAULT_GRIPP
     a, b, c = (np.asarray(m) for m in (closed.A, closed.B, closed.C))
     # Step response of x' = A x + B, y = C x, exactly: y(t) = C A^-1 (e^{At} - I) B.
     ainv_b = np.linalg.solve(a, b)
-    y = np.array([(c @ (expm(a * ti) @ ainv_b - ainv_b)).item() for ti in t])
+    lam, vec = np.linalg.eig(a)
+    if np.linalg.cond(vec) < EIG_COND_MAX:
+        # Diagonalised: e^{At} = V e^{Lambda t} V^-1, one exponential per eigenvalue and time.
+        weights = (c @ vec).ravel() * np.linalg.solve(vec, ainv_b).ravel()
+        y = np.real((np.exp(np.outer(t, lam)) - 1.0) @ weights)
+    else:  # (nearly) defective: a matrix exponential per time
+        y = np.array([(c @ (expm(a * ti) @ ainv_b - ainv_b)).item() for ti in t])
     return t, y

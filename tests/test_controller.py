@@ -89,3 +89,38 @@ def test_advise_command_prints_the_margins_and_plots(tmp_path, capsys):
     assert min(margins) == pytest.approx(3.0, abs=0.05)
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["advise", "--k-min", "1", "--k-max", "0.1"]) == 2
+
+
+def test_advice_leaves_the_step_prediction_until_asked(monkeypatch):
+    # The measurement only needs the gain: the step response (hundreds of matrix exponentials)
+    # is computed on first access, once, and the advice itself is cached per arguments.
+    import instrument.controller as controller
+
+    calls = []
+    real = controller.predicted_step
+
+    def counting(*args, **kwargs):
+        calls.append(args)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(controller, "predicted_step", counting)
+    advice = advise_gains(target_gain_margin=3.5, k_range=(2e-3, 0.5))
+    assert calls == []
+    assert advise_gains(target_gain_margin=3.5, k_range=(2e-3, 0.5)) is advice
+    assert advice.step_theta4[-1] == pytest.approx(1.0, abs=0.05)
+    assert advice.step_time.shape == advice.step_theta4.shape
+    assert len(calls) == 1
+    assert calls[0][1] == 2e-3  # at the softest sample of the range
+
+
+@pytest.mark.parametrize("k", [1e-3, 1.0])
+def test_predicted_step_matches_the_matrix_exponential(k, monkeypatch):
+    import instrument.controller as controller
+
+    ki = advise_gains().settings.ki
+    t, fast = controller.predicted_step(ki, k)
+    monkeypatch.setattr(controller, "EIG_COND_MAX", 0.0)  # force the expm path
+    t_ref, ref = controller.predicted_step(ki, k)
+    np.testing.assert_array_equal(t, t_ref)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-7)
+    assert ref[0] == pytest.approx(0.0, abs=1e-12) and ref[-1] == pytest.approx(1.0, abs=0.05)
