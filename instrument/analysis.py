@@ -48,6 +48,7 @@ import numpy as np
 from .batch_means import batch_trend
 from .demodulation import (
     Demodulated,
+    demodulate_lines,
     demodulate_many,
     peak_amplitude,
     periods_in,
@@ -79,6 +80,7 @@ __all__ = [
     "FrequencyData",
     "analyse_grip",
     "analyse_frequency",
+    "analyse_multisine",
     "analyse_measurement",
     "ratio",
 ]
@@ -249,6 +251,64 @@ def analyse_frequency(
     phasors, cov = demodulate_many(
         block.t, [block.theta2, block.theta4, block.tau2], omega, drift=degree, noise=noise
     )
+    x2, x4, _ = phasors
+    return _frequency_data(
+        params, op, block, omega, mode, k_static, phasors, cov, noise=noise,
+        settle_periods=settle_periods, balance=_block_balance(params, block, [(omega, x2, x4)]),
+        amplitude_peak=peak_amplitude(block.theta4),
+        amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
+    )
+
+
+def analyse_multisine(
+    params: GripperParams,
+    op: OperatingPoint,
+    block: SampleBlock,
+    omegas: Sequence[float],
+    mode: Literal["torque", "reference"],
+    k_static: float,
+    *,
+    noise: Literal["white", "local"] | None = None,
+    settle_periods: int = 0,
+) -> list[FrequencyData]:
+    """:func:`analyse_frequency` for every line of a multisine block, in one lock-in.
+
+    ``block`` holds a whole number of periods of the lines' common fundamental in steady
+    state; the lines are demodulated together (:func:`demodulate_lines`), and each gives the
+    same :class:`FrequencyData` as a stepped sine at its frequency would, in the order of
+    ``omegas``. Block C's peak and rms amplitudes of theta4 mean nothing for one line of a
+    sum: both are the line's lock-in amplitude. Jaw 4's mean force balance over the block is
+    carried by the first line only (it is one equation of the block, not one per line).
+    """
+    _check_block(block, "analyse_multisine")
+    if mode not in ("torque", "reference"):
+        raise ValueError(f"mode must be 'torque' or 'reference', got {mode!r}")
+    if not isinstance(k_static, int | float | np.floating):
+        raise ValueError(f"k_static must be a number [N/m], got {k_static!r}")
+    if noise is None:
+        noise = "white" if mode == "torque" else "local"
+    omegas = [float(w) for w in omegas]
+    degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, min(omegas)) >= 4 else 1
+    lines, covs = demodulate_lines(
+        block.t, [block.theta2, block.theta4, block.tau2], omegas, drift=degree, noise=noise
+    )
+    balance = _block_balance(params, block, [(w, ln[0], ln[1]) for w, ln in
+                                             zip(omegas, lines, strict=True)])
+    out = []
+    for j, (w, phasors, cov) in enumerate(zip(omegas, lines, covs, strict=True)):
+        amp = phasors[1].amplitude
+        out.append(_frequency_data(
+            params, op, block, w, mode, k_static, phasors, cov, noise=noise,
+            settle_periods=settle_periods, balance=balance if j == 0 else None,
+            amplitude_peak=amp, amplitude_rms=amp, extra={"multisine_line": j},
+        ))
+    return out
+
+
+def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, noise,
+                    settle_periods, balance, amplitude_peak, amplitude_rms,
+                    extra=None) -> FrequencyData:
+    """Ratios and blocks C-E from the lock-in phasors of one frequency."""
     x2, x4, xt = phasors
     idx_h = [2, 3, 0, 1]  # (theta4, theta2)
     idx_w = [2, 3, 4, 5]  # (theta4, tau2)
@@ -283,27 +343,36 @@ def analyse_frequency(
         settle_periods=int(settle_periods),
     )
     return FrequencyData(
-        balance=_block_balance(params, block, omega, x2, x4),
+        balance=balance,
         omega=float(omega), mode=mode, result=result, phasors=(x2, x4, xt), cov=cov,
         h=complex(h), h_cov=h_cov, w21=complex(w), w21_cov=w_cov, eps=float(eps),
-        amplitude_peak=peak_amplitude(block.theta4),
-        amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
+        amplitude_peak=float(amplitude_peak), amplitude_rms=float(amplitude_rms),
         amplitude_inversion=amp, phase_inversion=ph,
-        extra={"noise": noise, "damping_from_amplitude_std": hint_std},
+        extra={"noise": noise, "damping_from_amplitude_std": hint_std, **(extra or {})},
     )
 
 
-def _block_balance(params: GripperParams, block: SampleBlock, omega: float, x2: Demodulated,
-                   x4: Demodulated, batches: int = 32) -> Balance | None:
-    """Jaw 4's mean force balance over the block; None if the block is too short for it."""
+def _block_balance(params: GripperParams, block: SampleBlock,
+                   lines: Sequence[tuple[float, Demodulated, Demodulated]],
+                   batches: int = 32) -> Balance | None:
+    """Jaw 4's mean force balance over the block; None if the block is too short for it.
+
+    ``lines`` are (omega, theta2's, theta4's lock-in result) of every excited line (they share
+    the fitted trend).
+    """
     t = np.asarray(block.t, float)
     if t.size < 2 * batches:
         return None
-    e = np.exp(1j * omega * t)
     fits, rates = [], []
-    for d in (x2, x4):
-        fits.append(d.baseline(t) + np.real(d.phasor * e))
-        rates.append(d.baseline_rate(t) + np.real(1j * omega * d.phasor * e))
+    for which in (1, 2):
+        d = lines[0][which]
+        fit, rate = d.baseline(t), d.baseline_rate(t)
+        for omega, *ds in lines:
+            e = np.exp(1j * omega * t)
+            fit = fit + np.real(ds[which - 1].phasor * e)
+            rate = rate + np.real(1j * omega * ds[which - 1].phasor * e)
+        fits.append(fit)
+        rates.append(rate)
     resid = np.vstack([block.theta2 - fits[0], block.theta4 - fits[1]])
     _, _, mean_cov, rate_cov = batch_trend(t, resid, batches)
     return block_balance(params, block.theta2, block.theta4, fits[0], fits[1], rates[0],

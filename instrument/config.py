@@ -121,6 +121,14 @@ class ExcitationConfig:
     :mod:`instrument.measurement`); ``DEFAULT_FREQUENCIES`` are the API example's. ``periods``: whole periods
     acquired per frequency; ``settle_periods``: the least number of periods waited before
     acquiring (more if the response has not yet converged); ``max_settle_periods`` the most.
+
+    ``waveform`` ``"sine"`` (the paper's stepped sine: one frequency after another) or
+    ``"multisine"``: every frequency at once, on their common fundamental omega_0 (each must
+    be an integer multiple of it, at most 200 harmonics: :mod:`instrument.excitation`), with
+    Schroeder phases; ``amplitude`` is then the peak of the sum relative to the offset, which
+    keeps tau2 one-sided, and ``periods`` / ``settle_periods`` / ``max_settle_periods``
+    count periods of the fundamental. With ``frequencies`` None the protocol chooses the
+    lines (:func:`instrument.excitation.spread_lines`).
     """
 
     mode: Literal["torque", "reference"] = "torque"
@@ -129,11 +137,15 @@ class ExcitationConfig:
     periods: int = 20
     settle_periods: int = 5
     max_settle_periods: int = 60
+    waveform: Literal["sine", "multisine"] = "sine"
 
     def validate(self, rate_hz: float = 10_000.0) -> None:
         if self.mode not in ("torque", "reference"):
             raise ConfigError(("excitation", "mode"),
                               f"excitation.mode must be 'torque' or 'reference', got {self.mode!r}")
+        if self.waveform not in ("sine", "multisine"):
+            raise ConfigError(("excitation", "waveform"), "excitation.waveform must be 'sine' or "
+                              f"'multisine', got {self.waveform!r}")
         _finite("excitation.amplitude", self.amplitude)
         if not 0 < self.amplitude < 1:
             raise ConfigError(
@@ -157,6 +169,17 @@ class ExcitationConfig:
                         f"excitation.frequencies: {w} rad/s is above {nyquist_safe:.0f} rad/s, "
                         f"the highest the {rate_hz:.0f} Hz controller samples 20 times a period"
                     )
+        if self.waveform == "multisine" and self.frequencies is not None:
+            from .excitation import MAX_LINES, common_fundamental
+
+            if len(self.frequencies) > MAX_LINES:
+                raise ConfigError(("excitation", "frequencies"),
+                                  f"excitation.frequencies: a multisine has at most {MAX_LINES} lines")
+            try:
+                common_fundamental(self.frequencies)
+            except ValueError as exc:
+                raise ConfigError(("excitation", "frequencies"),
+                                  f"excitation.frequencies: {exc}") from None
         for name in ("periods", "settle_periods", "max_settle_periods"):
             v = getattr(self, name)
             if not isinstance(v, int) or v < 1:
@@ -230,6 +253,15 @@ class ProtocolConfig:
         self.grip.validate(params.comb.torque_constant * params.limits.max_voltage**2)
         self.controller.validate()
         self.excitation.validate(self.controller.rate_hz)
+        ex, max_torque = self.excitation, params.comb.torque_constant * params.limits.max_voltage**2
+        if (ex.waveform == "multisine" and ex.mode == "torque" and self.grip.theta4_ref is None
+                and -self.grip.grip_torque * (1 + ex.amplitude) > max_torque):
+            raise ConfigError(
+                ("excitation", "amplitude"),
+                f"excitation.amplitude: the multisine's peak |tau2| = "
+                f"{-self.grip.grip_torque * (1 + ex.amplitude):.3g} N m exceeds the "
+                f"{max_torque:.3g} N m comb drive 2 reaches at its voltage limit"
+            )
         _finite("static_time", self.static_time)
         if not 0.01 <= self.static_time <= 600:
             raise ConfigError(("static_time",), "static_time must be between 0.01 and 600 s")

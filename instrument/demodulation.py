@@ -40,6 +40,7 @@ __all__ = [
     "Demodulated",
     "demodulate",
     "demodulate_many",
+    "demodulate_lines",
     "whole_periods",
     "periods_in",
     "average",
@@ -258,6 +259,102 @@ def demodulate_many(
             )
         )
     return out, cov
+
+
+def demodulate_lines(
+    t,
+    signals: Sequence,
+    omegas: Sequence[float],
+    *,
+    drift: bool | int = True,
+    noise: NoiseModel = "white",
+) -> tuple[list[list[Demodulated]], list[np.ndarray]]:
+    """Simultaneous lock-in of several lines (a multisine) in several signals.
+
+    One linear least-squares fit of
+
+    .. math::
+
+        x(t) = x_0 + \\sum_l (a_l \\cos\\omega_l t + b_l \\sin\\omega_l t)
+               \\;[+\\, \\textstyle\\sum_k d_k P_k(\\tau)]
+
+    to every signal: over whole periods of the lines' common fundamental the regressors are
+    orthogonal, so each line's phasor is what :func:`demodulate_many` would give for a
+    single sine, free of the other lines (no leakage). Parameters as for
+    :func:`demodulate_many`, with ``omegas`` the lines [rad/s].
+
+    Returns
+    -------
+    results : list of list of Demodulated
+        ``results[l][i]``: line l of signal i; each with its own 2x2 covariance and the trend
+        and offset shared by the lines.
+    covs : list of numpy.ndarray, each shape (2m, 2m)
+        Per line, the joint covariance of (Re X_1, Im X_1, ..., Re X_m, Im X_m) over the
+        signals (the covariance between lines vanishes over whole fundamental periods and is
+        not returned). ``noise="local"`` estimates each line's from the residual's sideband
+        bins around it (which may include bins of the other lines, already fitted out: an
+        underestimate by the fraction of such bins at most).
+    """
+    omegas = [float(w) for w in omegas]
+    if not omegas:
+        raise ValueError("omegas must hold at least one line")
+    t, x = _check_block(t, omegas[0], signals)
+    for w in omegas:
+        if not (math.isfinite(w) and w > 0):
+            raise ValueError(f"omega must be a finite positive number [rad/s], got {w!r}")
+    if noise not in ("white", "local"):
+        raise ValueError(f"noise must be 'white' or 'local', got {noise!r}")
+    n, m, nl = t.size, x.shape[0], len(omegas)
+    tm = 0.5 * (t[0] + t[-1])
+    half = 0.5 * (t[-1] - t[0])
+    degree = int(drift)
+    if degree < 0 or degree > 8:
+        raise ValueError(f"drift must be a polynomial degree from 0 to 8, got {drift!r}")
+    p = 1 + 2 * nl + degree
+    if n <= p:
+        raise ValueError("too few samples for the fit")
+    a = np.empty((p, n))  # rows: 1, (cos, sin) per line, P1..Pd of the reduced time
+    a[0] = 1.0
+    for j, w in enumerate(omegas):
+        np.cos(w * t, out=a[1 + 2 * j])
+        np.sin(w * t, out=a[2 + 2 * j])
+    if degree:
+        tau = (t - tm) / half
+        a[1 + 2 * nl:] = np.polynomial.legendre.legvander(tau, degree)[:, 1:].T
+    centre = x.mean(axis=1)
+    xc = x - centre[:, None]
+    gram = a @ a.T
+    coef = np.linalg.solve(gram, a @ xc.T)  # shape (p, m)
+    resid = xc - coef.T @ a
+    coef[0] += centre
+    inv = np.linalg.inv(gram)
+    s = resid @ resid.T / (n - p)
+    flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
+    trend_rows = slice(1 + 2 * nl, p)
+    results, covs = [], []
+    for j, w in enumerate(omegas):
+        rows = slice(1 + 2 * j, 3 + 2 * j)
+        cov = np.kron(s, flip @ inv[rows, rows] @ flip)
+        if noise == "local":
+            local = _local_cov(t, resid, w)
+            if local is not None:
+                cov = local
+        line = []
+        for i in range(m):
+            trend = tuple(float(v) for v in coef[trend_rows, i])
+            d = 0.0
+            if degree:
+                d = float(np.polynomial.legendre.legval(0.0, np.polynomial.legendre.legder(
+                    (0.0, *trend)))) / half
+            line.append(Demodulated(
+                omega=w, offset=float(coef[0, i]),
+                phasor=complex(coef[rows.start, i], -coef[rows.start + 1, i]), drift=d,
+                noise_var=float(s[i, i]), cov=cov[2 * i:2 * i + 2, 2 * i:2 * i + 2].copy(), n=n,
+                trend=trend, t_mid=float(tm), half_span=float(half),
+            ))
+        results.append(line)
+        covs.append(cov)
+    return results, covs
 
 
 def _local_cov(t: np.ndarray, resid: np.ndarray, omega: float) -> np.ndarray | None:

@@ -33,10 +33,12 @@ __all__ = [
     "DeviceError",
     "InterlockTripped",
     "TRACE_FIELDS",
+    "MAX_DRIVE_LINES",
 ]
 
 TRACE_FIELDS = ("t", "theta2", "theta4", "tau2", "v2", "v4")
 DRIVE_MODES = ("off", "torque", "regulate", "position")
+MAX_DRIVE_LINES = 16  # multisine lines a drive command may carry
 
 
 class DeviceError(RuntimeError):
@@ -94,6 +96,10 @@ class Drive:
     interlock. The drive for a sample without an equilibrium stiffness (a fluid, a
     springpot): under a constant torque such a sample flows, under a held position its
     force relaxes.
+    ``lines``: a multisine added to the target, ``((omega_l [rad/s], amplitude_l, phase_l
+    [rad]), ...)``, each line ``amplitude_l sin(omega_l (t - t0) + phase_l)`` (in the mode's
+    unit; :mod:`instrument.excitation` designs them), on top of the single sine (usually
+    zero then); at most :data:`MAX_DRIVE_LINES`.
     ``ramp``: seconds over which the offset moves linearly from its current value to the new
     one (0: a step). ``t0`` is the device time at which the command takes effect (returned by
     :meth:`Gripper.drive`).
@@ -104,6 +110,7 @@ class Drive:
     amplitude: float = 0.0
     omega: float = 0.0  # [rad/s]
     ramp: float = 0.0  # [s]
+    lines: tuple[tuple[float, float, float], ...] = ()  # multisine (omega, amplitude, phase)
 
 
 @dataclass(frozen=True)

@@ -232,7 +232,8 @@ class MeasurementResult:
 
     ``spectrum`` is the model-free K*(omega) at each frequency; ``models`` the sample models
     fitted to it, ``selected_model`` the one chosen (None if every model is rejected) and
-    ``model_summary`` the verdict in words (e.g. whether Kelvin-Voigt is rejected).
+    ``model_summary`` the verdict in words (e.g. whether Kelvin-Voigt is rejected);
+    ``device_seconds`` the device time from the grip to the last sample [s] (nan if unknown).
     """
 
     stiffness: Estimate
@@ -244,6 +245,7 @@ class MeasurementResult:
     models: list[ModelFitResult] = field(default_factory=list)
     selected_model: str | None = None
     model_summary: str = ""
+    device_seconds: float = math.nan  # [s] of device time from the grip to the last sample
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -37,7 +37,15 @@ import numpy as np
 
 from .config import NoiseConfig
 from .controller import pid_step
-from .device import DRIVE_MODES, DeviceInfo, Drive, InterlockTripped, RegulatorSettings, SampleBlock
+from .device import (
+    DRIVE_MODES,
+    MAX_DRIVE_LINES,
+    DeviceInfo,
+    Drive,
+    InterlockTripped,
+    RegulatorSettings,
+    SampleBlock,
+)
 from .dynamics import (
     N_JAW_STATES,
     P_D,
@@ -77,8 +85,11 @@ TRIP_NONE, TRIP_VOLTAGE, TRIP_ANGLE, TRIP_STRAIN, TRIP_SATURATION = range(5)
 N_STATE = 14
 # Regulator vector: theta4 PID (ki, kp, kd, derivative pole), theta2 PID (the same four).
 C_THETA4, C_THETA2 = 0, 4
-# Drive vector: mode, offset, amplitude, omega, t0, ramp_from, ramp_time.
-D_MODE, D_OFFSET, D_AMP, D_OMEGA, D_T0, D_FROM, D_RAMP = range(7)
+# Drive vector: mode, offset, amplitude, omega, t0, ramp_from, ramp_time, number of
+# multisine lines, then (omega, amplitude, phase) of each line.
+D_MODE, D_OFFSET, D_AMP, D_OMEGA, D_T0, D_FROM, D_RAMP, D_NLINES = range(8)
+D_LINES = 8
+N_DRIVE = D_LINES + 3 * MAX_DRIVE_LINES
 # Limits vector: K_T, v_max, v_lsb, max angle, max strain, saturation timeout, resolution, h,
 # integrating readout (1) or instantaneous (0).
 L_KT, L_VMAX, L_VLSB, L_ANGLE, L_STRAIN, L_SATT, L_RES, L_H, L_INTEG = range(9)
@@ -149,12 +160,16 @@ def _step_matrices(x, u, p, h, phi, psi):
 
 @numba.njit(cache=True, nogil=True)
 def _waveform(dv, t):
-    """The drive's target at time t: ramped offset plus sine (see instrument.device.Drive)."""
+    """The drive's target at time t: ramped offset, sine and multisine lines (Drive)."""
     dt = t - dv[D_T0]
     base = dv[D_OFFSET]
     if dv[D_RAMP] > 0.0 and dt < dv[D_RAMP]:
         base = dv[D_FROM] + (dv[D_OFFSET] - dv[D_FROM]) * max(dt, 0.0) / dv[D_RAMP]
-    return base + dv[D_AMP] * math.sin(dv[D_OMEGA] * dt)
+    value = base + dv[D_AMP] * math.sin(dv[D_OMEGA] * dt)
+    for j in range(int(dv[D_NLINES])):
+        k = D_LINES + 3 * j
+        value += dv[k + 1] * math.sin(dv[k] * dt + dv[k + 2])
+    return value
 
 
 @numba.njit(cache=True, nogil=True)
@@ -369,7 +384,7 @@ class SimulatedGripper:
         self._band = band
         self._st = np.zeros(N_STATE)
         self._xs = np.zeros(N_JAW_STATES)
-        self._dv = np.zeros(7)
+        self._dv = np.zeros(N_DRIVE)
         self._ctrl = np.zeros(8)
         self.set_sample(sample)
         self.configure(RegulatorSettings())
@@ -407,6 +422,12 @@ class SimulatedGripper:
                 raise ValueError(f"drive.{name} must be finite, got {v!r}")
         if command.ramp < 0:
             raise ValueError("drive.ramp must be >= 0")
+        lines = np.asarray(command.lines, float).reshape(-1, 3) if command.lines else \
+            np.empty((0, 3))
+        if len(lines) > MAX_DRIVE_LINES:
+            raise ValueError(f"drive.lines: at most {MAX_DRIVE_LINES} lines")
+        if not np.all(np.isfinite(lines)):
+            raise ValueError("drive.lines must be finite (omega, amplitude, phase) triples")
         t0 = self._n * self._h
         mode = _MODES[command.mode]
         old_mode = int(self._dv[D_MODE])
@@ -425,8 +446,10 @@ class SimulatedGripper:
             self._st[S_SATTIME] = 0.0
         else:
             start = 0.0
-        self._dv[:] = (mode, command.offset, command.amplitude, command.omega, t0, start,
-                       command.ramp)
+        self._dv[:] = 0.0
+        self._dv[:D_LINES] = (mode, command.offset, command.amplitude, command.omega, t0, start,
+                              command.ramp, len(lines))
+        self._dv[D_LINES:D_LINES + lines.size] = lines.ravel()
         return t0
 
     def read(self, n: int) -> SampleBlock:

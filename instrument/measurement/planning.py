@@ -23,12 +23,15 @@ __all__ = [
     "choose_frequencies",
     "plan_duration",
     "excitation_duration",
+    "MULTISINE_PROBE_PERIODS",
+    "multisine_duration",
 ]
 
 PROBE_FREQUENCIES = (3.0, 30.0, 300.0)  # [rad/s], coarse sweep of the adaptive protocol
 PROBE_PERIODS = 4  # periods acquired per probe frequency
 ADAPTIVE_RANGE = (1.0, 600.0)  # [rad/s]: >= 1 to bound the time; well below the 4898 rad/s mode
 PLANNED_FREQUENCIES = (5.0, 10.0, 20.0, 40.0)  # [rad/s], a middle guess for the first plan
+MULTISINE_PROBE_PERIODS = 1  # fundamental periods of the multisine probe (3, 30, 300 rad/s)
 
 
 def choose_frequencies(params: GripperParams, op, k: float, c: float) -> tuple[float, ...]:
@@ -61,6 +64,18 @@ def excitation_duration(config: ProtocolConfig, frequencies, periods: int | None
     return sum((ex.settle_periods + periods) * 2 * math.pi / w for w in frequencies)
 
 
+def multisine_duration(config: ProtocolConfig, frequencies, periods: int | None = None) -> float:
+    """Planned device time [s] of a multisine on ``frequencies`` (one period of settling).
+
+    ``periods`` (default ``excitation.periods``) counts periods of the lines' fundamental.
+    """
+    from ..excitation import common_fundamental
+
+    periods = config.excitation.periods if periods is None else periods
+    fundamental, _ = common_fundamental(frequencies)
+    return (1 + periods) * 2 * math.pi / fundamental
+
+
 def plan_duration(config: ProtocolConfig, frequencies=None) -> float:
     """Planned device time of the whole measurement [s] (for progress; settling may add).
 
@@ -70,6 +85,11 @@ def plan_duration(config: ProtocolConfig, frequencies=None) -> float:
     grip = config.grip
     t = (grip.ramp_time if grip.theta4_ref is None else 0.0) + 2 * grip.settle_window
     t += config.static_time
+    if config.excitation.waveform == "multisine":
+        if frequencies is None:
+            t += multisine_duration(config, PROBE_FREQUENCIES, MULTISINE_PROBE_PERIODS)
+            frequencies = PLANNED_FREQUENCIES
+        return t + multisine_duration(config, frequencies)
     if frequencies is None:
         frequencies = PLANNED_FREQUENCIES  # re-planned once the probes have chosen
         t += excitation_duration(config, PROBE_FREQUENCIES, PROBE_PERIODS)

@@ -41,6 +41,7 @@ keeps the data taken up to a failure.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -58,11 +59,15 @@ from ..events import Event, FrequencyEstimate, ResultReady, Status, StiffnessEst
 from ..params import GripperParams
 from ..results import Estimate, MeasurementResult, OperatingPoint
 from ..spectroscopy import with_model_fits
+from ..excitation import design_multisine, spread_lines
 from .planning import (
+    ADAPTIVE_RANGE,
+    MULTISINE_PROBE_PERIODS,
     PROBE_FREQUENCIES,
     PROBE_PERIODS,
     choose_frequencies,
     excitation_duration,
+    multisine_duration,
     plan_duration,
 )
 from .recorder import BlockReader
@@ -139,7 +144,10 @@ class MeasurementRun:
         tau_hold, window = self.grip_sample()
         self.measure_stiffness(tau_hold, window)
         for omega, periods in self.excitation_plan():
-            self.excite(omega, periods)
+            if isinstance(omega, tuple):
+                self.excite_multisine(omega, periods)
+            else:
+                self.excite(omega, periods)
         return self.finish()
 
     def grip_sample(self):
@@ -182,8 +190,15 @@ class MeasurementRun:
         return self.k_static
 
     def excitation_plan(self):
-        """3. The frequencies and periods to excite, in order (adaptive: probes first)."""
+        """3. The frequencies and periods to excite, in order (adaptive: probes first).
+
+        Yields ``(omega, periods)`` for a stepped sine, ``(omegas, periods)`` (a tuple of the
+        lines, periods of their fundamental) for a multisine.
+        """
         ex, reader = self.config.excitation, self.reader
+        if ex.waveform == "multisine":
+            yield from self._multisine_plan()
+            return
         freqs = ex.frequencies
         if freqs is None:
             # Adaptive protocol: a coarse sweep, a rough c, then the most informative frequencies.
@@ -200,6 +215,57 @@ class MeasurementRun:
         for index, omega in enumerate(freqs):
             reader.status("excitation", f"exciting at {omega:g} rad/s ({index + 1} of {len(freqs)})")
             yield omega, ex.periods
+
+    def _multisine_plan(self):
+        ex, reader = self.config.excitation, self.reader
+        lines = ex.frequencies
+        if lines is None:
+            reader.status("excitation", "probing at " + ", ".join(
+                f"{w:g}" for w in PROBE_FREQUENCIES) + " rad/s at once to choose the lines")
+            yield tuple(PROBE_FREQUENCIES), MULTISINE_PROBE_PERIODS
+            damping = self.latest.damping if self.latest is not None else None
+            c_rough = damping.value if damping is not None else math.nan
+            if not math.isfinite(c_rough):
+                c_rough = 1e-3
+            stepped = choose_frequencies(self.params, self.op, self.k_static.value, c_rough)
+            lines = spread_lines(math.sqrt(stepped[0] * stepped[-1]), *ADAPTIVE_RANGE)
+            reader.planned = reader.elapsed + multisine_duration(self.config, lines)
+        reader.status("excitation", "exciting " + ", ".join(f"{w:g}" for w in lines)
+                      + " rad/s at once (multisine)")
+        yield tuple(float(w) for w in lines), ex.periods
+
+    def excite_multisine(self, omegas: tuple[float, ...], periods: int) -> MeasurementResult:
+        """Excite every line at once, wait out the transient, acquire, analyse every line.
+
+        The multisine's peak is ``amplitude`` times the offset (tau2 stays one-sided); the
+        wait is the whole fundamental periods that cover SETTLE_TIME_CONSTANTS of the slowest
+        time constant (at least one, at most ``max_settle_periods``); ``periods`` periods of
+        the fundamental are then acquired and demodulated together.
+        """
+        ex, op, reader, params = self.config.excitation, self.op, self.reader, self.params
+        offset = op.tau2 if ex.mode == "torque" else op.theta4
+        signal = design_multisine(omegas, ex.amplitude * abs(offset))
+        self.gripper.drive(Drive("torque" if ex.mode == "torque" else "regulate",
+                                 offset=offset, lines=signal.lines))
+        c_guess = SLOW_C
+        damping = self.latest.damping if self.latest is not None else None
+        if damping is not None and math.isfinite(damping.value) and damping.value > 0:
+            c_guess = min(SLOW_C, 2 * damping.value + 3 * damping.std)
+        tau_slow = slowest_time_constant(params, op, self.k_static.value, c_guess)
+        settle = min(max(1, math.ceil(SETTLE_TIME_CONSTANTS * tau_slow / signal.period)),
+                     ex.max_settle_periods)
+        period_n = signal.period * reader.rate_hz
+        reader.read(int(round(settle * period_n)))
+        block = reader.read(int(round(periods * period_n)))
+        fdatas = analysis.analyse_multisine(params, op, block, signal.omegas, ex.mode,
+                                            self.k_static.value, settle_periods=settle)
+        for fdata in fdatas:  # in increasing frequency, as the stepped sine's
+            reader.emit(FrequencyEstimate(len(self.measured), fdata.result, converged=True))
+            self.measured.append(fdata)
+        self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
+                                                   grip=self.grip, geometry=self.config.geometry)
+        reader.emit(ResultReady(self.latest, final=False))
+        return self.latest
 
     def excite(self, omega: float, periods: int) -> MeasurementResult:
         """Excite at omega, wait for the steady state, acquire ``periods`` periods, analyse.
@@ -245,9 +311,11 @@ class MeasurementRun:
         """4. Analysis: every frequency is in the last partial analysis, the final one."""
         self.gripper.stop()
         reader = self.reader
+        device_seconds = reader.elapsed  # from the grip to the last sample
         reader.status("analysis", "estimating k and c, fitting the sample models")
         result = with_model_fits(self.latest, static=self.equilibrium_stiffness(),
                                  models=self.config.fit_models)
+        result = dataclasses.replace(result, device_seconds=device_seconds)
         self.latest = result
         reader.emit(ResultReady(result, final=True))
         reader.elapsed = reader.planned
