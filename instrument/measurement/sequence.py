@@ -56,10 +56,10 @@ from ..controller import advise_gains
 from ..device import Drive, Gripper, RegulatorSettings
 from ..equilibrium import operating_point_from_angles, stiffness_from_angles
 from ..events import Event, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
+from ..excitation import design_multisine, spread_lines
 from ..params import GripperParams
 from ..results import Estimate, MeasurementResult, OperatingPoint
 from ..spectroscopy import with_model_fits
-from ..excitation import design_multisine, spread_lines
 from .planning import (
     ADAPTIVE_RANGE,
     MULTISINE_PROBE_PERIODS,
