@@ -128,3 +128,29 @@ def test_analyse_multisine_gives_the_stepped_sine_objects():
     for f, (w, a, _) in zip(out, m.lines, strict=True):
         assert f.omega == w and f.eps == pytest.approx(a, rel=1e-6)
         assert f.result.damping_from_phase == pytest.approx(SAMPLE.c, rel=1e-3)
+
+
+@pytest.mark.parametrize(("excitation", "names"), [
+    ({"waveform": "multisine", "frequencies": [1.0, 1.41421356]}, "excitation.frequencies"),
+    ({"waveform": "multisine", "amplitude": 1.0}, "excitation.amplitude"),
+    ({"waveform": "square"}, "excitation.waveform"),
+])
+def test_a_bad_multisine_request_is_422_naming_the_field(tmp_path, excitation, names):
+    from fastapi.testclient import TestClient
+
+    from server.main import create_app
+    from server.settings import Settings
+
+    app = create_app(Settings(database=tmp_path / "db.sqlite3", viewer=False))
+    with TestClient(app) as client:
+        r = client.post("/api/sessions", json={"sample": {"k": 0.01, "c": 0.001},
+                                               "protocol": {"excitation": excitation}})
+        assert r.status_code == 422, r.text
+        detail = r.json()["detail"]
+        assert names in " | ".join(".".join(map(str, d["loc"])) + ": " + d["msg"]
+                                   for d in detail), detail
+        assert client.get("/api/sessions").json()["total"] == 0
+        ok = client.post("/api/sessions", json={
+            "sample": {"k": 0.01, "c": 0.001}, "noise": None,
+            "protocol": {"excitation": {"waveform": "multisine", "frequencies": [10, 25]}}})
+        assert ok.status_code in (201, 202), ok.text

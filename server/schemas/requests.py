@@ -85,6 +85,12 @@ class ExcitationIn(_Strict):
     sweep: SweepIn | None = Field(
         None, description="A log-spaced sweep instead of a list of frequencies (not both)"
     )
+    waveform: Literal["sine", "multisine"] = Field(
+        ExcitationConfig.waveform,
+        description="sine: one frequency after another; multisine: every frequency at once on "
+        "their common fundamental (each an integer multiple of it, at most 200 harmonics), "
+        "amplitude the peak of the sum, periods counted in periods of the fundamental",
+    )
 
     @model_validator(mode="after")
     def _one_way(self) -> ExcitationIn:
