@@ -502,3 +502,30 @@ def test_changes_the_host_makes_itself_are_not_a_lost_drive(emulator):
     gripper.drive(GRIP)
     assert gripper.read(500).v2[-1] > 0
     gripper.close()
+
+
+def test_a_multisine_drive_plays_through_the_line_protocol_as_on_the_simulator():
+    from instrument.excitation import design_multisine
+
+    m = design_multisine((10.0, 25.0, 55.0), 4e-10)
+    drive = Drive("torque", offset=-2e-9, lines=m.lines)
+    sim = SimulatedGripper(SAMPLE, noise=None)
+    with EmulatorThread(ControllerEmulator(SimulatedGripper(SAMPLE, noise=None))) as emu, \
+            HardwareGripper(*emu.address) as gripper:
+        for g in (sim, gripper):
+            g.drive(Drive("torque", offset=-2e-9))
+            g.read(5000)
+            g.drive(drive)
+        want, got = sim.read(4000), gripper.read(4000)
+        assert emu.call(lambda: emu.emulator._drive.lines) == m.lines
+    np.testing.assert_allclose(got.tau2, want.tau2, rtol=0, atol=1e-18)
+    np.testing.assert_allclose(got.theta4, want.theta4, rtol=1e-9)  # lines sent as text
+    assert np.ptp(got.tau2) > 3e-10  # the lines are played, not only the offset
+
+
+def test_multisine_lines_out_of_range_are_refused_on_the_host(emulator):
+    with HardwareGripper(*emulator.address) as gripper:
+        with pytest.raises(ValueError, match="lines|omega|MULT"):
+            gripper.drive(Drive("torque", offset=-2e-9, lines=((2e5, 1e-10, 0.0),)))
+        with pytest.raises(ValueError, match="lines"):
+            gripper.drive(Drive("torque", offset=-2e-9, lines=((1.0, 1e-11, 0.0),) * 17))

@@ -50,6 +50,7 @@ from ..device import (
 from .identify import check_identity, check_version
 from .protocol import (
     MAX_BLOCK_SAMPLES,
+    MAX_MULTISINE_LINES,
     MAX_REPLY_LINE,
     ProtocolError,
     Reply,
@@ -219,6 +220,8 @@ class HardwareGripper:
         self._raise_for(reply, line)
 
     def drive(self, command: Drive) -> float:
+        if command.lines and command.mode in ("torque", "regulate", "position"):
+            return self._drive_multisine(command)
         if command.mode == "off":
             line = "DRIV:OFF"
         elif command.mode in ("torque", "regulate", "position"):
@@ -232,9 +235,38 @@ class HardwareGripper:
         else:
             raise ValueError(f"drive mode must be 'off', 'torque', 'regulate' or 'position', "
                              f"got {command.mode!r}")
+        return self._start_drive(line, command.mode)
+
+    def _drive_multisine(self, command: Drive) -> float:
+        """Stage the lines (DRIVe:MULTisine:LINE), then play them (DRIVe:MULTisine, 1.3)."""
+        if command.mode == "position" and self._no_position:
+            raise DeviceError(f"the controller at {self.address} has no position drive "
+                              "(its protocol is older than 1.2, which brought DRIVe:POSition)")
+        lines = list(command.lines)
+        if command.amplitude != 0:  # the single sine is one more line
+            lines.append((command.omega, command.amplitude, 0.0))
+        if len(lines) > MAX_MULTISINE_LINES:
+            raise ValueError(f"drive.lines: at most {MAX_MULTISINE_LINES} lines")
+        for index, (omega, amplitude, phase) in enumerate(lines):
+            if amplitude < 0:  # the device takes amplitudes >= 0: a sign is half a turn
+                amplitude, phase = -amplitude, phase + math.pi
+            line = self._line("DRIV:MULT:LINE", index, omega, amplitude,
+                              math.remainder(phase, 2 * math.pi))
+            with self._io:
+                reply = self._transaction(line, retry=True)  # idempotent: staged by index
+                if not reply.ok and reply.code == -113:
+                    raise DeviceError(
+                        f"the controller at {self.address} has no multisine drive (its "
+                        "protocol is older than 1.3, which brought DRIVe:MULTisine)")
+                self._raise_for(reply, line)
+        line = self._line("DRIV:MULT", command.mode, command.offset, command.ramp, len(lines))
+        return self._start_drive(line, command.mode)
+
+    def _start_drive(self, line: str, mode: str) -> float:
+        """Send a drive command that starts a waveform; its device time t0 [s]."""
         with self._io:
             self._driving = None
-            reply = self._transaction(line, retry=command.mode == "off")
+            reply = self._transaction(line, retry=mode == "off")
             self._raise_for(reply, line)
             try:
                 t0 = reply.numbers(2)[0]
@@ -250,7 +282,7 @@ class HardwareGripper:
             # The device kept sampling while the host was busy; like the simulated gripper,
             # the next sample read is the first one the command acts on.
             self._next = max(self._next, int(round(t0 * self._info.rate_hz)))
-            self._driving = seq if command.mode != "off" else None
+            self._driving = seq if mode != "off" else None
         return t0
 
     def read(self, n: int) -> SampleBlock:

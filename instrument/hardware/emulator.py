@@ -68,7 +68,7 @@ TICK = 0.005  # [s] between two advances of the simulation
 MAX_CATCH_UP = 0.5  # [s] of samples computed at most in one tick (else the clock is rebased)
 DRIVE_HISTORY = 256  # drive changes remembered (to tell the drive in force at a buffered sample)
 CONTROL_COMMANDS = frozenset({"*RST", "*CLS", "REG:GAIN", "REG:POS", "DRIV:OFF", "DRIV:TORQ",
-                              "DRIV:REG", "DRIV:POS"})
+                              "DRIV:REG", "DRIV:POS", "DRIV:MULT:LINE", "DRIV:MULT"})
 
 
 def sample_spec(sample) -> str:
@@ -176,6 +176,7 @@ class ControllerEmulator:
         self._trip_index: int | None = None  # index of the sample at which the trip happened
         self._drive = Drive("off")
         self._t0 = 0.0
+        self._staged: dict[int, tuple[float, float, float]] = {}  # multisine lines by index
         self._gains = RegulatorSettings()
         self._errors: deque[tuple[int, str]] = deque()
         self._faults = FaultSchedule()
@@ -368,6 +369,7 @@ class ControllerEmulator:
             return format_ok()
         if h == "*RST":
             self._clear(f"*RST from connection {conn.ident}")
+            self._staged.clear()
             self._gains = RegulatorSettings()
             self._sim.configure(self._gains)
             return format_ok()
@@ -402,8 +404,11 @@ class ControllerEmulator:
         if h == "REG:POS?":
             g = self._gains
             return format_ok(g.position_ki, g.position_kp, g.position_kd)
-        if h in ("DRIV:OFF", "DRIV:TORQ", "DRIV:REG", "DRIV:POS"):
+        if h in ("DRIV:OFF", "DRIV:TORQ", "DRIV:REG", "DRIV:POS", "DRIV:MULT"):
             return self._drive_command(cmd, conn)
+        if h == "DRIV:MULT:LINE":
+            self._staged[int(a[0])] = (float(a[1]), float(a[2]), float(a[3]))
+            return format_ok()
         if h == "DRIV?":
             d = self._drive
             return format_ok(d.mode, d.offset, d.amplitude, d.omega, d.ramp, self._t0,
@@ -454,9 +459,21 @@ class ControllerEmulator:
             return format_ok(self._t0, self._drive_seq)
         if self._trip is not None:
             raise InterlockTripped(self._trip)
-        mode = {"DRIV:TORQ": "torque", "DRIV:REG": "regulate", "DRIV:POS": "position"}[cmd.header]
-        offset, amplitude, omega, ramp = (float(v) for v in cmd.args)
-        drive = Drive(mode, offset, amplitude, omega, ramp)
+        if cmd.header == "DRIV:MULT":
+            mode, offset, ramp, count = cmd.args
+            missing = [i for i in range(int(count)) if i not in self._staged]
+            if missing:
+                raise ProtocolError(-224, f"multisine line {missing[0]} is not staged "
+                                    "(DRIVe:MULTisine:LINE)")
+            if mode == "torque" and not -1e-6 <= offset <= 1e-6:
+                raise ProtocolError(-222, "offset is outside [-1e-06, 1e-06] N m")
+            drive = Drive(mode, float(offset), ramp=float(ramp),
+                          lines=tuple(self._staged[i] for i in range(int(count))))
+        else:
+            mode = {"DRIV:TORQ": "torque", "DRIV:REG": "regulate",
+                    "DRIV:POS": "position"}[cmd.header]
+            offset, amplitude, omega, ramp = (float(v) for v in cmd.args)
+            drive = Drive(mode, offset, amplitude, omega, ramp)
         self._t0 = self._sim.drive(drive)
         self._drive = drive
         seq = self._drive_changed(int(round(self._t0 * self._rate)),

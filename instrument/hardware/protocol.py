@@ -1,4 +1,4 @@
-"""The line protocol between the host and the tweezers' controller box (version 1.2).
+"""The line protocol between the host and the tweezers' controller box (version 1.3).
 
 SCPI-style ASCII over TCP, in the manner of instrument vendors' raw-socket interfaces and
 PyVISA's message-based resources: one command per line, terminated by ``\\n``, headers made
@@ -43,6 +43,7 @@ from ..params import GripperParams
 
 __all__ = [
     "PROTOCOL_VERSION",
+    "MAX_MULTISINE_LINES",
     "HOST_MINIMUM_VERSION",
     "DEFAULT_PORT",
     "MAX_COMMAND_LINE",
@@ -74,7 +75,8 @@ __all__ = [
     "MAX_TEXT",
 ]
 
-PROTOCOL_VERSION = "1.2"  # 1.1: lock, drive numbers; 1.2: position drive, any emulated sample
+PROTOCOL_VERSION = "1.3"  # 1.1: lock, drive numbers; 1.2: position drive, any emulated sample;
+# 1.3: multisine drive (DRIVe:MULTisine, its lines staged by DRIVe:MULTisine:LINE)
 HOST_MINIMUM_VERSION = "1.1"  # the oldest device this host drives (1.1 without the position drive)
 DEVICE_MAKER = "TWEEZERS"  # first field of *IDN? on every controller box of the instrument
 DEVICE_MODEL = "CB-1"  # the second field of *IDN? starts with this
@@ -170,6 +172,7 @@ _OMEGA = Param("omega", low=0.0, high=1e5, unit="rad/s")
 _RAMP = Param("ramp", low=0.0, high=3600.0, unit="s")
 FAULTS = ("drop", "stall", "corrupt", "trip", "drift", "none")
 MAX_STRING = 200  # characters of a quoted string argument
+MAX_MULTISINE_LINES = 16  # lines of the staged multisine (instrument.device.MAX_DRIVE_LINES)
 _GAINS = (
     Param("ki", low=0.0, high=1.0, unit="N m/(rad s)"),
     Param("kp", low=0.0, high=1.0, unit="N m/rad"),
@@ -206,6 +209,18 @@ COMMANDS: tuple[CommandSpec, ...] = (
                 "PID on theta2 (jaw 2 holds its angle) with a reference waveform; "
                 "reply: t0,drive; since 1.2"),
     CommandSpec("DRIVe?", summary="mode,offset,amplitude,omega,ramp,t0,drive"),
+    CommandSpec("DRIVe:MULTisine:LINE",
+                (Param("index", "int", 0, MAX_MULTISINE_LINES - 1), _OMEGA,
+                 Param("amplitude", low=0.0, high=0.5, unit="N m or rad"),
+                 Param("phase", low=-2 * math.pi, high=2 * math.pi, unit="rad")),
+                "stage line index of the multisine: amplitude sin(omega (t - t0) + phase); "
+                "since 1.3"),
+    CommandSpec("DRIVe:MULTisine",
+                (Param("mode", "name", choices=("torque", "regulate", "position")),
+                 Param("offset", low=-0.5, high=0.5, unit="N m or rad"), _RAMP,
+                 Param("count", "int", 1, MAX_MULTISINE_LINES)),
+                "play the staged lines 0..count-1 around offset in that mode (torque: the "
+                "offset within DRIVe:TORQue's range); reply: t0,drive; since 1.3"),
     CommandSpec(
         "DATA?",
         (

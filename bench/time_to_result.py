@@ -1,0 +1,112 @@
+"""Device time until c reaches a relative precision: stepped sine, multisine and the floor.
+
+For each of three Kelvin-Voigt samples across the range, at angle noise 1e-5 rad per sample
+(10 kHz), runs the adaptive measurement with the stepped sine (the paper's protocol: probes
+at 3, 30, 300 rad/s, then four frequencies one after another) and with the multisine (the
+probes at once, then four lines at once), each with the periods scaled until the damping's
+relative std reaches ``--target`` (std scales as 1/sqrt(acquisition): a first run, then the
+periods it implies). Prints each protocol's device seconds (``MeasurementResult.
+device_seconds``, grip to last sample), the precision reached and the z-scores of k and c
+against the truth, beside the Cramér-Rao floor from ``instrument.fisher``: the data time one
+line at the most informative frequency needs for the target, and that plus the grip, ten of
+the sample's slowest time constants and one period of that line.
+
+    python bench/time_to_result.py [--target 1e-3] [--seed 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from instrument.config import ExcitationConfig, NoiseConfig, ProtocolConfig
+from instrument.equilibrium import equilibrium_for_torque
+from instrument.fisher import cramer_rao
+from instrument.measurement import run_measurement
+from instrument.measurement.settling import SETTLE_TIME_CONSTANTS, slowest_time_constant
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.simulator import SimulatedGripper
+
+NOISE = 1e-5  # [rad] per sample
+SAMPLES = (KelvinVoigt(0.002, 2e-4), KelvinVoigt(0.017, 0.0029), KelvinVoigt(0.2, 0.02))
+FIRST_PERIODS = {"sine": 20, "multisine": 2}
+MAX_RUNS = 3
+
+
+def measure(sample, waveform: str, periods: int, seed: int):
+    gripper = SimulatedGripper(sample, noise=NoiseConfig(NOISE), rng=np.random.default_rng(seed))
+    config = ProtocolConfig(excitation=ExcitationConfig(waveform=waveform, periods=periods),
+                            fit_models=("kelvin-voigt",))
+    t = time.perf_counter()
+    result = run_measurement(gripper, config)
+    return result, time.perf_counter() - t
+
+
+def until_target(sample, waveform: str, target: float, seed: int):
+    """Runs with the periods scaled to what c's relative std implies for ``target``.
+
+    Fewer periods when a run is more precise than asked, more when less; returns the
+    shortest run that met the target (or the last run if none did).
+    """
+    periods, met, last = FIRST_PERIODS[waveform], None, None
+    for _ in range(MAX_RUNS):
+        result, wall = measure(sample, waveform, periods, seed)
+        rel = result.damping.std / result.damping.value
+        last = (result, wall, periods, rel)
+        if rel <= target and (met is None or result.device_seconds < met[0].device_seconds):
+            met = last
+        wanted = max(1, math.ceil(periods * (rel / target) ** 2 * 1.1))
+        if wanted == periods or (met is not None and wanted > periods):
+            break
+        periods = wanted
+    return met if met is not None else last
+
+
+def floor(sample, target: float) -> tuple[float, float, float]:
+    """(data seconds at the best line, best omega [rad/s], floor [s]) from the Fisher bound."""
+    config = ProtocolConfig()
+    best = (math.inf, math.nan)
+    for omega in np.geomspace(1.0, 600.0, 61):
+        periods = omega / (2 * math.pi)  # one second of data
+        var_c = cramer_rao(DEFAULT_GRIPPER, sample, config, NOISE, frequencies=[omega],
+                           periods=[periods])[1, 1]
+        seconds = var_c / (target * sample.c) ** 2  # variance ~ 1 / data time
+        best = min(best, (seconds, float(omega)))
+    seconds, omega = best
+    op = equilibrium_for_torque(DEFAULT_GRIPPER, sample, config.grip.grip_torque)
+    transient = SETTLE_TIME_CONSTANTS * slowest_time_constant(DEFAULT_GRIPPER, op, sample.k,
+                                                              sample.c)
+    grip = config.grip.ramp_time + 2 * config.grip.settle_window
+    return seconds, omega, grip + transient + max(seconds, 2 * math.pi / omega)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--target", type=float, default=1e-3, help="relative std of c to reach")
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    print(f"angle noise {NOISE:g} rad at 10 kHz, target std(c)/c = {args.target:g}")
+    print(f"{'sample':>24s} {'protocol':>10s} {'periods':>7s} {'device s':>9s} {'wall s':>7s} "
+          f"{'std(c)/c':>9s} {'z(k)':>6s} {'z(c)':>6s}")
+    for sample in SAMPLES:
+        name = f"k={sample.k:g} c={sample.c:g}"
+        seconds = {}
+        for waveform in ("sine", "multisine"):
+            r, wall, periods, rel = until_target(sample, waveform, args.target, args.seed)
+            seconds[waveform] = r.device_seconds
+            zk = (r.stiffness.value - sample.k) / r.stiffness.std
+            zc = (r.damping.value - sample.c) / r.damping.std
+            print(f"{name:>24s} {waveform:>10s} {periods:7d} {r.device_seconds:9.2f} {wall:7.2f} "
+                  f"{rel:9.2e} {zk:6.2f} {zc:6.2f}")
+        data, omega, total = floor(sample, args.target)
+        print(f"{name:>24s} {'CRB floor':>10s} {'':>7s} {total:9.2f} {'':>7s} "
+              f"(data {data:.3g} s at {omega:.3g} rad/s; grip, transient, one period)")
+        print(f"{'':>24s} multisine {seconds['sine'] / seconds['multisine']:.2f}x shorter than the "
+              f"stepped sine, {seconds['multisine'] / total:.2f}x the floor")
+
+
+if __name__ == "__main__":
+    main()
