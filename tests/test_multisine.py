@@ -154,3 +154,25 @@ def test_a_bad_multisine_request_is_422_naming_the_field(tmp_path, excitation, n
             "sample": {"k": 0.01, "c": 0.001}, "noise": None,
             "protocol": {"excitation": {"waveform": "multisine", "frequencies": [10, 25]}}})
         assert ok.status_code in (201, 202), ok.text
+
+
+def test_a_stepped_sine_of_one_period_per_frequency_completes():
+    # A block rounded one sample short of its single period used to fail the lock-in.
+    g = SimulatedGripper(SAMPLE, noise=NoiseConfig(1e-5), rng=np.random.default_rng(2))
+    ex = ExcitationConfig(frequencies=(47.7,), periods=1)
+    r = run_measurement(g, ProtocolConfig(excitation=ex, fit_models=("kelvin-voigt",)))
+    assert r.per_frequency[0].omega == 47.7
+    assert abs(r.damping.value - SAMPLE.c) < 5 * r.damping.std
+
+
+def test_the_adaptive_multisine_probes_while_the_grip_relaxes():
+    g = SimulatedGripper(KelvinVoigt(0.017, 0.0029), noise=NoiseConfig(1e-5),
+                         rng=np.random.default_rng(1))
+    result = run_measurement(g, ProtocolConfig(
+        excitation=ExcitationConfig(waveform="multisine", periods=2),
+        fit_models=("kelvin-voigt",)))
+    # Grip (about 2.5 s), probe (two periods of 6 rad/s), static block (2 s), the lines: no
+    # wait for the 13 s relaxation of the most viscous sample of the range.
+    assert result.device_seconds < 20.0
+    assert len(result.per_frequency) == 4  # the probe plans, it is not in the result
+    assert abs(result.damping.value - 0.0029) < 4 * result.damping.std

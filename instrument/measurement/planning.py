@@ -23,6 +23,7 @@ __all__ = [
     "choose_frequencies",
     "plan_duration",
     "excitation_duration",
+    "MULTISINE_PROBE",
     "MULTISINE_PROBE_PERIODS",
     "multisine_duration",
 ]
@@ -31,7 +32,8 @@ PROBE_FREQUENCIES = (3.0, 30.0, 300.0)  # [rad/s], coarse sweep of the adaptive 
 PROBE_PERIODS = 4  # periods acquired per probe frequency
 ADAPTIVE_RANGE = (1.0, 600.0)  # [rad/s]: >= 1 to bound the time; well below the 4898 rad/s mode
 PLANNED_FREQUENCIES = (5.0, 10.0, 20.0, 40.0)  # [rad/s], a middle guess for the first plan
-MULTISINE_PROBE_PERIODS = 1  # fundamental periods of the multisine probe (3, 30, 300 rad/s)
+MULTISINE_PROBE = (6.0, 30.0, 300.0)  # [rad/s], the adaptive multisine's probe lines
+MULTISINE_PROBE_PERIODS = 1  # fundamental periods of the multisine probe
 
 
 def choose_frequencies(params: GripperParams, op, k: float, c: float) -> tuple[float, ...]:
@@ -87,7 +89,7 @@ def plan_duration(config: ProtocolConfig, frequencies=None) -> float:
     t += config.static_time
     if config.excitation.waveform == "multisine":
         if frequencies is None:
-            t += multisine_duration(config, PROBE_FREQUENCIES, MULTISINE_PROBE_PERIODS)
+            t += multisine_duration(config, MULTISINE_PROBE, MULTISINE_PROBE_PERIODS)
             frequencies = PLANNED_FREQUENCIES
         return t + multisine_duration(config, frequencies)
     if frequencies is None:

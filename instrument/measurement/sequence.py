@@ -62,6 +62,7 @@ from ..results import Estimate, MeasurementResult, OperatingPoint
 from ..spectroscopy import with_model_fits
 from .planning import (
     ADAPTIVE_RANGE,
+    MULTISINE_PROBE,
     MULTISINE_PROBE_PERIODS,
     PROBE_FREQUENCIES,
     PROBE_PERIODS,
@@ -127,6 +128,9 @@ class MeasurementRun:
     grip: GripData | None = None  # the held grip's means and covariances
     measured: list[FrequencyData] = field(default_factory=list)  # one per frequency so far
     latest: MeasurementResult | None = None  # the analysis of what was measured so far
+    c_plan: float | None = None  # [N s/m], a rough c from the multisine probe (planning only)
+    grip_done_at: float = 0.0  # [s] of device time when the grip had settled
+    probed_at: float | None = None  # [s] of device time at the end of the multisine probe
 
     @classmethod
     def start(cls, gripper: Gripper, config: ProtocolConfig,
@@ -142,7 +146,14 @@ class MeasurementRun:
     def run(self) -> MeasurementResult:
         """Grip, stiffness, excitation, analysis; returns the final result."""
         tau_hold, window = self.grip_sample()
-        self.measure_stiffness(tau_hold, window)
+        ex = self.config.excitation
+        if ex.waveform == "multisine" and ex.frequencies is None:
+            # No idle relaxation at the most viscous c of the range: probe while the held
+            # grip relaxes, then wait only what the probed c asks for.
+            probed = self.probe_multisine(tau_hold, window)
+            self.measure_stiffness(tau_hold, window, c_relax=probed)
+        else:
+            self.measure_stiffness(tau_hold, window)
         for omega, periods in self.excitation_plan():
             if isinstance(omega, tuple):
                 self.excite_multisine(omega, periods)
@@ -169,17 +180,53 @@ class MeasurementRun:
             target = grip.theta4_ref
             self.gripper.drive(Drive("regulate", offset=target))
         win = settle_grip(reader, target, self.config)
+        self.grip_done_at = reader.elapsed
         return float(np.mean(win.tau2[len(win) // 2:])), win
 
-    def measure_stiffness(self, tau_hold: float, window) -> Estimate:
-        """2. Hold the torque open loop, let the sample relax, average (blocks A and B)."""
+    def probe_multisine(self, tau_hold: float, window) -> float:
+        """2a. (adaptive multisine) The probe lines at once around the held grip torque.
+
+        Played while the grip relaxes, analysed at the grip window's operating point; returns
+        a rough c [N s/m] (SLOW_C if the probe resolved none): what plans the relaxation wait
+        and the lines. The probe is planning only: it is not part of the result.
+        """
+        reader, params = self.reader, self.params
+        reader.status("stiffness", "probing at " + ", ".join(
+            f"{w:g}" for w in MULTISINE_PROBE) + " rad/s at once while the grip relaxes")
+        th2, th4 = float(np.mean(window.theta2)), float(np.mean(window.theta4))
+        op = operating_point_from_angles(params, th2, th4, tau_hold)
+        k_rough = float(stiffness_from_angles(params, th2, th4))
+        signal = design_multisine(MULTISINE_PROBE, self.config.excitation.amplitude * abs(tau_hold))
+        self.gripper.drive(Drive("torque", offset=tau_hold, lines=signal.lines))
+        period_n = signal.period * reader.rate_hz
+        reader.read(int(round(period_n)))  # one period for the switch-on transient
+        block = reader.read(int(round(MULTISINE_PROBE_PERIODS * period_n)))
+        probes = analysis.analyse_multisine(params, op, block, signal.omegas, "torque", k_rough)
+        k_est = Estimate("stiffness", k_rough, math.inf, "static")
+        rough = analysis.analyse_measurement(params, k_est, op, probes).damping
+        if rough is None or not (math.isfinite(rough.value) and rough.value > 0):
+            self.c_plan = SLOW_C
+        else:
+            self.c_plan = min(SLOW_C, 2 * rough.value + 3 * rough.std)
+        self.probed_at = reader.elapsed
+        return self.c_plan
+
+    def measure_stiffness(self, tau_hold: float, window, c_relax: float = SLOW_C) -> Estimate:
+        """2. Hold the torque open loop, let the sample relax, average (blocks A and B).
+
+        The wait is SETTLE_TIME_CONSTANTS of the slowest time constant at ``c_relax`` [N s/m]
+        (the most viscous c of the range unless a probe said less), less the time the grip
+        has already been held by a probe.
+        """
         reader, params, rate, grip = self.reader, self.params, self.rate, self.config.grip
         reader.status("stiffness", "holding the grip and averaging the jaw angles")
         self.gripper.drive(Drive("torque", offset=tau_hold))
         th2, th4 = float(np.mean(window.theta2)), float(np.mean(window.theta4))
         k_rough = float(stiffness_from_angles(params, th2, th4))
         relax = SETTLE_TIME_CONSTANTS * slowest_time_constant(
-            params, operating_point_from_angles(params, th2, th4, tau_hold), k_rough, SLOW_C)
+            params, operating_point_from_angles(params, th2, th4, tau_hold), k_rough, c_relax)
+        if self.probed_at is not None:  # held, with the zero-mean probe on it, since the grip
+            relax -= self.probed_at - self.grip_done_at
         if relax > 0:
             wait = min(relax, grip.timeout)
             reader.planned += wait  # the plan did not know the sample yet
@@ -219,14 +266,8 @@ class MeasurementRun:
     def _multisine_plan(self):
         ex, reader = self.config.excitation, self.reader
         lines = ex.frequencies
-        if lines is None:
-            reader.status("excitation", "probing at " + ", ".join(
-                f"{w:g}" for w in PROBE_FREQUENCIES) + " rad/s at once to choose the lines")
-            yield tuple(PROBE_FREQUENCIES), MULTISINE_PROBE_PERIODS
-            damping = self.latest.damping if self.latest is not None else None
-            c_rough = damping.value if damping is not None else math.nan
-            if not math.isfinite(c_rough):
-                c_rough = 1e-3
+        if lines is None:  # after the probe (probe_multisine)
+            c_rough = self.c_plan if self.c_plan is not None and self.c_plan < SLOW_C else 1e-3
             stepped = choose_frequencies(self.params, self.op, self.k_static.value, c_rough)
             lines = spread_lines(math.sqrt(stepped[0] * stepped[-1]), *ADAPTIVE_RANGE)
             reader.planned = reader.elapsed + multisine_duration(self.config, lines)
@@ -247,7 +288,7 @@ class MeasurementRun:
         signal = design_multisine(omegas, ex.amplitude * abs(offset))
         self.gripper.drive(Drive("torque" if ex.mode == "torque" else "regulate",
                                  offset=offset, lines=signal.lines))
-        c_guess = SLOW_C
+        c_guess = SLOW_C if self.c_plan is None else self.c_plan
         damping = self.latest.damping if self.latest is not None else None
         if damping is not None and math.isfinite(damping.value) and damping.value > 0:
             c_guess = min(SLOW_C, 2 * damping.value + 3 * damping.std)
@@ -288,7 +329,8 @@ class MeasurementRun:
         least = math.ceil(SETTLE_TIME_CONSTANTS * tau_slow * omega / (2 * math.pi))
         settled = settle_excitation(reader, params, op, omega, self.k_static.value, self.config,
                                     index, least)
-        block = reader.read(int(round(periods * 2 * math.pi / omega * reader.rate_hz)))
+        # ceil: a block one sample short of its periods would hold less than one period.
+        block = reader.read(int(math.ceil(periods * 2 * math.pi / omega * reader.rate_hz)))
         fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode,
                                            self.k_static.value, settle_periods=settled)
         reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
