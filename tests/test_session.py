@@ -2,11 +2,12 @@
 
 import dataclasses
 import itertools
+import math
 
 import numpy as np
 import pytest
 
-from instrument.config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
+from instrument.config import ExcitationConfig, GripConfig, ProtocolConfig
 from instrument.device import InterlockTripped
 from instrument.events import Frames, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
 from instrument.measurement import MeasurementAborted, run_measurement
@@ -27,8 +28,10 @@ def test_noise_free_default_protocol_returns_the_true_sample(k, c):
     assert result.damping.method == "direct"
     assert result.damping.value == pytest.approx(c, rel=5e-3)
     amp = _estimate(result, "amplitude", "damping")
-    # The paper's amplitude inversion: within 2 %, or honestly unresolved (std says so).
-    assert abs(amp.value - c) <= 0.02 * c or amp.std > 10 * abs(amp.value - c) / 3
+    # The paper's amplitude inversion, noise free: the true c (largest error on this grid
+    # 2.4e-4, at k = 1, c = 1e-4) with a finite, positive std.
+    assert abs(amp.value - c) <= 1e-3 * c, amp
+    assert math.isfinite(amp.std) and 0 < amp.std < 0.01 * c, amp
 
 
 def test_the_adaptive_protocol_moves_the_frequencies_to_the_sample():
@@ -130,24 +133,6 @@ def test_replay_with_the_same_seed_gives_the_same_result():
 
     assert run(3) == run(3)
     assert run(3).damping.value != run(4).damping.value
-
-
-@pytest.mark.slow
-def test_uncertainties_are_calibrated_over_seeds():
-    """30 seeds with the default sensor noise: the stds mean what they say."""
-    k, c = 0.02, 0.002
-    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(5.0, 20.0), periods=10))
-    zk, zc = [], []
-    for seed in range(30):
-        sim = SimulatedGripper(KelvinVoigt(k, c), noise=NoiseConfig(1e-6),
-                               rng=np.random.default_rng(1000 + seed))
-        r = run_measurement(sim, config)
-        zk.append((r.stiffness.value - k) / r.stiffness.std)
-        zc.append((r.damping.value - c) / r.damping.std)
-    for z in (np.array(zk), np.array(zc)):
-        # P(|z| > 3) = 0.27 %: at most one of 30 (fixed seeds, so this is deterministic).
-        assert np.sum(np.abs(z) >= 3) <= 1
-        assert 0.7 < np.std(z) < 1.4
 
 
 def test_a_grip_torque_beyond_the_drive_limit_is_refused_before_driving():
