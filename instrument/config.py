@@ -126,9 +126,10 @@ class ExcitationConfig:
     ``"multisine"``: every frequency at once, on their common fundamental omega_0 (each must
     be an integer multiple of it, at most 200 harmonics: :mod:`instrument.excitation`), with
     Schroeder phases; ``amplitude`` is then the peak of the sum relative to the offset, which
-    keeps tau2 one-sided, and ``periods`` / ``settle_periods`` / ``max_settle_periods``
-    count periods of the fundamental. With ``frequencies`` None the protocol chooses the
-    lines (:func:`instrument.excitation.spread_lines`).
+    keeps tau2 one-sided; ``periods`` and ``max_settle_periods`` count periods of the
+    fundamental, and the transient wait is ten of the sample's slowest time constants
+    (``settle_periods`` is not used). With ``frequencies`` None the protocol probes, then
+    chooses the lines (:func:`instrument.excitation.spread_lines`).
     """
 
     mode: Literal["torque", "reference"] = "torque"

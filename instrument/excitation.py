@@ -240,10 +240,11 @@ def design_multisine(omegas, peak: float, *, weights=None,
 def spread_lines(best: float, lo: float, hi: float) -> tuple[float, ...]:
     """Adaptive lines [rad/s] around the most informative frequency ``best``.
 
-    The fundamental is best * 2^-1.5 / 2 (so the lines at LINE_HARMONICS sit from 0.35 to 4.1
-    times ``best``), shifted so that every line lies in [lo, hi].
+    The fundamental is best * 2^-0.5 / 2 (so the lines at LINE_HARMONICS sit from 0.71 to 8.1
+    times ``best``: the fundamental period, the shortest whole block, stays about two periods
+    of ``best``), shifted so that every line lies in [lo, hi].
     """
-    w0 = best * 2**-1.5 / LINE_HARMONICS[0]
+    w0 = best * 2**-0.5 / LINE_HARMONICS[0]
     w0 = min(max(w0, lo / LINE_HARMONICS[0]), hi / LINE_HARMONICS[-1])
     scale = 10.0 ** (2 - math.floor(math.log10(w0)))  # three significant digits
     w0 = math.floor(w0 * scale * (1 + 1e-12)) / scale  # rounded down: the top line stays <= hi

@@ -279,9 +279,9 @@ class MeasurementRun:
         """Excite every line at once, wait out the transient, acquire, analyse every line.
 
         The multisine's peak is ``amplitude`` times the offset (tau2 stays one-sided); the
-        wait is the whole fundamental periods that cover SETTLE_TIME_CONSTANTS of the slowest
-        time constant (at least one, at most ``max_settle_periods``); ``periods`` periods of
-        the fundamental are then acquired and demodulated together.
+        wait is SETTLE_TIME_CONSTANTS of the slowest time constant (at most
+        ``max_settle_periods`` fundamental periods); ``periods`` periods of the fundamental
+        are then acquired and demodulated together.
         """
         ex, op, reader, params = self.config.excitation, self.op, self.reader, self.params
         offset = op.tau2 if ex.mode == "torque" else op.theta4
@@ -293,10 +293,12 @@ class MeasurementRun:
         if damping is not None and math.isfinite(damping.value) and damping.value > 0:
             c_guess = min(SLOW_C, 2 * damping.value + 3 * damping.std)
         tau_slow = slowest_time_constant(params, op, self.k_static.value, c_guess)
-        settle = min(max(1, math.ceil(SETTLE_TIME_CONSTANTS * tau_slow / signal.period)),
-                     ex.max_settle_periods)
+        # The transient needs time, not whole periods: the block that follows is whole wherever
+        # it starts. At least one sample, at most max_settle_periods fundamental periods.
+        wait = min(SETTLE_TIME_CONSTANTS * tau_slow, ex.max_settle_periods * signal.period)
+        settle = max(1, math.ceil(wait / signal.period))  # as reported: periods begun
         period_n = signal.period * reader.rate_hz
-        reader.read(int(round(settle * period_n)))
+        reader.read(max(1, int(math.ceil(wait * reader.rate_hz))))
         block = reader.read(int(round(periods * period_n)))
         fdatas = analysis.analyse_multisine(params, op, block, signal.omegas, ex.mode,
                                             self.k_static.value, settle_periods=settle)
