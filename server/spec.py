@@ -212,6 +212,7 @@ class SessionSpec:
                     "periods": ex.periods, "settle_periods": ex.settle_periods,
                     "max_settle_periods": ex.max_settle_periods,
                     "sweep": None,  # a sweep is stored as the frequencies it gave
+                    "waveform": ex.waveform,
                 },
                 "block_seconds": p.block_seconds,
             },

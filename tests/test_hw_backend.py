@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import socket
 import threading
 import time
@@ -537,3 +538,21 @@ def test_multisine_lines_out_of_range_are_refused_on_the_host(emulator):
             gripper.drive(Drive("torque", offset=-2e-9, lines=((2e5, 1e-10, 0.0),)))
         with pytest.raises(ValueError, match="lines"):
             gripper.drive(Drive("torque", offset=-2e-9, lines=((1.0, 1e-11, 0.0),) * 17))
+
+
+def test_a_multisine_measurement_through_the_emulator_agrees_with_the_simulated_one():
+    import dataclasses
+
+    config = dataclasses.replace(SHORT, excitation=ExcitationConfig(
+        waveform="multisine", frequencies=(10.0, 20.0), periods=3, max_settle_periods=4))
+    simulated = run_measurement(
+        SimulatedGripper(SAMPLE, noise=NoiseConfig(1e-6), rng=np.random.default_rng(13)), config)
+    with _emulator(seed=14) as emulator, HardwareGripper(*emulator.address) as gripper:
+        hardware = run_measurement(gripper, config)
+        assert _voltages(emulator) == (0.0, 0.0)
+    assert [f.omega for f in hardware.per_frequency] == [10.0, 20.0]
+    for name in ("stiffness", "damping"):
+        hw, sim = getattr(hardware, name), getattr(simulated, name)
+        assert abs(hw.value - sim.value) < 4 * math.hypot(hw.std, sim.std), (name, hw, sim)
+        assert 0.5 < hw.std / sim.std < 2, (name, hw, sim)
+    assert hardware.device_seconds == pytest.approx(simulated.device_seconds, rel=0.05)

@@ -176,3 +176,21 @@ def test_the_adaptive_multisine_probes_while_the_grip_relaxes():
     assert result.device_seconds < 20.0
     assert len(result.per_frequency) == 4  # the probe plans, it is not in the result
     assert abs(result.damping.value - 0.0029) < 4 * result.damping.std
+
+
+def test_the_stored_config_keeps_the_multisine_and_replays_it(tmp_path):
+    from fastapi.testclient import TestClient
+
+    from server.main import create_app
+    from server.settings import Settings
+    from server.spec import SessionSpec
+
+    app = create_app(Settings(database=tmp_path / "db.sqlite3", viewer=False))
+    with TestClient(app) as client:
+        created = client.post("/api/sessions", json={
+            "sample": {"k": 0.01, "c": 0.001}, "noise": None,
+            "protocol": {"excitation": {"waveform": "multisine", "frequencies": [10, 25]}}}).json()
+        client.post(f"/api/sessions/{created['id']}/abort")
+    stored = created["config"]
+    assert stored["protocol"]["excitation"]["waveform"] == "multisine"
+    assert SessionSpec.from_config(stored).protocol.excitation.waveform == "multisine"
