@@ -544,7 +544,8 @@ def test_a_multisine_measurement_through_the_emulator_agrees_with_the_simulated_
     import dataclasses
 
     config = dataclasses.replace(SHORT, excitation=ExcitationConfig(
-        waveform="multisine", frequencies=(10.0, 20.0), periods=3, max_settle_periods=4))
+        waveform="multisine", frequencies=(10.0, 20.0), periods=3, settle_periods=1,
+        max_settle_periods=4))
     simulated = run_measurement(
         SimulatedGripper(SAMPLE, noise=NoiseConfig(1e-6), rng=np.random.default_rng(13)), config)
     with _emulator(seed=14) as emulator, HardwareGripper(*emulator.address) as gripper:

@@ -39,7 +39,7 @@ def _ask(link: LineLink, line: str):
 
 
 def test_version_1_2_parses_the_new_commands():
-    assert P.PROTOCOL_VERSION == "1.2"
+    assert tuple(map(int, P.PROTOCOL_VERSION.split("."))) >= (1, 2)  # 1.3 keeps them
     assert P.parse_command("DRIVE:POSITION -3e-3,1e-5,10,0.5").args == (-3e-3, 1e-5, 10.0, 0.5)
     assert P.parse_command("REG:POS 2e-5,0,0").header == "REG:POS"
     cmd = P.parse_command('EMU:SAMP:MOD "zener:k_inf=0.008,k1=0.012,c1=6e-4"')
