@@ -47,6 +47,7 @@ from ..device import (
     RegulatorSettings,
     SampleBlock,
 )
+from ..readout import INTEGRATING
 from .identify import check_identity, check_version
 from .protocol import (
     MAX_BLOCK_SAMPLES,
@@ -58,6 +59,7 @@ from .protocol import (
     format_command,
     params_from_fields,
     parse_reply,
+    readout_from_fields,
 )
 
 __all__ = ["HardwareGripper", "LineLink", "DEFAULT_TIMEOUT"]
@@ -238,7 +240,7 @@ class HardwareGripper:
         return self._start_drive(line, command.mode)
 
     def _drive_multisine(self, command: Drive) -> float:
-        """Stage the lines (DRIVe:MULTisine:LINE), then play them (DRIVe:MULTisine, 1.3)."""
+        """Stage the lines (DRIVe:MULTisine:LINE), then play them (DRIVe:MULTisine, since 1.4)."""
         if command.mode == "position" and self._no_position:
             raise DeviceError(f"the controller at {self.address} has no position drive "
                               "(its protocol is older than 1.2, which brought DRIVe:POSition)")
@@ -257,7 +259,7 @@ class HardwareGripper:
                 if not reply.ok and reply.code == -113:
                     raise DeviceError(
                         f"the controller at {self.address} has no multisine drive (its "
-                        "protocol is older than 1.3, which brought DRIVe:MULTisine)")
+                        "protocol is older than 1.4, which brought DRIVe:MULTisine)")
                 self._raise_for(reply, line)
         line = self._line("DRIV:MULT", command.mode, command.offset, command.ramp, len(lines))
         return self._start_drive(line, command.mode)
@@ -412,11 +414,14 @@ class HardwareGripper:
         try:
             idn = self._ask("*IDN?")
             check_identity(idn.fields)
-            check_version(self._ask("SYST:VERS?").fields)
+            version = check_version(self._ask("SYST:VERS?").fields)
             rate = self._ask("SYST:RATE?").numbers(1)[0]
             if not 0 < rate <= 1e7:
                 raise ProtocolError(-222, f"loop rate {rate} Hz is implausible")
             params = params_from_fields(self._ask("SYST:PAR?").fields)
+            readout = INTEGRATING  # before 1.3: the documented convention
+            if int(version.partition(".")[2]) >= 3:
+                readout = readout_from_fields(self._ask("SYST:READ?").fields)
         except ProtocolError as exc:
             self._drop_link()
             raise DeviceError(f"the device at {self.address} does not answer like a tweezers "
@@ -428,7 +433,7 @@ class HardwareGripper:
                               f"{self._serial!r}) answered at {self.address}")
         self._serial = fields[2]
         return DeviceInfo("hardware", f"{fields[0]} {fields[1]}".strip(), rate, params,
-                          firmware=fields[3])
+                          firmware=fields[3], readout=readout)
 
     def _resync(self) -> None:
         """After a reconnection: same device, and what state it is in."""

@@ -1,4 +1,4 @@
-"""The line protocol between the host and the tweezers' controller box (version 1.3).
+"""The line protocol between the host and the tweezers' controller box (version 1.4).
 
 SCPI-style ASCII over TCP, in the manner of instrument vendors' raw-socket interfaces and
 PyVISA's message-based resources: one command per line, terminated by ``\\n``, headers made
@@ -45,6 +45,8 @@ __all__ = [
     "PROTOCOL_VERSION",
     "MAX_MULTISINE_LINES",
     "HOST_MINIMUM_VERSION",
+    "readout_to_fields",
+    "readout_from_fields",
     "DEFAULT_PORT",
     "MAX_COMMAND_LINE",
     "MAX_REPLY_LINE",
@@ -75,9 +77,12 @@ __all__ = [
     "MAX_TEXT",
 ]
 
-PROTOCOL_VERSION = "1.3"  # 1.1: lock, drive numbers; 1.2: position drive, any emulated sample;
-# 1.3: multisine drive (DRIVe:MULTisine, its lines staged by DRIVe:MULTisine:LINE)
-HOST_MINIMUM_VERSION = "1.1"  # the oldest device this host drives (1.1 without the position drive)
+# 1.1: lock, drive numbers; 1.2: position drive, any emulated sample; 1.3: SYSTem:READout?;
+# 1.4: multisine drive (DRIVe:MULTisine, its lines staged by DRIVe:MULTisine:LINE)
+PROTOCOL_VERSION = "1.4"
+HOST_MINIMUM_VERSION = "1.1"  # the oldest device this host drives (1.1 without the position
+# drive; before 1.3 the readout is taken as integrating, zero-order hold, no latency; before
+# 1.4 no multisine drive)
 DEVICE_MAKER = "TWEEZERS"  # first field of *IDN? on every controller box of the instrument
 DEVICE_MODEL = "CB-1"  # the second field of *IDN? starts with this
 LOCK_STATES = ("free", "this", "other")  # SYSTem:LOCK? replies
@@ -187,6 +192,8 @@ COMMANDS: tuple[CommandSpec, ...] = (
     CommandSpec("SYSTem:ERRor?", summary="oldest queued error, or 0,\"No error\""),
     CommandSpec("SYSTem:RATE?", summary="real-time loop rate [Hz]"),
     CommandSpec("SYSTem:PARameters?", summary="gripper parameters as name=value fields"),
+    CommandSpec("SYSTem:READout?", summary="readout conventions: sampling (integrating or "
+                "instantaneous), hold (zero-order), latency [s] (since 1.3)"),
     CommandSpec("SYSTem:LOCK", summary="take control of the device (refused while another "
                 "connection holds it)"),
     CommandSpec("SYSTem:LOCK?", summary="who controls the device: free, this or other"),
@@ -214,13 +221,13 @@ COMMANDS: tuple[CommandSpec, ...] = (
                  Param("amplitude", low=0.0, high=0.5, unit="N m or rad"),
                  Param("phase", low=-2 * math.pi, high=2 * math.pi, unit="rad")),
                 "stage line index of the multisine: amplitude sin(omega (t - t0) + phase); "
-                "since 1.3"),
+                "since 1.4"),
     CommandSpec("DRIVe:MULTisine",
                 (Param("mode", "name", choices=("torque", "regulate", "position")),
                  Param("offset", low=-0.5, high=0.5, unit="N m or rad"), _RAMP,
                  Param("count", "int", 1, MAX_MULTISINE_LINES)),
                 "play the staged lines 0..count-1 around offset in that mode (torque: the "
-                "offset within DRIVe:TORQue's range); reply: t0,drive; since 1.3"),
+                "offset within DRIVe:TORQue's range); reply: t0,drive; since 1.4"),
     CommandSpec(
         "DATA?",
         (
@@ -587,6 +594,24 @@ def decode_data(
 
 
 # ---- gripper parameters ------------------------------------------------------------------
+def readout_to_fields(readout) -> list[str]:
+    """``SYSTem:READout?``'s reply fields: sampling, hold, latency [s]."""
+    return [readout.sampling, readout.hold, format_number(readout.latency)]
+
+
+def readout_from_fields(fields):
+    """The :class:`~instrument.readout.ReadoutConventions` of a ``SYSTem:READout?`` reply."""
+    from ..readout import ReadoutConventions
+
+    if len(fields) != 3:
+        raise ProtocolError(-109, f"SYST:READ? gave {len(fields)} fields, expected 3")
+    try:
+        latency = float(fields[2])
+        return ReadoutConventions(fields[0], fields[1], latency)
+    except ValueError as exc:
+        raise ProtocolError(-222, f"SYST:READ?: {exc}") from None
+
+
 def params_to_fields(params: GripperParams) -> list[str]:
     """``name=value`` fields of every scalar parameter (nested ones as ``comb.fingers``)."""
     out = []

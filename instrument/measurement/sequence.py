@@ -60,6 +60,7 @@ from ..excitation import design_multisine, spread_lines
 from ..params import GripperParams
 from ..results import Estimate, MeasurementResult, OperatingPoint
 from ..spectroscopy import with_model_fits
+from ..uncertainty import Recorded, device_inputs, with_budget
 from .planning import (
     ADAPTIVE_RANGE,
     MULTISINE_PROBE,
@@ -201,7 +202,8 @@ class MeasurementRun:
         period_n = signal.period * reader.rate_hz
         reader.read(int(round(period_n)))  # one period for the switch-on transient
         block = reader.read(int(round(MULTISINE_PROBE_PERIODS * period_n)))
-        probes = analysis.analyse_multisine(params, op, block, signal.omegas, "torque", k_rough)
+        probes = analysis.analyse_multisine(params, op, block, signal.omegas, "torque", k_rough,
+                                            readout=self.gripper.info.readout)
         k_est = Estimate("stiffness", k_rough, math.inf, "static")
         rough = analysis.analyse_measurement(params, k_est, op, probes).damping
         if rough is None or not (math.isfinite(rough.value) and rough.value > 0):
@@ -301,7 +303,8 @@ class MeasurementRun:
         reader.read(max(1, int(math.ceil(wait * reader.rate_hz))))
         block = reader.read(int(round(periods * period_n)))
         fdatas = analysis.analyse_multisine(params, op, block, signal.omegas, ex.mode,
-                                            self.k_static.value, settle_periods=settle)
+                                            self.k_static.value, settle_periods=settle,
+                                            readout=self.gripper.info.readout)
         for fdata in fdatas:  # in increasing frequency, as the stepped sine's
             reader.emit(FrequencyEstimate(len(self.measured), fdata.result, converged=True))
             self.measured.append(fdata)
@@ -334,7 +337,8 @@ class MeasurementRun:
         # ceil: a block one sample short of its periods would hold less than one period.
         block = reader.read(int(math.ceil(periods * 2 * math.pi / omega * reader.rate_hz)))
         fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode,
-                                           self.k_static.value, settle_periods=settled)
+                                           self.k_static.value, settle_periods=settled,
+                                           readout=self.gripper.info.readout)
         reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
         self.measured.append(fdata)
         self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
@@ -359,6 +363,13 @@ class MeasurementRun:
         reader.status("analysis", "estimating k and c, fitting the sample models")
         result = with_model_fits(self.latest, static=self.equilibrium_stiffness(),
                                  models=self.config.fit_models)
+        result = analysis.with_crb(result, self.params, self.config, self.measured, self.grip,
+                                   self.rate)
+        if self.grip is not None and self.measured:  # the uncertainty budget (GUM)
+            creeping = self.grip.creep_sigma > analysis.CREEP_SIGMA
+            recorded = Recorded(self.params, self.grip, tuple(self.measured), creeping,
+                                self.config.fit_models)
+            result = with_budget(result, recorded, device_inputs(self.gripper.info))
         result = dataclasses.replace(result, device_seconds=device_seconds)
         self.latest = result
         reader.emit(ResultReady(result, final=True))
