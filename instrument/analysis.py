@@ -52,8 +52,9 @@ from .batch_means import BATCHES, batch_trend, line_fit, residual_cov
 from .demodulation import (
     LOCAL_BINS,
     Demodulated,
+    demodulate_lines,
     demodulate_many,
-    lockin_regressors,
+    lockin_line_regressors,
     peak_amplitude,
     periods_in,
     polar_std,
@@ -86,6 +87,7 @@ __all__ = [
     "FrequencyData",
     "analyse_grip",
     "analyse_frequency",
+    "analyse_multisine",
     "analyse_measurement",
     "ratio",
     "with_crb",
@@ -305,6 +307,67 @@ def analyse_frequency(
     phasors, cov = demodulate_many(
         block.t, [block.theta2, block.theta4, block.tau2], omega, drift=degree, noise=noise
     )
+    x2, x4, _ = phasors
+    return _frequency_data(
+        params, op, block, omega, mode, k_static, phasors, cov, noise=noise, degree=degree,
+        readout=readout, settle_periods=settle_periods,
+        balance=_block_balance(params, block, [omega], [x2], [x4], noise),
+        amplitude_peak=peak_amplitude(block.theta4),
+        amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
+    )
+
+
+def analyse_multisine(
+    params: GripperParams,
+    op: OperatingPoint,
+    block: SampleBlock,
+    omegas: Sequence[float],
+    mode: Literal["torque", "reference"],
+    k_static: float,
+    *,
+    noise: Literal["white", "local"] | None = None,
+    settle_periods: int = 0,
+    readout: ReadoutConventions = INTEGRATING,
+) -> list[FrequencyData]:
+    """:func:`analyse_frequency` for every line of a multisine block, in one lock-in.
+
+    ``block`` holds a whole number of periods of the lines' common fundamental in steady
+    state; the lines are demodulated together (:func:`demodulate_lines`), and each gives the
+    same :class:`FrequencyData` as a stepped sine at its frequency would, in the order of
+    ``omegas``. Block C's peak and rms amplitudes of theta4 mean nothing for one line of a
+    sum: both are the line's lock-in amplitude. Jaw 4's mean force balance over the block is
+    carried by the first line only (it is one equation of the block, not one per line).
+    """
+    _check_block(block, "analyse_multisine")
+    if mode not in ("torque", "reference"):
+        raise ValueError(f"mode must be 'torque' or 'reference', got {mode!r}")
+    if not isinstance(k_static, int | float | np.floating):
+        raise ValueError(f"k_static must be a number [N/m], got {k_static!r}")
+    if noise is None:
+        noise = "white" if mode == "torque" else "local"
+    omegas = [float(w) for w in omegas]
+    degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, min(omegas)) >= 4 else 1
+    lines, covs = demodulate_lines(
+        block.t, [block.theta2, block.theta4, block.tau2], omegas, drift=degree, noise=noise
+    )
+    balance = _block_balance(params, block, omegas, [ln[0] for ln in lines],
+                             [ln[1] for ln in lines], noise)
+    out = []
+    for j, (w, phasors, cov) in enumerate(zip(omegas, lines, covs, strict=True)):
+        amp = phasors[1].amplitude
+        out.append(_frequency_data(
+            params, op, block, w, mode, k_static, phasors, cov, noise=noise,
+            degree=degree + 2 * (len(omegas) - 1), readout=readout,
+            settle_periods=settle_periods, balance=balance if j == 0 else None,
+            amplitude_peak=amp, amplitude_rms=amp, extra={"multisine_line": j},
+        ))
+    return out
+
+
+def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, noise, degree,
+                    readout, settle_periods, balance, amplitude_peak, amplitude_rms,
+                    extra=None) -> FrequencyData:
+    """Ratios and blocks C-E from the lock-in phasors of one frequency."""
     x2, x4, xt = phasors
     idx_h = [2, 3, 0, 1]  # (theta4, theta2)
     idx_w = [2, 3, 4, 5]  # (theta4, tau2)
@@ -340,33 +403,36 @@ def analyse_frequency(
         settle_periods=int(settle_periods),
     )
     return FrequencyData(
-        balance=_block_balance(params, block, omega, x2, x4, noise),
+        balance=balance,
         omega=float(omega), mode=mode, result=result, phasors=(x2, x4, xt), cov=cov,
         h=complex(h), h_cov=h_cov, w21=complex(w), w21_cov=w_cov, eps=float(eps),
-        amplitude_peak=peak_amplitude(block.theta4),
-        amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
+        amplitude_peak=float(amplitude_peak), amplitude_rms=float(amplitude_rms),
         amplitude_inversion=amp, phase_inversion=ph,
         extra={"noise": noise, "damping_from_amplitude_std": hint_std,
                "noise_dof": float(len(block) - 3 - degree) if noise == "white"
-               else float(2 * LOCAL_BINS)},
+               else float(2 * LOCAL_BINS), **(extra or {})},
     )
 
 
-def _block_balance(params: GripperParams, block: SampleBlock, omega: float, x2: Demodulated,
-                   x4: Demodulated, noise: str, batches: int = BATCHES) -> Balance | None:
+def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[float],
+                   x2s: Sequence[Demodulated], x4s: Sequence[Demodulated], noise: str,
+                   batches: int = BATCHES) -> Balance | None:
     """Jaw 4's mean force balance over the block; None if the block is too short for it.
 
-    The noise behind it is estimated from all the lock-in residuals (``noise="white"``: open
-    loop) or from their batch means with the degrees of freedom the lock-in left them
-    (``"local"``: correlated closed-loop noise); :func:`block_balance` propagates it.
+    ``omegas`` are the excited lines (one for a stepped sine), ``x2s``/``x4s`` their lock-in
+    results of theta2 and theta4 (sharing the offset and the trend). The noise behind it is
+    estimated from all the lock-in residuals (``noise="white"``: open loop) or from their
+    batch means with the degrees of freedom the lock-in left them (``"local"``: correlated
+    closed-loop noise); :func:`block_balance` propagates it.
     """
     t = np.asarray(block.t, float)
     if t.size < 2 * batches:
         return None
-    degree = len(x2.trend)
-    design = lockin_regressors(t, omega, degree)
-    rate_design = lockin_regressors(t, omega, degree, derivative=True)
-    coefs = [np.array([d.offset, d.phasor.real, -d.phasor.imag, *d.trend]) for d in (x2, x4)]
+    degree = len(x2s[0].trend)
+    design = lockin_line_regressors(t, omegas, degree)
+    rate_design = lockin_line_regressors(t, omegas, degree, derivative=True)
+    coefs = [np.array([ds[0].offset, *(v for d in ds for v in (d.phasor.real, -d.phasor.imag)),
+                       *ds[0].trend]) for ds in (x2s, x4s)]
     resid = np.vstack([block.theta2 - coefs[0] @ design, block.theta4 - coefs[1] @ design])
     noise_cov, _ = residual_cov(resid, design, "white" if noise == "white" else "batch", batches)
     return block_balance(params, block.theta2, block.theta4, coefs[0], coefs[1], design,

@@ -41,6 +41,7 @@ keeps the data taken up to a failure.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -55,15 +56,20 @@ from ..controller import advise_gains
 from ..device import Drive, Gripper, RegulatorSettings
 from ..equilibrium import operating_point_from_angles, stiffness_from_angles
 from ..events import Event, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
+from ..excitation import design_multisine, spread_lines
 from ..params import GripperParams
 from ..results import Estimate, MeasurementResult, OperatingPoint
 from ..spectroscopy import with_model_fits
 from ..uncertainty import Recorded, device_inputs, with_budget
 from .planning import (
+    ADAPTIVE_RANGE,
+    MULTISINE_PROBE,
+    MULTISINE_PROBE_PERIODS,
     PROBE_FREQUENCIES,
     PROBE_PERIODS,
     choose_frequencies,
     excitation_duration,
+    multisine_duration,
     plan_duration,
 )
 from .recorder import BlockReader
@@ -123,6 +129,9 @@ class MeasurementRun:
     grip: GripData | None = None  # the held grip's means and covariances
     measured: list[FrequencyData] = field(default_factory=list)  # one per frequency so far
     latest: MeasurementResult | None = None  # the analysis of what was measured so far
+    c_plan: float | None = None  # [N s/m], a rough c from the multisine probe (planning only)
+    grip_done_at: float = 0.0  # [s] of device time when the grip had settled
+    probed_at: float | None = None  # [s] of device time at the end of the multisine probe
 
     @classmethod
     def start(cls, gripper: Gripper, config: ProtocolConfig,
@@ -138,9 +147,19 @@ class MeasurementRun:
     def run(self) -> MeasurementResult:
         """Grip, stiffness, excitation, analysis; returns the final result."""
         tau_hold, window = self.grip_sample()
-        self.measure_stiffness(tau_hold, window)
+        ex = self.config.excitation
+        if ex.waveform == "multisine" and ex.frequencies is None:
+            # No idle relaxation at the most viscous c of the range: probe while the held
+            # grip relaxes, then wait only what the probed c asks for.
+            probed = self.probe_multisine(tau_hold, window)
+            self.measure_stiffness(tau_hold, window, c_relax=probed)
+        else:
+            self.measure_stiffness(tau_hold, window)
         for omega, periods in self.excitation_plan():
-            self.excite(omega, periods)
+            if isinstance(omega, tuple):
+                self.excite_multisine(omega, periods)
+            else:
+                self.excite(omega, periods)
         return self.finish()
 
     def grip_sample(self):
@@ -162,17 +181,54 @@ class MeasurementRun:
             target = grip.theta4_ref
             self.gripper.drive(Drive("regulate", offset=target))
         win = settle_grip(reader, target, self.config)
+        self.grip_done_at = reader.elapsed
         return float(np.mean(win.tau2[len(win) // 2:])), win
 
-    def measure_stiffness(self, tau_hold: float, window) -> Estimate:
-        """2. Hold the torque open loop, let the sample relax, average (blocks A and B)."""
+    def probe_multisine(self, tau_hold: float, window) -> float:
+        """2a. (adaptive multisine) The probe lines at once around the held grip torque.
+
+        Played while the grip relaxes, analysed at the grip window's operating point; returns
+        a rough c [N s/m] (SLOW_C if the probe resolved none): what plans the relaxation wait
+        and the lines. The probe is planning only: it is not part of the result.
+        """
+        reader, params = self.reader, self.params
+        reader.status("stiffness", "probing at " + ", ".join(
+            f"{w:g}" for w in MULTISINE_PROBE) + " rad/s at once while the grip relaxes")
+        th2, th4 = float(np.mean(window.theta2)), float(np.mean(window.theta4))
+        op = operating_point_from_angles(params, th2, th4, tau_hold)
+        k_rough = float(stiffness_from_angles(params, th2, th4))
+        signal = design_multisine(MULTISINE_PROBE, self.config.excitation.amplitude * abs(tau_hold))
+        self.gripper.drive(Drive("torque", offset=tau_hold, lines=signal.lines))
+        period_n = signal.period * reader.rate_hz
+        reader.read(int(round(period_n)))  # one period for the switch-on transient
+        block = reader.read(int(round(MULTISINE_PROBE_PERIODS * period_n)))
+        probes = analysis.analyse_multisine(params, op, block, signal.omegas, "torque", k_rough,
+                                            readout=self.gripper.info.readout)
+        k_est = Estimate("stiffness", k_rough, math.inf, "static")
+        rough = analysis.analyse_measurement(params, k_est, op, probes).damping
+        if rough is None or not (math.isfinite(rough.value) and rough.value > 0):
+            self.c_plan = SLOW_C
+        else:
+            self.c_plan = min(SLOW_C, 2 * rough.value + 3 * rough.std)
+        self.probed_at = reader.elapsed
+        return self.c_plan
+
+    def measure_stiffness(self, tau_hold: float, window, c_relax: float = SLOW_C) -> Estimate:
+        """2. Hold the torque open loop, let the sample relax, average (blocks A and B).
+
+        The wait is SETTLE_TIME_CONSTANTS of the slowest time constant at ``c_relax`` [N s/m]
+        (the most viscous c of the range unless a probe said less), less the time the grip
+        has already been held by a probe.
+        """
         reader, params, rate, grip = self.reader, self.params, self.rate, self.config.grip
         reader.status("stiffness", "holding the grip and averaging the jaw angles")
         self.gripper.drive(Drive("torque", offset=tau_hold))
         th2, th4 = float(np.mean(window.theta2)), float(np.mean(window.theta4))
         k_rough = float(stiffness_from_angles(params, th2, th4))
         relax = SETTLE_TIME_CONSTANTS * slowest_time_constant(
-            params, operating_point_from_angles(params, th2, th4, tau_hold), k_rough, SLOW_C)
+            params, operating_point_from_angles(params, th2, th4, tau_hold), k_rough, c_relax)
+        if self.probed_at is not None:  # held, with the zero-mean probe on it, since the grip
+            relax -= self.probed_at - self.grip_done_at
         if relax > 0:
             wait = min(relax, grip.timeout)
             reader.planned += wait  # the plan did not know the sample yet
@@ -183,8 +239,15 @@ class MeasurementRun:
         return self.k_static
 
     def excitation_plan(self):
-        """3. The frequencies and periods to excite, in order (adaptive: probes first)."""
+        """3. The frequencies and periods to excite, in order (adaptive: probes first).
+
+        Yields ``(omega, periods)`` for a stepped sine, ``(omegas, periods)`` (a tuple of the
+        lines, periods of their fundamental) for a multisine.
+        """
         ex, reader = self.config.excitation, self.reader
+        if ex.waveform == "multisine":
+            yield from self._multisine_plan()
+            return
         freqs = ex.frequencies
         if freqs is None:
             # Adaptive protocol: a coarse sweep, a rough c, then the most informative frequencies.
@@ -201,6 +264,54 @@ class MeasurementRun:
         for index, omega in enumerate(freqs):
             reader.status("excitation", f"exciting at {omega:g} rad/s ({index + 1} of {len(freqs)})")
             yield omega, ex.periods
+
+    def _multisine_plan(self):
+        ex, reader = self.config.excitation, self.reader
+        lines = ex.frequencies
+        if lines is None:  # after the probe (probe_multisine)
+            c_rough = self.c_plan if self.c_plan is not None and self.c_plan < SLOW_C else 1e-3
+            stepped = choose_frequencies(self.params, self.op, self.k_static.value, c_rough)
+            lines = spread_lines(math.sqrt(stepped[0] * stepped[-1]), *ADAPTIVE_RANGE)
+            reader.planned = reader.elapsed + multisine_duration(self.config, lines)
+        reader.status("excitation", "exciting " + ", ".join(f"{w:g}" for w in lines)
+                      + " rad/s at once (multisine)")
+        yield tuple(float(w) for w in lines), ex.periods
+
+    def excite_multisine(self, omegas: tuple[float, ...], periods: int) -> MeasurementResult:
+        """Excite every line at once, wait out the transient, acquire, analyse every line.
+
+        The multisine's peak is ``amplitude`` times the offset (tau2 stays one-sided); the
+        wait is SETTLE_TIME_CONSTANTS of the slowest time constant (at most
+        ``max_settle_periods`` fundamental periods); ``periods`` periods of the fundamental
+        are then acquired and demodulated together.
+        """
+        ex, op, reader, params = self.config.excitation, self.op, self.reader, self.params
+        offset = op.tau2 if ex.mode == "torque" else op.theta4
+        signal = design_multisine(omegas, ex.amplitude * abs(offset))
+        self.gripper.drive(Drive("torque" if ex.mode == "torque" else "regulate",
+                                 offset=offset, lines=signal.lines))
+        c_guess = SLOW_C if self.c_plan is None else self.c_plan
+        damping = self.latest.damping if self.latest is not None else None
+        if damping is not None and math.isfinite(damping.value) and damping.value > 0:
+            c_guess = min(SLOW_C, 2 * damping.value + 3 * damping.std)
+        tau_slow = slowest_time_constant(params, op, self.k_static.value, c_guess)
+        # The transient needs time, not whole periods: the block that follows is whole wherever
+        # it starts. At least one sample, at most max_settle_periods fundamental periods.
+        wait = min(SETTLE_TIME_CONSTANTS * tau_slow, ex.max_settle_periods * signal.period)
+        settle = max(1, math.ceil(wait / signal.period))  # as reported: periods begun
+        period_n = signal.period * reader.rate_hz
+        reader.read(max(1, int(math.ceil(wait * reader.rate_hz))))
+        block = reader.read(int(round(periods * period_n)))
+        fdatas = analysis.analyse_multisine(params, op, block, signal.omegas, ex.mode,
+                                            self.k_static.value, settle_periods=settle,
+                                            readout=self.gripper.info.readout)
+        for fdata in fdatas:  # in increasing frequency, as the stepped sine's
+            reader.emit(FrequencyEstimate(len(self.measured), fdata.result, converged=True))
+            self.measured.append(fdata)
+        self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
+                                                   grip=self.grip, geometry=self.config.geometry)
+        reader.emit(ResultReady(self.latest, final=False))
+        return self.latest
 
     def excite(self, omega: float, periods: int) -> MeasurementResult:
         """Excite at omega, wait for the steady state, acquire ``periods`` periods, analyse.
@@ -223,7 +334,8 @@ class MeasurementRun:
         least = math.ceil(SETTLE_TIME_CONSTANTS * tau_slow * omega / (2 * math.pi))
         settled = settle_excitation(reader, params, op, omega, self.k_static.value, self.config,
                                     index, least)
-        block = reader.read(int(round(periods * 2 * math.pi / omega * reader.rate_hz)))
+        # ceil: a block one sample short of its periods would hold less than one period.
+        block = reader.read(int(math.ceil(periods * 2 * math.pi / omega * reader.rate_hz)))
         fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode,
                                            self.k_static.value, settle_periods=settled,
                                            readout=self.gripper.info.readout)
@@ -247,6 +359,7 @@ class MeasurementRun:
         """4. Analysis: every frequency is in the last partial analysis, the final one."""
         self.gripper.stop()
         reader = self.reader
+        device_seconds = reader.elapsed  # from the grip to the last sample
         reader.status("analysis", "estimating k and c, fitting the sample models")
         result = with_model_fits(self.latest, static=self.equilibrium_stiffness(),
                                  models=self.config.fit_models)
@@ -257,6 +370,7 @@ class MeasurementRun:
             recorded = Recorded(self.params, self.grip, tuple(self.measured), creeping,
                                 self.config.fit_models)
             result = with_budget(result, recorded, device_inputs(self.gripper.info))
+        result = dataclasses.replace(result, device_seconds=device_seconds)
         self.latest = result
         reader.emit(ResultReady(result, final=True))
         reader.elapsed = reader.planned
