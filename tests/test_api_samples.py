@@ -114,3 +114,11 @@ def test_a_sweep_with_a_geometry_gives_moduli_and_only_the_models_asked(client):
         assert p["storage_modulus"] == pytest.approx(p["storage"] * 1e-4 / 2.5e-9, rel=1e-9)
     assert {m["model"] for m in result["models"]} == {"kelvin-voigt", "zener"}
     assert result["selected_model"] == "kelvin-voigt"
+
+
+@pytest.mark.parametrize("sweep", [{"start": 1e-323, "stop": 10}, {"start": 1e-3, "stop": 1e5,
+                                                                     "points_per_decade": 50}])
+def test_an_extreme_sweep_is_a_422_not_a_crash(client, sweep):
+    body = {"sample": SAMPLE, "protocol": {"excitation": {"sweep": sweep}}}
+    assert any(loc.startswith("protocol.excitation.sweep")
+               for loc in _locs(client.post("/api/sessions", json=body)))

@@ -110,15 +110,16 @@ class ExcitationIn(_Strict):
 class SweepIn(_Strict):
     """Log-spaced frequencies from ``start`` to ``stop`` [rad/s], ``points_per_decade`` of them."""
 
-    start: float = Field(gt=0, le=1e5, description="First frequency [rad/s]")
-    stop: float = Field(gt=0, le=1e5, description="Last frequency [rad/s]")
+    start: float = Field(ge=1e-3, le=1e5, description="First frequency [rad/s]")
+    stop: float = Field(ge=1e-3, le=1e5, description="Last frequency [rad/s]")
     points_per_decade: float = Field(5.0, gt=0, le=50, description="Frequencies per decade")
 
     @model_validator(mode="after")
     def _ordered(self) -> SweepIn:
         if self.start >= self.stop:
             raise ValueError("sweep.start must be below sweep.stop")
-        if len(self.frequencies()) > MAX_FREQUENCIES:
+        decades = math.log10(self.stop / self.start)
+        if decades * self.points_per_decade + 1 > MAX_FREQUENCIES:
             raise ValueError(f"sweep: at most {MAX_FREQUENCIES} frequencies (fewer points_per_decade)")
         return self
 
