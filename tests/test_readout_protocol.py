@@ -22,7 +22,8 @@ def test_the_host_reads_the_devices_readout_conventions(readout):
     sim = SimulatedGripper(KelvinVoigt(0.01, 0.001), readout=readout)
     with EmulatorThread(ControllerEmulator(sim)) as running:
         host, port = running.address
-        assert identify(host, port).version == P.PROTOCOL_VERSION == "1.3"
+        assert identify(host, port).version == P.PROTOCOL_VERSION  # 1.3 brought SYST:READ?
+        assert tuple(int(x) for x in P.PROTOCOL_VERSION.split(".")) >= (1, 3)
         gripper = HardwareGripper(host, port)
         try:
             assert gripper.info.readout == ReadoutConventions(readout)
