@@ -27,12 +27,14 @@ def small_disk(tmp_path):
     """A 3 MB tmpfs mounted in tmp_path (unmounted at the end)."""
     folder = tmp_path / "disk"
     folder.mkdir()
+    # CI runs as root and can mount: there the test must run, not skip.
+    cannot = pytest.fail if os.environ.get("CI") == "true" else pytest.skip
     if os.geteuid() != 0:
-        pytest.skip("mounting a small tmpfs needs root")
+        cannot("mounting a small tmpfs needs root")
     done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK}", "tmpfs", str(folder)],
                           capture_output=True, text=True)
     if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+        cannot(f"cannot mount a tmpfs here: {done.stderr.strip()}")
     yield folder
     subprocess.run(["umount", "-l", str(folder)], check=False)
 
