@@ -14,7 +14,7 @@ chance of leaving it when the stds are off by a factor. With 300 seeds and alpha
 
 :func:`test_the_stated_power_holds` checks these figures. A check that fails on a known
 defect is an expected failure naming it (``KNOWN_DEFECTS``), until the defect is fixed and
-the mark removed; an unexpected pass is reported as XPASS. The mean of z must be within
+the mark removed (strict: an unexpected pass fails the suite). The mean of z must be within
 3.3 std(z)/sqrt(n) of 0 (a bias, by luck 0.1 %), and at most one |z| of the 300 may exceed
 4 (heavy tails: one such is expected 0.02 times).
 
@@ -40,18 +40,17 @@ SEEDS = 300
 ALPHA = 0.01  # two-sided chance that right stds fail the std(z) window
 OFF = 0.15  # the std error the checks must catch
 BIAS_Z = 3.3  # |mean z| < BIAS_Z std(z) / sqrt(n): 0.1 % by luck
-K_STD_DEFECT = ("the statistical std of k is about 15 % small at k = 0.01 N/m, c = 0.001 N s/m "
-                "(std(z) of k about 1.18): a known defect of the grip's batch-means std")
-# Found by these checks (300 seeds, before the measurement sequence moved to
-# instrument/measurement/): kept failing, not loosened.
+REFERENCE_DEFECT = (
+    "reference mode: the direct estimator's stds are too small (std(z) of k = 1.33, of c = 1.19 "
+    "over 120 seeds at k = 0.01 N/m, c = 0.001 N s/m), while the static k (1.01) and the "
+    "phase-inversion c (1.03) of the same runs are right; without jaw 4's block balances the "
+    "direct k is right (1.01) and c is not (1.19): the closed loop's coloured noise is "
+    "mis-weighted in the balance's rate term and in the local noise band of H")
+# Found by these checks (300 seeds): kept failing, not loosened. Strict: a fix shows as a
+# failure (XPASS) until its entry is removed.
 KNOWN_DEFECTS = {
-    ("reference", "k"): K_STD_DEFECT,
-    ("hardware", "k"): K_STD_DEFECT,
-    ("soft", "k"): "the std of k is about 12 % small at k = 1e-3 N/m, c = 1e-4 N s/m too "
-                   "(std(z) of k = 1.133 measured): the same defect of the grip's std",
-    ("viscous", "k"): "the std of k at k = c = 0.01 left the window on a merged version "
-                      "(not diagnosed; the move of the sequence to instrument/measurement/ is "
-                      "ruled out: it gives identical results at the same seeds)",
+    ("reference", "k"): REFERENCE_DEFECT,
+    ("reference", "c"): REFERENCE_DEFECT,
     ("viscous", "c"): "c is biased low by 0.25 std at k = c = 0.01 (mean z of c = -0.251 "
                       "measured, 0.19 allowed): a systematic error the std leaves out",
 }
@@ -103,21 +102,24 @@ def _protocol(case: Case):
     )
 
 
-def _measure(case: Case, seed: int, *, model_fits: bool = False):
+def _measure(case: Case, seed: int, *, full: bool = False):
     """One seeded measurement of ``case``; its MeasurementResult.
 
-    ``model_fits=False`` leaves out the sample-model fits of the final analysis
-    (``spectroscopy.with_model_fits``): they only add the fitted models to the result and
-    cost more than the rest of a short run; k and c and their stds are the same either way
-    (:func:`test_leaving_out_the_model_fits_leaves_k_and_c_alone`).
+    ``full=False`` leaves out the two last steps of the final analysis, the sample-model fits
+    (``spectroscopy.with_model_fits``) and the uncertainty budget (``uncertainty.with_budget``,
+    some thirty re-analyses of the recorded data): they only add the fitted models and the
+    type B terms to the result and cost four times the rest of a short run; k and c and their
+    statistical stds are the same either way
+    (:func:`test_leaving_out_the_fits_and_the_budget_leaves_k_and_c_alone`).
     """
     from unittest import mock
 
     from instrument.measurement import sequence
 
-    if model_fits:
+    if full:
         return _run(case, seed)
-    with mock.patch.object(sequence, "with_model_fits", lambda result, **_: result):
+    with mock.patch.object(sequence, "with_model_fits", lambda result, **_: result), \
+            mock.patch.object(sequence, "with_budget", lambda result, *_, **__: result):
         return _run(case, seed)
 
 
@@ -192,11 +194,14 @@ def test_the_calibration_check_catches_a_15_percent_error():
         _assert_calibrated(right + 0.3, "biased")
 
 
-def test_leaving_out_the_model_fits_leaves_k_and_c_alone():
-    full = _measure(CASES["stiff"], 7, model_fits=True)
+def test_leaving_out_the_fits_and_the_budget_leaves_k_and_c_alone():
+    full = _measure(CASES["stiff"], 7, full=True)
     short = _measure(CASES["stiff"], 7)
-    assert full.models and not short.models  # the fits did run in one and not the other
-    assert (short.stiffness, short.damping) == (full.stiffness, full.damping)
+    # the fits and the budget did run in one and not the other
+    assert full.models and not short.models
+    assert full.stiffness.budget and not short.stiffness.budget
+    for a, b in ((short.stiffness, full.stiffness), (short.damping, full.damping)):
+        assert (a.value, a.std, a.method) == (b.value, b.std, b.method)
 
 
 PARAMS = []
@@ -204,10 +209,7 @@ for _name in CASES:
     for _index, _quantity in enumerate(("k", "c")):
         marks = [pytest.mark.slow]
         if (_name, _quantity) in KNOWN_DEFECTS:
-            # Not strict: the type A covariances were rebuilt after these were found (issue
-            # 11), so some may now pass; an unexpected pass is reported (XPASS), and the
-            # entry is then to be removed from KNOWN_DEFECTS.
-            marks.append(pytest.mark.xfail(strict=False, reason=KNOWN_DEFECTS[_name, _quantity]))
+            marks.append(pytest.mark.xfail(strict=True, reason=KNOWN_DEFECTS[_name, _quantity]))
         PARAMS.append(pytest.param(_name, _index, id=f"{_name}-{_quantity}", marks=marks))
 
 
