@@ -6,7 +6,8 @@ Signatures (stable)::
         -> tuple[Estimate, OperatingPoint, GripData]
     analyse_frequency(params: GripperParams, op: OperatingPoint, block: SampleBlock, omega: float,
                       mode: "torque" | "reference", k_static: float, *,
-                      noise: "white" | "local" | None = None, settle_periods: int = 0,
+                      noise: "white" | "local" | "readout" | None = None,
+                      settle_periods: int = 0,
                       readout: ReadoutConventions = INTEGRATING)
         -> FrequencyData            # FrequencyData.result is the FrequencyResult
     analyse_measurement(params: GripperParams, k_estimate: Estimate, op: OperatingPoint,
@@ -25,8 +26,11 @@ Signatures (stable)::
   ``k_static``) and the phase inversion of H (branch picked with the amplitude estimate);
   both are skipped (None, branch "none") if ``k_static`` is not a positive stiffness.
   ``noise``: how the phasor covariance is estimated, "white" (residual variance; exact for
-  open-loop sensor noise) or "local" (the residual spectrum around omega: coloured noise, as in
-  closed loop); None picks "white" in torque mode and "local" in reference mode.
+  open-loop sensor noise), "readout" (the readout's own white noise, from the first
+  differences of the residuals, and none on the recorded torque: in closed loop the motion the
+  PID adds in response to the readout noise obeys the plant's equations and cancels from H,
+  W21 and jaw 4's balance, which the readout noise alone disturbs) or "local" (the residual
+  spectrum around omega); None picks "white" in torque mode and "readout" in reference mode.
 - :func:`with_crb`: the result with the Cramér-Rao bound of the design used on each k and c.
 - :func:`analyse_measurement`: the final result. The direct estimator over every frequency
   (k and c jointly from H and from jaw 4's mean force balance over the static block and every
@@ -48,7 +52,7 @@ from typing import Literal
 import numpy as np
 from scipy import stats
 
-from .batch_means import BATCHES, batch_trend, line_fit, residual_cov
+from .batch_means import BATCHES, batch_trend, difference_cov, line_fit, residual_cov
 from .demodulation import (
     LOCAL_BINS,
     Demodulated,
@@ -286,7 +290,7 @@ def analyse_frequency(
     mode: Literal["torque", "reference"],
     k_static: float,
     *,
-    noise: Literal["white", "local"] | None = None,
+    noise: Literal["white", "local", "readout"] | None = None,
     settle_periods: int = 0,
     readout: ReadoutConventions = INTEGRATING,
 ) -> FrequencyData:
@@ -301,12 +305,14 @@ def analyse_frequency(
     if not isinstance(k_static, int | float | np.floating):
         raise ValueError(f"k_static must be a number [N/m], got {k_static!r}")
     if noise is None:
-        noise = "white" if mode == "torque" else "local"
+        noise = "white" if mode == "torque" else "readout"
     # A cubic trend over a window of a few periods would be confounded with the sinusoid.
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, omega) >= 4 else 1
     phasors, cov = demodulate_many(
         block.t, [block.theta2, block.theta4, block.tau2], omega, drift=degree, noise=noise
     )
+    if noise == "readout":
+        phasors, cov = _exact_torque(phasors, cov)
     x2, x4, _ = phasors
     return _frequency_data(
         params, op, block, omega, mode, k_static, phasors, cov, noise=noise, degree=degree,
@@ -325,7 +331,7 @@ def analyse_multisine(
     mode: Literal["torque", "reference"],
     k_static: float,
     *,
-    noise: Literal["white", "local"] | None = None,
+    noise: Literal["white", "local", "readout"] | None = None,
     settle_periods: int = 0,
     readout: ReadoutConventions = INTEGRATING,
 ) -> list[FrequencyData]:
@@ -344,12 +350,16 @@ def analyse_multisine(
     if not isinstance(k_static, int | float | np.floating):
         raise ValueError(f"k_static must be a number [N/m], got {k_static!r}")
     if noise is None:
-        noise = "white" if mode == "torque" else "local"
+        noise = "white" if mode == "torque" else "readout"
     omegas = [float(w) for w in omegas]
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, min(omegas)) >= 4 else 1
     lines, covs = demodulate_lines(
         block.t, [block.theta2, block.theta4, block.tau2], omegas, drift=degree, noise=noise
     )
+    if noise == "readout":
+        lines, covs = (list(v) for v in zip(*(_exact_torque(ln, cv)
+                                               for ln, cv in zip(lines, covs, strict=True)),
+                                             strict=True))
     balance = _block_balance(params, block, omegas, [ln[0] for ln in lines],
                              [ln[1] for ln in lines], noise)
     out = []
@@ -362,6 +372,26 @@ def analyse_multisine(
             amplitude_peak=amp, amplitude_rms=amp, extra={"multisine_line": j},
         ))
     return out
+
+
+def _exact_torque(phasors, cov):
+    """The lock-in results with no noise on the torque (rows 4-5 of ``cov``): under the
+    readout noise model the recorded tau2 is the command the drive applied, and its residual
+    is the loop's response to the readout noise, not an error of the record."""
+    cov = np.array(cov, dtype=float)
+    cov[4:6, :] = 0.0
+    cov[:, 4:6] = 0.0
+    x2, x4, xt = phasors
+    return [x2, x4, replace(xt, cov=np.zeros((2, 2)))], cov
+
+
+def _noise_dof(noise: str, n: int, p: int) -> float:
+    """Degrees of freedom of the noise variance behind the phasors' covariance."""
+    if noise == "white":
+        return float(n - p)
+    if noise == "readout":
+        return 2.0 * (n - 1) / 3.0  # first differences (batch_means.difference_cov)
+    return float(2 * LOCAL_BINS)
 
 
 def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, noise, degree,
@@ -409,8 +439,7 @@ def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, n
         amplitude_peak=float(amplitude_peak), amplitude_rms=float(amplitude_rms),
         amplitude_inversion=amp, phase_inversion=ph,
         extra={"noise": noise, "damping_from_amplitude_std": hint_std,
-               "noise_dof": float(len(block) - 3 - degree) if noise == "white"
-               else float(2 * LOCAL_BINS), **(extra or {})},
+               "noise_dof": _noise_dof(noise, len(block), 3 + degree), **(extra or {})},
     )
 
 
@@ -421,9 +450,10 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
 
     ``omegas`` are the excited lines (one for a stepped sine), ``x2s``/``x4s`` their lock-in
     results of theta2 and theta4 (sharing the offset and the trend). The noise behind it is
-    estimated from all the lock-in residuals (``noise="white"``: open loop) or from their
-    batch means with the degrees of freedom the lock-in left them (``"local"``: correlated
-    closed-loop noise); :func:`block_balance` propagates it.
+    estimated from all the lock-in residuals (``noise="white"``: open loop), from their first
+    differences (``"readout"``: closed loop, where the balance holds for the motion the loop
+    adds and only the readout noise disturbs it) or from their batch means with the degrees
+    of freedom the lock-in left them (``"local"``); :func:`block_balance` propagates it.
     """
     t = np.asarray(block.t, float)
     if t.size < 2 * batches:
@@ -434,7 +464,11 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
     coefs = [np.array([ds[0].offset, *(v for d in ds for v in (d.phasor.real, -d.phasor.imag)),
                        *ds[0].trend]) for ds in (x2s, x4s)]
     resid = np.vstack([block.theta2 - coefs[0] @ design, block.theta4 - coefs[1] @ design])
-    noise_cov, _ = residual_cov(resid, design, "white" if noise == "white" else "batch", batches)
+    if noise == "readout":
+        noise_cov, _ = difference_cov(resid)
+    else:
+        noise_cov, _ = residual_cov(resid, design, "white" if noise == "white" else "batch",
+                                    batches)
     return block_balance(params, block.theta2, block.theta4, coefs[0], coefs[1], design,
                          rate_design, noise_cov)
 

@@ -11,13 +11,17 @@ Two estimates of the noise behind a linear regression's residuals:
   (:func:`batch_trend`, :func:`batch_mean_cov`, and :func:`residual_cov` with
   ``noise="batch"``, which counts the degrees of freedom the regression took from the
   batch means).
+
+And the readout's own noise under a closed loop (:func:`difference_cov`): the first
+differences of the residuals. The motion a loop adds in response to the readout noise is
+smooth at the sampling rate and drops out of them; the readout's white noise does not.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["batch_trend", "batch_mean_cov", "line_fit", "residual_cov", "BATCHES"]
+__all__ = ["batch_trend", "batch_mean_cov", "difference_cov", "line_fit", "residual_cov", "BATCHES"]
 
 BATCHES = 32  # default number of batches
 
@@ -114,6 +118,30 @@ def residual_cov(resid: np.ndarray, design: np.ndarray, noise: str = "white",
     if dof < 2:
         raise ValueError(f"{batches} batches leave {dof:.1f} degrees of freedom: use more")
     return size * np.atleast_2d(means @ means.T) / dof, float(dof)
+
+
+def difference_cov(resid: np.ndarray) -> tuple[np.ndarray, float]:
+    """Per-sample covariance of the white (readout) noise in ``resid`` from its first differences.
+
+    ``resid`` has shape (m, n): residuals of m signals sampled together. For white noise e,
+    the difference d_t = e_t - e_(t-1) has covariance 2 S, so ``S = d d^T / (2 (n - 1))``;
+    a smooth component (a closed loop's response to the noise, a fit's leftover) adds
+    (its rate x dt)^2 per difference, negligible at the sampling rate. Consecutive differences
+    are correlated (lag 1, coefficient -1/2): the estimate has 2 (n - 1) / 3 degrees of
+    freedom.
+
+    Returns
+    -------
+    cov : numpy.ndarray, shape (m, m)
+        [unit^2] per sample.
+    dof : float
+    """
+    resid = np.atleast_2d(np.asarray(resid, dtype=float))
+    n = resid.shape[1]
+    if n < 3:
+        raise ValueError(f"need at least 3 samples for first differences, got {n}")
+    d = np.diff(resid, axis=1)
+    return np.atleast_2d(d @ d.T) / (2.0 * (n - 1)), 2.0 * (n - 1) / 3.0
 
 
 def line_fit(t, data: np.ndarray):

@@ -16,7 +16,11 @@ from the residual variance, assuming the noise is white in time (``noise="white"
 residual's own spectrum in a band around omega (``noise="local"``: the residual is projected on
 the neighbouring DFT bins of the window, which estimates the noise spectral density at omega
 even when the noise is coloured, as in closed loop; a window too short for that, about three
-periods or less, falls back to the white estimate). Several signals demodulated on the same
+periods or less, falls back to the white estimate), or from the readout's own noise under a
+closed loop (``noise="readout"``: the white noise per sample that the first differences of the
+residual hold, :func:`~instrument.batch_means.difference_cov`; the motion the loop adds in
+response to that noise obeys the plant's equations, so it cancels from the ratios of the
+phasors, which the readout noise alone disturbs, see ``docs/estimation.md``). Several signals demodulated on the same
 samples (theta2, theta4, tau2) get their cross-covariance from the same residuals.
 
 The paper's blocks (Di Giamberardino et al., Micromachines 2018, Section 5.3, Fig. 11):
@@ -36,6 +40,8 @@ from typing import Literal
 
 import numpy as np
 
+from .batch_means import difference_cov
+
 __all__ = [
     "Demodulated",
     "demodulate",
@@ -52,7 +58,7 @@ __all__ = [
     "lockin_line_regressors",
 ]
 
-NoiseModel = Literal["white", "local"]
+NoiseModel = Literal["white", "local", "readout"]
 
 LOCAL_BINS = 12  # sideband DFT bins on each side of omega used by noise="local"
 PERIOD_TOLERANCE = 1e-6  # relative tolerance on "a whole number of periods"
@@ -200,7 +206,7 @@ def demodulate_many(
         Degree of a polynomial trend fitted as well (Legendre polynomials of the reduced time):
         True is 1, a linear drift; 3 also absorbs a slow, curved residual transient (the
         sample's creep); False or 0, none.
-    noise : {"white", "local"}
+    noise : {"white", "local", "readout"}
         How the phasors' covariance is estimated (see the module docstring).
 
     Returns
@@ -211,8 +217,8 @@ def demodulate_many(
         Joint covariance of (Re X_1, Im X_1, ..., Re X_m, Im X_m).
     """
     t, x = _check_block(t, omega, signals)
-    if noise not in ("white", "local"):
-        raise ValueError(f"noise must be 'white' or 'local', got {noise!r}")
+    if noise not in ("white", "local", "readout"):
+        raise ValueError(f"noise must be 'white', 'local' or 'readout', got {noise!r}")
     n, m = t.size, x.shape[0]
     tm = 0.5 * (t[0] + t[-1])
     half = 0.5 * (t[-1] - t[0])
@@ -234,7 +240,8 @@ def demodulate_many(
     flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
     base = flip @ unscaled @ flip
     s = resid @ resid.T / (n - p)  # residual (cross-)covariance per sample
-    cov = np.kron(s, base)  # block (i, j) = s_ij (A^T A)^-1 on (Re X, Im X)
+    noise_s = difference_cov(resid)[0] if noise == "readout" else s
+    cov = np.kron(noise_s, base)  # block (i, j) = s_ij (A^T A)^-1 on (Re X, Im X)
     if noise == "local":
         local = _local_cov(t, resid, omega)
         if local is not None:
@@ -298,8 +305,8 @@ def demodulate_lines(
     for w in omegas:
         if not (math.isfinite(w) and w > 0):
             raise ValueError(f"omega must be a finite positive number [rad/s], got {w!r}")
-    if noise not in ("white", "local"):
-        raise ValueError(f"noise must be 'white' or 'local', got {noise!r}")
+    if noise not in ("white", "local", "readout"):
+        raise ValueError(f"noise must be 'white', 'local' or 'readout', got {noise!r}")
     n, m, nl = t.size, x.shape[0], len(omegas)
     tm = 0.5 * (t[0] + t[-1])
     half = 0.5 * (t[-1] - t[0])
@@ -325,12 +332,13 @@ def demodulate_lines(
     coef[0] += centre
     inv = np.linalg.inv(gram)
     s = resid @ resid.T / (n - p)
+    noise_s = difference_cov(resid)[0] if noise == "readout" else s
     flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
     trend_rows = slice(1 + 2 * nl, p)
     results, covs = [], []
     for j, w in enumerate(omegas):
         rows = slice(1 + 2 * j, 3 + 2 * j)
-        cov = np.kron(s, flip @ inv[rows, rows] @ flip)
+        cov = np.kron(noise_s, flip @ inv[rows, rows] @ flip)
         if noise == "local":
             local = _local_cov(t, resid, w)
             if local is not None:

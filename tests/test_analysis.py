@@ -205,9 +205,12 @@ def test_direct_k_is_taken_when_more_precise():
         assert res.stiffness.method == "static"
 
 
-def test_reference_mode_uses_the_local_noise_estimate():
+def test_reference_mode_uses_the_readout_noise_estimate():
     res, per, _ = run(1e-2, 1e-3, [10.0], 1e-6, 6, mode="reference")
-    assert per[0].extra["noise"] == "local" and per[0].mode == "reference"
+    assert per[0].extra["noise"] == "readout" and per[0].mode == "reference"
+    # the recorded torque is the command applied: no readout noise on it
+    assert not np.any(per[0].cov[4:, :]) and not np.any(per[0].phasors[2].cov)
+    assert np.all(np.diag(per[0].cov)[:4] > 0)
     assert abs(res.damping.value / 1e-3 - 1) < 5 * res.damping.std / 1e-3
 
 

@@ -40,17 +40,9 @@ SEEDS = 300
 ALPHA = 0.01  # two-sided chance that right stds fail the std(z) window
 OFF = 0.15  # the std error the checks must catch
 BIAS_Z = 3.3  # |mean z| < BIAS_Z std(z) / sqrt(n): 0.1 % by luck
-REFERENCE_DEFECT = (
-    "reference mode: the direct estimator's stds are too small (std(z) of k = 1.33, of c = 1.19 "
-    "over 120 seeds at k = 0.01 N/m, c = 0.001 N s/m), while the static k (1.01) and the "
-    "phase-inversion c (1.03) of the same runs are right; without jaw 4's block balances the "
-    "direct k is right (1.01) and c is not (1.19): the closed loop's coloured noise is "
-    "mis-weighted in the balance's rate term and in the local noise band of H")
 # Found by these checks (300 seeds): kept failing, not loosened. Strict: a fix shows as a
 # failure (XPASS) until its entry is removed.
 KNOWN_DEFECTS = {
-    ("reference", "k"): REFERENCE_DEFECT,
-    ("reference", "c"): REFERENCE_DEFECT,
     ("viscous", "c"): "c is biased low by 0.25 std at k = c = 0.01 (mean z of c = -0.251 "
                       "measured, 0.19 allowed): a systematic error the std leaves out",
 }

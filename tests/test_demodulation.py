@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from scipy.signal import lfilter
 
 from instrument import demodulation
 from instrument.demodulation import (
@@ -73,7 +74,7 @@ def _z_scores(noise_fn, noise: str, trials: int, seed: int):
     return np.array(z)
 
 
-@pytest.mark.parametrize("noise", ["white", "local"])
+@pytest.mark.parametrize("noise", ["white", "local", "readout"])
 def test_covariance_calibrated_on_white_noise(noise):
     z = _z_scores(lambda rng, n: 1e-6 * rng.standard_normal(n), noise, 400, seed=1)
     assert np.all(np.abs(np.std(z, axis=0) - 1) < 0.12)
@@ -185,3 +186,41 @@ def test_trend_polynomial_absorbs_a_slow_transient():
     assert cubic.drift == pytest.approx(-5e-6 / 2.0 * np.exp(-(t.mean() - t[0]) / 2.0), rel=0.05)
     with pytest.raises(ValueError, match="degree"):
         demodulate(t, x, omega, drift=12)
+
+
+def _loop(rng, n: int, sigma: float, g: float):
+    """Readout noises (n2, n4) and the motion a loop adds against n4: x4 = g x2 = -L n4,
+    L a first-order low-pass at 300 rad/s (10 kHz samples)."""
+    n2, n4 = sigma * rng.standard_normal((2, n))
+    a = math.exp(-300.0 / RATE)
+    x4 = -lfilter([1 - a], [1, -a], n4)
+    return n2, n4, x4, x4 / g
+
+
+def test_readout_noise_model_gives_the_ratio_its_honest_covariance():
+    """Closed loop: the motion the loop adds obeys the plant's relation (x4 = g x2 here) and
+    drops out of the ratio of phasors, which the readout noise alone disturbs.
+
+    The loop's motion in theta2 is ten times the readout noise below 300 rad/s; over 300 trials
+    the ratio X4/X2 scatters as the "readout" covariance (first differences of the residuals)
+    says: std(z) within 12 % of 1, mean within 0.2.
+    """
+    rng = np.random.default_rng(3)
+    omega, g, sigma = 2 * math.pi * 5, 0.1, 1e-6
+    t = _t(6, omega)
+    z = []
+    for _ in range(300):
+        n2, n4, x4, x2 = _loop(rng, t.size, sigma, g)
+        drive = 2e-4 * np.cos(omega * t + 0.2)
+        (d2, d4), cov = demodulate_many(t, [drive + x2 + n2, g * drive + x4 + n4], omega,
+                                        drift=3, noise="readout")
+        h = d4.phasor / d2.phasor
+        jac = np.hstack([_cmat(-h / d2.phasor), _cmat(1 / d2.phasor)])
+        var = jac @ cov @ jac.T
+        z.append([(h - g).real / math.sqrt(var[0, 0]), (h - g).imag / math.sqrt(var[1, 1])])
+    assert np.all(np.abs(np.std(z, axis=0) - 1) < 0.12)
+    assert np.all(np.abs(np.mean(z, axis=0)) < 0.2)
+
+
+def _cmat(z: complex) -> np.ndarray:
+    return np.array([[z.real, -z.imag], [z.imag, z.real]])

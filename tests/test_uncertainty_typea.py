@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from instrument.analysis import analyse_grip
-from instrument.batch_means import batch_trend, line_fit, residual_cov
+from instrument.batch_means import batch_trend, difference_cov, line_fit, residual_cov
 from instrument.demodulation import demodulate_many, lockin_regressors
 from instrument.device import SampleBlock
 from instrument.equilibrium import equilibrium_for_torque
@@ -229,3 +229,47 @@ def test_noise_free_uncertainty_covers_the_linearisation_bias():
 @pytest.mark.parametrize(("k", "c"), [(0.01, 0.001), (0.1, 0.01), (1.0, 0.1), (1e-3, 0.1)])
 def test_noise_free_uncertainty_covers_the_bias_across_the_range(k, c):
     _assert_covers(_noise_free(k, c), k, c)
+
+
+def test_first_differences_see_the_readout_noise_not_a_slow_motion():
+    """difference_cov: white noise's covariance per sample (within 3 % on 20 000 samples, and
+    the cross term) whatever slow motion rides on it; its stated dof match the scatter of the
+    estimate over 400 trials (within 15 %)."""
+    rng = np.random.default_rng(5)
+    n = 20_000
+    t = np.arange(n) * 1e-4
+    mix = np.array([[1.0, 0.0], [0.5, 0.8]])  # cross-covariance 0.5, variances 1 and 0.89
+    e = mix @ rng.standard_normal((2, n))
+    slow = 20 * np.vstack([np.sin(3 * t + 1), np.cos(7 * t)])
+    cov, dof = difference_cov(e + slow)
+    truth = mix @ mix.T
+    assert np.allclose(cov, truth, atol=0.03)
+    assert dof == pytest.approx(2 * (n - 1) / 3)
+    draws = [difference_cov(rng.standard_normal((1, 3000)))[0][0, 0] for _ in range(400)]
+    expected_var = 2 / (2 * 2999 / 3)  # chi-square: var of the estimate = 2 s^4 / dof
+    assert np.var(draws) == pytest.approx(expected_var, rel=0.15)
+    with pytest.raises(ValueError, match="3 samples"):
+        difference_cov(np.zeros((1, 2)))
+
+
+def test_closed_loop_mean_error_is_the_readout_noise_not_the_long_run_variance():
+    """A loop that holds theta4 drives the jaw against the readout noise below its bandwidth
+    (x4 = -L n4), so the measured m4 = x4 + n4 hardly moves at low frequency and its batch
+    means see almost no noise; yet mean(m4) misses mean(x4) by mean(n4), what jaw 4's balance
+    errs by. Over 300 trials: the first differences' variance / n predicts that scatter (within
+    15 %), the batch means' long-run variance under-states it more than twofold."""
+    from scipy.signal import lfilter
+
+    rng = np.random.default_rng(11)
+    n, a = 8000, math.exp(-300.0 / 1e4)
+    err, v_diff, v_batch = [], [], []
+    for _ in range(300):
+        n4 = rng.standard_normal(n)
+        x4 = -lfilter([1 - a], [1, -a], n4)
+        m4 = x4 + n4
+        err.append(m4.mean() - x4.mean())
+        resid = (m4 - m4.mean())[None, :]
+        v_diff.append(difference_cov(resid)[0][0, 0] / n)
+        v_batch.append(residual_cov(resid, np.ones((1, n)), "batch")[0][0, 0] / n)
+    assert np.var(err) / np.mean(v_diff) == pytest.approx(1.0, abs=0.15)
+    assert np.var(err) / np.mean(v_batch) > 2
