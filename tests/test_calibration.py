@@ -43,8 +43,14 @@ BIAS_Z = 3.3  # |mean z| < BIAS_Z std(z) / sqrt(n): 0.1 % by luck
 # Found by these checks (300 seeds): kept failing, not loosened. Strict: a fix shows as a
 # failure (XPASS) until its entry is removed.
 KNOWN_DEFECTS = {
-    ("viscous", "c"): "c is biased low by 0.25 std at k = c = 0.01 (mean z of c = -0.251 "
-                      "measured, 0.19 allowed): a systematic error the std leaves out",
+    ("viscous", "c"): (
+        "c is biased low by 0.25 std at k = c = 0.01 (mean z of c = -0.251 measured, 0.19 "
+        "allowed; k +0.26 over 120 seeds, within its bound): the excitation blocks' balances "
+        "of jaw 4 carry a deterministic error second order in the excitation amplitude "
+        "(noise-free, k A + c B - R = 3.5e-17 N m at 2 rad/s, 2 % of the c B term, 4x smaller at "
+        "half amplitude; unchanged by 12 settling periods instead of 5 and by a 20 kHz loop: "
+        "neither a transient nor the integration), which the std leaves out; the DAC's "
+        "quantisation adds to it (noise-free c error -8.5e-6 relative with it, -1.3e-6 without)"),
 }
 
 
@@ -209,5 +215,7 @@ for _name in CASES:
 def test_stds_are_calibrated_over_seeds(name, index):
     """std(z), mean(z) and tails over 300 seeds; power in the module docstring."""
     case = CASES[name]
-    _assert_calibrated(zscores(name)[:, index],
-                       f"{name} (k={case.k:g}, c={case.c:g}) {'kc'[index]}")
+    z = zscores(name)[:, index]
+    what = f"{name} (k={case.k:g}, c={case.c:g}) {'kc'[index]}"
+    print(f"{what}: std(z) = {np.std(z, ddof=1):.3f}, mean(z) = {np.mean(z):.3f}")  # pytest -rP
+    _assert_calibrated(z, what)
