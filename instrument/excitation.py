@@ -186,12 +186,12 @@ def lower_crest_phases(harmonics, amplitudes, phases, *, iterations: int = CREST
     """
     n_idx = np.asarray(harmonics, int)
     a = np.asarray(amplitudes, float)
-    n = max(PEAK_SAMPLES, 16 * int(n_idx.max()))
-    t = np.arange(n) / n  # one fundamental period, in periods
-    basis = np.exp(2j * np.pi * np.outer(n_idx, t))  # (lines, samples)
+    n = max(PEAK_SAMPLES, 16 * int(n_idx.max()))  # samples of one fundamental period
 
-    def wave(ph):
-        return np.imag((a * np.exp(1j * ph)) @ basis)  # sum a sin(2 pi n t + ph)
+    def wave(ph):  # sum a sin(2 pi n t + ph) on the period's samples, by one inverse FFT
+        spectrum = np.zeros(n, complex)
+        spectrum[n_idx] = a * np.exp(1j * ph)
+        return np.imag(np.fft.ifft(spectrum)) * n
 
     ph = np.asarray(phases, float)
     best, best_peak = ph.copy(), np.max(np.abs(wave(ph)))
@@ -202,7 +202,7 @@ def lower_crest_phases(harmonics, amplitudes, phases, *, iterations: int = CREST
             best, best_peak = ph.copy(), peak
         clipped = np.clip(u, -CREST_CLIP * peak, CREST_CLIP * peak)
         # Line l of the clipped waveform: its phase for sin (the projection on e^{i 2 pi n t}).
-        proj = basis.conj() @ clipped  # = (n / 2i) a e^{i ph} for a pure sine
+        proj = np.fft.fft(clipped)[n_idx]  # = (n / 2i) a e^{i ph} for a pure sine
         ph = np.angle(proj * 1j)
     return tuple(math.remainder(float(v), 2 * math.pi) for v in best)
 
