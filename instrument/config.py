@@ -20,6 +20,7 @@ __all__ = [
     "ExcitationConfig",
     "ControllerConfig",
     "NoiseConfig",
+    "TargetConfig",
     "ProtocolConfig",
     "DEFAULT_FREQUENCIES",
     "DEFAULT_GRIP_TORQUE",
@@ -236,6 +237,36 @@ class NoiseConfig:
 
 
 @dataclass(frozen=True)
+class TargetConfig:
+    """Stop at the precision asked for (the target-driven multisine, :mod:`instrument.measurement.target`).
+
+    ``quantity`` ``"stiffness"`` (k) or ``"damping"`` (c), the names of
+    :data:`instrument.results.Quantity`; ``relative_std`` [-] the std over |value| to reach,
+    in (0, 1); ``time_limit`` [s] the longest device time of the whole measurement (grip to
+    last sample, as ``MeasurementResult.device_seconds``). The session acquires until the
+    Fisher-predicted std meets the target or the limit is reached, and says which.
+    """
+
+    quantity: Literal["stiffness", "damping"] = "damping"
+    relative_std: float = 1e-3
+    time_limit: float = 60.0
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` located at the field."""
+        if self.quantity not in ("stiffness", "damping"):
+            raise ConfigError(("target", "quantity"), "target.quantity must be 'stiffness' or "
+                              f"'damping', got {self.quantity!r}")
+        _finite("target.relative_std", self.relative_std)
+        if not 0 < self.relative_std < 1:
+            raise ConfigError(("target", "relative_std"),
+                              "target.relative_std must be in (0, 1): a relative standard "
+                              f"deviation, got {self.relative_std!r}")
+        _finite("target.time_limit", self.time_limit)
+        if self.time_limit <= 0:
+            raise ConfigError(("target", "time_limit"), "target.time_limit must be > 0 s")
+
+
+@dataclass(frozen=True)
 class ProtocolConfig:
     """Everything the measurement sequence needs besides the gripper itself."""
 
@@ -248,6 +279,8 @@ class ProtocolConfig:
     geometry: object | None = None
     # The sample models fitted to the spectrum (names of instrument.fitting.FIT_MODELS); None: all.
     fit_models: tuple[str, ...] | None = None
+    # Stop at this precision (the target-driven multisine); None: the fixed plan.
+    target: TargetConfig | None = None
 
     def validate(self, params: GripperParams = DEFAULT_GRIPPER) -> None:
         """Raise :class:`ConfigError` at the field; ``params`` gives the drive's torque limit."""
@@ -263,6 +296,22 @@ class ProtocolConfig:
                 f"{-self.grip.grip_torque * (1 + ex.amplitude):.3g} N m exceeds the "
                 f"{max_torque:.3g} N m comb drive 2 reaches at its voltage limit"
             )
+        if self.target is not None:
+            self.target.validate()
+            if ex.waveform != "multisine":
+                raise ConfigError(("excitation", "waveform"),
+                                  "excitation.waveform must be 'multisine' with a target (the "
+                                  "target-driven protocol plays an information-weighted multisine)")
+            if ex.mode != "torque":
+                raise ConfigError(("excitation", "mode"),
+                                  "excitation.mode must be 'torque' with a target (the design "
+                                  "weights the torque amplitudes)")
+            least = (self.grip.ramp_time if self.grip.theta4_ref is None else 0.0) \
+                + 2 * self.grip.settle_window + self.static_time
+            if self.target.time_limit <= least:
+                raise ConfigError(("target", "time_limit"),
+                                  f"target.time_limit must be above {least:.3g} s: the grip and "
+                                  "the static block alone take that long")
         _finite("static_time", self.static_time)
         if not 0.01 <= self.static_time <= 600:
             raise ConfigError(("static_time",), "static_time must be between 0.01 and 600 s")

@@ -42,6 +42,7 @@ __all__ = [
     "SpectrumPoint",
     "Parameter",
     "ModelFitResult",
+    "TargetOutcome",
     "MeasurementResult",
     "from_dict",
 ]
@@ -235,13 +236,39 @@ class ModelFitResult:
 
 
 @dataclass(frozen=True)
+class TargetOutcome:
+    """How a measurement with a target (``protocol.target``) ended.
+
+    ``quantity`` and ``relative_std`` [-] are the target asked for, ``time_limit`` [s] its
+    limit; ``reached`` [-] the result's std over |value| (the std reported, statistical);
+    ``predicted`` [-] the Fisher-predicted std over |value| on which the acquisition stopped
+    (the Cramér-Rao bound at the estimate times the pilot's inefficiency); ``met`` whether
+    ``reached`` <= ``relative_std``; ``stages`` the acquisitions of the growing record;
+    ``lines`` [rad/s] and ``amplitudes`` [N m] the information-weighted multisine played;
+    ``note`` why it stopped, in words (e.g. the time limit).
+    """
+
+    quantity: Quantity
+    relative_std: float  # asked [-]
+    time_limit: float  # [s] of device time
+    reached: float  # [-]
+    predicted: float  # [-]
+    met: bool
+    stages: int
+    lines: list[float] = field(default_factory=list)  # [rad/s]
+    amplitudes: list[float] = field(default_factory=list)  # [N m]
+    note: str = ""
+
+
+@dataclass(frozen=True)
 class MeasurementResult:
     """Best estimates of k and c, the operating point, per-frequency data, every estimate.
 
     ``spectrum`` is the model-free K*(omega) at each frequency; ``models`` the sample models
     fitted to it, ``selected_model`` the one chosen (None if every model is rejected) and
     ``model_summary`` the verdict in words (e.g. whether Kelvin-Voigt is rejected);
-    ``device_seconds`` the device time from the grip to the last sample [s] (nan if unknown).
+    ``device_seconds`` the device time from the grip to the last sample [s] (nan if unknown);
+    ``target`` how a measurement with a target ended (None without one).
     """
 
     stiffness: Estimate
@@ -254,6 +281,7 @@ class MeasurementResult:
     selected_model: str | None = None
     model_summary: str = ""
     device_seconds: float = math.nan  # [s] of device time from the grip to the last sample
+    target: TargetOutcome | None = None  # how a target-driven measurement ended
 
     def to_dict(self) -> dict:
         return asdict(self)

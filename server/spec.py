@@ -30,6 +30,7 @@ from instrument.config import (
     GripConfig,
     NoiseConfig,
     ProtocolConfig,
+    TargetConfig,
 )
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
 
@@ -46,6 +47,7 @@ _BODY_PATHS: dict[str, tuple[str, ...]] = {
     "excitation": ("protocol", "excitation"),
     "block_seconds": ("protocol", "block_seconds"),
     "static_time": ("protocol", "static_time"),
+    "target": ("protocol", "target"),
     "controller": ("controller",),
     "noise": ("noise",),
     "sample": ("sample",),
@@ -162,6 +164,7 @@ class SessionSpec:
             block_seconds=request.protocol.block_seconds,
             geometry=None if request.geometry is None else request.geometry.to_geometry(),
             fit_models=None if request.models is None else tuple(request.models),
+            target=None if request.protocol.target is None else request.protocol.target.to_config(),
         )
         noise = request.noise.to_config() if request.noise is not None else None
         spec = cls(backend=backend, protocol=protocol, sample=sample, noise=noise,
@@ -191,6 +194,9 @@ class SessionSpec:
         except ConfigError as exc:
             raise body_location(exc) from None
         check_limits(self.protocol, limits)
+        if (self.protocol.target is not None and self.backend == "simulated"
+                and self.noise is not None):
+            check_target(self.protocol, self.noise.angle_std)
 
     # -- stored form ---------------------------------------------------------------------
     def to_config(self) -> dict[str, Any]:
@@ -219,6 +225,9 @@ class SessionSpec:
                     "waveform": ex.waveform,
                 },
                 "block_seconds": p.block_seconds,
+                "target": None if p.target is None else {
+                    "quantity": p.target.quantity, "relative_std": p.target.relative_std,
+                    "time_limit": p.target.time_limit},
             },
             "controller": {"ki": p.controller.ki, "kp": p.controller.kp,
                            "kd": p.controller.kd, "rate_hz": p.controller.rate_hz},
@@ -248,6 +257,8 @@ class SessionSpec:
                if "block_seconds" in protocol_in else {}),
             geometry=_geometry_from(config.get("geometry")),
             fit_models=None if not config.get("models") else tuple(config["models"]),
+            target=(None if not protocol_in.get("target")
+                    else TargetConfig(**_fields(TargetConfig, protocol_in["target"]))),
         )
         sample = config.get("sample")
         noise = config.get("noise", {})
@@ -337,6 +348,11 @@ def check_limits(protocol: ProtocolConfig, limits: SessionLimits) -> None:
         whose default alone would fit).
     """
     rate = protocol.controller.rate_hz
+    target = protocol.target
+    if target is not None and target.time_limit > limits.max_device_seconds:
+        raise ConfigError(("protocol", "target", "time_limit"),
+                          f"target.time_limit must be <= {limits.max_device_seconds:g} s on this "
+                          "server (TWEEZERS_MAX_DEVICE_SECONDS)")
     if rate > limits.max_rate_hz:
         raise ConfigError(("controller", "rate_hz"),
                           f"controller.rate_hz must be <= {limits.max_rate_hz:g} Hz on this "
@@ -369,4 +385,29 @@ def check_limits(protocol: ProtocolConfig, limits: SessionLimits) -> None:
             where,
             f"{what}: the plan stores {samples:.3g} samples, above this server's limit of "
             f"{limits.max_samples:.3g} (TWEEZERS_MAX_SAMPLES)",
+        )
+
+
+def check_target(protocol: ProtocolConfig, noise_std: float) -> None:
+    """Refuse a target below what its time limit allows at the readout noise ``noise_std``.
+
+    The bound (:func:`instrument.measurement.target.floor_relative_std`) is optimistic, the
+    most favourable sample of the instrument's range: a target it refuses no sample reaches.
+
+    Raises
+    ------
+    instrument.config.ConfigError
+        At ``protocol.target.relative_std``.
+    """
+    from instrument.measurement.target import floor_relative_std
+
+    floor = floor_relative_std(DEFAULT_GRIPPER, protocol, noise_std)
+    target = protocol.target
+    if target.relative_std < floor:
+        raise ConfigError(
+            ("protocol", "target", "relative_std"),
+            f"target.relative_std: {target.relative_std:g} is below {floor:.3g}, the best "
+            f"std/{target.quantity} any sample of the range could reach in the time limit of "
+            f"{target.time_limit:g} s at {noise_std:g} rad of readout noise; ask for a larger "
+            "relative_std or a longer time_limit",
         )

@@ -82,8 +82,10 @@ def plan_duration(config: ProtocolConfig, frequencies=None) -> float:
     """Planned device time of the whole measurement [s] (for progress; settling may add).
 
     Without ``frequencies`` (adaptive protocol) the probes and four frequencies at the
-    default ones' durations are planned.
+    default ones' durations are planned. With a target, its time limit (the most it takes).
     """
+    if config.target is not None:  # acquires until the target, at most until its time limit
+        return config.target.time_limit
     grip = config.grip
     t = (grip.ramp_time if grip.theta4_ref is None else 0.0) + 2 * grip.settle_window
     t += config.static_time

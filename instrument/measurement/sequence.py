@@ -58,7 +58,8 @@ from ..equilibrium import operating_point_from_angles, stiffness_from_angles
 from ..events import Event, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
 from ..excitation import design_multisine, spread_lines
 from ..params import GripperParams
-from ..results import Estimate, MeasurementResult, OperatingPoint
+from ..device import SampleBlock
+from ..results import Estimate, MeasurementResult, OperatingPoint, TargetOutcome
 from ..spectroscopy import with_model_fits
 from ..uncertainty import Recorded, device_inputs, with_budget
 from .planning import (
@@ -73,6 +74,14 @@ from .planning import (
     plan_duration,
 )
 from .recorder import BlockReader
+from .target import (
+    ETA_MAX,
+    first_stage,
+    informative_multisine,
+    next_stage,
+    noise_from_lines,
+    quantity_variance,
+)
 from .settling import (
     SETTLE_TIME_CONSTANTS,
     SLOW_C,
@@ -132,6 +141,8 @@ class MeasurementRun:
     c_plan: float | None = None  # [N s/m], a rough c from the multisine probe (planning only)
     grip_done_at: float = 0.0  # [s] of device time when the grip had settled
     probed_at: float | None = None  # [s] of device time at the end of the multisine probe
+    noise_plan: float | None = None  # [rad] readout noise per sample from the probe (planning)
+    target_outcome: TargetOutcome | None = None  # how the acquisition to a target ended
 
     @classmethod
     def start(cls, gripper: Gripper, config: ProtocolConfig,
@@ -148,6 +159,11 @@ class MeasurementRun:
         """Grip, stiffness, excitation, analysis; returns the final result."""
         tau_hold, window = self.grip_sample()
         ex = self.config.excitation
+        if self.config.target is not None:
+            self.measure_stiffness(tau_hold, window,
+                                   c_relax=self.probe_multisine(tau_hold, window))
+            self.acquire_to_target()
+            return self.finish()
         if ex.waveform == "multisine" and ex.frequencies is None:
             # No idle relaxation at the most viscous c of the range: probe while the held
             # grip relaxes, then wait only what the probed c asks for.
@@ -205,6 +221,7 @@ class MeasurementRun:
         probes = analysis.analyse_multisine(params, op, block, signal.omegas, "torque", k_rough,
                                             readout=self.gripper.info.readout)
         k_est = Estimate("stiffness", k_rough, math.inf, "static")
+        self.noise_plan = noise_from_lines(probes)
         rough = analysis.analyse_measurement(params, k_est, op, probes).damping
         if rough is None or not (math.isfinite(rough.value) and rough.value > 0):
             self.c_plan = SLOW_C
@@ -313,6 +330,82 @@ class MeasurementRun:
         reader.emit(ResultReady(self.latest, final=False))
         return self.latest
 
+    def acquire_to_target(self) -> MeasurementResult:
+        """3'. (target) An information-weighted multisine, acquired until the target is met.
+
+        The design (:func:`~instrument.measurement.target.informative_multisine`) is made at
+        the static k and the probe's c, with the probe's noise; after the transient wait the
+        record grows stage by stage (whole fundamental periods) and is re-analysed whole;
+        :func:`~instrument.measurement.target.next_stage` decides on the Fisher-predicted
+        std at the current estimate, the pilot's inefficiency frozen (docs/estimation.md).
+        """
+        cfg, op, reader, params = self.config, self.op, self.reader, self.params
+        target, ex = cfg.target, cfg.excitation
+        quantity = target.quantity
+        k0 = self.k_static.value
+        c0 = self.c_plan if self.c_plan is not None and self.c_plan < SLOW_C else 1e-3
+        noise = self.noise_plan if self.noise_plan and self.noise_plan > 0 else 1e-6
+        value0 = k0 if quantity == "stiffness" else c0
+        design = informative_multisine(
+            params, k0, c0, op.tau2, ex.amplitude * abs(op.tau2), quantity,
+            (target.relative_std * value0) ** 2, noise, self.rate, self.grip.n,
+            lines=ex.frequencies)
+        signal = design.signal
+        reader.status("excitation", "exciting " + ", ".join(f"{w:g}" for w in signal.omegas)
+                      + f" rad/s at once until std({quantity})/{quantity} <= "
+                      f"{target.relative_std:g} (information-weighted multisine)")
+        self.gripper.drive(Drive("torque", offset=op.tau2, lines=signal.lines))
+        tau_slow = slowest_time_constant(params, op, k0, min(SLOW_C, 3 * c0))
+        wait = min(SETTLE_TIME_CONSTANTS * tau_slow, ex.max_settle_periods * signal.period)
+        settle = max(1, math.ceil(wait / signal.period))
+        reader.read(max(1, int(math.ceil(wait * reader.rate_hz))))
+        reader.planned = min(target.time_limit, reader.elapsed + design.seconds * 1.2)
+        period, period_n = signal.period, signal.period * reader.rate_hz
+        blocks: list[SampleBlock] = []
+        periods = stages = 0
+        eta = predicted = math.nan
+        decision = first_stage(design.seconds, period, target.time_limit - reader.elapsed)
+        while decision.periods > 0:
+            periods += decision.periods
+            stages += 1
+            have = sum(len(b) for b in blocks)
+            blocks.append(reader.read(int(round(periods * period_n)) - have))
+            record = SampleBlock.concatenate(blocks)
+            self.measured = analysis.analyse_multisine(
+                params, op, record, signal.omegas, "torque", k0, settle_periods=settle,
+                readout=self.gripper.info.readout)
+            self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
+                                                       grip=self.grip, geometry=cfg.geometry)
+            reader.emit(ResultReady(self.latest, final=False))
+            est = self.latest.stiffness if quantity == "stiffness" else self.latest.damping
+            k_now, c_now = self.latest.stiffness.value, c0
+            if self.latest.damping is not None and self.latest.damping.resolved \
+                    and self.latest.damping.value > 0:
+                c_now = self.latest.damping.value
+            if not (math.isfinite(k_now) and k_now > 0):
+                k_now = k0
+            seconds = periods * period
+            bound = math.sqrt(quantity_variance(
+                params, k_now, c_now, op.tau2, signal.omegas, [fd.eps for fd in self.measured],
+                seconds, noise_from_lines(self.measured), self.rate, self.grip.n, quantity))
+            if math.isnan(eta):  # the pilot's inefficiency, frozen from here on
+                ratio = est.std / bound if est is not None and est.resolved else 1.0
+                eta = min(max(ratio, 1.0), ETA_MAX)
+            predicted = eta * bound
+            value = k_now if quantity == "stiffness" else c_now
+            decision = next_stage(seconds, predicted, target.relative_std * value, period,
+                                  target.time_limit - reader.elapsed)
+        for index, fdata in enumerate(self.measured):
+            reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
+        value = k_now if quantity == "stiffness" else c_now
+        note = ("the predicted std met the target" if decision.reason == "met" else
+                f"stopped at the time limit of {target.time_limit:g} s: the design predicted "
+                f"{design.seconds:.3g} s of data for the target")
+        self.target_outcome = TargetOutcome(
+            quantity, target.relative_std, target.time_limit, math.nan, predicted / value,
+            False, stages, list(signal.omegas), [fd.eps for fd in self.measured], note)
+        return self.latest
+
     def excite(self, omega: float, periods: int) -> MeasurementResult:
         """Excite at omega, wait for the steady state, acquire ``periods`` periods, analyse.
 
@@ -371,6 +464,12 @@ class MeasurementRun:
                                 self.config.fit_models)
             result = with_budget(result, recorded, device_inputs(self.gripper.info))
         result = dataclasses.replace(result, device_seconds=device_seconds)
+        if self.target_outcome is not None:
+            est = result.stiffness if self.target_outcome.quantity == "stiffness" else result.damping
+            reached = est.std / abs(est.value) if est is not None and est.resolved else math.inf
+            result = dataclasses.replace(result, target=dataclasses.replace(
+                self.target_outcome, reached=reached,
+                met=bool(reached <= self.target_outcome.relative_std)))
         self.latest = result
         reader.emit(ResultReady(result, final=True))
         reader.elapsed = reader.planned

@@ -22,6 +22,7 @@ from instrument.config import (
     GripConfig,
     NoiseConfig,
     ProtocolConfig,
+    TargetConfig,
 )
 from instrument.fitting import FIT_MODELS
 
@@ -32,6 +33,7 @@ __all__ = [
     "SampleIn",
     "GripIn",
     "ExcitationIn",
+    "TargetIn",
     "ProtocolIn",
     "ControllerIn",
     "NoiseIn",
@@ -130,11 +132,31 @@ class SweepIn(_Strict):
         return tuple(float(f"{w:.4g}") for w in np.geomspace(self.start, self.stop, n))
 
 
+class TargetIn(_Strict):
+    """Stop at the precision asked for: acquire until std/|value| of one quantity reaches
+    ``relative_std``, or ``time_limit`` seconds of device time."""
+
+    quantity: Literal["stiffness", "damping"] = Field(
+        TargetConfig.quantity, description="stiffness (k) or damping (c)")
+    relative_std: float = Field(TargetConfig.relative_std,
+                                description="std / |value| to reach, in (0, 1)")
+    time_limit: float = Field(TargetConfig.time_limit, description="Longest device time of the "
+                              "measurement [s], grip to last sample; at most the server's "
+                              "TWEEZERS_MAX_DEVICE_SECONDS (600 s by default)")
+
+    def to_config(self) -> TargetConfig:
+        return TargetConfig(**self.model_dump())
+
+
 class ProtocolIn(_Strict):
     """Grip, then excitation."""
 
     grip: GripIn = Field(default_factory=GripIn)
     excitation: ExcitationIn = Field(default_factory=ExcitationIn)
+    target: TargetIn | None = Field(
+        None, description="Stop at this precision (needs excitation.waveform 'multisine': an "
+        "information-weighted multisine is acquired until the target or its time limit); "
+        "null: the fixed plan")
     block_seconds: float = Field(
         ProtocolConfig.block_seconds, description="Samples per read [s]: frame and abort granularity"
     )
