@@ -142,6 +142,7 @@ class MeasurementRun:
     grip_done_at: float = 0.0  # [s] of device time when the grip had settled
     probed_at: float | None = None  # [s] of device time at the end of the multisine probe
     noise_plan: float | None = None  # [rad] readout noise per sample from the probe (planning)
+    c_probe: float | None = None  # [N s/m] the probe's c itself (c_plan is inflated for waits)
     target_outcome: TargetOutcome | None = None  # how the acquisition to a target ended
 
     @classmethod
@@ -227,6 +228,7 @@ class MeasurementRun:
             self.c_plan = SLOW_C
         else:
             self.c_plan = min(SLOW_C, 2 * rough.value + 3 * rough.std)
+            self.c_probe = min(SLOW_C, rough.value)
         self.probed_at = reader.elapsed
         return self.c_plan
 
@@ -343,7 +345,7 @@ class MeasurementRun:
         target, ex = cfg.target, cfg.excitation
         quantity = target.quantity
         k0 = self.k_static.value
-        c0 = self.c_plan if self.c_plan is not None and self.c_plan < SLOW_C else 1e-3
+        c0 = self.c_probe if self.c_probe is not None else 1e-3
         noise = self.noise_plan if self.noise_plan and self.noise_plan > 0 else 1e-6
         value0 = k0 if quantity == "stiffness" else c0
         design = informative_multisine(
@@ -355,7 +357,7 @@ class MeasurementRun:
                       + f" rad/s at once until std({quantity})/{quantity} <= "
                       f"{target.relative_std:g} (information-weighted multisine)")
         self.gripper.drive(Drive("torque", offset=op.tau2, lines=signal.lines))
-        tau_slow = slowest_time_constant(params, op, k0, min(SLOW_C, 3 * c0))
+        tau_slow = slowest_time_constant(params, op, k0, self.c_plan or SLOW_C)
         wait = min(SETTLE_TIME_CONSTANTS * tau_slow, ex.max_settle_periods * signal.period)
         settle = max(1, math.ceil(wait / signal.period))
         reader.read(max(1, int(math.ceil(wait * reader.rate_hz))))

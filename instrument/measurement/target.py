@@ -7,7 +7,7 @@ measures one quantity, k or c, to a relative std within a time limit:
    estimate (the static k, the probe's rough c) and the readout noise the probe's lock-in
    residuals show, the Fisher information of :mod:`instrument.fisher` gives the variance of
    the quantity per second of data for any multisine. Among the single line at the most
-   informative frequency (a scan of ADAPTIVE_RANGE) and the lines at harmonics
+   informative frequency (a scan of ADAPTIVE_RANGE, whole periods counted) and the lines at harmonics
    :data:`~instrument.excitation.LINE_HARMONICS` around it with their power shares
    optimised, the design kept is the one that reaches the target in the least device time,
    data rounded up to whole fundamental periods (the lock-in needs them). Given
@@ -40,7 +40,13 @@ import numpy as np
 from scipy.optimize import minimize
 
 from ..config import ProtocolConfig
-from ..excitation import LINE_HARMONICS, Multisine, design_multisine
+from ..excitation import (
+    LINE_HARMONICS,
+    Multisine,
+    common_fundamental,
+    design_multisine,
+    schroeder_phases,
+)
 from ..fisher import cramer_rao
 from ..params import GripperParams, KelvinVoigt
 from .planning import ADAPTIVE_RANGE
@@ -100,6 +106,16 @@ class Design:
     seconds: float
 
 
+def _quick(omegas, peak: float, weights=None) -> Multisine:
+    """Schroeder phases only, scaled to ``peak``: the search's cheap stand-in for
+    :func:`design_multisine` (whose clipping iterations only lower the crest factor)."""
+    w = np.ones(len(omegas)) if weights is None else np.asarray(weights, float)
+    fundamental, harmonics = common_fundamental(omegas)
+    unit = Multisine(fundamental, harmonics, tuple(float(v) for v in w), schroeder_phases(w))
+    return Multisine(fundamental, harmonics, tuple(float(v * peak / unit.peak()) for v in w),
+                     unit.phases)
+
+
 def _rounded(omega: float) -> float:
     return float(f"{omega:.3g}")
 
@@ -145,12 +161,14 @@ def informative_multisine(params: GripperParams, k: float, c: float, grip_torque
 
         def objective(x):
             try:
-                return math.log(var_1s(design_multisine(omegas, peak, weights=np.sqrt(shares(x)))))
+                return math.log(var_1s(_quick(omegas, peak, weights=np.sqrt(shares(x)))))
             except (ValueError, np.linalg.LinAlgError):
                 return 1e300  # not a design (finite, for the simplex's comparisons)
 
+        simplex = np.vstack([np.zeros(m), 2.0 * np.eye(m)])  # steps of e^2 in power share
         best = minimize(objective, np.zeros(m), method="Nelder-Mead",
-                        options={"xatol": 0.05, "fatol": 1e-3, "maxfev": 40 * m})
+                        options={"xatol": 0.05, "fatol": 1e-3, "maxfev": 30 * m,
+                                 "initial_simplex": simplex})
         return design(design_multisine(omegas, peak, weights=np.sqrt(shares(best.x))))
 
     if lines is not None:
@@ -159,20 +177,21 @@ def informative_multisine(params: GripperParams, k: float, c: float, grip_torque
     scan = []
     for omega in np.geomspace(lo, hi, SCAN_POINTS):
         try:
-            scan.append((quantity_variance(params, k, c, grip_torque, [omega], [peak], 1.0,
-                                           noise_std, rate_hz, static_samples, quantity), omega))
+            scan.append(design(_quick([_rounded(omega)], peak)))
         except (ValueError, np.linalg.LinAlgError):
             continue
     if not scan:
         raise ValueError("no frequency of the adaptive range gives information on "
                          f"{quantity} at k = {k:.3g} N/m, c = {c:.3g} N s/m")
-    best = _rounded(min(scan)[1])
-    candidates = [design(design_multisine([best], peak))]
-    w0 = best / LINE_HARMONICS[1]  # harmonic 5 at the best line
-    spread = [_rounded(n * w0) for n in LINE_HARMONICS if lo <= n * w0 <= hi]
+    # The single line that is fastest in whole periods, and the spread around the most
+    # informative one (harmonic 5 at it) with its power shares optimised.
+    candidates = [min(scan, key=lambda d: (d.seconds, d.variance_per_second))]
+    w0 = _rounded(min(scan, key=lambda d: d.variance_per_second).signal.omegas[0]
+                  / LINE_HARMONICS[1])
+    spread = [n * w0 for n in LINE_HARMONICS if lo <= n * w0 <= hi]
     try:
         candidates.append(weighted(spread, 0.0))
-    except ValueError:  # rounding left them off a common fundamental: the single line
+    except ValueError:  # no common fundamental after all: the single line
         pass
     return min(candidates, key=lambda d: (d.seconds, d.variance_per_second))
 

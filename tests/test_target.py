@@ -1,0 +1,201 @@
+"""The target-driven protocol: the stopping rule, the information-weighted design, the API."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from instrument.config import ConfigError, ExcitationConfig, NoiseConfig, ProtocolConfig, TargetConfig
+from instrument.excitation import LINE_HARMONICS, design_multisine
+from instrument.measurement import run_measurement
+from instrument.measurement.target import (
+    MARGIN,
+    MIN_SHARE,
+    first_stage,
+    floor_relative_std,
+    informative_multisine,
+    next_stage,
+    noise_from_lines,
+    quantity_variance,
+)
+from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.simulator import SimulatedGripper
+
+TAU0 = -2e-9  # [N m]
+PEAK = 0.2 * 2e-9  # [N m]
+NOISE = 1e-5  # [rad]
+RATE = 10_000.0  # [Hz]
+STATIC_N = 20_000  # samples of the static block
+MULTISINE = ExcitationConfig(waveform="multisine")
+
+
+# -- the stopping rule -----------------------------------------------------------------------
+def test_next_stage_stops_when_the_prediction_meets_the_target():
+    assert next_stage(1.0, 0.9e-6, 1e-6, 0.5, 10.0) == next_stage(1.0, 1e-6, 1e-6, 0.5, 10.0)
+    assert next_stage(1.0, 1e-6, 1e-6, 0.5, 10.0).periods == 0
+    assert next_stage(1.0, 1e-6, 1e-6, 0.5, 10.0).reason == "met"
+
+
+def test_next_stage_acquires_what_the_one_over_t_law_says_is_missing():
+    # std 2x the target after 1 s: 4 s in all, times MARGIN, whole periods of 0.5 s.
+    decision = next_stage(1.0, 2e-6, 1e-6, 0.5, 100.0)
+    assert decision.reason == "acquire"
+    assert decision.periods == math.ceil((4 * MARGIN - 1) / 0.5)
+    assert next_stage(1.0, 1.0001e-6, 1e-6, 0.5, 100.0).periods == 1  # at least one period
+
+
+def test_next_stage_keeps_inside_the_time_limit():
+    assert next_stage(1.0, 2e-6, 1e-6, 0.5, 1.2).periods == 2  # what fits
+    limit = next_stage(1.0, 2e-6, 1e-6, 0.5, 0.4)
+    assert (limit.periods, limit.reason) == (0, "time limit")
+    with pytest.raises(ValueError, match="predicted_std"):
+        next_stage(1.0, math.nan, 1e-6, 0.5, 10.0)
+
+
+def test_first_stage_is_a_pilot_of_half_the_prediction():
+    assert first_stage(10.0, 0.5, 100.0).periods == math.ceil(0.5 * 10.0 * MARGIN / 0.5)
+    assert first_stage(0.3, 0.5, 100.0).periods == 1  # a short prediction is acquired whole
+    assert first_stage(10.0, 0.5, 2.0).periods == 4  # bounded by the time left
+    assert first_stage(10.0, 0.5, 0.2).reason == "time limit"
+
+
+# -- the design --------------------------------------------------------------------------------
+@pytest.mark.parametrize("quantity", ["damping", "stiffness"])
+def test_the_design_beats_equal_lines_and_single_lines(quantity):
+    k, c = 0.017, 0.0029
+    target_var = (1e-3 * (k if quantity == "stiffness" else c)) ** 2
+    design = informative_multisine(DEFAULT_GRIPPER, k, c, TAU0, PEAK, quantity, target_var,
+                                   NOISE, RATE, STATIC_N)
+    assert design.signal.peak() == pytest.approx(PEAK, rel=1e-6)  # inside the one-sided range
+
+    def seconds(signal):
+        v = quantity_variance(DEFAULT_GRIPPER, k, c, TAU0, signal.omegas, signal.amplitudes,
+                              1.0, NOISE, RATE, STATIC_N, quantity)
+        return max(1, math.ceil(v / target_var / signal.period - 1e-9)) * signal.period
+
+    best = design.signal.omegas[int(np.argmax(design.signal.amplitudes))]
+    equal = design_multisine([n * float(f"{best / 5:.3g}") for n in LINE_HARMONICS], PEAK)
+    assert design.seconds <= seconds(equal) * 1.0001
+    for omega in np.geomspace(1, 600, 9):
+        assert design.seconds <= seconds(design_multisine([float(omega)], PEAK)) * 1.0001
+
+
+def test_given_lines_are_kept_and_weighted_by_their_information():
+    k, c, lines = 0.017, 0.0029, (5.0, 20.0, 40.0, 200.0)
+    design = informative_multisine(DEFAULT_GRIPPER, k, c, TAU0, PEAK, "damping",
+                                   (1e-3 * c) ** 2, NOISE, RATE, STATIC_N, lines=lines)
+    assert design.signal.omegas == pytest.approx(lines)
+    shares = np.square(design.signal.amplitudes) / np.sum(np.square(design.signal.amplitudes))
+    assert np.all(shares >= MIN_SHARE * 0.999)
+    equal = design_multisine(lines, PEAK)
+    v_equal = quantity_variance(DEFAULT_GRIPPER, k, c, TAU0, equal.omegas, equal.amplitudes,
+                                1.0, NOISE, RATE, STATIC_N, "damping")
+    assert design.variance_per_second < 0.9 * v_equal  # the weights carry information
+    assert design.signal.peak() == pytest.approx(PEAK, rel=1e-6)
+
+
+def test_noise_from_lines_reads_the_lock_in_residuals():
+    line = SimpleNamespace(phasors=(SimpleNamespace(noise_var=1e-10),
+                                    SimpleNamespace(noise_var=3e-10), SimpleNamespace(noise_var=1)))
+    assert noise_from_lines([line, line]) == pytest.approx(math.sqrt(2e-10))
+
+
+def test_the_floor_scales_with_the_noise_and_the_time():
+    config = ProtocolConfig(excitation=MULTISINE, target=TargetConfig("damping", 1e-3, 12.0))
+    floor = floor_relative_std(DEFAULT_GRIPPER, config, 1e-5)
+    longer = ProtocolConfig(excitation=MULTISINE, target=TargetConfig("damping", 1e-3, 42.0))
+    assert 0 < floor < 1e-3
+    assert floor_relative_std(DEFAULT_GRIPPER, config, 2e-5) == pytest.approx(2 * floor)
+    assert floor_relative_std(DEFAULT_GRIPPER, longer, 1e-5) == pytest.approx(floor / 2)
+    assert floor_relative_std(DEFAULT_GRIPPER, config, 0.0) == 0.0
+
+
+# -- the configuration and the API -------------------------------------------------------------
+@pytest.mark.parametrize(("config", "loc"), [
+    (ProtocolConfig(excitation=MULTISINE, target=TargetConfig(relative_std=0.0)),
+     ("target", "relative_std")),
+    (ProtocolConfig(excitation=MULTISINE, target=TargetConfig(relative_std=1.0)),
+     ("target", "relative_std")),
+    (ProtocolConfig(excitation=MULTISINE, target=TargetConfig(relative_std=math.nan)),
+     ("target", "relative_std")),
+    (ProtocolConfig(excitation=MULTISINE, target=TargetConfig(quantity="mass")),
+     ("target", "quantity")),
+    (ProtocolConfig(excitation=MULTISINE, target=TargetConfig(time_limit=3.0)),
+     ("target", "time_limit")),
+    (ProtocolConfig(target=TargetConfig()), ("excitation", "waveform")),
+    (ProtocolConfig(excitation=ExcitationConfig(waveform="multisine", mode="reference"),
+                    target=TargetConfig()), ("excitation", "mode")),
+])
+def test_a_bad_target_is_refused_at_its_field(config, loc):
+    with pytest.raises(ConfigError) as err:
+        config.validate()
+    assert err.value.loc == loc
+
+
+@pytest.mark.parametrize(("target", "loc"), [
+    ({"relative_std": 0}, "target.relative_std"),
+    ({"relative_std": 1}, "target.relative_std"),
+    ({"relative_std": 1e-7, "time_limit": 10}, "target.relative_std"),  # below the floor
+    ({"time_limit": 700}, "target.time_limit"),  # above TWEEZERS_MAX_DEVICE_SECONDS
+    ({"quantity": "mass"}, "target.quantity"),
+])
+def test_a_bad_target_request_is_422_naming_the_field(tmp_path, target, loc):
+    from fastapi.testclient import TestClient
+
+    from server.main import create_app
+    from server.settings import Settings
+    from server.spec import SessionSpec
+
+    app = create_app(Settings(database=tmp_path / "db.sqlite3", viewer=False))
+    body = {"sample": {"k": 0.01, "c": 0.001}, "noise": {"angle_std": 1e-5},
+            "protocol": {"excitation": {"waveform": "multisine"}}}
+    with TestClient(app) as client:
+        r = client.post("/api/sessions", json={
+            **body, "protocol": {**body["protocol"], "target": target}})
+        assert r.status_code == 422, r.text
+        assert any(".".join(map(str, d["loc"])).endswith(loc) for d in r.json()["detail"]), r.text
+        assert client.get("/api/sessions").json()["total"] == 0
+        ok = client.post("/api/sessions", json={**body, "protocol": {
+            **body["protocol"], "target": {"relative_std": 1e-3, "time_limit": 30}}})
+        assert ok.status_code == 201, ok.text
+        client.post(f"/api/sessions/{ok.json()['id']}/abort")
+    stored = SessionSpec.from_config(ok.json()["config"]).protocol.target
+    assert stored == TargetConfig("damping", 1e-3, 30.0)
+
+
+# -- the whole protocol ------------------------------------------------------------------------
+def _run(sample, seed, target=TargetConfig("damping", 1e-3, 60.0)):
+    g = SimulatedGripper(sample, noise=NoiseConfig(NOISE), rng=np.random.default_rng(seed))
+    return run_measurement(g, ProtocolConfig(excitation=MULTISINE, target=target,
+                                             fit_models=("kelvin-voigt",)))
+
+
+def test_a_target_session_reports_how_it_ended():
+    result = _run(KelvinVoigt(0.017, 0.0029), 1)
+    t = result.target
+    assert t.met and t.reached <= 1e-3
+    assert t.reached == pytest.approx(result.damping.std / result.damping.value)
+    assert result.device_seconds < 20.0  # the adaptive multisine took 9.3 s for 7e-4
+    assert len(result.per_frequency) == len(t.lines)
+
+
+def test_a_target_beyond_the_time_limit_stops_there_and_says_so():
+    result = _run(KelvinVoigt(0.2, 0.02), 1, TargetConfig("damping", 1e-4, 12.0))
+    assert not result.target.met
+    assert "time limit" in result.target.note
+    assert result.device_seconds <= 12.0 + 1e-9
+
+
+@pytest.mark.slow
+def test_target_sessions_meet_the_target_with_calibrated_z():
+    # 20 seeds of the k = 0.002 N/m sample (about 1.5 s each): every session meets c to 1e-3,
+    # and z of c has std in 0.6-1.45 (the 99 % range of the sample std of 20 normal z's).
+    sample = KelvinVoigt(0.002, 2e-4)
+    zs = []
+    for seed in range(20):
+        r = _run(sample, seed)
+        assert r.target.met, (seed, r.target)
+        zs.append((r.damping.value - sample.c) / r.damping.std)
+    assert 0.6 < np.std(zs, ddof=1) < 1.45, zs
+    assert abs(np.mean(zs)) < 3 / math.sqrt(20) * 1.45, zs
