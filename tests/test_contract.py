@@ -35,6 +35,7 @@ DERIVED = {
     results.SpectrumPoint: "SpectrumPointPublic",
     results.Parameter: "ParameterPublic",
     results.ModelFitResult: "ModelFitPublic",
+    results.TargetOutcome: "TargetOutcomePublic",
 }
 
 

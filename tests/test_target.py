@@ -6,7 +6,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from instrument.config import ConfigError, ExcitationConfig, NoiseConfig, ProtocolConfig, TargetConfig
+from instrument.config import (
+    ConfigError,
+    ExcitationConfig,
+    NoiseConfig,
+    ProtocolConfig,
+    TargetConfig,
+)
 from instrument.excitation import LINE_HARMONICS, design_multisine
 from instrument.measurement import run_measurement
 from instrument.measurement.target import (
@@ -28,6 +34,7 @@ NOISE = 1e-5  # [rad]
 RATE = 10_000.0  # [Hz]
 STATIC_N = 20_000  # samples of the static block
 MULTISINE = ExcitationConfig(waveform="multisine")
+C_TO_1E3 = TargetConfig("damping", 1e-3, 60.0)
 
 
 # -- the stopping rule -----------------------------------------------------------------------
@@ -165,7 +172,7 @@ def test_a_bad_target_request_is_422_naming_the_field(tmp_path, target, loc):
 
 
 # -- the whole protocol ------------------------------------------------------------------------
-def _run(sample, seed, target=TargetConfig("damping", 1e-3, 60.0)):
+def _run(sample, seed, target=C_TO_1E3):
     g = SimulatedGripper(sample, noise=NoiseConfig(NOISE), rng=np.random.default_rng(seed))
     return run_measurement(g, ProtocolConfig(excitation=MULTISINE, target=target,
                                              fit_models=("kelvin-voigt",)))

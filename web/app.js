@@ -19,7 +19,8 @@
   // The fields of a session's result this page reads, by the API schema's model name.
   // tests/test_contract.py checks them against the schema derived from instrument/results.py.
   const RESULT_FIELDS = {
-    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates", "spectrum", "models", "model_summary"],
+    ResultPublic: ["stiffness", "damping", "operating_point", "per_frequency", "estimates", "spectrum", "models", "model_summary", "target", "device_seconds"],
+    TargetOutcomePublic: ["quantity", "relative_std", "reached", "met", "note"],
     SpectrumPointPublic: ["omega", "storage", "loss", "storage_std", "loss_std", "tan_delta", "tan_delta_std"],
     ModelFitPublic: ["model", "parameters", "chi2", "dof", "p_value", "bic", "selected", "rejected", "curve_omega", "curve_storage", "curve_loss"],
     ParameterPublic: ["value", "std", "unit"],
@@ -118,6 +119,12 @@
       seed: numberOrNull("seed"),
       pace: field("pace").value,
     };
+    const quantity = field("target.quantity").value;
+    if (quantity) {
+      // The target-driven protocol plays an information-weighted multisine.
+      body.protocol.excitation.waveform = "multisine";
+      body.protocol.target = { quantity, relative_std: numberOrNull("target.relative_std"), time_limit: numberOrNull("target.time_limit") };
+    }
     if (backend === "simulated") body.sample = readSample();
     const shape = field("geometry.kind").value;
     if (shape === "prism") body.geometry = { kind: "prism", length: numberOrNull("geometry.a"), area: numberOrNull("geometry.b") };
@@ -215,7 +222,7 @@
     let path = (loc || []).filter((p) => typeof p === "string" && p !== "body");
     if (path[0] === "protocol") path = path.slice(1);
     if (!path.length) {
-      const m = /^(sample|grip|excitation|controller|noise|seed|pace|backend|name)(?:\.(\w+))?/.exec(msg);
+      const m = /^(sample|grip|excitation|target|controller|noise|seed|pace|backend|name)(?:\.(\w+))?/.exec(msg);
       if (m) path = m[2] ? [m[1], m[2]] : [m[1]];
     }
     if (path[0] === "grip") return "grip";
@@ -441,7 +448,10 @@
     const models = (result && result.models) || [];
     spectrum.set(points, models);
     state.dirty.spectrum = true;
-    $("model-summary").textContent = (result && result.model_summary) || "";
+    const target = result && result.target;
+    const reached = target ? (target.met ? "met" : "not met") + ` (${Number(target.reached).toPrecision(2)}) in ${Number(result.device_seconds).toFixed(1)} s; ${target.note}` : "";
+    $("model-summary").textContent = [(result && result.model_summary) || "",
+      target ? `target std(${target.quantity === "damping" ? "c" : "k"})/${target.quantity === "damping" ? "c" : "k"} ≤ ${target.relative_std}: ${reached}` : ""].filter(Boolean).join(" · ");
     const body = $("models-table").querySelector("tbody");
     if (!models.length) {
       body.innerHTML = `<tr><td colspan="6" class="muted">${points.length ? "The models are fitted when the measurement completes." : "No spectrum yet."}</td></tr>`;

@@ -30,6 +30,9 @@ Figs. 7 and 11) and emits typed events as it goes:
    theta4/theta2 agree to within their noise, and for at least ``settle_periods`` and ten of
    the plant's slowest time constants at the damping estimated so far (at most
    ``max_settle_periods``); then ``periods`` whole periods are acquired and demodulated.
+   With ``config.target`` (:mod:`.target`) the probe is followed by an information-weighted
+   multisine acquired in stages until the Fisher-predicted std of k or c meets the target
+   or its time limit is reached (:meth:`MeasurementRun.acquire_to_target`).
 4. **analysis** - direct (theta4/theta2) estimate of k and c with covariance, the paper's
    amplitude and phase inversions beside it (:mod:`instrument.analysis`).
 
@@ -53,12 +56,11 @@ from .. import analysis
 from ..analysis import FrequencyData, GripData
 from ..config import ProtocolConfig
 from ..controller import advise_gains
-from ..device import Drive, Gripper, RegulatorSettings
+from ..device import Drive, Gripper, RegulatorSettings, SampleBlock
 from ..equilibrium import operating_point_from_angles, stiffness_from_angles
 from ..events import Event, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
 from ..excitation import design_multisine, spread_lines
 from ..params import GripperParams
-from ..device import SampleBlock
 from ..results import Estimate, MeasurementResult, OperatingPoint, TargetOutcome
 from ..spectroscopy import with_model_fits
 from ..uncertainty import Recorded, device_inputs, with_budget
@@ -74,6 +76,13 @@ from .planning import (
     plan_duration,
 )
 from .recorder import BlockReader
+from .settling import (
+    SETTLE_TIME_CONSTANTS,
+    SLOW_C,
+    settle_excitation,
+    settle_grip,
+    slowest_time_constant,
+)
 from .target import (
     ETA_MAX,
     first_stage,
@@ -81,13 +90,6 @@ from .target import (
     next_stage,
     noise_from_lines,
     quantity_variance,
-)
-from .settling import (
-    SETTLE_TIME_CONSTANTS,
-    SLOW_C,
-    settle_excitation,
-    settle_grip,
-    slowest_time_constant,
 )
 
 __all__ = ["run_measurement", "MeasurementRun"]
