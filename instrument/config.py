@@ -238,13 +238,15 @@ class NoiseConfig:
 
 @dataclass(frozen=True)
 class TargetConfig:
-    """Stop at the precision asked for (the target-driven multisine, :mod:`instrument.measurement.target`).
+    """Stop at the precision asked for (the target-driven multisine, ``measurement.target``).
 
     ``quantity`` ``"stiffness"`` (k) or ``"damping"`` (c), the names of
     :data:`instrument.results.Quantity`; ``relative_std`` [-] the std over |value| to reach,
     in (0, 1); ``time_limit`` [s] the longest device time of the whole measurement (grip to
-    last sample, as ``MeasurementResult.device_seconds``). The session acquires until the
-    Fisher-predicted std meets the target or the limit is reached, and says which.
+    last sample, as ``MeasurementResult.device_seconds``; the grip, the probe and the static
+    block are not cut: a limit they reach ends it before the excitation). The session
+    acquires until the Fisher-predicted std meets the target or the limit is reached, and
+    says which.
     """
 
     quantity: Literal["stiffness", "damping"] = "damping"

@@ -358,16 +358,27 @@ class MeasurementRun:
         reader.status("excitation", "exciting " + ", ".join(f"{w:g}" for w in signal.omegas)
                       + f" rad/s at once until std({quantity})/{quantity} <= "
                       f"{target.relative_std:g} (information-weighted multisine)")
-        self.gripper.drive(Drive("torque", offset=op.tau2, lines=signal.lines))
         tau_slow = slowest_time_constant(params, op, k0, self.c_plan or SLOW_C)
         wait = min(SETTLE_TIME_CONSTANTS * tau_slow, ex.max_settle_periods * signal.period)
         settle = max(1, math.ceil(wait / signal.period))
+        if target.time_limit - reader.elapsed < wait + signal.period:  # not one period fits
+            self.latest = analysis.analyse_measurement(params, self.k_static, op, [],
+                                                       grip=self.grip, geometry=cfg.geometry)
+            self.target_outcome = TargetOutcome(
+                quantity, target.relative_std, target.time_limit, math.nan, math.nan, False, 0,
+                list(signal.omegas), list(signal.amplitudes),
+                f"stopped at the time limit of {target.time_limit:g} s before the excitation: "
+                f"the grip, probe and static block took {reader.elapsed:.3g} s, the transient "
+                f"and one period need {wait + signal.period:.3g} s more")
+            return self.latest
+        self.gripper.drive(Drive("torque", offset=op.tau2, lines=signal.lines))
         reader.read(max(1, int(math.ceil(wait * reader.rate_hz))))
         reader.planned = min(target.time_limit, reader.elapsed + design.seconds * 1.2)
         period, period_n = signal.period, signal.period * reader.rate_hz
         blocks: list[SampleBlock] = []
         periods = stages = 0
         eta = predicted = math.nan
+        k_now, c_now = k0, c0
         decision = first_stage(design.seconds, period, target.time_limit - reader.elapsed)
         while decision.periods > 0:
             periods += decision.periods
