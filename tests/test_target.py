@@ -206,3 +206,10 @@ def test_target_sessions_meet_the_target_with_calibrated_z():
         zs.append((r.damping.value - sample.c) / r.damping.std)
     assert 0.6 < np.std(zs, ddof=1) < 1.45, zs
     assert abs(np.mean(zs)) < 3 / math.sqrt(20) * 1.45, zs
+
+
+def test_a_time_limit_the_grip_already_reaches_ends_before_the_excitation():
+    result = _run(KelvinVoigt(0.2, 0.02), 1, TargetConfig("damping", 1e-3, 5.0))
+    assert (result.target.met, result.target.stages) == (False, 0)
+    assert "before the excitation" in result.target.note
+    assert result.damping is None and result.per_frequency == []
