@@ -17,31 +17,9 @@ A file named ``server.py`` in the working directory shadows this package's impor
 from elsewhere or rename it.
 """
 
+from . import types
 from .api import TweezersClient
 from .errors import ClientError, ServerUnreachable
-from .types import (
-    TERMINAL_STATUSES,
-    Device,
-    Estimate,
-    FrequencyPoint,
-    Health,
-    Ratio,
-    Result,
-    Session,
-    SteadyState,
-)
+from .types import *  # noqa: F403 (the records: exactly types.__all__)
 
-__all__ = [
-    "TweezersClient",
-    "ClientError",
-    "ServerUnreachable",
-    "Estimate",
-    "Ratio",
-    "FrequencyPoint",
-    "Result",
-    "Session",
-    "SteadyState",
-    "Health",
-    "Device",
-    "TERMINAL_STATUSES",
-]
+__all__ = ["TweezersClient", "ClientError", "ServerUnreachable", *types.__all__]
