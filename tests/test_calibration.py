@@ -136,8 +136,10 @@ def _run(case: Case, seed: int):
         from instrument.hardware.emulator import ControllerEmulator, EmulatorThread
 
         # 40 device seconds a wall second (the same samples as real time, sooner), with a
-        # buffer deep enough for the host's analysis pauses.
-        with EmulatorThread(ControllerEmulator(sim, speed=40.0, buffer_seconds=60.0)) as emu, \
+        # buffer deep enough for the host's analysis pauses on a loaded machine: 900 device
+        # seconds are 22 s of wall time (60 s, 1.5 s of wall time, overran at a load of 7 on
+        # 2 cores); the ring is allocated lazily, only what the run produces is touched.
+        with EmulatorThread(ControllerEmulator(sim, speed=40.0, buffer_seconds=900.0)) as emu, \
                 HardwareGripper(*emu.address) as gripper:
             return run_measurement(gripper, _protocol(case))
     return run_measurement(sim, _protocol(case))
