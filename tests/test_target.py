@@ -26,6 +26,7 @@ from instrument.measurement.target import (
     quantity_variance,
 )
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
+from instrument.results import MeasurementResult, from_dict
 from instrument.simulator import SimulatedGripper
 
 TAU0 = -2e-9  # [N m]
@@ -185,6 +186,7 @@ def test_a_target_session_reports_how_it_ended():
     assert t.reached == pytest.approx(result.damping.std / result.damping.value)
     assert result.device_seconds < 20.0  # the adaptive multisine took 9.3 s for 7e-4
     assert len(result.per_frequency) == len(t.lines)
+    assert from_dict(MeasurementResult, result.to_dict()).target == t  # the client reads it back
 
 
 def test_a_target_beyond_the_time_limit_stops_there_and_says_so():
