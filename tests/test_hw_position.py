@@ -144,3 +144,32 @@ def test_a_1_1_controller_is_used_without_the_position_drive():
         gripper.close()
     finally:
         server.close()
+
+
+def test_a_power_law_sample_is_measured_in_the_position_drive_through_the_emulator():
+    """Over TCP (protocol 1.2): the creeping grip switches to DRIV:POS, nothing trips, and the
+    result is that of the simulated backend (a spectrum, no equilibrium stiffness)."""
+    from instrument.config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
+    from instrument.events import Status
+    from instrument.measurement import run_measurement
+
+    config = ProtocolConfig(
+        grip=GripConfig(ramp_time=0.5, settle_window=0.3, timeout=30.0),
+        excitation=ExcitationConfig(waveform="multisine", frequencies=(10.0, 20.0, 40.0, 80.0),
+                                    periods=3, settle_periods=1, max_settle_periods=4),
+        static_time=0.5)
+
+    truth = PowerLaw(0.01, 0.2, 10.0)
+    sim = SimulatedGripper(truth, noise=NoiseConfig(1e-6), rng=np.random.default_rng(4))
+    messages = []
+    with EmulatorThread(ControllerEmulator(sim, speed=4.0)) as running, \
+            HardwareGripper(*running.address, timeout=5.0) as gripper:
+        result = run_measurement(gripper, config, lambda e: isinstance(e, Status)
+                                 and messages.append(e.message))
+    assert any("holding jaw 2's position" in m for m in messages)
+    assert result.selected_model == "power-law"
+    assert "no equilibrium stiffness" in result.stiffness.note
+    for p in result.spectrum:
+        exact = complex(truth.complex_stiffness(p.omega))
+        assert abs(p.storage - exact.real) < 5 * p.storage_std
+        assert abs(p.loss - exact.imag) < 5 * p.loss_std

@@ -121,3 +121,75 @@ def test_a_fluid_completes_with_its_spectrum_and_no_equilibrium_stiffness(name, 
     assert np.isnan(result.stiffness.value)
     assert "no equilibrium stiffness" in result.stiffness.note
     assert any(e.quantity == "stiffness" and e.method == "direct" for e in result.estimates)
+
+
+# A short multisine protocol, with readout noise: what the creeping-grip tests run.
+SHORT = ProtocolConfig(
+    grip=dataclasses.replace(ProtocolConfig().grip, ramp_time=0.5, settle_window=0.3,
+                             timeout=30.0),
+    excitation=ExcitationConfig(waveform="multisine", frequencies=(10.0, 20.0, 40.0, 80.0),
+                                periods=3, settle_periods=1, max_settle_periods=4),
+    static_time=0.5)
+
+
+class _Recording(SimulatedGripper):
+    """The simulated gripper, with every drive command it was sent."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.drives = []
+
+    def drive(self, command):
+        self.drives.append(command)
+        return super().drive(command)
+
+
+def _run_short(sample, seed=3):
+    from instrument.config import NoiseConfig
+    from instrument.events import Status
+
+    gripper = _Recording(sample, noise=NoiseConfig(1e-6), rng=np.random.default_rng(seed))
+    messages = []
+    result = run_measurement(gripper, SHORT, lambda e: isinstance(e, Status) and e.message
+                             and messages.append(e.message))
+    return result, gripper.drives, messages
+
+
+def _assert_spectrum_within(result, truth, n_std=5.0):
+    for p in result.spectrum:
+        exact = complex(truth.complex_stiffness(p.omega))
+        assert abs(p.storage - exact.real) < n_std * p.storage_std, p
+        assert abs(p.loss - exact.imag) < n_std * p.loss_std, p
+
+
+def test_a_creeping_grip_is_held_in_position_and_its_spectrum_measured_there():
+    """A power-law springpot creeps under the held torque: jaw 2 is then held by the position
+    drive, the multisine plays on theta2's reference, and K* is right (5 stds)."""
+    from instrument.samples import PowerLaw
+
+    truth = PowerLaw(0.01, 0.2, 10.0)
+    result, drives, messages = _run_short(truth)
+    assert any("holding jaw 2's position" in m for m in messages)
+    first = next(i for i, d in enumerate(drives) if d.mode == "position")
+    assert all(d.mode in ("position", "off") for d in drives[first:])
+    excitation = next(d for d in drives[first:] if d.lines)
+    assert excitation.offset == pytest.approx(result.operating_point.theta2)
+    _assert_spectrum_within(result, truth)
+    assert result.selected_model == "power-law"
+    assert "no equilibrium stiffness" in result.stiffness.note
+
+
+def test_a_relaxed_fluid_and_a_solid_keep_the_torque_drive():
+    """A Maxwell fluid of 0.1 s has relaxed before the static block (nothing creeps any more:
+    the torque drive stays, K* is right, the multisine waited out its transient at the hinges'
+    time constant); a Kelvin-Voigt solid never sees the position drive."""
+    from instrument.samples import Maxwell
+
+    truth = Maxwell(0.01, 1e-3)
+    result, drives, messages = _run_short(truth)
+    assert not any("creeps" in m for m in messages)
+    assert "position" not in {d.mode for d in drives}
+    _assert_spectrum_within(result, truth)
+    assert result.selected_model == "maxwell"
+    _, drives, _ = _run_short(KelvinVoigt(K, C))
+    assert "position" not in {d.mode for d in drives}

@@ -20,6 +20,12 @@ Figs. 7 and 11) and emits typed events as it goes:
    or DAC hunting disturbs the jaws); after ten of the plant's slowest time constants (at the
    rough k of the grip and the most viscous sample of the range, since c is not known yet)
    ``static_time`` seconds are averaged (block A); Eq. 18 gives k (block B) with its std.
+   If the grip still creeps then (a fluid or a springpot, which flows under any constant
+   torque: :data:`~instrument.analysis.CREEP_SIGMA`), jaw 2 is held where it is by the
+   position drive (PID on theta2), the sample's force relaxes instead of flowing, the static
+   block is averaged again at the held position, and the excitation drives jaw 2's position
+   reference (theta2_ref = theta2^0 + ``amplitude`` |theta2^0| sin(omega t)); no equilibrium
+   stiffness is reported.
 3. **excitation** - with ``excitation.frequencies = None`` (the default) the protocol first
    probes at 3, 30 and 300 rad/s (4 periods each), takes a rough c from them, and chooses four
    frequencies a factor 2 apart around the one where theta4/theta2 carries the most
@@ -131,6 +137,7 @@ class MeasurementRun:
     latest: MeasurementResult | None = None  # the analysis of what was measured so far
     c_plan: float | None = None  # [N s/m], a rough c from the multisine probe (planning only)
     grip_done_at: float = 0.0  # [s] of device time when the grip had settled
+    creeping: bool = False  # the grip crept under a constant torque: jaw 2 is held in position
     probed_at: float | None = None  # [s] of device time at the end of the multisine probe
 
     @classmethod
@@ -235,8 +242,38 @@ class MeasurementRun:
             reader.read(int(round(wait * rate)))
         static = reader.read(int(round(self.config.static_time * rate)))
         self.k_static, self.op, self.grip = analysis.analyse_grip(params, static)
+        if self.grip.creep_sigma > analysis.CREEP_SIGMA:
+            self.hold_position(static)
         reader.emit(StiffnessEstimate(self.k_static, self.op))
         return self.k_static
+
+    def hold_position(self, static) -> None:
+        """2b. A grip that creeps under a constant torque: hold jaw 2 where it is instead.
+
+        The position drive (PID on theta2) holds the mean theta2 of the creeping block; the
+        sample's force relaxes instead of flowing (until theta4 settles, as the grip does),
+        and the static block is averaged again there: the operating point of the spectrum.
+        """
+        reader, rate = self.reader, self.rate
+        reader.status("stiffness", f"the grip creeps ({self.grip.creep_sigma:.0f} std): holding "
+                      "jaw 2's position instead of its torque")
+        self.creeping = True
+        self.gripper.drive(Drive("position", offset=float(np.mean(static.theta2))))
+        settle_grip(reader, None, self.config)
+        static = reader.read(int(round(self.config.static_time * rate)))
+        self.k_static, self.op, self.grip = analysis.analyse_grip(self.params, static)
+
+    def _drive_offset(self) -> tuple[str, float]:
+        """The excitation's drive mode and the offset it oscillates about (unit of the mode)."""
+        if self.creeping:
+            return "position", self.op.theta2
+        if self.config.excitation.mode == "torque":
+            return "torque", self.op.tau2
+        return "regulate", self.op.theta4
+
+    def _noise(self) -> str | None:
+        """The lock-in's noise model: the position loop colours the noise like the regulator."""
+        return "local" if self.creeping else None
 
     def excitation_plan(self):
         """3. The frequencies and periods to excite, in order (adaptive: probes first).
@@ -286,10 +323,9 @@ class MeasurementRun:
         are then acquired and demodulated together.
         """
         ex, op, reader, params = self.config.excitation, self.op, self.reader, self.params
-        offset = op.tau2 if ex.mode == "torque" else op.theta4
+        drive, offset = self._drive_offset()
         signal = design_multisine(omegas, ex.amplitude * abs(offset))
-        self.gripper.drive(Drive("torque" if ex.mode == "torque" else "regulate",
-                                 offset=offset, lines=signal.lines))
+        self.gripper.drive(Drive(drive, offset=offset, lines=signal.lines))
         c_guess = SLOW_C if self.c_plan is None else self.c_plan
         damping = self.latest.damping if self.latest is not None else None
         if damping is not None and math.isfinite(damping.value) and damping.value > 0:
@@ -304,7 +340,8 @@ class MeasurementRun:
         block = reader.read(int(round(periods * period_n)))
         fdatas = analysis.analyse_multisine(params, op, block, signal.omegas, ex.mode,
                                             self.k_static.value, settle_periods=settle,
-                                            readout=self.gripper.info.readout)
+                                            readout=self.gripper.info.readout,
+                                            noise=self._noise())
         for fdata in fdatas:  # in increasing frequency, as the stepped sine's
             reader.emit(FrequencyEstimate(len(self.measured), fdata.result, converged=True))
             self.measured.append(fdata)
@@ -319,12 +356,9 @@ class MeasurementRun:
         Returns the analysis of every frequency so far, this one included.
         """
         ex, op, reader, params = self.config.excitation, self.op, self.reader, self.params
-        if ex.mode == "torque":
-            self.gripper.drive(Drive("torque", offset=op.tau2,
-                                     amplitude=ex.amplitude * abs(op.tau2), omega=omega))
-        else:
-            self.gripper.drive(Drive("regulate", offset=op.theta4,
-                                     amplitude=ex.amplitude * abs(op.theta4), omega=omega))
+        drive, offset = self._drive_offset()
+        self.gripper.drive(Drive(drive, offset=offset, amplitude=ex.amplitude * abs(offset),
+                                 omega=omega))
         index = len(self.measured)
         c_guess = SLOW_C
         damping = self.latest.damping if self.latest is not None else None
@@ -338,7 +372,8 @@ class MeasurementRun:
         block = reader.read(int(math.ceil(periods * 2 * math.pi / omega * reader.rate_hz)))
         fdata = analysis.analyse_frequency(params, op, block, omega, ex.mode,
                                            self.k_static.value, settle_periods=settled,
-                                           readout=self.gripper.info.readout)
+                                           readout=self.gripper.info.readout,
+                                           noise=self._noise())
         reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
         self.measured.append(fdata)
         self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
@@ -351,7 +386,7 @@ class MeasurementRun:
         k, grip = self.k_static, self.grip
         if k is None or not k.resolved or k.value <= 0:
             return None
-        if grip is not None and grip.creep_sigma > analysis.CREEP_SIGMA:
+        if self.creeping or (grip is not None and grip.creep_sigma > analysis.CREEP_SIGMA):
             return None  # still creeping: no equilibrium stiffness was measured
         return (k.value, k.std)
 
@@ -366,7 +401,7 @@ class MeasurementRun:
         result = analysis.with_crb(result, self.params, self.config, self.measured, self.grip,
                                    self.rate)
         if self.grip is not None and self.measured:  # the uncertainty budget (GUM)
-            creeping = self.grip.creep_sigma > analysis.CREEP_SIGMA
+            creeping = self.creeping or self.grip.creep_sigma > analysis.CREEP_SIGMA
             recorded = Recorded(self.params, self.grip, tuple(self.measured), creeping,
                                 self.config.fit_models)
             result = with_budget(result, recorded, device_inputs(self.gripper.info))

@@ -41,9 +41,14 @@ SLOW_C = 0.1  # [N s/m], the most viscous sample of the specified range (MODEL.m
 
 
 def slowest_time_constant(params: GripperParams, op, k: float, c: float) -> float:
-    """The open-loop plant's slowest time constant [s] at the grip point (linearized model)."""
-    if not (math.isfinite(k) and k > 0 and math.isfinite(c) and c >= 0):
+    """The open-loop plant's slowest time constant [s] at the grip point (linearized model).
+
+    A static k at or below zero (a fluid's relaxed grip holds no force) counts as no sample
+    spring: the hinges alone, with the dashpot c.
+    """
+    if not (math.isfinite(k) and math.isfinite(c) and c >= 0):
         return 0.0
+    k = max(k, 0.0)
     a = state_space(params, KelvinVoigt(k, c), op).A
     rates = -np.real(np.linalg.eigvals(a))
     rates = rates[rates > 0]
