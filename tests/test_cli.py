@@ -27,14 +27,14 @@ def _env() -> dict[str, str]:
 def test_one_tree_lists_every_command_with_units_in_its_help():
     parser = build_parser()
     names = [m.rsplit(".", 1)[1] for m in COMMANDS]
-    assert names == ["serve", "run", "calibrate", "campaign", "measure", "advise", "figures",
-                     "emulate"]
+    assert names == ["serve", "run", "calibrate", "campaign", "spectrum", "measure", "advise",
+                     "figures", "emulate"]
     sub = next(a for a in parser._actions if a.dest == "command")
     helps = {name: sub.choices[name].format_help() for name in names}
     for name in ("run", "measure", "emulate"):  # the same sample options, the same words
         assert "stiffness of the virtual sample [N/m]" in helps[name]
         assert "damping of the virtual sample [N s/m]" in helps[name]
-    for name in ("run", "measure"):
+    for name in ("run", "measure", "spectrum"):
         for option in ("--frequencies", "--mode", "--amplitude", "--periods", "--pace",
                        "--noise", "--seed"):
             assert option in helps[name], (name, option)

@@ -17,6 +17,7 @@ __all__ = ["COMMANDS", "build_parser", "main"]
 
 # Every subcommand, in the order ``tweezers --help`` lists them.
 COMMANDS = ("server.cli.serve", "server.cli.run", "server.cli.calibrate", "server.cli.campaign",
+            "server.cli.spectrum",
             *INSTRUMENT_COMMANDS)
 
 
