@@ -1,10 +1,19 @@
 """A two-decade spectrum on a Zener and a power-law sample: time, accuracy of K*, the fits.
 
     python bench/spectroscopy.py [--noise 1e-6] [--points-per-decade 3] [--seed 1]
+    python bench/spectroscopy.py --seeds 30 [--jobs 2]
 
 For each sample: the device time the measurement took and the wall time it cost, the worst
 relative error of the measured K*(omega) against the sample's exact one (realisation and
 linearisation included), the model selected and the fitted parameters against the truth.
+
+``--seeds N``: model selection over seeds instead. Each of :data:`SELECTION` (one sample of
+every model, its time constants or exponent inside the band, so the models can be told
+apart; and :data:`INDISTINGUISHABLE`, which cannot) is measured over seeds 1..N at the
+given noise; printed per sample: how often the true model was selected (and what was chosen
+otherwise), and for the true model's fit the mean and std over seeds of each parameter's
+z-score (value - truth) / std. Well-calibrated stds give a z std near 1 (0.8-1.25 is what 30
+seeds allow: the std of a std estimated from N draws is about 1/sqrt(2N) = 13 %).
 """
 
 from __future__ import annotations
@@ -22,6 +31,73 @@ from instrument.samples import parse_sample
 from instrument.simulator import SimulatedGripper
 
 SAMPLES = ("zener:k_inf=0.008,k1=0.012,c1=6e-4", "power-law:k0=0.01,alpha=0.2")
+# One sample of every model whose features lie inside the 3-300 rad/s band.
+SELECTION = (
+    "kelvin-voigt:k=0.01,c=1e-4",
+    "maxwell:k=0.01,c=1e-4",  # corner 1/tau = 100 rad/s
+    "zener:k_inf=0.008,k1=0.012,c1=6e-4",  # corner 20 rad/s
+    "generalized-maxwell:k_inf=0.005,c=0,arms=0.01/5e-5;0.01/2e-3",  # corners 200 and 5 rad/s
+    "fractional-kelvin-voigt:k=0.01,c_alpha=2e-3,alpha=0.4",
+    "power-law:k0=0.01,alpha=0.2",
+)
+# Models the band cannot tell apart: a Zener whose corner (1e5 rad/s) lies far above it is a
+# Kelvin-Voigt body there (K* = k_inf + i omega c1 to 0.3 %), so Kelvin-Voigt is rightly chosen.
+INDISTINGUISHABLE = ("zener:k_inf=0.01,k1=0.01,c1=1e-7",)
+
+
+def _config(omegas) -> ProtocolConfig:
+    return ProtocolConfig(grip=GripConfig(timeout=10.0),
+                          excitation=ExcitationConfig(frequencies=omegas, periods=10))
+
+
+def _selection_run(job):
+    """One seed of one sample: (model selected, {parameter: z} of the true model's fit)."""
+    spec, seed, omegas, noise_std = job
+    truth = parse_sample(spec)
+    noise = NoiseConfig(noise_std) if noise_std > 0 else None
+    gripper = SimulatedGripper(truth, noise=noise, rng=np.random.default_rng(seed))
+    result = run_measurement(gripper, _config(omegas))
+    fit = next((m for m in result.models if m.model == truth.name), None)
+    z = {}
+    if fit is not None:
+        values = truth.values()
+        for name, p in fit.parameters.items():
+            true = values.get(name)
+            if isinstance(true, float | int) and p.std > 0:  # held parameters have std 0
+                z[name] = (p.value - true) / p.std
+    return spec, result.selected_model, z
+
+
+def selection(omegas, noise_std: float, seeds: int, jobs: int) -> None:
+    """Model selection and parameter z-scores over seeds 1..seeds (see the docstring)."""
+    from collections import Counter
+    from concurrent.futures import ProcessPoolExecutor
+
+    specs = (*SELECTION, *INDISTINGUISHABLE)
+    work = [(spec, seed, omegas, noise_std) for spec in specs for seed in range(1, seeds + 1)]
+    t0 = time.perf_counter()
+    if jobs > 1:
+        with ProcessPoolExecutor(jobs) as pool:
+            runs = list(pool.map(_selection_run, work))
+    else:
+        runs = [_selection_run(job) for job in work]
+    wall = time.perf_counter() - t0
+    print(f"{len(runs)} measurements in {wall:.0f} s wall ({jobs} process(es))")
+    for spec in specs:
+        mine = [r for r in runs if r[0] == spec]
+        truth = parse_sample(spec).name
+        chosen = Counter(r[1] or "none" for r in mine)
+        right = chosen.get(truth, 0)
+        tag = "" if spec in SELECTION else "   [not distinguishable in the band]"
+        others = ", ".join(f"{m} {n}" for m, n in chosen.most_common() if m != truth)
+        print(f"\n{spec}{tag}")
+        print(f"  true model selected in {right}/{len(mine)} = {100 * right / len(mine):.0f} %"
+              + (f" (otherwise: {others})" if others else ""))
+        names = sorted({name for r in mine for name in r[2]})
+        for name in names:
+            zs = np.array([r[2][name] for r in mine if name in r[2]])
+            print(f"    z({name}): mean {zs.mean():+.2f}, std {zs.std(ddof=1):.2f} "
+                  f"over {zs.size} seeds")
 
 
 def main() -> None:
@@ -29,15 +105,20 @@ def main() -> None:
     ap.add_argument("--noise", type=float, default=1e-6, help="angle noise [rad] (0: none)")
     ap.add_argument("--points-per-decade", type=float, default=3.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", type=int, default=0,
+                    help="model selection and z-scores over seeds 1..N (0: one run per sample)")
+    ap.add_argument("--jobs", type=int, default=1, help="processes for --seeds")
     args = ap.parse_args()
     omegas = tuple(float(f"{w:.4g}") for w in
                    np.geomspace(3.0, 300.0, int(round(2 * args.points_per_decade)) + 1))
     noise = NoiseConfig(args.noise) if args.noise > 0 else None
     print(f"frequencies {', '.join(f'{w:g}' for w in omegas)} rad/s; noise {args.noise:g} rad")
+    if args.seeds > 0:
+        selection(omegas, args.noise, args.seeds, max(1, args.jobs))
+        return
     for spec in SAMPLES:
         truth = parse_sample(spec)
-        config = ProtocolConfig(grip=GripConfig(timeout=10.0),
-                                excitation=ExcitationConfig(frequencies=omegas, periods=10))
+        config = _config(omegas)
         samples = [0]
 
         def count(event, samples=samples):
