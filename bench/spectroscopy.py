@@ -41,7 +41,7 @@ SELECTION = (
     "power-law:k0=0.01,alpha=0.2",
 )
 # Models the band cannot tell apart: a Zener whose corner (1e5 rad/s) lies far above it is a
-# Kelvin-Voigt body there (K* = k_inf + i omega c1 to 0.3 %), so Kelvin-Voigt is rightly chosen.
+# Kelvin-Voigt body there (K* = k_inf + i omega c1 to 1e-5), so Kelvin-Voigt is rightly chosen.
 INDISTINGUISHABLE = ("zener:k_inf=0.01,k1=0.01,c1=1e-7",)
 
 
