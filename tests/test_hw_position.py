@@ -162,7 +162,9 @@ def test_a_power_law_sample_is_measured_in_the_position_drive_through_the_emulat
     truth = PowerLaw(0.01, 0.2, 10.0)
     sim = SimulatedGripper(truth, noise=NoiseConfig(1e-6), rng=np.random.default_rng(4))
     messages = []
-    with EmulatorThread(ControllerEmulator(sim, speed=4.0)) as running, \
+    # The ring holds the whole run (about 25 device seconds): no overrun however loaded the
+    # machine is while the host analyses between reads.
+    with EmulatorThread(ControllerEmulator(sim, speed=4.0, buffer_seconds=120.0)) as running, \
             HardwareGripper(*running.address, timeout=5.0) as gripper:
         result = run_measurement(gripper, config, lambda e: isinstance(e, Status)
                                  and messages.append(e.message))
