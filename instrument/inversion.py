@@ -28,13 +28,14 @@ import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
 from .equilibrium import OperatingPoint
-from .linearization import frequency_response_map
+from .linearization import DampingAffine, damping_affine, frequency_response_map
 from .params import GripperParams
 
 __all__ = [
     "DampingInversion",
     "C_BRACKET",
     "response",
+    "response_in_c",
     "invert_damping",
     "damping_from_magnitude",
     "damping_from_phase",
@@ -86,6 +87,15 @@ def response(params: GripperParams, op: OperatingPoint, k: float, omega: float, 
     """W21(i omega) or H(i omega) at grip ``op`` for stiffness k and damping(s) ``c``."""
     w, h = frequency_response_map(params, k, c, omega, op.theta2, op.theta4)  # Eqs. 41-42
     return w if quantity == "w21" else h
+
+
+def response_in_c(params: GripperParams, op: OperatingPoint, k: float, omega) -> DampingAffine:
+    """W21 and H at grip ``op``, stiffness k and frequencies ``omega`` as functions of c.
+
+    The same model as :func:`response` with the c-free terms evaluated once: its ``w21(c)``
+    and ``theta_ratio(c)`` agree with it to round-off.
+    """
+    return damping_affine(params, k, omega, op.theta2, op.theta4)  # Eqs. 37-42
 
 
 def _observable(z, observable: Observable, target: float):

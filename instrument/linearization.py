@@ -38,6 +38,8 @@ __all__ = [
     "transfer_functions",
     "state_space",
     "frequency_response_map",
+    "DampingAffine",
+    "damping_affine",
 ]
 
 
@@ -192,3 +194,55 @@ def frequency_response_map(gripper: GripperParams, k, c, omega, theta2, theta4):
     s = 1j * np.asarray(omega, dtype=float)
     p2, p4, q2, q4 = _polys(co, s)
     return -q4 / (p2 * p4 - q2 * q4), -q4 / p4
+
+
+@dataclass(frozen=True)
+class DampingAffine:
+    """Eq. 38's polynomials at s = i omega split by their dependence on c (they are affine in it).
+
+    ``p2 = p2_0 + c p2_1`` and likewise ``p4``, ``q2``, ``q4`` (complex arrays over omega) at a
+    fixed gripper, grip point and stiffness k: the geometry, k and omega are evaluated once,
+    and W21 or H at any c costs a few complex operations (:meth:`w21`, :meth:`theta_ratio`).
+    """
+
+    p2_0: np.ndarray
+    p2_1: np.ndarray
+    p4_0: np.ndarray
+    p4_1: np.ndarray
+    q2_0: np.ndarray
+    q2_1: np.ndarray
+    q4_0: np.ndarray
+    q4_1: np.ndarray
+
+    def w21(self, c):
+        """W21(i omega) [rad/(N m)] at damping(s) ``c`` broadcast against omega (Eqs. 41-42)."""
+        c = np.asarray(c, dtype=float)
+        q4 = self.q4_0 + c * self.q4_1
+        p2 = self.p2_0 + c * self.p2_1
+        p4 = self.p4_0 + c * self.p4_1
+        q2 = self.q2_0 + c * self.q2_1
+        return -q4 / (p2 * p4 - q2 * q4)
+
+    def theta_ratio(self, c):
+        """H(i omega) [-] at damping(s) ``c`` broadcast against omega."""
+        c = np.asarray(c, dtype=float)
+        return -(self.q4_0 + c * self.q4_1) / (self.p4_0 + c * self.p4_1)
+
+
+def damping_affine(gripper: GripperParams, k: float, omega, theta2: float, theta4: float
+                   ) -> DampingAffine:
+    """:class:`DampingAffine` at stiffness ``k`` [N/m], frequencies ``omega`` [rad/s] and the grip
+    rotations: the same Eq. 37-38 coefficients as :func:`frequency_response_map`, with c
+    factored out (a21, b21, a41, b41 are c times a geometry term, plus the hinges' c_h)."""
+    gt = geometry_terms(gripper, theta2, theta4)
+    co = _coefficients(gt, float(k), 0.0, gripper.inertia, gripper.hinge_stiffness,
+                       gripper.hinge_damping)  # the c-free parts
+    l = gt.l
+    s = 1j * np.asarray(omega, dtype=float)
+    p2_0, p4_0, q2_0, q4_0 = _polys(co, s)
+    return DampingAffine(
+        p2_0=p2_0, p2_1=s * (l * gt.s2 * gt.U2),  # Eq. 37: c l sin(.) du/dth2
+        p4_0=p4_0, p4_1=s * (-l * gt.s4 * gt.U4),  # Eq. 38: -c l sin(.) du/dth4
+        q2_0=q2_0, q2_1=s * (l * gt.s2 * gt.U4),  # Eq. 37
+        q4_0=q4_0, q4_1=s * (-l * gt.s4 * gt.U2),  # Eq. 38
+    )

@@ -12,9 +12,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..equilibrium import OperatingPoint
-from ..inversion import C_BRACKET, Observable, Quantity, response
+from ..inversion import C_BRACKET, Observable, Quantity, response_in_c
 from ..params import GripperParams
 from .misfit import mismatch_scale
+
+CONVERGED_STEP = 1e-12  # Gauss-Newton stops below this step in log10 c
+QUADRATIC_STEP = 1e-6  # steps shorter than this in log10 c skip the line search
 
 __all__ = [
     "JointFit",
@@ -34,44 +37,56 @@ class JointFit:
     note: str = ""
 
 
-def _model(params, op, k, omega, c, observable, quantity):
-    z = response(params, op, k, omega[:, None], np.atleast_1d(c)[None, :], quantity)
-    return np.abs(z) if observable == "magnitude" else np.angle(z)
+def _curve(params, op, k, omega, quantity):
+    """W21 or H over ``omega`` as a function of c alone (Eq. 38 is affine in c)."""
+    affine = response_in_c(params, op, k, omega[:, None])
+    return affine.w21 if quantity == "w21" else affine.theta_ratio
 
 
-def _resid(params, op, k, omega, values, sigma, c, observable, quantity):
-    model = _model(params, op, k, omega, c, observable, quantity)
+def _resid(curve, values, sigma, c, observable):
+    z = curve(np.atleast_1d(c)[None, :])
+    model = np.abs(z) if observable == "magnitude" else np.angle(z)
     diff = model - values[:, None]
     if observable == "phase":
         diff = np.angle(np.exp(1j * diff))
     return diff / sigma[:, None]
 
 
-def _gauss_newton(params, op, k, omega, values, sigma, lc0, observable, quantity, lo, hi):
-    """Gauss-Newton in log10 c from lc0, kept inside [lo, hi]; returns (lc, jacobian)."""
+def _gauss_newton(curve, values, sigma, lc0, observable, lo, hi):
+    """Gauss-Newton in log10 c from lc0, kept inside [lo, hi]; returns (lc, jacobian).
+
+    A step longer than ``QUADRATIC_STEP`` is halved while it does not lower chi2; a shorter one
+    (deep in the basin, where chi2 changes at round-off) is taken whole. Stops when the step
+    is below ``CONVERGED_STEP`` in log10 c (then c is within about 1e-12 relative of the
+    minimum), or when no fraction of a long step down to 2^-20 lowers chi2.
+    """
     lc = lc0
-    jac = np.zeros(omega.size)
+    jac = np.zeros(values.size)
+    hstep = 1e-6
     for _ in range(30):
-        hstep = 1e-6
-        r0 = _resid(params, op, k, omega, values, sigma, 10.0**lc, observable, quantity)[:, 0]
-        rp = _resid(params, op, k, omega, values, sigma, 10.0 ** (lc + hstep), observable,
-                    quantity)[:, 0]
-        rm = _resid(params, op, k, omega, values, sigma, 10.0 ** (lc - hstep), observable,
-                    quantity)[:, 0]
-        jac = (rp - rm) / (2 * hstep)
+        r = _resid(curve, values, sigma, 10.0 ** np.array([lc, lc + hstep, lc - hstep]),
+                   observable)
+        r0 = r[:, 0]
+        jac = (r[:, 1] - r[:, 2]) / (2 * hstep)
         jj = float(jac @ jac)
         if jj == 0:
             break
         step = -float(jac @ r0) / jj
         step = max(min(step, 0.5), -0.5)
         new = min(max(lc + step, lo), hi)
-        # halve the step while it does not reduce chi2
-        f0 = float(r0 @ r0)
-        for _ in range(20):
-            rn = _resid(params, op, k, omega, values, sigma, 10.0**new, observable, quantity)[:, 0]
-            if float(rn @ rn) <= f0:
-                break
-            new = lc + 0.5 * (new - lc)
+        if abs(step) < CONVERGED_STEP:
+            lc = new
+            break
+        if abs(step) > QUADRATIC_STEP:
+            # halve the step while it does not reduce chi2
+            f0 = float(r0 @ r0)
+            for _ in range(20):
+                rn = _resid(curve, values, sigma, 10.0**new, observable)[:, 0]
+                if float(rn @ rn) <= f0:
+                    break
+                new = lc + 0.5 * (new - lc)
+            else:
+                break  # no descent left
         if abs(new - lc) < 1e-14:
             lc = new
             break
@@ -112,15 +127,15 @@ def joint_damping(
     sigma = np.maximum(np.nan_to_num(stds, nan=np.inf), floor)
     lo, hi = math.log10(bracket[0]), math.log10(bracket[1])
     grid = np.linspace(lo, hi, int(40 * (hi - lo)) + 1)
-    r = _resid(params, op, k, omega, values, sigma, 10.0**grid, observable, quantity)
+    curve = _curve(params, op, k, omega, quantity)
+    r = _resid(curve, values, sigma, 10.0**grid, observable)
     chi = np.sum(r * r, axis=0)
     minima = [i for i in range(grid.size)
               if (i == 0 or chi[i] <= chi[i - 1]) and (i == grid.size - 1 or chi[i] <= chi[i + 1])]
     fits = []
     for i in minima:
-        lc, jac = _gauss_newton(params, op, k, omega, values, sigma, grid[i], observable,
-                                quantity, lo, hi)
-        rr = _resid(params, op, k, omega, values, sigma, 10.0**lc, observable, quantity)[:, 0]
+        lc, jac = _gauss_newton(curve, values, sigma, grid[i], observable, lo, hi)
+        rr = _resid(curve, values, sigma, 10.0**lc, observable)[:, 0]
         fits.append((float(rr @ rr), lc, jac))
     fits.sort(key=lambda f: f[0])
     # merge minima that converged to the same point
@@ -151,8 +166,8 @@ def joint_damping(
         dk = 1e-4 * k
         shifted = []
         for kk in (k + dk, k - dk):
-            lck, _ = _gauss_newton(params, op, kk, omega, values, sigma, lc, observable, quantity,
-                                   lo, hi)
+            lck, _ = _gauss_newton(_curve(params, op, kk, omega, quantity), values, sigma, lc,
+                                   observable, lo, hi)
             shifted.append(10.0**lck)
         dcdk = (shifted[0] - shifted[1]) / (2 * dk)
         var += (dcdk * k_std) ** 2
