@@ -48,13 +48,13 @@ def candidate(seconds: float, sample):
     sim.read(10)  # compile outside the timing (numba caches it on disk after the first run)
     sim = SimulatedGripper(sample, noise=None, rate_hz=RATE, readout="instantaneous")
     sim.configure(RegulatorSettings(ki=KI))
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     sim.drive(Drive("torque", offset=TAU_GRIP, ramp=RAMP))
     a = sim.read(round(RAMP * RATE))
     sim.drive(Drive("regulate", offset=REF, amplitude=REF_AMP, omega=REF_OMEGA))
     b = sim.read(round((seconds - RAMP) * RATE))
-    wall = time.perf_counter() - t0
-    return wall, np.concatenate([a.theta2, b.theta2]), np.concatenate([a.theta4, b.theta4])
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return (wall, cpu), np.concatenate([a.theta2, b.theta2]), np.concatenate([a.theta4, b.theta4])
 
 
 def baseline(seconds: float, sample):
@@ -109,19 +109,22 @@ def main() -> None:
         sample = KelvinVoigt(args.k, args.c)
     arms = n_states(plant_vector(DEFAULT_GRIPPER, sample)) - 4
 
-    wall_c, c2, c4 = candidate(args.seconds, sample)
+    (wall_c, cpu_c), c2, c4 = candidate(args.seconds, sample)
+    c0 = time.process_time()
     wall_b, b2, b4 = baseline(args.seconds, sample)
-    wall_full, _, _ = candidate(args.full, sample)
+    cpu_b = time.process_time() - c0
+    (wall_full, cpu_full), _, _ = candidate(args.full, sample)
     diff = max(np.max(np.abs(c2 - b2)), np.max(np.abs(c4 - b4)))
-    rtf_c = args.seconds / wall_c
-    rtf_full = args.full / wall_full
-    rtf_b = args.seconds / wall_b
     print(f"sample {sample}; {arms} Maxwell arm(s); loop at {RATE:.0f} Hz, Ki = {KI}")
-    print(f"{'':28s}{'wall [s]':>10s}{'sim [s]':>10s}{'x real time':>14s}")
-    print(f"{'baseline solve_ivp LSODA':28s}{wall_b:10.3f}{args.seconds:10.2f}{rtf_b:14.3f}")
-    print(f"{'SimulatedGripper (window)':28s}{wall_c:10.4f}{args.seconds:10.2f}{rtf_c:14.1f}")
-    print(f"{'SimulatedGripper (long run)':28s}{wall_full:10.3f}{args.full:10.1f}{rtf_full:14.1f}")
-    print(f"speed ratio (long run / baseline): {rtf_full / rtf_b:.0f}x")
+    print("x real time: simulated seconds per wall second, and per CPU second of this process "
+          "(the latter\nis what a loaded, shared machine does not change)")
+    print(f"{'':28s}{'wall [s]':>10s}{'sim [s]':>10s}{'x real (wall)':>15s}{'x real (CPU)':>14s}")
+    for name, wall, cpu, secs in (("baseline solve_ivp LSODA", wall_b, cpu_b, args.seconds),
+                                  ("SimulatedGripper (window)", wall_c, cpu_c, args.seconds),
+                                  ("SimulatedGripper (long run)", wall_full, cpu_full, args.full)):
+        print(f"{name:28s}{wall:10.4f}{secs:10.2f}{secs / wall:15.1f}{secs / cpu:14.1f}")
+    print(f"speed ratio (long run / baseline): {(args.full / wall_full) / (args.seconds / wall_b):.0f}x"
+          f" wall, {(args.full / cpu_full) / (args.seconds / cpu_b):.0f}x CPU")
     print(f"largest angle difference over the common {args.seconds:g} s: {diff:.2e} rad")
 
 

@@ -38,6 +38,7 @@ __all__ = [
     "plant_vector",
     "n_states",
     "rhs",
+    "rhs_into",
     "energy",
     "sample_force",
     "nonlinear_system",
@@ -124,16 +125,32 @@ def rhs(t, x, u, p):
     -------
     dxdt : ndarray, shape (4 + m,)
     """
+    out = np.empty(4 + int(p[P_NARMS]))
+    rhs_into(x, u, p, out)
+    return out
+
+
+@register_jitable
+def rhs_into(x, u, p, out):
+    """:func:`rhs` written into ``out`` (shape (4 + m,)): the compiled loop allocates nothing.
+
+    sin(theta~ - theta3) is expanded with cos theta3 = Re(BC) / u~, sin theta3 = Im(BC) / u~
+    (Eqs. 7-10), so that the four sines and cosines of the jaws are the only transcendental
+    functions.
+    """
     m = int(p[P_NARMS])
     l = p[P_L]
     th2t = p[P_TH2HAT] + x[0]
     th4t = p[P_TH4HAT] + x[2]
-    u_t, th3 = closure(th2t, th4t, p[P_D], l)  # Eqs. 9-10
-    s2 = np.sin(th2t - th3)
-    s4 = np.sin(th4t - th3)
+    c2, sn2 = np.cos(th2t), np.sin(th2t)
+    c4, sn4 = np.cos(th4t), np.sin(th4t)
+    re = p[P_D] - l * c2 + l * c4  # Eq. 7
+    im = -l * sn2 + l * sn4  # Eq. 8
+    u_t = np.sqrt(re * re + im * im)  # Eq. 9
+    s2 = (sn2 * re - c2 * im) / u_t  # sin(th2t - th3), th3 by Eq. 10
+    s4 = (sn4 * re - c4 * im) / u_t  # sin(th4t - th3)
     udot = x[1] * l * s2 - x[3] * l * s4  # Eq. 13
     force = p[P_K] * (u_t - p[P_UHAT]) + p[P_C] * udot  # spring and dashpot, tension positive
-    out = np.empty(4 + m)
     for i in range(m):
         f = x[4 + i]
         force += f  # F = k_inf u + c du/dt + sum_i f_i
@@ -142,7 +159,6 @@ def rhs(t, x, u, p):
     out[1] = (u[0] - force * l * s2 - p[P_CH] * x[1] - p[P_KH] * x[0]) / p[P_I]  # Eq. 14
     out[2] = x[3]
     out[3] = (u[1] + force * l * s4 - p[P_CH] * x[3] - p[P_KH] * x[2]) / p[P_I]  # Eq. 15
-    return out
 
 
 def sample_force(x, p) -> float:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from numba.extending import register_jitable
 
-__all__ = ["closure", "closure_partials", "deformation_rate", "sample_state"]
+__all__ = ["closure", "closure_partials", "closure_partials_trig", "deformation_rate", "sample_state"]
 
 
 @register_jitable
@@ -49,13 +49,25 @@ def closure_partials(th2t, th4t, d, l):
     du_d2, du_d4, dth3_d2, dth3_d4 : float or array
         Eqs. 33-36; [m/rad] for u, [-] for theta3.
     """
-    u_t, _ = closure(th2t, th4t, d, l)
-    s24 = np.sin(th2t - th4t)
-    c24 = np.cos(th2t - th4t)
-    du_d2 = (d * l * np.sin(th2t) + l * l * s24) / u_t  # Eq. 33
-    du_d4 = (-d * l * np.sin(th4t) - l * l * s24) / u_t  # Eq. 34
-    dth3_d2 = (-d * l * np.cos(th2t) + l * l - l * l * c24) / (u_t * u_t)  # Eq. 35
-    dth3_d4 = (d * l * np.cos(th4t) + l * l - l * l * c24) / (u_t * u_t)  # Eq. 36
+    c2, s2, c4, s4 = np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t)
+    re = d - l * c2 + l * c4  # Eq. 7
+    im = -l * s2 + l * s4  # Eq. 8
+    return closure_partials_trig(c2, s2, c4, s4, np.sqrt(re * re + im * im), d, l)
+
+
+@register_jitable
+def closure_partials_trig(c2, s2, c4, s4, u_t, d, l):
+    """:func:`closure_partials` from the jaws' cosines and sines and the length u_tilde.
+
+    ``c2, s2, c4, s4`` are cos and sin of the absolute angles of jaws 2 and 4; the differences
+    sin(th2 - th4), cos(th2 - th4) are expanded from them.
+    """
+    s24 = s2 * c4 - c2 * s4
+    c24 = c2 * c4 + s2 * s4
+    du_d2 = (d * l * s2 + l * l * s24) / u_t  # Eq. 33
+    du_d4 = (-d * l * s4 - l * l * s24) / u_t  # Eq. 34
+    dth3_d2 = (-d * l * c2 + l * l - l * l * c24) / (u_t * u_t)  # Eq. 35
+    dth3_d4 = (d * l * c4 + l * l - l * l * c24) / (u_t * u_t)  # Eq. 36
     return du_d2, du_d4, dth3_d2, dth3_d4
 
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .equilibrium import OperatingPoint
-from .kinematics import closure_partials
+from .kinematics import closure_partials_trig
 from .params import GripperParams, KelvinVoigt
 
 __all__ = [
@@ -65,21 +65,34 @@ class GeometryTerms:
 
 
 def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
-    """Evaluate :class:`GeometryTerms` at the grip rotations (floats or arrays)."""
+    """Evaluate :class:`GeometryTerms` at the grip rotations (floats or arrays).
+
+    The cosines and sines of the two jaws are the only transcendental functions: theta3's
+    enter through cos theta3 = Re(BC) / u~ and sin theta3 = Im(BC) / u~ (Eqs. 7-10).
+    """
     g = gripper
-    th2t = g.theta2_hat + np.asarray(theta2, dtype=float)
-    th4t = g.theta4_hat + np.asarray(theta4, dtype=float)
+    th2t = g.theta2_hat + _float(theta2)
+    th4t = g.theta4_hat + _float(theta4)
     d, l = g.frame_length, g.jaw_length
-    re = d - l * np.cos(th2t) + l * np.cos(th4t)  # Eq. 7
-    im = -l * np.sin(th2t) + l * np.sin(th4t)  # Eq. 8
-    u_t, th3 = np.hypot(re, im), np.arctan2(im, re)  # Eqs. 9-10
-    U2, U4, T2, T4 = closure_partials(th2t, th4t, d, l)  # Eqs. 33-36
+    c2, sn2, c4, sn4 = np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t)
+    re = d - l * c2 + l * c4  # Eq. 7
+    im = -l * sn2 + l * sn4  # Eq. 8
+    u_t = np.hypot(re, im)  # Eq. 9
+    c3, s3 = re / u_t, im / u_t  # Eq. 10
+    U2, U4, T2, T4 = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-36
     return GeometryTerms(
         l=l, u0=u_t - g.rest_length,
-        s2=np.sin(th2t - th3), s4=np.sin(th4t - th3),
-        cos2=np.cos(th2t - th3), cos4=np.cos(th4t - th3),
+        s2=sn2 * c3 - c2 * s3, s4=sn4 * c3 - c4 * s3,  # sin(th~ - th3)
+        cos2=c2 * c3 + sn2 * s3, cos4=c4 * c3 + sn4 * s3,  # cos(th~ - th3)
         U2=U2, U4=U4, T2=T2, T4=T4,
     )
+
+
+def _float(x):
+    """A float as a numpy scalar (cheaper arithmetic than a 0-d array), else a float array."""
+    if isinstance(x, float | int | np.floating | np.integer):
+        return np.float64(x)
+    return np.asarray(x, dtype=float)
 
 
 @dataclass(frozen=True)

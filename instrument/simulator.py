@@ -57,6 +57,7 @@ from .dynamics import (
     plant_vector,
     realise,
     rhs,
+    rhs_into,
     sample_force,
 )
 from .kinematics import closure
@@ -97,6 +98,18 @@ L_KT, L_VMAX, L_VLSB, L_ANGLE, L_STRAIN, L_SATT, L_RES, L_H, L_INTEG, L_KT_TRUE 
 
 
 @numba.njit(cache=True, nogil=True)
+def _matmul(a, b, out):
+    """out = a @ b for small square matrices, by loops (no BLAS call per product)."""
+    m = a.shape[0]
+    for i in range(m):
+        for j in range(m):
+            acc = 0.0
+            for k in range(m):
+                acc += a[i, k] * b[k, j]
+            out[i, j] = acc
+
+
+@numba.njit(cache=True, nogil=True)
 def _phis(x):
     """(phi1(X), phi2(X)) of a small square matrix by Taylor series, scaling and squaring.
 
@@ -119,17 +132,29 @@ def _phis(x):
     p1 = eye.copy()
     p2 = 0.5 * eye
     term = eye.copy()
+    tmp = np.empty((m, m))
     fact = 1.0
     for k in range(1, TAYLOR_ORDER + 1):
-        term = term @ y  # Y^k
+        _matmul(term, y, tmp)  # Y^k
+        term, tmp = tmp, term
         fact *= k  # k!
-        e += term / fact
-        p1 += term / (fact * (k + 1))  # Y^k / (k+1)!
-        p2 += term / (fact * (k + 1) * (k + 2))  # Y^k / (k+2)!
+        for i in range(m):
+            for j in range(m):
+                t = term[i, j]
+                e[i, j] += t / fact
+                p1[i, j] += t / (fact * (k + 1))  # Y^k / (k+1)!
+                p2[i, j] += t / (fact * (k + 1) * (k + 2))  # Y^k / (k+2)!
     for _ in range(s):
-        p2 = 0.25 * (e @ p2 + p1 + p2)
-        p1 = 0.5 * (e @ p1 + p1)
-        e = e @ e
+        _matmul(e, p2, tmp)
+        for i in range(m):
+            for j in range(m):
+                p2[i, j] = 0.25 * (tmp[i, j] + p1[i, j] + p2[i, j])
+        _matmul(e, p1, tmp)
+        for i in range(m):
+            for j in range(m):
+                p1[i, j] = 0.5 * (tmp[i, j] + p1[i, j])
+        _matmul(e, e, tmp)
+        e, tmp = tmp, e
     return p1, p2
 
 
@@ -145,13 +170,17 @@ def _step_matrices(x, u, p, h, phi, psi):
     jac = np.empty((n, n))
     scale = np.full(n, FORCE_STEP)
     scale[0], scale[1], scale[2], scale[3] = 1e-8, 1e-4, 1e-8, 1e-4
+    xp = x.copy()
+    xm = x.copy()
+    fp = np.empty(n)
+    fm = np.empty(n)
     for j in range(n):
-        xp = x.copy()
-        xm = x.copy()
-        xp[j] += scale[j]
-        xm[j] -= scale[j]
-        fp = rhs(0.0, xp, u, p)
-        fm = rhs(0.0, xm, u, p)
+        xp[j] = x[j] + scale[j]
+        xm[j] = x[j] - scale[j]
+        rhs_into(xp, u, p, fp)
+        rhs_into(xm, u, p, fm)
+        xp[j] = x[j]
+        xm[j] = x[j]
         for i in range(n):
             jac[i, j] = (fp[i] - fm[i]) / (2.0 * scale[j])
     p1, p2 = _phis(h * jac)
@@ -195,6 +224,8 @@ def _run(n0, n, xs, st, phi, psi, p, dv, ctrl, lim, noise, out):
     x = xs.copy()
     dim = x.shape[0]
     u = np.zeros(2)
+    fx = np.empty(dim)
+    ulim = p[P_UHAT] * (1.0 - lim[L_STRAIN])  # the strain interlock's shortest length [m]
     for i in range(n):
         t = (n0 + i) * h
         # Capacitive readout: noise and resolution of the converter, in angle units.
@@ -245,11 +276,14 @@ def _run(n0, n, xs, st, phi, psi, p, dv, ctrl, lim, noise, out):
         if max(abs(m2), abs(m4)) > lim[L_ANGLE]:
             trip = TRIP_ANGLE
             st[S_TRIPVAL] = max(abs(m2), abs(m4))
-        u_t, _ = closure(p[P_TH2HAT] + m2, p[P_TH4HAT] + m4, p[P_D], p[P_L])
-        strain = (p[P_UHAT] - u_t) / p[P_UHAT]
-        if strain > lim[L_STRAIN]:
-            trip = TRIP_STRAIN
-            st[S_TRIPVAL] = strain
+        # B and C move on circles of radius l: |BC| >= u^ - l (|m2| + |m4|), so the
+        # closure is needed only when that bound reaches the interlock's length.
+        if p[P_L] * (abs(m2) + abs(m4)) > p[P_UHAT] - ulim:
+            u_t, _ = closure(p[P_TH2HAT] + m2, p[P_TH4HAT] + m4, p[P_D], p[P_L])
+            strain = (p[P_UHAT] - u_t) / p[P_UHAT]
+            if strain > lim[L_STRAIN]:
+                trip = TRIP_STRAIN
+                st[S_TRIPVAL] = strain
         # Driver: pre-distorted voltage v = sqrt(|tau| / K_T), limited and quantised.
         v2 = 0.0
         if trip == TRIP_NONE:
@@ -280,7 +314,7 @@ def _run(n0, n, xs, st, phi, psi, p, dv, ctrl, lim, noise, out):
             st[S_XREF2] = x[0]
             st[S_XREF4] = x[2]
             st[S_AGE] = 0.0
-        fx = rhs(t, x, u, p)
+        rhs_into(x, u, p, fx)
         # Mean state over the step (what the converter integrates) and the next state, as
         # explicit products summed left to right (no temporary arrays in the hot loop).
         a2 = x[0]

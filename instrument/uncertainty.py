@@ -213,25 +213,55 @@ def _fitted(d, t):
 
 
 
-def _rebalance(fd: FrequencyData, old: GripperParams, new: GripperParams):
-    """Jaw 4's block balance of ``fd`` for the parameters ``new`` (first order in new - old).
+def _orbit(fd: FrequencyData):
+    """The fitted orbit of ``fd`` on which its balance is re-evaluated: (f2, f4, r2, r4).
 
-    The balance's means are over the raw samples, which are not kept; the fitted trajectory
-    (whose mean equals the samples': the lock-in regression has a constant) is evaluated on a
-    grid of whole periods with both parameter sets, and the difference added to the recorded
-    balance. Its covariance (the noise's) is kept: it moves only to second order.
+    The demodulated trajectories of theta2, theta4 and their rates on a grid of whole periods
+    (``BALANCE_GRID`` points a period); None without a balance.
     """
-    bal = fd.balance
-    if bal is None:
+    if fd.balance is None:
         return None
     x2, x4 = fd.phasors[0], fd.phasors[1]
     periods = max(1, int(round(2 * x2.half_span * x2.omega / (2 * math.pi))))
     t = x2.t_mid + x2.half_span * np.linspace(-1.0, 1.0, BALANCE_GRID * periods, endpoint=False)
     f2, r2 = _fitted(x2, t)
     f4, r4 = _fitted(x4, t)
-    a0, b0, r0 = balance_terms(old, f2, f4, r2, r4)
+    return f2, f4, r2, r4
+
+
+def _rebalance(fd: FrequencyData, old: GripperParams, new: GripperParams, orbit=None,
+               old_terms=None):
+    """Jaw 4's block balance of ``fd`` for the parameters ``new`` (first order in new - old).
+
+    The balance's means are over the raw samples, which are not kept; the fitted trajectory
+    (whose mean equals the samples': the lock-in regression has a constant) is evaluated on a
+    grid of whole periods with both parameter sets, and the difference added to the recorded
+    balance. Its covariance (the noise's) is kept: it moves only to second order.
+    ``orbit`` (:func:`_orbit`) and ``old_terms`` (the balance terms of ``old`` on it) may be
+    passed in when several parameter sets are tried on the same data.
+    """
+    bal = fd.balance
+    if bal is None:
+        return None
+    f2, f4, r2, r4 = _orbit(fd) if orbit is None else orbit
+    a0, b0, r0 = balance_terms(old, f2, f4, r2, r4) if old_terms is None else old_terms
     a1, b1, r1 = balance_terms(new, f2, f4, r2, r4)
     return dataclasses.replace(bal, A=bal.A + a1 - a0, B=bal.B + b1 - b0, R=bal.R + r1 - r0)
+
+
+@dataclass(frozen=True)
+class _Orbits:
+    """Per frequency of a :class:`Recorded`: the fitted orbit and its balance terms at the
+    recorded parameters (the part of :func:`_rebalance` that does not depend on the new ones)."""
+
+    orbits: tuple
+    terms: tuple
+
+    @classmethod
+    def of(cls, rec: Recorded) -> _Orbits:
+        orbits = tuple(_orbit(fd) for fd in rec.per_frequency)
+        terms = tuple(None if o is None else balance_terms(rec.params, *o) for o in orbits)
+        return cls(orbits, terms)
 
 
 def _retorqued(fd: FrequencyData, scale: float) -> FrequencyData:
@@ -244,13 +274,15 @@ def _retorqued(fd: FrequencyData, scale: float) -> FrequencyData:
                                w21=fd.w21 / scale, w21_cov=fd.w21_cov / scale**2)
 
 
-def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True) -> MeasurementResult:
+def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
+              orbits: _Orbits | None = None) -> MeasurementResult:
     """The final analysis of the recorded data with the gripper's parameters ``params``.
 
     With ``params == rec.params`` this is the measurement's own final result (to round-off).
     A different torque constant means the recorded torques (the device's K_T v^2) were in
     truth scaled by K_T' / K_T. ``models=False`` leaves out the model fits (the budget
-    propagates into them by their linearization instead, :func:`with_budget`).
+    propagates into them by their linearization instead, :func:`with_budget`). ``orbits``
+    (``_Orbits.of(rec)``) saves their re-evaluation when ``rec`` is re-analysed many times.
     """
     grip = rec.grip
     m2, m4, tau = grip.mean
@@ -258,8 +290,12 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True) -> M
     st = static_stiffness(params, m2, m4, grip.angle_cov)  # Eq. 18
     k_static = Estimate("stiffness", st.k, st.std, "static")
     scale = params.comb.torque_constant / rec.params.comb.torque_constant
-    per = [_retorqued(dataclasses.replace(fd, balance=_rebalance(fd, rec.params, params)), scale)
-           for fd in rec.per_frequency]
+    if orbits is None:
+        orbits = _Orbits.of(rec)
+    per = [_retorqued(dataclasses.replace(fd, balance=_rebalance(fd, rec.params, params, orbit,
+                                                                 terms)), scale)
+           for fd, orbit, terms in zip(rec.per_frequency, orbits.orbits, orbits.terms,
+                                       strict=True)]
     result = analysis.analyse_measurement(params, k_static, op, per, grip=grip)
     if not models:
         return result
@@ -298,11 +334,14 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input]
     :func:`model_sensitivities`). Central differences over +-u of each input (GUM 5.1.3); an output missing or not finite
     in either re-analysis gets a nan sensitivity.
     """
-    base = _values(reanalyse(rec, rec.params, models=False))
+    orbits = _Orbits.of(rec)
+    base = _values(reanalyse(rec, rec.params, models=False, orbits=orbits))
     sens = []
     for item in inputs:
-        plus = _values(reanalyse(rec, item.shift(rec.params, item.u), models=False))
-        minus = _values(reanalyse(rec, item.shift(rec.params, -item.u), models=False))
+        plus = _values(reanalyse(rec, item.shift(rec.params, item.u), models=False,
+                                 orbits=orbits))
+        minus = _values(reanalyse(rec, item.shift(rec.params, -item.u), models=False,
+                                  orbits=orbits))
         row = {}
         for key in base:
             a, b = plus.get(key, math.nan), minus.get(key, math.nan)
