@@ -163,15 +163,16 @@ def invert_damping(
     lo, hi = bracket
     ngrid = max(int(GRID_PER_DECADE * math.log10(hi / lo)), 16) + 1
     logc = np.linspace(math.log10(lo), math.log10(hi), ngrid)
-    z = response(params, op, k, omega, 10.0**logc, quantity)
+    affine = response_in_c(params, op, k, omega)  # the c-free terms once
+    of_c = affine.w21 if quantity == "w21" else affine.theta_ratio
+    z = of_c(10.0**logc)
     curve = np.abs(z) if observable == "magnitude" else np.unwrap(np.angle(z))
 
     def g(lc: float) -> float:
-        zc = response(params, op, k, omega, 10.0**lc, quantity)
-        return float(_observable(zc, observable, value))
+        return float(_observable(of_c(10.0**lc), observable, value))
 
     def y(lc: float) -> float:
-        zc = response(params, op, k, omega, 10.0**lc, quantity)
+        zc = of_c(10.0**lc)
         return float(abs(zc) if observable == "magnitude" else np.angle(zc))
 
     # Monotone pieces: sign changes of the grid slope, ignoring round-off-flat steps.
