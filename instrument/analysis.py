@@ -46,7 +46,7 @@ from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
-from scipy import stats
+from scipy import special
 
 from .batch_means import BATCHES, batch_trend, line_fit, residual_cov
 from .demodulation import (
@@ -259,7 +259,9 @@ def _normal_equivalent(t_value: float, dof: float) -> float:
     """The normal deviate with the same two-sided p-value as ``t_value`` with ``dof`` dof."""
     if not math.isfinite(t_value) or dof > 1e4:
         return t_value
-    return float(stats.norm.isf(stats.t.sf(t_value, dof)))
+    # norm.isf(t.sf(t, dof)) by the special functions behind scipy.stats (the same values,
+    # without importing scipy.stats)
+    return float(-special.ndtri(special.stdtr(dof, -t_value)))
 
 
 def _k_note(params: GripperParams, k: float, std: float) -> str:

@@ -25,7 +25,6 @@ from pathlib import Path
 
 import matplotlib
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from .dynamics import plant_vector, rhs
 from .equilibrium import equilibrium_for_torque
@@ -130,6 +129,8 @@ def time_history_data(
         raise ValueError(f"need 0 < t_grip < t_end, got t_grip={t_grip!r}, t_end={t_end!r}")
     if not 0 < rel_amplitude < 1:
         raise ValueError(f"rel_amplitude must be in (0, 1), got {rel_amplitude!r}")
+    from scipy.integrate import solve_ivp  # here: the command line builds its parser cheaply
+
     target = equilibrium_for_torque(gripper, sample, tau2)
     p = plant_vector(gripper, sample)
     u = np.zeros(2)

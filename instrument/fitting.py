@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares, nnls
-from scipy.stats import chi2 as chi2_dist
+from scipy.special import chdtrc
 
 from .samples import (
     FractionalKelvinVoigt,
@@ -489,7 +489,7 @@ def fit_model(spectrum: MeasuredSpectrum, model: str, *, gm_arms: int = 2,
     params = {name: (float(p[i]), float(std[i]), spec.units[i]) for i, name in enumerate(spec.names)}
     for name, (value, unit) in spec.fixed.items():
         params[name] = (float(value), 0.0, unit)
-    p_value = float(chi2_dist.sf(chi2, dof)) if dof > 0 else math.nan
+    p_value = float(chdtrc(dof, chi2)) if dof > 0 else math.nan  # scipy.stats.chi2.sf
     n = spectrum.n_data
     return ModelFit(
         model=model, parameters=params, names=spec.names, correlation=corr, chi2=chi2, dof=dof,

@@ -37,6 +37,7 @@ __all__ = [
     "theta_ratio",
     "transfer_functions",
     "state_space",
+    "state_matrices",
     "frequency_response_map",
     "DampingAffine",
     "damping_affine",
@@ -174,10 +175,16 @@ def state_space(gripper: GripperParams, sample: KelvinVoigt, op: OperatingPoint)
     """Linearized plant as a python-control ``StateSpace``.
 
     States ``[dtheta2, dw2, dtheta4, dw4]``, input ``tau2``, outputs ``[dtheta2, dtheta4]``.
-    Built from the same coefficients: M xdd + C xd + K x = [tau2, 0].
+    Built from the same coefficients: M xdd + C xd + K x = [tau2, 0]
+    (the matrices of :func:`state_matrices`).
     """
     import control
 
+    return control.ss(*state_matrices(gripper, sample, op))
+
+
+def state_matrices(gripper: GripperParams, sample: KelvinVoigt, op: OperatingPoint):
+    """``(A, B, C, D)`` of :func:`state_space` as numpy arrays (python-control not needed)."""
     co = coefficients(gripper, sample, op)
     mass = np.diag([co.a22, co.a42])
     damp = np.array([[co.a21, co.b21], [co.b41, co.a41]])
@@ -190,7 +197,7 @@ def state_space(gripper: GripperParams, sample: KelvinVoigt, op: OperatingPoint)
     b = np.zeros((4, 1))
     b[[1, 3], 0] = minv @ np.array([1.0, 0.0])
     cmat = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
-    return control.ss(a, b, cmat, np.zeros((2, 1)))
+    return a, b, cmat, np.zeros((2, 1))
 
 
 def frequency_response_map(gripper: GripperParams, k, c, omega, theta2, theta4):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from scipy import stats
+from scipy import special
 
 __all__ = ["MISFIT_LEVEL", "misfit_p_value", "mismatch_scale"]
 
@@ -21,8 +21,8 @@ def misfit_p_value(chi2: float, dof: int, noise_dof: float = math.inf) -> float:
     if dof <= 0 or not math.isfinite(chi2):
         return math.nan
     if math.isfinite(noise_dof) and noise_dof < 1e6:
-        return float(stats.f.sf(chi2 / dof, dof, noise_dof))
-    return float(stats.chi2.sf(chi2, dof))
+        return float(special.fdtrc(dof, noise_dof, chi2 / dof))  # scipy.stats.f.sf
+    return float(special.chdtrc(dof, chi2))  # scipy.stats.chi2.sf
 
 
 def mismatch_scale(chi2: float, dof: int, noise_dof: float = math.inf,

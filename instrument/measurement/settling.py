@@ -17,7 +17,7 @@ from .. import analysis
 from ..config import ProtocolConfig
 from ..device import SampleBlock
 from ..events import FrequencyEstimate
-from ..linearization import state_space
+from ..linearization import state_matrices
 from ..params import GripperParams, KelvinVoigt
 from .recorder import BlockReader
 
@@ -44,7 +44,7 @@ def slowest_time_constant(params: GripperParams, op, k: float, c: float) -> floa
     """The open-loop plant's slowest time constant [s] at the grip point (linearized model)."""
     if not (math.isfinite(k) and k > 0 and math.isfinite(c) and c >= 0):
         return 0.0
-    a = state_space(params, KelvinVoigt(k, c), op).A
+    a, _, _, _ = state_matrices(params, KelvinVoigt(k, c), op)
     rates = -np.real(np.linalg.eigvals(a))
     rates = rates[rates > 0]
     return float(1.0 / np.min(rates)) if len(rates) else 0.0
