@@ -167,3 +167,33 @@ def test_python_control_linearization_of_a_zener_gives_the_spectrum_theory():
     op = operating_point_from_angles(G, op.theta2, op.theta4, op.tau2)
     expected = theta_ratio_for_stiffness(G, op, omega, sample.complex_stiffness(omega))
     np.testing.assert_allclose(np.array(h), expected, rtol=1e-4)
+
+
+def test_rhs_equals_the_equations_with_theta3_from_arctan():
+    """rhs (theta3's sine and cosine from Re and Im of BC) against Eqs. 9-15 written with
+    theta3 = arctan2(Im, Re) and the sines of the angle differences."""
+    from instrument.kinematics import closure
+    from instrument.params import DEFAULT_GRIPPER as G
+    from instrument.samples import Zener
+
+    p = plant_vector(G, Zener(8e-3, 1.2e-2, 6e-4))
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        x = np.array([*rng.normal(0, 3e-4, 1), *rng.normal(0, 1e-2, 1), *rng.normal(0, 3e-4, 1),
+                      *rng.normal(0, 1e-2, 1), *rng.normal(0, 1e-10, 1)])
+        u = np.array([-rng.uniform(0, 4e-9), 0.0])
+        th2t, th4t = G.theta2_hat + x[0], G.theta4_hat + x[2]
+        u_t, th3 = closure(th2t, th4t, G.frame_length, G.jaw_length)
+        l = G.jaw_length
+        udot = x[1] * l * np.sin(th2t - th3) - x[3] * l * np.sin(th4t - th3)
+        k1, rate1 = p[11], p[12]
+        force = p[8] * (u_t - G.rest_length) + p[9] * udot + x[4]
+        want = np.array([
+            x[1], (u[0] - force * l * np.sin(th2t - th3) - G.hinge_damping * x[1]
+                   - G.hinge_stiffness * x[0]) / G.inertia,
+            x[3], (force * l * np.sin(th4t - th3) - G.hinge_damping * x[3]
+                   - G.hinge_stiffness * x[2]) / G.inertia,
+            k1 * udot - rate1 * x[4]])
+        got = rhs(0.0, x, u, p)
+        scale = np.array([1e-2, abs(want[1]) + 1e-3, 1e-2, abs(want[3]) + 1e-3, abs(want[4])])
+        np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=1e-12)

@@ -243,6 +243,56 @@ def test_joint_damping_std_calibrated_and_includes_k():
     assert not base.ambiguous
 
 
+def _slow_joint(op, k, values, stds, observable, quantity, c_near):
+    """c and its curvature std at the stationary point of chi2 near ``c_near``, independently:
+    chi2's gradient in log10 c through inversion.response (the full Eqs. 37-42 at every
+    evaluation), its root by brentq, the std from the residuals' derivative there."""
+    from scipy.optimize import brentq
+
+    from instrument.inversion import response
+
+    def resid(lc):
+        z = response(G, op, k, OMEGAS, 10.0**lc, quantity)
+        model = np.abs(z) if observable == "magnitude" else np.angle(z)
+        diff = model - values
+        if observable == "phase":
+            diff = np.angle(np.exp(1j * diff))
+        return diff / stds
+
+    def jac(lc, h=1e-5):
+        return (resid(lc + h) - resid(lc - h)) / (2 * h)
+
+    lc0 = math.log10(c_near)
+    root = brentq(lambda lc: jac(lc) @ resid(lc), lc0 - 0.05, lc0 + 0.05, xtol=1e-15,
+                  rtol=1e-15)
+    j = jac(root)
+    c = 10.0**root
+    return c, c * math.log(10) / math.sqrt(j @ j)
+
+
+@pytest.mark.parametrize("k, c", [(1e-2, 1e-3), (1.0, 1e-2), (1e-3, 1e-4)])
+def test_joint_damping_lands_on_the_stationary_point_found_independently(k, c):
+    """Over 5 noisy draws per sample and both observables the Gauss-Newton fit (the c-affine
+    form, its stopping rule) gives the c of the independent slow path to 1e-9 (or 1e-7 of the
+    std, where chi2 is flat) and its std to 1e-6."""
+    op, co = _case(k, c)
+    rng = np.random.default_rng(21)
+    for _ in range(5):
+        for observable, quantity, clean in (
+                ("magnitude", "w21", np.abs(w21(co, OMEGAS))),
+                ("phase", "h", np.angle(theta_ratio(co, OMEGAS)))):
+            sig = 3e-3 * np.abs(clean) if observable == "magnitude" else np.full(4, 3e-3)
+            values = clean + sig * rng.standard_normal(4)
+            fit = joint_damping(G, op, k, OMEGAS, values, sig, observable=observable,
+                                quantity=quantity, hint=c)
+            assert fit.chi2 < 30  # a fit without misfit: its std is the curvature's
+            slow_c, slow_std = _slow_joint(op, k, values, sig, observable, quantity, fit.c)
+            # where chi2 is flat (|W21| at k = 1 N/m barely moves with c) round-off in the model
+            # limits where either path puts the root: a 1e-7 part of the std
+            assert abs(fit.c - slow_c) <= 1e-9 * slow_c + 1e-7 * slow_std
+            assert fit.std == pytest.approx(slow_std, rel=1e-6)
+
+
 def test_joint_damping_single_phase_is_ambiguous():
     k, c = 1e-2, 1e-2
     op, co = _case(k, c)

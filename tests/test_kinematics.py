@@ -61,3 +61,18 @@ def test_same_code_compiles_under_numba():
         return closure(a, b, D, L)[0]
 
     assert length(G.theta2_hat, G.theta4_hat) == pytest.approx(G.rest_length, rel=1e-15)
+
+
+def test_closure_partials_from_the_angle_differences():
+    """Eqs. 33-36 with sin and cos of th2 - th4 taken directly (not expanded) agree."""
+    d, l = G.frame_length, G.jaw_length
+    th2 = G.theta2_hat + np.linspace(-5e-3, 5e-3, 11)
+    th4 = G.theta4_hat + np.linspace(4e-3, -6e-3, 11)
+    u, _ = closure(th2, th4, d, l)
+    s24, c24 = np.sin(th2 - th4), np.cos(th2 - th4)
+    want = [(d * l * np.sin(th2) + l * l * s24) / u, (-d * l * np.sin(th4) - l * l * s24) / u,
+            (-d * l * np.cos(th2) + l * l - l * l * c24) / u**2,
+            (d * l * np.cos(th4) + l * l - l * l * c24) / u**2]
+    got = closure_partials(th2, th4, d, l)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-12)

@@ -8,6 +8,7 @@ from instrument.dynamics import plant_vector, rhs
 from instrument.equilibrium import equilibrium_for_torque
 from instrument.kinematics import closure_partials
 from instrument.linearization import (
+    damping_affine,
     coefficients,
     frequency_response_map,
     geometry_terms,
@@ -123,3 +124,18 @@ def test_geometry_terms_use_the_closure_partials():
     np.testing.assert_allclose([gt.U2, gt.U4, gt.T2, gt.T4], want, rtol=1e-15)
     assert gt.u0 < 0
 
+
+
+@pytest.mark.parametrize("k", [1e-3, 1e-2, 1.0])
+def test_damping_affine_equals_the_full_map(k):
+    """The c-factored W21 and H agree with frequency_response_map over the whole bracket."""
+    op = equilibrium_for_torque(G, KelvinVoigt(k, 0.0), -2e-9)
+    omega = np.geomspace(0.3, 3000.0, 9)[:, None]
+    c = np.geomspace(1e-6, 10.0, 41)[None, :]
+    affine = damping_affine(G, k, omega, op.theta2, op.theta4)
+    w, h = frequency_response_map(G, k, c, omega, op.theta2, op.theta4)
+    # W21's denominator cancels as the sample turns rigid (c omega >> k): round-off 1e-11 there
+    np.testing.assert_allclose(affine.w21(c), w, rtol=1e-10)
+    np.testing.assert_allclose(affine.theta_ratio(c), h, rtol=1e-13)
+    small = c <= 1e-2
+    np.testing.assert_allclose(affine.w21(c)[:, small[0]], w[:, small[0]], rtol=1e-13)

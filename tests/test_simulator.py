@@ -218,3 +218,18 @@ def test_a_regulate_drive_after_a_position_drive_is_bumpless():
     sim.drive(Drive("regulate", offset=float(held.theta4[-1])))
     after = sim.read(10)
     assert np.max(np.abs(after.tau2 - held.tau2[-1])) < 1e-4 * 2e-9
+
+
+def test_strain_interlock_trips_at_the_first_sample_beyond_the_limit():
+    """The loop evaluates the closure only when a bound says the strain could be reached: the
+    trip still comes at the first recorded sample whose angles give a strain over the limit."""
+    from instrument.kinematics import closure
+
+    limits = OperatingLimits(max_compression_strain=0.02)
+    _, block = _tripped(limits, Drive("torque", offset=-2e-9, ramp=0.5))
+    g = DEFAULT_GRIPPER
+    u_t, _ = closure(g.theta2_hat + block.theta2, g.theta4_hat + block.theta4, g.frame_length,
+                     g.jaw_length)
+    strain = (g.rest_length - u_t) / g.rest_length
+    beyond = np.flatnonzero(strain > 0.02)
+    assert beyond.size == 1 and beyond[0] == len(block) - 1

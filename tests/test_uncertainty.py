@@ -65,6 +65,16 @@ def test_calibration_uncertainty_refuses_a_zero_std():
 # --------------------------------------------------------------------------- the budget
 
 
+def test_reanalysis_with_shared_orbits_is_the_reanalysis_without(recorded):
+    _, rec, inputs = recorded
+    orbits = U._Orbits.of(rec)
+    for item in inputs[:4]:
+        moved = item.shift(rec.params, item.u)
+        a = U.reanalyse(rec, moved, models=False)
+        b = U.reanalyse(rec, moved, models=False, orbits=orbits)
+        assert U._values(a) == U._values(b)
+
+
 def test_reanalysis_with_the_same_parameters_reproduces_the_result(recorded):
     result, rec, _ = recorded
     again = U.reanalyse(rec, rec.params)
