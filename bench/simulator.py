@@ -11,11 +11,14 @@ difference over the common window.
     python bench/simulator.py [--seconds 2] [--full 30]
     python bench/simulator.py --arms 10      # a generalized Maxwell body with 10 arms
     python bench/simulator.py --sample "zener:k_inf=0.008,k1=0.012,c1=6e-4"
+    python bench/simulator.py --excite torque --omega 300   # a measurement's open-loop line
 
 The sample is Kelvin-Voigt (``--k``, ``--c``) unless ``--sample`` gives any model of
 ``instrument.samples`` or ``--arms N`` asks for a generalized Maxwell body of k_inf = k and N
 arms of 2e-3 N/m with relaxation times log-spaced from 1e-4 to 10 s; its arms are states of
-the plant in both the candidate and the baseline.
+the plant in both the candidate and the baseline. ``--excite torque`` replaces the regulated
+phase by what a measurement does: the grip torque held open loop with a sine of 0.2 of it at
+``--omega`` (the jaws then move by far more per sample, and the loop re-linearizes often).
 """
 
 from __future__ import annotations
@@ -41,6 +44,17 @@ TAU_GRIP = -2e-9
 REF, REF_AMP, REF_OMEGA = -4.1e-4, 2e-5, 10.0
 
 
+EXCITE = {"mode": "regulate", "omega": REF_OMEGA}
+
+
+def second_drive():
+    """The drive after the ramp: the regulated reference sine, or the open-loop torque line."""
+    if EXCITE["mode"] == "torque":
+        return Drive("torque", offset=TAU_GRIP, amplitude=0.2 * abs(TAU_GRIP),
+                     omega=EXCITE["omega"])
+    return Drive("regulate", offset=REF, amplitude=REF_AMP, omega=REF_OMEGA)
+
+
 def candidate(seconds: float, sample):
     sim = SimulatedGripper(sample, noise=None, rate_hz=RATE, readout="instantaneous")
     sim.configure(RegulatorSettings(ki=KI))
@@ -51,7 +65,7 @@ def candidate(seconds: float, sample):
     t0, c0 = time.perf_counter(), time.process_time()
     sim.drive(Drive("torque", offset=TAU_GRIP, ramp=RAMP))
     a = sim.read(round(RAMP * RATE))
-    sim.drive(Drive("regulate", offset=REF, amplitude=REF_AMP, omega=REF_OMEGA))
+    sim.drive(second_drive())
     b = sim.read(round((seconds - RAMP) * RATE))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     return (wall, cpu), np.concatenate([a.theta2, b.theta2]), np.concatenate([a.theta4, b.theta4])
@@ -74,6 +88,9 @@ def baseline(seconds: float, sample):
         th2[i], th4[i] = x[0], x[2]
         if i < t_switch:
             tau = TAU_GRIP * t / RAMP
+        elif EXCITE["mode"] == "torque":
+            tau = min(TAU_GRIP + 0.2 * abs(TAU_GRIP) * math.sin(EXCITE["omega"] * (t - t_switch * h)),
+                      0.0)
         else:
             if i == t_switch:
                 integ, prev = tau, x[2]  # bumpless transfer, as the device does
@@ -99,7 +116,13 @@ def main() -> None:
     ap.add_argument("--sample", help='any sample model, e.g. "power-law:k0=0.01,alpha=0.2"')
     ap.add_argument("--arms", type=int, default=0,
                     help="a generalized Maxwell body with this many arms")
+    ap.add_argument("--excite", choices=("regulate", "torque"), default="regulate",
+                    help="after the ramp: the regulated reference sine (default) or an "
+                         "open-loop torque line")
+    ap.add_argument("--omega", type=float, default=300.0,
+                    help="the torque line's frequency [rad/s] with --excite torque")
     args = ap.parse_args()
+    EXCITE.update(mode=args.excite, omega=args.omega)
     if args.sample:
         sample = parse_sample(args.sample)
     elif args.arms:
@@ -115,7 +138,8 @@ def main() -> None:
     cpu_b = time.process_time() - c0
     (wall_full, cpu_full), _, _ = candidate(args.full, sample)
     diff = max(np.max(np.abs(c2 - b2)), np.max(np.abs(c4 - b4)))
-    print(f"sample {sample}; {arms} Maxwell arm(s); loop at {RATE:.0f} Hz, Ki = {KI}")
+    print(f"sample {sample}; {arms} Maxwell arm(s); loop at {RATE:.0f} Hz, Ki = {KI}; after "
+          f"the ramp: {second_drive()}")
     print("x real time: simulated seconds per wall second, and per CPU second of this process "
           "(the latter\nis what a loaded, shared machine does not change)")
     print(f"{'':28s}{'wall [s]':>10s}{'sim [s]':>10s}{'x real (wall)':>15s}{'x real (CPU)':>14s}")
