@@ -23,7 +23,6 @@ import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import matplotlib
 import numpy as np
 
 from .dynamics import plant_vector, rhs
@@ -217,6 +216,8 @@ class _Output:
 
 
 def _save(fig, table: Table, out: _Output, stem: str) -> None:
+    import matplotlib  # here, as the rest of matplotlib: the command line starts without it
+
     image, data = out.folder / f"{stem}.{out.fmt}", out.folder / f"{stem}.csv"
     # svg/pdf: no creation date, so the same model writes the same file
     metadata = {"Date": None} if out.fmt in ("svg", "pdf") else None

@@ -56,7 +56,6 @@ from .dynamics import (
     n_states,
     plant_vector,
     realise,
-    rhs,
     rhs_into,
     sample_force,
 )

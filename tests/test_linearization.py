@@ -8,8 +8,8 @@ from instrument.dynamics import plant_vector, rhs
 from instrument.equilibrium import equilibrium_for_torque
 from instrument.kinematics import closure_partials
 from instrument.linearization import (
-    damping_affine,
     coefficients,
+    damping_affine,
     frequency_response_map,
     geometry_terms,
     state_space,
