@@ -8,16 +8,19 @@ seed, the device seconds, the simulator's own CPU time for them, the whole measu
 time and their ratio (the aim: at most 2), then the medians. CPU time of this process is what
 a loaded, shared machine does not inflate; wall time is printed beside it.
 
-Then the fresh process: the wall time of ``python -m server.cli measure`` (the ``tweezers
-measure`` command) with the same sample and seed, and of importing what it imports.
+Then the fresh process: the wall and CPU time of ``python -m server.cli measure`` (the
+``tweezers measure`` command) with the same sample and each seed, and of importing what it
+imports.
 
     python bench/pipeline.py [--seeds 3] [--k 0.01] [--c 0.001] [--frequencies 3,30]
     python bench/pipeline.py --no-fresh      # the warm process only
+    python bench/pipeline.py --fresh-only
 """
 
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import subprocess
 import sys
@@ -67,9 +70,17 @@ def main() -> None:
     ap.add_argument("--frequencies", default="",
                     help="comma-separated [rad/s]; default: the protocol chooses")
     ap.add_argument("--no-fresh", action="store_true", help="skip the fresh-process runs")
+    ap.add_argument("--fresh-only", action="store_true", help="only the fresh-process runs")
     args = ap.parse_args()
     sample = KelvinVoigt(args.k, args.c)
     freqs = tuple(float(w) for w in args.frequencies.split(",") if w)
+    if not args.fresh_only:
+        warm(sample, freqs, args.seeds)
+    if not args.no_fresh:
+        fresh(args, freqs)
+
+
+def warm(sample, freqs, seeds) -> None:
     config = ProtocolConfig(excitation=ExcitationConfig(frequencies=freqs or None))
     one(sample, config, 0)  # warm up: numba's cache, the imports, the advisor's cache
 
@@ -78,7 +89,7 @@ def main() -> None:
     print(f"{'seed':>5s}{'device s':>10s}{'simulator':>11s}{'measurement':>13s}{'ratio':>8s}"
           f"{'fits':>8s}{'budget':>8s}{'rest':>8s}{'wall':>8s}")
     rows = []
-    for seed in range(1, args.seeds + 1):
+    for seed in range(1, seeds + 1):
         dev, sim, cpu, wall, fits, budget = one(sample, config, seed)
         rows.append((dev, sim, cpu, wall, fits, budget))
         print(f"{seed:5d}{dev:10.2f}{sim:11.3f}{cpu:13.3f}{cpu / sim:8.1f}{fits:8.3f}"
@@ -89,22 +100,34 @@ def main() -> None:
           f"{budget:8.3f}{cpu - sim - fits - budget:8.3f}{wall:8.2f}")
     print(f"simulator: {dev / sim:.0f}x real time (CPU); the whole measurement: "
           f"{dev / cpu:.0f}x real time, {cpu / sim:.1f}x the simulator's own time")
-    if args.no_fresh:
-        return
-    cmd = [sys.executable, "-m", "server.cli", "measure", "--k", str(args.k), "--c",
-           str(args.c), "--seed", "1"]
-    if freqs:
-        cmd += ["--frequencies", args.frequencies]
+
+
+def fresh(args, freqs) -> None:
     imports = [sys.executable, "-c", "import server.cli, rich.progress; "
                "from instrument.measurement import run_measurement; "
                "from instrument.simulator import SimulatedGripper"]
-    for name, argv in (("import only", imports), ("tweezers measure", cmd)):
-        walls = []
-        for _ in range(2):
-            w0 = time.perf_counter()
-            subprocess.run(argv, check=True, capture_output=True)
-            walls.append(time.perf_counter() - w0)
-        print(f"fresh process, {name}: {min(walls):.2f} s wall (best of 2)")
+    runs = [("import only", imports)]
+    for seed in range(1, args.seeds + 1):
+        cmd = [sys.executable, "-m", "server.cli", "measure", "--k", str(args.k), "--c",
+               str(args.c), "--seed", str(seed)]
+        if freqs:
+            cmd += ["--frequencies", args.frequencies]
+        runs.append((f"tweezers measure --seed {seed}", cmd))
+    subprocess.run(runs[1][1], check=True, capture_output=True)  # numba's cache written
+    before = children_cpu()
+    for name, argv in runs:
+        w0 = time.perf_counter()
+        subprocess.run(argv, check=True, capture_output=True)
+        wall = time.perf_counter() - w0
+        after = children_cpu()
+        print(f"fresh process, {name:30s}: {wall:5.2f} s wall, {after - before:5.2f} s CPU")
+        before = after
+
+
+def children_cpu() -> float:
+    """CPU seconds (user + system) of the finished child processes so far."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 if __name__ == "__main__":
