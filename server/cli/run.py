@@ -18,6 +18,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from rich.console import Console
 from rich.markup import escape
@@ -34,7 +35,8 @@ from instrument.formatting import (
     format_value,
 )
 
-from ..client import ClientError, Estimate, ServerUnreachable, Session, TweezersClient
+if TYPE_CHECKING:
+    from ..client import Estimate, Session, TweezersClient
 
 __all__ = ["register", "run", "build_request", "data_format"]
 
@@ -172,6 +174,8 @@ def print_result(console: Console, session: Session) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run the command; return the exit status (see the module docstring)."""
+    from ..client import ClientError, ServerUnreachable, TweezersClient  # here: a cheap start
+
     # a pipe or file gets the tables at full width, not cut at 80 columns
     out = Console(soft_wrap=True, width=None if sys.stdout.isatty() else 132)
     err = Console(stderr=True, soft_wrap=True)
@@ -235,6 +239,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _abort(client: TweezersClient, session: Session | None) -> None:
+    from ..client import ClientError
+
     if session is None:
         return
     try:
