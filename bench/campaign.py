@@ -47,6 +47,12 @@ def _noop(i: int) -> int:
     return i
 
 
+def _load() -> str:
+    """The 1, 5 and 15 minute load averages (runnable processes; this machine's cores are
+    shared, so a load above the core count means every process here runs slower)."""
+    return "/".join(f"{x:.1f}" for x in os.getloadavg())
+
+
 def cells(n: int, base: dict) -> dict[int, dict]:
     plan = plan_campaign(CampaignCreate.model_validate(
         {"base": base, "axes": [{"path": "seed", "range": {"stop": n}}]}), limits=SessionLimits())
@@ -79,9 +85,8 @@ def main() -> None:
                     help="the default (adaptive) protocol instead of the short one")
     args = ap.parse_args()
     payloads = cells(args.cells, DEFAULT if args.default_protocol else SHORT)
-    load = os.getloadavg()[0]
     print(f"{args.cells} cells, {'default' if args.default_protocol else 'short'} protocol, "
-          f"{os.cpu_count()} cores, load average {load:.1f} at start (a load above the "
+          f"{os.cpu_count()} cores, load average {_load()} at start (a load above the "
           "cores slows every cell: compare 'workers busy', which Dask controls)")
 
     warm_worker()
@@ -117,6 +122,7 @@ def main() -> None:
               f"/min at this machine's scaling {efficiency:.2f}; the workers ask "
               f"{rate_needed:.0f} tasks/s of a scheduler that took {1e3 * per_task:.2f} ms "
               "per task here")
+    print(f"load average {_load()} at the end (1/5/15 min)")
 
 if __name__ == "__main__":
     main()

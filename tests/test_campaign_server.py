@@ -1,8 +1,10 @@
 """Campaigns through the real server (uvicorn subprocess) on a Dask cluster started by the
 ``dask`` command line (a scheduler and a worker, separate processes).
 
-Killed in the middle of a campaign and restarted, the server keeps the finished cells, runs
-the rest and runs nothing twice; the cells equal the same sessions run one by one through
+Killed (SIGKILL) in the middle of a campaign, while a cell runs in the worker, and
+restarted, the server keeps the finished cells, runs the rest, and runs nothing twice but
+the cell cut by the kill, which runs again exactly once (the runs of each cell counted in
+the store from the workers' start events); the cells equal the same sessions run one by one through
 ``POST /api/sessions``; bad input and an unreachable scheduler are refused with nothing
 stored.
 """
@@ -103,6 +105,11 @@ def _cells(database) -> dict[int, dict]:
         return {r["idx"]: dict(r) for r in conn.execute("SELECT * FROM campaign_cells")}
 
 
+def _running(database) -> bool:
+    """Whether a worker has started a cell whose result is not stored yet."""
+    return any(c["status"] == "pending" and c["runs"] >= 1 for c in _cells(database).values())
+
+
 def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_cluster,
                                                                    server_factory,
                                                                    monkeypatch):
@@ -117,21 +124,32 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
     assert campaign["cells_total"] == 8 and campaign["scheduler"] == dask_cli_cluster
     cid = campaign["id"]
     _wait(server.url, cid, lambda s: s["cells_done"] >= 2)
-    server.kill()  # SIGKILL, mid-campaign
-    before = {i: c for i, c in _cells(server.database).items() if c["status"] != "pending"}
+    deadline = time.monotonic() + RUN_TIMEOUT
+    while not _running(server.database):  # a cell in the worker: kill in the middle of it
+        assert time.monotonic() < deadline, _cells(server.database)
+        time.sleep(0.05)
+    server.kill()  # SIGKILL, mid-campaign and mid-cell
+    at_kill = _cells(server.database)
+    before = {i: c for i, c in at_kill.items() if c["status"] != "pending"}
     assert 2 <= len(before) < 8, "the kill came too late to show a resume"
-    assert all(c["submitted"] == 1 for c in before.values())
+    assert all(c["submitted"] == 1 and c["runs"] == 1 for c in before.values())
+    cut = [i for i, c in at_kill.items() if c["status"] == "pending" and c["runs"] == 1]
+    assert len(cut) == 1, at_kill  # one worker thread: the cell running at the kill
+    waiting = [i for i, c in at_kill.items() if c["status"] == "pending" and c["runs"] == 0]
 
     server.start()  # same database: the unfinished campaign resumes
     done = _wait(server.url, cid, lambda s: s["status"] not in ("queued", "running"))
     assert done["status"] == "completed", done
     assert done["cells_done"] == 8 and done["cells_failed"] == 0 and done["progress"] == 1
     after = _cells(server.database)
-    for i, cell in before.items():  # finished before the kill: kept, never submitted again
+    for i, cell in before.items():  # finished before the kill: kept, never run again
         assert after[i]["result"] == cell["result"]
         assert after[i]["finished_at"] == cell["finished_at"]
-        assert after[i]["submitted"] == 1
-    assert all(c["submitted"] <= 2 for c in after.values())
+        assert after[i]["submitted"] == 1 and after[i]["runs"] == 1
+    # the cell cut by the kill ran again exactly once; those not started, once in all
+    assert after[cut[0]]["runs"] == 2 and after[cut[0]]["submitted"] == 2
+    assert all(after[i]["runs"] == 1 and after[i]["submitted"] == 2 for i in waiting)
+    assert sum(c["runs"] for c in after.values()) == 8 + 1
 
     results = httpx.get(f"{server.url}/api/campaigns/{cid}/results", timeout=30).json()
     assert results["total"] == 8 and [c["index"] for c in results["cells"]] == list(range(8))
@@ -148,7 +166,8 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
             time.sleep(0.2)
             session = httpx.get(f"{server.url}/api/sessions/{session['id']}", timeout=10).json()
         assert session["status"] == "completed"
-        assert session["result"] == cell["result"], cell["axes"]
+        assert session["result"] == cell["result"], cell["axes"]  # the cut cell's included
+    assert results["cells"][cut[0]]["runs"] == 2
 
     netcdf = httpx.get(f"{server.url}/api/campaigns/{cid}/results",
                        params={"format": "netcdf"}, timeout=60)
@@ -204,3 +223,65 @@ def test_bad_campaigns_are_refused_and_nothing_is_stored(server_factory):
     assert listing["total"] == 0 and listing["items"] == []
     assert httpx.get(f"{url}/nope").status_code == 404
     assert httpx.get(f"{server.url}/api/health").status_code == 200  # still serving
+
+
+# -- tweezers serve --scheduler ---------------------------------------------------------------
+
+
+def _serve(tmp_path, *args: str, **settings: str) -> tuple[subprocess.Popen, int]:
+    port = _closed_port()
+    env = {k: v for k, v in os.environ.items() if not k.startswith("TWEEZERS_")}
+    env.update({f"TWEEZERS_{k.upper()}": v for k, v in settings.items()})
+    env["XDG_DATA_HOME"] = str(tmp_path)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "server.cli", "serve", "--db", str(tmp_path / "s.sqlite3"),
+         "--port", str(port), "--no-viewer", "--log-level", "warning", *args],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        start_new_session=True)
+    return proc, port
+
+
+def test_serve_with_a_scheduler_runs_campaigns_on_that_cluster(dask_cli_cluster, tmp_path):
+    from distributed import Client
+
+    with Client(dask_cli_cluster, timeout=30) as client:
+        worker_pids = set(client.run(os.getpid).values())
+    proc, port = _serve(tmp_path, "--scheduler", dask_cli_cluster)
+    try:
+        lines: list[str] = []
+        deadline = time.monotonic() + RUN_TIMEOUT
+        while not any(line.startswith("ready") for line in lines):
+            assert time.monotonic() < deadline and proc.poll() is None, lines
+            lines.append(proc.stdout.readline().strip())
+        assert lines[0] == f"Dask scheduler {dask_cli_cluster}: 1 worker"
+        url = f"http://127.0.0.1:{port}"
+        body = {"base": BASE, "axes": [{"path": "seed", "values": [4, 5]}]}
+        created = httpx.post(f"{url}/api/campaigns", json=body, timeout=60)
+        assert created.status_code == 201, created.text
+        assert created.json()["scheduler"] == dask_cli_cluster
+        done = _wait(url, created.json()["id"], lambda s: s["status"] not in ("queued",
+                                                                              "running"))
+        assert done["status"] == "completed" and done["cells_done"] == 2, done
+        with sqlite3.connect(tmp_path / "s.sqlite3") as conn:
+            workers = {w for (w,) in conn.execute("SELECT worker FROM campaign_cells")}
+        # run by the `dask worker` process, not by a local cluster of the server's own
+        assert {int(w.rsplit(":", 1)[1]) for w in workers} <= worker_pids
+    finally:
+        _stop(proc)
+
+
+@pytest.mark.parametrize("address", ["closed", "not-an-address"])
+def test_serve_with_an_unreachable_scheduler_starts_nothing(address, tmp_path):
+    if address == "closed":
+        address = f"tcp://127.0.0.1:{_closed_port()}"
+    proc, port = _serve(tmp_path, "--scheduler", address, dask_connect_timeout="2")
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 2 and "http://" not in out
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("error: --scheduler: cannot reach the Dask scheduler at "
+                               f"{address}"), lines[0]
+    assert "dask scheduler" in lines[0]
+    assert not (tmp_path / "s.sqlite3").exists()  # no store opened
+    with socket.socket() as s:  # the port was never bound
+        s.bind(("127.0.0.1", port))

@@ -8,9 +8,7 @@
 
 (() => {
   const { fmt, fmtWithStd, TraceBuffer, TimePlots, ConvergencePlot, BodePlots, SpectrumPlot } = window.TweezersPlots;
-  const $ = (id) => document.getElementById(id);
-  const esc = (text) => String(text).replace(/[&<>"']/g, (ch) => `&#${ch.charCodeAt(0)};`);
-  const TOKEN = new URLSearchParams(location.search).get("token");
+  const { $, esc, withToken, detailText, ApiError, api, loadStatus } = window.TweezersCommon;
   const ACTIVE = new Set(["queued", "running"]);
   const TIME_REDRAW_MS = 80; // the trace plots redraw at most this often
   const MODEL_POINTS = 60; // ω samples of the model curve
@@ -29,31 +27,6 @@
     RatioPublic: ["magnitude", "phase"],
     OperatingPointPublic: ["theta2", "theta4", "theta3", "u", "tau2"],
   };
-
-  // ---------------------------------------------------------------- the API
-  function withToken(url) {
-    return TOKEN ? `${url}${url.includes("?") ? "&" : "?"}token=${encodeURIComponent(TOKEN)}` : url;
-  }
-
-  class ApiError extends Error {
-    constructor(status, detail) {
-      super(typeof detail === "string" ? detail : `HTTP ${status}`);
-      this.status = status;
-      this.detail = detail;
-    }
-  }
-
-  async function api(path, { method = "GET", json } = {}) {
-    const headers = { Accept: "application/json" };
-    if (TOKEN) headers.Authorization = `Bearer ${TOKEN}`;
-    const init = { method, headers };
-    if (json !== undefined) { headers["Content-Type"] = "application/json"; init.body = JSON.stringify(json); }
-    const response = await fetch(path, init);
-    const type = response.headers.get("content-type") || "";
-    const body = type.includes("json") ? await response.json() : await response.text();
-    if (!response.ok) throw new ApiError(response.status, body && body.detail !== undefined ? body.detail : body);
-    return body;
-  }
 
   // ---------------------------------------------------------------- state
   const state = {
@@ -292,12 +265,6 @@
       button.disabled = false;
     }
   });
-
-  function detailText(detail) {
-    if (typeof detail === "string") return detail;
-    if (Array.isArray(detail)) return detail.map((d) => d.msg).join("; ");
-    return JSON.stringify(detail);
-  }
 
   $("abort").addEventListener("click", async () => {
     if (!state.id) return;
@@ -688,19 +655,14 @@
 
   // ---------------------------------------------------------------- device, viewer
   async function loadDevice() {
-    try {
-      const [device, health] = await Promise.all([api("/api/device"), api("/api/health").catch((e) => ({ status: "unavailable", detail: e.message }))]);
-      state.device = device;
-      state.restLength = device.params && device.params.derived ? device.params.derived.rest_length : null;
-      $("device-text").textContent = `${device.model || device.backend} · ${health.status === "ok" ? "ready" : health.detail || "not ready"}`;
-      $("health-dot").dataset.ok = health.status === "ok" ? "yes" : "no";
-      showWarming(typeof health.detail === "string" && health.detail.startsWith("warming up"));
-      if (device.backend) field("backend").value = device.backend;
-      syncForm();
-    } catch (err) {
-      $("device-text").textContent = `server not reachable: ${err.message}`;
-      $("health-dot").dataset.ok = "no";
-    }
+    const status = await loadStatus(); // the header's device and health (common.js)
+    if (!status) return;
+    const { device, health } = status;
+    state.device = device;
+    state.restLength = device.params && device.params.derived ? device.params.derived.rest_length : null;
+    showWarming(typeof health.detail === "string" && health.detail.startsWith("warming up"));
+    if (device.backend) field("backend").value = device.backend;
+    syncForm();
   }
 
   // The first start compiles the simulator (about 30 s): /api/health says "warming up" until

@@ -1,11 +1,10 @@
 // The campaigns page: start a campaign, follow its progress, map a figure of merit over two axes.
 "use strict";
 (() => {
-  const $ = (id) => document.getElementById(id);
-  const esc = (text) => String(text).replace(/[&<>"']/g, (ch) => `&#${ch.charCodeAt(0)};`);
-  const TOKEN = new URLSearchParams(location.search).get("token");
+  const { $, esc, api, loadStatus } = window.TweezersCommon;
   const ACTIVE = new Set(["queued", "running"]);
   const POLL_MS = 2000; // the list and the campaign on screen reload this often
+  const STATUS_POLL_MS = 10000; // the header's server status reloads this often
   const EXAMPLE = {
     name: "damping map",
     base: { sample: { k: 0.01, c: 0.001 }, protocol: { excitation: { frequencies: [10, 20], periods: 4 } } },
@@ -17,24 +16,6 @@
     design: "grid",
   };
   const state = { id: null, campaign: null, mapKey: "" };
-
-  async function api(path, { method = "GET", json } = {}) {
-    const headers = { Accept: "application/json" };
-    if (TOKEN) headers.Authorization = `Bearer ${TOKEN}`;
-    const init = { method, headers };
-    if (json !== undefined) { headers["Content-Type"] = "application/json"; init.body = JSON.stringify(json); }
-    const response = await fetch(path, init);
-    const type = response.headers.get("content-type") || "";
-    const body = type.includes("json") ? await response.json() : await response.text();
-    if (!response.ok) {
-      const detail = body && body.detail !== undefined ? body.detail : body;
-      const message = Array.isArray(detail)
-        ? detail.map((e) => `${(e.loc || []).filter((p) => p !== "body").join(".")}: ${e.msg}`).join("; ")
-        : String(detail);
-      throw new Error(message || `HTTP ${response.status}`);
-    }
-    return body;
-  }
 
   function showError(el, message) {
     el.textContent = message || "";
@@ -176,5 +157,7 @@
     refreshList();
     if (state.id && state.campaign && ACTIVE.has(state.campaign.status)) show(state.id);
   }, POLL_MS);
+  setInterval(loadStatus, STATUS_POLL_MS);
+  loadStatus();
   refreshList();
 })();

@@ -14,19 +14,24 @@ died more often than the scheduler allows (``KilledWorker``), is reported ``fail
 the error; a cell cancelled without being asked (the cluster lost) is reported ``lost``
 (not run: it runs again on resume).
 
+With ``on_start``, each worker tells the client when it starts a cell (``Worker.log_event``
+on a topic of the run's own, ``Client.subscribe_topic``): the count of actual runs of each
+cell, a run cut short by a lost client or worker included.
+
 Each worker is warmed once (:meth:`distributed.Client.run` of a warm-up function): numba's
 compiled loop is loaded from its on-disk cache (``cache=True``) before the first cell.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 import uuid
 from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
-__all__ = ["connect", "disconnect", "CellRun", "ClusterUnavailable", "dashboard_link", "worker_count",
+__all__ = ["connect", "probe", "disconnect", "CellRun", "ClusterUnavailable", "dashboard_link", "worker_count",
            "CONNECT_TIMEOUT"]
 
 CONNECT_TIMEOUT = 10.0  # [s] to reach a scheduler
@@ -59,13 +64,14 @@ def connect(address: str | None = None, *, n_workers: int | None = None,
 
     try:
         if address:
+            _reach(address, timeout)  # before a Client: a failed one lingers, then complains
             client = Client(address, timeout=timeout, set_as_default=False)
         else:
             cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1,
                                    threads_per_worker=1, processes=True,
                                    dashboard_address=":0", silence_logs=40)
             client = Client(cluster, timeout=timeout, set_as_default=False)
-    except (OSError, TimeoutError) as exc:
+    except (OSError, TimeoutError, ValueError) as exc:  # ValueError: not an address
         where = f"the Dask scheduler at {address}" if address else "a local Dask cluster"
         raise ClusterUnavailable(f"cannot reach {where}: {exc}") from None
     if warm is not None:
@@ -76,6 +82,34 @@ def connect(address: str | None = None, *, n_workers: int | None = None,
             client.close()
             raise ClusterUnavailable(f"the Dask cluster has no worker ready: {exc}") from None
     return client
+
+
+def _reach(address: str, timeout: float) -> None:
+    """Open and close one connection to ``address``; OSError/TimeoutError/ValueError if not."""
+    import asyncio
+
+    from distributed.comm import connect as open_comm
+
+    async def attempt() -> None:
+        comm = await open_comm(address, timeout=timeout)
+        await comm.close()
+
+    asyncio.run(attempt())
+
+
+def probe(address: str, *, timeout: float = CONNECT_TIMEOUT) -> int:
+    """Reach the scheduler at ``address`` and leave it; the number of workers it has now.
+
+    Raises
+    ------
+    ClusterUnavailable
+        Not an address, or the scheduler did not answer within ``timeout`` seconds.
+    """
+    client = connect(address, timeout=timeout)
+    try:
+        return worker_count(client)
+    finally:
+        client.close()
 
 
 def disconnect(client) -> None:
@@ -100,6 +134,34 @@ def worker_count(client) -> int:
     return len(client.scheduler_info().get("workers", {}))
 
 
+STARTED_TOPIC = "tweezers-cell-started"  # prefix of the event topics of the cells' starts
+
+
+def _run_reporting(function: Callable[[Any], dict], topic: str | None, index: int,
+                   payload: Any) -> dict:
+    """Run ``function(payload)`` in a worker, first telling the client (``topic``) it starts."""
+    if topic is not None:
+        from distributed import get_worker
+
+        try:
+            worker = get_worker()
+        except ValueError:  # not in a worker (a synchronous scheduler): nobody to tell
+            worker = None
+        if worker is not None:
+            worker.log_event(topic, {"index": int(index)})
+    return function(payload)
+
+
+def _started_handler(on_start: Callable[[int], None]) -> Callable[[tuple], None]:
+    def handler(event: tuple) -> None:  # (timestamp, msg), on the client's event loop
+        try:
+            on_start(int(event[1]["index"]))
+        except Exception:  # a failing callback must not break the client's loop
+            logging.getLogger(__name__).exception("recording a cell's start failed")
+
+    return handler
+
+
 class CellRun:
     """The cells of one campaign run on a Dask client, outcomes reported as they finish.
 
@@ -113,16 +175,24 @@ class CellRun:
         The cells to run, by index.
     name : str
         Prefix of the tasks' keys (a campaign id).
+    on_start : callable, optional
+        ``on_start(index)`` each time a worker starts a cell (a Dask event the worker logs
+        before running the function, on a topic of this run's own, received by the client on
+        its event loop): how many times a cell actually ran, lost runs included.
     """
 
     def __init__(self, client, function: Callable[[Any], dict], payloads: Mapping[int, Any],
-                 name: str):
+                 name: str, on_start: Callable[[int], None] | None = None):
         self.client = client
         token = uuid.uuid4().hex[:8]
         self._cancelled = threading.Event()
+        self._topic = None
+        if on_start is not None:  # subscribed before the first submission (same stream)
+            self._topic = f"{STARTED_TOPIC}-{name}-{token}"
+            client.subscribe_topic(self._topic, _started_handler(on_start))
         self._futures = {
-            client.submit(function, payload, key=f"{name}-{index}-{token}", pure=False,
-                          retries=0): index
+            client.submit(_run_reporting, function, self._topic, index, payload,
+                          key=f"{name}-{index}-{token}", pure=False, retries=0): index
             for index, payload in payloads.items()
         }
 
@@ -138,20 +208,25 @@ class CellRun:
         """
         from distributed import as_completed
 
-        for future in as_completed(list(self._futures), loop=self.client.loop):
-            index = self._futures[future]
-            if future.status == "finished":
-                try:
-                    yield index, future.result()
-                except Exception as exc:  # the result could not be fetched: cluster lost
-                    yield index, {"status": "lost", "error": f"{type(exc).__name__}: {exc}"}
-            elif future.status == "error":
-                exc = future.exception()
-                yield index, {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
-                              "result": None}
-            elif not self._cancelled.is_set():
-                yield index, {"status": "lost", "error": "the Dask cluster dropped the cell"}
-            future.release()
+        try:
+            for future in as_completed(list(self._futures), loop=self.client.loop):
+                index = self._futures[future]
+                if future.status == "finished":
+                    try:
+                        yield index, future.result()
+                    except Exception as exc:  # the result could not be fetched: cluster lost
+                        yield index, {"status": "lost",
+                                      "error": f"{type(exc).__name__}: {exc}"}
+                elif future.status == "error":
+                    exc = future.exception()
+                    yield index, {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
+                                  "result": None}
+                elif not self._cancelled.is_set():
+                    yield index, {"status": "lost", "error": "the Dask cluster dropped the cell"}
+                future.release()
+        finally:
+            if self._topic is not None and self.client.status == "running":
+                self.client.unsubscribe_topic(self._topic)
 
     def cancel(self) -> None:
         """Cancel every cell not finished yet (running ones finish in their worker)."""

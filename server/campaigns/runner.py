@@ -87,7 +87,8 @@ def run_stored(
     status, error = "completed", None
     try:
         if pending and not (control.aborted or control.stopping):
-            run = CellRun(client, run_cell, pending, name=f"campaign-{campaign_id}")
+            run = CellRun(client, run_cell, pending, name=f"campaign-{campaign_id}",
+                          on_start=lambda index: campaigns.mark_started(campaign_id, index))
             control.cell_run = run
             campaigns.mark_submitted(campaign_id, pending)
             if control.aborted or control.stopping:  # asked while submitting

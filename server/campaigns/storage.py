@@ -4,13 +4,15 @@
   JSON, the counts of cells, the scheduler, timestamps, error);
 - ``campaign_cells``: one row per cell (its axes' values, its session configuration, status
   ``pending`` / ``completed`` / ``failed``, the session result, its error, timings, the Cramér-Rao bounds of its design, how many
-  times it was submitted), written as each cell finishes.
+  times it was submitted (``submitted``) and how many times a worker started it (``runs``:
+  a run lost with a killed server or worker counts), written as each cell finishes.
 
 The tables are created when a :class:`CampaignStore` is opened on a :class:`~server.store.Store`
 (``CREATE TABLE IF NOT EXISTS``: a database of an earlier version gains them, nothing else
 changes). Every write is one committed transaction of the store (its disk-full handling
 included): a cell acknowledged is a cell kept. A cell row is written once with its outcome
-and never run again: resuming a campaign submits its ``pending`` cells only.
+and never run again: resuming a campaign submits its ``pending`` cells only. A store of
+the version before ``runs`` gains that column (0 for the cells it had).
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ CREATE TABLE IF NOT EXISTS campaign_cells (
     worker TEXT,
     crb TEXT,
     submitted INTEGER NOT NULL DEFAULT 0,
+    runs INTEGER NOT NULL DEFAULT 0,
     finished_at TEXT,
     PRIMARY KEY (campaign_id, idx)
 );
@@ -78,6 +81,10 @@ class CampaignStore:
         conn = store._conn()
         with conn:
             conn.executescript(_SCHEMA)
+            columns = {r[1] for r in conn.execute("PRAGMA table_info(campaign_cells)")}
+            if "runs" not in columns:  # a store of the version before the count of runs
+                conn.execute("ALTER TABLE campaign_cells ADD COLUMN runs INTEGER NOT NULL "
+                             "DEFAULT 0")
 
     # -- writes --------------------------------------------------------------------------
     def create(self, campaign_id: str, *, name: str, design: str, request: Mapping[str, Any],
@@ -127,6 +134,12 @@ class CampaignStore:
                 "UPDATE campaign_cells SET submitted = submitted + 1 "
                 "WHERE campaign_id=? AND idx=? AND status='pending'",
                 [(campaign_id, int(i)) for i in indices])
+
+    def mark_started(self, campaign_id: str, index: int) -> None:
+        """Count one more run of cell ``index`` (a worker started it)."""
+        with self.store._tx() as conn:
+            conn.execute("UPDATE campaign_cells SET runs = runs + 1 "
+                         "WHERE campaign_id=? AND idx=?", (campaign_id, int(index)))
 
     def finish_cell(self, campaign_id: str, index: int, outcome: Mapping[str, Any]) -> bool:
         """Record a cell's outcome (once: a cell already finished is left as it is).

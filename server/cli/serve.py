@@ -1,6 +1,9 @@
 """``tweezers serve``: run the instrument server (REST, WebSocket, web page) with uvicorn.
 
-The HTTP port is bound before anything is printed: a port in use is one error line and exit
+With ``--scheduler ADDRESS`` (or ``TWEEZERS_DASK_SCHEDULER``) campaigns run on that Dask
+scheduler instead of a local cluster; it is reached first, and one that does not answer is
+one error line and exit status 2, with nothing started. The HTTP port is bound before
+anything else is printed: a port in use is one error line and exit
 status 2, with no URL. Once the app has started (store open, 3D view bound) the command
 prints the URLs; when the simulator must be compiled (numba, on the first start only: about
 30 s, longer on a busy machine; later starts load it from numba's on-disk cache in about a
@@ -20,7 +23,7 @@ from pathlib import Path
 
 from pydantic import ValidationError
 
-__all__ = ["register", "run", "settings_from_args", "bind", "simulator_cached", "READY",
+__all__ = ["register", "run", "settings_from_args", "check_scheduler", "bind", "simulator_cached", "READY",
            "COMPILING"]
 
 COMPILING = "compiling the simulator (first start only, about 30 s)…"
@@ -45,6 +48,10 @@ def register(subparsers) -> None:
     p.add_argument("--token", help="token required on mutating requests and WebSockets")
     p.add_argument("--max-simulated", dest="max_simulated_sessions", type=int,
                    help="simulated sessions run at once (default 4)")
+    p.add_argument("--scheduler", dest="dask_scheduler", metavar="ADDRESS",
+                   help="Dask scheduler campaigns run on (tcp://host:8786, e.g. started by "
+                   "`dask scheduler`), reached before the server starts; default: a local "
+                   "cluster ($TWEEZERS_DASK_SCHEDULER)")
     p.add_argument("--no-viewer", dest="viewer", action="store_false", default=None,
                    help="do not serve the live 3D view")
     p.add_argument("--log-level", default="info",
@@ -57,7 +64,7 @@ def settings_from_args(args: argparse.Namespace):
     from server.settings import Settings
 
     names = ("host", "port", "viewer_port", "database", "backend", "hardware_address", "token",
-             "max_simulated_sessions", "viewer")
+             "max_simulated_sessions", "viewer", "dask_scheduler")
     overrides = {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
     try:
         return Settings(**overrides)
@@ -78,6 +85,25 @@ def _check_database(path) -> None:
         raise ValueError(f"database: cannot create the folder {folder}: {exc.strerror}") from None
     if not os.access(folder, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
         raise ValueError(f"database: {path} is not writable")
+
+
+def check_scheduler(settings) -> None:
+    """``ValueError`` naming ``--scheduler`` if the configured Dask scheduler cannot be reached.
+
+    Nothing is started: the check comes before the port is bound. A scheduler with no worker
+    yet is accepted (workers may join later, e.g. from dask-jobqueue); the count is printed.
+    """
+    if not settings.dask_scheduler:
+        return
+    from instrument.campaigns.run import ClusterUnavailable, probe
+
+    try:
+        workers = probe(settings.dask_scheduler, timeout=settings.dask_connect_timeout)
+    except ClusterUnavailable as exc:
+        raise ValueError(f"--scheduler: {exc}; start it (`dask scheduler`, then `dask worker "
+                         "ADDRESS`) or leave --scheduler out for a local cluster") from None
+    print(f"Dask scheduler {settings.dask_scheduler}: {workers} worker"
+          f"{'' if workers == 1 else 's'}", flush=True)
 
 
 def bind(host: str, port: int, what: str) -> socket.socket:
@@ -175,6 +201,7 @@ def run(args: argparse.Namespace) -> int:
 
     settings = settings_from_args(args)
     _check_database(settings.database)
+    check_scheduler(settings)
     sock = bind(settings.host, settings.port, "--port")
     try:
         if settings.viewer:

@@ -102,7 +102,8 @@ class CellPublic(BaseModel):
     result: dict[str, Any] | None
     wall_seconds: float | None
     device_seconds: float | None
-    submitted: int
+    submitted: int  # times the cell was handed to the cluster
+    runs: int  # times a worker started it (a run lost with a killed server counts)
 
 
 class CampaignResults(BaseModel):
