@@ -16,7 +16,12 @@ throughput x the measured efficiency, valid while the scheduler's task rate stay
 what the workers ask of it (stated with the numbers). The same cells run in every pass, so
 the comparison is fair even though a cell's cost varies with its seed (the model fits).
 "Workers busy" is the cells' own time over n x the wall time: what the distribution
-controls, whatever else loads the machine (other processes slow each cell, not Dask).
+controls, whatever else loads the machine (other processes slow each cell, not Dask). Each
+cell's CPU time (its thread's) is measured beside its wall time: on a shared machine a
+cell that takes more wall time for the same CPU time waited for a core (the load average,
+printed before every pass and at the end, says how busy the cores were), while more CPU
+time per cell would be a cost of running two at once. Every pass, the bare one included,
+runs numpy with one BLAS thread, as Dask's workers do.
 
     python bench/campaign.py [--cells 12] [--workers 1,2] [--default-protocol]
 """
@@ -33,6 +38,11 @@ from pathlib import Path
 # server package (the Dask workers, spawned, inherit the path).
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
+# One BLAS thread here too, as in Dask's workers (distributed.nanny.pre-spawn-environ): the
+# bare pass then does the same arithmetic the same way, and takes one core like a worker.
+for _name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
 from instrument.campaigns.run import CellRun, connect, disconnect  # noqa: E402
 from server.campaigns.cell import run_cell, warm_worker  # noqa: E402
 from server.campaigns.spec import CampaignCreate, plan_campaign  # noqa: E402
@@ -47,6 +57,14 @@ def _noop(i: int) -> int:
     return i
 
 
+def timed_cell(config: dict) -> dict:
+    """``run_cell`` with the CPU seconds its thread spent [s] (``cpu_seconds``)."""
+    start = time.thread_time()
+    outcome = run_cell(config)
+    outcome["cpu_seconds"] = time.thread_time() - start
+    return outcome
+
+
 def _load() -> str:
     """The 1, 5 and 15 minute load averages (runnable processes; this machine's cores are
     shared, so a load above the core count means every process here runs slower)."""
@@ -59,13 +77,14 @@ def cells(n: int, base: dict) -> dict[int, dict]:
     return {c["index"]: c["config"] for c in plan.cells}
 
 
-def on_cluster(payloads: dict[int, dict], workers: int) -> tuple[float, list[float], float]:
-    """Wall time of the campaign [s], the cells' own wall times [s], per-task cost [s]."""
+def on_cluster(payloads: dict[int, dict], workers: int):
+    """Wall time of the campaign [s], the cells' outcomes, per-task cost [s], and the CPU
+    seconds this process (client and scheduler) spent during the campaign [s]."""
     client = connect(None, n_workers=workers, warm=warm_worker, timeout=120)
     try:
-        start = time.perf_counter()
-        outcomes = dict(CellRun(client, run_cell, payloads, f"bench{workers}").outcomes())
-        elapsed = time.perf_counter() - start
+        start, cpu = time.perf_counter(), time.process_time()
+        outcomes = dict(CellRun(client, timed_cell, payloads, f"bench{workers}").outcomes())
+        elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
         assert all(o["status"] == "completed" for o in outcomes.values()), outcomes
         t0 = time.perf_counter()
         futures = client.map(_noop, range(1000), pure=False)
@@ -73,7 +92,7 @@ def on_cluster(payloads: dict[int, dict], workers: int) -> tuple[float, list[flo
         per_task = (time.perf_counter() - t0) / 1000
     finally:
         disconnect(client)
-    return elapsed, [o["wall_seconds"] for o in outcomes.values()], per_task
+    return elapsed, list(outcomes.values()), per_task, cpu
 
 
 def main() -> None:
@@ -92,26 +111,40 @@ def main() -> None:
     warm_worker()
     run_cell(payloads[0])  # this process warm too
     t0 = time.perf_counter()
-    bare_cells = [run_cell(p)["wall_seconds"] for p in payloads.values()]
+    bare_out = [timed_cell(p) for p in payloads.values()]
     bare = time.perf_counter() - t0
+    bare_cpu = sum(o["cpu_seconds"] for o in bare_out)
     print(f"{'bare':>10s}: {bare:7.1f} s  {60 * args.cells / bare:6.1f} /min  "
-          f"(cells {min(bare_cells):.1f}..{max(bare_cells):.1f} s)")
+          f"(cells {min(o['wall_seconds'] for o in bare_out):.1f}.."
+          f"{max(o['wall_seconds'] for o in bare_out):.1f} s; CPU {bare_cpu:.1f} s, "
+          f"{bare_cpu / bare:.0%} of the wall time)")
 
-    timings = {}
+    timings, walls, cpus = {}, {}, {}
     for n in (int(w) for w in args.workers.split(",")):
-        elapsed, own, per_task = on_cluster(payloads, n)
+        load = _load()
+        elapsed, outcomes, per_task, client_cpu = on_cluster(payloads, n)
         timings[n] = elapsed
-        busy = sum(own) / (n * elapsed)
+        own = sum(o["wall_seconds"] for o in outcomes)
+        walls[n], cpus[n] = own, sum(o["cpu_seconds"] for o in outcomes)
+        busy = own / (n * elapsed)
         print(f"{f'{n} worker' + ('s' if n > 1 else ''):>10s}: {elapsed:7.1f} s  "
-              f"{60 * args.cells / elapsed:6.1f} /min  (cells in workers {sum(own):.1f} s, "
-              f"workers busy {busy:.0%} of the time; scheduler {1e3 * per_task:.2f} ms/task)")
+              f"{60 * args.cells / elapsed:6.1f} /min  (load {load} before; cells in workers "
+              f"{own:.1f} s wall, {cpus[n]:.1f} s CPU ({cpus[n] / own:.0%}); workers busy "
+              f"{busy:.0%} of the time; client and scheduler {client_cpu:.1f} s CPU; "
+              f"scheduler {1e3 * per_task:.2f} ms/task)")
     if 1 in timings:
         t1 = timings[1]
         print(f"overhead of the distribution per cell (1 worker vs bare): "
               f"{(t1 - bare) / bare:+.1%}")
         for n, tn in timings.items():
             if n > 1:
-                print(f"scaling efficiency on {n} workers: T1/({n} T{n}) = {t1 / (n * tn):.2f}")
+                wall, cpu = walls[n] / walls[1] - 1, cpus[n] / cpus[1] - 1
+                why = ("the cells did more work each: a structural cost" if cpu > 0.1 else
+                       "same CPU, more wall: the cells waited for a core (the machine's load)"
+                       if wall > 0.1 else "the cells ran as fast as on 1 worker")
+                print(f"scaling efficiency on {n} workers: T1/({n} T{n}) = {t1 / (n * tn):.2f}; "
+                      f"a cell took {wall:+.0%} wall time and {cpu:+.0%} CPU time against "
+                      f"1 worker: {why}")
         best = max((n for n in timings if n > 1), default=1)
         efficiency = t1 / (best * timings[best]) if best > 1 else 1.0
         per_worker = 60 * args.cells / t1

@@ -271,7 +271,10 @@
     $("abort").disabled = true;
     try {
       await api(`/api/sessions/${state.id}/abort`, { method: "POST" });
-      setMessage("Abort requested: the drive stops at once; the data taken are kept.");
+      // the stream may have said "aborted" before this answer came: keep that message
+      if (!state.session || ACTIVE.has(state.session.status)) {
+        setMessage("Abort requested: the drive stops at once; the data taken are kept.");
+      }
     } catch (err) {
       setMessage(`Abort failed: ${err.message}`);
       $("abort").disabled = false;
