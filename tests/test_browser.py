@@ -339,6 +339,13 @@ def test_the_page_sends_the_token_from_its_url(browser, tmp_path):
         page.click("#abort")
         page.wait_for_function(
             "document.getElementById('session-status').textContent === 'aborted'", timeout=30_000)
+        # the header's links carry the token to the campaigns page, whose header (common.js,
+        # as here) shows the server's status
+        assert page.get_attribute(".top-links a[href^='campaigns.html']", "href") == \
+            "campaigns.html?token=s3cret"
+        page.click(".top-links a[href^='campaigns.html']")
+        page.wait_for_function("document.getElementById('device-text').textContent.includes('ready')")
+        assert page.get_attribute(".top-links a[href^='./']", "href") == "./?token=s3cret"
         page.close()
 
 

@@ -44,6 +44,10 @@ def test_campaigns_page_runs_a_campaign_and_draws_its_map(server_factory):
             page = browser.new_page(viewport={"width": 1280, "height": 900})
             page.set_default_timeout(240_000)  # cells on a loaded 2-core machine
             page.goto(f"{server.url}/campaigns.html")
+            # the header of every page (web/common.js): the device and the server's status
+            page.wait_for_function(
+                "document.getElementById('device-text').textContent.includes('ready')")
+            assert page.get_attribute("#health-dot", "data-ok") == "yes"
             bad = {**SPEC, "axes": [{"path": "sample.c", "values": [0.001, -1]}]}
             page.fill("#spec", json.dumps(bad))
             page.click("#start")
