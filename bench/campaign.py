@@ -6,7 +6,8 @@ Runs the same cells (simulated sessions, the short test protocol by default: fre
 - **bare**: one after another in this process (``server.campaigns.cell.run_cell``), the
   reference cost of a measurement;
 - **1 worker** and **2 workers**: a ``LocalCluster`` of worker processes (one thread
-  each), warmed once (``Client.run``), every cell submitted (``Client.submit``) and
+  each), warmed once (``Client.run`` of the warm-up, then of the first cell, as the bare
+  pass warms this process), every cell submitted (``Client.submit``) and
   gathered (``as_completed``); wall time from the first submission to the last result.
 
 Figures: throughput [measurements/min]; the scaling efficiency T1 / (n Tn); the per-cell
@@ -82,6 +83,9 @@ def on_cluster(payloads: dict[int, dict], workers: int):
     seconds this process (client and scheduler) spent during the campaign [s]."""
     client = connect(None, n_workers=workers, warm=warm_worker, timeout=120)
     try:
+        # every worker runs one cell first, as the bare pass does in this process: the first
+        # measurement of a process pays its first calls (about 0.6 s CPU, once per worker)
+        client.run(run_cell, payloads[min(payloads)])
         start, cpu = time.perf_counter(), time.process_time()
         outcomes = dict(CellRun(client, timed_cell, payloads, f"bench{workers}").outcomes())
         elapsed, cpu = time.perf_counter() - start, time.process_time() - cpu
@@ -119,14 +123,15 @@ def main() -> None:
           f"{max(o['wall_seconds'] for o in bare_out):.1f} s; CPU {bare_cpu:.1f} s, "
           f"{bare_cpu / bare:.0%} of the wall time)")
 
-    timings, walls, cpus = {}, {}, {}
+    timings, walls, cpus, client_cpus, busy_of = {}, {}, {}, {}, {}
     for n in (int(w) for w in args.workers.split(",")):
         load = _load()
         elapsed, outcomes, per_task, client_cpu = on_cluster(payloads, n)
         timings[n] = elapsed
         own = sum(o["wall_seconds"] for o in outcomes)
         walls[n], cpus[n] = own, sum(o["cpu_seconds"] for o in outcomes)
-        busy = own / (n * elapsed)
+        client_cpus[n] = client_cpu
+        busy = busy_of[n] = own / (n * elapsed)
         print(f"{f'{n} worker' + ('s' if n > 1 else ''):>10s}: {elapsed:7.1f} s  "
               f"{60 * args.cells / elapsed:6.1f} /min  (load {load} before; cells in workers "
               f"{own:.1f} s wall, {cpus[n]:.1f} s CPU ({cpus[n] / own:.0%}); workers busy "
@@ -135,7 +140,9 @@ def main() -> None:
     if 1 in timings:
         t1 = timings[1]
         print(f"overhead of the distribution per cell (1 worker vs bare): "
-              f"{(t1 - bare) / bare:+.1%}")
+              f"{(t1 - bare) / bare:+.1%} in wall time, {cpus[1] / bare_cpu - 1:+.1%} in the "
+              f"cells' CPU time (+{client_cpus[1] / bare_cpu:.1%} more in the client and "
+              "scheduler); the wall time follows the share of a core each pass got")
         for n, tn in timings.items():
             if n > 1:
                 wall, cpu = walls[n] / walls[1] - 1, cpus[n] / cpus[1] - 1
@@ -145,6 +152,11 @@ def main() -> None:
                 print(f"scaling efficiency on {n} workers: T1/({n} T{n}) = {t1 / (n * tn):.2f}; "
                       f"a cell took {wall:+.0%} wall time and {cpu:+.0%} CPU time against "
                       f"1 worker: {why}")
+                # with a core per worker a cell's wall time is its CPU time: T_n = CPU_n /
+                # (n busy_n), so T1/(n T_n) = (CPU_1 / CPU_n) (busy_n / busy_1)
+                dedicated = (cpus[1] / cpus[n]) * (busy_of[n] / busy_of[1])
+                print(f"  estimated with a core per worker (not measured: CPU_1/CPU_{n} x "
+                      f"busy_{n}/busy_1, what Dask and the cells control): {dedicated:.2f}")
         best = max((n for n in timings if n > 1), default=1)
         efficiency = t1 / (best * timings[best]) if best > 1 else 1.0
         per_worker = 60 * args.cells / t1
