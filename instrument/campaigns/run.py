@@ -3,7 +3,8 @@
 :func:`connect` gives a :class:`distributed.Client`: to an existing scheduler when an address
 is given (``tcp://host:8786``, e.g. ``dask scheduler`` / ``dask worker`` or dask-jobqueue),
 else to a :class:`distributed.LocalCluster` of worker processes (one thread each: a cell is
-CPU-bound Python and numba) sized to the machine's cores. An unreachable scheduler raises
+CPU-bound Python and numba) sized to the machine's cores, without Dask's malloc trim setting
+(:data:`WORKER_ENVIRON`). An unreachable scheduler raises
 :class:`ClusterUnavailable` within ``timeout`` seconds.
 
 :class:`CellRun` submits one function per cell (``Client.submit``, a key of its own per
@@ -36,6 +37,12 @@ __all__ = ["connect", "probe", "disconnect", "CellRun", "ClusterUnavailable", "d
 
 CONNECT_TIMEOUT = 10.0  # [s] to reach a scheduler
 
+# The local cluster's workers keep glibc's own malloc tuning: Dask's default environment sets
+# MALLOC_TRIM_THRESHOLD_=65536, which also pins the mmap threshold, so that every large numpy
+# array of a cell is mapped and unmapped afresh (page faults): +6 to +8 % CPU per cell,
+# measured (bench/campaign.py). One BLAS thread per worker is kept (Dask's default).
+WORKER_ENVIRON = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
 
 class ClusterUnavailable(RuntimeError):
     """The Dask scheduler cannot be reached (or a local cluster cannot start)."""
@@ -60,6 +67,7 @@ def connect(address: str | None = None, *, n_workers: int | None = None,
     ClusterUnavailable
         The scheduler did not answer within ``timeout``, or the local cluster did not start.
     """
+    import dask
     from distributed import Client, LocalCluster
 
     try:
@@ -67,9 +75,10 @@ def connect(address: str | None = None, *, n_workers: int | None = None,
             _reach(address, timeout)  # before a Client: a failed one lingers, then complains
             client = Client(address, timeout=timeout, set_as_default=False)
         else:
-            cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1,
-                                   threads_per_worker=1, processes=True,
-                                   dashboard_address=":0", silence_logs=40)
+            with dask.config.set(WORKER_ENVIRON):
+                cluster = LocalCluster(n_workers=n_workers or os.cpu_count() or 1,
+                                       threads_per_worker=1, processes=True,
+                                       dashboard_address=":0", silence_logs=40)
             client = Client(cluster, timeout=timeout, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:  # ValueError: not an address
         where = f"the Dask scheduler at {address}" if address else "a local Dask cluster"
