@@ -84,6 +84,17 @@ def test_local_cluster_cells_equal_sessions_run_one_by_one(local_client):
         assert got["crb"]["c"] > 0
 
 
+def _malloc_and_blas() -> tuple:
+    import os
+
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), os.environ.get("OMP_NUM_THREADS")
+
+
+def test_the_local_workers_keep_one_blas_thread_and_glibcs_malloc_tuning(local_client):
+    # Dask's MALLOC_TRIM_THRESHOLD_=65536 cost 6-8 % CPU per cell (bench/campaign.py)
+    assert set(local_client.run(_malloc_and_blas).values()) == {(None, "1")}
+
+
 def test_the_local_cluster_serves_its_dashboard(local_client):
     import httpx
 
