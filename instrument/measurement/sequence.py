@@ -30,6 +30,9 @@ Figs. 7 and 11) and emits typed events as it goes:
    theta4/theta2 agree to within their noise, and for at least ``settle_periods`` and ten of
    the plant's slowest time constants at the damping estimated so far (at most
    ``max_settle_periods``); then ``periods`` whole periods are acquired and demodulated.
+   With ``config.target`` (:mod:`.target`) the probe is followed by an information-weighted
+   multisine acquired in stages until the Fisher-predicted std of k or c meets the target
+   or its time limit is reached (:meth:`MeasurementRun.acquire_to_target`).
 4. **analysis** - direct (theta4/theta2) estimate of k and c with covariance, the paper's
    amplitude and phase inversions beside it (:mod:`instrument.analysis`).
 
@@ -53,12 +56,12 @@ from .. import analysis
 from ..analysis import FrequencyData, GripData
 from ..config import ProtocolConfig
 from ..controller import advise_gains
-from ..device import Drive, Gripper, RegulatorSettings
+from ..device import Drive, Gripper, RegulatorSettings, SampleBlock
 from ..equilibrium import operating_point_from_angles, stiffness_from_angles
 from ..events import Event, FrequencyEstimate, ResultReady, Status, StiffnessEstimate
 from ..excitation import design_multisine, spread_lines
 from ..params import GripperParams
-from ..results import Estimate, MeasurementResult, OperatingPoint
+from ..results import Estimate, MeasurementResult, OperatingPoint, TargetOutcome
 from ..spectroscopy import with_model_fits
 from ..uncertainty import Recorded, device_inputs, with_budget
 from .planning import (
@@ -79,6 +82,14 @@ from .settling import (
     settle_excitation,
     settle_grip,
     slowest_time_constant,
+)
+from .target import (
+    ETA_MAX,
+    first_stage,
+    informative_multisine,
+    next_stage,
+    noise_from_lines,
+    quantity_variance,
 )
 
 __all__ = ["run_measurement", "MeasurementRun"]
@@ -132,6 +143,9 @@ class MeasurementRun:
     c_plan: float | None = None  # [N s/m], a rough c from the multisine probe (planning only)
     grip_done_at: float = 0.0  # [s] of device time when the grip had settled
     probed_at: float | None = None  # [s] of device time at the end of the multisine probe
+    noise_plan: float | None = None  # [rad] readout noise per sample from the probe (planning)
+    c_probe: float | None = None  # [N s/m] the probe's c itself (c_plan is inflated for waits)
+    target_outcome: TargetOutcome | None = None  # how the acquisition to a target ended
 
     @classmethod
     def start(cls, gripper: Gripper, config: ProtocolConfig,
@@ -148,6 +162,11 @@ class MeasurementRun:
         """Grip, stiffness, excitation, analysis; returns the final result."""
         tau_hold, window = self.grip_sample()
         ex = self.config.excitation
+        if self.config.target is not None:
+            self.measure_stiffness(tau_hold, window,
+                                   c_relax=self.probe_multisine(tau_hold, window))
+            self.acquire_to_target()
+            return self.finish()
         if ex.waveform == "multisine" and ex.frequencies is None:
             # No idle relaxation at the most viscous c of the range: probe while the held
             # grip relaxes, then wait only what the probed c asks for.
@@ -205,11 +224,13 @@ class MeasurementRun:
         probes = analysis.analyse_multisine(params, op, block, signal.omegas, "torque", k_rough,
                                             readout=self.gripper.info.readout)
         k_est = Estimate("stiffness", k_rough, math.inf, "static")
+        self.noise_plan = noise_from_lines(probes)
         rough = analysis.analyse_measurement(params, k_est, op, probes).damping
         if rough is None or not (math.isfinite(rough.value) and rough.value > 0):
             self.c_plan = SLOW_C
         else:
             self.c_plan = min(SLOW_C, 2 * rough.value + 3 * rough.std)
+            self.c_probe = min(SLOW_C, rough.value)
         self.probed_at = reader.elapsed
         return self.c_plan
 
@@ -313,6 +334,93 @@ class MeasurementRun:
         reader.emit(ResultReady(self.latest, final=False))
         return self.latest
 
+    def acquire_to_target(self) -> MeasurementResult:
+        """3'. (target) An information-weighted multisine, acquired until the target is met.
+
+        The design (:func:`~instrument.measurement.target.informative_multisine`) is made at
+        the static k and the probe's c, with the probe's noise; after the transient wait the
+        record grows stage by stage (whole fundamental periods) and is re-analysed whole;
+        :func:`~instrument.measurement.target.next_stage` decides on the Fisher-predicted
+        std at the current estimate, the pilot's inefficiency frozen (docs/estimation.md).
+        """
+        cfg, op, reader, params = self.config, self.op, self.reader, self.params
+        target, ex = cfg.target, cfg.excitation
+        quantity = target.quantity
+        k0 = self.k_static.value
+        c0 = self.c_probe if self.c_probe is not None else 1e-3
+        noise = self.noise_plan if self.noise_plan and self.noise_plan > 0 else 1e-6
+        value0 = k0 if quantity == "stiffness" else c0
+        design = informative_multisine(
+            params, k0, c0, op.tau2, ex.amplitude * abs(op.tau2), quantity,
+            (target.relative_std * value0) ** 2, noise, self.rate, self.grip.n,
+            lines=ex.frequencies)
+        signal = design.signal
+        reader.status("excitation", "exciting " + ", ".join(f"{w:g}" for w in signal.omegas)
+                      + f" rad/s at once until std({quantity})/{quantity} <= "
+                      f"{target.relative_std:g} (information-weighted multisine)")
+        tau_slow = slowest_time_constant(params, op, k0, self.c_plan or SLOW_C)
+        wait = min(SETTLE_TIME_CONSTANTS * tau_slow, ex.max_settle_periods * signal.period)
+        settle = max(1, math.ceil(wait / signal.period))
+        if target.time_limit - reader.elapsed < wait + signal.period:  # not one period fits
+            self.latest = analysis.analyse_measurement(params, self.k_static, op, [],
+                                                       grip=self.grip, geometry=cfg.geometry)
+            self.target_outcome = TargetOutcome(
+                quantity, target.relative_std, target.time_limit, math.nan, math.nan, False, 0,
+                list(signal.omegas), list(signal.amplitudes),
+                f"stopped at the time limit of {target.time_limit:g} s before the excitation: "
+                f"the grip, probe and static block took {reader.elapsed:.3g} s, the transient "
+                f"and one period need {wait + signal.period:.3g} s more")
+            return self.latest
+        self.gripper.drive(Drive("torque", offset=op.tau2, lines=signal.lines))
+        reader.read(max(1, int(math.ceil(wait * reader.rate_hz))))
+        reader.planned = min(target.time_limit, reader.elapsed + design.seconds * 1.2)
+        period, period_n = signal.period, signal.period * reader.rate_hz
+        blocks: list[SampleBlock] = []
+        periods = stages = 0
+        eta = predicted = math.nan
+        k_now, c_now = k0, c0
+        decision = first_stage(design.seconds, period, target.time_limit - reader.elapsed)
+        while decision.periods > 0:
+            periods += decision.periods
+            stages += 1
+            have = sum(len(b) for b in blocks)
+            blocks.append(reader.read(int(round(periods * period_n)) - have))
+            record = SampleBlock.concatenate(blocks)
+            self.measured = analysis.analyse_multisine(
+                params, op, record, signal.omegas, "torque", k0, settle_periods=settle,
+                readout=self.gripper.info.readout)
+            self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
+                                                       grip=self.grip, geometry=cfg.geometry)
+            reader.emit(ResultReady(self.latest, final=False))
+            est = self.latest.stiffness if quantity == "stiffness" else self.latest.damping
+            k_now, c_now = self.latest.stiffness.value, c0
+            if self.latest.damping is not None and self.latest.damping.resolved \
+                    and self.latest.damping.value > 0:
+                c_now = self.latest.damping.value
+            if not (math.isfinite(k_now) and k_now > 0):
+                k_now = k0
+            seconds = periods * period
+            bound = math.sqrt(quantity_variance(
+                params, k_now, c_now, op.tau2, signal.omegas, [fd.eps for fd in self.measured],
+                seconds, noise_from_lines(self.measured), self.rate, self.grip.n, quantity))
+            if math.isnan(eta):  # the pilot's inefficiency, frozen from here on
+                ratio = est.std / bound if est is not None and est.resolved else 1.0
+                eta = min(max(ratio, 1.0), ETA_MAX)
+            predicted = eta * bound
+            value = k_now if quantity == "stiffness" else c_now
+            decision = next_stage(seconds, predicted, target.relative_std * value, period,
+                                  target.time_limit - reader.elapsed)
+        for index, fdata in enumerate(self.measured):
+            reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
+        value = k_now if quantity == "stiffness" else c_now
+        note = ("the predicted std met the target" if decision.reason == "met" else
+                f"stopped at the time limit of {target.time_limit:g} s: the design predicted "
+                f"{design.seconds:.3g} s of data for the target")
+        self.target_outcome = TargetOutcome(
+            quantity, target.relative_std, target.time_limit, math.nan, predicted / value,
+            False, stages, list(signal.omegas), [fd.eps for fd in self.measured], note)
+        return self.latest
+
     def excite(self, omega: float, periods: int) -> MeasurementResult:
         """Excite at omega, wait for the steady state, acquire ``periods`` periods, analyse.
 
@@ -371,6 +479,12 @@ class MeasurementRun:
                                 self.config.fit_models)
             result = with_budget(result, recorded, device_inputs(self.gripper.info))
         result = dataclasses.replace(result, device_seconds=device_seconds)
+        if self.target_outcome is not None:
+            est = result.stiffness if self.target_outcome.quantity == "stiffness" else result.damping
+            reached = est.std / abs(est.value) if est is not None and est.resolved else math.inf
+            result = dataclasses.replace(result, target=dataclasses.replace(
+                self.target_outcome, reached=reached,
+                met=bool(reached <= self.target_outcome.relative_std)))
         self.latest = result
         reader.emit(ResultReady(result, final=True))
         reader.elapsed = reader.planned
