@@ -63,6 +63,10 @@ TAU_MARGIN = 1.0  # [decades] the grid of starts extends this far beyond 1/omega
 ALPHA_GRID = (0.05, 0.15, 0.3, 0.5, 0.7, 0.85, 0.95)  # exponents of the grid of starts
 N_STARTS = 3  # best grid points refined by least squares
 LOG_SPAN = 12.0  # [decades] log-parameters are searched this far either side of the data's scale
+CHUNK_NFEV = 10  # function evaluations per parameter between two checks of a start's progress
+STALL_REL = 1e-4  # a start ends when a chunk lowers chi2 by less than this fraction of it
+MAX_NFEV = 600  # most function evaluations per parameter and start (Jacobians included)
+UNRESOLVED_REL_STD = 1.0  # a parameter whose std exceeds this fraction of it is unresolved
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,7 +141,13 @@ class ModelFit:
     rows and columns of ``correlation``. A parameter held ``fixed`` has std 0; one whose
     optimum lies on its search bound (``at_bound``) has std nan. ``sample`` is the fitted
     model (its ``complex_stiffness`` draws the fitted curve). ``p_value`` is nan when
-    dof = 0.
+    dof = 0. ``unresolved`` names the parameters the spectrum does not determine (in a null
+    direction of the Jacobian, or a std above :data:`UNRESOLVED_REL_STD` of the value: not
+    even its order of magnitude known); their std is nan, their value only one point of a
+    flat valley of chi2.
+    ``converged`` is False when the fit was cut short (see :func:`_minimise`) after
+    ``evaluations`` residual evaluations; ``note`` says so in words, and names the
+    unresolved parameters.
     """
 
     model: str
@@ -153,6 +163,10 @@ class ModelFit:
     sample: object
     fixed: tuple[str, ...] = ()
     at_bound: tuple[str, ...] = ()
+    unresolved: tuple[str, ...] = ()
+    converged: bool = True
+    evaluations: int = 0
+    note: str = ""
 
     @property
     def rejected(self) -> bool:
@@ -245,9 +259,18 @@ def _floor(values: np.ndarray, kinds: Sequence[str], sp: MeasuredSpectrum) -> np
 
 
 def _best(cands: list[tuple[float, np.ndarray]], kinds, sp) -> list[np.ndarray]:
+    """The :data:`N_STARTS` best distinct starts (grid points whose NNLS solutions coincide,
+    e.g. with an arm's stiffness at zero, are one start)."""
     cands = [c for c in cands if math.isfinite(c[0])]
     cands.sort(key=lambda c: c[0])
-    return [_floor(v, kinds, sp) for _, v in cands[:N_STARTS]]
+    out: list[np.ndarray] = []
+    for _, v in cands:
+        p = _floor(v, kinds, sp)
+        if not any(np.allclose(p, q, rtol=1e-9, atol=0.0) for q in out):
+            out.append(p)
+        if len(out) == N_STARTS:
+            break
+    return out
 
 
 def _arm(w, tau):
@@ -420,6 +443,29 @@ def _bounds(spec: _Spec, sp: MeasuredSpectrum) -> tuple[np.ndarray, np.ndarray]:
     return np.array(lo), np.array(hi)
 
 
+def _minimise(fun, th0: np.ndarray, bounds, n_par: int):
+    """Least squares from ``th0`` in chunks of :data:`CHUNK_NFEV` evaluations per parameter.
+
+    A start ends when the optimiser converges (its tolerances met), when a whole chunk
+    lowers chi2 by less than :data:`STALL_REL` of itself (a start crawling along a flat
+    valley, as a degenerate fit does: more evaluations would not change chi2 to any
+    meaningful digit), or after :data:`MAX_NFEV` evaluations per parameter. Returns the
+    ``least_squares`` result, the function evaluations spent (the finite-difference
+    Jacobians included) and whether the optimiser converged.
+    """
+    r0 = fun(th0)
+    x, cost, spent = th0, 0.5 * float(r0 @ r0), 1
+    while True:
+        res = least_squares(fun, x, bounds=bounds, method="trf", x_scale=1.0, ftol=1e-15,
+                            xtol=1e-15, gtol=1e-15, jac="3-point", max_nfev=CHUNK_NFEV * n_par)
+        spent += res.nfev + 2 * n_par * res.njev
+        if res.status > 0:
+            return res, spent, True
+        if cost - res.cost <= STALL_REL * res.cost or spent >= MAX_NFEV * n_par:
+            return res, spent, False
+        x, cost = res.x, res.cost
+
+
 def _covariance(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(J^T J)^-1 by SVD; the second array flags parameters in a null direction."""
     _, s, vt = np.linalg.svd(jac, full_matrices=False)
@@ -455,29 +501,32 @@ def fit_model(spectrum: MeasuredSpectrum, model: str, *, gm_arms: int = 2,
             f"{model}: {n_par} parameters but only {spectrum.n_data} data points")
     w = spectrum.whitening()
     lo, hi = _bounds(spec, spectrum)
-    best = None
+    best, evals, cut_short = None, 0, False
     for p0 in spec.starts(spectrum):
         th0 = np.clip(_to_theta(p0, spec.kinds), lo + 1e-9, hi - 1e-9)
-        res = least_squares(lambda th: _residuals(spec, spectrum, w, th), th0, bounds=(lo, hi),
-                            method="trf", x_scale=1.0, ftol=1e-15, xtol=1e-15, gtol=1e-15,
-                            jac="3-point", max_nfev=400 * n_par)
+        res, nfev, converged = _minimise(lambda th: _residuals(spec, spectrum, w, th), th0,
+                                         (lo, hi), n_par)
+        evals += nfev
         if best is None or res.cost < best.cost:
-            best = res
+            best, cut_short = res, not converged
     if best is None:
         raise ValueError(f"{model}: no starting point could be found for this spectrum")
     th = best.x
     p = _from_theta(th, spec.kinds)
     chi2 = float(2.0 * best.cost)
     cov_th, null = _covariance(best.jac)
+    edge = (np.abs(th - lo) < 1e-6) | (np.abs(hi - th) < 1e-6)
     d = _dp_dtheta(p, spec.kinds)
     cov = cov_th * np.outer(d, d)
-    edge = (np.abs(th - lo) < 1e-6) | (np.abs(hi - th) < 1e-6)
-    bad = null | edge
+    loose = np.sqrt(np.maximum(np.diag(cov), 0.0)) > UNRESOLVED_REL_STD * np.abs(p)
+    unresolved = null | loose
+    bad = null | edge | loose
     if spec.model == "generalized-maxwell":  # report the arms in order of relaxation time
         off = 2 if gm_dashpot else 1
         arms = sorted(range(gm_arms), key=lambda i: p[off + 2 * i + 1] / p[off + 2 * i])
         perm = list(range(off)) + [off + 2 * i + j for i in arms for j in (0, 1)]
         p, cov, bad = p[perm], cov[np.ix_(perm, perm)], bad[perm]
+        edge, unresolved = edge[perm], unresolved[perm]
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     std = np.where(bad, np.nan, std)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -491,11 +540,19 @@ def fit_model(spectrum: MeasuredSpectrum, model: str, *, gm_arms: int = 2,
         params[name] = (float(value), 0.0, unit)
     p_value = float(chdtrc(dof, chi2)) if dof > 0 else math.nan  # scipy.stats.chi2.sf
     n = spectrum.n_data
+    loose_names = tuple(nm for nm, u in zip(spec.names, unresolved, strict=True) if u)
+    note = ""
+    if cut_short:
+        note = (f"{model}: stopped after {evals} evaluations, chi2 no longer improving "
+                "(a degenerate fit)")
+    if loose_names:
+        note += ("; " if note else f"{model}: ") + ", ".join(loose_names) + " unresolved"
     return ModelFit(
         model=model, parameters=params, names=spec.names, correlation=corr, chi2=chi2, dof=dof,
         p_value=p_value, aic=chi2 + 2 * n_par, bic=chi2 + n_par * math.log(n), selected=False,
         sample=sample, fixed=tuple(spec.fixed),
-        at_bound=tuple(nm for nm, b in zip(spec.names, bad, strict=True) if b),
+        at_bound=tuple(nm for nm, b in zip(spec.names, edge | null, strict=True) if b),
+        unresolved=loose_names, converged=not cut_short, evaluations=evals, note=note,
     )
 
 
@@ -579,5 +636,6 @@ def fit_models(spectrum: MeasuredSpectrum, models: Sequence[str] | None = None, 
     kv = next((f for f in fits if f.model == "kelvin-voigt"), None)
     if kv is not None:
         parts.append(kelvin_voigt_verdict(spectrum, kv, chosen if chosen is not kv else None))
+    parts += [f.note for f in fits if not f.converged]
     return SpectrumFits(tuple(fits), chosen.model if chosen else None, "; ".join(parts),
                         REJECT_P, skipped)
