@@ -65,7 +65,7 @@ N_STARTS = 3  # best grid points refined by least squares
 LOG_SPAN = 12.0  # [decades] log-parameters are searched this far either side of the data's scale
 CHUNK_NFEV = 10  # function evaluations per parameter between two checks of a start's progress
 STALL_REL = 1e-4  # a start ends when a chunk lowers chi2 by less than this fraction of it
-MAX_NFEV = 600  # most function evaluations per parameter and start (Jacobians included)
+MAX_NFEV = 200  # most evaluations per parameter and start (residuals and Jacobians)
 UNRESOLVED_REL_STD = 1.0  # a parameter whose std exceeds this fraction of it is unresolved
 
 
@@ -214,6 +214,8 @@ class _Spec:
     kinds: tuple[str, ...]  # "k" (stiffness), "c" (damping), "a" (exponent, logit)
     build: Callable[[np.ndarray], object]
     starts: Callable[[MeasuredSpectrum], list[np.ndarray]]
+    # dK*/dp at (omega, p), (n, m) complex, and dK_eq/dp, (m,): the analytic Jacobian
+    grad: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
     fixed: dict[str, tuple[float, str]] = field(default_factory=dict)
 
 
@@ -278,13 +280,31 @@ def _arm(w, tau):
     return z / (1.0 + z)
 
 
+def _arm_grad(w, k, c) -> tuple[np.ndarray, np.ndarray]:
+    """d/dk and d/dc of a Maxwell arm's K* = k i w tau / (1 + i w tau), tau = c / k [T2].
+
+    From 1/K* = 1/k + 1/(i w c): dK*/dk = K*^2 / k^2, dK*/dc = K*^2 / (i w c^2).
+    """
+    kk = k * _arm(w, c / k)
+    return kk**2 / k**2, kk**2 / (1j * w * c**2)
+
+
+def _static_first(m: int) -> np.ndarray:
+    """dK_eq/dp of a model whose equilibrium stiffness is its first parameter."""
+    out = np.zeros(m)
+    out[0] = 1.0
+    return out
+
+
 def _kv_spec() -> _Spec:
     def starts(sp):
         cols = np.stack([np.ones_like(sp.omega) + 0j, 1j * sp.omega], axis=1)
         x, r = _linear_solve(sp, cols, np.array([1.0, 0.0]))
         return _best([(r, x)], "kc", sp) if x is not None else []
+    def grad(w, p):  # K* = k + i w c [T1]
+        return np.stack([np.ones_like(w) + 0j, 1j * w], axis=1), _static_first(2)
     return _Spec("kelvin-voigt", ("k", "c"), ("N/m", "N s/m"), ("k", "c"),
-                 lambda p: KelvinVoigt(p[0], p[1]), starts)
+                 lambda p: KelvinVoigt(p[0], p[1]), starts, grad)
 
 
 def _maxwell_spec() -> _Spec:
@@ -295,8 +315,10 @@ def _maxwell_spec() -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], x[0] * tau])))
         return _best(cands, "kc", sp)
+    def grad(w, p):
+        return np.stack(_arm_grad(w, p[0], p[1]), axis=1), np.zeros(2)
     return _Spec("maxwell", ("k", "c"), ("N/m", "N s/m"), ("k", "c"),
-                 lambda p: Maxwell(p[0], p[1]), starts)
+                 lambda p: Maxwell(p[0], p[1]), starts, grad)
 
 
 def _zener_spec() -> _Spec:
@@ -308,8 +330,11 @@ def _zener_spec() -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], x[1], x[1] * tau])))
         return _best(cands, "kkc", sp)
+    def grad(w, p):  # K* = k_inf + arm(k1, c1) [T3]
+        return (np.stack([np.ones_like(w) + 0j, *_arm_grad(w, p[1], p[2])], axis=1),
+                _static_first(3))
     return _Spec("zener", ("k_inf", "k1", "c1"), ("N/m", "N/m", "N s/m"), ("k", "k", "c"),
-                 lambda p: Zener(p[0], p[1], p[2]), starts)
+                 lambda p: Zener(p[0], p[1], p[2]), starts, grad)
 
 
 def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
@@ -343,7 +368,13 @@ def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
                 p += [x[off + j], x[off + j] * grid[t]]
             cands.append((r, np.array(p)))
         return _best(cands, kinds, sp)
-    return _Spec("generalized-maxwell", tuple(names), units, tuple(kinds), build, starts)
+
+    def grad(w, p):  # K* = k_inf + i w c + sum of arms
+        cols = [np.ones_like(w) + 0j] + ([1j * w] if dashpot else [])
+        for i in range(n_arms):
+            cols += _arm_grad(w, p[off + 2 * i], p[off + 2 * i + 1])
+        return np.stack(cols, axis=1), _static_first(len(kinds))
+    return _Spec("generalized-maxwell", tuple(names), units, tuple(kinds), build, starts, grad)
 
 
 def _fkv_spec() -> _Spec:
@@ -355,9 +386,13 @@ def _fkv_spec() -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], x[1], a])))
         return _best(cands, "kca", sp)
+    def grad(w, p):  # K* = k + c_alpha (i w)^alpha [T5]
+        iw = (1j * w) ** p[2]
+        return (np.stack([np.ones_like(w) + 0j, iw, p[1] * iw * np.log(1j * w)], axis=1),
+                _static_first(3))
     return _Spec("fractional-kelvin-voigt", ("k", "c_alpha", "alpha"),
                  ("N/m", "N s^alpha/m", "1"), ("k", "c", "a"),
-                 lambda p: FractionalKelvinVoigt(p[0], p[1], p[2]), starts)
+                 lambda p: FractionalKelvinVoigt(p[0], p[1], p[2]), starts, grad)
 
 
 def _power_spec(omega0: float) -> _Spec:
@@ -368,8 +403,11 @@ def _power_spec(omega0: float) -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], a])))
         return _best(cands, "ka", sp)
+    def grad(w, p):  # K* = k0 (i w / omega0)^alpha [T9]
+        x = (1j * w / omega0) ** p[1]
+        return np.stack([x, p[0] * x * np.log(1j * w / omega0)], axis=1), np.zeros(2)
     return _Spec("power-law", ("k0", "alpha"), ("N/m", "1"), ("k", "a"),
-                 lambda p: PowerLaw(p[0], p[1], omega0), starts,
+                 lambda p: PowerLaw(p[0], p[1], omega0), starts, grad,
                  fixed={"omega0": (omega0, "rad/s")})
 
 
@@ -428,6 +466,17 @@ def _residuals(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray)
     return r
 
 
+def _jacobian(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """d(residuals)/d(theta), (n_data, m): the model's dK*/dp whitened, times dp/dtheta."""
+    p = _from_theta(th, spec.kinds)
+    dk, dk_eq = spec.grad(sp.omega, p)
+    d = _dp_dtheta(p, spec.kinds)
+    rows = np.einsum("nij,jnm->nim", w, np.stack([dk.real, dk.imag])).reshape(-1, p.size)
+    if sp.static is not None:
+        rows = np.vstack([rows, dk_eq[None, :] / sp.static[1]])
+    return rows * d
+
+
 def _bounds(spec: _Spec, sp: MeasuredSpectrum) -> tuple[np.ndarray, np.ndarray]:
     k_scale, c_scale = _scales(sp)
     lo, hi = [], []
@@ -443,22 +492,22 @@ def _bounds(spec: _Spec, sp: MeasuredSpectrum) -> tuple[np.ndarray, np.ndarray]:
     return np.array(lo), np.array(hi)
 
 
-def _minimise(fun, th0: np.ndarray, bounds, n_par: int):
+def _minimise(fun, jac, th0: np.ndarray, bounds, n_par: int):
     """Least squares from ``th0`` in chunks of :data:`CHUNK_NFEV` evaluations per parameter.
 
     A start ends when the optimiser converges (its tolerances met), when a whole chunk
     lowers chi2 by less than :data:`STALL_REL` of itself (a start crawling along a flat
     valley, as a degenerate fit does: more evaluations would not change chi2 to any
     meaningful digit), or after :data:`MAX_NFEV` evaluations per parameter. Returns the
-    ``least_squares`` result, the function evaluations spent (the finite-difference
-    Jacobians included) and whether the optimiser converged.
+    ``least_squares`` result, the evaluations spent (residuals and analytic Jacobians) and
+    whether the optimiser converged.
     """
     r0 = fun(th0)
     x, cost, spent = th0, 0.5 * float(r0 @ r0), 1
     while True:
         res = least_squares(fun, x, bounds=bounds, method="trf", x_scale=1.0, ftol=1e-15,
-                            xtol=1e-15, gtol=1e-15, jac="3-point", max_nfev=CHUNK_NFEV * n_par)
-        spent += res.nfev + 2 * n_par * res.njev
+                            xtol=1e-15, gtol=1e-15, jac=jac, max_nfev=CHUNK_NFEV * n_par)
+        spent += res.nfev + res.njev
         if res.status > 0:
             return res, spent, True
         if cost - res.cost <= STALL_REL * res.cost or spent >= MAX_NFEV * n_par:
@@ -504,7 +553,8 @@ def fit_model(spectrum: MeasuredSpectrum, model: str, *, gm_arms: int = 2,
     best, evals, cut_short = None, 0, False
     for p0 in spec.starts(spectrum):
         th0 = np.clip(_to_theta(p0, spec.kinds), lo + 1e-9, hi - 1e-9)
-        res, nfev, converged = _minimise(lambda th: _residuals(spec, spectrum, w, th), th0,
+        res, nfev, converged = _minimise(lambda th: _residuals(spec, spectrum, w, th),
+                                         lambda th: _jacobian(spec, spectrum, w, th), th0,
                                          (lo, hi), n_par)
         evals += nfev
         if best is None or res.cost < best.cost:
