@@ -4,8 +4,10 @@ import math
 
 import numpy as np
 import pytest
+from scipy.optimize import least_squares
 from scipy.stats import chi2 as chi2_dist
 
+from instrument import fitting as F
 from instrument import samples as S
 from instrument.fitting import (
     BIC_MARGIN,
@@ -195,3 +197,79 @@ def test_true_model_selected_in_95_percent(truth):
     chosen = [fit_models(_spectrum(truth, np.random.default_rng(1000 + s))).selected_model
               for s in range(30)]
     assert chosen.count(truth.name) >= 0.95 * len(chosen), chosen
+
+
+@pytest.mark.parametrize("model", FIT_MODELS)
+def test_analytic_jacobian_matches_finite_differences(model):
+    sp = _spectrum(S.Zener(0.008, 0.012, 6e-5), np.random.default_rng(4))
+    spec = F._spec(model, gm_arms=2, gm_dashpot=True, omega0=2.0)
+    w = sp.whitening()
+    th = F._to_theta(spec.starts(sp)[0], spec.kinds)
+    analytic = F._jacobian(spec, sp, w, th)
+    numeric = np.empty_like(analytic)
+    for i in range(th.size):
+        h = np.zeros(th.size)
+        h[i] = 1e-6
+        numeric[:, i] = (F._residuals(spec, sp, w, th + h) - F._residuals(spec, sp, w, th - h)) / 2e-6
+    np.testing.assert_allclose(analytic, numeric, rtol=0, atol=1e-6 * np.abs(numeric).max())
+
+
+def _reference_fit(sp, truth):
+    """The true model fitted by the plain path: 3-point finite differences, tight tolerances,
+    no stopping rule, started from the true parameters."""
+    spec = F._spec(truth.name, gm_arms=2, gm_dashpot=False, omega0=1.0)
+    w = sp.whitening()
+    lo, hi = F._bounds(spec, sp)
+    values = _true_values(truth)
+    p0 = np.array([values[n] for n in spec.names])
+    res = least_squares(lambda th: F._residuals(spec, sp, w, th), F._to_theta(p0, spec.kinds),
+                        bounds=(lo, hi), method="trf", ftol=1e-15, xtol=1e-15, gtol=1e-15,
+                        jac="3-point", max_nfev=5000)
+    return dict(zip(spec.names, F._from_theta(res.x, spec.kinds), strict=True)), 2 * res.cost
+
+
+@pytest.mark.parametrize("truth", TRUTHS, ids=lambda m: m.name)
+def test_well_determined_fits_agree_with_the_plain_least_squares(truth):
+    # 3 seeds a model: the stopping rule and the analytic Jacobian leave the optimum in place
+    for seed in range(3):
+        sp = _spectrum(truth, np.random.default_rng(700 + seed))
+        fit = fit_model(sp, truth.name)
+        ref, chi2 = _reference_fit(sp, truth)
+        assert fit.converged and not fit.unresolved and fit.note == ""
+        assert fit.chi2 <= chi2 * (1 + 1e-9) + 1e-12
+        for name, value in ref.items():
+            assert abs(fit.value(name) - value) < 1e-3 * fit.std(name), (seed, name)
+
+
+def test_two_arms_on_a_one_arm_spectrum_are_cheap_and_unresolved():
+    # a Kelvin-Voigt spectrum at 7 frequencies as the default protocol measures it: a two-arm
+    # generalized Maxwell body is degenerate (one arm a dashpot, the other anything)
+    omega = np.array([3.0, 30.0, 31.1, 62.3, 125.0, 249.0, 300.0])
+    cut_short = 0
+    for seed in range(5):
+        sp = _spectrum(S.KelvinVoigt(0.01, 1e-3), np.random.default_rng(seed), omega=omega)
+        all_fits = fit_models(sp)
+        assert all_fits.selected_model == "kelvin-voigt"
+        gm = all_fits["generalized-maxwell"]
+        assert gm.evaluations <= F.N_STARTS * F.MAX_NFEV * len(gm.names)
+        assert gm.unresolved and gm.unresolved[0] != "k_inf"
+        for name in gm.unresolved:
+            assert math.isnan(gm.std(name))
+        assert ", ".join(gm.unresolved) + " unresolved" in gm.note
+        # k_inf stays determined: it is the Kelvin-Voigt k
+        kv = all_fits["kelvin-voigt"]
+        assert abs(gm.value("k_inf") - kv.value("k")) < 3 * gm.std("k_inf")
+        if not gm.converged:
+            assert gm.note in all_fits.summary and "stopped after" in gm.note
+            cut_short += 1
+    assert cut_short < 5
+
+
+def test_a_fit_cut_short_says_so():
+    sp = _spectrum(S.Maxwell(0.01, 1e-4), np.random.default_rng(502))
+    fits = fit_models(sp)
+    gm = fits["generalized-maxwell"]
+    assert not gm.converged and gm.evaluations > 0
+    assert gm.note.startswith(f"generalized-maxwell: stopped after {gm.evaluations} evaluations")
+    assert gm.note in fits.summary
+    assert fits.selected_model == "maxwell" and fits["maxwell"].converged
