@@ -9,7 +9,8 @@ static point, the equilibrium stiffness) by weighted nonlinear least squares,
 with C_j the measured 2x2 covariance of (K', K'') at omega_j (``scipy.optimize.least_squares``
 on the whitened residuals, parameters as logarithms, alpha as a logit, several starts from a
 grid of relaxation times or exponents at which the model is linear in its stiffnesses,
-solved by NNLS). The covariance of the parameters is (J^T J)^-1 at the optimum (Gauss-Newton);
+solved by NNLS; an analytic Jacobian; a start ends when chi2 stops improving, see
+:func:`_minimise`). The covariance of the parameters is (J^T J)^-1 at the optimum (Gauss-Newton);
 chi2 has ``dof`` = n_data - n_parameters degrees of freedom (n_data = 2 per frequency, plus
 one for the static point), its p-value is the chi2 survival function;
 AIC = chi2 + 2 p and BIC = chi2 + p ln n_data (Schwarz 1978, for Gaussian errors of known
