@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .equilibrium import OperatingPoint
-from .kinematics import closure_partials
+from .kinematics import closure_partials_trig
 from .params import GripperParams, KelvinVoigt
 
 __all__ = [
@@ -37,7 +37,10 @@ __all__ = [
     "theta_ratio",
     "transfer_functions",
     "state_space",
+    "state_matrices",
     "frequency_response_map",
+    "DampingAffine",
+    "damping_affine",
 ]
 
 
@@ -63,21 +66,34 @@ class GeometryTerms:
 
 
 def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
-    """Evaluate :class:`GeometryTerms` at the grip rotations (floats or arrays)."""
+    """Evaluate :class:`GeometryTerms` at the grip rotations (floats or arrays).
+
+    The cosines and sines of the two jaws are the only transcendental functions: theta3's
+    enter through cos theta3 = Re(BC) / u~ and sin theta3 = Im(BC) / u~ (Eqs. 7-10).
+    """
     g = gripper
-    th2t = g.theta2_hat + np.asarray(theta2, dtype=float)
-    th4t = g.theta4_hat + np.asarray(theta4, dtype=float)
+    th2t = g.theta2_hat + _float(theta2)
+    th4t = g.theta4_hat + _float(theta4)
     d, l = g.frame_length, g.jaw_length
-    re = d - l * np.cos(th2t) + l * np.cos(th4t)  # Eq. 7
-    im = -l * np.sin(th2t) + l * np.sin(th4t)  # Eq. 8
-    u_t, th3 = np.hypot(re, im), np.arctan2(im, re)  # Eqs. 9-10
-    U2, U4, T2, T4 = closure_partials(th2t, th4t, d, l)  # Eqs. 33-36
+    c2, sn2, c4, sn4 = np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t)
+    re = d - l * c2 + l * c4  # Eq. 7
+    im = -l * sn2 + l * sn4  # Eq. 8
+    u_t = np.hypot(re, im)  # Eq. 9
+    c3, s3 = re / u_t, im / u_t  # Eq. 10
+    U2, U4, T2, T4 = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-36
     return GeometryTerms(
         l=l, u0=u_t - g.rest_length,
-        s2=np.sin(th2t - th3), s4=np.sin(th4t - th3),
-        cos2=np.cos(th2t - th3), cos4=np.cos(th4t - th3),
+        s2=sn2 * c3 - c2 * s3, s4=sn4 * c3 - c4 * s3,  # sin(th~ - th3)
+        cos2=c2 * c3 + sn2 * s3, cos4=c4 * c3 + sn4 * s3,  # cos(th~ - th3)
         U2=U2, U4=U4, T2=T2, T4=T4,
     )
+
+
+def _float(x):
+    """A float as a numpy scalar (cheaper arithmetic than a 0-d array), else a float array."""
+    if isinstance(x, float | int | np.floating | np.integer):
+        return np.float64(x)
+    return np.asarray(x, dtype=float)
 
 
 @dataclass(frozen=True)
@@ -159,10 +175,16 @@ def state_space(gripper: GripperParams, sample: KelvinVoigt, op: OperatingPoint)
     """Linearized plant as a python-control ``StateSpace``.
 
     States ``[dtheta2, dw2, dtheta4, dw4]``, input ``tau2``, outputs ``[dtheta2, dtheta4]``.
-    Built from the same coefficients: M xdd + C xd + K x = [tau2, 0].
+    Built from the same coefficients: M xdd + C xd + K x = [tau2, 0]
+    (the matrices of :func:`state_matrices`).
     """
     import control
 
+    return control.ss(*state_matrices(gripper, sample, op))
+
+
+def state_matrices(gripper: GripperParams, sample: KelvinVoigt, op: OperatingPoint):
+    """``(A, B, C, D)`` of :func:`state_space` as numpy arrays (python-control not needed)."""
     co = coefficients(gripper, sample, op)
     mass = np.diag([co.a22, co.a42])
     damp = np.array([[co.a21, co.b21], [co.b41, co.a41]])
@@ -175,7 +197,7 @@ def state_space(gripper: GripperParams, sample: KelvinVoigt, op: OperatingPoint)
     b = np.zeros((4, 1))
     b[[1, 3], 0] = minv @ np.array([1.0, 0.0])
     cmat = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
-    return control.ss(a, b, cmat, np.zeros((2, 1)))
+    return a, b, cmat, np.zeros((2, 1))
 
 
 def frequency_response_map(gripper: GripperParams, k, c, omega, theta2, theta4):
@@ -192,3 +214,55 @@ def frequency_response_map(gripper: GripperParams, k, c, omega, theta2, theta4):
     s = 1j * np.asarray(omega, dtype=float)
     p2, p4, q2, q4 = _polys(co, s)
     return -q4 / (p2 * p4 - q2 * q4), -q4 / p4
+
+
+@dataclass(frozen=True)
+class DampingAffine:
+    """Eq. 38's polynomials at s = i omega split by their dependence on c (they are affine in it).
+
+    ``p2 = p2_0 + c p2_1`` and likewise ``p4``, ``q2``, ``q4`` (complex arrays over omega) at a
+    fixed gripper, grip point and stiffness k: the geometry, k and omega are evaluated once,
+    and W21 or H at any c costs a few complex operations (:meth:`w21`, :meth:`theta_ratio`).
+    """
+
+    p2_0: np.ndarray
+    p2_1: np.ndarray
+    p4_0: np.ndarray
+    p4_1: np.ndarray
+    q2_0: np.ndarray
+    q2_1: np.ndarray
+    q4_0: np.ndarray
+    q4_1: np.ndarray
+
+    def w21(self, c):
+        """W21(i omega) [rad/(N m)] at damping(s) ``c`` broadcast against omega (Eqs. 41-42)."""
+        c = np.asarray(c, dtype=float)
+        q4 = self.q4_0 + c * self.q4_1
+        p2 = self.p2_0 + c * self.p2_1
+        p4 = self.p4_0 + c * self.p4_1
+        q2 = self.q2_0 + c * self.q2_1
+        return -q4 / (p2 * p4 - q2 * q4)
+
+    def theta_ratio(self, c):
+        """H(i omega) [-] at damping(s) ``c`` broadcast against omega."""
+        c = np.asarray(c, dtype=float)
+        return -(self.q4_0 + c * self.q4_1) / (self.p4_0 + c * self.p4_1)
+
+
+def damping_affine(gripper: GripperParams, k: float, omega, theta2: float, theta4: float
+                   ) -> DampingAffine:
+    """:class:`DampingAffine` at stiffness ``k`` [N/m], frequencies ``omega`` [rad/s] and the grip
+    rotations: the same Eq. 37-38 coefficients as :func:`frequency_response_map`, with c
+    factored out (a21, b21, a41, b41 are c times a geometry term, plus the hinges' c_h)."""
+    gt = geometry_terms(gripper, theta2, theta4)
+    co = _coefficients(gt, float(k), 0.0, gripper.inertia, gripper.hinge_stiffness,
+                       gripper.hinge_damping)  # the c-free parts
+    l = gt.l
+    s = 1j * np.asarray(omega, dtype=float)
+    p2_0, p4_0, q2_0, q4_0 = _polys(co, s)
+    return DampingAffine(
+        p2_0=p2_0, p2_1=s * (l * gt.s2 * gt.U2),  # Eq. 37: c l sin(.) du/dth2
+        p4_0=p4_0, p4_1=s * (-l * gt.s4 * gt.U4),  # Eq. 38: -c l sin(.) du/dth4
+        q2_0=q2_0, q2_1=s * (l * gt.s2 * gt.U4),  # Eq. 37
+        q4_0=q4_0, q4_1=s * (-l * gt.s4 * gt.U2),  # Eq. 38
+    )
