@@ -281,32 +281,39 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
 
 def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None,
            balances: tuple = (), params: GripperParams | None = None):
-    """One weighted least-squares solve; weights from p4 at ``theta`` (None: unweighted)."""
-    n = terms.gk.size
-    rows, rhs, whit = [], [], []
+    """One weighted least-squares solve; weights from p4 at ``theta`` (None: unweighted).
+
+    The frequencies' rows are whitened together (batched 2x2 algebra), each by the
+    covariance of its residual, errors in variables: de = p4 dH.
+    """
+    rows, rhs = [], []
     for bal in balances:
         var = bal.variance(params, theta[0], theta[1]) if theta is not None else 0.0
         w = 1.0 / math.sqrt(var) if var > 0 and math.isfinite(var) else 1.0 / max(abs(bal.R), 1e-300)
         rows.append(w * np.array([[bal.A, bal.B]]))
         rhs.append(np.array([w * bal.R]))
-    for j in range(n):
-        a = np.array([[terms.gk[j].real, terms.gc[j].real], [terms.gk[j].imag, terms.gc[j].imag]])
-        b = np.array([terms.r[j].real, terms.r[j].imag])
-        if theta is None:
-            w = np.eye(2) / max(abs(terms.p0[j]), 1e-300)
-        else:
-            p4 = complex(terms.p4(theta[0], theta[1])[j])
-            m = complex_matrix(p4)
-            cov_e = m @ h_cov[j] @ m.T  # errors in variables: de = p4 dH
-            scale = np.trace(cov_e)
-            if scale <= 0 or not math.isfinite(scale):
-                w = np.eye(2) / max(abs(p4), 1e-300)
-            else:
-                cov_e = cov_e + 1e-12 * scale * np.eye(2)
-                w = np.linalg.cholesky(np.linalg.inv(cov_e)).T  # whitening: w^T w = cov_e^-1
-        rows.append(w @ a)
-        rhs.append(w @ b)
-        whit.append(w)
+    n = terms.gk.size
+    a = np.empty((n, 2, 2))
+    a[:, 0, 0], a[:, 0, 1] = terms.gk.real, terms.gc.real
+    a[:, 1, 0], a[:, 1, 1] = terms.gk.imag, terms.gc.imag
+    b = np.stack([terms.r.real, terms.r.imag], axis=1)  # (n, 2)
+    if theta is None:
+        w = np.eye(2)[None] / np.maximum(np.abs(terms.p0), 1e-300)[:, None, None]
+    else:
+        p4 = terms.p4(theta[0], theta[1])
+        m = np.empty((n, 2, 2))
+        m[:, 0, 0], m[:, 0, 1] = p4.real, -p4.imag
+        m[:, 1, 0], m[:, 1, 1] = p4.imag, p4.real
+        cov_e = m @ h_cov @ np.swapaxes(m, 1, 2)
+        scale = np.trace(cov_e, axis1=1, axis2=2)
+        good = (scale > 0) & np.isfinite(scale)
+        w = np.eye(2)[None] / np.maximum(np.abs(p4), 1e-300)[:, None, None]
+        if np.any(good):
+            cg = cov_e[good] + 1e-12 * scale[good, None, None] * np.eye(2)
+            # whitening: w^T w = cov_e^-1
+            w[good] = np.swapaxes(np.linalg.cholesky(np.linalg.inv(cg)), 1, 2)
+    rows.append((w @ a).reshape(2 * n, 2))
+    rhs.append(np.einsum("nij,nj->ni", w, b).reshape(2 * n))
     a_w = np.vstack(rows)
     b_w = np.concatenate(rhs)
     colscale = np.maximum(np.linalg.norm(a_w, axis=0), 1e-300)
