@@ -23,9 +23,7 @@ import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import matplotlib
 import numpy as np
-from scipy.integrate import solve_ivp
 
 from .dynamics import plant_vector, rhs
 from .equilibrium import equilibrium_for_torque
@@ -130,6 +128,8 @@ def time_history_data(
         raise ValueError(f"need 0 < t_grip < t_end, got t_grip={t_grip!r}, t_end={t_end!r}")
     if not 0 < rel_amplitude < 1:
         raise ValueError(f"rel_amplitude must be in (0, 1), got {rel_amplitude!r}")
+    from scipy.integrate import solve_ivp  # here: the command line builds its parser cheaply
+
     target = equilibrium_for_torque(gripper, sample, tau2)
     p = plant_vector(gripper, sample)
     u = np.zeros(2)
@@ -216,6 +216,8 @@ class _Output:
 
 
 def _save(fig, table: Table, out: _Output, stem: str) -> None:
+    import matplotlib  # here, as the rest of matplotlib: the command line starts without it
+
     image, data = out.folder / f"{stem}.{out.fmt}", out.folder / f"{stem}.csv"
     # svg/pdf: no creation date, so the same model writes the same file
     metadata = {"Date": None} if out.fmt in ("svg", "pdf") else None

@@ -9,7 +9,8 @@ static point, the equilibrium stiffness) by weighted nonlinear least squares,
 with C_j the measured 2x2 covariance of (K', K'') at omega_j (``scipy.optimize.least_squares``
 on the whitened residuals, parameters as logarithms, alpha as a logit, several starts from a
 grid of relaxation times or exponents at which the model is linear in its stiffnesses,
-solved by NNLS). The covariance of the parameters is (J^T J)^-1 at the optimum (Gauss-Newton);
+solved by NNLS; an analytic Jacobian; a start ends when chi2 stops improving, see
+:func:`_minimise`). The covariance of the parameters is (J^T J)^-1 at the optimum (Gauss-Newton);
 chi2 has ``dof`` = n_data - n_parameters degrees of freedom (n_data = 2 per frequency, plus
 one for the static point), its p-value is the chi2 survival function;
 AIC = chi2 + 2 p and BIC = chi2 + p ln n_data (Schwarz 1978, for Gaussian errors of known
@@ -29,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares, nnls
-from scipy.stats import chi2 as chi2_dist
+from scipy.special import chdtrc
 
 from .samples import (
     FractionalKelvinVoigt,
@@ -63,6 +64,10 @@ TAU_MARGIN = 1.0  # [decades] the grid of starts extends this far beyond 1/omega
 ALPHA_GRID = (0.05, 0.15, 0.3, 0.5, 0.7, 0.85, 0.95)  # exponents of the grid of starts
 N_STARTS = 3  # best grid points refined by least squares
 LOG_SPAN = 12.0  # [decades] log-parameters are searched this far either side of the data's scale
+CHUNK_NFEV = 10  # function evaluations per parameter between two checks of a start's progress
+STALL_REL = 1e-4  # a start ends when a chunk lowers chi2 by less than this fraction of it
+MAX_NFEV = 200  # most evaluations per parameter and start (residuals and Jacobians)
+UNRESOLVED_REL_STD = 1.0  # a parameter whose std exceeds this fraction of it is unresolved
 
 
 @dataclass(frozen=True, eq=False)
@@ -137,7 +142,13 @@ class ModelFit:
     rows and columns of ``correlation``. A parameter held ``fixed`` has std 0; one whose
     optimum lies on its search bound (``at_bound``) has std nan. ``sample`` is the fitted
     model (its ``complex_stiffness`` draws the fitted curve). ``p_value`` is nan when
-    dof = 0.
+    dof = 0. ``unresolved`` names the parameters the spectrum does not determine (in a null
+    direction of the Jacobian, or a std above :data:`UNRESOLVED_REL_STD` of the value: not
+    even its order of magnitude known); their std is nan, their value only one point of a
+    flat valley of chi2.
+    ``converged`` is False when the fit was cut short (see :func:`_minimise`) after
+    ``evaluations`` residual evaluations; ``note`` says so in words, and names the
+    unresolved parameters.
     """
 
     model: str
@@ -153,6 +164,10 @@ class ModelFit:
     sample: object
     fixed: tuple[str, ...] = ()
     at_bound: tuple[str, ...] = ()
+    unresolved: tuple[str, ...] = ()
+    converged: bool = True
+    evaluations: int = 0
+    note: str = ""
 
     @property
     def rejected(self) -> bool:
@@ -200,6 +215,8 @@ class _Spec:
     kinds: tuple[str, ...]  # "k" (stiffness), "c" (damping), "a" (exponent, logit)
     build: Callable[[np.ndarray], object]
     starts: Callable[[MeasuredSpectrum], list[np.ndarray]]
+    # dK*/dp at (omega, p), (n, m) complex, and dK_eq/dp, (m,): the analytic Jacobian
+    grad: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
     fixed: dict[str, tuple[float, str]] = field(default_factory=dict)
 
 
@@ -245,9 +262,18 @@ def _floor(values: np.ndarray, kinds: Sequence[str], sp: MeasuredSpectrum) -> np
 
 
 def _best(cands: list[tuple[float, np.ndarray]], kinds, sp) -> list[np.ndarray]:
+    """The :data:`N_STARTS` best distinct starts (grid points whose NNLS solutions coincide,
+    e.g. with an arm's stiffness at zero, are one start)."""
     cands = [c for c in cands if math.isfinite(c[0])]
     cands.sort(key=lambda c: c[0])
-    return [_floor(v, kinds, sp) for _, v in cands[:N_STARTS]]
+    out: list[np.ndarray] = []
+    for _, v in cands:
+        p = _floor(v, kinds, sp)
+        if not any(np.allclose(p, q, rtol=1e-9, atol=0.0) for q in out):
+            out.append(p)
+        if len(out) == N_STARTS:
+            break
+    return out
 
 
 def _arm(w, tau):
@@ -255,13 +281,31 @@ def _arm(w, tau):
     return z / (1.0 + z)
 
 
+def _arm_grad(w, k, c) -> tuple[np.ndarray, np.ndarray]:
+    """d/dk and d/dc of a Maxwell arm's K* = k i w tau / (1 + i w tau), tau = c / k [T2].
+
+    From 1/K* = 1/k + 1/(i w c): dK*/dk = K*^2 / k^2, dK*/dc = K*^2 / (i w c^2).
+    """
+    kk = k * _arm(w, c / k)
+    return kk**2 / k**2, kk**2 / (1j * w * c**2)
+
+
+def _static_first(m: int) -> np.ndarray:
+    """dK_eq/dp of a model whose equilibrium stiffness is its first parameter."""
+    out = np.zeros(m)
+    out[0] = 1.0
+    return out
+
+
 def _kv_spec() -> _Spec:
     def starts(sp):
         cols = np.stack([np.ones_like(sp.omega) + 0j, 1j * sp.omega], axis=1)
         x, r = _linear_solve(sp, cols, np.array([1.0, 0.0]))
         return _best([(r, x)], "kc", sp) if x is not None else []
+    def grad(w, p):  # K* = k + i w c [T1]
+        return np.stack([np.ones_like(w) + 0j, 1j * w], axis=1), _static_first(2)
     return _Spec("kelvin-voigt", ("k", "c"), ("N/m", "N s/m"), ("k", "c"),
-                 lambda p: KelvinVoigt(p[0], p[1]), starts)
+                 lambda p: KelvinVoigt(p[0], p[1]), starts, grad)
 
 
 def _maxwell_spec() -> _Spec:
@@ -272,8 +316,10 @@ def _maxwell_spec() -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], x[0] * tau])))
         return _best(cands, "kc", sp)
+    def grad(w, p):
+        return np.stack(_arm_grad(w, p[0], p[1]), axis=1), np.zeros(2)
     return _Spec("maxwell", ("k", "c"), ("N/m", "N s/m"), ("k", "c"),
-                 lambda p: Maxwell(p[0], p[1]), starts)
+                 lambda p: Maxwell(p[0], p[1]), starts, grad)
 
 
 def _zener_spec() -> _Spec:
@@ -285,8 +331,11 @@ def _zener_spec() -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], x[1], x[1] * tau])))
         return _best(cands, "kkc", sp)
+    def grad(w, p):  # K* = k_inf + arm(k1, c1) [T3]
+        return (np.stack([np.ones_like(w) + 0j, *_arm_grad(w, p[1], p[2])], axis=1),
+                _static_first(3))
     return _Spec("zener", ("k_inf", "k1", "c1"), ("N/m", "N/m", "N s/m"), ("k", "k", "c"),
-                 lambda p: Zener(p[0], p[1], p[2]), starts)
+                 lambda p: Zener(p[0], p[1], p[2]), starts, grad)
 
 
 def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
@@ -320,7 +369,13 @@ def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
                 p += [x[off + j], x[off + j] * grid[t]]
             cands.append((r, np.array(p)))
         return _best(cands, kinds, sp)
-    return _Spec("generalized-maxwell", tuple(names), units, tuple(kinds), build, starts)
+
+    def grad(w, p):  # K* = k_inf + i w c + sum of arms
+        cols = [np.ones_like(w) + 0j] + ([1j * w] if dashpot else [])
+        for i in range(n_arms):
+            cols += _arm_grad(w, p[off + 2 * i], p[off + 2 * i + 1])
+        return np.stack(cols, axis=1), _static_first(len(kinds))
+    return _Spec("generalized-maxwell", tuple(names), units, tuple(kinds), build, starts, grad)
 
 
 def _fkv_spec() -> _Spec:
@@ -332,9 +387,13 @@ def _fkv_spec() -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], x[1], a])))
         return _best(cands, "kca", sp)
+    def grad(w, p):  # K* = k + c_alpha (i w)^alpha [T5]
+        iw = (1j * w) ** p[2]
+        return (np.stack([np.ones_like(w) + 0j, iw, p[1] * iw * np.log(1j * w)], axis=1),
+                _static_first(3))
     return _Spec("fractional-kelvin-voigt", ("k", "c_alpha", "alpha"),
                  ("N/m", "N s^alpha/m", "1"), ("k", "c", "a"),
-                 lambda p: FractionalKelvinVoigt(p[0], p[1], p[2]), starts)
+                 lambda p: FractionalKelvinVoigt(p[0], p[1], p[2]), starts, grad)
 
 
 def _power_spec(omega0: float) -> _Spec:
@@ -345,8 +404,11 @@ def _power_spec(omega0: float) -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], a])))
         return _best(cands, "ka", sp)
+    def grad(w, p):  # K* = k0 (i w / omega0)^alpha [T9]
+        x = (1j * w / omega0) ** p[1]
+        return np.stack([x, p[0] * x * np.log(1j * w / omega0)], axis=1), np.zeros(2)
     return _Spec("power-law", ("k0", "alpha"), ("N/m", "1"), ("k", "a"),
-                 lambda p: PowerLaw(p[0], p[1], omega0), starts,
+                 lambda p: PowerLaw(p[0], p[1], omega0), starts, grad,
                  fixed={"omega0": (omega0, "rad/s")})
 
 
@@ -405,6 +467,17 @@ def _residuals(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray)
     return r
 
 
+def _jacobian(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """d(residuals)/d(theta), (n_data, m): the model's dK*/dp whitened, times dp/dtheta."""
+    p = _from_theta(th, spec.kinds)
+    dk, dk_eq = spec.grad(sp.omega, p)
+    d = _dp_dtheta(p, spec.kinds)
+    rows = np.einsum("nij,jnm->nim", w, np.stack([dk.real, dk.imag])).reshape(-1, p.size)
+    if sp.static is not None:
+        rows = np.vstack([rows, dk_eq[None, :] / sp.static[1]])
+    return rows * d
+
+
 def _bounds(spec: _Spec, sp: MeasuredSpectrum) -> tuple[np.ndarray, np.ndarray]:
     k_scale, c_scale = _scales(sp)
     lo, hi = [], []
@@ -418,6 +491,29 @@ def _bounds(spec: _Spec, sp: MeasuredSpectrum) -> tuple[np.ndarray, np.ndarray]:
             lo.append(s - span)
             hi.append(s + span)
     return np.array(lo), np.array(hi)
+
+
+def _minimise(fun, jac, th0: np.ndarray, bounds, n_par: int):
+    """Least squares from ``th0`` in chunks of :data:`CHUNK_NFEV` evaluations per parameter.
+
+    A start ends when the optimiser converges (its tolerances met), when a whole chunk
+    lowers chi2 by less than :data:`STALL_REL` of itself (a start crawling along a flat
+    valley, as a degenerate fit does: more evaluations would not change chi2 to any
+    meaningful digit), or after :data:`MAX_NFEV` evaluations per parameter. Returns the
+    ``least_squares`` result, the evaluations spent (residuals and analytic Jacobians) and
+    whether the optimiser converged.
+    """
+    r0 = fun(th0)
+    x, cost, spent = th0, 0.5 * float(r0 @ r0), 1
+    while True:
+        res = least_squares(fun, x, bounds=bounds, method="trf", x_scale=1.0, ftol=1e-15,
+                            xtol=1e-15, gtol=1e-15, jac=jac, max_nfev=CHUNK_NFEV * n_par)
+        spent += res.nfev + res.njev
+        if res.status > 0:
+            return res, spent, True
+        if cost - res.cost <= STALL_REL * res.cost or spent >= MAX_NFEV * n_par:
+            return res, spent, False
+        x, cost = res.x, res.cost
 
 
 def _covariance(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -455,29 +551,33 @@ def fit_model(spectrum: MeasuredSpectrum, model: str, *, gm_arms: int = 2,
             f"{model}: {n_par} parameters but only {spectrum.n_data} data points")
     w = spectrum.whitening()
     lo, hi = _bounds(spec, spectrum)
-    best = None
+    best, evals, cut_short = None, 0, False
     for p0 in spec.starts(spectrum):
         th0 = np.clip(_to_theta(p0, spec.kinds), lo + 1e-9, hi - 1e-9)
-        res = least_squares(lambda th: _residuals(spec, spectrum, w, th), th0, bounds=(lo, hi),
-                            method="trf", x_scale=1.0, ftol=1e-15, xtol=1e-15, gtol=1e-15,
-                            jac="3-point", max_nfev=400 * n_par)
+        res, nfev, converged = _minimise(lambda th: _residuals(spec, spectrum, w, th),
+                                         lambda th: _jacobian(spec, spectrum, w, th), th0,
+                                         (lo, hi), n_par)
+        evals += nfev
         if best is None or res.cost < best.cost:
-            best = res
+            best, cut_short = res, not converged
     if best is None:
         raise ValueError(f"{model}: no starting point could be found for this spectrum")
     th = best.x
     p = _from_theta(th, spec.kinds)
     chi2 = float(2.0 * best.cost)
     cov_th, null = _covariance(best.jac)
+    edge = (np.abs(th - lo) < 1e-6) | (np.abs(hi - th) < 1e-6)
     d = _dp_dtheta(p, spec.kinds)
     cov = cov_th * np.outer(d, d)
-    edge = (np.abs(th - lo) < 1e-6) | (np.abs(hi - th) < 1e-6)
-    bad = null | edge
+    loose = np.sqrt(np.maximum(np.diag(cov), 0.0)) > UNRESOLVED_REL_STD * np.abs(p)
+    unresolved = null | loose
+    bad = null | edge | loose
     if spec.model == "generalized-maxwell":  # report the arms in order of relaxation time
         off = 2 if gm_dashpot else 1
         arms = sorted(range(gm_arms), key=lambda i: p[off + 2 * i + 1] / p[off + 2 * i])
         perm = list(range(off)) + [off + 2 * i + j for i in arms for j in (0, 1)]
         p, cov, bad = p[perm], cov[np.ix_(perm, perm)], bad[perm]
+        edge, unresolved = edge[perm], unresolved[perm]
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     std = np.where(bad, np.nan, std)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -489,13 +589,21 @@ def fit_model(spectrum: MeasuredSpectrum, model: str, *, gm_arms: int = 2,
     params = {name: (float(p[i]), float(std[i]), spec.units[i]) for i, name in enumerate(spec.names)}
     for name, (value, unit) in spec.fixed.items():
         params[name] = (float(value), 0.0, unit)
-    p_value = float(chi2_dist.sf(chi2, dof)) if dof > 0 else math.nan
+    p_value = float(chdtrc(dof, chi2)) if dof > 0 else math.nan  # scipy.stats.chi2.sf
     n = spectrum.n_data
+    loose_names = tuple(nm for nm, u in zip(spec.names, unresolved, strict=True) if u)
+    note = ""
+    if cut_short:
+        note = (f"{model}: stopped after {evals} evaluations, chi2 no longer improving "
+                "(a degenerate fit)")
+    if loose_names:
+        note += ("; " if note else f"{model}: ") + ", ".join(loose_names) + " unresolved"
     return ModelFit(
         model=model, parameters=params, names=spec.names, correlation=corr, chi2=chi2, dof=dof,
         p_value=p_value, aic=chi2 + 2 * n_par, bic=chi2 + n_par * math.log(n), selected=False,
         sample=sample, fixed=tuple(spec.fixed),
-        at_bound=tuple(nm for nm, b in zip(spec.names, bad, strict=True) if b),
+        at_bound=tuple(nm for nm, b in zip(spec.names, edge | null, strict=True) if b),
+        unresolved=loose_names, converged=not cut_short, evaluations=evals, note=note,
     )
 
 
@@ -579,5 +687,6 @@ def fit_models(spectrum: MeasuredSpectrum, models: Sequence[str] | None = None, 
     kv = next((f for f in fits if f.model == "kelvin-voigt"), None)
     if kv is not None:
         parts.append(kelvin_voigt_verdict(spectrum, kv, chosen if chosen is not kv else None))
+    parts += [f.note for f in fits if not f.converged]
     return SpectrumFits(tuple(fits), chosen.model if chosen else None, "; ".join(parts),
                         REJECT_P, skipped)

@@ -28,13 +28,14 @@ import numpy as np
 from scipy.optimize import brentq, minimize_scalar
 
 from .equilibrium import OperatingPoint
-from .linearization import frequency_response_map
+from .linearization import DampingAffine, damping_affine, frequency_response_map
 from .params import GripperParams
 
 __all__ = [
     "DampingInversion",
     "C_BRACKET",
     "response",
+    "response_in_c",
     "invert_damping",
     "damping_from_magnitude",
     "damping_from_phase",
@@ -86,6 +87,15 @@ def response(params: GripperParams, op: OperatingPoint, k: float, omega: float, 
     """W21(i omega) or H(i omega) at grip ``op`` for stiffness k and damping(s) ``c``."""
     w, h = frequency_response_map(params, k, c, omega, op.theta2, op.theta4)  # Eqs. 41-42
     return w if quantity == "w21" else h
+
+
+def response_in_c(params: GripperParams, op: OperatingPoint, k: float, omega) -> DampingAffine:
+    """W21 and H at grip ``op``, stiffness k and frequencies ``omega`` as functions of c.
+
+    The same model as :func:`response` with the c-free terms evaluated once: its ``w21(c)``
+    and ``theta_ratio(c)`` agree with it to round-off.
+    """
+    return damping_affine(params, k, omega, op.theta2, op.theta4)  # Eqs. 37-42
 
 
 def _observable(z, observable: Observable, target: float):
@@ -153,15 +163,16 @@ def invert_damping(
     lo, hi = bracket
     ngrid = max(int(GRID_PER_DECADE * math.log10(hi / lo)), 16) + 1
     logc = np.linspace(math.log10(lo), math.log10(hi), ngrid)
-    z = response(params, op, k, omega, 10.0**logc, quantity)
+    affine = response_in_c(params, op, k, omega)  # the c-free terms once
+    of_c = affine.w21 if quantity == "w21" else affine.theta_ratio
+    z = of_c(10.0**logc)
     curve = np.abs(z) if observable == "magnitude" else np.unwrap(np.angle(z))
 
     def g(lc: float) -> float:
-        zc = response(params, op, k, omega, 10.0**lc, quantity)
-        return float(_observable(zc, observable, value))
+        return float(_observable(of_c(10.0**lc), observable, value))
 
     def y(lc: float) -> float:
-        zc = response(params, op, k, omega, 10.0**lc, quantity)
+        zc = of_c(10.0**lc)
         return float(abs(zc) if observable == "magnitude" else np.angle(zc))
 
     # Monotone pieces: sign changes of the grid slope, ignoring round-off-flat steps.

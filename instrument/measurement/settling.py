@@ -17,7 +17,7 @@ from .. import analysis
 from ..config import ProtocolConfig
 from ..device import SampleBlock
 from ..events import FrequencyEstimate
-from ..linearization import state_space
+from ..linearization import state_matrices
 from ..params import GripperParams, KelvinVoigt
 from .recorder import BlockReader
 
@@ -41,10 +41,15 @@ SLOW_C = 0.1  # [N s/m], the most viscous sample of the specified range (MODEL.m
 
 
 def slowest_time_constant(params: GripperParams, op, k: float, c: float) -> float:
-    """The open-loop plant's slowest time constant [s] at the grip point (linearized model)."""
-    if not (math.isfinite(k) and k > 0 and math.isfinite(c) and c >= 0):
+    """The open-loop plant's slowest time constant [s] at the grip point (linearized model).
+
+    A static k at or below zero (a fluid's relaxed grip holds no force) counts as no sample
+    spring: the hinges alone, with the dashpot c.
+    """
+    if not (math.isfinite(k) and math.isfinite(c) and c >= 0):
         return 0.0
-    a = state_space(params, KelvinVoigt(k, c), op).A
+    k = max(k, 0.0)
+    a, _, _, _ = state_matrices(params, KelvinVoigt(k, c), op)
     rates = -np.real(np.linalg.eigvals(a))
     rates = rates[rates > 0]
     return float(1.0 / np.min(rates)) if len(rates) else 0.0
