@@ -345,7 +345,7 @@ def check_limits(protocol: ProtocolConfig, limits: SessionLimits) -> None:
         ``grip.timeout`` longer than ``max_device_seconds``, more than :data:`MAX_PERIODS`
         periods, a planned device time (:func:`instrument.measurement.planning.plan_duration`) above
         ``max_device_seconds`` or planned samples above ``max_samples`` (located at the field
-        whose default alone would fit).
+        whose default alone would fit; with a target, at its ``time_limit``, the plan).
     """
     rate = protocol.controller.rate_hz
     target = protocol.target
@@ -378,6 +378,8 @@ def check_limits(protocol: ProtocolConfig, limits: SessionLimits) -> None:
     if samples > limits.max_samples:
         if rate > ControllerConfig.rate_hz and planned * ControllerConfig.rate_hz <= limits.max_samples:
             where, what = ("controller", "rate_hz"), "controller.rate_hz"
+        elif protocol.target is not None:  # the plan is the target's time limit
+            where, what = ("protocol", "target", "time_limit"), "target.time_limit"
         else:
             part, name = _culprit(protocol, lambda p: _planned(p) * rate <= limits.max_samples)
             where, what = ("protocol", part, name), f"{part}.{name}"

@@ -215,3 +215,92 @@ def test_a_time_limit_the_grip_already_reaches_ends_before_the_excitation():
     assert (result.target.met, result.target.stages) == (False, 0)
     assert "before the excitation" in result.target.note
     assert result.damping is None and result.per_frequency == []
+
+
+@pytest.mark.parametrize("residual", [0.0, math.nan])
+def test_residuals_without_noise_leave_the_bound_on_the_noise_floor(monkeypatch, residual):
+    # A noise-free device's lock-in residuals: exactly 0, or nan for no line; the bound is
+    # computed at NOISE_FLOOR instead (cramer_rao refuses a noise <= 0).
+    from instrument.measurement import sequence
+
+    monkeypatch.setattr(sequence, "noise_from_lines", lambda fdatas: residual)
+    g = SimulatedGripper(KelvinVoigt(0.017, 0.0029), noise=None, rng=np.random.default_rng(1))
+    result = run_measurement(g, ProtocolConfig(excitation=MULTISINE, target=C_TO_1E3,
+                                               fit_models=("kelvin-voigt",)))
+    assert result.target.stages >= 1 and result.target.met, result.target
+    assert math.isfinite(result.target.predicted) and result.target.predicted > 0
+
+
+def test_a_creeping_grip_plays_the_target_on_the_position_drive(monkeypatch):
+    # Every grip taken for creeping: jaw 2 is held in position, the target's lines play on
+    # theta2's reference, and c comes out right (5 stds) with the position loop's noise model.
+    from instrument import analysis
+
+    drives = []
+
+    class Recording(SimulatedGripper):
+        def drive(self, command):
+            drives.append(command)
+            return super().drive(command)
+
+    monkeypatch.setattr(analysis, "CREEP_SIGMA", -1.0)
+    truth = KelvinVoigt(0.017, 0.0029)
+    g = Recording(truth, noise=NoiseConfig(NOISE), rng=np.random.default_rng(1))
+    result = run_measurement(g, ProtocolConfig(excitation=MULTISINE, fit_models=("kelvin-voigt",),
+                                               target=TargetConfig("damping", 1e-2, 30.0)))
+    first = next(i for i, d in enumerate(drives) if d.mode == "position")
+    excitation = next(d for d in drives[first:] if d.lines)
+    assert excitation.mode == "position"
+    assert excitation.offset == pytest.approx(result.operating_point.theta2)
+    assert result.target.stages >= 1 and len(result.per_frequency) == len(result.target.lines)
+    assert abs(result.damping.value - truth.c) < 5 * result.damping.std, result.damping
+
+
+def test_no_period_left_after_the_transient_ends_before_the_excitation(monkeypatch):
+    from instrument.measurement import sequence
+    from instrument.measurement.target import StageDecision
+
+    monkeypatch.setattr(sequence, "first_stage", lambda *a: StageDecision(0, "time limit"))
+    result = _run(KelvinVoigt(0.017, 0.0029), 1)
+    assert (result.target.met, result.target.stages) == (False, 0)
+    assert "before the excitation" in result.target.note
+    assert result.target.reached == math.inf and result.per_frequency == []
+
+
+@pytest.mark.parametrize("k", [0.0, -1e-3, math.nan])
+def test_a_static_k_not_positive_ends_a_stiffness_target_before_the_excitation(monkeypatch, k):
+    import dataclasses
+
+    from instrument import analysis
+
+    grip = analysis.analyse_grip
+
+    def no_stiffness(*args, **kwargs):
+        k_static, op, fit = grip(*args, **kwargs)
+        return dataclasses.replace(k_static, value=k), op, fit
+
+    monkeypatch.setattr(analysis, "analyse_grip", no_stiffness)
+    result = _run(KelvinVoigt(0.017, 0.0029), 1, TargetConfig("stiffness", 1e-3, 30.0))
+    assert (result.target.met, result.target.stages) == (False, 0)
+    assert "not a positive value" in result.target.note
+    if not k < 0:  # std / |0| and a nan k: no relative std reached
+        assert result.target.reached == math.inf
+
+
+def test_a_target_over_the_sample_limit_is_refused_at_its_time_limit():
+    from server.spec import SessionLimits, check_limits
+
+    protocol = ProtocolConfig(excitation=MULTISINE, target=TargetConfig("damping", 1e-3, 60.0))
+    with pytest.raises(ConfigError) as err:  # 60 s at 10 kHz: 600 000 samples
+        check_limits(protocol, SessionLimits(max_samples=500_000))
+    assert err.value.loc == ("protocol", "target", "time_limit")
+    check_limits(protocol, SessionLimits(max_samples=700_000))
+
+
+def test_the_target_schema_states_its_bounds():
+    from server.schemas.requests import TargetIn
+
+    props = TargetIn.model_json_schema()["properties"]
+    assert (props["relative_std"]["exclusiveMinimum"], props["relative_std"]["exclusiveMaximum"]) \
+        == (0, 1)
+    assert props["time_limit"]["exclusiveMinimum"] == 0

@@ -101,6 +101,15 @@ from .target import (
 __all__ = ["run_measurement", "MeasurementRun"]
 
 
+NOISE_FLOOR = 1e-6  # [rad] the readout noise a target assumes where the residuals show none
+
+
+def _noise_floor(noise: float | None) -> float:
+    """The readout noise [rad] a target's Fisher bound is computed at: the lock-in residuals'
+    ``noise``, or NOISE_FLOOR where they show none (a noise-free simulation)."""
+    return noise if noise is not None and math.isfinite(noise) and noise > 0 else NOISE_FLOOR
+
+
 @lru_cache(maxsize=8)
 def _advised_ki(params: GripperParams, rate_hz: float) -> float:
     return advise_gains(params=params, rate_hz=rate_hz).settings.ki
@@ -379,17 +388,27 @@ class MeasurementRun:
         record grows stage by stage (whole fundamental periods) and is re-analysed whole;
         :func:`~instrument.measurement.target.next_stage` decides on the Fisher-predicted
         std at the current estimate, the pilot's inefficiency frozen (docs/estimation.md).
+        A creeping grip (jaw 2 held in position) plays the design's line shares on theta2's
+        reference and is analysed with the position loop's noise model, as the fixed
+        multisine; the bound then uses the torque amplitudes the lines measured. Without a
+        positive finite value of the quantity to aim at, or with no period left after the
+        transient, the measurement ends before the excitation and the outcome says why.
         """
         cfg, op, reader, params = self.config, self.op, self.reader, self.params
         target, ex = cfg.target, cfg.excitation
         quantity = target.quantity
         k0 = self.k_static.value
         c0 = self.c_probe if self.c_probe is not None else 1e-3
-        noise = self.noise_plan if self.noise_plan and self.noise_plan > 0 else 1e-6
+        noise = _noise_floor(self.noise_plan)
         value0 = k0 if quantity == "stiffness" else c0
+        target_var = (target.relative_std * value0) ** 2
+        if not (math.isfinite(value0) and value0 > 0 and target_var > 0):  # nothing to aim at
+            return self._end_before_excitation(
+                [], [], f"the static block gave {quantity} = {value0:.3g}, not a positive value "
+                "to aim a relative std at: ended before the excitation")
         design = informative_multisine(
             params, k0, c0, op.tau2, ex.amplitude * abs(op.tau2), quantity,
-            (target.relative_std * value0) ** 2, noise, self.rate, self.grip.n,
+            target_var, noise, self.rate, self.grip.n,
             lines=ex.frequencies)
         signal = design.signal
         reader.status("excitation", "exciting " + ", ".join(f"{w:g}" for w in signal.omegas)
@@ -399,24 +418,29 @@ class MeasurementRun:
         wait = min(SETTLE_TIME_CONSTANTS * tau_slow, ex.max_settle_periods * signal.period)
         settle = max(1, math.ceil(wait / signal.period))
         if target.time_limit - reader.elapsed < wait + signal.period:  # not one period fits
-            self.latest = analysis.analyse_measurement(params, self.k_static, op, [],
-                                                       grip=self.grip, geometry=cfg.geometry)
-            self.target_outcome = TargetOutcome(
-                quantity, target.relative_std, target.time_limit, math.nan, math.nan, False, 0,
-                list(signal.omegas), list(signal.amplitudes),
+            return self._end_before_excitation(
+                signal.omegas, signal.amplitudes,
                 f"stopped at the time limit of {target.time_limit:g} s before the excitation: "
                 f"the grip, probe and static block took {reader.elapsed:.3g} s, the transient "
                 f"and one period need {wait + signal.period:.3g} s more")
-            return self.latest
-        self.gripper.drive(Drive("torque", offset=op.tau2, lines=signal.lines))
+        drive, offset = self._drive_offset()
+        played = signal if drive == "torque" else design_multisine(  # the same shares on theta2
+            signal.omegas, ex.amplitude * abs(offset), weights=signal.amplitudes)
+        self.gripper.drive(Drive(drive, offset=offset, lines=played.lines))
         reader.read(max(1, int(math.ceil(wait * reader.rate_hz))))
+        decision = first_stage(design.seconds, signal.period, target.time_limit - reader.elapsed)
+        if decision.periods == 0:  # the transient took what the time limit left
+            return self._end_before_excitation(
+                signal.omegas, signal.amplitudes,
+                f"stopped at the time limit of {target.time_limit:g} s before the excitation "
+                f"was acquired: after the transient wait ({reader.elapsed:.3g} s) not one "
+                f"period of {signal.period:.3g} s fits")
         reader.planned = min(target.time_limit, reader.elapsed + design.seconds * 1.2)
         period, period_n = signal.period, signal.period * reader.rate_hz
         blocks: list[SampleBlock] = []
         periods = stages = 0
         eta = predicted = math.nan
         k_now, c_now = k0, c0
-        decision = first_stage(design.seconds, period, target.time_limit - reader.elapsed)
         while decision.periods > 0:
             periods += decision.periods
             stages += 1
@@ -425,7 +449,7 @@ class MeasurementRun:
             record = SampleBlock.concatenate(blocks)
             self.measured = analysis.analyse_multisine(
                 params, op, record, signal.omegas, "torque", k0, settle_periods=settle,
-                readout=self.gripper.info.readout)
+                readout=self.gripper.info.readout, noise=self._noise())
             self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
                                                        grip=self.grip, geometry=cfg.geometry)
             reader.emit(ResultReady(self.latest, final=False))
@@ -439,7 +463,8 @@ class MeasurementRun:
             seconds = periods * period
             bound = math.sqrt(quantity_variance(
                 params, k_now, c_now, op.tau2, signal.omegas, [fd.eps for fd in self.measured],
-                seconds, noise_from_lines(self.measured), self.rate, self.grip.n, quantity))
+                seconds, _noise_floor(noise_from_lines(self.measured)), self.rate, self.grip.n,
+                quantity))
             if math.isnan(eta):  # the pilot's inefficiency, frozen from here on
                 ratio = est.std / bound if est is not None and est.resolved else 1.0
                 eta = min(max(ratio, 1.0), ETA_MAX)
@@ -456,6 +481,16 @@ class MeasurementRun:
         self.target_outcome = TargetOutcome(
             quantity, target.relative_std, target.time_limit, math.nan, predicted / value,
             False, stages, list(signal.omegas), [fd.eps for fd in self.measured], note)
+        return self.latest
+
+    def _end_before_excitation(self, omegas, amplitudes, note: str) -> MeasurementResult:
+        """(target) The result of the grip and static block alone, the outcome saying why."""
+        cfg, target = self.config, self.config.target
+        self.latest = analysis.analyse_measurement(self.params, self.k_static, self.op, [],
+                                                   grip=self.grip, geometry=cfg.geometry)
+        self.target_outcome = TargetOutcome(
+            target.quantity, target.relative_std, target.time_limit, math.nan, math.nan, False,
+            0, list(omegas), list(amplitudes), note)
         return self.latest
 
     def excite(self, omega: float, periods: int) -> MeasurementResult:
@@ -516,7 +551,8 @@ class MeasurementRun:
         result = dataclasses.replace(result, device_seconds=device_seconds)
         if self.target_outcome is not None:
             est = result.stiffness if self.target_outcome.quantity == "stiffness" else result.damping
-            reached = est.std / abs(est.value) if est is not None and est.resolved else math.inf
+            reached = (est.std / abs(est.value) if est is not None and est.resolved
+                       and abs(est.value) > 0 else math.inf)
             result = dataclasses.replace(result, target=dataclasses.replace(
                 self.target_outcome, reached=reached,
                 met=bool(reached <= self.target_outcome.relative_std)))

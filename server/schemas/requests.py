@@ -138,9 +138,9 @@ class TargetIn(_Strict):
 
     quantity: Literal["stiffness", "damping"] = Field(
         TargetConfig.quantity, description="stiffness (k) or damping (c)")
-    relative_std: float = Field(TargetConfig.relative_std,
+    relative_std: float = Field(TargetConfig.relative_std, gt=0, lt=1,
                                 description="std / |value| to reach, in (0, 1)")
-    time_limit: float = Field(TargetConfig.time_limit, description="Longest device time of the "
+    time_limit: float = Field(TargetConfig.time_limit, gt=0, description="Longest device time of the "
                               "measurement [s], grip to last sample; at most the server's "
                               "TWEEZERS_MAX_DEVICE_SECONDS (600 s by default)")
 
