@@ -577,7 +577,7 @@ def fit_model(spectrum: MeasuredSpectrum, model: str, *, gm_arms: int = 2,
         arms = sorted(range(gm_arms), key=lambda i: p[off + 2 * i + 1] / p[off + 2 * i])
         perm = list(range(off)) + [off + 2 * i + j for i in arms for j in (0, 1)]
         p, cov, bad = p[perm], cov[np.ix_(perm, perm)], bad[perm]
-        edge, unresolved = edge[perm], unresolved[perm]
+        edge, unresolved, null = edge[perm], unresolved[perm], null[perm]
     std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     std = np.where(bad, np.nan, std)
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -89,9 +89,11 @@ def test_a_stored_session_is_drawn_from_the_server(server_url, tmp_path):
 def test_bad_options_are_refused_with_a_clear_message(argv, message, capsys, tmp_path,
                                                       monkeypatch):
     monkeypatch.chdir(tmp_path)
-    with contextlib.suppress(SystemExit):
+    try:  # argparse's own refusals exit; the command's return their status
         status = main(["spectrum", *argv])
-        assert status == 2
+    except SystemExit as exc:
+        status = exc.code
+    assert status == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "f.png").exists()
 

@@ -262,7 +262,7 @@ def test_two_arms_on_a_one_arm_spectrum_are_cheap_and_unresolved():
         if not gm.converged:
             assert gm.note in all_fits.summary and "stopped after" in gm.note
             cut_short += 1
-    assert cut_short < 5
+    assert cut_short < 5  # the note of a cut-short fit: test_a_fit_cut_short_says_so
 
 
 def test_a_fit_cut_short_says_so():

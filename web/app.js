@@ -419,7 +419,7 @@
     spectrum.set(points, models);
     state.dirty.spectrum = true;
     const target = result && result.target;
-    const reached = target ? (target.met ? "met" : "not met") + ` (${Number(target.reached).toPrecision(2)}) in ${Number(result.device_seconds).toFixed(1)} s; ${target.note}` : "";
+    const reached = target ? (target.met ? "met" : "not met") + ` (${target.reached == null ? "—" : Number(target.reached).toPrecision(2)}) in ${Number(result.device_seconds).toFixed(1)} s; ${target.note}` : "";
     $("model-summary").textContent = [(result && result.model_summary) || "",
       target ? `target std(${target.quantity === "damping" ? "c" : "k"})/${target.quantity === "damping" ? "c" : "k"} ≤ ${target.relative_std}: ${reached}` : ""].filter(Boolean).join(" · ");
     const body = $("models-table").querySelector("tbody");

@@ -2,9 +2,9 @@
 
 With ``--scheduler ADDRESS`` (or ``TWEEZERS_DASK_SCHEDULER``) campaigns run on that Dask
 scheduler instead of a local cluster; it is reached first, and one that does not answer is
-one error line and exit status 2, with nothing started. The HTTP port is bound before
-anything else is printed: a port in use is one error line and exit
-status 2, with no URL. Once the app has started (store open, 3D view bound) the command
+one error line and exit status 2, with nothing started (a scheduler that answers is one
+line, its workers). The HTTP port is bound next, before anything else is printed: a port in
+use is one error line and exit status 2, with no URL. Once the app has started (store open, 3D view bound) the command
 prints the URLs; when the simulator must be compiled (numba, on the first start only: about
 30 s, longer on a busy machine; later starts load it from numba's on-disk cache in about a
 second) it says so; then it prints ``ready`` once ``/api/health`` answers 200.
