@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
 import numpy as np
 
 from .figures import DEFAULT_DPI, FORMATS, MAX_DPI
@@ -68,6 +67,7 @@ def draw_spectrum(result: MeasurementResult, path: str | Path, *, dpi: float = D
     ``round(height * dpi)`` pixels. Raises ``ValueError`` for a result without a spectrum, an
     unknown extension, or a size or resolution out of range.
     """
+    import matplotlib  # on first use: the command line starts without it
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
