@@ -564,7 +564,8 @@ def with_crb(result: MeasurementResult, params: GripperParams, config,
 
     The bound (:func:`instrument.fisher.cramer_rao`, torque amplitudes unknown) is computed at
     the estimated (k, c), for the frequencies, whole periods and torque amplitudes measured,
-    the static block's length, and the readout noise per sample estimated from the static
+    the lines of one multisine record sharing its means (``extra["multisine_line"]`` 0 opens
+    a record), the static block's length, and the readout noise per sample estimated from the static
     block's residuals (held open loop: the readout's own white noise) — the same for a
     simulated and a hardware device. Without an estimate of c, a positive k, a static block or
     any noise (an ideal, noise-free device) the result is returned unchanged (``crb`` None).
@@ -578,12 +579,15 @@ def with_crb(result: MeasurementResult, params: GripperParams, config,
     if not (math.isfinite(noise_var) and noise_var > 0):
         return result
     omega = [fd.omega for fd in per]
+    # The lines of one multisine record (line 0 opens it) share its means.
+    records = list(np.cumsum([fd.extra.get("multisine_line", 0) == 0 for fd in per]))
     periods = [fd.phasors[0].n * fd.omega / (2 * math.pi * rate_hz) for fd in per]
     try:
         bound = cramer_rao(params, KelvinVoigt(k.value, c.value), config, math.sqrt(noise_var),
                            rate_hz=rate_hz, grip_torque=result.operating_point.tau2,
                            frequencies=omega, periods=periods,
-                           amplitudes=[fd.eps for fd in per], static_samples=grip.n)
+                           amplitudes=[fd.eps for fd in per], static_samples=grip.n,
+                           records=records)
     except (ValueError, np.linalg.LinAlgError):
         return result
     crb = {"stiffness": float(math.sqrt(max(bound[0, 0], 0.0))),

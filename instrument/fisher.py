@@ -12,6 +12,11 @@ each real component of a phasor 2 sigma^2 / N. The parameters are (k, c), the gr
 tau0 (a nuisance: the regulator finds it) and, unless ``torque_known``, the complex torque
 amplitude U_j of every frequency (nuisances too: an estimator from theta4/theta2 alone does
 not use the torque). The bound is the (k, c) block of the inverse Fisher information.
+
+The means over a block are one pair of observations per *record*, not per line: the lines of
+one multisine record are demodulated from the same samples, so its means of theta2 and theta4
+enter once (``records``: one label per frequency, equal labels sharing a record; default every
+frequency its own record, as in a stepped sine).
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ def cramer_rao(
     params: GripperParams, sample: KelvinVoigt, config: ProtocolConfig, noise_std: float, *,
     rate_hz: float = 10_000.0, grip_torque: float = -2e-9, torque_known: bool = False,
     frequencies=None, periods=None, amplitudes=None, static_samples: float | None = None,
+    records=None,
 ) -> np.ndarray:
     """2x2 Cramér-Rao covariance bound of (k, c) for the protocol ``config``.
 
@@ -56,7 +62,9 @@ def cramer_rao(
     reference mode; default: ``config.excitation.amplitude * |grip_torque|``);
     ``static_samples`` the number of samples of the static block (default:
     ``config.static_time * rate_hz``). ``noise_std`` [rad] is the white readout noise per
-    sample on each angle.
+    sample on each angle. ``records`` (one label per frequency) says which lines share one
+    record (a multisine): that record's means of theta2 and theta4 count once, over its
+    longest line's samples; default: every frequency is a record of its own.
     """
     if noise_std <= 0:
         raise ValueError("noise_std must be > 0")
@@ -74,6 +82,15 @@ def cramer_rao(
     m = len(omega)
     eps = np.broadcast_to(np.asarray(ex.amplitude * abs(grip_torque) if amplitudes is None
                                      else amplitudes, float), omega.shape)
+    labels = list(range(m)) if records is None else list(records)
+    if len(labels) != m:
+        raise ValueError(f"records: one label per frequency ({m}), got {len(labels)}")
+    # The lines whose record's means are counted: the longest of each record.
+    owner = {}
+    for j, label in enumerate(labels):
+        if label not in owner or n_freq[j] > n_freq[owner[label]]:
+            owner[label] = j
+    with_means = sorted(owner.values())
 
     def observe(theta: np.ndarray) -> np.ndarray:
         k, c, tau0 = theta[:3]
@@ -85,12 +102,16 @@ def cramer_rao(
         y = [op.theta2, op.theta4]
         for j in range(m):
             th2, th4 = w11[j] * u[j], w21[j] * u[j]
-            y += [op.theta2, op.theta4, th2.real, th2.imag, th4.real, th4.imag]
+            if j in with_means:
+                y += [op.theta2, op.theta4]
+            y += [th2.real, th2.imag, th4.real, th4.imag]
         return np.array(y)
 
     var = [noise_std**2 / n_static] * 2
     for j in range(m):
-        var += [noise_std**2 / n_freq[j]] * 2 + [2 * noise_std**2 / n_freq[j]] * 4
+        if j in with_means:
+            var += [noise_std**2 / n_freq[j]] * 2
+        var += [2 * noise_std**2 / n_freq[j]] * 4
     weight = 1.0 / np.array(var)
 
     theta = [sample.k, sample.c, grip_torque]

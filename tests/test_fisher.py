@@ -30,3 +30,21 @@ def test_knowing_the_torque_can_only_help_and_more_data_helps():
 def test_refuses_zero_noise():
     with pytest.raises(ValueError, match="noise_std"):
         cramer_rao(DEFAULT_GRIPPER, SAMPLE, CONFIG, 0.0)
+
+
+def test_one_record_counts_its_means_once():
+    # A line of vanishing amplitude in the same record as another adds no samples, hence
+    # (nearly) no information; as a record of its own its means would add a second copy of
+    # the operating point's information (optimistic for k).
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(20.0,), periods=10))
+    one = cramer_rao(DEFAULT_GRIPPER, SAMPLE, config, 1e-6)
+    shared = cramer_rao(DEFAULT_GRIPPER, SAMPLE, config, 1e-6, frequencies=[20.0, 40.0],
+                        periods=[10, 20], amplitudes=[2e-10, 2e-16], records=[0, 0])
+    separate = cramer_rao(DEFAULT_GRIPPER, SAMPLE, config, 1e-6, frequencies=[20.0, 40.0],
+                          periods=[10, 20], amplitudes=[2e-10, 2e-16])
+    assert np.allclose(np.diag(shared), np.diag(one), rtol=1e-4)
+    assert separate[0, 0] < 0.99 * shared[0, 0]
+    alone = cramer_rao(DEFAULT_GRIPPER, SAMPLE, config, 1e-6, records=["a"])
+    assert np.allclose(alone, one, rtol=1e-12)
+    with pytest.raises(ValueError, match="records"):
+        cramer_rao(DEFAULT_GRIPPER, SAMPLE, config, 1e-6, records=[0, 0])

@@ -80,14 +80,16 @@ def quantity_variance(params: GripperParams, k: float, c: float, grip_torque: fl
     """Cramér-Rao variance of k or c [unit^2] for ``seconds`` of a multisine.
 
     Every line of ``omegas`` [rad/s] with torque amplitude ``amplitudes`` [N m] is in the
-    same record of ``seconds``; the static block of ``static_samples`` is in too; the torque
-    amplitudes are unknown (as the direct estimator treats them).
+    same record of ``seconds`` (its means of theta2 and theta4 count once); the static block of
+    ``static_samples`` is in too; the torque amplitudes are unknown (as the direct estimator
+    treats them).
     """
     omegas = np.asarray(omegas, float)
     bound = cramer_rao(params, KelvinVoigt(k, c), ProtocolConfig(), noise_std, rate_hz=rate_hz,
                        grip_torque=grip_torque, frequencies=omegas,
                        periods=omegas * seconds / (2 * math.pi),
-                       amplitudes=np.asarray(amplitudes, float), static_samples=static_samples)
+                       amplitudes=np.asarray(amplitudes, float), static_samples=static_samples,
+                       records=[0] * len(omegas))
     i = QUANTITY_INDEX[quantity]
     return float(bound[i, i])
 
