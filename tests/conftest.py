@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -24,6 +25,24 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 STARTUP_TIMEOUT = 60.0  # [s], first start compiles nothing but imports numpy, scipy, numba
+
+
+CHROMIUM = "/usr/bin/chromium"  # Debian's package (never `playwright install`)
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+def chromium_or_skip() -> str:
+    """Path of headless Chromium; without it the browser test skips saying why, or fails
+    under ``TWEEZERS_REQUIRE_BROWSER=1`` (set by ``.ci/run``, which installs it)."""
+    found = CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium")
+    if found:
+        return found
+    message = ("headless Chromium not found at /usr/bin/chromium: install Debian's package "
+               "with `apt-get install chromium` (never `playwright install`)")
+    if os.environ.get("TWEEZERS_REQUIRE_BROWSER") == "1":
+        pytest.fail(message + "; TWEEZERS_REQUIRE_BROWSER=1 requires it")
+    pytest.skip(message)
 
 
 def free_port() -> int:

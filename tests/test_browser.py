@@ -13,7 +13,6 @@ Without it the test is skipped, unless ``TWEEZERS_REQUIRE_BROWSER=1`` (CI) makes
 from __future__ import annotations
 
 import os
-import shutil
 import socket
 import threading
 import time
@@ -22,14 +21,12 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from conftest import CHROMIUM_ARGS, chromium_or_skip
 
 pytestmark = pytest.mark.browser
 
 ROOT = Path(__file__).resolve().parents[1]
 IMG = ROOT / "docs" / "img"
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 SCREENSHOTS = os.environ.get("TWEEZERS_SCREENSHOTS") == "1"
 TRUE_K, TRUE_C = 0.02, 0.002  # the virtual sample typed into the form
 
@@ -38,16 +35,6 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def _chromium_or_skip() -> str:
-    if Path(CHROMIUM).exists() or shutil.which("chromium"):
-        return CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium")
-    message = ("headless Chromium not found at /usr/bin/chromium: install Debian's package "
-               "with `apt-get install chromium` (never `playwright install`)")
-    if os.environ.get("TWEEZERS_REQUIRE_BROWSER") == "1":
-        pytest.fail(message + "; TWEEZERS_REQUIRE_BROWSER=1 requires it")
-    pytest.skip(message)
 
 
 class InProcessServer:
@@ -88,7 +75,7 @@ class InProcessServer:
 
 @pytest.fixture(scope="module")
 def browser():
-    executable = _chromium_or_skip()
+    executable = chromium_or_skip()
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:

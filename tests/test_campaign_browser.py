@@ -6,15 +6,13 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 from pathlib import Path
 
 import pytest
+from conftest import CHROMIUM_ARGS, chromium_or_skip
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"]
 IMG = Path(__file__).resolve().parents[1] / "docs" / "img"
 SPEC = {"name": "page", "seed": 3,
         "base": {"sample": {"k": 0.01, "c": 0.001},
@@ -23,23 +21,13 @@ SPEC = {"name": "page", "seed": 3,
                  {"path": "seed", "values": [2, 3]}]}
 
 
-def _chromium() -> str:
-    found = CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium")
-    if found:
-        return found
-    message = "headless Chromium not found: apt-get install chromium"
-    if os.environ.get("TWEEZERS_REQUIRE_BROWSER") == "1":
-        pytest.fail(message)
-    pytest.skip(message)
-
-
 def test_campaigns_page_runs_a_campaign_and_draws_its_map(server_factory):
-    executable = _chromium()
+    executable = chromium_or_skip()
     from playwright.sync_api import sync_playwright
 
     server = server_factory(dask_workers=1)
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=executable, args=ARGS)
+        browser = p.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page(viewport={"width": 1280, "height": 900})
             page.set_default_timeout(240_000)  # cells on a loaded 2-core machine
