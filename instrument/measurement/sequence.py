@@ -474,7 +474,6 @@ class MeasurementRun:
                                   target.time_limit - reader.elapsed)
         for index, fdata in enumerate(self.measured):
             reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
-        value = k_now if quantity == "stiffness" else c_now
         note = ("the predicted std met the target" if decision.reason == "met" else
                 f"stopped at the time limit of {target.time_limit:g} s: the design predicted "
                 f"{design.seconds:.3g} s of data for the target")
@@ -524,12 +523,17 @@ class MeasurementRun:
         reader.emit(ResultReady(self.latest, final=False))
         return self.latest
 
+    def grip_creeps(self) -> bool:
+        """The grip crept: jaw 2 was put on the position drive, or the static block still flows."""
+        grip = self.grip
+        return self.creeping or (grip is not None and grip.creep_sigma > analysis.CREEP_SIGMA)
+
     def equilibrium_stiffness(self) -> tuple[float, float] | None:
         """The static k (value, std) [N/m] if the grip reached an equilibrium, else None."""
-        k, grip = self.k_static, self.grip
+        k = self.k_static
         if k is None or not k.resolved or k.value <= 0:
             return None
-        if self.creeping or (grip is not None and grip.creep_sigma > analysis.CREEP_SIGMA):
+        if self.grip_creeps():
             return None  # still creeping: no equilibrium stiffness was measured
         return (k.value, k.std)
 
@@ -544,8 +548,7 @@ class MeasurementRun:
         result = analysis.with_crb(result, self.params, self.config, self.measured, self.grip,
                                    self.rate)
         if self.grip is not None and self.measured:  # the uncertainty budget (GUM)
-            creeping = self.creeping or self.grip.creep_sigma > analysis.CREEP_SIGMA
-            recorded = Recorded(self.params, self.grip, tuple(self.measured), creeping,
+            recorded = Recorded(self.params, self.grip, tuple(self.measured), self.grip_creeps(),
                                 self.config.fit_models)
             result = with_budget(result, recorded, device_inputs(self.gripper.info))
         result = dataclasses.replace(result, device_seconds=device_seconds)
