@@ -39,6 +39,7 @@ __all__ = [
     "n_states",
     "rhs",
     "rhs_into",
+    "rhs_trig_into",
     "energy",
     "sample_force",
     "nonlinear_system",
@@ -136,14 +137,23 @@ def rhs_into(x, u, p, out):
 
     sin(theta~ - theta3) is expanded with cos theta3 = Re(BC) / u~, sin theta3 = Im(BC) / u~
     (Eqs. 7-10), so that the four sines and cosines of the jaws are the only transcendental
-    functions.
+    functions (:func:`rhs_trig_into` takes them given).
+    """
+    th2t = p[P_TH2HAT] + x[0]
+    th4t = p[P_TH4HAT] + x[2]
+    rhs_trig_into(x, u, p, np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t), out)
+
+
+@register_jitable(inline="always")  # inlined in the simulator's loop
+def rhs_trig_into(x, u, p, c2, sn2, c4, sn4, out):
+    """:func:`rhs_into` given the cosines and sines of the jaws' absolute angles.
+
+    ``c2, sn2, c4, sn4`` are cos and sin of theta~2 = theta^2 + x[0] and theta~4 = theta^4 +
+    x[2]: a caller that knows them (the simulator turns them by the small angle the jaws moved
+    since a reference angle) saves the transcendental functions.
     """
     m = int(p[P_NARMS])
     l = p[P_L]
-    th2t = p[P_TH2HAT] + x[0]
-    th4t = p[P_TH4HAT] + x[2]
-    c2, sn2 = np.cos(th2t), np.sin(th2t)
-    c4, sn4 = np.cos(th4t), np.sin(th4t)
     re = p[P_D] - l * c2 + l * c4  # Eq. 7
     im = -l * sn2 + l * sn4  # Eq. 8
     u_t = np.sqrt(re * re + im * im)  # Eq. 9
@@ -155,10 +165,11 @@ def rhs_into(x, u, p, out):
         f = x[4 + i]
         force += f  # F = k_inf u + c du/dt + sum_i f_i
         out[4 + i] = p[P_ARMS + 2 * i] * udot - p[P_ARMS + 2 * i + 1] * f  # Maxwell arm
+    inv_i = 1.0 / p[P_I]  # (a product by it: the division is off the loop's critical path)
     out[0] = x[1]
-    out[1] = (u[0] - force * l * s2 - p[P_CH] * x[1] - p[P_KH] * x[0]) / p[P_I]  # Eq. 14
+    out[1] = (u[0] - force * l * s2 - p[P_CH] * x[1] - p[P_KH] * x[0]) * inv_i  # Eq. 14
     out[2] = x[3]
-    out[3] = (u[1] + force * l * s4 - p[P_CH] * x[3] - p[P_KH] * x[2]) / p[P_I]  # Eq. 15
+    out[3] = (u[1] + force * l * s4 - p[P_CH] * x[3] - p[P_KH] * x[2]) * inv_i  # Eq. 15
 
 
 def sample_force(x, p) -> float:

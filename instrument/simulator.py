@@ -34,6 +34,7 @@ from typing import Literal
 
 import numba
 import numpy as np
+from numba.extending import register_jitable
 
 from .config import NoiseConfig
 from .controller import pid_step
@@ -57,6 +58,7 @@ from .dynamics import (
     plant_vector,
     realise,
     rhs_into,
+    rhs_trig_into,
     sample_force,
 )
 from .kinematics import closure
@@ -70,7 +72,9 @@ DAC_BITS = 20  # resolution of the high-voltage drivers' DACs over [0, max_volta
 JACOBIAN_REFRESH_RAD = 2e-5  # re-linearize when a jaw moved this much [rad]
 JACOBIAN_REFRESH_STEPS = 4096  # ... or after this many steps
 DEFAULT_NOISE = NoiseConfig()  # 1e-6 rad per sample
-TAYLOR_ORDER = 12  # of exp and phi1 after scaling to norm <= 1/2
+TAYLOR_ORDER = 12  # of exp, phi1 and phi2 after balancing and scaling to norm <= 1/2
+TURN_MAX_RAD = 1e-3  # the jaws' sines are turned from the linearization point below this
+SINE_RESYNC = 1024  # the drive's sines are turned sample by sample, recomputed this often
 
 MODE_OFF, MODE_TORQUE, MODE_REGULATE, MODE_POSITION = 0, 1, 2, 3
 _MODES = {"off": MODE_OFF, "torque": MODE_TORQUE, "regulate": MODE_REGULATE,
@@ -80,10 +84,13 @@ FORCE_STEP = 1e-9  # [N], central-difference step of the arms' forces (rhs is li
 
 TRIP_NONE, TRIP_VOLTAGE, TRIP_ANGLE, TRIP_STRAIN, TRIP_SATURATION = range(5)
 
-# Layout of the loop's persistent state vector (the plant's own state is a separate array).
+# Layout of the loop's persistent state vector (the plant's own state is a separate array):
+# the regulator, the last recorded torque and angles, the linearization point (angles, age in
+# steps, the cosines and sines of the jaws' absolute angles there), the mean angles of the
+# last step.
 (S_INTEG, S_DFILT, S_PREV, S_SATTIME, S_TAU, S_MEAS4, S_XREF2, S_XREF4, S_AGE, S_TRIPVAL,
- S_AVG2, S_AVG4, S_PREV2, S_MEAS2) = range(14)
-N_STATE = 14
+ S_AVG2, S_AVG4, S_PREV2, S_MEAS2, S_C2, S_S2, S_C4, S_S4) = range(18)
+N_STATE = 18
 # Regulator vector: theta4 PID (ki, kp, kd, derivative pole), theta2 PID (the same four).
 C_THETA4, C_THETA2 = 0, 4
 # Drive vector: mode, offset, amplitude, omega, t0, ramp_from, ramp_time, number of
@@ -91,12 +98,18 @@ C_THETA4, C_THETA2 = 0, 4
 D_MODE, D_OFFSET, D_AMP, D_OMEGA, D_T0, D_FROM, D_RAMP, D_NLINES = range(8)
 D_LINES = 8
 N_DRIVE = D_LINES + 3 * MAX_DRIVE_LINES
+# The drive's sines (the sine, then each line): sin and cos of the phase now, sin and cos of
+# the phase advance per sample.
+N_SINES = 4 * (1 + MAX_DRIVE_LINES)
 # Limits vector: K_T, v_max, v_lsb, max angle, max strain, saturation timeout, resolution, h,
 # integrating readout (1) or instantaneous (0), the plant's true K_T (L_KT is the device's).
 L_KT, L_VMAX, L_VLSB, L_ANGLE, L_STRAIN, L_SATT, L_RES, L_H, L_INTEG, L_KT_TRUE = range(10)
+_NO_NOISE = np.zeros((2, 0))  # an ideal readout
+
+_INV_FACT = np.array([1.0 / math.factorial(k) for k in range(TAYLOR_ORDER + 3)])
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _matmul(a, b, out):
     """out = a @ b for small square matrices, by loops (no BLAS call per product)."""
     m = a.shape[0]
@@ -109,40 +122,82 @@ def _matmul(a, b, out):
 
 
 @numba.njit(cache=True, nogil=True)
+def _balance(x):
+    """Powers of two d (x = D y D^-1, D = diag(d)) that balance the rows and columns of x.
+
+    The Parlett-Reinsch iteration (as LAPACK's gebal): the plant's states (rad, rad/s, N) give
+    a Jacobian whose norm is far above its spectral radius; in the balanced basis the scaling
+    and squaring needs fewer squarings. Powers of two make the similarity exact.
+    """
+    m = x.shape[0]
+    y = x.copy()
+    d = np.ones(m)
+    done = False
+    while not done:
+        done = True
+        for i in range(m):
+            c = 0.0
+            r = 0.0
+            for j in range(m):
+                if j != i:
+                    c += abs(y[j, i])
+                    r += abs(y[i, j])
+            if c == 0.0 or r == 0.0:
+                continue
+            g = r / 2.0
+            f = 1.0
+            s = c + r
+            while c < g:
+                f *= 2.0
+                c *= 4.0
+            g = r * 2.0
+            while c > g:
+                f /= 2.0
+                c /= 4.0
+            if (c + r) / f < 0.95 * s:
+                done = False
+                d[i] *= f
+                for j in range(m):
+                    y[i, j] /= f
+                    y[j, i] *= f
+    return y, d
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
 def _phis(x):
-    """(phi1(X), phi2(X)) of a small square matrix by Taylor series, scaling and squaring.
+    """(phi1(X), phi2(X)) of a small square matrix by balancing, Taylor series, scaling and
+    squaring.
 
     phi1(X) = X^-1 (e^X - I) and phi2(X) = X^-2 (e^X - I - X); the doubling formulas are
     phi1(2Y) = (e^Y phi1(Y) + phi1(Y)) / 2 and phi2(2Y) = (e^Y phi2(Y) + phi1(Y) + phi2(Y)) / 4.
     """
     m = x.shape[0]
+    y, d = _balance(x)
     norm = 0.0
     for i in range(m):
         row = 0.0
         for j in range(m):
-            row += abs(x[i, j])
+            row += abs(y[i, j])
         norm = max(norm, row)
     s = 0
     if norm > 0.5:
         s = int(math.ceil(math.log2(norm / 0.5)))
-    y = x / (2.0**s)
-    eye = np.eye(m)
-    e = eye.copy()
-    p1 = eye.copy()
-    p2 = 0.5 * eye
-    term = eye.copy()
+    y *= 1.0 / (2.0**s)
+    e = np.eye(m)
+    p1 = np.eye(m)
+    p2 = 0.5 * np.eye(m)
+    term = np.eye(m)
     tmp = np.empty((m, m))
-    fact = 1.0
     for k in range(1, TAYLOR_ORDER + 1):
         _matmul(term, y, tmp)  # Y^k
         term, tmp = tmp, term
-        fact *= k  # k!
+        c0, c1, c2 = _INV_FACT[k], _INV_FACT[k + 1], _INV_FACT[k + 2]
         for i in range(m):
             for j in range(m):
                 t = term[i, j]
-                e[i, j] += t / fact
-                p1[i, j] += t / (fact * (k + 1))  # Y^k / (k+1)!
-                p2[i, j] += t / (fact * (k + 1) * (k + 2))  # Y^k / (k+2)!
+                e[i, j] += t * c0  # Y^k / k!
+                p1[i, j] += t * c1  # Y^k / (k+1)!
+                p2[i, j] += t * c2  # Y^k / (k+2)!
     for _ in range(s):
         _matmul(e, p2, tmp)
         for i in range(m):
@@ -154,6 +209,11 @@ def _phis(x):
                 p1[i, j] = 0.5 * (tmp[i, j] + p1[i, j])
         _matmul(e, e, tmp)
         e, tmp = tmp, e
+    for i in range(m):  # back from the balanced basis: M[i, j] d[i] / d[j]
+        for j in range(m):
+            r = d[i] / d[j]
+            p1[i, j] *= r
+            p2[i, j] *= r
     return p1, p2
 
 
@@ -201,84 +261,157 @@ def _waveform(dv, t):
     return value
 
 
-@numba.njit(cache=True, nogil=True)
-def _run(n0, n, xs, st, phi, psi, p, dv, ctrl, lim, noise, out):
+@numba.njit(cache=True, nogil=True, inline="always")
+def _waveform_turned(dv, k, h, sines):
+    """:func:`_waveform` at the k-th sample of the drive (t = t0 + k h), its sines turned.
+
+    Each sine's phase advances by omega h per sample: sin and cos of the phase are rotated by
+    that angle (four products) instead of evaluated, and evaluated afresh every
+    ``SINE_RESYNC`` samples (the rotation's round-off, 1e-16 per sample, stays below 1e-13
+    of the amplitude). ``sines`` (``N_SINES``) carries the rotation from sample to sample.
+    """
+    dt = k * h
+    base = dv[D_OFFSET]
+    if dv[D_RAMP] > 0.0 and dt < dv[D_RAMP]:
+        base = dv[D_FROM] + (dv[D_OFFSET] - dv[D_FROM]) * dt / dv[D_RAMP]
+    fresh = k % SINE_RESYNC == 0
+    value = base
+    for j in range(1 + int(dv[D_NLINES])):
+        if j == 0:
+            omega, amp, phase = dv[D_OMEGA], dv[D_AMP], 0.0
+        else:
+            q = D_LINES + 3 * (j - 1)
+            omega, amp, phase = dv[q], dv[q + 1], dv[q + 2]
+        if amp == 0.0:
+            continue
+        r = 4 * j
+        if fresh:
+            a = omega * dt + phase
+            sines[r], sines[r + 1] = math.sin(a), math.cos(a)
+            sines[r + 2], sines[r + 3] = math.sin(omega * h), math.cos(omega * h)
+        else:
+            sn, cs, sw, cw = sines[r], sines[r + 1], sines[r + 2], sines[r + 3]
+            sines[r] = sn * cw + cs * sw
+            sines[r + 1] = cs * cw - sn * sw
+        value += amp * sines[r]
+    return value
+
+
+@register_jitable
+def _turn(c0, s0, d):
+    """cos and sin of a + d from c0 = cos a, s0 = sin a and a small turn d (|d| <= 1e-3).
+
+    sin d and cos d by their Taylor series to d^3 and d^4: the rest, below d^5 / 120 = 1e-17,
+    is under the round-off of sin and cos.
+    """
+    d2 = d * d
+    sd = d - d * d2 * (1.0 / 6.0)
+    cd = 1.0 - d2 * (0.5 - d2 * (1.0 / 24.0))
+    return c0 * cd - s0 * sd, s0 * cd + c0 * sd
+
+
+@numba.njit(cache=True, nogil=True, fastmath={"contract"})
+def _run(n0, n, xs, st, phi, psi, sines, p, dv, ctrl, lim, noise, out):
     """Advance the device loop by n samples from sample index n0.
 
-    ``xs`` is the plant's state (jaws, then the arms' forces), updated in place.
+    ``xs`` is the plant's state (jaws, then the arms' forces), updated in place; ``phi`` and
+    ``psi`` the step's matrices at the linearization point, kept from call to call with
+    ``st`` and ``sines``.
 
     The readout of sample i is the mean of the jaw angles over the interval that ends at it
     (an integrating capacitance-to-digital converter) when ``lim[L_INTEG]`` is 1, the
-    instantaneous angles otherwise.
+    instantaneous angles otherwise. ``noise`` (2, n) is added to it; an empty ``noise``
+    (2, 0) is an ideal readout.
+
+    The plant is re-linearized when a jaw moved by ``JACOBIAN_REFRESH_RAD`` from the
+    linearization point or after ``JACOBIAN_REFRESH_STEPS``. Between two linearizations the
+    jaws' sines and cosines are turned from those at the linearization point
+    (:func:`_turn`, exact to round-off) instead of evaluated.
 
     Fills ``out[:, :count]`` with (t, theta2, theta4, tau2, v2, v4) and returns
     ``(count, trip_code)``; on a trip the drive is switched off and the loop stops.
     """
     h = lim[L_H]
     kt = lim[L_KT]
+    kt_true = lim[L_KT_TRUE]
     vmax = lim[L_VMAX]
     vlsb = lim[L_VLSB]
     res = lim[L_RES]
+    angle_max = lim[L_ANGLE]
+    integrating = lim[L_INTEG] > 0.0
+    noisy = noise.shape[1] > 0
     tau_min = -kt * vmax * vmax
     x = xs.copy()
     dim = x.shape[0]
     u = np.zeros(2)
     fx = np.empty(dim)
     ulim = p[P_UHAT] * (1.0 - lim[L_STRAIN])  # the strain interlock's shortest length [m]
+    l_jaw = p[P_L]
+    th2hat = p[P_TH2HAT]
+    th4hat = p[P_TH4HAT]
+    n_t0 = round(dv[D_T0] / h)  # the sample at which the drive began
+    mode = int(dv[D_MODE])
+    # The loop's persistent state, kept in locals and written back when the loop ends.
+    integ, dfilt, prev4, prev2 = st[S_INTEG], st[S_DFILT], st[S_PREV], st[S_PREV2]
+    sattime, avg2, avg4 = st[S_SATTIME], st[S_AVG2], st[S_AVG4]
+    xref2, xref4, age = st[S_XREF2], st[S_XREF4], st[S_AGE]
+    c2r, s2r, c4r, s4r = st[S_C2], st[S_S2], st[S_C4], st[S_S4]
+    tau_applied = st[S_TAU]
+    m2 = st[S_MEAS2]
+    m4 = st[S_MEAS4]
+    count = n
+    trip = TRIP_NONE
     for i in range(n):
         t = (n0 + i) * h
         # Capacitive readout: noise and resolution of the converter, in angle units.
-        if lim[L_INTEG] > 0.0:
-            m2 = st[S_AVG2] + noise[0, i]
-            m4 = st[S_AVG4] + noise[1, i]
+        if integrating:
+            m2 = avg2
+            m4 = avg4
         else:
-            m2 = x[0] + noise[0, i]
-            m4 = x[2] + noise[1, i]
+            m2 = x[0]
+            m4 = x[2]
+        if noisy:
+            m2 += noise[0, i]
+            m4 += noise[1, i]
         if res > 0.0:
             m2 = res * math.floor(m2 / res + 0.5)
             m4 = res * math.floor(m4 / res + 0.5)
-        mode = int(dv[D_MODE])
-        trip = TRIP_NONE
         tau = 0.0
         if mode == MODE_TORQUE:
-            tau = _waveform(dv, t)
+            tau = _waveform_turned(dv, n0 + i - n_t0, h, sines)
             if tau < tau_min:
                 trip = TRIP_VOLTAGE
                 st[S_TRIPVAL] = math.sqrt(-tau / kt)
             tau = min(tau, 0.0)  # a comb drive only pulls
-        elif mode == MODE_REGULATE:
-            ref = _waveform(dv, t)
-            tau, st[S_INTEG], st[S_DFILT], sat = pid_step(
-                ref, m4, st[S_INTEG], st[S_DFILT], st[S_PREV],
-                ctrl[C_THETA4], ctrl[C_THETA4 + 1], ctrl[C_THETA4 + 2], ctrl[C_THETA4 + 3],
-                h, tau_min,
-            )
-            st[S_SATTIME] = st[S_SATTIME] + h if sat == -1 else 0.0
-            if st[S_SATTIME] > lim[L_SATT]:
+        elif mode == MODE_REGULATE or mode == MODE_POSITION:
+            ref = _waveform_turned(dv, n0 + i - n_t0, h, sines)
+            if mode == MODE_REGULATE:
+                tau, integ, dfilt, sat = pid_step(
+                    ref, m4, integ, dfilt, prev4,
+                    ctrl[C_THETA4], ctrl[C_THETA4 + 1], ctrl[C_THETA4 + 2], ctrl[C_THETA4 + 3],
+                    h, tau_min,
+                )
+            else:
+                # Jaw 2 holds its own angle: the same PID on theta2, with its own gains.
+                tau, integ, dfilt, sat = pid_step(
+                    ref, m2, integ, dfilt, prev2,
+                    ctrl[C_THETA2], ctrl[C_THETA2 + 1], ctrl[C_THETA2 + 2], ctrl[C_THETA2 + 3],
+                    h, tau_min,
+                )
+            sattime = sattime + h if sat == -1 else 0.0
+            if sattime > lim[L_SATT]:
                 trip = TRIP_SATURATION
-                st[S_TRIPVAL] = st[S_SATTIME]
-        elif mode == MODE_POSITION:
-            # Jaw 2 holds its own angle: the same PID on theta2, with its own gains.
-            ref = _waveform(dv, t)
-            tau, st[S_INTEG], st[S_DFILT], sat = pid_step(
-                ref, m2, st[S_INTEG], st[S_DFILT], st[S_PREV2],
-                ctrl[C_THETA2], ctrl[C_THETA2 + 1], ctrl[C_THETA2 + 2], ctrl[C_THETA2 + 3],
-                h, tau_min,
-            )
-            st[S_SATTIME] = st[S_SATTIME] + h if sat == -1 else 0.0
-            if st[S_SATTIME] > lim[L_SATT]:
-                trip = TRIP_SATURATION
-                st[S_TRIPVAL] = st[S_SATTIME]
-        st[S_PREV] = m4
-        st[S_PREV2] = m2
+                st[S_TRIPVAL] = sattime
+        prev4 = m4
+        prev2 = m2
         # Interlocks on what the device measures.
-        if max(abs(m2), abs(m4)) > lim[L_ANGLE]:
+        if max(abs(m2), abs(m4)) > angle_max:
             trip = TRIP_ANGLE
             st[S_TRIPVAL] = max(abs(m2), abs(m4))
         # B and C move on circles of radius l: |BC| >= u^ - l (|m2| + |m4|), so the
         # closure is needed only when that bound reaches the interlock's length.
-        if p[P_L] * (abs(m2) + abs(m4)) > p[P_UHAT] - ulim:
-            u_t, _ = closure(p[P_TH2HAT] + m2, p[P_TH4HAT] + m4, p[P_D], p[P_L])
+        if l_jaw * (abs(m2) + abs(m4)) > p[P_UHAT] - ulim:
+            u_t, _ = closure(th2hat + m2, th4hat + m4, p[P_D], l_jaw)
             strain = (p[P_UHAT] - u_t) / p[P_UHAT]
             if strain > lim[L_STRAIN]:
                 trip = TRIP_STRAIN
@@ -296,43 +429,58 @@ def _run(n0, n, xs, st, phi, psi, p, dv, ctrl, lim, noise, out):
         out[3, i] = tau_applied
         out[4, i] = v2
         out[5, i] = 0.0
-        st[S_TAU] = tau_applied
-        st[S_MEAS4] = m4
-        st[S_MEAS2] = m2
-        if trip != TRIP_NONE:
-            dv[D_MODE] = MODE_OFF
         # Plant over one sample with the voltage held (exponential Euler).
-        u[0] = -lim[L_KT_TRUE] * v2 * v2  # the torque the plant feels (Eq. 16)
-        st[S_AGE] += 1.0
+        u[0] = -kt_true * v2 * v2  # the torque the plant feels (Eq. 16)
+        d2 = x[0] - xref2
+        d4 = x[2] - xref4
+        if abs(d2) <= TURN_MAX_RAD and abs(d4) <= TURN_MAX_RAD:
+            c2, sn2 = _turn(c2r, s2r, d2)
+            c4, sn4 = _turn(c4r, s4r, d4)
+        else:
+            c2, sn2 = math.cos(th2hat + x[0]), math.sin(th2hat + x[0])
+            c4, sn4 = math.cos(th4hat + x[2]), math.sin(th4hat + x[2])
+        rhs_trig_into(x, u, p, c2, sn2, c4, sn4, fx)
+        age += 1.0
         if (
-            abs(x[0] - st[S_XREF2]) > JACOBIAN_REFRESH_RAD
-            or abs(x[2] - st[S_XREF4]) > JACOBIAN_REFRESH_RAD
-            or st[S_AGE] > JACOBIAN_REFRESH_STEPS
+            abs(d2) > JACOBIAN_REFRESH_RAD
+            or abs(d4) > JACOBIAN_REFRESH_RAD
+            or age > JACOBIAN_REFRESH_STEPS
         ):
             _step_matrices(x, u, p, h, phi, psi)
-            st[S_XREF2] = x[0]
-            st[S_XREF4] = x[2]
-            st[S_AGE] = 0.0
-        rhs_into(x, u, p, fx)
+            xref2 = x[0]
+            xref4 = x[2]
+            c2r, s2r = math.cos(th2hat + xref2), math.sin(th2hat + xref2)
+            c4r, s4r = math.cos(th4hat + xref4), math.sin(th4hat + xref4)
+            age = 0.0
         # Mean state over the step (what the converter integrates) and the next state, as
         # explicit products summed left to right (no temporary arrays in the hot loop).
-        a2 = x[0]
-        a4 = x[2]
-        for j in range(dim):
-            a2 += psi[0, j] * fx[j]
-            a4 += psi[2, j] * fx[j]
-        st[S_AVG2] = a2
-        st[S_AVG4] = a4
+        if integrating:
+            a2 = x[0]
+            a4 = x[2]
+            for j in range(dim):
+                a2 += psi[0, j] * fx[j]
+                a4 += psi[2, j] * fx[j]
+            avg2 = a2
+            avg4 = a4
+        # The jaws' accelerations come last in the sums: they are the last terms known.
         for r in range(dim):
-            acc = phi[r, 0] * fx[0]
-            for j in range(1, dim):
+            acc = x[r] + phi[r, 0] * fx[0] + phi[r, 2] * fx[2]
+            for j in range(N_JAW_STATES, dim):
                 acc += phi[r, j] * fx[j]
-            x[r] += acc
+            x[r] = acc + phi[r, 1] * fx[1] + phi[r, 3] * fx[3]
         if trip != TRIP_NONE:
-            xs[:] = x
-            return i + 1, trip
+            dv[D_MODE] = MODE_OFF
+            count = i + 1
+            break
     xs[:] = x
-    return n, TRIP_NONE
+    st[S_INTEG], st[S_DFILT], st[S_PREV], st[S_PREV2] = integ, dfilt, prev4, prev2
+    st[S_SATTIME], st[S_AVG2], st[S_AVG4] = sattime, avg2, avg4
+    st[S_XREF2], st[S_XREF4], st[S_AGE] = xref2, xref4, age
+    st[S_C2], st[S_S2], st[S_C4], st[S_S4] = c2r, s2r, c4r, s4r
+    st[S_TAU] = tau_applied
+    st[S_MEAS4] = m4
+    st[S_MEAS2] = m2
+    return count, trip
 
 
 class SimulatedGripper:
@@ -429,6 +577,7 @@ class SimulatedGripper:
         self._st = np.zeros(N_STATE)
         self._xs = np.zeros(N_JAW_STATES)
         self._dv = np.zeros(N_DRIVE)
+        self._sines = np.zeros(N_SINES)
         self._ctrl = np.zeros(8)
         self.set_sample(sample)
         self.configure(RegulatorSettings())
@@ -503,12 +652,13 @@ class SimulatedGripper:
         if self._pace == "realtime" and self._wall0 is None:
             self._wall0 = self._clock() - self._n * self._h
         if self._noise is not None and self._noise.angle_std > 0:
-            noise = self._rng.standard_normal((2, n)) * self._noise.angle_std
+            noise = self._rng.standard_normal((2, n))
+            noise *= self._noise.angle_std
         else:
-            noise = np.zeros((2, n))
+            noise = _NO_NOISE
         out = np.empty((6, n))
-        count, trip = _run(self._n, n, self._xs, self._st, self._phi, self._psi, self._p,
-                           self._dv, self._ctrl, self._lim, noise, out)
+        count, trip = _run(self._n, n, self._xs, self._st, self._phi, self._psi, self._sines,
+                           self._p, self._dv, self._ctrl, self._lim, noise, out)
         self._n += count
         reason = self._trip_reason(trip) if trip != TRIP_NONE else None
         if reason is not None:
@@ -517,7 +667,9 @@ class SimulatedGripper:
             wait = self._wall0 + self._n * self._h - self._clock()
             if wait > 0:
                 self._sleep(wait)
-        return SampleBlock(*(out[j, :count].copy() for j in range(6)), trip=reason)
+        if count < n:
+            out = out[:, :count].copy()
+        return SampleBlock(*out, trip=reason)
 
     def stop(self) -> None:
         self._dv[:] = 0.0
