@@ -113,6 +113,12 @@ _INV_FACT = np.array([1.0 / math.factorial(k) for k in range(TAYLOR_ORDER + 3)])
 def _matmul(a, b, out):
     """out = a @ b for small square matrices, by loops (no BLAS call per product)."""
     m = a.shape[0]
+    if m == N_JAW_STATES:  # a Kelvin-Voigt sample: loops of a known length, unrolled
+        for i in range(N_JAW_STATES):
+            for j in range(N_JAW_STATES):
+                out[i, j] = (a[i, 0] * b[0, j] + a[i, 1] * b[1, j] + a[i, 2] * b[2, j]
+                             + a[i, 3] * b[3, j])
+        return
     for i in range(m):
         for j in range(m):
             acc = 0.0
@@ -310,7 +316,7 @@ def _turn(c0, s0, d):
     return c0 * cd - s0 * sd, s0 * cd + c0 * sd
 
 
-@numba.njit(cache=True, nogil=True, fastmath={"contract"})
+@numba.njit(cache=True, nogil=True, fastmath={"contract", "arcp"})
 def _run(n0, n, xs, st, phi, psi, sines, p, dv, ctrl, lim, noise, out):
     """Advance the device loop by n samples from sample index n0.
 
@@ -328,7 +334,7 @@ def _run(n0, n, xs, st, phi, psi, sines, p, dv, ctrl, lim, noise, out):
     jaws' sines and cosines are turned from those at the linearization point
     (:func:`_turn`, exact to round-off) instead of evaluated.
 
-    Fills ``out[:, :count]`` with (t, theta2, theta4, tau2, v2, v4) and returns
+    Fills ``out[:, :count]`` with (t, theta2, theta4, tau2, v2) and returns
     ``(count, trip_code)``; on a trip the drive is switched off and the loop stops.
     """
     h = lim[L_H]
@@ -428,7 +434,6 @@ def _run(n0, n, xs, st, phi, psi, sines, p, dv, ctrl, lim, noise, out):
         out[2, i] = m4
         out[3, i] = tau_applied
         out[4, i] = v2
-        out[5, i] = 0.0
         # Plant over one sample with the voltage held (exponential Euler).
         u[0] = -kt_true * v2 * v2  # the torque the plant feels (Eq. 16)
         d2 = x[0] - xref2
@@ -656,7 +661,7 @@ class SimulatedGripper:
             noise *= self._noise.angle_std
         else:
             noise = _NO_NOISE
-        out = np.empty((6, n))
+        out = np.empty((5, n))
         count, trip = _run(self._n, n, self._xs, self._st, self._phi, self._psi, self._sines,
                            self._p, self._dv, self._ctrl, self._lim, noise, out)
         self._n += count
@@ -669,7 +674,8 @@ class SimulatedGripper:
                 self._sleep(wait)
         if count < n:
             out = out[:, :count].copy()
-        return SampleBlock(*out, trip=reason)
+        # v4 (comb drive 4 is never driven) as zeros that cost nothing until read.
+        return SampleBlock(*out, np.zeros(count), trip=reason)
 
     def stop(self) -> None:
         self._dv[:] = 0.0

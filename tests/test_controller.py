@@ -62,9 +62,12 @@ def test_advised_pid_holds_the_grip_without_oscillation(k):
     err = tail.theta4 - target
     # Converged to within 1 % (soft, viscous samples leave a slow tail: the closed loop has a
     # pole near the plant's zero at about -k/c), and no oscillation: the error decays
-    # monotonically without changing sign.
+    # monotonically without changing sign. Below 1e-15 rad (a stiff sample's loop converges to
+    # ~5e-17 rad, a few tens of ulps of theta4) the error is the loop's round-off: its sign is
+    # no oscillation.
     assert np.max(np.abs(err)) < 1e-2 * abs(target)
-    assert np.all(np.sign(err) == np.sign(err[0]))
+    moving = err[np.abs(err) > 1e-15]
+    assert np.all(np.sign(moving) == np.sign(moving[:1]))
     assert np.all(np.diff(np.abs(err)) <= 1e-15)
 
 
