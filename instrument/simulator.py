@@ -21,6 +21,13 @@ its limit and DAC quantisation, the interlocks) runs compiled by numba. Besides 
 torque and the PID on theta4 the loop holds jaw 2's own angle (``Drive("position")``, a PID
 on theta2 with its own gains), the drive for samples without an equilibrium stiffness.
 
+What a sample costs (issue 15): one evaluation of ``f``, whose sines and cosines of the jaws
+are turned from those at the linearization point by the microradians the jaws moved since
+(:func:`_turn`, exact to round-off), and one product by the step matrix; the drive's sines are
+rotated by omega h per sample (:func:`_waveform_turned`). The step matrices are recomputed at a
+re-linearization only (the Jacobian by central differences, phi1 and phi2 by balancing, Taylor
+series, scaling and squaring).
+
 Every run is replayable: the sensor noise comes from the ``rng`` passed in, time is the
 sample counter, and the wall clock (``clock``, ``sleep``) is used for ``realtime`` pacing only.
 """
