@@ -8,7 +8,7 @@ Signatures (stable)::
                       mode: "torque" | "reference", k_static: float, *,
                       noise: "white" | "local" | "readout" | None = None,
                       settle_periods: int = 0,
-                      readout: ReadoutConventions = INTEGRATING)
+                      readout: ReadoutConventions = INTEGRATING, balance: bool = True)
         -> FrequencyData            # FrequencyData.result is the FrequencyResult
     analyse_measurement(params: GripperParams, k_estimate: Estimate, op: OperatingPoint,
                         per_frequency: Sequence[FrequencyData], *, grip: GripData | None = None)
@@ -295,11 +295,14 @@ def analyse_frequency(
     noise: Literal["white", "local", "readout"] | None = None,
     settle_periods: int = 0,
     readout: ReadoutConventions = INTEGRATING,
+    balance: bool = True,
 ) -> FrequencyData:
     """Lock-in, ratios and the paper's blocks C-E at one frequency (see the module docstring).
 
     ``readout``: the device's conventions (:mod:`instrument.readout`), which undo the
-    sampled-data factor of theta4/tau2.
+    sampled-data factor of theta4/tau2. ``balance=False`` leaves out jaw 4's block balance
+    (``FrequencyData.balance`` None): what the settling test, which keeps only the result,
+    does not need.
     """
     _check_block(block, "analyse_frequency")
     if mode not in ("torque", "reference"):
@@ -319,7 +322,7 @@ def analyse_frequency(
     return _frequency_data(
         params, op, block, omega, mode, k_static, phasors, cov, noise=noise, degree=degree,
         readout=readout, settle_periods=settle_periods,
-        balance=_block_balance(params, block, [omega], [x2], [x4], noise),
+        balance=_block_balance(params, block, [omega], [x2], [x4], noise) if balance else None,
         amplitude_peak=peak_amplitude(block.theta4),
         amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
     )

@@ -38,7 +38,7 @@ from . import analysis
 from .analysis import FrequencyData, GripData
 from .equilibrium import operating_point_from_angles
 from .estimators import static_stiffness
-from .estimators.direct import balance_terms
+from .estimators.direct import balance_terms, hinge_balance
 from .params import DEFAULT_TOLERANCES, CalibrationUncertainty, GripperParams, Tolerances
 from .results import BudgetEntry, Estimate, MeasurementResult, Ratio
 from .spectroscopy import LINEARISATION_REL, measured_spectrum, with_model_fits
@@ -245,8 +245,16 @@ def _rebalance(fd: FrequencyData, old: GripperParams, new: GripperParams, orbit=
         return None
     f2, f4, r2, r4 = _orbit(fd) if orbit is None else orbit
     a0, b0, r0 = balance_terms(old, f2, f4, r2, r4) if old_terms is None else old_terms
-    a1, b1, r1 = balance_terms(new, f2, f4, r2, r4)
+    if _geometry(new) == _geometry(old):  # A, B are the four-bar's alone: only R moves
+        a1, b1, r1 = a0, b0, hinge_balance(new, f4, r4)
+    else:
+        a1, b1, r1 = balance_terms(new, f2, f4, r2, r4)
     return dataclasses.replace(bal, A=bal.A + a1 - a0, B=bal.B + b1 - b0, R=bal.R + r1 - r0)
+
+
+def _geometry(params: GripperParams) -> tuple[float, float, float, float]:
+    """The four-bar's parameters, the only ones the balance's A and B depend on (Eq. 15)."""
+    return params.theta2_hat, params.theta4_hat, params.frame_length, params.jaw_length
 
 
 @dataclass(frozen=True)

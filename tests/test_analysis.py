@@ -231,6 +231,16 @@ def test_frequency_data_type_and_settle_periods():
     assert isinstance(fd, FrequencyData) and fd.result.settle_periods == 7
 
 
+def test_a_frequency_analysed_without_its_balance_has_the_same_result():
+    """What the settling test asks for (balance=False): the result alone, no block balance."""
+    rng = np.random.default_rng(1)
+    op, _, _, blocks = synthetic(1e-2, 1e-3, [20.0], 1e-6, rng, periods=8)
+    full = analyse_frequency(G, op, blocks[0], 20.0, "torque", 1e-2)
+    bare = analyse_frequency(G, op, blocks[0], 20.0, "torque", 1e-2, balance=False)
+    assert full.balance is not None and bare.balance is None
+    assert bare.result == full.result
+
+
 def test_bad_input_is_refused():
     rng = np.random.default_rng(2)
     op, _, static, blocks = synthetic(1e-2, 1e-3, [20.0], 1e-6, rng, periods=2)

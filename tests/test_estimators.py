@@ -379,3 +379,16 @@ def test_static_balance_is_eq18_and_sharpens_k():
     z = np.array(z)
     assert np.all(np.abs(np.std(z, axis=0) - 1) < 0.13)
     assert np.mean(stds) < 0.5 * np.mean(bare_stds)  # the balance carries k
+
+
+def test_closed_form_whitening_is_the_cholesky_factor_of_the_inverse():
+    """_solve's closed-form 2x2 whitening: W^T W = C^-1, W the transposed Cholesky factor."""
+    from instrument.estimators.direct import _whitening
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(50, 2, 2)) * np.logspace(-12, 3, 50)[:, None, None]
+    cov = x @ np.swapaxes(x, 1, 2) + 1e-3 * np.abs(x).max(axis=(1, 2))[:, None, None] ** 2 * np.eye(2)
+    w = _whitening(cov)
+    ref = np.swapaxes(np.linalg.cholesky(np.linalg.inv(cov)), 1, 2)
+    assert np.allclose(w, ref, rtol=1e-10, atol=0.0)
+    assert np.allclose(np.swapaxes(w, 1, 2) @ w @ cov, np.eye(2), rtol=0, atol=1e-10)

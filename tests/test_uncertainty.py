@@ -75,6 +75,23 @@ def test_reanalysis_with_shared_orbits_is_the_reanalysis_without(recorded):
         assert U._values(a) == U._values(b)
 
 
+def test_a_balance_moved_by_the_hinges_alone_is_its_full_re_evaluation(recorded):
+    """_rebalance keeps A and B when the four-bar's geometry is unchanged: the same balance
+    as evaluating every term again on the orbit."""
+    _, rec, inputs = recorded
+    fd = next(f for f in rec.per_frequency if f.balance is not None)
+    orbit = U._orbit(fd)
+    hinge = [i for i in inputs if U._geometry(i.shift(rec.params, i.u)) == U._geometry(rec.params)]
+    assert len(hinge) >= 8  # inertia, hinge stiffness, damping, torque constant
+    for item in hinge:
+        moved = item.shift(rec.params, item.u)
+        fast = U._rebalance(fd, rec.params, moved, orbit)
+        a0, b0, r0 = U.balance_terms(rec.params, *orbit)
+        a1, b1, r1 = U.balance_terms(moved, *orbit)
+        assert (fast.A, fast.B) == (fd.balance.A + a1 - a0, fd.balance.B + b1 - b0)
+        assert fast.R == fd.balance.R + r1 - r0
+
+
 def test_reanalysis_with_the_same_parameters_reproduces_the_result(recorded):
     result, rec, _ = recorded
     again = U.reanalyse(rec, rec.params)

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..equilibrium import OperatingPoint, operating_point_from_angles
-from ..linearization import coefficients, geometry_terms
-from ..params import GripperParams, KelvinVoigt
+from ..linearization import _coefficients, geometry_terms
+from ..params import GripperParams
 from .misfit import mismatch_scale
 
 __all__ = [
@@ -38,6 +38,7 @@ __all__ = [
     "static_balance",
     "block_balance",
     "balance_terms",
+    "hinge_balance",
     "direct_estimate",
 ]
 
@@ -74,9 +75,11 @@ class DirectTerms:
 
 def _row_parts(params: GripperParams, op: OperatingPoint, s: np.ndarray):
     """Affine parts of q4 = b41 s + b40 and p4 = a42 s^2 + a41 s + a40 in (k, c) (Eq. 38)."""
-    c00 = coefficients(params, KelvinVoigt(0.0, 0.0), op)
-    c10 = coefficients(params, KelvinVoigt(1.0, 0.0), op)
-    c01 = coefficients(params, KelvinVoigt(0.0, 1.0), op)
+    gt = geometry_terms(params, op.theta2, op.theta4)  # one grip point, three (k, c)
+    hinges = (params.inertia, params.hinge_stiffness, params.hinge_damping)
+    c00 = _coefficients(gt, 0.0, 0.0, *hinges)
+    c10 = _coefficients(gt, 1.0, 0.0, *hinges)
+    c01 = _coefficients(gt, 0.0, 1.0, *hinges)
     p0 = (c00.a42 * s + c00.a41) * s + c00.a40  # Eq. 38: I4 s^2 + c4 s + k4 at k = c = 0
     pk = c10.a40 - c00.a40  # Eq. 38: d a40 / dk
     pc = (c01.a41 - c00.a41) * s  # Eq. 38: s d a41 / dc
@@ -197,9 +200,14 @@ def balance_terms(params: GripperParams, theta2, theta4, rate2, rate4) -> tuple[
     arm, _ = _arm(params, np.asarray(theta2, float), np.asarray(theta4, float))
     rarm = _rate_arm(params, np.asarray(theta2, float), np.asarray(theta4, float))
     big_b = float(np.mean(rarm[0] * np.asarray(rate2) + rarm[1] * np.asarray(rate4)))
-    big_r = params.hinge_stiffness * float(np.mean(theta4)) + params.hinge_damping * float(
+    return float(np.mean(arm)), big_b, hinge_balance(params, theta4, rate4)
+
+
+def hinge_balance(params: GripperParams, theta4, rate4) -> float:
+    """R = <k4 theta4 + c4 dtheta4/dt> of :func:`balance_terms` [N m]: the hinge's part of
+    Eq. 15, the only one that does not depend on the four-bar's geometry."""
+    return params.hinge_stiffness * float(np.mean(theta4)) + params.hinge_damping * float(
         np.mean(rate4))
-    return float(np.mean(arm)), big_b, big_r
 
 
 def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, rate_design,
@@ -279,19 +287,34 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     return Balance(A=big_a, B=big_b, R=big_r, cov=0.5 * (cov + cov.T))
 
 
+def _balance_arrays(balances: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """The balances' (A, B, R), shape (m, 3), and covariances, shape (m, 3, 3), for
+    :func:`_solve` (stacked once per estimate)."""
+    if not balances:
+        return np.empty((0, 3)), np.empty((0, 3, 3))
+    return (np.array([[bal.A, bal.B, bal.R] for bal in balances], dtype=float),
+            np.array([bal.cov for bal in balances], dtype=float))
+
+
 def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None,
-           balances: tuple = (), params: GripperParams | None = None):
+           balances: tuple[np.ndarray, np.ndarray] = (np.empty((0, 3)), np.empty((0, 3, 3)))):
     """One weighted least-squares solve; weights from p4 at ``theta`` (None: unweighted).
 
-    The frequencies' rows are whitened together (batched 2x2 algebra), each by the
-    covariance of its residual, errors in variables: de = p4 dH.
+    ``balances`` are :func:`_balance_arrays` of the balances, one row each, weighted by the
+    variance of its residual k A + c B - R (:meth:`Balance.variance`). The frequencies' rows
+    are whitened together (closed-form 2x2 algebra), each by the covariance of its residual,
+    errors in variables: de = p4 dH.
     """
-    rows, rhs = [], []
-    for bal in balances:
-        var = bal.variance(params, theta[0], theta[1]) if theta is not None else 0.0
-        w = 1.0 / math.sqrt(var) if var > 0 and math.isfinite(var) else 1.0 / max(abs(bal.R), 1e-300)
-        rows.append(w * np.array([[bal.A, bal.B]]))
-        rhs.append(np.array([w * bal.R]))
+    abr, bcov = balances
+    nb = abr.shape[0]
+    if theta is not None and nb:
+        v = np.array([theta[0], theta[1], -1.0])
+        var = (bcov @ v) @ v  # Balance.variance of each
+    else:
+        var = np.zeros(nb)
+    ok = (var > 0) & np.isfinite(var)
+    wb = np.where(ok, 1.0 / np.sqrt(np.where(ok, var, 1.0)),
+                  1.0 / np.maximum(np.abs(abr[:, 2]), 1e-300))
     n = terms.gk.size
     a = np.empty((n, 2, 2))
     a[:, 0, 0], a[:, 0, 1] = terms.gk.real, terms.gc.real
@@ -305,22 +328,37 @@ def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None,
         m[:, 0, 0], m[:, 0, 1] = p4.real, -p4.imag
         m[:, 1, 0], m[:, 1, 1] = p4.imag, p4.real
         cov_e = m @ h_cov @ np.swapaxes(m, 1, 2)
-        scale = np.trace(cov_e, axis1=1, axis2=2)
+        scale = cov_e[:, 0, 0] + cov_e[:, 1, 1]
         good = (scale > 0) & np.isfinite(scale)
         w = np.eye(2)[None] / np.maximum(np.abs(p4), 1e-300)[:, None, None]
         if np.any(good):
             cg = cov_e[good] + 1e-12 * scale[good, None, None] * np.eye(2)
-            # whitening: w^T w = cov_e^-1
-            w[good] = np.swapaxes(np.linalg.cholesky(np.linalg.inv(cg)), 1, 2)
-    rows.append((w @ a).reshape(2 * n, 2))
-    rhs.append(np.einsum("nij,nj->ni", w, b).reshape(2 * n))
-    a_w = np.vstack(rows)
-    b_w = np.concatenate(rhs)
-    colscale = np.maximum(np.linalg.norm(a_w, axis=0), 1e-300)
+            w[good] = _whitening(cg)
+    a_w = np.empty((nb + 2 * n, 2))
+    b_w = np.empty(nb + 2 * n)
+    a_w[:nb] = wb[:, None] * abr[:, :2]
+    b_w[:nb] = wb * abr[:, 2]
+    a_w[nb:] = (w @ a).reshape(2 * n, 2)
+    b_w[nb:] = np.einsum("nij,nj->ni", w, b).reshape(2 * n)
+    colscale = np.maximum(np.sqrt(np.einsum("ij,ij->j", a_w, a_w)), 1e-300)
     sol, *_ = np.linalg.lstsq(a_w / colscale, b_w, rcond=None)
     theta_new = sol / colscale
     resid = b_w - a_w @ theta_new
     return theta_new, a_w, float(resid @ resid)
+
+
+def _whitening(cov: np.ndarray) -> np.ndarray:
+    """Upper-triangular W with W^T W = cov^-1 for a stack (m, 2, 2) of covariances: the
+    transposed Cholesky factor of the inverse, in closed form."""
+    s00, s01, s10, s11 = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1]
+    det = s00 * s11 - s01 * s10
+    i00, i10, i11 = s11 / det, -s10 / det, s00 / det  # the inverse's lower triangle
+    l00 = np.sqrt(i00)
+    l10 = i10 / l00
+    l11 = np.sqrt(i11 - l10 * l10)
+    w = np.zeros_like(cov)
+    w[:, 0, 0], w[:, 0, 1], w[:, 1, 1] = l00, l10, l11
+    return w
 
 
 def direct_estimate(
@@ -376,10 +414,11 @@ def direct_estimate(
     balances = tuple(balances)
     dof = 2 * omega.size + len(balances) - 2
     terms = direct_terms(params, op, omega, h)
-    theta, a_w, chi2 = _solve(terms, h_cov, None, balances, params)
+    stacked = _balance_arrays(balances)
+    theta, a_w, chi2 = _solve(terms, h_cov, None, stacked)
     done = 0
     for _ in range(iterations):
-        theta, a_w, chi2 = _solve(terms, h_cov, theta, balances, params)
+        theta, a_w, chi2 = _solve(terms, h_cov, theta, stacked)
         done += 1
     weighted = bool(np.any(h_cov != 0))
     if weighted:
@@ -401,7 +440,7 @@ def direct_estimate(
                 x[i] += sgn * dh
                 op_i = operating_point_from_angles(params, x[0], x[1], op.tau2)
                 t_i = direct_terms(params, op_i, omega, h)
-                est.append(_solve(t_i, h_cov, theta if weighted else None, balances, params)[0])
+                est.append(_solve(t_i, h_cov, theta if weighted else None, stacked)[0])
             jac[:, i] = (est[0] - est[1]) / (2 * dh)
         cov = cov + jac @ op_cov @ jac.T
     return DirectFit(float(theta[0]), float(theta[1]), cov, chi2, dof, done, scale)
