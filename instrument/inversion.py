@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Literal
 
 import numpy as np
@@ -121,6 +122,45 @@ def _check(k: float, omega: float, value: float, bracket: tuple[float, float], q
         raise ValueError(f"observable must be 'magnitude' or 'phase', got {observable!r}")
 
 
+@lru_cache(maxsize=64)
+def _pieces(params: GripperParams, op: OperatingPoint, k: float, omega: float,
+            quantity: Quantity, observable: Observable, bracket: tuple[float, float]):
+    """The curve of :func:`invert_damping` split into monotone pieces in log c.
+
+    Returns ``(of_c, edges, extrema)``: the response as a function of c, the piece edges in
+    log10 c (the bracket's ends and the refined extrema) and the extrema alone. They do not
+    depend on the measured value: a frequency's repeated inversions (the settling test's
+    one-period estimates, the final one) share them.
+    """
+    lo, hi = bracket
+    ngrid = max(int(GRID_PER_DECADE * math.log10(hi / lo)), 16) + 1
+    logc = np.linspace(math.log10(lo), math.log10(hi), ngrid)
+    affine = response_in_c(params, op, k, omega)  # the c-free terms once
+    of_c = affine.w21 if quantity == "w21" else affine.theta_ratio
+    z = of_c(10.0**logc)
+    curve = np.abs(z) if observable == "magnitude" else np.unwrap(np.angle(z))
+
+    def y(lc: float) -> float:
+        zc = of_c(10.0**lc)
+        return float(abs(zc) if observable == "magnitude" else np.angle(zc))
+
+    # Monotone pieces: sign changes of the grid slope, ignoring round-off-flat steps.
+    dy = np.diff(curve)
+    scale = max(float(np.max(np.abs(curve))), 1e-300)
+    sig = np.where(np.abs(dy) > FLAT * scale, np.sign(dy), 0.0)
+    steps = np.flatnonzero(sig)  # grid point i is (near) an extremum where the slope's sign
+    extrema_idx = steps[1:][sig[steps[1:]] != sig[steps[:-1]]]  # differs from the last one
+    extrema = []
+    for i in extrema_idx:
+        peak = sig[i - 1] > 0 if sig[i - 1] != 0 else sig[i] < 0
+        res = minimize_scalar(
+            (lambda lc: -y(lc)) if peak else y, bounds=(logc[i - 1], logc[i + 1]),
+            method="bounded", options={"xatol": 1e-12},
+        )
+        extrema.append(float(res.x))
+    return of_c, (float(logc[0]), *extrema, float(logc[-1])), tuple(extrema)
+
+
 def invert_damping(
     params: GripperParams,
     op: OperatingPoint,
@@ -160,41 +200,12 @@ def invert_damping(
     DampingInversion
     """
     _check(k, omega, value, bracket, quantity, observable)
-    lo, hi = bracket
-    ngrid = max(int(GRID_PER_DECADE * math.log10(hi / lo)), 16) + 1
-    logc = np.linspace(math.log10(lo), math.log10(hi), ngrid)
-    affine = response_in_c(params, op, k, omega)  # the c-free terms once
-    of_c = affine.w21 if quantity == "w21" else affine.theta_ratio
-    z = of_c(10.0**logc)
-    curve = np.abs(z) if observable == "magnitude" else np.unwrap(np.angle(z))
+    of_c, edges, extrema = _pieces(params, op, float(k), float(omega), quantity, observable,
+                                   (float(bracket[0]), float(bracket[1])))
 
     def g(lc: float) -> float:
         return float(_observable(of_c(10.0**lc), observable, value))
 
-    def y(lc: float) -> float:
-        zc = of_c(10.0**lc)
-        return float(abs(zc) if observable == "magnitude" else np.angle(zc))
-
-    # Monotone pieces: sign changes of the grid slope, ignoring round-off-flat steps.
-    dy = np.diff(curve)
-    scale = max(float(np.max(np.abs(curve))), 1e-300)
-    sig = np.where(np.abs(dy) > FLAT * scale, np.sign(dy), 0.0)
-    extrema_idx, last = [], 0.0
-    for i, s in enumerate(sig):
-        if s == 0:
-            continue
-        if last != 0 and s != last:
-            extrema_idx.append(i)  # grid point i is (near) an extremum
-        last = s
-    extrema = []
-    for i in extrema_idx:
-        peak = sig[i - 1] > 0 if sig[i - 1] != 0 else sig[i] < 0
-        res = minimize_scalar(
-            (lambda lc: -y(lc)) if peak else y, bounds=(logc[i - 1], logc[i + 1]),
-            method="bounded", options={"xatol": 1e-12},
-        )
-        extrema.append(float(res.x))
-    edges = [logc[0], *extrema, logc[-1]]
     candidates, branches = [], []
     nseg = len(edges) - 1
     for j in range(nseg):

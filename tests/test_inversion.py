@@ -125,3 +125,20 @@ def test_bad_input_is_refused():
         invert_damping(G, op, 1e-2, OMEGA, 1.0, quantity="w12")
     with pytest.raises(ValueError, match="observable"):
         invert_damping(G, op, 1e-2, OMEGA, 1.0, observable="real")
+
+
+def test_the_pieces_of_a_curve_are_shared_by_its_inversions_and_split_it_at_its_extrema():
+    """The value-free part of an inversion is computed once per (grip, k, omega) and the
+    pieces it gives are monotone, their edges at the slope's sign changes of the grid."""
+    from instrument import inversion
+
+    op = _op(1e-2)
+    args = (G, op, 1e-2, OMEGA, "h", "phase", inversion.C_BRACKET)
+    inversion._pieces.cache_clear()
+    of_c, edges, extrema = inversion._pieces(*args)
+    assert inversion._pieces(*args)[1] is edges  # the second inversion reuses the first's
+    assert len(extrema) == 1 and edges == (math.log10(1e-6), *extrema, math.log10(10.0))
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        phase = np.angle(of_c(np.logspace(a, b, 200)))
+        slope = np.diff(phase)
+        assert np.all(slope >= -1e-12) or np.all(slope <= 1e-12)  # monotone within a piece
