@@ -186,3 +186,13 @@ def test_the_compile_message_is_for_a_first_start_only(tmp_path, monkeypatch):
     index.parent.mkdir()
     index.write_bytes(b"")
     assert simulator_cached()
+
+
+def test_the_command_tree_is_built_without_the_web_layers_libraries():
+    """A fresh `tweezers measure` pays for no import of the commands it does not run: the
+    parser of every command is built without httpx, pydantic or asyncio."""
+    code = ("import sys; from server.cli import build_parser; build_parser(); "
+            "print(sorted(m for m in ('httpx', 'pydantic', 'asyncio') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=_env(), cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]"

@@ -12,7 +12,6 @@ the ``params`` of ``/api/device``); the emulator reports it with ``SYSTem:PARame
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import logging
 import math
@@ -132,6 +131,8 @@ def emulated_gripper(params, sample, *, rate_hz, noise, rng, device_seed=None):
 
 
 def run(args: argparse.Namespace) -> int:
+    import asyncio  # here: `tweezers measure` starts without it
+
     import numpy as np
 
     from ..config import NoiseConfig

@@ -17,8 +17,6 @@ import os
 import sys
 import time
 
-import httpx
-
 __all__ = ["register", "run", "format_calibration"]
 
 POLL = 0.2  # [s] between two status requests
@@ -65,6 +63,8 @@ def format_calibration(cal: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    import httpx  # here: the other commands start without it
+
     token = args.token or os.environ.get("TWEEZERS_TOKEN")
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     if not (math.isfinite(args.timeout) and 0 < args.timeout <= 86_400):
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
     return 0 if cal["status"] == "completed" else 1
 
 
-def _checked(response: httpx.Response) -> dict:
+def _checked(response) -> dict:
     if response.status_code >= 400:
         try:
             detail = response.json().get("detail")

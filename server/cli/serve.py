@@ -13,15 +13,12 @@ second) it says so; then it prints ``ready`` once ``/api/health`` answers 200.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import importlib.util
 import os
 import socket
 import sys
 import time
 from pathlib import Path
-
-from pydantic import ValidationError
 
 __all__ = ["register", "run", "settings_from_args", "check_scheduler", "bind", "simulator_cached", "READY",
            "COMPILING"]
@@ -61,6 +58,8 @@ def register(subparsers) -> None:
 
 def settings_from_args(args: argparse.Namespace):
     """The :class:`~server.settings.Settings` of the environment, overridden by the options."""
+    from pydantic import ValidationError  # here, as asyncio: `tweezers measure` starts without them
+
     from server.settings import Settings
 
     names = ("host", "port", "viewer_port", "database", "backend", "hardware_address", "token",
@@ -148,6 +147,8 @@ def _server_class(app):
             if self.should_exit:  # the lifespan failed: uvicorn has logged why
                 return
             _announce(app)
+            import asyncio
+
             self._warm_task = asyncio.get_running_loop().create_task(
                 _follow_warm_up(app, cached))
 
@@ -181,6 +182,8 @@ def simulator_cached() -> bool:
 
 
 async def _follow_warm_up(app, cached: bool) -> None:
+    import asyncio
+
     manager = app.state.manager
     start = time.monotonic()
     warming = manager.warm_status()
