@@ -119,6 +119,10 @@ class GripData:
     rates: tuple[float, float] = (0.0, 0.0)  # d theta2/dt, d theta4/dt [rad/s], linear trend
     rate_cov: np.ndarray | None = None  # 2x2 covariance of the rates [rad^2/s^2]
     creep_sigma: float = 0.0  # |du/dt| over its std (normal-equivalent): > CREEP_SIGMA = creeps
+    # Per-sample variance of the angles' white readout noise [rad^2], mean over theta2 and
+    # theta4, from first differences (batch_means.difference_cov): blind to the creep and to a
+    # closed loop's slow response, unlike ``cov``, whose batch means count them; nan if unknown.
+    noise_var: float = math.nan
 
     @property
     def angle_cov(self) -> np.ndarray:
@@ -229,8 +233,10 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = BA
         note = _join(note, f"the grip still creeps (du/dt = {udot:.3g} m/s, {creep:.0f} std): "
                      "Eq. 18 is biased; the final result corrects it with the measured c")
     estimate = Estimate("stiffness", st.k, st.std, "static", note)
+    white, _ = difference_cov(data[:2])
     grip = GripData((float(mean[0]), float(mean[1]), float(mean[2])), cov, data.shape[1], batches,
-                    (float(slope[0]), float(slope[1])), slope_cov[:2, :2].copy(), float(creep))
+                    (float(slope[0]), float(slope[1])), slope_cov[:2, :2].copy(), float(creep),
+                    float(np.mean(np.diag(white))))
     return estimate, op, grip
 
 
@@ -575,7 +581,9 @@ def with_crb(result: MeasurementResult, params: GripperParams, config,
     if (grip is None or c is None or not per or not (k.resolved and c.resolved)
             or k.value <= 0 or c.value <= 0):
         return result
-    noise_var = float(np.mean(np.diag(grip.angle_cov))) * grip.n  # per sample [rad^2]
+    noise_var = grip.noise_var  # per sample [rad^2]
+    if not math.isfinite(noise_var):  # a GripData built without it: the means' covariance
+        noise_var = float(np.mean(np.diag(grip.angle_cov))) * grip.n
     if not (math.isfinite(noise_var) and noise_var > 0):
         return result
     omega = [fd.omega for fd in per]

@@ -13,6 +13,7 @@ from instrument.analysis import (
     analyse_grip,
     analyse_measurement,
     ratio,
+    with_crb,
 )
 from instrument.batch_means import batch_mean_cov, batch_trend
 from instrument.device import SampleBlock
@@ -319,6 +320,39 @@ def test_creeping_grip_is_flagged_and_corrected():
     assert "corrected for the creep" in static_k.note
     assert abs(static_k.value - k) < 4 * static_k.std
     assert abs(static_k.value - k) < 0.1 * abs(k_est.value - k)
+
+
+def test_crb_takes_the_white_readout_noise_not_a_creeping_grip_s_batch_means():
+    """The result's crb uses the static block's first-difference noise (1e-6 rad here), which
+    a creep's curvature, counted as correlated noise by batch means, does not inflate."""
+    import dataclasses
+
+    from instrument.config import ProtocolConfig
+
+    k, c, sigma = 1e-2, 1e-3, 1e-6
+    rng = np.random.default_rng(16)
+    op, _, _, blocks = synthetic(k, c, [5.0, 20.0], sigma, rng)
+    n = 20_000
+    t = np.arange(n) / RATE
+    zero = np.zeros(n)
+    bend = 2e-5 * np.exp(-t / 0.7)  # a relaxing grip: a creep that is not a straight line
+    static = SampleBlock(t, op.theta2 + sigma * rng.standard_normal(n),
+                         op.theta4 + bend + sigma * rng.standard_normal(n),
+                         np.full(n, op.tau2), zero, zero)
+    k_est, op2, grip = analyse_grip(G, static)
+    assert abs(grip.noise_var / sigma**2 - 1) < 0.05
+    assert np.mean(np.diag(grip.angle_cov)) * grip.n > 10 * sigma**2  # batch means inflated
+    per = [analyse_frequency(G, op2, b, w, "torque", k_est.value)
+           for b, w in zip(blocks, [5.0, 20.0], strict=True)]
+    res = analyse_measurement(G, k_est, op2, per, grip=grip)
+    crb = with_crb(res, G, ProtocolConfig(), per, grip, RATE)
+    exact = dataclasses.replace(grip, noise_var=sigma**2)
+    ref = with_crb(res, G, ProtocolConfig(), per, exact, RATE)
+    for got, want in ((crb.stiffness, ref.stiffness), (crb.damping, ref.damping)):
+        assert got.crb is not None and abs(got.crb / want.crb - 1) < 0.03
+    old = with_crb(res, G, ProtocolConfig(), per, dataclasses.replace(grip, noise_var=math.nan),
+                   RATE)  # the former noise, the means' covariance times n
+    assert old.damping.crb > 3 * crb.damping.crb
 
 
 def test_settled_grip_is_not_flagged():
