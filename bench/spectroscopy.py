@@ -14,7 +14,7 @@ given noise; printed per sample: how often the true model was selected (and what
 otherwise), and for the true model's fit the mean and std over seeds of each parameter's
 z-score (value - truth) / std. Well-calibrated stds give a z std near 1 (0.8-1.25 is what 30
 seeds allow: the std of a std estimated from N draws is about 1/sqrt(2N) = 13 %).
-``--linearisation-floor 0`` leaves out the spectrum's type B floor (a diagnostic).
+``--floor 0`` leaves out the spectrum's type B floor (a diagnostic).
 """
 
 from __future__ import annotations
@@ -110,14 +110,14 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=0,
                     help="model selection and z-scores over seeds 1..N (0: one run per sample)")
     ap.add_argument("--jobs", type=int, default=1, help="processes for --seeds")
-    ap.add_argument("--linearisation-floor", type=float, default=None, metavar="REL",
+    ap.add_argument("--floor", type=float, default=None, metavar="REL",
                     help="diagnostic: replace the spectrum's type B floor "
-                    "(instrument.spectroscopy.LINEARISATION_REL, 2e-4 |K*|) by REL, e.g. 0 to "
+                    "(instrument.spectroscopy.FLOOR_REL, 1e-5 |K*|) by REL, e.g. 0 to "
                     "see the statistical stds alone")
     args = ap.parse_args()
-    if args.linearisation_floor is not None:  # before any worker is forked
-        spectroscopy.LINEARISATION_REL = args.linearisation_floor
-        print(f"type B floor of the spectrum: {args.linearisation_floor:g} |K*|")
+    if args.floor is not None:  # before any worker is forked
+        spectroscopy.FLOOR_REL = args.floor
+        print(f"type B floor of the spectrum: {args.floor:g} |K*|")
     omegas = tuple(float(f"{w:.4g}") for w in
                    np.geomspace(3.0, 300.0, int(round(2 * args.points_per_decade)) + 1))
     noise = NoiseConfig(args.noise) if args.noise > 0 else None

@@ -67,6 +67,7 @@ from .demodulation import (
 from .device import SampleBlock
 from .equilibrium import OperatingPoint, operating_point_from_angles
 from .estimators import (
+    MODEL_ERROR_FACTOR,
     Balance,
     DirectFit,
     block_balance,
@@ -99,7 +100,6 @@ __all__ = [
 
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
 CREEP_SIGMA = 4.0  # a static-block drift of du/dt beyond this many std counts as creep
-MODEL_ERROR_FACTOR = 2.0  # model-error std / the describing function's change of (k, c)
 TREND_DEGREE = 3  # lock-in trend polynomial (blocks of >= 4 periods; else linear): slow creep
 
 

@@ -56,7 +56,7 @@ __all__ = [
 
 DEFAULT_BAND = (1e-2, 1e4)  # [rad/s], band of the springpots' Prony realisation
 MAX_ARMS = 64  # largest arm list a generalized-Maxwell sample may carry
-PRONY_PER_DECADE = 2  # relaxation times per decade of the Prony fit (error table: docs/samples.md)
+PRONY_PER_DECADE = 3  # relaxation times per decade of the Prony fit (error table: docs/samples.md)
 PRONY_MARGIN = 1.0  # [decades] the relaxation times extend this far beyond the band each side
 FIT_POINTS_PER_DECADE = 20  # frequencies per decade of the NNLS fit
 CHECK_POINTS_PER_DECADE = 100  # frequencies per decade of the error check

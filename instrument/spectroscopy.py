@@ -2,7 +2,8 @@
 
 - :func:`spectrum_points`: the measured theta4/theta2 of each frequency through jaw 4's
   balance (:func:`instrument.spectrum.complex_stiffness_from_ratio`) gives K*(omega) with its
-  covariance, the grip angles' uncertainty included; as the result's
+  covariance, the grip angles' uncertainty and the linearization's model error included; as
+  the result's
   :class:`~instrument.results.SpectrumPoint` list (moduli in Pa when a geometry is known).
 - :func:`with_model_fits`: the sample models of :mod:`instrument.fitting` fitted to that
   spectrum (and to the static stiffness where the grip has an equilibrium), the one chosen
@@ -19,28 +20,32 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .equilibrium import operating_point_from_angles
+from .estimators.model_error import MODEL_ERROR_FACTOR, linearisation_error
 from .fitting import MeasuredSpectrum, fit_models
 from .moduli import moduli
 from .results import Estimate, MeasurementResult, ModelFitResult, Parameter, SpectrumPoint
-from .spectrum import complex_stiffness_from_ratio
+from .spectrum import StiffnessSpectrum, complex_stiffness_from_ratio
 
 __all__ = [
     "spectrum_points",
+    "block_operating_point",
     "measured_spectrum",
     "with_model_fits",
     "MIN_FIT_FREQUENCIES",
-    "LINEARISATION_REL",
+    "FLOOR_REL",
     "FLUID_MODELS",
     "flows",
     "without_equilibrium_stiffness",
 ]
 
 MIN_FIT_FREQUENCIES = 2  # fewer frequencies cannot tell any two-parameter models apart
-# Type B bound of what the linearized reading of theta4/theta2 leaves out (the O(eps^2)
-# nonlinearity of the four-bar at the default excitation amplitude, the sampled-data
-# approximation): noise-free simulations over k 1e-3..1 N/m, c 1e-4..0.1 N s/m and 5..320
-# rad/s stay below 1e-4 |K*| in K' and K''. Added in quadrature to each component's std.
-LINEARISATION_REL = 2e-4
+# Type B floor of every K* point and of the static point, relative to |K*| (to k), in
+# quadrature: what a noise-free run still leaves beyond the model-error term (the transient's
+# residue after the settle periods, a slow relaxation of the grip the creep test does not
+# see, the simulator's springpot realisation, <= 5.4e-6): noise-free runs of every model stay
+# below 5e-6 |K*|, while the statistical std at the default noise is 4e-5 to 2e-4 |K*|.
+FLOOR_REL = 1e-5
 CURVE_POINTS = 40  # samples of each fitted model's K*(omega) in the result
 
 
@@ -48,25 +53,39 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
                     geometry=None) -> list[SpectrumPoint]:
     """K*(omega) at each measured frequency (``FrequencyData`` items); [] if undefined.
 
-    ``angle_cov`` is the 2x2 covariance of the grip angles (theta2, theta4) [rad^2];
-    ``geometry`` (an :mod:`instrument.moduli` geometry) adds E', E'' in Pa.
+    Each frequency is read about its own block's mean state (:func:`block_operating_point`):
+    a sample that still relaxes (a fluid held by jaw 2's position, a springpot) moves the
+    jaws between the grip and the block, and jaw 4's balance about the grip's angles would be
+    off by that much (6e-5 |K*| on a power law after 3.7e-5 rad of drift of theta4); ``op``,
+    the grip, is used where a block's mean is not known. ``angle_cov`` is the 2x2 covariance
+    of the grip angles (theta2, theta4) [rad^2], used with ``op``; ``geometry`` (an
+    :mod:`instrument.moduli` geometry) adds E', E'' in Pa (a sphere's indentation is the
+    grip's compression).
     """
     per = list(per_frequency)
     if not per:
         return []
     omega = np.array([fd.omega for fd in per])
-    h = np.array([fd.h for fd in per])
-    h_cov = np.array([fd.h_cov for fd in per])
-    try:
-        sp = complex_stiffness_from_ratio(params, op, omega, h, h_cov, op_cov=angle_cov)
-    except ValueError:
-        return []
-    floor = (LINEARISATION_REL * np.abs(sp.value)) ** 2
-    cov = sp.cov + floor[:, None, None] * np.eye(2)[None]
+    value = np.empty(omega.size, dtype=complex)
+    cov = np.empty((omega.size, 2, 2))
+    for j, fd in enumerate(per):
+        op_j, op_cov = block_operating_point(params, fd)
+        if op_j is None:
+            op_j, op_cov = op, angle_cov
+        try:
+            sp = complex_stiffness_from_ratio(params, op_j, [fd.omega], [fd.h], [fd.h_cov],
+                                              op_cov=op_cov)
+        except ValueError:
+            return []
+        value[j] = sp.value[0]
+        cov[j] = (sp.cov[0] + _model_error_cov(params, op_j, fd, sp.value[0])
+                  + (FLOOR_REL * abs(sp.value[0])) ** 2 * np.eye(2))
+    sp = StiffnessSpectrum(value=value, cov=cov, omega=omega)
     with np.errstate(divide="ignore", invalid="ignore"):  # d tan(delta) / d(K', K'')
+        tan = sp.loss / sp.storage
         g = np.stack([-sp.loss / sp.storage**2, 1.0 / sp.storage], axis=1)
     tan_std = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", g, cov, g), 0.0))
-    sp = dataclasses.replace(sp, cov=cov, tan_delta_std=tan_std)
+    sp = dataclasses.replace(sp, tan_delta=tan, tan_delta_std=tan_std)
     e = None
     if geometry is not None:  # a sphere's indentation is the grip's compression
         e = moduli(geometry, sp.value, sp.cov, indentation=abs(op.u))
@@ -83,6 +102,49 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
             storage_loss_cov=float(sp.storage_loss_cov[j]), tan_delta=float(sp.tan_delta[j]),
             tan_delta_std=float(sp.tan_delta_std[j]), **extra))
     return points
+
+
+def block_operating_point(params, fd):
+    """The mean state of one frequency's block, and the 2x2 covariance of its mean angles.
+
+    The lock-in offsets of theta2, theta4 and tau2 (``fd.phasors``), the covariance from
+    their white-noise variance per sample over the block's length; (None, None) if the
+    offsets are not finite or do not make an operating point.
+    """
+    th2, th4, tau = fd.phasors
+    if not all(math.isfinite(x.offset) for x in (th2, th4, tau)):
+        return None, None
+    try:
+        op = operating_point_from_angles(params, th2.offset, th4.offset, tau.offset)
+    except ValueError:
+        return None, None
+    op_cov = np.diag([th2.noise_var / max(th2.n, 1), th4.noise_var / max(th4.n, 1)])
+    return op, op_cov
+
+
+def _model_error_cov(params, op, fd, k_star: complex) -> np.ndarray:
+    """The 2x2 model-error covariance of (K', K'') at one frequency.
+
+    The change of K* when H is corrected by the linearization's O(eps^2) error at the
+    measured orbit (:func:`instrument.estimators.linearisation_error`, evaluated with the
+    measured K* itself: at one frequency only K* enters H), times MODEL_ERROR_FACTOR, as a
+    fully correlated (K', K'') error: the same model-error term the direct (k, c) fit carries.
+    Zero where it cannot be evaluated.
+    """
+    zero = np.zeros((2, 2))
+    try:
+        dh = linearisation_error(params, op, k_star.real, k_star.imag / fd.omega, fd.omega,
+                                 fd.phasors[0].phasor, fd.phasors[1].phasor)[0]
+        if not np.isfinite(dh):
+            return zero
+        shifted = complex_stiffness_from_ratio(params, op, [fd.omega], [fd.h - dh], [fd.h_cov])
+    except (ValueError, FloatingPointError):
+        return zero
+    d = MODEL_ERROR_FACTOR * (complex(shifted.value[0]) - k_star)
+    if not np.isfinite(d):
+        return zero
+    vec = np.array([d.real, d.imag])
+    return np.outer(vec, vec)
 
 
 def measured_spectrum(points: Sequence[SpectrumPoint],
@@ -110,7 +172,7 @@ def with_model_fits(result: MeasurementResult, *, static: tuple[float, float] | 
         return result
     if static is not None:
         value, std = static
-        std = math.hypot(std, LINEARISATION_REL * abs(value))  # the same type B floor
+        std = math.hypot(std, FLOOR_REL * abs(value))  # the same type B floor
         static = (value, std) if math.isfinite(value) and math.isfinite(std) and std > 0 else None
     try:
         fits = fit_models(measured_spectrum(points, static), models)

@@ -130,7 +130,9 @@ def test_springpot_prony_error_inside_band(alpha, band):
     model = PowerLaw(0.01, alpha, 1.0)
     r = model.realisation(band)
     assert not r.exact and r.k_inf == 0.0 and r.equilibrium_stiffness is None
-    assert r.magnitude_error < 2e-3 and r.phase_error < 2e-3  # the documented target
+    assert r.magnitude_error < 2e-3 and r.phase_error < 2e-3  # the target
+    # three relaxation times a decade put it below the std of a measured K* point (docs/samples.md)
+    assert r.magnitude_error < 1e-5 and r.phase_error < 1e-5
     # an independent check at random frequencies inside the band
     rng = np.random.default_rng(int(alpha * 100))
     w = 10 ** rng.uniform(math.log10(band[0]), math.log10(band[1]), 400)
@@ -138,7 +140,7 @@ def test_springpot_prony_error_inside_band(alpha, band):
     assert np.max(np.abs(np.abs(ratio) - 1)) <= r.magnitude_error * 1.05 + 1e-9
     assert np.max(np.abs(np.angle(ratio))) <= r.phase_error * 1.05 + 1e-9
     assert all(k > 0 and c > 0 for k, c in r.arms) and r.c >= 0
-    assert len(r.arms) <= 2 * math.log10(band[1] / band[0]) + 2 * 2 + 2
+    assert len(r.arms) <= 3 * math.log10(band[1] / band[0]) + 2 * 3 + 2
 
 
 def test_fractional_kelvin_voigt_realisation_keeps_the_spring():

@@ -82,13 +82,22 @@ def test_too_few_frequencies_leave_the_result_without_fits(noise_free):
 def test_a_prism_geometry_gives_moduli_in_pascal():
     op = equilibrium_for_torque(DEFAULT_GRIPPER, KelvinVoigt(K, C), -2e-9)
 
+    from instrument.demodulation import Demodulated
+    from instrument.linearization import coefficients, theta_ratio
+
     @dataclasses.dataclass
     class Fake:  # what spectrum_points reads of FrequencyData
         omega: float
         h: complex
         h_cov: np.ndarray
 
-    from instrument.linearization import coefficients, theta_ratio
+        @property
+        def phasors(self):  # the block's mean state is the grip's; a small orbit
+            def lock_in(offset, phasor):
+                return Demodulated(self.omega, offset, phasor, 0.0, 1e-12, np.eye(2) * 1e-16,
+                                   10_000)
+            return (lock_in(op.theta2, 1e-5 / self.h), lock_in(op.theta4, 1e-5 + 0j),
+                    lock_in(op.tau2, 4e-10 + 0j))
 
     co = coefficients(DEFAULT_GRIPPER, KelvinVoigt(K, C), op)
     per = [Fake(w, complex(theta_ratio(co, w)), np.eye(2) * 1e-14) for w in OMEGAS]
@@ -193,3 +202,39 @@ def test_a_relaxed_fluid_and_a_solid_keep_the_torque_drive():
     assert result.selected_model == "maxwell"
     _, drives, _ = _run_short(KelvinVoigt(K, C))
     assert "position" not in {d.mode for d in drives}
+
+
+# One sample of every model, its features inside 3-300 rad/s (corners, exponents).
+EVERY_MODEL = (
+    "maxwell:k=0.01,c=1e-4",  # corner 1/tau = 100 rad/s
+    "zener:k_inf=0.008,k1=0.012,c1=6e-4",  # corner 20 rad/s
+    "generalized-maxwell:k_inf=0.005,c=0,arms=0.01/5e-5;0.01/2e-3",  # corners 200, 5 rad/s
+    "fractional-kelvin-voigt:k=0.01,c_alpha=2e-3,alpha=0.4",
+    "power-law:k0=0.01,alpha=0.2",
+)
+
+
+@pytest.mark.parametrize("spec", EVERY_MODEL)
+def test_noise_free_every_model_is_measured_selected_and_its_parameters_come_back(spec):
+    """Through the whole instrument without noise: K* within 0.5 % of the exact one at every
+    frequency (the springpot's realisation included), the true model selected and not
+    rejected (the model-error term and the 1e-5 floor cover what a noise-free run leaves), its
+    parameters within 1 %. Kelvin-Voigt is the module's fixture above."""
+    from instrument.config import GripConfig
+    from instrument.samples import parse_sample
+
+    truth = parse_sample(spec)
+    omegas = (3.0, 10.0, 30.0, 100.0, 300.0)
+    config = ProtocolConfig(grip=GripConfig(timeout=10.0),
+                            excitation=ExcitationConfig(frequencies=omegas, periods=6))
+    result = run_measurement(SimulatedGripper(truth, noise=None), config)
+    assert [p.omega for p in result.spectrum] == list(omegas)
+    for p in result.spectrum:
+        exact = complex(truth.complex_stiffness(p.omega))
+        assert abs(complex(p.storage, p.loss) - exact) <= 5e-3 * abs(exact)
+    assert result.selected_model == truth.name, result.model_summary
+    fit = next(m for m in result.models if m.model == truth.name)
+    assert fit.selected and not fit.rejected
+    for name, true in truth.values().items():
+        if isinstance(true, float) and true > 0 and name in fit.parameters:
+            assert fit.parameters[name].value == pytest.approx(true, rel=1e-2), name

@@ -25,9 +25,13 @@ from ..equilibrium import OperatingPoint
 from ..linearization import frequency_response_map
 from ..params import GripperParams
 
-__all__ = ["ORBIT_POINTS", "linearisation_error"]
+__all__ = ["ORBIT_POINTS", "MODEL_ERROR_FACTOR", "linearisation_error"]
 
 ORBIT_POINTS = 16  # points of the orbit at which H is evaluated
+# The model-error std over the change this estimate makes (of (k, c), or of K* at each
+# frequency): the dynamic part the quasi-static describing function leaves out is of the same
+# order (docs/estimation.md).
+MODEL_ERROR_FACTOR = 2.0
 
 
 def linearisation_error(params: GripperParams, op: OperatingPoint, k: float, c: float, omega,
@@ -38,8 +42,9 @@ def linearisation_error(params: GripperParams, op: OperatingPoint, k: float, c: 
     ----------
     params, op : GripperParams, OperatingPoint
         The gripper and the grip point.
-    k, c : float
-        The sample's estimate [N/m, N s/m].
+    k, c : float or array_like, shape (n,)
+        The sample's estimate [N/m, N s/m]; per frequency, any linear sample's K*(omega) as
+        k = K', c = K''/omega (at one frequency only K* enters H).
     omega : array_like, shape (n,)
         Frequencies [rad/s].
     x2, x4 : array_like of complex, shape (n,)
@@ -48,11 +53,15 @@ def linearisation_error(params: GripperParams, op: OperatingPoint, k: float, c: 
     omega = np.atleast_1d(np.asarray(omega, dtype=float))
     x2 = np.atleast_1d(np.asarray(x2, dtype=complex))
     x4 = np.atleast_1d(np.asarray(x4, dtype=complex))
+    k, c = np.asarray(k, dtype=float), np.asarray(c, dtype=float)
+    k_orbit = k[:, None] if k.ndim else k  # per frequency, broadcast over the orbit
+    c_orbit = c[:, None] if c.ndim else c
     phi = 2 * np.pi * np.arange(ORBIT_POINTS) / ORBIT_POINTS
     rot = np.exp(1j * phi)[None, :]
     th2 = op.theta2 + np.real(x2[:, None] * rot)  # theta2 = |X2| cos(phi + alpha2)
     th4 = op.theta4 + np.real(x4[:, None] * rot)
     weight = 2 * np.sin(phi[None, :] + np.angle(x2)[:, None]) ** 2  # describing function
-    _, h_orbit = frequency_response_map(params, k, c, omega[:, None], th2, th4)  # Eqs. 41-42
+    _, h_orbit = frequency_response_map(params, k_orbit, c_orbit, omega[:, None], th2,
+                                        th4)  # Eqs. 41-42
     _, h0 = frequency_response_map(params, k, c, omega, op.theta2, op.theta4)
     return np.mean(weight * h_orbit, axis=1) - h0
