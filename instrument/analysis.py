@@ -8,7 +8,7 @@ Signatures (stable)::
                       mode: "torque" | "reference", k_static: float, *,
                       noise: "white" | "local" | "readout" | None = None,
                       settle_periods: int = 0,
-                      readout: ReadoutConventions = INTEGRATING)
+                      readout: ReadoutConventions = INTEGRATING, balance: bool = True)
         -> FrequencyData            # FrequencyData.result is the FrequencyResult
     analyse_measurement(params: GripperParams, k_estimate: Estimate, op: OperatingPoint,
                         per_frequency: Sequence[FrequencyData], *, grip: GripData | None = None)
@@ -67,6 +67,7 @@ from .demodulation import (
 from .device import SampleBlock
 from .equilibrium import OperatingPoint, operating_point_from_angles
 from .estimators import (
+    MODEL_ERROR_FACTOR,
     Balance,
     DirectFit,
     block_balance,
@@ -99,7 +100,6 @@ __all__ = [
 
 POOR = 0.3  # relative std above which an estimate gets a "poorly resolved" note
 CREEP_SIGMA = 4.0  # a static-block drift of du/dt beyond this many std counts as creep
-MODEL_ERROR_FACTOR = 2.0  # model-error std / the describing function's change of (k, c)
 TREND_DEGREE = 3  # lock-in trend polynomial (blocks of >= 4 periods; else linear): slow creep
 
 
@@ -119,6 +119,10 @@ class GripData:
     rates: tuple[float, float] = (0.0, 0.0)  # d theta2/dt, d theta4/dt [rad/s], linear trend
     rate_cov: np.ndarray | None = None  # 2x2 covariance of the rates [rad^2/s^2]
     creep_sigma: float = 0.0  # |du/dt| over its std (normal-equivalent): > CREEP_SIGMA = creeps
+    # Per-sample variance of the angles' white readout noise [rad^2], mean over theta2 and
+    # theta4, from first differences (batch_means.difference_cov): blind to the creep and to a
+    # closed loop's slow response, unlike ``cov``, whose batch means count them; nan if unknown.
+    noise_var: float = math.nan
 
     @property
     def angle_cov(self) -> np.ndarray:
@@ -229,8 +233,10 @@ def analyse_grip(params: GripperParams, block: SampleBlock, *, batches: int = BA
         note = _join(note, f"the grip still creeps (du/dt = {udot:.3g} m/s, {creep:.0f} std): "
                      "Eq. 18 is biased; the final result corrects it with the measured c")
     estimate = Estimate("stiffness", st.k, st.std, "static", note)
+    white, _ = difference_cov(data[:2])
     grip = GripData((float(mean[0]), float(mean[1]), float(mean[2])), cov, data.shape[1], batches,
-                    (float(slope[0]), float(slope[1])), slope_cov[:2, :2].copy(), float(creep))
+                    (float(slope[0]), float(slope[1])), slope_cov[:2, :2].copy(), float(creep),
+                    float(np.mean(np.diag(white))))
     return estimate, op, grip
 
 
@@ -295,11 +301,14 @@ def analyse_frequency(
     noise: Literal["white", "local", "readout"] | None = None,
     settle_periods: int = 0,
     readout: ReadoutConventions = INTEGRATING,
+    balance: bool = True,
 ) -> FrequencyData:
     """Lock-in, ratios and the paper's blocks C-E at one frequency (see the module docstring).
 
     ``readout``: the device's conventions (:mod:`instrument.readout`), which undo the
-    sampled-data factor of theta4/tau2.
+    sampled-data factor of theta4/tau2. ``balance=False`` leaves out jaw 4's block balance
+    (``FrequencyData.balance`` None): what the settling test, which keeps only the result,
+    does not need.
     """
     _check_block(block, "analyse_frequency")
     if mode not in ("torque", "reference"):
@@ -319,7 +328,7 @@ def analyse_frequency(
     return _frequency_data(
         params, op, block, omega, mode, k_static, phasors, cov, noise=noise, degree=degree,
         readout=readout, settle_periods=settle_periods,
-        balance=_block_balance(params, block, [omega], [x2], [x4], noise),
+        balance=_block_balance(params, block, [omega], [x2], [x4], noise) if balance else None,
         amplitude_peak=peak_amplitude(block.theta4),
         amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
     )
@@ -575,7 +584,9 @@ def with_crb(result: MeasurementResult, params: GripperParams, config,
     if (grip is None or c is None or not per or not (k.resolved and c.resolved)
             or k.value <= 0 or c.value <= 0):
         return result
-    noise_var = float(np.mean(np.diag(grip.angle_cov))) * grip.n  # per sample [rad^2]
+    noise_var = grip.noise_var  # per sample [rad^2]
+    if not math.isfinite(noise_var):  # a GripData built without it: the means' covariance
+        noise_var = float(np.mean(np.diag(grip.angle_cov))) * grip.n
     if not (math.isfinite(noise_var) and noise_var > 0):
         return result
     omega = [fd.omega for fd in per]
