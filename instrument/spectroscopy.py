@@ -40,7 +40,7 @@ __all__ = [
 ]
 
 MIN_FIT_FREQUENCIES = 2  # fewer frequencies cannot tell any two-parameter models apart
-# Type B floor of every K* point and of the static point, relative to |K*| (to k), in
+# Type B floor of every K* point and of the static point, relative to |K*| (static_point), in
 # quadrature: what a noise-free run still leaves beyond the model-error term (the transient's
 # residue after the settle periods, a slow relaxation of the grip the creep test does not
 # see, the simulator's springpot realisation, <= 5.4e-6): noise-free runs of every model stay
@@ -147,12 +147,34 @@ def _model_error_cov(params, op, fd, k_star: complex) -> np.ndarray:
     return np.outer(vec, vec)
 
 
+def static_point(value: float, std: float,
+                 points: Sequence[SpectrumPoint]) -> tuple[float, float] | None:
+    """The equilibrium stiffness (value, std) [N/m] as the fit's static point, or None.
+
+    Its std gets the spectrum's type B floor in quadrature, on the scale of the spectrum at
+    its lowest frequency (the static point is the omega -> 0 end of it) or of the value
+    itself, whichever is larger: a relaxed fluid's static k is numerically zero with a
+    numerically zero std (1e-17 +- 4e-19 N/m noise-free), which must not outweigh the
+    spectrum it ends.
+    """
+    if not (math.isfinite(value) and math.isfinite(std)) or not points:
+        return None
+    lowest = min(points, key=lambda p: p.omega)
+    scale = max(abs(value), math.hypot(lowest.storage, lowest.loss))
+    std = math.hypot(std, FLOOR_REL * scale)
+    return (value, std) if std > 0 else None
+
+
 def measured_spectrum(points: Sequence[SpectrumPoint],
                       static: tuple[float, float] | None = None) -> MeasuredSpectrum:
-    """The result's spectrum as the fitter's input, with an optional static point [N/m]."""
+    """The result's spectrum as the fitter's input, with an optional static point [N/m]:
+    ``static`` is the equilibrium stiffness as measured (value, std); its floor is added here
+    (:func:`static_point`)."""
     omega = np.array([p.omega for p in points])
     cov = np.array([[[p.storage_std**2, p.storage_loss_cov], [p.storage_loss_cov, p.loss_std**2]]
                     for p in points])
+    if static is not None:
+        static = static_point(*static, points)
     return MeasuredSpectrum(omega, np.array([p.storage for p in points]),
                             np.array([p.loss for p in points]), cov, static)
 
@@ -170,10 +192,6 @@ def with_model_fits(result: MeasurementResult, *, static: tuple[float, float] | 
               and p.storage_std > 0 and p.loss_std > 0]
     if len(points) < MIN_FIT_FREQUENCIES:
         return result
-    if static is not None:
-        value, std = static
-        std = math.hypot(std, FLOOR_REL * abs(value))  # the same type B floor
-        static = (value, std) if math.isfinite(value) and math.isfinite(std) and std > 0 else None
     try:
         fits = fit_models(measured_spectrum(points, static), models)
     except ValueError as exc:

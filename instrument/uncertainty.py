@@ -41,7 +41,7 @@ from .estimators import static_stiffness
 from .estimators.direct import balance_terms, hinge_balance
 from .params import DEFAULT_TOLERANCES, CalibrationUncertainty, GripperParams, Tolerances
 from .results import BudgetEntry, Estimate, MeasurementResult, Ratio
-from .spectroscopy import FLOOR_REL, measured_spectrum, with_model_fits
+from .spectroscopy import measured_spectrum, with_model_fits
 
 __all__ = [
     "Input",
@@ -385,7 +385,7 @@ def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: lis
     static = None
     k = result.estimate("stiffness", "static")
     if k is not None and k.resolved and k.value > 0 and not rec.creeping:
-        static = (k.value, math.hypot(k.std, FLOOR_REL * abs(k.value)))
+        static = (k.value, k.std)  # measured_spectrum adds the floor
     sp = measured_spectrum(points, static)
     w = sp.whitening()
     omega0 = fit.parameters["omega0"].value if "omega0" in fit.parameters else 1.0

@@ -1,6 +1,7 @@
 """The result's spectrum and model fits (instrument/spectroscopy.py), end to end and in parts."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -206,10 +207,7 @@ def test_a_relaxed_fluid_and_a_solid_keep_the_torque_drive():
 
 # One sample of every model, its features inside 3-300 rad/s (corners, exponents).
 EVERY_MODEL = (
-    pytest.param("maxwell:k=0.01,c=1e-4",  # corner 1/tau = 100 rad/s
-                 marks=pytest.mark.xfail(reason="known defect, not yet diagnosed: noise-free, "
-                                         "every model is rejected (p = 4e-196) since the faster "
-                                         "simulator loop came in; passed before it", strict=False)),
+    "maxwell:k=0.01,c=1e-4",  # corner 1/tau = 100 rad/s
     "zener:k_inf=0.008,k1=0.012,c1=6e-4",  # corner 20 rad/s
     "generalized-maxwell:k_inf=0.005,c=0,arms=0.01/5e-5;0.01/2e-3",  # corners 200, 5 rad/s
     "fractional-kelvin-voigt:k=0.01,c_alpha=2e-3,alpha=0.4",
@@ -241,3 +239,21 @@ def test_noise_free_every_model_is_measured_selected_and_its_parameters_come_bac
     for name, true in truth.values().items():
         if isinstance(true, float) and true > 0 and name in fit.parameters:
             assert fit.parameters[name].value == pytest.approx(true, rel=1e-2), name
+
+
+def test_a_relaxed_fluid_s_numerically_zero_static_k_does_not_outweigh_its_spectrum():
+    """A Maxwell fluid of 0.01 s has relaxed during the grip: noise-free its static k is
+    1e-17 +- 4e-19 N/m. The static point's floor is on the scale of the spectrum's lowest
+    point, so that zero does not reject every model (it did: p = 4e-196)."""
+    from instrument.spectroscopy import FLOOR_REL, measured_spectrum, static_point
+
+    low = SpectrumPoint(omega=3.0, storage=9e-6, loss=3e-4, storage_std=3e-9, loss_std=3e-9,
+                        storage_loss_cov=0.0, tan_delta=33.3, tan_delta_std=0.01)
+    high = dataclasses.replace(low, omega=300.0, storage=9e-3, loss=3e-3)
+    value, std = static_point(1.16e-17, 3.8e-19, [high, low])
+    assert value == 1.16e-17
+    assert std == pytest.approx(FLOOR_REL * abs(complex(9e-6, 3e-4)), rel=1e-6)
+    # a solid's static k sets its own floor where it is the larger
+    assert static_point(0.02, 1e-9, [low])[1] == pytest.approx(math.hypot(1e-9, 2e-7))
+    assert static_point(math.nan, 1.0, [low]) is None
+    assert measured_spectrum([low], (1.16e-17, 3.8e-19)).static[1] == pytest.approx(std)
