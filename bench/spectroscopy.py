@@ -1,7 +1,7 @@
 """A two-decade spectrum on a Zener and a power-law sample: time, accuracy of K*, the fits.
 
     python bench/spectroscopy.py [--noise 1e-6] [--points-per-decade 3] [--seed 1]
-    python bench/spectroscopy.py --seeds 30 [--jobs 2]
+    python bench/spectroscopy.py --seeds 30 [--jobs 2] [--models zener,power-law]
 
 For each sample: the device time the measurement took and the wall time it cost, the worst
 relative error of the measured K*(omega) against the sample's exact one (realisation and
@@ -70,19 +70,32 @@ def _selection_run(job):
     return spec, result.selected_model, z
 
 
-def selection(omegas, noise_std: float, seeds: int, jobs: int) -> None:
+def selection(omegas, noise_std: float, seeds: int, jobs: int,
+              only: set[str] | None = None) -> None:
     """Model selection and parameter z-scores over seeds 1..seeds (see the docstring)."""
     from collections import Counter
     from concurrent.futures import ProcessPoolExecutor
 
-    specs = (*SELECTION, *INDISTINGUISHABLE)
+    specs = tuple(spec for spec in (*SELECTION, *INDISTINGUISHABLE)
+                  if only is None or parse_sample(spec).name in only)
     work = [(spec, seed, omegas, noise_std) for spec in specs for seed in range(1, seeds + 1)]
     t0 = time.perf_counter()
+    runs = []
+
+    def report(run):  # one line per measurement as it ends: a long run shows its progress
+        runs.append(run)
+        spec, chosen, z = run
+        zs = ", ".join(f"{k} {v:+.2f}" for k, v in sorted(z.items()))
+        print(f"  [{len(runs)}/{len(work)} {time.perf_counter() - t0:.0f} s] {spec}: "
+              f"{chosen or 'none'} selected; z: {zs}", flush=True)
+
     if jobs > 1:
         with ProcessPoolExecutor(jobs) as pool:
-            runs = list(pool.map(_selection_run, work))
+            for run in pool.map(_selection_run, work):
+                report(run)
     else:
-        runs = [_selection_run(job) for job in work]
+        for job in work:
+            report(_selection_run(job))
     wall = time.perf_counter() - t0
     print(f"{len(runs)} measurements in {wall:.0f} s wall ({jobs} process(es))")
     for spec in specs:
@@ -110,6 +123,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=0,
                     help="model selection and z-scores over seeds 1..N (0: one run per sample)")
     ap.add_argument("--jobs", type=int, default=1, help="processes for --seeds")
+    ap.add_argument("--models", default=None, metavar="NAMES",
+                    help="with --seeds: only the samples of these models (comma-separated, "
+                    "e.g. zener,power-law)")
     ap.add_argument("--floor", type=float, default=None, metavar="REL",
                     help="diagnostic: replace the spectrum's type B floor "
                     "(instrument.spectroscopy.FLOOR_REL, 1e-5 |K*|) by REL, e.g. 0 to "
@@ -123,7 +139,8 @@ def main() -> None:
     noise = NoiseConfig(args.noise) if args.noise > 0 else None
     print(f"frequencies {', '.join(f'{w:g}' for w in omegas)} rad/s; noise {args.noise:g} rad")
     if args.seeds > 0:
-        selection(omegas, args.noise, args.seeds, max(1, args.jobs))
+        only = set(args.models.split(",")) if args.models else None
+        selection(omegas, args.noise, args.seeds, max(1, args.jobs), only)
         return
     for spec in SAMPLES:
         truth = parse_sample(spec)

@@ -25,7 +25,7 @@ from .estimators.model_error import MODEL_ERROR_FACTOR, linearisation_error
 from .fitting import MeasuredSpectrum, fit_models
 from .moduli import moduli
 from .results import Estimate, MeasurementResult, ModelFitResult, Parameter, SpectrumPoint
-from .spectrum import StiffnessSpectrum, complex_stiffness_from_ratio
+from .spectrum import complex_stiffness_from_ratio, stiffness_spectrum
 
 __all__ = [
     "spectrum_points",
@@ -80,12 +80,7 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
         value[j] = sp.value[0]
         cov[j] = (sp.cov[0] + _model_error_cov(params, op_j, fd, sp.value[0])
                   + (FLOOR_REL * abs(sp.value[0])) ** 2 * np.eye(2))
-    sp = StiffnessSpectrum(value=value, cov=cov, omega=omega)
-    with np.errstate(divide="ignore", invalid="ignore"):  # d tan(delta) / d(K', K'')
-        tan = sp.loss / sp.storage
-        g = np.stack([-sp.loss / sp.storage**2, 1.0 / sp.storage], axis=1)
-    tan_std = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", g, cov, g), 0.0))
-    sp = dataclasses.replace(sp, tan_delta=tan, tan_delta_std=tan_std)
+    sp = stiffness_spectrum(omega, value, cov)  # tan delta from the whole covariance
     e = None
     if geometry is not None:  # a sphere's indentation is the grip's compression
         e = moduli(geometry, sp.value, sp.cov, indentation=abs(op.u))

@@ -45,6 +45,7 @@ __all__ = [
     "StiffnessSpectrum",
     "static_force",
     "complex_stiffness_from_ratio",
+    "stiffness_spectrum",
     "theta_ratio_for_stiffness",
 ]
 
@@ -200,10 +201,17 @@ def complex_stiffness_from_ratio(params: GripperParams, op: OperatingPoint, omeg
             d = (out[0] - out[1]) / (2 * dx)
             jac[:, 0, i], jac[:, 1, i] = d.real, d.imag
         cov = cov + np.einsum("nij,jk,nlk->nil", jac, op_cov, jac)
-    storage, loss = k.real, k.imag
+    return stiffness_spectrum(omega, k, cov)
+
+
+def stiffness_spectrum(omega, value, cov) -> StiffnessSpectrum:
+    """K* [N/m] at ``omega`` [rad/s] with its (n, 2, 2) covariance, and tan delta = K''/K'
+    with its linearly propagated std."""
+    value = np.asarray(value, dtype=complex)
+    storage, loss = value.real, value.imag
     with np.errstate(divide="ignore", invalid="ignore"):
         tan = loss / storage
         g = np.stack([-loss / storage**2, 1.0 / storage], axis=1)  # d tan / d(K', K'')
     tan_var = np.einsum("ni,nij,nj->n", g, cov, g)
-    return StiffnessSpectrum(value=k, cov=cov, omega=omega, tan_delta=tan,
+    return StiffnessSpectrum(value=value, cov=cov, omega=np.asarray(omega, float), tan_delta=tan,
                              tan_delta_std=np.sqrt(np.maximum(tan_var, 0.0)))
