@@ -1,7 +1,7 @@
 """A two-decade spectrum on a Zener and a power-law sample: time, accuracy of K*, the fits.
 
     python bench/spectroscopy.py [--noise 1e-6] [--points-per-decade 3] [--seed 1]
-    python bench/spectroscopy.py --seeds 30 [--jobs 2] [--models zener,power-law]
+    python bench/spectroscopy.py --seeds 30 [--jobs 2] [--models zener,power-law] [--first-seed 1]
 
 For each sample: the device time the measurement took and the wall time it cost, the worst
 relative error of the measured K*(omega) against the sample's exact one (realisation and
@@ -9,7 +9,7 @@ linearisation included), the model selected and the fitted parameters against th
 
 ``--seeds N``: model selection over seeds instead. Each of :data:`SELECTION` (one sample of
 every model, its time constants or exponent inside the band, so the models can be told
-apart; and :data:`INDISTINGUISHABLE`, which cannot) is measured over seeds 1..N at the
+apart; and :data:`INDISTINGUISHABLE`, which cannot) is measured over seeds 1..N (or from ``--first-seed``) at the
 given noise; printed per sample: how often the true model was selected (and what was chosen
 otherwise), and for the true model's fit the mean and std over seeds of each parameter's
 z-score (value - truth) / std. Well-calibrated stds give a z std near 1 (0.8-1.25 is what 30
@@ -71,14 +71,15 @@ def _selection_run(job):
 
 
 def selection(omegas, noise_std: float, seeds: int, jobs: int,
-              only: set[str] | None = None) -> None:
+              only: set[str] | None = None, first_seed: int = 1) -> None:
     """Model selection and parameter z-scores over seeds 1..seeds (see the docstring)."""
     from collections import Counter
     from concurrent.futures import ProcessPoolExecutor
 
     specs = tuple(spec for spec in (*SELECTION, *INDISTINGUISHABLE)
                   if only is None or parse_sample(spec).name in only)
-    work = [(spec, seed, omegas, noise_std) for spec in specs for seed in range(1, seeds + 1)]
+    work = [(spec, seed, omegas, noise_std) for spec in specs
+            for seed in range(first_seed, first_seed + seeds)]
     t0 = time.perf_counter()
     runs = []
 
@@ -123,6 +124,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=0,
                     help="model selection and z-scores over seeds 1..N (0: one run per sample)")
     ap.add_argument("--jobs", type=int, default=1, help="processes for --seeds")
+    ap.add_argument("--first-seed", type=int, default=1,
+                    help="with --seeds: seeds FIRST..FIRST+N-1 (to extend an earlier run)")
     ap.add_argument("--models", default=None, metavar="NAMES",
                     help="with --seeds: only the samples of these models (comma-separated, "
                     "e.g. zener,power-law)")
@@ -140,7 +143,7 @@ def main() -> None:
     print(f"frequencies {', '.join(f'{w:g}' for w in omegas)} rad/s; noise {args.noise:g} rad")
     if args.seeds > 0:
         only = set(args.models.split(",")) if args.models else None
-        selection(omegas, args.noise, args.seeds, max(1, args.jobs), only)
+        selection(omegas, args.noise, args.seeds, max(1, args.jobs), only, args.first_seed)
         return
     for spec in SAMPLES:
         truth = parse_sample(spec)

@@ -34,18 +34,24 @@ __all__ = [
     "with_model_fits",
     "MIN_FIT_FREQUENCIES",
     "FLOOR_REL",
+    "STATIC_FLOOR_REL",
     "FLUID_MODELS",
     "flows",
     "without_equilibrium_stiffness",
 ]
 
 MIN_FIT_FREQUENCIES = 2  # fewer frequencies cannot tell any two-parameter models apart
-# Type B floor of every K* point and of the static point, relative to |K*| (static_point), in
+# Type B floor of every K* point, relative to |K*|, in
 # quadrature: what a noise-free run still leaves beyond the model-error term (the transient's
 # residue after the settle periods, a slow relaxation of the grip the creep test does not
 # see, the simulator's springpot realisation, <= 5.4e-6): noise-free runs of every model stay
 # below 5e-6 |K*|, while the statistical std at the default noise is 4e-5 to 2e-4 |K*|.
 FLOOR_REL = 1e-5
+# The static point's own floor, on the scale of static_point: noise-free the equilibrium
+# stiffness comes back to 2e-15 relative (Kelvin-Voigt, Zener, generalized Maxwell), and its
+# statistical std at the default noise is about 5e-6 k, so FLOOR_REL there would double it
+# (the z-scores of k_inf had std 0.73 over 90 seeds with it). This only keeps the std > 0.
+STATIC_FLOOR_REL = 1e-7
 CURVE_POINTS = 40  # samples of each fitted model's K*(omega) in the result
 
 
@@ -146,17 +152,16 @@ def static_point(value: float, std: float,
                  points: Sequence[SpectrumPoint]) -> tuple[float, float] | None:
     """The equilibrium stiffness (value, std) [N/m] as the fit's static point, or None.
 
-    Its std gets the spectrum's type B floor in quadrature, on the scale of the spectrum at
-    its lowest frequency (the static point is the omega -> 0 end of it) or of the value
-    itself, whichever is larger: a relaxed fluid's static k is numerically zero with a
-    numerically zero std (1e-17 +- 4e-19 N/m noise-free), which must not outweigh the
-    spectrum it ends.
+    Its std gets :data:`STATIC_FLOOR_REL` in quadrature, on the scale of the spectrum at its
+    lowest frequency (the static point is the omega -> 0 end of it) or of the value itself,
+    whichever is larger: a relaxed fluid's static k is numerically zero with a numerically
+    zero std (1e-17 +- 4e-19 N/m noise-free), which must not outweigh the spectrum it ends.
     """
     if not (math.isfinite(value) and math.isfinite(std)) or not points:
         return None
     lowest = min(points, key=lambda p: p.omega)
     scale = max(abs(value), math.hypot(lowest.storage, lowest.loss))
-    std = math.hypot(std, FLOOR_REL * scale)
+    std = math.hypot(std, STATIC_FLOOR_REL * scale)
     return (value, std) if std > 0 else None
 
 

@@ -245,15 +245,15 @@ def test_a_relaxed_fluid_s_numerically_zero_static_k_does_not_outweigh_its_spect
     """A Maxwell fluid of 0.01 s has relaxed during the grip: noise-free its static k is
     1e-17 +- 4e-19 N/m. The static point's floor is on the scale of the spectrum's lowest
     point, so that zero does not reject every model (it did: p = 4e-196)."""
-    from instrument.spectroscopy import FLOOR_REL, measured_spectrum, static_point
+    from instrument.spectroscopy import STATIC_FLOOR_REL, measured_spectrum, static_point
 
     low = SpectrumPoint(omega=3.0, storage=9e-6, loss=3e-4, storage_std=3e-9, loss_std=3e-9,
                         storage_loss_cov=0.0, tan_delta=33.3, tan_delta_std=0.01)
     high = dataclasses.replace(low, omega=300.0, storage=9e-3, loss=3e-3)
     value, std = static_point(1.16e-17, 3.8e-19, [high, low])
     assert value == 1.16e-17
-    assert std == pytest.approx(FLOOR_REL * abs(complex(9e-6, 3e-4)), rel=1e-6)
+    assert std == pytest.approx(STATIC_FLOOR_REL * abs(complex(9e-6, 3e-4)), rel=1e-6)
     # a solid's static k sets its own floor where it is the larger
-    assert static_point(0.02, 1e-9, [low])[1] == pytest.approx(math.hypot(1e-9, 2e-7))
+    assert static_point(0.02, 1e-9, [low])[1] == pytest.approx(math.hypot(1e-9, 2e-9))
     assert static_point(math.nan, 1.0, [low]) is None
     assert measured_spectrum([low], (1.16e-17, 3.8e-19)).static[1] == pytest.approx(std)
