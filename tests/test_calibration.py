@@ -45,12 +45,13 @@ BIAS_Z = 3.3  # |mean z| < BIAS_Z std(z) / sqrt(n): 0.1 % by luck
 KNOWN_DEFECTS = {
     ("viscous", "c"): (
         "c is biased low by 0.25 std at k = c = 0.01 (mean z of c = -0.251 measured, 0.19 "
-        "allowed; k +0.26 over 120 seeds, within its bound): the excitation blocks' balances "
-        "of jaw 4 carry a deterministic error second order in the excitation amplitude "
-        "(noise-free, k A + c B - R = 3.5e-17 N m at 2 rad/s, 2 % of the c B term, 4x smaller at "
-        "half amplitude; unchanged by 12 settling periods instead of 5 and by a 20 kHz loop: "
-        "neither a transient nor the integration), which the std leaves out; the DAC's "
-        "quantisation adds to it (noise-free c error -8.5e-6 relative with it, -1.3e-6 without)"),
+        "allowed; k within its bound): the H rows' finite-amplitude departure from the linear "
+        "H (noise-free 3.4e-6 relative at 2 rad/s, 2.2e-6 at 8 rad/s), which the fit carries "
+        "only as a covariance, biases c: noise-free data with a noisy run's weights give c "
+        "-2.5e-6 relative (-0.17 std), the same from the H rows alone, 0.000 std with the "
+        "linear H in their place. Not the blocks' balances: their second-order error (B on an "
+        "orbit fitted without its 2 omega harmonic) moved c by 0.000 std when fitted. H "
+        "corrected by linearisation_error's estimate gave mean z -0.09 (not adopted yet)"),
 }
 
 
