@@ -9,8 +9,9 @@ linearisation included), the model selected and the fitted parameters against th
 
 ``--seeds N``: model selection over seeds instead. Each of :data:`SELECTION` (one sample of
 every model, its time constants or exponent inside the band, so the models can be told
-apart; and :data:`INDISTINGUISHABLE`, which cannot) is measured over seeds 1..N (or from ``--first-seed``) at the
-given noise; printed per sample: how often the true model was selected (and what was chosen
+apart; and :data:`INDISTINGUISHABLE`, which cannot) is measured over seeds 1..N (or
+FIRST..FIRST+N-1 with ``--first-seed``; ``--models`` keeps the samples of those models) at
+the given noise; printed per sample: how often the true model was selected (and what was chosen
 otherwise), and for the true model's fit the mean and std over seeds of each parameter's
 z-score (value - truth) / std. Well-calibrated stds give a z std near 1 (0.8-1.25 is what 30
 seeds allow: the std of a std estimated from N draws is about 1/sqrt(2N) = 13 %).
@@ -72,7 +73,8 @@ def _selection_run(job):
 
 def selection(omegas, noise_std: float, seeds: int, jobs: int,
               only: set[str] | None = None, first_seed: int = 1) -> None:
-    """Model selection and parameter z-scores over seeds 1..seeds (see the docstring)."""
+    """Model selection and parameter z-scores over seeds first_seed..first_seed+seeds-1 of
+    the samples whose model is in ``only`` (all if None); see the module docstring."""
     from collections import Counter
     from concurrent.futures import ProcessPoolExecutor
 
@@ -143,6 +145,10 @@ def main() -> None:
     print(f"frequencies {', '.join(f'{w:g}' for w in omegas)} rad/s; noise {args.noise:g} rad")
     if args.seeds > 0:
         only = set(args.models.split(",")) if args.models else None
+        known = {parse_sample(spec).name for spec in (*SELECTION, *INDISTINGUISHABLE)}
+        if only is not None and only - known:
+            ap.error(f"--models: unknown {', '.join(sorted(only - known))}; "
+                     f"known: {', '.join(sorted(known))}")
         selection(omegas, args.noise, args.seeds, max(1, args.jobs), only, args.first_seed)
         return
     for spec in SAMPLES:

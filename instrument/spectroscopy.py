@@ -50,7 +50,7 @@ FLOOR_REL = 1e-5
 # The static point's own floor, on the scale of static_point: noise-free the equilibrium
 # stiffness comes back to 2e-15 relative (Kelvin-Voigt, Zener, generalized Maxwell), and its
 # statistical std at the default noise is about 5e-6 k, so FLOOR_REL there would double it
-# (the z-scores of k_inf had std 0.73 over 90 seeds with it). This only keeps the std > 0.
+# (the z-scores of k_inf had std 0.73 over seeds 31-90 with it). This only keeps the std > 0.
 STATIC_FLOOR_REL = 1e-7
 CURVE_POINTS = 40  # samples of each fitted model's K*(omega) in the result
 
