@@ -503,11 +503,16 @@ def analyse_measurement(
     *,
     grip: GripData | None = None,
     geometry=None,
+    finite_amplitude: bool = True,
 ) -> MeasurementResult:
     """Best k and c with their std and method, every estimate beside them, the spectrum.
 
     ``grip`` (from :func:`analyse_grip`) propagates the grip point's uncertainty into the
-    direct fit; without it the grip angles are taken as exact.
+    direct fit; without it the grip angles are taken as exact. ``finite_amplitude``: the
+    blocks were recorded on the gripper itself (simulated or real: the nonlinear plant at a
+    finite excitation), so the direct fit's H is corrected for the linearization's error
+    (:func:`_with_model_error`); False for data generated from the linearized model, which has
+    no such error (the model-error std is added either way).
     """
     per = list(per_frequency)
     if not per:
@@ -517,7 +522,7 @@ def analyse_measurement(
     omega = np.array([fd.omega for fd in per])
     fit = _direct(params, op, per, grip)
     if fit is not None:
-        fit = _with_model_error(params, op, per, grip, fit)
+        fit = _with_model_error(params, op, per, grip, fit, correct=finite_amplitude)
     if fit is not None and grip is not None and grip.creep_sigma > CREEP_SIGMA:
         k_estimate = _creep_corrected(params, grip, fit, k_estimate)
     estimates = [k_estimate]
@@ -633,12 +638,17 @@ def _method(observable: str) -> str:
     return "amplitude" if observable == "magnitude" else "phase"
 
 
-def _with_model_error(params, op, per, grip, fit: DirectFit) -> DirectFit:
-    """The fit with the linearization's error added to its covariance (in quadrature).
+def _with_model_error(params, op, per, grip, fit: DirectFit, *, correct: bool = True
+                      ) -> DirectFit:
+    """The fit corrected for the linearization's error, that error's std in its covariance.
 
-    The change of (k, c) when H is corrected by :func:`linearisation_error` (an O(eps^2)
-    estimate of the describing function's departure from the linear H), times
-    MODEL_ERROR_FACTOR, is the model-error std; its outer product is added to the covariance.
+    H is corrected by :func:`linearisation_error` (an O(eps^2) estimate of the describing
+    function's departure from the linear H) and the fit redone: with ``correct`` its (k, c)
+    are the estimate (uncorrected, the finite-amplitude departure biased c at k = c = 0.01 by
+    -0.25 std over 300 seeds). The change the correction makes, times MODEL_ERROR_FACTOR, is
+    the model-error std (the estimate is good to a factor 0.5-2); its outer product is added
+    to the covariance. Without ``correct`` (data of the linearized model) only the std is
+    added.
     """
     omega = np.array([fd.omega for fd in per])
     try:
@@ -654,7 +664,8 @@ def _with_model_error(params, op, per, grip, fit: DirectFit) -> DirectFit:
         return fit
     delta = MODEL_ERROR_FACTOR * np.array([shifted.k - fit.k, shifted.c - fit.c])
     model_cov = np.outer(delta, delta)
-    return replace(fit, cov=fit.cov + model_cov, model_cov=model_cov)
+    base = shifted if correct else fit
+    return replace(base, cov=base.cov + model_cov, model_cov=model_cov)
 
 
 def _direct(params, op, per, grip, h_shift=None) -> DirectFit | None:

@@ -37,7 +37,6 @@ import numpy as np
 
 from .equilibrium import OperatingPoint, operating_point_from_angles
 from .estimators import complex_matrix
-from .fitting import MeasuredSpectrum
 from .linearization import geometry_terms
 from .params import GripperParams
 
@@ -88,10 +87,6 @@ class StiffnessSpectrum(ComplexSpectrum):
     omega: np.ndarray = None  # (n,) [rad/s]
     tan_delta: np.ndarray = None  # (n,) K''/K' [-]
     tan_delta_std: np.ndarray = None  # (n,) [-]
-
-    def to_measured(self, static: tuple[float, float] | None = None) -> MeasuredSpectrum:
-        """The spectrum for :func:`instrument.fitting.fit_models`, with an optional static point."""
-        return MeasuredSpectrum(self.omega, self.storage, self.loss, self.cov, static)
 
 
 def static_force(params: GripperParams, op: OperatingPoint) -> float:

@@ -114,7 +114,28 @@ def run(k, c, omegas, noise_std, seed, **kw):
     k_est, op, grip = analyse_grip(G, static)
     mode = kw.get("mode", "torque")
     per = [analyse_frequency(G, op, b, w, mode, k_est.value) for b, w in zip(blocks, omegas, strict=True)]
-    return analyse_measurement(G, k_est, op, per, grip=grip), per, co
+    return analyse_measurement(G, k_est, op, per, grip=grip, finite_amplitude=False), per, co
+
+
+def test_the_finite_amplitude_correction_moves_c_by_half_its_model_error_std():
+    """On the gripper's own data H is corrected by linearisation_error's estimate; data of
+    the linearized model have no such error, so there the correction shows as a shift of c by
+    exactly the change the model-error std is twice of (noise-free: that std is all of it)."""
+    from instrument.estimators import MODEL_ERROR_FACTOR
+
+    k, c = 0.01, 0.01
+    rng = np.random.default_rng(0)
+    _, _, static, blocks = synthetic(k, c, [2.0, 8.0], 0.0, rng, periods=3)
+    k_est, op, grip = analyse_grip(G, static)
+    per = [analyse_frequency(G, op, b, w, "torque", k_est.value)
+           for b, w in zip(blocks, [2.0, 8.0], strict=True)]
+    linear = analyse_measurement(G, k_est, op, per, grip=grip, finite_amplitude=False)
+    device = analyse_measurement(G, k_est, op, per, grip=grip)
+    assert abs(linear.damping.value / c - 1) < 1e-9  # the linear data, read as linear
+    shift = device.damping.value - linear.damping.value
+    assert 1e-7 * c < abs(shift) < 1e-4 * c  # O(eps^2): a few 1e-6 relative
+    assert abs(shift) == pytest.approx(device.damping.std / MODEL_ERROR_FACTOR, rel=0.05)
+    assert device.damping.std == pytest.approx(linear.damping.std, rel=0.05)
 
 
 KS = [1e-3, 1e-2, 1e-1, 1.0]
@@ -198,7 +219,7 @@ def test_direct_k_is_taken_when_more_precise():
     k_est, op2, grip = analyse_grip(G, static)
     per = [analyse_frequency(G, op2, b, w, "torque", k_est.value)
            for b, w in zip(blocks, [10.0, 20.0], strict=True)]
-    res = analyse_measurement(G, k_est, op2, per, grip=grip)
+    res = analyse_measurement(G, k_est, op2, per, grip=grip, finite_amplitude=False)
     direct = next(e for e in res.estimates if e.method == "direct" and e.quantity == "stiffness")
     if direct.std < k_est.std:
         assert res.stiffness.method == "direct" and "more precise" in res.stiffness.note
@@ -220,7 +241,7 @@ def test_no_frequencies_gives_no_damping():
     _, _, static, _ = synthetic(1e-2, 1e-3, [], 1e-6, rng)
     k_est, op, grip = analyse_grip(G, static)
     assert isinstance(k_est, Estimate) and k_est.method == "static" and k_est.quantity == "stiffness" and k_est.unit == "N/m"
-    res = analyse_measurement(G, k_est, op, [], grip=grip)
+    res = analyse_measurement(G, k_est, op, [], grip=grip, finite_amplitude=False)
     assert res.damping is None and res.stiffness == k_est
     assert grip.angle_cov.shape == (2, 2) and grip.n == static.t.size
 
@@ -294,7 +315,7 @@ def test_without_a_usable_static_k_the_direct_estimate_still_works():
     for fd in per:
         assert fd.result.damping_from_amplitude is None and fd.result.phase_branch == "none"
     bad_k = Estimate("stiffness", -1.0, 1e-12, "static")
-    res = analyse_measurement(G, bad_k, op2, per, grip=grip)
+    res = analyse_measurement(G, bad_k, op2, per, grip=grip, finite_amplitude=False)
     assert abs(res.stiffness.value / 1e-2 - 1) < 1e-9 and res.stiffness.method == "direct"
     assert "instead of the static" in res.stiffness.note
     assert abs(res.damping.value / 1e-3 - 1) < 1e-9
@@ -325,7 +346,7 @@ def test_creeping_grip_is_flagged_and_corrected():
     assert abs(k_est.value - k) > 5 * k_est.std  # Eq. 18 alone is biased
     per = [analyse_frequency(G, op2, b, w, "torque", k_est.value)
            for b, w in zip(blocks, [2.0, 5.0], strict=True)]
-    res = analyse_measurement(G, k_est, op2, per, grip=grip)
+    res = analyse_measurement(G, k_est, op2, per, grip=grip, finite_amplitude=False)
     static_k = next(e for e in res.estimates if e.method == "static")
     assert "corrected for the creep" in static_k.note
     assert abs(static_k.value - k) < 4 * static_k.std
@@ -354,7 +375,7 @@ def test_crb_takes_the_white_readout_noise_not_a_creeping_grip_s_batch_means():
     assert np.mean(np.diag(grip.angle_cov)) * grip.n > 10 * sigma**2  # batch means inflated
     per = [analyse_frequency(G, op2, b, w, "torque", k_est.value)
            for b, w in zip(blocks, [5.0, 20.0], strict=True)]
-    res = analyse_measurement(G, k_est, op2, per, grip=grip)
+    res = analyse_measurement(G, k_est, op2, per, grip=grip, finite_amplitude=False)
     crb = with_crb(res, G, ProtocolConfig(), per, grip, RATE)
     exact = dataclasses.replace(grip, noise_var=sigma**2)
     ref = with_crb(res, G, ProtocolConfig(), per, exact, RATE)

@@ -4,7 +4,12 @@ For each case, ``SEEDS`` measurements with the default sensor noise (1e-6 rad), 
 own seed, give z = (estimate - truth) / std for k and for c. If the stds are right, z is
 standard normal and the sample std of the z's follows the chi-square law of a sample
 variance; :func:`window` is its two-sided ``ALPHA`` acceptance window and :func:`power` the
-chance of leaving it when the stds are off by a factor. With 300 seeds and alpha = 1 %:
+chance of leaving it when the stds are off by a factor.
+
+Two tiers. The default run takes the first ``QUICK_SEEDS`` = 60 seeds of every case: window
+[0.768, 1.240], stds 30 % too small fail it with probability 0.92 (a gross error of the
+stds is caught on every change). The full check, 300 seeds a case, is marked ``extended``
+(about 11 min on 2 cores): ``pytest -m extended``. With 300 seeds and alpha = 1 %:
 
 - the window for std(z) is [0.895, 1.106];
 - stds 15 % too small (std(z) = 1/0.85 = 1.18): the check fails with probability 0.93;
@@ -36,23 +41,14 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-SEEDS = 300
+SEEDS = 300  # the extended check
+QUICK_SEEDS = 60  # the default run's
 ALPHA = 0.01  # two-sided chance that right stds fail the std(z) window
 OFF = 0.15  # the std error the checks must catch
 BIAS_Z = 3.3  # |mean z| < BIAS_Z std(z) / sqrt(n): 0.1 % by luck
 # Found by these checks (300 seeds): kept failing, not loosened. Strict: a fix shows as a
 # failure (XPASS) until its entry is removed.
-KNOWN_DEFECTS = {
-    ("viscous", "c"): (
-        "c is biased low by 0.25 std at k = c = 0.01 (mean z of c = -0.251 measured, 0.19 "
-        "allowed; k within its bound): the H rows' finite-amplitude departure from the linear "
-        "H (noise-free 3.4e-6 relative at 2 rad/s, 2.2e-6 at 8 rad/s), which the fit carries "
-        "only as a covariance, biases c: noise-free data with a noisy run's weights give c "
-        "-2.5e-6 relative (-0.17 std), the same from the H rows alone, 0.000 std with the "
-        "linear H in their place. Not the blocks' balances: their second-order error (B on an "
-        "orbit fitted without its 2 omega harmonic) moved c by 0.000 std when fitted. H "
-        "corrected by linearisation_error's estimate gave mean z -0.09 (not adopted yet)"),
-}
+KNOWN_DEFECTS: dict[tuple[str, str], str] = {}
 
 
 def window(n: int, alpha: float = ALPHA) -> tuple[float, float]:
@@ -153,10 +149,10 @@ def _z(args: tuple[Case, int]) -> tuple[float, float]:
 
 
 @cache
-def zscores(name: str) -> np.ndarray:
-    """z of (k, c) over SEEDS seeds for case ``name``, shape (SEEDS, 2); computed once."""
+def zscores(name: str, n: int = SEEDS) -> np.ndarray:
+    """z of (k, c) over the first ``n`` seeds of case ``name``, shape (n, 2); computed once."""
     case = CASES[name]
-    seeds = [(case, 20_000 + 1000 * list(CASES).index(name) + i) for i in range(SEEDS)]
+    seeds = [(case, 20_000 + 1000 * list(CASES).index(name) + i) for i in range(n)]
     workers = max(1, min(2, os.cpu_count() or 1))
     with ProcessPoolExecutor(max_workers=workers) as pool:
         return np.array(list(pool.map(_z, seeds, chunksize=10)))
@@ -182,6 +178,9 @@ def test_the_stated_power_holds():
     rng = np.random.default_rng(0)
     s = np.std(rng.standard_normal((2000, SEEDS)) / (1 - OFF), axis=1, ddof=1)
     assert np.mean((s < lo) | (s > hi)) == pytest.approx(power(SEEDS, 1 / (1 - OFF)), abs=0.02)
+    # The default run's 60 seeds: a gross error (30 % too small) is caught.
+    assert tuple(round(x, 3) for x in window(QUICK_SEEDS)) == (0.768, 1.240)
+    assert power(QUICK_SEEDS, 1 / 0.7) > 0.9
 
 
 def test_the_calibration_check_catches_a_15_percent_error():
@@ -205,20 +204,32 @@ def test_leaving_out_the_fits_and_the_budget_leaves_k_and_c_alone():
         assert (a.value, a.std, a.method) == (b.value, b.std, b.method)
 
 
-PARAMS = []
-for _name in CASES:
-    for _index, _quantity in enumerate(("k", "c")):
-        marks = [pytest.mark.slow]
-        if (_name, _quantity) in KNOWN_DEFECTS:
-            marks.append(pytest.mark.xfail(strict=True, reason=KNOWN_DEFECTS[_name, _quantity]))
-        PARAMS.append(pytest.param(_name, _index, id=f"{_name}-{_quantity}", marks=marks))
+def _params(extended: bool) -> list:
+    params = []
+    for name in CASES:
+        for index, quantity in enumerate(("k", "c")):
+            marks = [pytest.mark.slow, pytest.mark.extended] if extended else [pytest.mark.slow]
+            if extended and (name, quantity) in KNOWN_DEFECTS:
+                marks.append(pytest.mark.xfail(strict=True, reason=KNOWN_DEFECTS[name, quantity]))
+            params.append(pytest.param(name, index, id=f"{name}-{quantity}", marks=marks))
+    return params
 
 
-@pytest.mark.parametrize("name, index", PARAMS)
-def test_stds_are_calibrated_over_seeds(name, index):
-    """std(z), mean(z) and tails over 300 seeds; power in the module docstring."""
+def _check(name: str, index: int, n: int) -> None:
     case = CASES[name]
-    z = zscores(name)[:, index]
-    what = f"{name} (k={case.k:g}, c={case.c:g}) {'kc'[index]}"
+    z = zscores(name, n)[:, index]
+    what = f"{name} (k={case.k:g}, c={case.c:g}) {'kc'[index]}, {n} seeds"
     print(f"{what}: std(z) = {np.std(z, ddof=1):.3f}, mean(z) = {np.mean(z):.3f}")  # pytest -rP
     _assert_calibrated(z, what)
+
+
+@pytest.mark.parametrize("name, index", _params(extended=False))
+def test_stds_are_roughly_calibrated_over_60_seeds(name, index):
+    """std(z), mean(z) and tails over the first 60 seeds (the default run's tier)."""
+    _check(name, index, QUICK_SEEDS)
+
+
+@pytest.mark.parametrize("name, index", _params(extended=True))
+def test_stds_are_calibrated_over_seeds(name, index):
+    """std(z), mean(z) and tails over 300 seeds; power in the module docstring."""
+    _check(name, index, SEEDS)

@@ -521,12 +521,21 @@ def test_a_multisine_drive_plays_through_the_line_protocol_as_on_the_simulator()
     sim = SimulatedGripper(SAMPLE, noise=None)
     with EmulatorThread(ControllerEmulator(SimulatedGripper(SAMPLE, noise=None))) as emu, \
             HardwareGripper(*emu.address) as gripper:
-        for g in (sim, gripper):
-            g.drive(Drive("torque", offset=-2e-9))
-            g.read(5000)
-            g.drive(drive)
-        want, got = sim.read(4000), gripper.read(4000)
+        gripper.drive(Drive("torque", offset=-2e-9))
+        gripper.read(5000)
+        gripper.drive(drive)
+        got = gripper.read(4000)
         assert emu.call(lambda: emu.emulator._drive.lines) == m.lines
+    # The device kept sampling while the host sent the command: the lines start at the
+    # sample the host reads first (a loaded host starts them later); the simulated gripper
+    # is driven at that same sample.
+    start = int(round(got.t[0] * gripper.info.rate_hz))
+    assert start >= 5000
+    sim.drive(Drive("torque", offset=-2e-9))
+    sim.read(start)
+    sim.drive(drive)
+    want = sim.read(4000)
+    np.testing.assert_allclose(got.t, want.t, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.tau2, want.tau2, rtol=0, atol=1e-18)
     np.testing.assert_allclose(got.theta4, want.theta4, rtol=1e-9)  # lines sent as text
     assert np.ptp(got.tau2) > 3e-10  # the lines are played, not only the offset

@@ -105,8 +105,6 @@ def test_covariance_matches_monte_carlo():
         np.testing.assert_allclose(emp, out.cov[j], rtol=0.08, atol=0.08 * np.sqrt(
             out.cov[j, 0, 0] * out.cov[j, 1, 1]))
         assert np.std(ks.tan_delta) == pytest.approx(out.tan_delta_std[j], rel=0.08)
-    meas = out.to_measured((0.01, 1e-4))
-    np.testing.assert_array_equal(meas.storage, out.storage)
 
 
 def test_operating_point_covariance_adds():

@@ -6,6 +6,7 @@ simulated instrument over many seeds.
 """
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -174,31 +175,45 @@ def test_misfit_widens_pure_noise_at_the_stated_rate():
     assert rate == pytest.approx(0.01, abs=0.003)
 
 
-@pytest.mark.slow
-def test_simulated_instrument_reports_honest_stds_above_the_bound():
-    """Over 40 seeds of the simulated instrument: unit z spread, no std below the CRB."""
+def _honest_run(seed: int) -> tuple[list[float], list[float], bool]:
+    """z of (k, c), their std over the CRB, and whether both carry a crb: one seeded run."""
     from instrument.config import NoiseConfig, ProtocolConfig
     from instrument.fisher import cramer_rao
     from instrument.measurement import PROBE_PERIODS, run_measurement
     from instrument.simulator import SimulatedGripper
 
-    k, c = 0.1, 0.01
+    k, c = HONEST_SAMPLE
     config = ProtocolConfig()
-    z, ratio = [], []
-    for seed in range(40):
-        sim = SimulatedGripper(KelvinVoigt(k, c), noise=NoiseConfig(SIGMA),
-                               rng=np.random.default_rng(500 + seed))
-        r = run_measurement(sim, config)
-        omegas = [f.omega for f in r.per_frequency]
-        periods = [PROBE_PERIODS] * (len(omegas) - 4) + [config.excitation.periods] * 4
-        bound = np.sqrt(np.diag(cramer_rao(G, KelvinVoigt(k, c), config, SIGMA,
-                                           grip_torque=r.operating_point.tau2,
-                                           frequencies=omegas, periods=periods)))
-        est = (r.stiffness, r.damping)
-        z.append([(e.value - t) / e.std for e, t in zip(est, (k, c), strict=True)])
-        ratio.append([e.std / b for e, b in zip(est, bound, strict=True)])
-        assert all(e.crb is not None and e.crb > 0 for e in est)
-    z, ratio = np.array(z), np.array(ratio)
+    sim = SimulatedGripper(KelvinVoigt(k, c), noise=NoiseConfig(SIGMA),
+                           rng=np.random.default_rng(500 + seed))
+    r = run_measurement(sim, config)
+    omegas = [f.omega for f in r.per_frequency]
+    periods = [PROBE_PERIODS] * (len(omegas) - 4) + [config.excitation.periods] * 4
+    bound = np.sqrt(np.diag(cramer_rao(G, KelvinVoigt(k, c), config, SIGMA,
+                                       grip_torque=r.operating_point.tau2,
+                                       frequencies=omegas, periods=periods)))
+    est = (r.stiffness, r.damping)
+    return ([(e.value - t) / e.std for e, t in zip(est, (k, c), strict=True)],
+            [e.std / b for e, b in zip(est, bound, strict=True)],
+            all(e.crb is not None and e.crb > 0 for e in est))
+
+
+HONEST_SAMPLE = (0.1, 0.01)  # k [N/m], c [N s/m]
+
+
+@pytest.mark.slow
+def test_simulated_instrument_reports_honest_stds_above_the_bound():
+    """Over 40 seeds of the simulated instrument: unit z spread, no std below the CRB.
+
+    The runs are spread over the machine's cores (at most 2) by a process pool."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    workers = max(1, min(2, os.cpu_count() or 1))
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        runs = list(pool.map(_honest_run, range(40)))
+    assert all(has_crb for _, _, has_crb in runs)
+    z = np.array([zs for zs, _, _ in runs])
+    ratio = np.array([rs for _, rs, _ in runs])
     assert np.all(np.abs(np.std(z, axis=0, ddof=1) - 1) < 0.25), np.std(z, axis=0)
     assert np.min(ratio) >= 0.97, ratio.min(axis=0)
 
