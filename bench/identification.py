@@ -20,6 +20,7 @@ sensor noise (1e-6 rad per sample at 10 kHz) over many seeds and prints, for k a
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 
@@ -57,12 +58,21 @@ def run_seed(k: float, c: float, seed: int, freqs):
 
 def run_case(k: float, c: float, seeds: int, freqs, jobs: int = 1):
     """Estimates, reported stds, reported crbs and the true bound of every seed."""
+    out = []
+
+    def progress(result) -> None:
+        out.append(result)
+        if len(out) % 20 == 0 or len(out) == seeds:
+            print(f"  k={k:g} c={c:g}: {len(out)}/{seeds} seeds", file=sys.stderr, flush=True)
+
     if jobs > 1:
         with ProcessPoolExecutor(jobs) as pool:
-            out = list(pool.map(run_seed, [k] * seeds, [c] * seeds, range(seeds),
-                                [freqs] * seeds))
+            for result in pool.map(run_seed, [k] * seeds, [c] * seeds, range(seeds),
+                                   [freqs] * seeds):
+                progress(result)
     else:
-        out = [run_seed(k, c, s, freqs) for s in range(seeds)]
+        for s in range(seeds):
+            progress(run_seed(k, c, s, freqs))
     est, std, crb, bound = (np.array([o[i] for o in out], float) for i in range(4))
     return est, std, crb, bound, out[-1][4]
 

@@ -229,7 +229,10 @@ def _noise_free(k, c):
 
 def _assert_covers(result, k, c):
     dc = abs(result.damping.value - c)
-    assert dc > 1e-7 * c  # the linearization's bias is there (a few 1e-6 relative)...
+    # Noise-free the statistical part is ~1e-17: the std is the model-error term (a few 1e-6
+    # relative), twice the finite-amplitude correction the fit made; what is left of the bias
+    # after the correction (1e-9 to 3e-6 relative) must lie within 2 combined stds.
+    assert result.damping.std > 1e-7 * c
     assert dc <= 2 * result.damping.combined_std, (dc / c, result.damping.combined_std / c)
     assert abs(result.stiffness.value - k) <= max(2 * result.stiffness.combined_std, 1e-12 * k)
 
