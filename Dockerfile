@@ -76,8 +76,12 @@ VOLUME ["/data"]
 
 # Dependencies in their own layer (cached while pyproject.toml does not change).
 COPY --from=build /requirements.txt /tmp/requirements.txt
+# uv (from PyPI) installs them in a fraction of pip's time; it is removed afterwards.
 RUN python -m venv /opt/venv \
-    && /opt/venv/bin/pip install -r /tmp/requirements.txt \
+    && /opt/venv/bin/pip install uv \
+    && /opt/venv/bin/uv pip install --no-cache --system-certs --python /opt/venv/bin/python \
+       -r /tmp/requirements.txt \
+    && /opt/venv/bin/pip uninstall -y uv \
     && rm /tmp/requirements.txt
 
 # The package itself: only the wheel is installed, never the source tree. Then the installed
