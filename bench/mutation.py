@@ -178,8 +178,9 @@ def run_mutant(base: Path, mutant: Mutant, *, slow: bool, timeout: float) -> tup
         env.pop("TWEEZERS_REQUIRE_BROWSER", None)
         cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "-rfE",
                "--timeout", str(int(timeout)), *mutant.tests]
-        if not slow:
-            cmd += ["-m", "not slow"]
+        # -n 0: one process per mutant; -m replaces the default run's "not extended", so
+        # --slow runs the 300-seed calibration checks too.
+        cmd += ["-n", "0", "-m", "" if slow else "not slow"]
         t0 = time.monotonic()
         try:
             proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True,

@@ -644,10 +644,9 @@ def _with_model_error(params, op, per, grip, fit: DirectFit, *, correct: bool = 
 
     H is corrected by :func:`linearisation_error` (an O(eps^2) estimate of the describing
     function's departure from the linear H) and the fit redone: with ``correct`` its (k, c)
-    are the estimate (uncorrected, the finite-amplitude departure biased c at k = c = 0.01 by
-    -0.25 std over 300 seeds). The change the correction makes, times MODEL_ERROR_FACTOR, is
-    the model-error std (the estimate is good to a factor 0.5-2); its outer product is added
-    to the covariance. Without ``correct`` (data of the linearized model) only the std is
+    are the estimate (docs/estimation.md: uncorrected, the departure biases c). The change
+    the correction makes, times MODEL_ERROR_FACTOR, is the model-error std (the estimate is
+    good to a factor 0.5-2); its outer product is added to the covariance. Without ``correct`` (data of the linearized model) only the std is
     added.
     """
     omega = np.array([fd.omega for fd in per])

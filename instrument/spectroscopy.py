@@ -130,7 +130,9 @@ def _model_error_cov(params, op, fd, k_star: complex) -> np.ndarray:
     measured orbit (:func:`instrument.estimators.linearisation_error`, evaluated with the
     measured K* itself: at one frequency only K* enters H), times MODEL_ERROR_FACTOR, as a
     fully correlated (K', K'') error: the same model-error term the direct (k, c) fit carries.
-    Zero where it cannot be evaluated.
+    Unlike the direct fit, the spectrum point is not corrected by it (the point's value is the
+    measured K*; the spectrum's z-scores were calibrated so, docs/samples.md): the term is
+    only its std. Zero where it cannot be evaluated.
     """
     zero = np.zeros((2, 2))
     try:

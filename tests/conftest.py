@@ -45,6 +45,14 @@ def chromium_or_skip() -> str:
     pytest.skip(message)
 
 
+
+def pool_workers(most: int = 2) -> int:
+    """Processes a test's own pool may use: the cores left to this pytest worker (pytest-xdist
+    runs ``PYTEST_XDIST_WORKER_COUNT`` of them side by side), at most ``most``, at least 1."""
+    share = (os.cpu_count() or 1) // max(1, int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1")))
+    return max(1, min(most, share))
+
+
 def free_port() -> int:
     """A TCP port that was free on the loopback interface a moment ago."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:

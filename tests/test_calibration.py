@@ -26,13 +26,12 @@ the mark removed (strict: an unexpected pass fails the suite). The mean of z mus
 Cases: stiff (k = 1 N/m, c = 1e-3 N s/m), soft (1e-3, 1e-4), viscous (0.01, 0.01) in torque
 mode; reference mode at (0.01, 0.001); the hardware path (the controller box's emulator over
 TCP, the line protocol's encoding and the host's ``HardwareGripper``) at (0.01, 0.001). The
-runs are spread over the machine's cores (2 on the CI machine) by a process pool.
+runs are spread over the cores this pytest worker has (at most 2) by a process pool.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import cache
@@ -153,7 +152,9 @@ def zscores(name: str, n: int = SEEDS) -> np.ndarray:
     """z of (k, c) over the first ``n`` seeds of case ``name``, shape (n, 2); computed once."""
     case = CASES[name]
     seeds = [(case, 20_000 + 1000 * list(CASES).index(name) + i) for i in range(n)]
-    workers = max(1, min(2, os.cpu_count() or 1))
+    from conftest import pool_workers
+
+    workers = pool_workers()
     with ProcessPoolExecutor(max_workers=workers) as pool:
         return np.array(list(pool.map(_z, seeds, chunksize=10)))
 

@@ -6,7 +6,6 @@ simulated instrument over many seeds.
 """
 
 import math
-import os
 
 import numpy as np
 import pytest
@@ -205,10 +204,12 @@ HONEST_SAMPLE = (0.1, 0.01)  # k [N/m], c [N s/m]
 def test_simulated_instrument_reports_honest_stds_above_the_bound():
     """Over 40 seeds of the simulated instrument: unit z spread, no std below the CRB.
 
-    The runs are spread over the machine's cores (at most 2) by a process pool."""
+    The runs are spread over the cores this pytest worker has (at most 2) by a process pool."""
     from concurrent.futures import ProcessPoolExecutor
 
-    workers = max(1, min(2, os.cpu_count() or 1))
+    from conftest import pool_workers
+
+    workers = pool_workers()
     with ProcessPoolExecutor(max_workers=workers) as pool:
         runs = list(pool.map(_honest_run, range(40)))
     assert all(has_crb for _, _, has_crb in runs)
