@@ -53,6 +53,22 @@ def pool_workers(most: int = 2) -> int:
     return max(1, min(most, share))
 
 
+def measure_statistics_only(gripper, config):
+    """``run_measurement`` without its two last steps, the sample-model fits
+    (``spectroscopy.with_model_fits``) and the uncertainty budget (``uncertainty.with_budget``,
+    some thirty re-analyses of the recorded data). They only add the fitted models and the
+    type B terms to the result and cost four times the rest of a short run; k and c, their
+    statistical stds and their CRBs are the same either way
+    (``test_calibration.test_leaving_out_the_fits_and_the_budget_leaves_k_and_c_alone``)."""
+    from unittest import mock
+
+    from instrument.measurement import run_measurement, sequence
+
+    with mock.patch.object(sequence, "with_model_fits", lambda result, **_: result), \
+            mock.patch.object(sequence, "with_budget", lambda result, *_, **__: result):
+        return run_measurement(gripper, config)
+
+
 def free_port() -> int:
     """A TCP port that was free on the loopback interface a moment ago."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:

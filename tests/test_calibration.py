@@ -99,30 +99,18 @@ def _protocol(case: Case):
 def _measure(case: Case, seed: int, *, full: bool = False):
     """One seeded measurement of ``case``; its MeasurementResult.
 
-    ``full=False`` leaves out the two last steps of the final analysis, the sample-model fits
-    (``spectroscopy.with_model_fits``) and the uncertainty budget (``uncertainty.with_budget``,
-    some thirty re-analyses of the recorded data): they only add the fitted models and the
-    type B terms to the result and cost four times the rest of a short run; k and c and their
-    statistical stds are the same either way
-    (:func:`test_leaving_out_the_fits_and_the_budget_leaves_k_and_c_alone`).
+    ``full=False`` leaves out the sample-model fits and the uncertainty budget
+    (``conftest.measure_statistics_only``): k and c, their statistical stds and CRBs are the
+    same either way (:func:`test_leaving_out_the_fits_and_the_budget_leaves_k_and_c_alone`).
     """
-    from unittest import mock
+    from conftest import measure_statistics_only
 
-    from instrument.measurement import sequence
-
-    if full:
-        return _run(case, seed)
-    with mock.patch.object(sequence, "with_model_fits", lambda result, **_: result), \
-            mock.patch.object(sequence, "with_budget", lambda result, *_, **__: result):
-        return _run(case, seed)
-
-
-def _run(case: Case, seed: int):
     from instrument.config import NoiseConfig
     from instrument.measurement import run_measurement
     from instrument.params import KelvinVoigt
     from instrument.simulator import SimulatedGripper
 
+    run = run_measurement if full else measure_statistics_only
     sim = SimulatedGripper(KelvinVoigt(case.k, case.c), noise=NoiseConfig(1e-6),
                            rng=np.random.default_rng(seed))
     if case.hardware:
@@ -135,8 +123,8 @@ def _run(case: Case, seed: int):
         # 2 cores); the ring is allocated lazily, only what the run produces is touched.
         with EmulatorThread(ControllerEmulator(sim, speed=40.0, buffer_seconds=900.0)) as emu, \
                 HardwareGripper(*emu.address) as gripper:
-            return run_measurement(gripper, _protocol(case))
-    return run_measurement(sim, _protocol(case))
+            return run(gripper, _protocol(case))
+    return run(sim, _protocol(case))
 
 
 def _z(args: tuple[Case, int]) -> tuple[float, float]:
@@ -202,7 +190,8 @@ def test_leaving_out_the_fits_and_the_budget_leaves_k_and_c_alone():
     assert full.models and not short.models
     assert full.stiffness.budget and not short.stiffness.budget
     for a, b in ((short.stiffness, full.stiffness), (short.damping, full.damping)):
-        assert (a.value, a.std, a.method) == (b.value, b.std, b.method)
+        assert (a.value, a.std, a.crb, a.method) == (b.value, b.std, b.crb, b.method)
+        assert a.crb is not None and a.crb > 0
 
 
 def _params(extended: bool) -> list:

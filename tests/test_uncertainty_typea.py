@@ -176,16 +176,18 @@ def test_misfit_widens_pure_noise_at_the_stated_rate():
 
 def _honest_run(seed: int) -> tuple[list[float], list[float], bool]:
     """z of (k, c), their std over the CRB, and whether both carry a crb: one seeded run."""
+    from conftest import measure_statistics_only
+
     from instrument.config import NoiseConfig, ProtocolConfig
     from instrument.fisher import cramer_rao
-    from instrument.measurement import PROBE_PERIODS, run_measurement
+    from instrument.measurement import PROBE_PERIODS
     from instrument.simulator import SimulatedGripper
 
     k, c = HONEST_SAMPLE
     config = ProtocolConfig()
     sim = SimulatedGripper(KelvinVoigt(k, c), noise=NoiseConfig(SIGMA),
                            rng=np.random.default_rng(500 + seed))
-    r = run_measurement(sim, config)
+    r = measure_statistics_only(sim, config)  # k, c, stds and crb as with the fits and budget
     omegas = [f.omega for f in r.per_frequency]
     periods = [PROBE_PERIODS] * (len(omegas) - 4) + [config.excitation.periods] * 4
     bound = np.sqrt(np.diag(cramer_rao(G, KelvinVoigt(k, c), config, SIGMA,
