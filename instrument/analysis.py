@@ -504,6 +504,7 @@ def analyse_measurement(
     grip: GripData | None = None,
     geometry=None,
     finite_amplitude: bool = True,
+    spectrum_values_only: bool = False,
 ) -> MeasurementResult:
     """Best k and c with their std and method, every estimate beside them, the spectrum.
 
@@ -512,13 +513,15 @@ def analyse_measurement(
     blocks were recorded on the gripper itself (simulated or real: the nonlinear plant at a
     finite excitation), so the direct fit's H is corrected for the linearization's error
     (:func:`_with_model_error`); False for data generated from the linearized model, which has
-    no such error (the model-error std is added either way).
+    no such error (the model-error std is added either way). ``spectrum_values_only``: the
+    spectrum points carry K' and K'' but nan stds (:func:`spectrum_points`), for callers that
+    read only values (the uncertainty budget's re-analyses).
     """
     per = list(per_frequency)
     if not per:
         return MeasurementResult(k_estimate, None, op, [], [k_estimate])
     spectrum = spectrum_points(params, op, per, grip.angle_cov if grip is not None else None,
-                               geometry)
+                               geometry, values_only=spectrum_values_only)
     omega = np.array([fd.omega for fd in per])
     fit = _direct(params, op, per, grip)
     if fit is not None:

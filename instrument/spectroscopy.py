@@ -56,7 +56,7 @@ CURVE_POINTS = 40  # samples of each fitted model's K*(omega) in the result
 
 
 def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
-                    geometry=None) -> list[SpectrumPoint]:
+                    geometry=None, *, values_only: bool = False) -> list[SpectrumPoint]:
     """K*(omega) at each measured frequency (``FrequencyData`` items); [] if undefined.
 
     Each frequency is read about its own block's mean state (:func:`block_operating_point`):
@@ -66,7 +66,9 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
     the grip, is used where a block's mean is not known. ``angle_cov`` is the 2x2 covariance
     of the grip angles (theta2, theta4) [rad^2], used with ``op``; ``geometry`` (an
     :mod:`instrument.moduli` geometry) adds E', E'' in Pa (a sphere's indentation is the
-    grip's compression).
+    grip's compression). ``values_only``: K' and K'' alone, every std, covariance and
+    tan delta's std nan (the uncertainty budget's re-analyses read only the values; the
+    operating point's propagation and the model-error term are most of a point's cost).
     """
     per = list(per_frequency)
     if not per:
@@ -80,10 +82,13 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
             op_j, op_cov = op, angle_cov
         try:
             sp = complex_stiffness_from_ratio(params, op_j, [fd.omega], [fd.h], [fd.h_cov],
-                                              op_cov=op_cov)
+                                              op_cov=None if values_only else op_cov)
         except ValueError:
             return []
         value[j] = sp.value[0]
+        if values_only:
+            cov[j] = np.nan
+            continue
         cov[j] = (sp.cov[0] + _model_error_cov(params, op_j, fd, sp.value[0])
                   + (FLOOR_REL * abs(sp.value[0])) ** 2 * np.eye(2))
     sp = stiffness_spectrum(omega, value, cov)  # tan delta from the whole covariance

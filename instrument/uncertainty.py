@@ -291,6 +291,8 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
     truth scaled by K_T' / K_T. ``models=False`` leaves out the model fits (the budget
     propagates into them by their linearization instead, :func:`with_budget`). ``orbits``
     (``_Orbits.of(rec)``) saves their re-evaluation when ``rec`` is re-analysed many times.
+    Without the model fits the spectrum points carry their values only (nan stds): the
+    budget reads values, and the fits, which would weigh the points by their stds, are not run.
     """
     grip = rec.grip
     m2, m4, tau = grip.mean
@@ -304,7 +306,8 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
                                                                  terms)), scale)
            for fd, orbit, terms in zip(rec.per_frequency, orbits.orbits, orbits.terms,
                                        strict=True)]
-    result = analysis.analyse_measurement(params, k_static, op, per, grip=grip)
+    result = analysis.analyse_measurement(params, k_static, op, per, grip=grip,
+                                          spectrum_values_only=not models)
     if not models:
         return result
     static = None

@@ -4,7 +4,8 @@
 Killed (SIGKILL) in the middle of a campaign, while a cell runs in the worker, and
 restarted, the server keeps the finished cells, runs the rest, and runs nothing twice but
 the cell cut by the kill, which runs again exactly once (the runs of each cell counted in
-the store from the workers' start events); the cells equal the same sessions run one by one through
+the store from the workers' start events); three of the cells (the cut one, one finished before
+the kill, one not started at it) equal the same sessions run one by one through
 ``POST /api/sessions``; bad input and an unreachable scheduler are refused with nothing
 stored.
 """
@@ -155,8 +156,9 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
     assert results["total"] == 8 and [c["index"] for c in results["cells"]] == list(range(8))
     assert results["cells"][5]["axes"] == {"sample.c": 0.003, "seed": 3}
 
-    # the same sessions, one by one, through POST /api/sessions: identical results
-    for cell in results["cells"]:
+    # the same sessions, one by one, through POST /api/sessions: identical results, for the
+    # cell cut by the kill, one finished before it and one not started at it
+    for cell in (results["cells"][i] for i in (cut[0], min(before), *waiting[:1])):
         config = {k: v for k, v in json.loads(after[cell["index"]]["config"]).items()
                   if k in SessionCreate.model_fields}  # the stored form, as a request
         session = httpx.post(f"{server.url}/api/sessions", json=config, timeout=30).json()

@@ -75,6 +75,19 @@ def test_reanalysis_with_shared_orbits_is_the_reanalysis_without(recorded):
         assert U._values(a) == U._values(b)
 
 
+def test_a_reanalysis_without_the_fits_has_the_same_values_and_no_spectrum_stds(recorded):
+    """The budget's re-analyses (models=False) skip the spectrum's stds, not its values."""
+    _, rec, inputs = recorded
+    moved = inputs[0].shift(rec.params, inputs[0].u)
+    short, full = U.reanalyse(rec, moved, models=False), U.reanalyse(rec, moved)
+    assert [(p.omega, p.storage, p.loss) for p in short.spectrum] == \
+        [(p.omega, p.storage, p.loss) for p in full.spectrum]
+    assert all(math.isnan(p.storage_std) and math.isnan(p.loss_std) for p in short.spectrum)
+    assert all(p.storage_std > 0 and p.loss_std > 0 for p in full.spectrum)
+    for a, b in zip(short.estimates, full.estimates, strict=True):
+        assert (a.method, a.value, a.std) == (b.method, b.value, b.std)
+
+
 def test_a_balance_moved_by_the_hinges_alone_is_its_full_re_evaluation(recorded):
     """_rebalance keeps A and B when the four-bar's geometry is unchanged: the same balance
     as evaluating every term again on the orbit."""

@@ -22,9 +22,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ..equilibrium import OperatingPoint, operating_point_from_angles
+from ..kinematics import closure_partials_trig
 from ..linearization import _coefficients, geometry_terms
 from ..params import GripperParams
 from .misfit import mismatch_scale
@@ -152,6 +154,39 @@ def _arm(params: GripperParams, theta2, theta4):
     return gt.u0 * gt.l * gt.s4, gt
 
 
+@numba.njit(cache=True, nogil=True)
+def _arms_kernel(theta2, theta4, th2hat, th4hat, d, l, rest, arm, rate2, rate4):
+    """:func:`_arm` and :func:`_rate_arm` on long arrays in one pass (no temporaries): the
+    same operations as :func:`instrument.linearization.geometry_terms`, sample by sample."""
+    for i in range(theta2.size):
+        th2t = th2hat + theta2[i]
+        th4t = th4hat + theta4[i]
+        c2, sn2, c4, sn4 = math.cos(th2t), math.sin(th2t), math.cos(th4t), math.sin(th4t)
+        re = d - l * c2 + l * c4  # Eq. 7
+        im = -l * sn2 + l * sn4  # Eq. 8
+        u_t = math.hypot(re, im)  # Eq. 9
+        c3, s3 = re / u_t, im / u_t  # Eq. 10
+        u2, u4, _, _ = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-34
+        s4 = sn4 * c3 - c4 * s3  # sin(theta~4 - theta3)
+        arm[i] = (u_t - rest) * l * s4
+        rate2[i] = l * s4 * u2
+        rate4[i] = l * s4 * u4
+
+
+def _arms(params: GripperParams, theta2: np.ndarray, theta4: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """(u l s4, l s4 (U2, U4)) on arrays of rotations: :func:`_arm`'s first value and
+    :func:`_rate_arm`, compiled (a block's balance evaluates them on every sample)."""
+    theta2 = np.ascontiguousarray(theta2, dtype=float)
+    theta4 = np.ascontiguousarray(theta4, dtype=float)
+    arm = np.empty_like(theta2)
+    rates = np.empty((2,) + theta2.shape)
+    _arms_kernel(theta2.reshape(-1), theta4.reshape(-1), params.theta2_hat, params.theta4_hat,
+                 params.frame_length, params.jaw_length, params.rest_length,
+                 arm.reshape(-1), rates[0].reshape(-1), rates[1].reshape(-1))
+    return arm, rates
+
+
 def _arm_grad(params: GripperParams, theta2, theta4) -> np.ndarray:
     """d(u l s4)/d(theta2, theta4) [m^2/rad], shape (2,) + shape of the rotations."""
     x = [np.asarray(theta2, dtype=float), np.asarray(theta4, dtype=float)]
@@ -234,8 +269,8 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     n = th[0].size
     fit = [cf @ a for cf in coefs]
     rate = [cf @ da for cf in coefs]
-    arm, _ = _arm(params, th[0], th[1])
-    rarm = _rate_arm(params, fit[0], fit[1])  # l s4 U_i on the fitted orbit (Eq. 13)
+    arm, _ = _arms(params, th[0], th[1])
+    _, rarm = _arms(params, fit[0], fit[1])  # l s4 U_i on the fitted orbit (Eq. 13)
     big_a = float(np.mean(arm))
     big_b = float(np.mean(rarm[0] * rate[0] + rarm[1] * rate[1]))
     big_r = params.hinge_stiffness * float(np.mean(th[1])) + params.hinge_damping * float(
