@@ -20,9 +20,8 @@ Frequencies ``omega`` in rad/s; magnitudes of W21 in rad/(N m).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
