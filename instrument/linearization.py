@@ -20,7 +20,6 @@ Frequencies ``omega`` in rad/s; magnitudes of W21 in rad/(N m).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -76,13 +75,7 @@ def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
     th2t = g.theta2_hat + _float(theta2)
     th4t = g.theta4_hat + _float(theta4)
     d, l = g.frame_length, g.jaw_length
-    if isinstance(th2t, np.float64) and isinstance(th4t, np.float64):
-        # A point, as the analysis asks for it many times: math's scalar functions, numpy
-        # scalars (with numpy's float semantics) for the arithmetic below.
-        c2, sn2 = np.float64(math.cos(th2t)), np.float64(math.sin(th2t))
-        c4, sn4 = np.float64(math.cos(th4t)), np.float64(math.sin(th4t))
-    else:
-        c2, sn2, c4, sn4 = np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t)
+    c2, sn2, c4, sn4 = np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t)
     re = d - l * c2 + l * c4  # Eq. 7
     im = -l * sn2 + l * sn4  # Eq. 8
     u_t = np.hypot(re, im)  # Eq. 9

@@ -342,7 +342,8 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input]
     """The outputs at the recorded parameters and d output / d input for each input.
 
     The outputs are the estimates and the spectrum (the model fits are propagated by
-    :func:`model_sensitivities`). Central differences over +-u of each input (GUM 5.1.3); an output missing or not finite
+    :func:`model_sensitivities`); the re-analyses are :func:`reanalyse` without the fits,
+    whose spectrum points carry values only. Central differences over +-u of each input (GUM 5.1.3); an output missing or not finite
     in either re-analysis gets a nan sensitivity.
     """
     orbits = _Orbits.of(rec)

@@ -232,11 +232,13 @@ def warm_up(settings: Settings) -> None:
     """Load the measurement pipeline and run the simulator for a few samples.
 
     The simulator's loop is compiled by numba (cached on disk after the first run: about
-    1 s to load, 20 s or more to compile); doing it once at start-up, in a worker thread,
-    keeps that out of the first session and its API requests.
+    1 s to load, 20 s or more to compile), and so is the block balance's kernel of the
+    analysis; doing it once at start-up, in a worker thread, keeps that out of the first
+    session and its API requests.
     """
     import instrument.measurement  # noqa: F401  (the pipeline and its analysis)
     from instrument.device import Drive
+    from instrument.estimators.direct import balance_terms
     from instrument.simulator import SimulatedGripper
 
     gripper = SimulatedGripper(KelvinVoigt(0.01, 0.001), noise=None)
@@ -245,3 +247,5 @@ def warm_up(settings: Settings) -> None:
         gripper.read(10)
     finally:
         gripper.close()
+    zeros = np.zeros(2)
+    balance_terms(DEFAULT_GRIPPER, zeros, zeros, zeros, zeros)  # the block balance's kernel

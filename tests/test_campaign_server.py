@@ -132,7 +132,7 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
     server.kill()  # SIGKILL, mid-campaign and mid-cell
     at_kill = _cells(server.database)
     before = {i: c for i, c in at_kill.items() if c["status"] != "pending"}
-    assert 2 <= len(before) < 8, "the kill came too late to show a resume"
+    assert 2 <= len(before) < 7, "the kill came too late to show a resume"  # a cell waits
     assert all(c["submitted"] == 1 and c["runs"] == 1 for c in before.values())
     cut = [i for i, c in at_kill.items() if c["status"] == "pending" and c["runs"] == 1]
     assert len(cut) == 1, at_kill  # one worker thread: the cell running at the kill
@@ -158,7 +158,7 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
 
     # the same sessions, one by one, through POST /api/sessions: identical results, for the
     # cell cut by the kill, one finished before it and one not started at it
-    for cell in (results["cells"][i] for i in (cut[0], min(before), *waiting[:1])):
+    for cell in (results["cells"][i] for i in (cut[0], min(before), waiting[0])):
         config = {k: v for k, v in json.loads(after[cell["index"]]["config"]).items()
                   if k in SessionCreate.model_fields}  # the stored form, as a request
         session = httpx.post(f"{server.url}/api/sessions", json=config, timeout=30).json()

@@ -392,3 +392,23 @@ def test_closed_form_whitening_is_the_cholesky_factor_of_the_inverse():
     ref = np.swapaxes(np.linalg.cholesky(np.linalg.inv(cov)), 1, 2)
     assert np.allclose(w, ref, rtol=1e-10, atol=0.0)
     assert np.allclose(np.swapaxes(w, 1, 2) @ w @ cov, np.eye(2), rtol=0, atol=1e-10)
+
+
+def test_the_compiled_arms_are_the_numpy_ones_to_the_last_bit():
+    """``direct._arms`` (one compiled pass, used on every sample of a block) against
+    ``_arm`` and ``_rate_arm`` (numpy, through geometry_terms) on a noisy orbit, strided
+    and 2-D inputs included; unequal shapes are refused."""
+    from instrument.estimators import direct
+
+    rng = np.random.default_rng(3)
+    n = 20_000
+    t = np.arange(n) * 1e-4
+    th2 = -6.2e-3 + 1e-4 * np.sin(30 * t) + 1e-6 * rng.standard_normal(n)
+    th4 = -4.3e-4 + 1e-4 * np.cos(30 * t) + 1e-6 * rng.standard_normal(n)
+    for a, b in ((th2, th4), (th2[::3], th4[::3]), (th2.reshape(100, -1), th4.reshape(100, -1))):
+        arm, rates = direct._arms(DEFAULT_GRIPPER, a, b)
+        assert arm.shape == a.shape and rates.shape == (2,) + a.shape
+        assert np.array_equal(arm, direct._arm(DEFAULT_GRIPPER, a, b)[0])
+        assert np.array_equal(rates, direct._rate_arm(DEFAULT_GRIPPER, a, b))
+    with pytest.raises(ValueError, match="shape"):
+        direct._arms(DEFAULT_GRIPPER, th2, th4[:-1])

@@ -154,10 +154,13 @@ def _arm(params: GripperParams, theta2, theta4):
     return gt.u0 * gt.l * gt.s4, gt
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _arms_kernel(theta2, theta4, th2hat, th4hat, d, l, rest, arm, rate2, rate4):
     """:func:`_arm` and :func:`_rate_arm` on long arrays in one pass (no temporaries): the
-    same operations as :func:`instrument.linearization.geometry_terms`, sample by sample."""
+    same operations as :func:`instrument.linearization.geometry_terms`, sample by sample, in
+    the same order (``tests/test_estimators.py`` checks the two agree to the last bit).
+    Numba's cache of this function is keyed on this file: after editing only
+    ``kinematics.closure_partials_trig`` in a source tree, clear ``__pycache__``."""
     for i in range(theta2.size):
         th2t = th2hat + theta2[i]
         th4t = th4hat + theta4[i]
@@ -175,10 +178,13 @@ def _arms_kernel(theta2, theta4, th2hat, th4hat, d, l, rest, arm, rate2, rate4):
 
 def _arms(params: GripperParams, theta2: np.ndarray, theta4: np.ndarray
           ) -> tuple[np.ndarray, np.ndarray]:
-    """(u l s4, l s4 (U2, U4)) on arrays of rotations: :func:`_arm`'s first value and
-    :func:`_rate_arm`, compiled (a block's balance evaluates them on every sample)."""
+    """(u l s4, l s4 (U2, U4)) on arrays of rotations of one shape (at least 1-D):
+    :func:`_arm`'s first value and :func:`_rate_arm`, compiled (a block's balance evaluates
+    them on every sample)."""
     theta2 = np.ascontiguousarray(theta2, dtype=float)
     theta4 = np.ascontiguousarray(theta4, dtype=float)
+    if theta2.shape != theta4.shape:
+        raise ValueError(f"theta2 and theta4 differ in shape: {theta2.shape}, {theta4.shape}")
     arm = np.empty_like(theta2)
     rates = np.empty((2,) + theta2.shape)
     _arms_kernel(theta2.reshape(-1), theta4.reshape(-1), params.theta2_hat, params.theta4_hat,
@@ -232,8 +238,7 @@ def balance_terms(params: GripperParams, theta2, theta4, rate2, rate4) -> tuple[
     A = <u l s4>, B = <du/dt l s4>, R = <k4 theta4 + c4 dtheta4/dt>, the means over the
     samples given (whole periods of a steady orbit).
     """
-    arm, _ = _arm(params, np.asarray(theta2, float), np.asarray(theta4, float))
-    rarm = _rate_arm(params, np.asarray(theta2, float), np.asarray(theta4, float))
+    arm, rarm = _arms(params, theta2, theta4)
     big_b = float(np.mean(rarm[0] * np.asarray(rate2) + rarm[1] * np.asarray(rate4)))
     return float(np.mean(arm)), big_b, hinge_balance(params, theta4, rate4)
 
