@@ -128,8 +128,7 @@ _HEADER_RE = re.compile(r"\*?[A-Za-z]+(?::[A-Za-z]+)*\??")
 _NUMBER_RE = re.compile(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d{1,3})?")
 _INT_RE = re.compile(r"\+?\d{1,16}")
 _NAME_RE = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,31}")
-_BASE64_RE = re.compile(r"[A-Za-z0-9+/]*={0,2}")
-_NOT_PRINTABLE = re.compile(rb"[^\x20-\x7e]")
+_PRINTABLE = bytes(range(0x20, 0x7F))  # what a line may hold (its terminator stripped)
 
 
 @dataclass(frozen=True)
@@ -307,9 +306,9 @@ def _ascii(line: bytes | str, limit: int) -> str:
         line = line[:-1]
     if line.endswith(b"\r"):
         line = line[:-1]
-    bad = _NOT_PRINTABLE.search(line)
-    if bad is not None:
-        raise ProtocolError(-101, f"invalid character 0x{bad.group()[0]:02x} in line")
+    bad = line.translate(None, _PRINTABLE)  # the characters outside it, in order
+    if bad:
+        raise ProtocolError(-101, f"invalid character 0x{bad[0]:02x} in line")
     return line.decode("ascii")
 
 
@@ -567,10 +566,10 @@ def decode_data(
         raise ProtocolError(-104, "data reply: malformed checksum")
     trip = _unquote(trip_field) or None
     event = _unquote(event_field)
-    if not _BASE64_RE.fullmatch(payload) or len(payload) != 4 * -(-count_i * _N_CH * 8 // 3):
+    if len(payload) != 4 * -(-count_i * _N_CH * 8 // 3):
         raise ProtocolError(-102, "data reply: payload length does not match the count")
     try:
-        data = base64.b64decode(payload, validate=True)
+        data = base64.b64decode(payload, validate=True)  # the alphabet and padding checked
     except (binascii.Error, ValueError):
         raise ProtocolError(-102, "data reply: payload is not valid base64") from None
     if len(data) != count_i * _N_CH * 8:
