@@ -41,6 +41,16 @@ def closure(th2t, th4t, d, l):
 
 
 @register_jitable
+def coupler_trig(c2, s2, c4, s4, d, l):
+    """Length u_tilde of BC and cos, sin of its inclination theta3, from the jaws' cosines
+    and sines (Eqs. 7-10); floats or arrays."""
+    re = d - l * c2 + l * c4  # Eq. 7
+    im = -l * s2 + l * s4  # Eq. 8
+    u_t = np.hypot(re, im)  # Eq. 9
+    return u_t, re / u_t, im / u_t  # Eq. 10
+
+
+@register_jitable
 def closure_partials(th2t, th4t, d, l):
     """First derivatives of u_tilde and theta3 with respect to the absolute jaw angles.
 

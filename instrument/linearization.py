@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .equilibrium import OperatingPoint
-from .kinematics import closure_partials_trig
+from .kinematics import closure_partials_trig, coupler_trig
 from .params import GripperParams, KelvinVoigt
 
 __all__ = [
@@ -76,10 +76,7 @@ def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
     th4t = g.theta4_hat + _float(theta4)
     d, l = g.frame_length, g.jaw_length
     c2, sn2, c4, sn4 = np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t)
-    re = d - l * c2 + l * c4  # Eq. 7
-    im = -l * sn2 + l * sn4  # Eq. 8
-    u_t = np.hypot(re, im)  # Eq. 9
-    c3, s3 = re / u_t, im / u_t  # Eq. 10
+    u_t, c3, s3 = coupler_trig(c2, sn2, c4, sn4, d, l)  # Eqs. 7-10
     U2, U4, T2, T4 = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-36
     return GeometryTerms(
         l=l, u0=u_t - g.rest_length,

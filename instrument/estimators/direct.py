@@ -26,7 +26,7 @@ import numba
 import numpy as np
 
 from ..equilibrium import OperatingPoint, operating_point_from_angles
-from ..kinematics import closure_partials_trig
+from ..kinematics import closure_partials_trig, coupler_trig
 from ..linearization import _coefficients, geometry_terms
 from ..params import GripperParams
 from .misfit import mismatch_scale
@@ -157,18 +157,16 @@ def _arm(params: GripperParams, theta2, theta4):
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _arms_kernel(theta2, theta4, th2hat, th4hat, d, l, rest, arm, rate2, rate4):
     """:func:`_arm` and :func:`_rate_arm` on long arrays in one pass (no temporaries): the
-    same operations as :func:`instrument.linearization.geometry_terms`, sample by sample, in
+    same operations as :func:`instrument.linearization.geometry_terms` (the same helpers), sample by sample, in
     the same order (``tests/test_estimators.py`` checks the two agree to the last bit).
     Numba's cache of this function is keyed on this file: after editing only
-    ``kinematics.closure_partials_trig`` in a source tree, clear ``__pycache__``."""
+    ``kinematics.coupler_trig`` or ``closure_partials_trig`` in a source tree, clear
+    ``__pycache__``."""
     for i in range(theta2.size):
         th2t = th2hat + theta2[i]
         th4t = th4hat + theta4[i]
         c2, sn2, c4, sn4 = math.cos(th2t), math.sin(th2t), math.cos(th4t), math.sin(th4t)
-        re = d - l * c2 + l * c4  # Eq. 7
-        im = -l * sn2 + l * sn4  # Eq. 8
-        u_t = math.hypot(re, im)  # Eq. 9
-        c3, s3 = re / u_t, im / u_t  # Eq. 10
+        u_t, c3, s3 = coupler_trig(c2, sn2, c4, sn4, d, l)  # Eqs. 7-10
         u2, u4, _, _ = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-34
         s4 = sn4 * c3 - c4 * s3  # sin(theta~4 - theta3)
         arm[i] = (u_t - rest) * l * s4
