@@ -79,7 +79,8 @@ COPY --from=build /requirements.txt /tmp/requirements.txt
 # uv (from PyPI) installs them in a fraction of pip's time; it is removed afterwards.
 RUN python -m venv /opt/venv \
     && /opt/venv/bin/pip install 'uv>=0.13' \
-    && /opt/venv/bin/uv pip install --no-cache --system-certs --python /opt/venv/bin/python \
+    && /opt/venv/bin/uv pip install --no-cache --compile-bytecode --system-certs \
+       --python /opt/venv/bin/python \
        -r /tmp/requirements.txt \
     && /opt/venv/bin/pip uninstall -y uv \
     && rm /tmp/requirements.txt

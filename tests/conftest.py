@@ -27,6 +27,22 @@ ROOT = Path(__file__).resolve().parents[1]
 STARTUP_TIMEOUT = 60.0  # [s], first start compiles nothing but imports numpy, scipy, numba
 
 
+def pytest_configure(config) -> None:
+    """Byte-compile the project's own modules once, before any worker or server starts.
+
+    The suite starts a hundred Python processes (servers, command-line calls, Dask and pool
+    workers), each importing ``instrument`` and ``server``. Where ``PYTHONDONTWRITEBYTECODE``
+    is set no process writes a ``.pyc``, and each would compile every module from source
+    again; ``compileall`` writes them regardless (the installed packages' are written by
+    ``uv pip install --compile-bytecode``, the README's command). Up-to-date files are left.
+    """
+    import compileall
+
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:  # the controller (or a plain run)
+        for package in ("instrument", "server"):
+            compileall.compile_dir(ROOT / package, quiet=1)
+
+
 CHROMIUM = "/usr/bin/chromium"  # Debian's package (never `playwright install`)
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]

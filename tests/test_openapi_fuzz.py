@@ -30,6 +30,11 @@ from schemathesis.specs.openapi.checks import (
 MAX_EXAMPLES = 25  # per operation and mode: about a minute for the whole API
 CHECKS = [not_a_server_error, status_code_conformance, response_schema_conformance,
           content_type_conformance, response_headers_conformance]
+# Starting a campaign reaches the Dask scheduler, and the fuzzed server's has nobody at its
+# address: a campaign that passes validation gets the documented 503 naming the scheduler.
+# That 503 is these operations' one allowed 5xx (checked by hand below, not by
+# not_a_server_error).
+NEEDS_CLUSTER = {("POST", "/api/campaigns"), ("POST", "/api/campaigns/{campaign_id}/resume")}
 
 # Every operation of the API (the last test checks that the schema has no other), in the
 # order they are fuzzed: DELETE last, so that the known session is deleted last.
@@ -102,12 +107,18 @@ def known_session(http):
 
 def _fuzz(operation, http, mode, path_parameters=None):
     strategy = operation.as_strategy(generation_mode=mode, path_parameters=path_parameters)
+    needs_cluster = (operation.method.upper(), operation.path) in NEEDS_CLUSTER
+    checks = [c for c in CHECKS if c is not not_a_server_error] if needs_cluster else CHECKS
 
     @settings(max_examples=MAX_EXAMPLES, deadline=None, database=None,
               suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
     @given(case=strategy)
     def check(case):
-        response = case.call_and_validate(checks=CHECKS)
+        response = case.call_and_validate(checks=checks)
+        if needs_cluster and response.status_code >= 500:
+            assert response.status_code == 503, response.text
+            assert response.json()["detail"].startswith(
+                "cannot reach the Dask scheduler at tcp://127.0.0.1:9"), response.text
         if operation.method.upper() == "POST" and operation.path == "/api/sessions" \
                 and response.status_code == 201:
             # a real simulation started: stop it now (see the module docstring)

@@ -31,10 +31,12 @@ import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import xarray as xr
+
+if TYPE_CHECKING:
+    import xarray as xr
 
 __all__ = [
     "QUANTITIES",
@@ -53,6 +55,14 @@ QUANTITIES = {"k": "stiffness", "c": "damping"}
 UNITS = {"k": "N/m", "c": "N s/m"}
 ESTIMATE_FIELDS = ("std", "calibration_std", "combined_std", "crb")
 _LHS_DIM = "cell"
+
+
+def _xarray():
+    """xarray, imported on first use: with pandas it takes about 1 s to import, which every
+    server start and command-line call would pay otherwise, campaign or not."""
+    import xarray
+
+    return xarray
 
 
 def coordinate_value(value: Any) -> Any:
@@ -153,7 +163,7 @@ def build_dataset(
                               {"units": "s", "long_name": "simulated device time"})
     plain = {key: value if isinstance(value, int | float | str) else json.dumps(value)
              for key, value in (attrs or {}).items()}
-    return xr.Dataset(data, coords=coords, attrs={"design": design, **plain})
+    return _xarray().Dataset(data, coords=coords, attrs={"design": design, **plain})
 
 
 def summarize(ds: xr.Dataset, over: Sequence[str] | None = None) -> xr.Dataset:
@@ -194,14 +204,14 @@ def summarize(ds: xr.Dataset, over: Sequence[str] | None = None) -> xr.Dataset:
         error = value - truth
         out[f"{q}_bias"] = reduce(error, "mean")
         out[f"{q}_rel_error"] = np.sqrt(reduce((error / truth) ** 2, "mean"))
-        out[f"{q}_emp_std"] = reduce(value, "std") if over else xr.full_like(value, np.nan)
+        out[f"{q}_emp_std"] = reduce(value, "std") if over else _xarray().full_like(value, np.nan)
         out[f"{q}_mean_std"] = reduce(ds[f"{q}_std"].where(completed), "mean")
         out[f"{q}_std_z"] = reduce(z, "std") if over else np.abs(z)
         inside = (np.abs(z) <= 2).where(z.notnull())
         out[f"{q}_coverage"] = reduce(inside, "mean")
         out[f"{q}_std_over_crb"] = (out[f"{q}_mean_std"]
                                     / reduce(ds[f"{q}_crb"].where(completed), "mean"))
-    return xr.Dataset(out, attrs={"reduced_over": json.dumps(list(over))})
+    return _xarray().Dataset(out, attrs={"reduced_over": json.dumps(list(over))})
 
 
 MAP_QUANTITIES = ("rel_error", "std_over_crb", "coverage", "std_z", "bias")
@@ -266,7 +276,7 @@ def write_zarr(ds: xr.Dataset, path: str | Path) -> Path:
 
 def read_zarr(path: str | Path) -> xr.Dataset:
     """A campaign's Zarr store, loaded into memory."""
-    with xr.open_zarr(path, consolidated=True) as ds:
+    with _xarray().open_zarr(path, consolidated=True) as ds:
         return ds.load()
 
 
