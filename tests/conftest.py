@@ -43,6 +43,33 @@ def pytest_configure(config) -> None:
             compileall.compile_dir(ROOT / package, quiet=1)
 
 
+# The files that take longest (measured in a fresh clone on 2 cores, 40 to 390 s each),
+# longest first. pytest-xdist hands out whole files (``--dist loadfile``) in collection
+# order; these go first so that the run does not end on one worker finishing a long file
+# while the others idle. Only the order changes; a file not named here comes after them.
+LONGEST_FILES = (
+    "test_calibration", "test_fitting", "test_server_e2e", "test_browser",
+    "test_campaign_server", "test_export_server", "test_uncertainty_typea",
+    "test_openapi_fuzz", "test_client", "test_hw_server_e2e", "test_api",
+    "test_calibrations_api", "test_target", "test_campaign_dask", "test_hw_backend",
+    "test_spectroscopy", "test_hw_device_e2e", "test_cli_spectrum", "test_figures",
+    "test_session", "test_hw_position", "test_analysis", "test_cli", "test_campaign_browser",
+)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """The longest files first (:data:`LONGEST_FILES`), the tests of a file in their order."""
+    rank = {name: i for i, name in enumerate(LONGEST_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """``-n auto``: one worker more than the cores. Part of the suite waits rather than
+    computes (a device emulator paced by the wall clock, a browser, servers starting); the
+    extra worker fills those waits."""
+    return (os.cpu_count() or 1) + 1
+
+
 CHROMIUM = "/usr/bin/chromium"  # Debian's package (never `playwright install`)
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]

@@ -87,12 +87,15 @@ CASES = {
 def _protocol(case: Case):
     from instrument.config import ExcitationConfig, GripConfig, ProtocolConfig
 
-    # Short: the claim is that the stds are right for whatever protocol is run.
+    # Short: the claim is that the stds are right for whatever protocol is run. Through the
+    # controller box, reads of 0.5 s (5000 samples a data line) instead of 0.05 s: a tenth of
+    # the round trips, half the CPU of a measurement, the same encoding and path.
     return ProtocolConfig(
         grip=GripConfig(ramp_time=0.5, settle_window=0.3),
         excitation=ExcitationConfig(mode=case.mode, frequencies=case.frequencies, periods=6,
                                     settle_periods=2, max_settle_periods=10),
         static_time=0.5,
+        block_seconds=0.5 if case.hardware else 0.05,
     )
 
 
