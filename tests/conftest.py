@@ -41,6 +41,13 @@ def pytest_configure(config) -> None:
     if os.environ.get("PYTEST_XDIST_WORKER") is None:  # the controller (or a plain run)
         for package in ("instrument", "server"):
             compileall.compile_dir(ROOT / package, quiet=1)
+        # numba's compiled code (cached on disk) too, once here: in a fresh clone the workers
+        # would otherwise each compile it at the same time (20-50 s apiece), and a server
+        # started meanwhile would miss its start-up deadline.
+        from server.backends import warm_up
+        from server.settings import Settings
+
+        warm_up(Settings(viewer=False))
 
 
 # The files that take longest (measured in a fresh clone on 2 cores, 40 to 390 s each),

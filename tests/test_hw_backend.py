@@ -369,7 +369,9 @@ def test_a_full_measurement_identifies_k_and_c_as_well_as_on_the_simulated_backe
         frames = []
         t = time.monotonic()
         hardware = run_measurement(gripper, SHORT, emit=frames.append)
-        assert time.monotonic() - t < 30
+        # at the device's own pace: the run's device time, plus the final analysis and
+        # the link's replies (a few seconds on a loaded machine), no more
+        assert time.monotonic() - t < hardware.device_seconds + 15
         assert _voltages(emulator) == (0.0, 0.0)
     for name, true in (("stiffness", SAMPLE.k), ("damping", SAMPLE.c)):
         hw, sim = getattr(hardware, name), getattr(simulated, name)

@@ -190,7 +190,9 @@ def test_replay_plays_the_stored_motion_to_its_end():
     try:
         assert v.refresh_sessions() == ["abc"]
         assert v._gui["session"].options == ("abc",)
-        v.replay("abc", speed=1.0).join(timeout=10)
+        replay = v.replay("abc", speed=1.0)
+        replay.join(timeout=120)  # a few frames; on a loaded machine they can take a while
+        assert not replay.is_alive()
         v.redraw()
         p = pose(traces["theta2"][-1], traces["theta4"][-1], G, v.magnification)
         assert np.allclose(v.nodes["jaw2"].position, lift((p.a + p.b) / 2))
