@@ -70,13 +70,6 @@ def pytest_collection_modifyitems(config, items) -> None:
     items.sort(key=lambda item: rank.get(item.path.stem, len(rank)))
 
 
-def pytest_xdist_auto_num_workers(config) -> int:
-    """``-n auto``: one worker more than the cores. Part of the suite waits rather than
-    computes (a device emulator paced by the wall clock, a browser, servers starting); the
-    extra worker fills those waits."""
-    return (os.cpu_count() or 1) + 1
-
-
 CHROMIUM = "/usr/bin/chromium"  # Debian's package (never `playwright install`)
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]

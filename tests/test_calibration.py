@@ -125,7 +125,9 @@ def _measure(case: Case, seed: int, *, full: bool = False):
         # seconds are 22 s of wall time (60 s, 1.5 s of wall time, overran at a load of 7 on
         # 2 cores); the ring is allocated lazily, only what the run produces is touched.
         with EmulatorThread(ControllerEmulator(sim, speed=40.0, buffer_seconds=900.0)) as emu, \
-                HardwareGripper(*emu.address) as gripper:
+                HardwareGripper(*emu.address, timeout=10.0) as gripper:
+            # (a 10 s reply deadline: the pool's process shares the cores with the rest of
+            # the suite, and a stalled reply here is not what this check is about)
             return run(gripper, _protocol(case))
     return run(sim, _protocol(case))
 
