@@ -38,12 +38,15 @@ def pytest_configure(config) -> None:
     """
     import compileall
 
-    if os.environ.get("PYTEST_XDIST_WORKER") is None:  # the controller (or a plain run)
-        for package in ("instrument", "server"):
-            compileall.compile_dir(ROOT / package, quiet=1)
+    if os.environ.get("PYTEST_XDIST_WORKER") is not None:
+        return  # a worker: the controller (or a plain run) did it
+    for package in ("instrument", "server"):
+        compileall.compile_dir(ROOT / package, quiet=1)
+    if config.getoption("numprocesses", None):
         # numba's compiled code (cached on disk) too, once here: in a fresh clone the workers
         # would otherwise each compile it at the same time (20-50 s apiece), and a server
-        # started meanwhile would miss its start-up deadline.
+        # started meanwhile would miss its start-up deadline. (A run in one process, -n 0,
+        # compiles it once where first needed.)
         from server.backends import warm_up
         from server.settings import Settings
 

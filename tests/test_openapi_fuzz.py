@@ -35,6 +35,7 @@ CHECKS = [not_a_server_error, status_code_conformance, response_schema_conforman
 # That 503 is these operations' one allowed 5xx (checked by hand below, not by
 # not_a_server_error).
 NEEDS_CLUSTER = {("POST", "/api/campaigns"), ("POST", "/api/campaigns/{campaign_id}/resume")}
+UNREACHABLE_SCHEDULER = "tcp://127.0.0.1:9"  # the discard port: nobody listens there
 
 # Every operation of the API (the last test checks that the schema has no other), in the
 # order they are fuzzed: DELETE last, so that the known session is deleted last.
@@ -73,7 +74,7 @@ def fuzzed_server(tmp_path_factory):
                        # campaigns: validated in full, then refused with a 503 (no cluster
                        # answers there), so that fuzzing starts no Dask cluster
                        "max_campaign_cells": 50, "dask_connect_timeout": 0.5,
-                       "dask_scheduler": "tcp://127.0.0.1:9"}).start()
+                       "dask_scheduler": UNREACHABLE_SCHEDULER}).start()
     yield live
     live.stop()
 
@@ -118,7 +119,7 @@ def _fuzz(operation, http, mode, path_parameters=None):
         if needs_cluster and response.status_code >= 500:
             assert response.status_code == 503, response.text
             assert response.json()["detail"].startswith(
-                "cannot reach the Dask scheduler at tcp://127.0.0.1:9"), response.text
+                f"cannot reach the Dask scheduler at {UNREACHABLE_SCHEDULER}"), response.text
         if operation.method.upper() == "POST" and operation.path == "/api/sessions" \
                 and response.status_code == 201:
             # a real simulation started: stop it now (see the module docstring)
