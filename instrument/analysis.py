@@ -504,7 +504,7 @@ def analyse_measurement(
     grip: GripData | None = None,
     geometry=None,
     finite_amplitude: bool = True,
-    spectrum_values_only: bool = False,
+    values_only: bool = False,
 ) -> MeasurementResult:
     """Best k and c with their std and method, every estimate beside them, the spectrum.
 
@@ -513,19 +513,23 @@ def analyse_measurement(
     blocks were recorded on the gripper itself (simulated or real: the nonlinear plant at a
     finite excitation), so the direct fit's H is corrected for the linearization's error
     (:func:`_with_model_error`); False for data generated from the linearized model, which has
-    no such error (the model-error std is added either way). ``spectrum_values_only``: the
-    spectrum points carry K' and K'' but nan stds (:func:`spectrum_points`), for callers that
-    read only values (the uncertainty budget's re-analyses).
+    no such error (the model-error std is added either way). ``values_only``: every value is
+    the same, but only the stds that the values depend on are computed (the direct fit leaves
+    out the grip angles' propagation, the joint fits k's, the spectrum points carry nan stds,
+    :func:`spectrum_points`); which estimate is the best one may then differ, so callers read
+    estimates by their method. For callers that read only values (the uncertainty budget's
+    re-analyses).
     """
     per = list(per_frequency)
     if not per:
         return MeasurementResult(k_estimate, None, op, [], [k_estimate])
     spectrum = spectrum_points(params, op, per, grip.angle_cov if grip is not None else None,
-                               geometry, values_only=spectrum_values_only)
+                               geometry, values_only=values_only)
     omega = np.array([fd.omega for fd in per])
-    fit = _direct(params, op, per, grip)
+    fit = _direct(params, op, per, grip, op_std=not values_only)
     if fit is not None:
-        fit = _with_model_error(params, op, per, grip, fit, correct=finite_amplitude)
+        fit = _with_model_error(params, op, per, grip, fit, correct=finite_amplitude,
+                                op_std=not values_only)
     if fit is not None and grip is not None and grip.creep_sigma > CREEP_SIGMA:
         k_estimate = _creep_corrected(params, grip, fit, k_estimate)
     estimates = [k_estimate]
@@ -548,7 +552,7 @@ def analyse_measurement(
                                     f"({k_estimate.value:.4g} ± {k_estimate.std:.2g} N/m)"))
         c_best = c_dir
     hint = fit.c if fit is not None and fit.c > 0 else None
-    k_std = k_estimate.std if math.isfinite(k_estimate.std) else 0.0
+    k_std = k_estimate.std if math.isfinite(k_estimate.std) and not values_only else 0.0
     k_ok = math.isfinite(k_estimate.value) and k_estimate.value > 0
     for observable, quantity, values, stds in (
         ("magnitude", "w21", [fd.result.theta4_over_tau2.magnitude for fd in per],
@@ -641,8 +645,8 @@ def _method(observable: str) -> str:
     return "amplitude" if observable == "magnitude" else "phase"
 
 
-def _with_model_error(params, op, per, grip, fit: DirectFit, *, correct: bool = True
-                      ) -> DirectFit:
+def _with_model_error(params, op, per, grip, fit: DirectFit, *, correct: bool = True,
+                      op_std: bool = True) -> DirectFit:
     """The fit corrected for the linearization's error, that error's std in its covariance.
 
     H is corrected by :func:`linearisation_error` (an O(eps^2) estimate of the describing
@@ -661,7 +665,7 @@ def _with_model_error(params, op, per, grip, fit: DirectFit, *, correct: bool = 
         return fit
     if not np.all(np.isfinite(dh)):
         return fit
-    shifted = _direct(params, op, per, grip, h_shift=dh)
+    shifted = _direct(params, op, per, grip, h_shift=dh, op_std=op_std)
     if shifted is None:
         return fit
     delta = MODEL_ERROR_FACTOR * np.array([shifted.k - fit.k, shifted.c - fit.c])
@@ -670,10 +674,11 @@ def _with_model_error(params, op, per, grip, fit: DirectFit, *, correct: bool = 
     return replace(base, cov=base.cov + model_cov, model_cov=model_cov)
 
 
-def _direct(params, op, per, grip, h_shift=None) -> DirectFit | None:
+def _direct(params, op, per, grip, h_shift=None, *, op_std: bool = True) -> DirectFit | None:
     """The direct fit: jaw 4's equation at every frequency (H) and at zero (the mean balances
     of the static block and of every excitation block). ``h_shift`` is subtracted from the
-    measured H (the linearization's error, :func:`_with_model_error`)."""
+    measured H (the linearization's error, :func:`_with_model_error`). ``op_std=False``
+    leaves the grip angles' uncertainty out of the covariance (the values are the same)."""
     omega = np.array([fd.omega for fd in per])
     h = np.array([fd.h for fd in per])
     if h_shift is not None:
@@ -687,7 +692,7 @@ def _direct(params, op, per, grip, h_shift=None) -> DirectFit | None:
                                           grip.rates[1], grip.angle_cov, rate_cov))
     try:
         return direct_estimate(params, op, omega, h, h_cov,
-                               op_cov=None if grip is None else grip.angle_cov,
+                               op_cov=None if grip is None or not op_std else grip.angle_cov,
                                balances=tuple(balances), noise_dof=noise_dof)
     except (ValueError, np.linalg.LinAlgError):
         return None

@@ -14,6 +14,7 @@ omega in rad/s, K* in N/m, moduli in Pa.
 
 from __future__ import annotations
 
+import cmath
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -25,7 +26,7 @@ from .estimators.model_error import MODEL_ERROR_FACTOR, linearisation_error
 from .fitting import MeasuredSpectrum, fit_models
 from .moduli import moduli
 from .results import Estimate, MeasurementResult, ModelFitResult, Parameter, SpectrumPoint
-from .spectrum import complex_stiffness_from_ratio, stiffness_spectrum
+from .spectrum import complex_stiffness_from_ratio, k_star, static_force, stiffness_spectrum
 
 __all__ = [
     "spectrum_points",
@@ -66,14 +67,16 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
     the grip, is used where a block's mean is not known. ``angle_cov`` is the 2x2 covariance
     of the grip angles (theta2, theta4) [rad^2], used with ``op``; ``geometry`` (an
     :mod:`instrument.moduli` geometry) adds E', E'' in Pa (a sphere's indentation is the
-    grip's compression). ``values_only``: K' and K'' alone, every std, covariance and
-    tan delta's std nan (the uncertainty budget's re-analyses read only the values; the
-    operating point's propagation and the model-error term are most of a point's cost).
+    grip's compression). ``values_only``: K', K'' and tan delta alone, every std and
+    covariance nan and no moduli (the uncertainty budget's re-analyses read only the values;
+    the operating point's propagation and the model-error term are most of a point's cost).
     """
     per = list(per_frequency)
     if not per:
         return []
     omega = np.array([fd.omega for fd in per])
+    if values_only:
+        return _point_values(params, op, per, omega)
     value = np.empty(omega.size, dtype=complex)
     cov = np.empty((omega.size, 2, 2))
     for j, fd in enumerate(per):
@@ -82,13 +85,10 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
             op_j, op_cov = op, angle_cov
         try:
             sp = complex_stiffness_from_ratio(params, op_j, [fd.omega], [fd.h], [fd.h_cov],
-                                              op_cov=None if values_only else op_cov)
+                                              op_cov=op_cov)
         except ValueError:
             return []
         value[j] = sp.value[0]
-        if values_only:
-            cov[j] = np.nan
-            continue
         cov[j] = (sp.cov[0] + _model_error_cov(params, op_j, fd, sp.value[0])
                   + (FLOOR_REL * abs(sp.value[0])) ** 2 * np.eye(2))
     sp = stiffness_spectrum(omega, value, cov)  # tan delta from the whole covariance
@@ -107,6 +107,31 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
             storage_std=float(sp.storage_std[j]), loss_std=float(sp.loss_std[j]),
             storage_loss_cov=float(sp.storage_loss_cov[j]), tan_delta=float(sp.tan_delta[j]),
             tan_delta_std=float(sp.tan_delta_std[j]), **extra))
+    return points
+
+
+def _point_values(params, op, per, omega) -> list[SpectrumPoint]:
+    """:func:`spectrum_points`' values alone (K', K'', tan delta; every std nan): the same
+    K* as :func:`~instrument.spectrum.complex_stiffness_from_ratio`, without its checks and
+    covariance."""
+    points = []
+    for fd, w in zip(per, omega, strict=True):
+        op_j, _ = block_operating_point(params, fd)
+        if op_j is None:
+            op_j = op
+        if not (math.isfinite(w) and w > 0 and cmath.isfinite(fd.h)):
+            return []
+        k, _ = k_star(params, op_j, 1j * np.atleast_1d(w), np.atleast_1d(fd.h),
+                      static_force(params, op_j))
+        k = complex(k[0])
+        if not cmath.isfinite(k):
+            return []
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tan = np.float64(k.imag) / np.float64(k.real)
+        points.append(SpectrumPoint(
+            omega=float(w), storage=k.real, loss=k.imag, storage_std=math.nan,
+            loss_std=math.nan, storage_loss_cov=math.nan, tan_delta=float(tan),
+            tan_delta_std=math.nan))
     return points
 
 

@@ -121,7 +121,9 @@ def theta_ratio_for_stiffness(params: GripperParams, op: OperatingPoint, omega, 
     return -(-k_star * ls4 * u2 + pre) / (p - k_star * ls4 * u4)  # Eq. 38: H = -q4 / p4
 
 
-def _k_star(params, op, s, h, f0):
+def k_star(params: GripperParams, op: OperatingPoint, s, h, f0: float):
+    """K* [N/m] and dK*/dH from H = theta4/theta2 at s = i omega (arrays), with the sample's
+    static force ``f0`` [N]: q4 + p4 H = 0 solved for K* (Eq. 38)."""
     ls4, u2, u4, pre, p = _parts(params, op, s, f0)
     den = ls4 * (u2 + u4 * h)
     k = (pre + p * h) / den  # q4 + p4 H = 0 solved for K*
@@ -171,7 +173,7 @@ def complex_stiffness_from_ratio(params: GripperParams, op: OperatingPoint, omeg
         raise ValueError("force must be finite")
     s = 1j * omega
     f0 = static_force(params, op) if force is None else float(force)
-    k, dk_dh = _k_star(params, op, s, h, f0)
+    k, dk_dh = k_star(params, op, s, h, f0)
     if not np.all(np.isfinite(k)):
         raise ValueError("K* is undefined here: U2 + U4 H = 0 (the sample's length does not change)")
     cov = np.empty((omega.size, 2, 2))
@@ -192,7 +194,7 @@ def complex_stiffness_from_ratio(params: GripperParams, op: OperatingPoint, omeg
                 x[i] += sgn * dx
                 op_i = operating_point_from_angles(params, x[0], x[1], op.tau2)
                 f_i = static_force(params, op_i) if force is None else f0
-                out.append(_k_star(params, op_i, s, h, f_i)[0])
+                out.append(k_star(params, op_i, s, h, f_i)[0])
             d = (out[0] - out[1]) / (2 * dx)
             jac[:, 0, i], jac[:, 1, i] = d.real, d.imag
         cov = cov + np.einsum("nij,jk,nlk->nil", jac, op_cov, jac)

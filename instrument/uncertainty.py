@@ -291,8 +291,10 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
     truth scaled by K_T' / K_T. ``models=False`` leaves out the model fits (the budget
     propagates into them by their linearization instead, :func:`with_budget`). ``orbits``
     (``_Orbits.of(rec)``) saves their re-evaluation when ``rec`` is re-analysed many times.
-    Without the model fits the spectrum points carry their values only (nan stds): the
-    budget reads values, and the fits, which would weigh the points by their stds, are not run.
+    Without the model fits the analysis computes values only
+    (:func:`~instrument.analysis.analyse_measurement`'s ``values_only``: the same values,
+    no stds they do not depend on): the budget reads values, and the fits, which would weigh
+    the points by their stds, are not run.
     """
     grip = rec.grip
     m2, m4, tau = grip.mean
@@ -307,7 +309,7 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
            for fd, orbit, terms in zip(rec.per_frequency, orbits.orbits, orbits.terms,
                                        strict=True)]
     result = analysis.analyse_measurement(params, k_static, op, per, grip=grip,
-                                          spectrum_values_only=not models)
+                                          values_only=not models)
     if not models:
         return result
     static = None
@@ -323,10 +325,7 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
 def _values(result: MeasurementResult) -> dict[str, float]:
     """Every propagated output of a result, by a stable key."""
     out: dict[str, float] = {}
-    for name, est in (("best:stiffness", result.stiffness), ("best:damping", result.damping)):
-        if est is not None:
-            out[name] = est.value
-    for est in result.estimates:
+    for est in result.estimates:  # the best k and c are among them, by their method
         out[f"{est.quantity}:{est.method}"] = est.value
     for j, p in enumerate(result.spectrum):
         out[f"spectrum:{j}:storage"] = p.storage
@@ -431,6 +430,11 @@ def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: lis
     return rows
 
 
+def _key(est: Estimate | None) -> str:
+    """The key of an estimate in :func:`_values` (the best k and c by their method)."""
+    return "" if est is None else f"{est.quantity}:{est.method}"
+
+
 def _entries(key: str, inputs: Sequence[Input], sens: list[dict[str, float]]) -> list[BudgetEntry]:
     out = []
     for item, row in zip(inputs, sens, strict=True):
@@ -472,7 +476,7 @@ def with_budget(result: MeasurementResult, rec: Recorded, inputs: Sequence[Input
             return 0.0  # a parameter the model holds fixed
         return _calibration_std(_entries(key, inputs, sens))
 
-    estimates = [_with(e, f"{e.quantity}:{e.method}", inputs, sens) for e in result.estimates]
+    estimates = [_with(e, _key(e), inputs, sens) for e in result.estimates]
     spectrum = [dataclasses.replace(p, storage_calibration_std=cal_of(f"spectrum:{j}:storage"),
                                     loss_calibration_std=cal_of(f"spectrum:{j}:loss"))
                 for j, p in enumerate(result.spectrum)]
@@ -485,7 +489,7 @@ def with_budget(result: MeasurementResult, rec: Recorded, inputs: Sequence[Input
         for name, par in fit.parameters.items()}) for fit in result.models]
     return dataclasses.replace(
         result,
-        stiffness=_with(result.stiffness, "best:stiffness", inputs, sens),
-        damping=_with(result.damping, "best:damping", inputs, sens),
+        stiffness=_with(result.stiffness, _key(result.stiffness), inputs, sens),
+        damping=_with(result.damping, _key(result.damping), inputs, sens),
         estimates=estimates, spectrum=spectrum, models=models)
 

@@ -76,16 +76,25 @@ def test_reanalysis_with_shared_orbits_is_the_reanalysis_without(recorded):
 
 
 def test_a_reanalysis_without_the_fits_has_the_same_values_and_no_spectrum_stds(recorded):
-    """The budget's re-analyses (models=False) skip the spectrum's stds, not its values."""
+    """The budget's re-analyses (models=False) skip stds, not values: the spectrum's stds are
+    nan, the estimates' leave out the grip angles' and k's propagation (never larger), and
+    the best k and c are read by their method (whose value is the best one's)."""
     _, rec, inputs = recorded
     moved = inputs[0].shift(rec.params, inputs[0].u)
     short, full = U.reanalyse(rec, moved, models=False), U.reanalyse(rec, moved)
-    assert [(p.omega, p.storage, p.loss) for p in short.spectrum] == \
-        [(p.omega, p.storage, p.loss) for p in full.spectrum]
+    assert [(p.omega, p.storage, p.loss, p.tan_delta) for p in short.spectrum] == \
+        [(p.omega, p.storage, p.loss, p.tan_delta) for p in full.spectrum]
     assert all(math.isnan(p.storage_std) and math.isnan(p.loss_std) for p in short.spectrum)
     assert all(p.storage_std > 0 and p.loss_std > 0 for p in full.spectrum)
     for a, b in zip(short.estimates, full.estimates, strict=True):
-        assert (a.method, a.value, a.std) == (b.method, b.value, b.std)
+        assert (a.quantity, a.method, a.value) == (b.quantity, b.method, b.value)
+        assert a.std <= b.std
+    direct = [(a.std, b.std) for a, b in zip(short.estimates, full.estimates, strict=True)
+              if a.method == "direct"]
+    assert direct and all(a < b for a, b in direct)  # the grip angles' part is left out
+    values = U._values(short)
+    for best in (full.stiffness, full.damping):
+        assert values[U._key(best)] == best.value
 
 
 def test_a_balance_moved_by_the_hinges_alone_is_its_full_re_evaluation(recorded):
