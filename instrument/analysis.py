@@ -8,7 +8,8 @@ Signatures (stable)::
                       mode: "torque" | "reference", k_static: float, *,
                       noise: "white" | "local" | "readout" | None = None,
                       settle_periods: int = 0,
-                      readout: ReadoutConventions = INTEGRATING, balance: bool = True)
+                      readout: ReadoutConventions = INTEGRATING, balance: bool = True,
+                      inversions: bool = True)
         -> FrequencyData            # FrequencyData.result is the FrequencyResult
     analyse_measurement(params: GripperParams, k_estimate: Estimate, op: OperatingPoint,
                         per_frequency: Sequence[FrequencyData], *, grip: GripData | None = None)
@@ -302,13 +303,15 @@ def analyse_frequency(
     settle_periods: int = 0,
     readout: ReadoutConventions = INTEGRATING,
     balance: bool = True,
+    inversions: bool = True,
 ) -> FrequencyData:
     """Lock-in, ratios and the paper's blocks C-E at one frequency (see the module docstring).
 
     ``readout``: the device's conventions (:mod:`instrument.readout`), which undo the
     sampled-data factor of theta4/tau2. ``balance=False`` leaves out jaw 4's block balance
-    (``FrequencyData.balance`` None): what the settling test, which keeps only the result,
-    does not need.
+    (``FrequencyData.balance`` None) and ``inversions=False`` the amplitude and phase
+    inversions for c (None, branch "none"): what the settling test's one-period estimates,
+    which compare the ratios alone, do not need.
     """
     _check_block(block, "analyse_frequency")
     if mode not in ("torque", "reference"):
@@ -329,7 +332,7 @@ def analyse_frequency(
         params, op, block, omega, mode, k_static, phasors, cov, noise=noise, degree=degree,
         readout=readout, settle_periods=settle_periods,
         balance=_block_balance(params, block, [omega], [x2], [x4], noise) if balance else None,
-        amplitude_peak=peak_amplitude(block.theta4),
+        inversions=inversions, amplitude_peak=peak_amplitude(block.theta4),
         amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
     )
 
@@ -407,7 +410,7 @@ def _noise_dof(noise: str, n: int, p: int) -> float:
 
 def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, noise, degree,
                     readout, settle_periods, balance, amplitude_peak, amplitude_rms,
-                    extra=None) -> FrequencyData:
+                    extra=None, inversions: bool = True) -> FrequencyData:
     """Ratios and blocks C-E from the lock-in phasors of one frequency."""
     x2, x4, xt = phasors
     idx_h = [2, 3, 0, 1]  # (theta4, theta2)
@@ -422,7 +425,10 @@ def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, n
     eps = xt.amplitude  # torque amplitude (exactly eps in torque mode)
     w_ratio, h_ratio = _to_ratio(w, w_cov), _to_ratio(h, h_cov)
     hint_std = None
-    if math.isfinite(k_static) and k_static > 0 and math.isfinite(w_ratio.magnitude):
+    if not inversions:
+        amp = ph = DampingInversion(None, (), (), "none", False, (),
+                                    "no inversion: a one-period estimate of the ratios")
+    elif math.isfinite(k_static) and k_static > 0 and math.isfinite(w_ratio.magnitude):
         # Blocks C-D: M(omega) = |theta4| / eps = |W21| (Eq. 49); block E at k_static.
         amp = damping_from_magnitude(params, op, k_static, omega, w_ratio.magnitude)
         if amp.value is not None:

@@ -336,19 +336,47 @@ def _values(result: MeasurementResult) -> dict[str, float]:
     return out
 
 
+def _fields(params, prefix: str = "") -> dict[str, object]:
+    """Every leaf field of a (nested) parameters dataclass, by its dotted name."""
+    out: dict[str, object] = {}
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        if dataclasses.is_dataclass(value):
+            out.update(_fields(value, f"{prefix}{f.name}."))
+        else:
+            out[f"{prefix}{f.name}"] = value
+    return out
+
+
+def _moved(params: GripperParams, item: Input) -> tuple[str, float, float] | None:
+    """The one parameter ``item`` moves: (its dotted name, d parameter / d input, the change
+    over +-u); None if the input moves several parameters (or a field that is not a number)."""
+    plus, minus = _fields(item.shift(params, item.u)), _fields(item.shift(params, -item.u))
+    moved = [name for name in plus if plus[name] != minus[name]]
+    if len(moved) != 1:
+        return None
+    a, b = plus[moved[0]], minus[moved[0]]
+    if not (isinstance(a, float) and isinstance(b, float) and math.isfinite(a - b)):
+        return None
+    return moved[0], (a - b) / (2 * item.u), abs(a - b)
+
+
 def sensitivities(rec: Recorded, inputs: Sequence[Input]
                   ) -> tuple[dict[str, float], list[dict[str, float]]]:
     """The outputs at the recorded parameters and d output / d input for each input.
 
     The outputs are the estimates and the spectrum (the model fits are propagated by
     :func:`model_sensitivities`); the re-analyses are :func:`reanalyse` without the fits,
-    whose spectrum points carry values only. Central differences over +-u of each input (GUM 5.1.3); an output missing or not finite
-    in either re-analysis gets a nan sensitivity.
+    which computes values only. Central differences (GUM 5.1.3): inputs that move the same
+    single parameter (Table 1's digits of k2, the hinge's width and radius) share one, over
+    the +-u that moves it least (above round-off), and the chain rule d output / d input = (d output / d
+    parameter)(d parameter / d input); any other input has its own over +-u. An output
+    missing or not finite in either re-analysis gets a nan sensitivity.
     """
     orbits = _Orbits.of(rec)
     base = _values(reanalyse(rec, rec.params, models=False, orbits=orbits))
-    sens = []
-    for item in inputs:
+
+    def difference(item: Input) -> dict[str, float]:
         plus = _values(reanalyse(rec, item.shift(rec.params, item.u), models=False,
                                  orbits=orbits))
         minus = _values(reanalyse(rec, item.shift(rec.params, -item.u), models=False,
@@ -357,7 +385,26 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input]
         for key in base:
             a, b = plus.get(key, math.nan), minus.get(key, math.nan)
             row[key] = (a - b) / (2 * item.u) if math.isfinite(a) and math.isfinite(b) else math.nan
-        sens.append(row)
+        return row
+
+    moved = [_moved(rec.params, item) for item in inputs]
+    groups: dict[str, list[int]] = {}
+    for i, m in enumerate(moved):
+        if m is not None:
+            groups.setdefault(m[0], []).append(i)
+    sens: list[dict[str, float] | None] = [None] * len(inputs)
+    for name, members in groups.items():
+        # the smallest change of the parameter (the most local derivative) above round-off
+        scale = abs(_fields(rec.params).get(name) or 0.0)
+        usable = [i for i in members if moved[i][2] > 1e-9 * scale] or members
+        lead = min(usable, key=lambda i: moved[i][2])
+        row = difference(inputs[lead])
+        for i in members:
+            ratio = moved[i][1] / moved[lead][1]
+            sens[i] = row if i == lead else {key: v * ratio for key, v in row.items()}
+    for i, item in enumerate(inputs):
+        if sens[i] is None:
+            sens[i] = difference(item)
     return base, sens
 
 

@@ -97,6 +97,37 @@ def test_a_reanalysis_without_the_fits_has_the_same_values_and_no_spectrum_stds(
         assert values[U._key(best)] == best.value
 
 
+def _own_difference(rec, item):
+    """d output / d input by the input's own central difference over +-u."""
+    plus = U._values(U.reanalyse(rec, item.shift(rec.params, item.u), models=False))
+    minus = U._values(U.reanalyse(rec, item.shift(rec.params, -item.u), models=False))
+    return {key: (plus[key] - minus[key]) / (2 * item.u) for key in plus}
+
+
+def test_inputs_that_move_one_parameter_share_its_difference_by_the_chain_rule(recorded):
+    """k2's digits, the hinge's width and radius move k2 alone: one central difference (over
+    the smallest change) serves the three; each input's own difference agrees with it to the
+    finite difference's second-order error, and an input moving several parameters (the
+    calibrated inertia, which scales J, k2, c2 and K_T) keeps its own."""
+    _, rec, inputs = recorded
+    hinge = [i for i, item in enumerate(inputs) if U._moved(rec.params, item)[0] == "hinge_stiffness"]
+    assert [inputs[i].source for i in hinge] == [
+        "hinge_stiffness (Table 1 digits)", "hinge width b (DRIE)", "hinge radius r_b"]
+    _, sens = U.sensitivities(rec, inputs)
+    lead = min(hinge, key=lambda i: U._moved(rec.params, inputs[i])[2])
+    assert sens[lead] == _own_difference(rec, inputs[lead])
+    for i in hinge:
+        ratio = U._moved(rec.params, inputs[i])[1] / U._moved(rec.params, inputs[lead])[1]
+        assert sens[i] == {key: v * ratio for key, v in sens[lead].items()}
+        own = _own_difference(rec, inputs[i])
+        for key in ("stiffness:static", "stiffness:direct", "damping:direct"):
+            assert sens[i][key] == pytest.approx(own[key], rel=1e-3)
+    scaled = U.calibrated_inputs(rec.params, CalibrationUncertainty(
+        hinge_stiffness_std=1e-9, damping_std=1e-15, torque_constant_std=1e-12, inertia_std=1e-18))
+    inertia = next(item for item in scaled if item.source.startswith("inertia"))
+    assert U._moved(rec.params, inertia) is None  # several parameters: its own difference
+
+
 def test_a_balance_moved_by_the_hinges_alone_is_its_full_re_evaluation(recorded):
     """_rebalance keeps A and B when the four-bar's geometry is unchanged: the same balance
     as evaluating every term again on the orbit."""

@@ -92,7 +92,8 @@ def settle_excitation(reader: BlockReader, params: GripperParams, op, omega: flo
     for p in range(1, ex.max_settle_periods + 1):
         block = reader.read(int(math.ceil(period_n)) + 1)  # one whole period at least
         fres = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_static,
-                                          settle_periods=p, balance=False).result
+                                          settle_periods=p, balance=False,
+                                          inversions=False).result
         reader.emit(FrequencyEstimate(index, fres, converged=False))
         h = fres.theta4_over_theta2
         cur = h.magnitude * np.exp(1j * h.phase)
