@@ -361,9 +361,8 @@ def _moved(params: GripperParams, item: Input) -> tuple[str, float, float] | Non
     return moved[0], (a - b) / (2 * item.u), abs(a - b)
 
 
-def sensitivities(rec: Recorded, inputs: Sequence[Input]
-                  ) -> tuple[dict[str, float], list[dict[str, float]]]:
-    """The outputs at the recorded parameters and d output / d input for each input.
+def sensitivities(rec: Recorded, inputs: Sequence[Input]) -> list[dict[str, float]]:
+    """d output / d input for each input, by output key (:func:`_values`).
 
     The outputs are the estimates and the spectrum (the model fits are propagated by
     :func:`model_sensitivities`); the re-analyses are :func:`reanalyse` without the fits,
@@ -374,7 +373,6 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input]
     missing or not finite in either re-analysis gets a nan sensitivity.
     """
     orbits = _Orbits.of(rec)
-    base = _values(reanalyse(rec, rec.params, models=False, orbits=orbits))
 
     def difference(item: Input) -> dict[str, float]:
         plus = _values(reanalyse(rec, item.shift(rec.params, item.u), models=False,
@@ -382,7 +380,7 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input]
         minus = _values(reanalyse(rec, item.shift(rec.params, -item.u), models=False,
                                   orbits=orbits))
         row = {}
-        for key in base:
+        for key in plus.keys() | minus.keys():
             a, b = plus.get(key, math.nan), minus.get(key, math.nan)
             row[key] = (a - b) / (2 * item.u) if math.isfinite(a) and math.isfinite(b) else math.nan
         return row
@@ -405,7 +403,7 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input]
     for i, item in enumerate(inputs):
         if sens[i] is None:
             sens[i] = difference(item)
-    return base, sens
+    return sens
 
 
 def _usable(p) -> bool:
@@ -516,7 +514,7 @@ def with_budget(result: MeasurementResult, rec: Recorded, inputs: Sequence[Input
     ``calibration_std``. The values themselves are not changed.
     """
     inputs = list(inputs)
-    _, sens = sensitivities(rec, inputs)
+    sens = sensitivities(rec, inputs)
 
     def cal_of(key: str) -> float:
         if key.startswith("model:") and all(key not in row for row in sens):

@@ -113,7 +113,7 @@ def test_inputs_that_move_one_parameter_share_its_difference_by_the_chain_rule(r
     hinge = [i for i, item in enumerate(inputs) if U._moved(rec.params, item)[0] == "hinge_stiffness"]
     assert [inputs[i].source for i in hinge] == [
         "hinge_stiffness (Table 1 digits)", "hinge width b (DRIE)", "hinge radius r_b"]
-    _, sens = U.sensitivities(rec, inputs)
+    sens = U.sensitivities(rec, inputs)
     lead = min(hinge, key=lambda i: U._moved(rec.params, inputs[i])[2])
     assert sens[lead] == _own_difference(rec, inputs[lead])
     for i in hinge:
@@ -184,7 +184,7 @@ def test_model_parameters_follow_a_refit_of_the_moved_spectrum(recorded):
     """The linearized propagation into the fitted parameters equals refitting (to 1 %)."""
     result, rec, inputs = recorded
     item = next(i for i in inputs if i.source.startswith("hinge width"))
-    _, sens = U.sensitivities(rec, [item])
+    sens = U.sensitivities(rec, [item])
     kv = next(m for m in result.models if m.model == "kelvin-voigt")
     linear = U.model_sensitivities(result, rec, kv, sens)
     moved = [next(m for m in U.reanalyse(rec, item.shift(rec.params, s * item.u)).models
