@@ -263,6 +263,21 @@ def test_a_frequency_analysed_without_its_balance_has_the_same_result():
     assert bare.result == full.result
 
 
+def test_a_frequency_analysed_without_its_inversions_has_the_same_ratios():
+    """The settling test's one-period estimates (inversions=False): the ratios of the full
+    analysis, to the last bit, and no damping (None, branch "none")."""
+    rng = np.random.default_rng(1)
+    op, _, _, blocks = synthetic(1e-2, 1e-3, [20.0], 1e-6, rng, periods=8)
+    full = analyse_frequency(G, op, blocks[0], 20.0, "torque", 1e-2).result
+    bare = analyse_frequency(G, op, blocks[0], 20.0, "torque", 1e-2, balance=False,
+                             inversions=False).result
+    assert full.damping_from_amplitude == pytest.approx(1e-3, rel=0.05)
+    assert bare.damping_from_amplitude is None and bare.damping_from_phase is None
+    assert bare.phase_branch == "none"
+    assert (bare.theta4_over_theta2, bare.theta4_over_tau2, bare.amplitude_theta4) == (
+        full.theta4_over_theta2, full.theta4_over_tau2, full.amplitude_theta4)
+
+
 def test_bad_input_is_refused():
     rng = np.random.default_rng(2)
     op, _, static, blocks = synthetic(1e-2, 1e-3, [20.0], 1e-6, rng, periods=2)
