@@ -2,11 +2,15 @@
 
 In one warm process (the state of a running server after its first session) every seed runs a
 full measurement at fast pace, and the time spent inside the simulated gripper's ``read``
-(the compiled loop and its noise) is accounted apart from the rest: the pipeline (settling,
-demodulation, analysis, events), the model fits and the uncertainty budget. Prints, per
-seed, the device seconds, the simulator's own CPU time for them, the whole measurement's CPU
-time and their ratio (the aim: at most 2), then the medians. CPU time of this process is what
-a loaded, shared machine does not inflate; wall time is printed beside it.
+(the compiled loop and its noise) is accounted apart from the rest, and so is the pipeline's
+own work by phase: the model fits, the uncertainty budget, the final blocks' analysis
+(demodulation, ratios, inversions, force balance), the settling test's one-period estimates,
+the analysis after each frequency (the live result, the last one the final result's), and the
+rest (grip, planning, events). Each phase's time leaves out the phases called inside it (the
+fits and the budget keep all of theirs). Prints, per seed, the device seconds, the simulator's
+own CPU time for them, the whole measurement's CPU time and their ratio (the aim: at most 2),
+the phases, then the medians. CPU time of this process is what a loaded, shared machine does
+not inflate; wall time is printed beside it.
 
 Then the fresh process: the wall and CPU time of ``python -m server.cli measure`` (the
 ``tweezers measure`` command) with the same sample and each seed, and of importing what it
@@ -20,6 +24,7 @@ imports.
 from __future__ import annotations
 
 import argparse
+import collections
 import resource
 import statistics
 import subprocess
@@ -28,38 +33,65 @@ import time
 
 import numpy as np
 
-from instrument import spectroscopy, uncertainty
+from instrument import analysis, spectroscopy, uncertainty
 from instrument.config import ExcitationConfig, NoiseConfig, ProtocolConfig
 from instrument.measurement import run_measurement, sequence
 from instrument.params import KelvinVoigt
 from instrument.simulator import SimulatedGripper
 
 
-class Timed:
-    """Wraps a callable and sums the CPU and wall time spent in it."""
+PHASES = ("fits", "budget", "blocks", "settling", "interim")
 
-    def __init__(self, fn):
-        self.fn, self.cpu, self.wall = fn, 0.0, 0.0
 
-    def __call__(self, *args, **kwargs):
-        c0, w0 = time.process_time(), time.perf_counter()
-        try:
-            return self.fn(*args, **kwargs)
-        finally:
-            self.cpu += time.process_time() - c0
-            self.wall += time.perf_counter() - w0
+class Accounts:
+    """CPU seconds by phase, exclusive: a phase leaves out the phases called inside it, except
+    the fits and the budget, which keep everything inside them."""
+
+    def __init__(self) -> None:
+        self.cpu: collections.Counter = collections.Counter()
+        self.stack: list[list] = []
+
+    def wrap(self, fn, label):
+        """``fn`` accounted under ``label`` (a name, or a function of the call's kwargs)."""
+
+        def timed(*args, **kwargs):
+            if self.stack and self.stack[-1][0] in ("fits", "budget"):
+                return fn(*args, **kwargs)
+            name = label(kwargs) if callable(label) else label
+            c0 = time.process_time()
+            self.stack.append([name, 0.0])
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                _, inner = self.stack.pop()
+                dt = time.process_time() - c0
+                self.cpu[name] += dt - inner
+                if self.stack:
+                    self.stack[-1][1] += dt
+
+        return timed
+
+
+ACCOUNTS = Accounts()
+sequence.with_model_fits = ACCOUNTS.wrap(spectroscopy.with_model_fits, "fits")
+sequence.with_budget = ACCOUNTS.wrap(uncertainty.with_budget, "budget")
+# the settling test's one-period estimates are the analyses without a force balance
+analysis.analyse_frequency = ACCOUNTS.wrap(
+    analysis.analyse_frequency, lambda kw: "blocks" if kw.get("balance", True) else "settling")
+analysis.analyse_multisine = ACCOUNTS.wrap(analysis.analyse_multisine, "blocks")
+analysis.analyse_measurement = ACCOUNTS.wrap(analysis.analyse_measurement, "interim")
 
 
 def one(sample, config, seed):
     gripper = SimulatedGripper(sample, noise=NoiseConfig(), rng=np.random.default_rng(seed))
-    read = Timed(gripper.read)
-    gripper.read = read
-    fits = sequence.with_model_fits = Timed(spectroscopy.with_model_fits)
-    budget = sequence.with_budget = Timed(uncertainty.with_budget)
+    gripper.read = ACCOUNTS.wrap(gripper.read, "simulator")
+    ACCOUNTS.cpu.clear()
     c0, w0 = time.process_time(), time.perf_counter()
     result = run_measurement(gripper, config, lambda event: None)
     cpu, wall = time.process_time() - c0, time.perf_counter() - w0
-    return result.device_seconds, read.cpu, cpu, wall, fits.cpu, budget.cpu
+    phases = [ACCOUNTS.cpu[name] for name in PHASES]
+    rest = cpu - ACCOUNTS.cpu["simulator"] - sum(phases)
+    return (result.device_seconds, ACCOUNTS.cpu["simulator"], cpu, wall, *phases, rest)
 
 
 def main() -> None:
@@ -86,18 +118,21 @@ def warm(sample, freqs, seeds) -> None:
 
     print(f"sample {sample}; frequencies {freqs or 'chosen by the protocol'}; CPU seconds of "
           "this process")
+    names = (*PHASES, "rest")
     print(f"{'seed':>5s}{'device s':>10s}{'simulator':>11s}{'measurement':>13s}{'ratio':>8s}"
-          f"{'fits':>8s}{'budget':>8s}{'rest':>8s}{'wall':>8s}")
+          + "".join(f"{n:>10s}" for n in names) + f"{'wall':>8s}")
+
+    def row(label, dev, sim, cpu, wall, *parts):
+        print(f"{label:>5s}{dev:10.2f}{sim:11.3f}{cpu:13.3f}{cpu / sim:8.1f}"
+              + "".join(f"{v:10.3f}" for v in parts) + f"{wall:8.2f}")
+
     rows = []
     for seed in range(1, seeds + 1):
-        dev, sim, cpu, wall, fits, budget = one(sample, config, seed)
-        rows.append((dev, sim, cpu, wall, fits, budget))
-        print(f"{seed:5d}{dev:10.2f}{sim:11.3f}{cpu:13.3f}{cpu / sim:8.1f}{fits:8.3f}"
-              f"{budget:8.3f}{cpu - sim - fits - budget:8.3f}{wall:8.2f}")
+        rows.append(one(sample, config, seed))
+        row(str(seed), *rows[-1])
     med = [statistics.median(col) for col in zip(*rows, strict=True)]
-    dev, sim, cpu, wall, fits, budget = med
-    print(f"{'med':>5s}{dev:10.2f}{sim:11.3f}{cpu:13.3f}{cpu / sim:8.1f}{fits:8.3f}"
-          f"{budget:8.3f}{cpu - sim - fits - budget:8.3f}{wall:8.2f}")
+    row("med", *med)
+    dev, sim, cpu = med[:3]
     print(f"simulator: {dev / sim:.0f}x real time (CPU); the whole measurement: "
           f"{dev / cpu:.0f}x real time, {cpu / sim:.1f}x the simulator's own time")
 
