@@ -39,7 +39,6 @@ from instrument.measurement import run_measurement, sequence
 from instrument.params import KelvinVoigt
 from instrument.simulator import SimulatedGripper
 
-
 PHASES = ("fits", "budget", "blocks", "settling", "interim")
 
 
