@@ -5,8 +5,8 @@ full measurement at fast pace, and the time spent inside the simulated gripper's
 (the compiled loop and its noise) is accounted apart from the rest, and so is the pipeline's
 own work by phase: the model fits, the uncertainty budget, the final blocks' analysis
 (demodulation, ratios, inversions, force balance), the settling test's one-period estimates,
-the analysis after each frequency (the live result, the last one the final result's), and the
-rest (grip, planning, events). Each phase's time leaves out the phases called inside it (the
+the analysis after each frequency (the live result, the last one the final result's; also the
+multisine probe's), and the rest (grip, planning, events). Each phase's time leaves out the phases called inside it (the
 fits and the budget keep all of theirs). Prints, per seed, the device seconds, the simulator's
 own CPU time for them, the whole measurement's CPU time and their ratio (the aim: at most 2),
 the phases, then the medians. CPU time of this process is what a loaded, shared machine does

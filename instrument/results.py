@@ -164,7 +164,7 @@ class FrequencyResult:
     theta4_over_theta2: Ratio  # [-]
     damping_from_amplitude: float | None = None  # [N s/m], paper's blocks C-E
     damping_from_phase: float | None = None  # [N s/m], phase inversion (branch resolved)
-    phase_branch: str = ""  # "low-c", "high-c", or "ambiguous"
+    phase_branch: str = ""  # "low-c", "high-c", "ambiguous", or "none" (no inversion)
     amplitude_theta4: float = 0.0  # [rad], steady-state amplitude of theta4
     settle_periods: int = 0  # periods waited before acquiring
 

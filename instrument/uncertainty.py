@@ -350,9 +350,13 @@ def _fields(params, prefix: str = "") -> dict[str, object]:
 
 def _moved(params: GripperParams, item: Input) -> tuple[str, float, float] | None:
     """The one parameter ``item`` moves: (its dotted name, d parameter / d input, the change
-    over +-u); None if the input moves several parameters (or a field that is not a number)."""
+    over +-u); None if the input moves several parameters (or a field that is not a number).
+
+    A field counts as moved where either shifted set differs from ``params`` (a field that a
+    shift sets to the same new value at +u and -u is moved too)."""
+    base = _fields(params)
     plus, minus = _fields(item.shift(params, item.u)), _fields(item.shift(params, -item.u))
-    moved = [name for name in plus if plus[name] != minus[name]]
+    moved = [name for name in base if plus[name] != base[name] or minus[name] != base[name]]
     if len(moved) != 1:
         return None
     a, b = plus[moved[0]], minus[moved[0]]

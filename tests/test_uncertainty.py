@@ -110,18 +110,29 @@ def test_inputs_that_move_one_parameter_share_its_difference_by_the_chain_rule(r
     finite difference's second-order error, and an input moving several parameters (the
     calibrated inertia, which scales J, k2, c2 and K_T) keeps its own."""
     _, rec, inputs = recorded
-    hinge = [i for i, item in enumerate(inputs) if U._moved(rec.params, item)[0] == "hinge_stiffness"]
-    assert [inputs[i].source for i in hinge] == [
+    moved = [U._moved(rec.params, item) for item in inputs]
+    assert all(m is not None for m in moved)  # a device known by its drawing: one each
+    groups = {}
+    for i, m in enumerate(moved):
+        groups.setdefault(m[0], []).append(i)
+    assert [inputs[i].source for i in groups["hinge_stiffness"]] == [
         "hinge_stiffness (Table 1 digits)", "hinge width b (DRIE)", "hinge radius r_b"]
+    assert len(groups) == 8  # 14 inputs, 8 parameters: 16 re-analyses
     sens = U.sensitivities(rec, inputs)
-    lead = min(hinge, key=lambda i: U._moved(rec.params, inputs[i])[2])
-    assert sens[lead] == _own_difference(rec, inputs[lead])
-    for i in hinge:
-        ratio = U._moved(rec.params, inputs[i])[1] / U._moved(rec.params, inputs[lead])[1]
-        assert sens[i] == {key: v * ratio for key, v in sens[lead].items()}
-        own = _own_difference(rec, inputs[i])
-        for key in ("stiffness:static", "stiffness:direct", "damping:direct"):
-            assert sens[i][key] == pytest.approx(own[key], rel=1e-3)
+    for members in groups.values():
+        lead = min(members, key=lambda i: moved[i][2])
+        assert sens[lead] == _own_difference(rec, inputs[lead])
+        for i in members:
+            ratio = moved[i][1] / moved[lead][1]
+            assert sens[i] == {key: v * ratio for key, v in sens[lead].items()}
+            own = _own_difference(rec, inputs[i])
+            # the direct fit's k and c are close to linear over the inputs' u; every output
+            # (the amplitude and phase c and the spectrum too) within 1 %
+            for key in ("stiffness:static", "stiffness:direct", "damping:direct"):
+                assert sens[i][key] == pytest.approx(own[key], rel=1e-6)
+            for key, value in own.items():
+                if math.isfinite(value) and abs(value) > 0:
+                    assert sens[i][key] == pytest.approx(value, rel=1e-2), (inputs[i].source, key)
     scaled = U.calibrated_inputs(rec.params, CalibrationUncertainty(
         hinge_stiffness_std=1e-9, damping_std=1e-15, torque_constant_std=1e-12, inertia_std=1e-18))
     inertia = next(item for item in scaled if item.source.startswith("inertia"))
