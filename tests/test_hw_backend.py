@@ -528,14 +528,21 @@ def test_a_multisine_drive_plays_through_the_line_protocol_as_on_the_simulator()
         gripper.drive(drive)
         got = gripper.read(4000)
         assert emu.call(lambda: emu.emulator._drive.lines) == m.lines
-    # The device kept sampling while the host sent the command: the lines start at the
-    # sample the host reads first (a loaded host starts them later); the simulated gripper
-    # is driven at that same sample.
+        # the samples from which the device held the offset and played the lines
+        held, played = (first for first, _, _ in emu.call(
+            lambda: list(emu.emulator._drive_log)[-2:]))
+    # The device samples from its start on, whatever the host sends: each drive acts from
+    # the sample the device had reached when the command came (a loaded host sends them
+    # later), at or before the first the host then reads. The simulated gripper is driven
+    # at those same samples.
     start = int(round(got.t[0] * gripper.info.rate_hz))
-    assert start >= 5000
-    sim.drive(Drive("torque", offset=-2e-9))
-    sim.read(start)
-    sim.drive(drive)
+    assert 0 <= held and held + 5000 <= played <= start
+    for n, command in ((held, None), (played - held, Drive("torque", offset=-2e-9)),
+                       (start - played, drive)):
+        if command is not None:
+            sim.drive(command)
+        if n > 0:
+            sim.read(n)
     want = sim.read(4000)
     np.testing.assert_allclose(got.t, want.t, rtol=0, atol=1e-9)
     np.testing.assert_allclose(got.tau2, want.tau2, rtol=0, atol=1e-18)
