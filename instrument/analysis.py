@@ -313,13 +313,7 @@ def analyse_frequency(
     inversions for c (None, branch "none"): what the settling test's one-period estimates,
     which compare the ratios alone, do not need.
     """
-    _check_block(block, "analyse_frequency")
-    if mode not in ("torque", "reference"):
-        raise ValueError(f"mode must be 'torque' or 'reference', got {mode!r}")
-    if not isinstance(k_static, int | float | np.floating):
-        raise ValueError(f"k_static must be a number [N/m], got {k_static!r}")
-    if noise is None:
-        noise = "white" if mode == "torque" else "readout"
+    noise = _checked_noise(block, mode, k_static, noise, "analyse_frequency")
     # A cubic trend over a window of a few periods would be confounded with the sinusoid.
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, omega) >= 4 else 1
     phasors, cov = demodulate_many(
@@ -358,13 +352,7 @@ def analyse_multisine(
     sum: both are the line's lock-in amplitude. Jaw 4's mean force balance over the block is
     carried by the first line only (it is one equation of the block, not one per line).
     """
-    _check_block(block, "analyse_multisine")
-    if mode not in ("torque", "reference"):
-        raise ValueError(f"mode must be 'torque' or 'reference', got {mode!r}")
-    if not isinstance(k_static, int | float | np.floating):
-        raise ValueError(f"k_static must be a number [N/m], got {k_static!r}")
-    if noise is None:
-        noise = "white" if mode == "torque" else "readout"
+    noise = _checked_noise(block, mode, k_static, noise, "analyse_multisine")
     omegas = [float(w) for w in omegas]
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, min(omegas)) >= 4 else 1
     lines, covs = demodulate_lines(
@@ -386,6 +374,19 @@ def analyse_multisine(
             amplitude_peak=amp, amplitude_rms=amp, extra={"multisine_line": j},
         ))
     return out
+
+
+def _checked_noise(block: SampleBlock, mode: str, k_static, noise, where: str) -> str:
+    """Refuse a bad block, mode or static k of an excitation's analysis; the noise model
+    (by default "white" in torque mode, open loop, and "readout" in closed loop)."""
+    _check_block(block, where)
+    if mode not in ("torque", "reference"):
+        raise ValueError(f"mode must be 'torque' or 'reference', got {mode!r}")
+    if not isinstance(k_static, int | float | np.floating):
+        raise ValueError(f"k_static must be a number [N/m], got {k_static!r}")
+    if noise is None:
+        return "white" if mode == "torque" else "readout"
+    return noise
 
 
 def _exact_torque(phasors, cov):
