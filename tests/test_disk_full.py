@@ -27,8 +27,11 @@ def small_disk(tmp_path):
     """A 3 MB tmpfs mounted in tmp_path (unmounted at the end)."""
     folder = tmp_path / "disk"
     folder.mkdir()
-    # CI runs as root and can mount: there the test must run, not skip.
-    cannot = pytest.fail if os.environ.get("CI") == "true" else pytest.skip
+    # CI runs as root and can mount: there (.ci/run sets TWEEZERS_REQUIRE_TMPFS=1 as root, and
+    # under CI=true) the test must run, not skip.
+    required = (os.environ.get("CI") == "true"
+                or os.environ.get("TWEEZERS_REQUIRE_TMPFS") == "1")
+    cannot = pytest.fail if required else pytest.skip
     if os.geteuid() != 0:
         cannot("mounting a small tmpfs needs root")
     done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={DISK}", "tmpfs", str(folder)],
