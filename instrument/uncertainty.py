@@ -326,7 +326,7 @@ def _values(result: MeasurementResult) -> dict[str, float]:
     """Every propagated output of a result, by a stable key."""
     out: dict[str, float] = {}
     for est in result.estimates:  # the best k and c are among them, by their method
-        out[f"{est.quantity}:{est.method}"] = est.value
+        out[_key(est)] = est.value
     for j, p in enumerate(result.spectrum):
         out[f"spectrum:{j}:storage"] = p.storage
         out[f"spectrum:{j}:loss"] = p.loss
@@ -394,10 +394,12 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input]) -> list[dict[str, floa
     for i, m in enumerate(moved):
         if m is not None:
             groups.setdefault(m[0], []).append(i)
+    recorded = _fields(rec.params)
     sens: list[dict[str, float] | None] = [None] * len(inputs)
     for name, members in groups.items():
         # the smallest change of the parameter (the most local derivative) above round-off
-        scale = abs(_fields(rec.params).get(name) or 0.0)
+        # (of its recorded value; a field the inputs set, unset before, has none)
+        scale = abs(recorded[name] or 0.0)
         usable = [i for i in members if moved[i][2] > 1e-9 * scale] or members
         lead = min(usable, key=lambda i: moved[i][2])
         row = difference(inputs[lead])
