@@ -6,8 +6,8 @@ static point, the equilibrium stiffness) by weighted nonlinear least squares,
 .. math:: \\chi^2(p) = \\sum_j r_j^T C_j^{-1} r_j + \\left(\\frac{K_{eq}(p) - k_s}{\\sigma_s}
           \\right)^2, \\qquad r_j = (K'(\\omega_j; p) - K'_j,\\; K''(\\omega_j; p) - K''_j)
 
-with C_j the measured 2x2 covariance of (K', K'') at omega_j (``scipy.optimize.least_squares``
-on the whitened residuals, parameters as logarithms, alpha as a logit, several starts from a
+with C_j the measured 2x2 covariance of (K', K'') at omega_j (Levenberg-Marquardt in a box,
+:mod:`instrument.bounded_lm`, on the whitened residuals, parameters as logarithms, alpha as a logit, several starts from a
 grid of relaxation times or exponents at which the model is linear in its stiffnesses,
 solved by NNLS; an analytic Jacobian; a start ends when chi2 stops improving, see
 :func:`_minimise`). The covariance of the parameters is (J^T J)^-1 at the optimum (Gauss-Newton);
@@ -29,9 +29,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares, nnls
+from scipy.optimize import nnls
 from scipy.special import chdtrc
 
+from .bounded_lm import levenberg_marquardt
 from .samples import (
     FractionalKelvinVoigt,
     GeneralizedMaxwell,
@@ -129,9 +130,13 @@ class MeasuredSpectrum:
         return 2 * self.omega.size + (self.static is not None)
 
     def whitening(self) -> np.ndarray:
-        """(n, 2, 2) matrices W_j with W_j^T W_j = C_j^-1."""
-        chol = np.linalg.cholesky(self.cov)  # C = L L^T
-        return np.linalg.inv(chol)  # W = L^-1
+        """(n, 2, 2) matrices W_j with W_j^T W_j = C_j^-1 (computed once; read-only)."""
+        w = self.__dict__.get("_whitening")
+        if w is None:
+            w = np.linalg.inv(np.linalg.cholesky(self.cov))  # C = L L^T, W = L^-1
+            w.flags.writeable = False
+            object.__setattr__(self, "_whitening", w)
+        return w
 
 
 @dataclass(frozen=True, eq=False)
@@ -496,24 +501,25 @@ def _bounds(spec: _Spec, sp: MeasuredSpectrum) -> tuple[np.ndarray, np.ndarray]:
 def _minimise(fun, jac, th0: np.ndarray, bounds, n_par: int):
     """Least squares from ``th0`` in chunks of :data:`CHUNK_NFEV` evaluations per parameter.
 
-    A start ends when the optimiser converges (its tolerances met), when a whole chunk
-    lowers chi2 by less than :data:`STALL_REL` of itself (a start crawling along a flat
-    valley, as a degenerate fit does: more evaluations would not change chi2 to any
-    meaningful digit), or after :data:`MAX_NFEV` evaluations per parameter. Returns the
-    ``least_squares`` result, the evaluations spent (residuals and analytic Jacobians) and
-    whether the optimiser converged.
+    A start ends when the optimiser converges (:func:`~instrument.bounded_lm.levenberg_marquardt`'s
+    tolerances met), when a whole chunk lowers chi2 by less than :data:`STALL_REL` of itself
+    (a start crawling along a flat valley, as a degenerate fit does: more evaluations would
+    not change chi2 to any meaningful digit), or after :data:`MAX_NFEV` evaluations per
+    parameter. Returns the solver's result, the evaluations spent (residuals and analytic
+    Jacobians) and whether the optimiser converged.
     """
-    r0 = fun(th0)
-    x, cost, spent = th0, 0.5 * float(r0 @ r0), 1
+    lo, hi = bounds
+    x, cost, spent, mu = th0, math.inf, 0, None
     while True:
-        res = least_squares(fun, x, bounds=bounds, method="trf", x_scale=1.0, ftol=1e-15,
-                            xtol=1e-15, gtol=1e-15, jac=jac, max_nfev=CHUNK_NFEV * n_par)
+        budget = min(CHUNK_NFEV * n_par, MAX_NFEV * n_par - spent)
+        res = levenberg_marquardt(fun, jac, x, lo, hi, max_nfev=budget,
+                                  ftol=1e-15, xtol=1e-15, damping=mu)
         spent += res.nfev + res.njev
-        if res.status > 0:
+        if res.converged:
             return res, spent, True
         if cost - res.cost <= STALL_REL * res.cost or spent >= MAX_NFEV * n_par:
             return res, spent, False
-        x, cost = res.x, res.cost
+        x, cost, mu = res.x, res.cost, res.damping
 
 
 def _covariance(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -265,11 +265,33 @@ def test_two_arms_on_a_one_arm_spectrum_are_cheap_and_unresolved():
     assert cut_short < 5  # the note of a cut-short fit: test_a_fit_cut_short_says_so
 
 
-def test_a_fit_cut_short_says_so():
+def test_a_fit_cut_short_says_so(monkeypatch):
+    # a budget of 3 evaluations per parameter and start: no start converges in it, and every
+    # fit says so, in its note and in the summary, within the budget
     sp = _spectrum(S.Maxwell(0.01, 1e-4), np.random.default_rng(502))
+    monkeypatch.setattr(F, "MAX_NFEV", 3)
     fits = fit_models(sp)
-    gm = fits["generalized-maxwell"]
-    assert not gm.converged and gm.evaluations > 0
-    assert gm.note.startswith(f"generalized-maxwell: stopped after {gm.evaluations} evaluations")
-    assert gm.note in fits.summary
-    assert fits.selected_model == "maxwell" and fits["maxwell"].converged
+    for fit in fits.fits:
+        assert not fit.converged
+        assert 0 < fit.evaluations <= F.N_STARTS * (3 * len(fit.names) + 1)
+        assert fit.note.startswith(f"{fit.model}: stopped after {fit.evaluations} evaluations")
+        assert fit.note in fits.summary
+    # the cut-short fits still choose the model the data were made with
+    assert fits.selected_model == "maxwell"
+
+
+def test_a_start_that_stops_lowering_chi2_is_cut_short():
+    # Rosenbrock's valley under a residual of 1e6 that no parameter moves: every step lowers
+    # chi2 by far less than STALL_REL of it, long before the valley's floor is reached
+    def fun(x):
+        return np.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0], 1e6])
+
+    def jac(x):
+        return np.array([[-20.0 * x[0], 10.0], [-1.0, 0.0], [0.0, 0.0]])
+
+    res, spent, converged = F._minimise(fun, jac, np.array([-1.2, 1.0]),
+                                        (np.full(2, -10.0), np.full(2, 10.0)), 2)
+    assert not converged
+    assert spent <= 2 * 2 * F.CHUNK_NFEV + 2  # the second chunk is the last
+    assert 0.5e12 < res.cost < 0.5e12 + 12.1  # lower than at the start, not at the floor
+    assert np.max(np.abs(res.x - 1.0)) > 1e-3
