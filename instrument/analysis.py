@@ -60,6 +60,7 @@ from .demodulation import (
     demodulate_lines,
     demodulate_many,
     lockin_line_regressors,
+    lockin_rate_map,
     peak_amplitude,
     periods_in,
     polar_std,
@@ -478,7 +479,7 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
         return None
     degree = len(x2s[0].trend)
     design = lockin_line_regressors(t, omegas, degree)
-    rate_design = lockin_line_regressors(t, omegas, degree, derivative=True)
+    rate_design = lockin_rate_map(omegas, degree, 0.5 * (t[-1] - t[0])) @ design
     coefs = [np.array([ds[0].offset, *(v for d in ds for v in (d.phasor.real, -d.phasor.imag)),
                        *ds[0].trend]) for ds in (x2s, x4s)]
     resid = np.vstack([block.theta2 - coefs[0] @ design, block.theta4 - coefs[1] @ design])

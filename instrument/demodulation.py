@@ -56,6 +56,7 @@ __all__ = [
     "polar_std",
     "lockin_regressors",
     "lockin_line_regressors",
+    "lockin_rate_map",
 ]
 
 NoiseModel = Literal["white", "local", "readout"]
@@ -366,32 +367,14 @@ def lockin_regressors(t, omega: float, degree: int, *, derivative: bool = False)
 
     The reduced time is tau = (t - t_mid) / half_span over the window of ``t``, as in
     :func:`demodulate_many`. With ``derivative`` the rows are the regressors' time
-    derivatives [1/s] instead (what a fitted trajectory's rate is made of).
+    derivatives [1/s] instead (what a fitted trajectory's rate is made of): the rows times
+    :func:`lockin_rate_map`.
 
     Returns
     -------
     numpy.ndarray, shape (3 + degree, n)
     """
-    t = np.asarray(t, dtype=float)
-    tm = 0.5 * (t[0] + t[-1])
-    half = 0.5 * (t[-1] - t[0])
-    a = np.empty((3 + degree, t.size))
-    tau = (t - tm) / half
-    if derivative:
-        a[0] = 0.0
-        a[1] = -omega * np.sin(omega * t)
-        a[2] = omega * np.cos(omega * t)
-        for j in range(1, degree + 1):
-            coef = np.zeros(j + 1)
-            coef[j] = 1.0
-            a[2 + j] = np.polynomial.legendre.legval(tau, np.polynomial.legendre.legder(coef)) / half
-        return a
-    a[0] = 1.0
-    np.cos(omega * t, out=a[1])
-    np.sin(omega * t, out=a[2])
-    if degree:
-        a[3:] = np.polynomial.legendre.legvander(tau, degree)[:, 1:].T
-    return a
+    return lockin_line_regressors(t, [omega], degree, derivative=derivative)
 
 
 def lockin_line_regressors(t, omegas: Sequence[float], degree: int, *,
@@ -404,8 +387,45 @@ def lockin_line_regressors(t, omegas: Sequence[float], degree: int, *,
     -------
     numpy.ndarray, shape (1 + 2 L + degree, n)
     """
-    rows = [lockin_regressors(t, w, degree, derivative=derivative) for w in omegas]
-    return np.vstack([rows[0][:1], *(r[1:3] for r in rows), rows[0][3:]])
+    t = np.asarray(t, dtype=float)
+    tm = 0.5 * (t[0] + t[-1])
+    half = 0.5 * (t[-1] - t[0])
+    n_lines = len(omegas)
+    a = np.empty((1 + 2 * n_lines + degree, t.size))
+    a[0] = 1.0
+    for i, w in enumerate(omegas):
+        np.cos(w * t, out=a[1 + 2 * i])
+        np.sin(w * t, out=a[2 + 2 * i])
+    if degree:
+        a[1 + 2 * n_lines:] = np.polynomial.legendre.legvander((t - tm) / half, degree)[:, 1:].T
+    if derivative:
+        return lockin_rate_map(omegas, degree, half) @ a
+    return a
+
+
+def lockin_rate_map(omegas: Sequence[float], degree: int, half_span: float) -> np.ndarray:
+    """The square matrix D that maps :func:`lockin_line_regressors` to their time derivatives.
+
+    d/dt cos wt = -w sin wt, d/dt sin wt = w cos wt, and the Legendre polynomials' derivative
+    is a sum of lower ones, P_j' = sum (2k + 1) P_k over k = j - 1, j - 3, ... >= 0 (P_0 the
+    constant row), divided by ``half_span`` [s] (d tau/dt). A fitted trajectory coef @ A has
+    the rate (coef @ D) @ A.
+
+    Returns
+    -------
+    numpy.ndarray, shape (1 + 2 L + degree, 1 + 2 L + degree) [1/s]
+    """
+    n_lines = len(omegas)
+    p = 1 + 2 * n_lines + degree
+    d = np.zeros((p, p))
+    for i, w in enumerate(omegas):
+        d[1 + 2 * i, 2 + 2 * i] = -w
+        d[2 + 2 * i, 1 + 2 * i] = w
+    row = [0] + list(range(1 + 2 * n_lines, p))  # the rows of P_0, P_1, ..., P_degree
+    for j in range(1, degree + 1):
+        for k in range(j - 1, -1, -2):
+            d[row[j], row[k]] = (2 * k + 1) / half_span
+    return d
 
 
 def _local_cov(t: np.ndarray, resid: np.ndarray, omega: float) -> np.ndarray | None:

@@ -224,3 +224,34 @@ def test_readout_noise_model_gives_the_ratio_its_honest_covariance():
 
 def _cmat(z: complex) -> np.ndarray:
     return np.array([[z.real, -z.imag], [z.imag, z.real]])
+
+
+@pytest.mark.parametrize("omegas, degree", [([3.0], 0), ([3.0], 1), ([3.0], 3),
+                                            ([3.0, 30.0, 62.0], 3), ([7.0, 21.0], 5)])
+def test_the_rate_map_gives_the_regressors_time_derivatives(omegas, degree):
+    # against the derivatives written out: -w sin, w cos, and legder of each Legendre row
+    from instrument.demodulation import lockin_line_regressors, lockin_rate_map
+
+    t = np.linspace(0.3, 2.7, 24001)
+    a = lockin_line_regressors(t, omegas, degree)
+    half = 0.5 * (t[-1] - t[0])
+    tau = (t - 0.5 * (t[0] + t[-1])) / half
+    ref = np.zeros_like(a)
+    for i, w in enumerate(omegas):
+        ref[1 + 2 * i] = -w * np.sin(w * t)
+        ref[2 + 2 * i] = w * np.cos(w * t)
+    for j in range(1, degree + 1):
+        unit = np.zeros(j + 1)
+        unit[j] = 1.0
+        ref[2 * len(omegas) + j] = np.polynomial.legendre.legval(
+            tau, np.polynomial.legendre.legder(unit)) / half
+    d = lockin_rate_map(omegas, degree, half)
+    np.testing.assert_allclose(d @ a, ref, rtol=0, atol=1e-13 * np.max(np.abs(ref)))
+    np.testing.assert_array_equal(lockin_line_regressors(t, omegas, degree, derivative=True),
+                                  d @ a)
+    # a trajectory's rate, against its central difference in time
+    coef = np.random.default_rng(3).standard_normal(a.shape[0])
+    x, rate = coef @ a, (coef @ d) @ a
+    dt = t[1] - t[0]
+    np.testing.assert_allclose(rate[1:-1], (x[2:] - x[:-2]) / (2 * dt),
+                               atol=1e-4 * np.max(np.abs(rate)))
