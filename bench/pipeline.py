@@ -19,6 +19,7 @@ imports.
     python bench/pipeline.py [--seeds 3] [--k 0.01] [--c 0.001] [--frequencies 3,30]
     python bench/pipeline.py --no-fresh      # the warm process only
     python bench/pipeline.py --fresh-only
+    python bench/pipeline.py --blas-threads  # BLAS's default threads, not the server's one
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from instrument.config import ExcitationConfig, NoiseConfig, ProtocolConfig
 from instrument.measurement import run_measurement, sequence
 from instrument.params import KelvinVoigt
 from instrument.simulator import SimulatedGripper
+from instrument.threads import single_threaded_blas
 
 PHASES = ("fits", "budget", "blocks", "settling", "interim")
 
@@ -102,16 +104,21 @@ def main() -> None:
                     help="comma-separated [rad/s]; default: the protocol chooses")
     ap.add_argument("--no-fresh", action="store_true", help="skip the fresh-process runs")
     ap.add_argument("--fresh-only", action="store_true", help="only the fresh-process runs")
+    ap.add_argument("--blas-threads", action="store_true",
+                    help="leave BLAS its default threads in the warm process (the server "
+                    "and the commands run with one)")
     args = ap.parse_args()
     sample = KelvinVoigt(args.k, args.c)
     freqs = tuple(float(w) for w in args.frequencies.split(",") if w)
     if not args.fresh_only:
-        warm(sample, freqs, args.seeds)
+        warm(sample, freqs, args.seeds, args.blas_threads)
     if not args.no_fresh:
         fresh(args, freqs)
 
 
-def warm(sample, freqs, seeds) -> None:
+def warm(sample, freqs, seeds, blas_threads: bool = False) -> None:
+    if not blas_threads:
+        single_threaded_blas()  # as the server and the commands run
     config = ProtocolConfig(excitation=ExcitationConfig(frequencies=freqs or None))
     one(sample, config, 0)  # warm up: numba's cache, the imports, the advisor's cache
 

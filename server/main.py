@@ -37,6 +37,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from instrument import __version__
+from instrument.threads import single_threaded_blas
 
 from . import retention
 from .routes import API_ROUTERS
@@ -121,6 +122,7 @@ def check_bind(settings: Settings, addresses: list[tuple[str, int]]) -> None:
 @asynccontextmanager
 async def lifespan(app: FastAPI):
     settings: Settings = app.state.settings
+    single_threaded_blas()
     try:
         check_bind(settings, listening_addresses())
     except UnsafeBind as exc:

@@ -38,6 +38,9 @@ def pytest_configure(config) -> None:
     """
     import compileall
 
+    from instrument.threads import single_threaded_blas
+
+    single_threaded_blas()  # as the applications run: each worker, the controller
     if os.environ.get("PYTEST_XDIST_WORKER") is not None:
         return  # a worker: the controller (or a plain run) did it
     for package in ("instrument", "server"):

@@ -19,6 +19,7 @@ import sys
 from collections.abc import Sequence
 
 from .. import __version__
+from ..threads import single_threaded_blas
 
 __all__ = ["INSTRUMENT_COMMANDS", "build_parser", "main", "EXIT_USAGE", "EXIT_INTERRUPTED"]
 
@@ -49,6 +50,7 @@ def build_parser(commands: Sequence[str] = INSTRUMENT_COMMANDS) -> argparse.Argu
 def main(argv: list[str] | None = None, commands: Sequence[str] = INSTRUMENT_COMMANDS) -> int:
     """Parse ``argv`` and run the command; return its exit status."""
     args = build_parser(commands).parse_args(argv)
+    single_threaded_blas()
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
