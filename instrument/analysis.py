@@ -317,8 +317,10 @@ def analyse_frequency(
     noise = _checked_noise(block, mode, k_static, noise, "analyse_frequency")
     # A cubic trend over a window of a few periods would be confounded with the sinusoid.
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, omega) >= 4 else 1
+    design = lockin_line_regressors(block.t, [omega], degree)  # the balance's too
     phasors, cov = demodulate_many(
-        block.t, [block.theta2, block.theta4, block.tau2], omega, drift=degree, noise=noise
+        block.t, [block.theta2, block.theta4, block.tau2], omega, drift=degree, noise=noise,
+        regressors=design,
     )
     if noise == "readout":
         phasors, cov = _exact_torque(phasors, cov)
@@ -326,7 +328,8 @@ def analyse_frequency(
     return _frequency_data(
         params, op, block, omega, mode, k_static, phasors, cov, noise=noise, degree=degree,
         readout=readout, settle_periods=settle_periods,
-        balance=_block_balance(params, block, [omega], [x2], [x4], noise) if balance else None,
+        balance=(_block_balance(params, block, [omega], [x2], [x4], noise, design)
+                 if balance else None),
         inversions=inversions, amplitude_peak=peak_amplitude(block.theta4),
         amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
     )
@@ -356,15 +359,17 @@ def analyse_multisine(
     noise = _checked_noise(block, mode, k_static, noise, "analyse_multisine")
     omegas = [float(w) for w in omegas]
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, min(omegas)) >= 4 else 1
+    design = lockin_line_regressors(block.t, omegas, degree)  # the balance's too
     lines, covs = demodulate_lines(
-        block.t, [block.theta2, block.theta4, block.tau2], omegas, drift=degree, noise=noise
+        block.t, [block.theta2, block.theta4, block.tau2], omegas, drift=degree, noise=noise,
+        regressors=design,
     )
     if noise == "readout":
         lines, covs = (list(v) for v in zip(*(_exact_torque(ln, cv)
                                                for ln, cv in zip(lines, covs, strict=True)),
                                              strict=True))
     balance = _block_balance(params, block, omegas, [ln[0] for ln in lines],
-                             [ln[1] for ln in lines], noise)
+                             [ln[1] for ln in lines], noise, design)
     out = []
     for j, (w, phasors, cov) in enumerate(zip(omegas, lines, covs, strict=True)):
         amp = phasors[1].amplitude
@@ -464,7 +469,7 @@ def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, n
 
 def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[float],
                    x2s: Sequence[Demodulated], x4s: Sequence[Demodulated], noise: str,
-                   batches: int = BATCHES) -> Balance | None:
+                   design: np.ndarray, batches: int = BATCHES) -> Balance | None:
     """Jaw 4's mean force balance over the block; None if the block is too short for it.
 
     ``omegas`` are the excited lines (one for a stepped sine), ``x2s``/``x4s`` their lock-in
@@ -473,12 +478,12 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
     differences (``"readout"``: closed loop, where the balance holds for the motion the loop
     adds and only the readout noise disturbs it) or from their batch means with the degrees
     of freedom the lock-in left them (``"local"``); :func:`block_balance` propagates it.
+    ``design`` holds the lock-in's regressors (:func:`lockin_line_regressors` of the block).
     """
     t = np.asarray(block.t, float)
     if t.size < 2 * batches:
         return None
     degree = len(x2s[0].trend)
-    design = lockin_line_regressors(t, omegas, degree)
     rate_design = lockin_rate_map(omegas, degree, 0.5 * (t[-1] - t[0])) @ design
     coefs = [np.array([ds[0].offset, *(v for d in ds for v in (d.phasor.real, -d.phasor.imag)),
                        *ds[0].trend]) for ds in (x2s, x4s)]

@@ -192,6 +192,7 @@ def demodulate_many(
     *,
     drift: bool | int = True,
     noise: NoiseModel = "white",
+    regressors: np.ndarray | None = None,
 ) -> tuple[list[Demodulated], np.ndarray]:
     """Lock-in demodulation of several signals sampled at the same times.
 
@@ -209,6 +210,9 @@ def demodulate_many(
         sample's creep); False or 0, none.
     noise : {"white", "local", "readout"}
         How the phasors' covariance is estimated (see the module docstring).
+    regressors : numpy.ndarray, optional
+        ``lockin_regressors(t, omega, drift)``, if the caller has them already (a block's
+        balance uses them too); computed here otherwise.
 
     Returns
     -------
@@ -229,7 +233,7 @@ def demodulate_many(
     p = 3 + degree
     if n <= p:
         raise ValueError("too few samples for the fit")
-    a = lockin_regressors(t, omega, degree)
+    a = _regressors(regressors, t, [omega], degree)
     centre = x.mean(axis=1)  # fit the centred signals: smaller dynamic range
     xc = x - centre[:, None]
     # Normal equations: the regressors are nearly orthogonal over whole periods (cond ~ 3).
@@ -272,6 +276,7 @@ def demodulate_lines(
     *,
     drift: bool | int = True,
     noise: NoiseModel = "white",
+    regressors: np.ndarray | None = None,
 ) -> tuple[list[list[Demodulated]], list[np.ndarray]]:
     """Simultaneous lock-in of several lines (a multisine) in several signals.
 
@@ -285,7 +290,8 @@ def demodulate_lines(
     to every signal: over whole periods of the lines' common fundamental the regressors are
     orthogonal, so each line's phasor is what :func:`demodulate_many` would give for a
     single sine, free of the other lines (no leakage). Parameters as for
-    :func:`demodulate_many`, with ``omegas`` the lines [rad/s].
+    :func:`demodulate_many`, with ``omegas`` the lines [rad/s] (and ``regressors``
+    :func:`lockin_line_regressors` of them).
 
     Returns
     -------
@@ -317,14 +323,7 @@ def demodulate_lines(
     p = 1 + 2 * nl + degree
     if n <= p:
         raise ValueError("too few samples for the fit")
-    a = np.empty((p, n))  # rows: 1, (cos, sin) per line, P1..Pd of the reduced time
-    a[0] = 1.0
-    for j, w in enumerate(omegas):
-        np.cos(w * t, out=a[1 + 2 * j])
-        np.sin(w * t, out=a[2 + 2 * j])
-    if degree:
-        tau = (t - tm) / half
-        a[1 + 2 * nl:] = np.polynomial.legendre.legvander(tau, degree)[:, 1:].T
+    a = _regressors(regressors, t, omegas, degree)  # 1, (cos, sin) per line, P1..Pd
     centre = x.mean(axis=1)
     xc = x - centre[:, None]
     gram = a @ a.T
@@ -400,6 +399,17 @@ def lockin_line_regressors(t, omegas: Sequence[float], degree: int, *,
         a[1 + 2 * n_lines:] = np.polynomial.legendre.legvander((t - tm) / half, degree)[:, 1:].T
     if derivative:
         return lockin_rate_map(omegas, degree, half) @ a
+    return a
+
+
+def _regressors(given, t: np.ndarray, omegas, degree: int) -> np.ndarray:
+    """``given`` (checked against the block's shape), or the block's regressors."""
+    if given is None:
+        return lockin_line_regressors(t, omegas, degree)
+    a = np.asarray(given, dtype=float)
+    if a.shape != (1 + 2 * len(omegas) + degree, t.size):
+        raise ValueError(f"regressors must have shape {(1 + 2 * len(omegas) + degree, t.size)}"
+                         f" (lockin_line_regressors of the block), got {a.shape}")
     return a
 
 

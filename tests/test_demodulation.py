@@ -255,3 +255,26 @@ def test_the_rate_map_gives_the_regressors_time_derivatives(omegas, degree):
     dt = t[1] - t[0]
     np.testing.assert_allclose(rate[1:-1], (x[2:] - x[:-2]) / (2 * dt),
                                atol=1e-4 * np.max(np.abs(rate)))
+
+
+def test_regressors_given_are_the_ones_it_would_build_and_are_checked():
+    from instrument.demodulation import demodulate_lines, demodulate_many, lockin_line_regressors
+
+    t = np.arange(20000) / 1e4
+    rng = np.random.default_rng(5)
+    x = [np.sin(31.4 * t) + 1e-3 * rng.standard_normal(t.size), np.cos(31.4 * t + 0.3)]
+    own, own_cov = demodulate_many(t, x, 31.4, drift=3)
+    given, given_cov = demodulate_many(t, x, 31.4, drift=3,
+                                       regressors=lockin_line_regressors(t, [31.4], 3))
+    same = [(a.phasor, a.offset, a.trend, a.noise_var) == (b.phasor, b.offset, b.trend, b.noise_var)
+            and np.array_equal(a.cov, b.cov) for a, b in zip(own, given, strict=True)]
+    assert all(same)
+    np.testing.assert_array_equal(own_cov, given_cov)
+    lines = [31.4, 62.8]
+    own_l, _ = demodulate_lines(t, x, lines, drift=1)
+    given_l, _ = demodulate_lines(t, x, lines, drift=1,
+                                  regressors=lockin_line_regressors(t, lines, 1))
+    assert [[(d.phasor, d.offset, d.trend) for d in ln] for ln in own_l] == [
+        [(d.phasor, d.offset, d.trend) for d in ln] for ln in given_l]
+    with pytest.raises(ValueError, match="regressors must have shape"):
+        demodulate_many(t, x, 31.4, drift=3, regressors=lockin_line_regressors(t, [31.4], 1))
