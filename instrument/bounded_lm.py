@@ -20,7 +20,9 @@ nu = 2, 4, 8, ... on failure).
 It stops, converged, when a taken step lowers the cost by less than ``ftol`` times it, when
 a step is shorter than ``xtol`` (|dx| < xtol (xtol + |x|)), when no free parameter has a
 gradient, or when the damping has grown past any use (no step lowers the cost); and,
-not converged, after ``max_nfev`` evaluations (of r and of J together).
+not converged, after ``max_nfev`` evaluations (of r and of J together), or, with
+``stall=(chunk, rel)``, when ``chunk`` evaluations have lowered the cost by less than ``rel``
+times it (a search crawling along a flat valley).
 """
 
 from __future__ import annotations
@@ -68,11 +70,13 @@ def levenberg_marquardt(
     ftol: float = 1e-15,
     xtol: float = 1e-15,
     damping: float | None = None,
+    stall: tuple[int, float] | None = None,
 ) -> LeastSquaresResult:
     """Minimise 1/2 |fun(x)|^2 over lo <= x <= hi from ``x0`` (clipped into the box).
 
     ``jac(x)`` is d fun/dx, shape (m, n). ``damping``: the starting mu (default 1e-3; it
-    multiplies diag(J^T J)), e.g. a previous result's, to continue a search.
+    multiplies diag(J^T J)), e.g. a previous result's, to continue a search. ``stall``:
+    (chunk, rel), the progress rule above (none by default).
     A non-finite cost (a residual of inf or nan) counts as a failed step.
     """
     lo = np.asarray(lo, dtype=float)
@@ -85,7 +89,13 @@ def levenberg_marquardt(
     mu = 1e-3 if damping is None else float(damping)
     nu = 2.0
     reason = ""
+    chunk, stall_rel = stall if stall is not None else (max_nfev, 0.0)
+    mark, mark_cost = chunk, cost  # the next check of progress, and the cost at the last
     while nfev + njev < max_nfev:
+        if nfev + njev >= mark:
+            if mark_cost - cost <= stall_rel * cost:
+                return LeastSquaresResult(x, cost, r, j, nfev, njev, False, "stalled", mu)
+            mark, mark_cost = nfev + njev + chunk, cost
         g = j.T @ r
         free = ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))  # the rest held on a bound
         jf = j[:, free]

@@ -65,6 +65,8 @@ TAU_MARGIN = 1.0  # [decades] the grid of starts extends this far beyond 1/omega
 ALPHA_GRID = (0.05, 0.15, 0.3, 0.5, 0.7, 0.85, 0.95)  # exponents of the grid of starts
 N_STARTS = 3  # best grid points refined by least squares
 LOG_SPAN = 12.0  # [decades] log-parameters are searched this far either side of the data's scale
+FTOL = 1e-12  # a start has converged when a step changes chi2 by less than this fraction of it
+XTOL = 1e-10  # ... or the log-parameters by less than this fraction of their norm
 CHUNK_NFEV = 10  # function evaluations per parameter between two checks of a start's progress
 STALL_REL = 1e-4  # a start ends when a chunk lowers chi2 by less than this fraction of it
 MAX_NFEV = 200  # most evaluations per parameter and start (residuals and Jacobians)
@@ -499,27 +501,20 @@ def _bounds(spec: _Spec, sp: MeasuredSpectrum) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _minimise(fun, jac, th0: np.ndarray, bounds, n_par: int):
-    """Least squares from ``th0`` in chunks of :data:`CHUNK_NFEV` evaluations per parameter.
+    """Least squares from ``th0`` (:func:`~instrument.bounded_lm.levenberg_marquardt`).
 
-    A start ends when the optimiser converges (:func:`~instrument.bounded_lm.levenberg_marquardt`'s
-    tolerances met), when a whole chunk lowers chi2 by less than :data:`STALL_REL` of itself
-    (a start crawling along a flat valley, as a degenerate fit does: more evaluations would
-    not change chi2 to any meaningful digit), or after :data:`MAX_NFEV` evaluations per
-    parameter. Returns the solver's result, the evaluations spent (residuals and analytic
-    Jacobians) and whether the optimiser converged.
+    A start ends when the optimiser converges (chi2 changes by less than :data:`FTOL` of
+    itself, or the log-parameters by less than :data:`XTOL` of their norm), when
+    :data:`CHUNK_NFEV` evaluations per parameter lower chi2 by less than :data:`STALL_REL`
+    of itself (a start crawling along a flat valley: more evaluations would not change chi2
+    to any meaningful digit), or after :data:`MAX_NFEV` evaluations per parameter. Returns
+    the solver's result, the evaluations spent (residuals and analytic Jacobians) and
+    whether the optimiser converged.
     """
     lo, hi = bounds
-    x, cost, spent, mu = th0, math.inf, 0, None
-    while True:
-        budget = min(CHUNK_NFEV * n_par, MAX_NFEV * n_par - spent)
-        res = levenberg_marquardt(fun, jac, x, lo, hi, max_nfev=budget,
-                                  ftol=1e-15, xtol=1e-15, damping=mu)
-        spent += res.nfev + res.njev
-        if res.converged:
-            return res, spent, True
-        if cost - res.cost <= STALL_REL * res.cost or spent >= MAX_NFEV * n_par:
-            return res, spent, False
-        x, cost, mu = res.x, res.cost, res.damping
+    res = levenberg_marquardt(fun, jac, th0, lo, hi, max_nfev=MAX_NFEV * n_par, ftol=FTOL,
+                              xtol=XTOL, stall=(CHUNK_NFEV * n_par, STALL_REL))
+    return res, res.nfev + res.njev, res.converged
 
 
 def _covariance(jac: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -84,3 +84,22 @@ def test_a_region_of_infinite_residuals_is_stepped_around():
                               np.array([-2.0]), np.array([2.0]), max_nfev=200)
     assert np.isfinite(res.cost)
     assert 0.69 < res.x[0] <= 0.7
+
+
+def test_a_search_that_stops_lowering_the_cost_is_stalled():
+    # the valley under a constant residual: every chunk of 20 evaluations lowers the cost
+    # by less than 1e-4 of it, while each step lowers it by far more than ftol
+    def fun(x):
+        return np.append(_rosenbrock(x), 1e3)
+
+    def jac(x):
+        return np.vstack([_rosenbrock_jac(x), [0.0, 0.0]])
+
+    lo, hi = np.full(2, -10.0), np.full(2, 10.0)
+    res = levenberg_marquardt(fun, jac, np.array([-1.2, 1.0]), lo, hi, max_nfev=400,
+                              ftol=1e-12, stall=(20, 1e-4))
+    assert not res.converged and res.reason == "stalled"
+    assert res.nfev + res.njev <= 21
+    free = levenberg_marquardt(fun, jac, np.array([-1.2, 1.0]), lo, hi, max_nfev=400,
+                               ftol=1e-12)
+    assert free.nfev + free.njev > res.nfev + res.njev  # without the rule it goes on

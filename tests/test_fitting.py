@@ -266,14 +266,18 @@ def test_two_arms_on_a_one_arm_spectrum_are_cheap_and_unresolved():
 
 
 def test_a_fit_cut_short_says_so(monkeypatch):
-    # a budget of 3 evaluations per parameter and start: no start converges in it, and every
-    # fit says so, in its note and in the summary, within the budget
+    # a budget of 3 evaluations per parameter and start: the two-arm fit (150-250 evaluations
+    # when free) cannot converge in it; every fit cut short says so, in its note and in the
+    # summary, within the budget, and a fit that converged says nothing of the kind
     sp = _spectrum(S.Maxwell(0.01, 1e-4), np.random.default_rng(502))
     monkeypatch.setattr(F, "MAX_NFEV", 3)
     fits = fit_models(sp)
+    assert not fits["generalized-maxwell"].converged
     for fit in fits.fits:
-        assert not fit.converged
         assert 0 < fit.evaluations <= F.N_STARTS * (3 * len(fit.names) + 1)
+        if fit.converged:
+            assert "stopped after" not in fit.note
+            continue
         assert fit.note.startswith(f"{fit.model}: stopped after {fit.evaluations} evaluations")
         assert fit.note in fits.summary
     # the cut-short fits still choose the model the data were made with
@@ -281,17 +285,18 @@ def test_a_fit_cut_short_says_so(monkeypatch):
 
 
 def test_a_start_that_stops_lowering_chi2_is_cut_short():
-    # Rosenbrock's valley under a residual of 1e6 that no parameter moves: every step lowers
-    # chi2 by far less than STALL_REL of it, long before the valley's floor is reached
+    # Rosenbrock's valley under a residual of 1e3 that no parameter moves: a chunk of
+    # evaluations lowers chi2 by less than STALL_REL of it, long before the valley's floor
+    # (each step still lowers it by far more than FTOL of it: no convergence)
     def fun(x):
-        return np.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0], 1e6])
+        return np.array([10.0 * (x[1] - x[0] ** 2), 1.0 - x[0], 1e3])
 
     def jac(x):
         return np.array([[-20.0 * x[0], 10.0], [-1.0, 0.0], [0.0, 0.0]])
 
     res, spent, converged = F._minimise(fun, jac, np.array([-1.2, 1.0]),
                                         (np.full(2, -10.0), np.full(2, 10.0)), 2)
-    assert not converged
-    assert spent <= 2 * 2 * F.CHUNK_NFEV + 2  # the second chunk is the last
-    assert 0.5e12 < res.cost < 0.5e12 + 12.1  # lower than at the start, not at the floor
+    assert not converged and res.reason == "stalled"
+    assert spent <= 2 * F.CHUNK_NFEV + 1  # the first check of progress is the last
+    assert 0.5e6 < res.cost < 0.5e6 + 12.1  # lower than at the start, not at the floor
     assert np.max(np.abs(res.x - 1.0)) > 1e-3
