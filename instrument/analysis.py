@@ -86,7 +86,7 @@ from .inversion import DampingInversion, damping_from_magnitude, damping_from_ph
 from .linearization import geometry_terms
 from .params import GripperParams, KelvinVoigt
 from .readout import INTEGRATING, ReadoutConventions, sampled_data_factor
-from .results import Estimate, FrequencyResult, MeasurementResult, Ratio
+from .results import Estimate, FrequencyResult, MeasurementResult, Ratio, SpectrumPoint
 from .spectroscopy import spectrum_points
 
 __all__ = [
@@ -518,6 +518,7 @@ def analyse_measurement(
     geometry=None,
     finite_amplitude: bool = True,
     values_only: bool = False,
+    known_spectrum: Sequence[SpectrumPoint] = (),
 ) -> MeasurementResult:
     """Best k and c with their std and method, every estimate beside them, the spectrum.
 
@@ -531,17 +532,20 @@ def analyse_measurement(
     out the grip angles' propagation, the joint fits k's, the spectrum points carry nan stds,
     :func:`spectrum_points`); which estimate is the best one may then differ, so callers read
     estimates by their method. For callers that read only values (the uncertainty budget's
-    re-analyses).
+    re-analyses). ``known_spectrum``: the spectrum of an earlier analysis of the same record
+    with fewer frequencies (a stepped sine's after its previous frequency), whose points are
+    kept (:func:`spectrum_points`' ``known``).
     """
     per = list(per_frequency)
     if not per:
         return MeasurementResult(k_estimate, None, op, [], [k_estimate])
     spectrum = spectrum_points(params, op, per, grip.angle_cov if grip is not None else None,
-                               geometry, values_only=values_only)
+                               geometry, values_only=values_only, known=known_spectrum)
     omega = np.array([fd.omega for fd in per])
-    fit = _direct(params, op, per, grip, op_std=not values_only)
+    balances = _balances(params, per, grip)
+    fit = _direct(params, op, per, grip, balances, op_std=not values_only)
     if fit is not None:
-        fit = _with_model_error(params, op, per, grip, fit, correct=finite_amplitude,
+        fit = _with_model_error(params, op, per, grip, balances, fit, correct=finite_amplitude,
                                 op_std=not values_only)
     if fit is not None and grip is not None and grip.creep_sigma > CREEP_SIGMA:
         k_estimate = _creep_corrected(params, grip, fit, k_estimate)
@@ -658,7 +662,7 @@ def _method(observable: str) -> str:
     return "amplitude" if observable == "magnitude" else "phase"
 
 
-def _with_model_error(params, op, per, grip, fit: DirectFit, *, correct: bool = True,
+def _with_model_error(params, op, per, grip, balances, fit: DirectFit, *, correct: bool = True,
                       op_std: bool = True) -> DirectFit:
     """The fit corrected for the linearization's error, that error's std in its covariance.
 
@@ -678,7 +682,7 @@ def _with_model_error(params, op, per, grip, fit: DirectFit, *, correct: bool = 
         return fit
     if not np.all(np.isfinite(dh)):
         return fit
-    shifted = _direct(params, op, per, grip, h_shift=dh, op_std=op_std)
+    shifted = _direct(params, op, per, grip, balances, h_shift=dh, op_std=op_std)
     if shifted is None:
         return fit
     delta = MODEL_ERROR_FACTOR * np.array([shifted.k - fit.k, shifted.c - fit.c])
@@ -687,26 +691,33 @@ def _with_model_error(params, op, per, grip, fit: DirectFit, *, correct: bool = 
     return replace(base, cov=base.cov + model_cov, model_cov=model_cov)
 
 
-def _direct(params, op, per, grip, h_shift=None, *, op_std: bool = True) -> DirectFit | None:
-    """The direct fit: jaw 4's equation at every frequency (H) and at zero (the mean balances
-    of the static block and of every excitation block). ``h_shift`` is subtracted from the
-    measured H (the linearization's error, :func:`_with_model_error`). ``op_std=False``
-    leaves the grip angles' uncertainty out of the covariance (the values are the same)."""
+def _balances(params, per, grip) -> tuple[Balance, ...]:
+    """The mean force balances of the direct fit: the static block's (from the grip, if
+    any) and every excitation block's."""
+    balances = [fd.balance for fd in per if fd.balance is not None]
+    if grip is not None:
+        rate_cov = grip.rate_cov if grip.rate_cov is not None else np.zeros((2, 2))
+        balances.insert(0, static_balance(params, grip.mean[0], grip.mean[1], grip.rates[0],
+                                          grip.rates[1], grip.angle_cov, rate_cov))
+    return tuple(balances)
+
+
+def _direct(params, op, per, grip, balances, h_shift=None, *, op_std: bool = True
+            ) -> DirectFit | None:
+    """The direct fit: jaw 4's equation at every frequency (H) and at zero (``balances``,
+    :func:`_balances`). ``h_shift`` is subtracted from the measured H (the linearization's
+    error, :func:`_with_model_error`). ``op_std=False`` leaves the grip angles' uncertainty
+    out of the covariance (the values are the same)."""
     omega = np.array([fd.omega for fd in per])
     h = np.array([fd.h for fd in per])
     if h_shift is not None:
         h = h - np.asarray(h_shift, dtype=complex)
     noise_dof = min((fd.extra.get("noise_dof", math.inf) for fd in per), default=math.inf)
     h_cov = np.array([fd.h_cov for fd in per])
-    balances = [fd.balance for fd in per if fd.balance is not None]
-    if grip is not None:
-        rate_cov = grip.rate_cov if grip.rate_cov is not None else np.zeros((2, 2))
-        balances.insert(0, static_balance(params, grip.mean[0], grip.mean[1], grip.rates[0],
-                                          grip.rates[1], grip.angle_cov, rate_cov))
     try:
         return direct_estimate(params, op, omega, h, h_cov,
                                op_cov=None if grip is None or not op_std else grip.angle_cov,
-                               balances=tuple(balances), noise_dof=noise_dof)
+                               balances=balances, noise_dof=noise_dof)
     except (ValueError, np.linalg.LinAlgError):
         return None
 

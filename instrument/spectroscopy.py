@@ -57,7 +57,8 @@ CURVE_POINTS = 40  # samples of each fitted model's K*(omega) in the result
 
 
 def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
-                    geometry=None, *, values_only: bool = False) -> list[SpectrumPoint]:
+                    geometry=None, *, values_only: bool = False,
+                    known: Sequence[SpectrumPoint] = ()) -> list[SpectrumPoint]:
     """K*(omega) at each measured frequency (``FrequencyData`` items); [] if undefined.
 
     Each frequency is read about its own block's mean state (:func:`block_operating_point`):
@@ -70,6 +71,9 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
     grip's compression). ``values_only``: K', K'' and tan delta alone, every std and
     covariance nan and no moduli (the uncertainty budget's re-analyses read only the values;
     the operating point's propagation and the model-error term are most of a point's cost).
+    ``known``: the points of an earlier call on the first frequencies of the same record with
+    the same ``params``, ``op``, ``angle_cov`` and ``geometry`` (each point depends on its
+    own frequency's data alone), kept while their frequencies match; the rest are computed.
     """
     per = list(per_frequency)
     if not per:
@@ -77,6 +81,17 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
     omega = np.array([fd.omega for fd in per])
     if values_only:
         return _point_values(params, op, per, omega)
+    reuse = 0
+    while reuse < min(len(known), len(per)) and known[reuse].omega == per[reuse].omega:
+        reuse += 1
+    if reuse == len(per):
+        return list(known[:reuse])
+    new = _points(params, op, per[reuse:], omega[reuse:], angle_cov, geometry)
+    return list(known[:reuse]) + new if new else []
+
+
+def _points(params, op, per, omega, angle_cov, geometry) -> list[SpectrumPoint]:
+    """:func:`spectrum_points` of ``per`` (each point from its own frequency's data)."""
     value = np.empty(omega.size, dtype=complex)
     cov = np.empty((omega.size, 2, 2))
     for j, fd in enumerate(per):

@@ -109,6 +109,16 @@ def test_a_prism_geometry_gives_moduli_in_pascal():
         assert p.storage_modulus == pytest.approx(K * 100e-6 / (50e-6) ** 2, rel=1e-6)
         assert p.loss_modulus == pytest.approx(p.loss * 100e-6 / (50e-6) ** 2, rel=1e-6)
         assert p.storage_modulus_std > 0
+    # a stepped sine's analysis after each frequency keeps the earlier points: the same
+    # points as computed afresh, and a prefix whose frequencies do not match is not kept
+    first = spectrum_points(DEFAULT_GRIPPER, op, per[:2], geometry=geometry)
+    kept = spectrum_points(DEFAULT_GRIPPER, op, per, geometry=geometry, known=first)
+    assert kept[:2] == first and kept == pts
+    stale = [dataclasses.replace(first[0], storage=-1.0, omega=first[0].omega * 2)]
+    assert spectrum_points(DEFAULT_GRIPPER, op, per, geometry=geometry, known=stale) == pts
+    reused = [dataclasses.replace(p, storage=-1.0) for p in first]  # taken as given
+    assert [p.storage for p in spectrum_points(DEFAULT_GRIPPER, op, per, geometry=geometry,
+                                               known=reused)[:2]] == [-1.0, -1.0]
 
 
 @pytest.mark.parametrize("name, sample", [

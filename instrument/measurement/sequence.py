@@ -518,8 +518,10 @@ class MeasurementRun:
                                            noise=self._noise())
         reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
         self.measured.append(fdata)
+        known = self.latest.spectrum if self.latest is not None else ()  # the earlier points
         self.latest = analysis.analyse_measurement(params, self.k_static, op, self.measured,
-                                                   grip=self.grip, geometry=self.config.geometry)
+                                                   grip=self.grip, geometry=self.config.geometry,
+                                                   known_spectrum=known)
         reader.emit(ResultReady(self.latest, final=False))
         return self.latest
 
