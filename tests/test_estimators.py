@@ -412,3 +412,66 @@ def test_the_compiled_arms_are_the_numpy_ones_to_the_last_bit():
         assert np.array_equal(rates, direct._rate_arm(DEFAULT_GRIPPER, a, b))
     with pytest.raises(ValueError, match="shape"):
         direct._arms(DEFAULT_GRIPPER, th2, th4[:-1])
+
+
+def _solve_reference(terms, h_cov, theta, balances):
+    """The direct solve written in numpy (the compiled _solve's specification)."""
+    abr, bcov = balances
+    nb, n = abr.shape[0], terms.gk.size
+    var = (bcov @ np.array([theta[0], theta[1], -1.0])) @ np.array(
+        [theta[0], theta[1], -1.0]) if theta is not None and nb else np.zeros(nb)
+    ok = (var > 0) & np.isfinite(var)
+    wb = np.where(ok, 1.0 / np.sqrt(np.where(ok, var, 1.0)),
+                  1.0 / np.maximum(np.abs(abr[:, 2]), 1e-300))
+    a = np.stack([np.stack([terms.gk.real, terms.gc.real], -1),
+                  np.stack([terms.gk.imag, terms.gc.imag], -1)], axis=1)
+    b = np.stack([terms.r.real, terms.r.imag], axis=1)
+    p4 = terms.p0 if theta is None else terms.p4(theta[0], theta[1])
+    w = np.eye(2)[None] / np.maximum(np.abs(p4), 1e-300)[:, None, None]
+    if theta is not None:
+        m = np.stack([np.stack([p4.real, -p4.imag], -1), np.stack([p4.imag, p4.real], -1)], 1)
+        cov_e = m @ h_cov @ np.swapaxes(m, 1, 2)
+        scale = cov_e[:, 0, 0] + cov_e[:, 1, 1]
+        good = (scale > 0) & np.isfinite(scale)
+        for j in np.flatnonzero(good):
+            c = cov_e[j] + 1e-12 * scale[j] * np.eye(2)
+            w[j] = np.linalg.cholesky(np.linalg.inv(c)).T
+    a_w = np.vstack([wb[:, None] * abr[:, :2], (w @ a).reshape(2 * n, 2)])
+    b_w = np.concatenate([wb * abr[:, 2], np.einsum("nij,nj->ni", w, b).reshape(2 * n)])
+    colscale = np.sqrt(np.sum(a_w * a_w, axis=0))  # columns of unit norm
+    sol = np.linalg.lstsq(a_w / colscale, b_w, rcond=None)[0] / colscale
+    return sol, a_w, float(np.sum((b_w - a_w @ sol) ** 2))
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_compiled_direct_solve_is_its_numpy_specification(seed):
+    """_solve against the same weighted least squares in numpy: unweighted and weighted,
+    a frequency of zero residual covariance (weighted by 1/|p4|), balances of zero variance
+    (weighted by 1/|R|), and dependent columns (the minimum-norm solution)."""
+    from instrument.estimators.direct import DirectTerms, _solve
+
+    rng = np.random.default_rng(seed)
+    n, nb = 1 + seed % 4, seed % 3 if seed != 11 else 0
+
+    def cplx(*shape):
+        return rng.normal(size=shape) + 1j * rng.normal(size=shape)
+
+    gk, gc = cplx(n), cplx(n)
+    if seed == 11:
+        gc = 2.0 * gk  # dependent columns (exactly: no balance rows)
+    terms = DirectTerms(gk=gk, gc=gc, r=cplx(n), p0=cplx(n), pk=cplx(n), pc=cplx(n))
+    x = rng.normal(size=(n, 2, 2))
+    h_cov = x @ np.swapaxes(x, 1, 2) * 1e-6
+    if n > 1:
+        h_cov[0] = 0.0
+    y = rng.normal(size=(nb, 3, 3))
+    bcov = y @ np.swapaxes(y, 1, 2)
+    if nb > 1:
+        bcov[1] = 0.0
+    balances = (rng.normal(size=(nb, 3)), bcov)
+    for theta in (None, rng.normal(size=2)):
+        sol, a_w, chi2 = _solve(terms, h_cov, theta, balances)
+        ref_sol, ref_a, ref_chi2 = _solve_reference(terms, h_cov, theta, balances)
+        np.testing.assert_allclose(a_w, ref_a, rtol=1e-12, atol=0)
+        np.testing.assert_allclose(sol, ref_sol, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref_sol)))
+        assert chi2 == pytest.approx(ref_chi2, rel=1e-8, abs=1e-20)

@@ -341,61 +341,109 @@ def _solve(terms: DirectTerms, h_cov: np.ndarray, theta: np.ndarray | None,
     ``balances`` are :func:`_balance_arrays` of the balances, one row each, weighted by the
     variance of its residual k A + c B - R (:meth:`Balance.variance`). The frequencies' rows
     are whitened together (closed-form 2x2 algebra), each by the covariance of its residual,
-    errors in variables: de = p4 dH.
+    errors in variables: de = p4 dH. Returns (k, c), the whitened design (rows: balances,
+    then Re and Im of each frequency) and the weighted residual sum. Compiled
+    (:func:`_solve_kernel`): a measurement makes a few hundred of these small solves.
     """
     abr, bcov = balances
-    nb = abr.shape[0]
-    if theta is not None and nb:
-        v = np.array([theta[0], theta[1], -1.0])
-        var = (bcov @ v) @ v  # Balance.variance of each
-    else:
-        var = np.zeros(nb)
-    ok = (var > 0) & np.isfinite(var)
-    wb = np.where(ok, 1.0 / np.sqrt(np.where(ok, var, 1.0)),
-                  1.0 / np.maximum(np.abs(abr[:, 2]), 1e-300))
-    n = terms.gk.size
-    a = np.empty((n, 2, 2))
-    a[:, 0, 0], a[:, 0, 1] = terms.gk.real, terms.gc.real
-    a[:, 1, 0], a[:, 1, 1] = terms.gk.imag, terms.gc.imag
-    b = np.stack([terms.r.real, terms.r.imag], axis=1)  # (n, 2)
-    if theta is None:
-        w = np.eye(2)[None] / np.maximum(np.abs(terms.p0), 1e-300)[:, None, None]
-    else:
-        p4 = terms.p4(theta[0], theta[1])
-        m = np.empty((n, 2, 2))
-        m[:, 0, 0], m[:, 0, 1] = p4.real, -p4.imag
-        m[:, 1, 0], m[:, 1, 1] = p4.imag, p4.real
-        cov_e = m @ h_cov @ np.swapaxes(m, 1, 2)
-        scale = cov_e[:, 0, 0] + cov_e[:, 1, 1]
-        good = (scale > 0) & np.isfinite(scale)
-        w = np.eye(2)[None] / np.maximum(np.abs(p4), 1e-300)[:, None, None]
-        if np.any(good):
-            cg = cov_e[good] + 1e-12 * scale[good, None, None] * np.eye(2)
-            w[good] = _whitening(cg)
+    weighted = theta is not None
+    k, c = (float(theta[0]), float(theta[1])) if weighted else (0.0, 0.0)
+    a_w, b_w, sol, full_rank = _solve_kernel(
+        terms.gk, terms.gc, terms.r, terms.p0, terms.pk, terms.pc,
+        np.ascontiguousarray(h_cov, dtype=float), k, c, weighted,
+        np.ascontiguousarray(abr, dtype=float), np.ascontiguousarray(bcov, dtype=float))
+    if not full_rank:  # dependent columns: the minimum-norm solution
+        colscale = np.maximum(np.sqrt(np.einsum("ij,ij->j", a_w, a_w)), 1e-300)
+        sol = np.linalg.lstsq(a_w / colscale, b_w, rcond=None)[0] / colscale
+    resid = b_w - a_w @ sol
+    return sol, a_w, float(resid @ resid)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _solve_kernel(gk, gc, r, p0, pk, pc, h_cov, k, c, weighted, abr, bcov):
+    """:func:`_solve`'s arithmetic: the whitened rows, and the least-squares (k, c) of the
+    columns scaled to unit norm by Gram-Schmidt QR (``full_rank`` False when the columns
+    are dependent to round-off: eps max(m, 2) of the largest singular value, numpy.lstsq's
+    own cut, and the caller solves it by SVD)."""
+    nb, n = abr.shape[0], gk.size
     a_w = np.empty((nb + 2 * n, 2))
     b_w = np.empty(nb + 2 * n)
-    a_w[:nb] = wb[:, None] * abr[:, :2]
-    b_w[:nb] = wb * abr[:, 2]
-    a_w[nb:] = (w @ a).reshape(2 * n, 2)
-    b_w[nb:] = np.einsum("nij,nj->ni", w, b).reshape(2 * n)
-    colscale = np.maximum(np.sqrt(np.einsum("ij,ij->j", a_w, a_w)), 1e-300)
-    sol, *_ = np.linalg.lstsq(a_w / colscale, b_w, rcond=None)
-    theta_new = sol / colscale
-    resid = b_w - a_w @ theta_new
-    return theta_new, a_w, float(resid @ resid)
+    v = (k, c, -1.0)
+    for i in range(nb):
+        var = 0.0
+        if weighted:  # Balance.variance: v . cov v
+            for p in range(3):
+                row = 0.0
+                for q in range(3):
+                    row += bcov[i, p, q] * v[q]
+                var += row * v[p]
+        if var > 0 and math.isfinite(var):
+            wb = 1.0 / math.sqrt(var)
+        else:
+            wb = 1.0 / max(abs(abr[i, 2]), 1e-300)
+        a_w[i, 0] = wb * abr[i, 0]
+        a_w[i, 1] = wb * abr[i, 1]
+        b_w[i] = wb * abr[i, 2]
+    for j in range(n):
+        p4 = p0[j] + k * pk[j] + c * pc[j] if weighted else p0[j]
+        inv = 1.0 / max(abs(p4), 1e-300)
+        w00, w01, w10, w11 = inv, 0.0, 0.0, inv
+        if weighted:  # cov_e = M H M^T, M the 2x2 of multiplication by p4
+            pr, pi = p4.real, p4.imag
+            h00, h01, h10, h11 = h_cov[j, 0, 0], h_cov[j, 0, 1], h_cov[j, 1, 0], h_cov[j, 1, 1]
+            m00, m01 = pr * h00 - pi * h10, pr * h01 - pi * h11
+            m10, m11 = pi * h00 + pr * h10, pi * h01 + pr * h11
+            e00, e01 = m00 * pr - m01 * pi, m00 * pi + m01 * pr
+            e10, e11 = m10 * pr - m11 * pi, m10 * pi + m11 * pr
+            scale = e00 + e11
+            if scale > 0 and math.isfinite(scale):
+                w00, w01, w11 = _whiten2(e00 + 1e-12 * scale, e01, e10, e11 + 1e-12 * scale)
+                w10 = 0.0
+        gr, gi, hr, hi = gk[j].real, gk[j].imag, gc[j].real, gc[j].imag
+        a_w[nb + 2 * j, 0] = w00 * gr + w01 * gi
+        a_w[nb + 2 * j, 1] = w00 * hr + w01 * hi
+        a_w[nb + 2 * j + 1, 0] = w10 * gr + w11 * gi
+        a_w[nb + 2 * j + 1, 1] = w10 * hr + w11 * hi
+        b_w[nb + 2 * j] = w00 * r[j].real + w01 * r[j].imag
+        b_w[nb + 2 * j + 1] = w10 * r[j].real + w11 * r[j].imag
+    m = nb + 2 * n
+    s0 = max(math.sqrt(np.sum(a_w[:, 0] * a_w[:, 0])), 1e-300)
+    s1 = max(math.sqrt(np.sum(a_w[:, 1] * a_w[:, 1])), 1e-300)
+    x0 = a_w[:, 0] / s0
+    x1 = a_w[:, 1] / s1
+    r00 = math.sqrt(np.sum(x0 * x0))
+    sol = np.zeros(2)
+    if r00 > 0:
+        q0 = x0 / r00
+        r01 = np.sum(q0 * x1)
+        rest = x1 - r01 * q0
+        r11 = math.sqrt(np.sum(rest * rest))
+        if r11 > 2.220446049250313e-16 * max(m, 2) * math.hypot(r00, r01):
+            t1 = np.sum(rest * b_w) / (r11 * r11)
+            sol[0] = (np.sum(q0 * b_w) - r01 * t1) / r00 / s0
+            sol[1] = t1 / s1
+            return a_w, b_w, sol, True
+    return a_w, b_w, sol, False
 
 
-def _whitening(cov: np.ndarray) -> np.ndarray:
-    """Upper-triangular W with W^T W = cov^-1 for a stack (m, 2, 2) of covariances: the
-    transposed Cholesky factor of the inverse, in closed form."""
-    s00, s01, s10, s11 = cov[:, 0, 0], cov[:, 0, 1], cov[:, 1, 0], cov[:, 1, 1]
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _whiten2(s00, s01, s10, s11):
+    """(w00, w01, w11) of the upper-triangular W with W^T W = S^-1 for one 2x2 covariance S:
+    the transposed Cholesky factor of the inverse, in closed form."""
     det = s00 * s11 - s01 * s10
     i00, i10, i11 = s11 / det, -s10 / det, s00 / det  # the inverse's lower triangle
-    l00 = np.sqrt(i00)
+    l00 = math.sqrt(i00)
     l10 = i10 / l00
-    l11 = np.sqrt(i11 - l10 * l10)
+    return l00, l10, math.sqrt(i11 - l10 * l10)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _whitening(cov: np.ndarray) -> np.ndarray:
+    """:func:`_whiten2` of a stack (m, 2, 2) of covariances, shape (m, 2, 2)."""
     w = np.zeros_like(cov)
-    w[:, 0, 0], w[:, 0, 1], w[:, 1, 1] = l00, l10, l11
+    for i in range(cov.shape[0]):
+        w[i, 0, 0], w[i, 0, 1], w[i, 1, 1] = _whiten2(cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 0],
+                                                      cov[i, 1, 1])
     return w
 
 
