@@ -11,7 +11,8 @@ Each iteration solves the damped normal equations
 .. math:: (J_F^T J_F + \\mu\\, \\mathrm{diag}(J_F^T J_F))\\, h = -J_F^T r
 
 (Marquardt's scaling; Madsen, Nielsen and Tingleff, *Methods for non-linear least squares
-problems*, 2004, Algorithm 3.16) over the free parameters F: a parameter on a bound whose
+problems*, 2004, Algorithm 3.16; the step's linear algebra is compiled, :func:`_step`) over
+the free parameters F: a parameter on a bound whose
 descent direction points out of the box is held there (an active set). The step is projected
 onto the box; it is taken when the cost falls, and mu follows Nielsen's rule (gain ratio
 rho = actual / predicted reduction: mu times max(1/3, 1 - (2 rho - 1)^3) on success, times
@@ -31,6 +32,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 __all__ = ["LeastSquaresResult", "levenberg_marquardt"]
@@ -96,38 +98,24 @@ def levenberg_marquardt(
             if mark_cost - cost <= stall_rel * cost:
                 return LeastSquaresResult(x, cost, r, j, nfev, njev, False, "stalled", mu)
             mark, mark_cost = nfev + njev + chunk, cost
-        g = j.T @ r
-        free = ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))  # the rest held on a bound
-        jf = j[:, free]
-        a = jf.T @ jf
-        diag = a.diagonal().copy()
-        dmax = float(diag.max()) if diag.size else 0.0
-        if not dmax > 0 or not np.any(g[free]):
+        status, x_new, g_s, js2 = _step(j, r, x, lo, hi, mu, xtol, MU_MAX)
+        if status == _GRADIENT_ZERO:
             reason = "gradient zero"
             break
-        if mu > MU_MAX:
+        if status == _DAMPING_USELESS:
             reason = "no step lowers the cost"
             break
-        np.maximum(diag, 1e-30 * dmax, out=diag)  # a column of zeros still gets a damping
-        a[np.diag_indices_from(a)] += mu * diag
-        try:
-            h = np.linalg.solve(a, -g[free])
-        except np.linalg.LinAlgError:
+        if status == _SINGULAR:
             mu *= nu
             nu *= 2.0
             continue
-        step = np.zeros_like(x)
-        step[free] = h
-        x_new = np.clip(x + step, lo, hi)
-        s = x_new - x
-        if math.sqrt(float(s @ s)) < xtol * (xtol + math.sqrt(float(x @ x))):
+        if status == _STEP_BELOW_XTOL:
             reason = "step below xtol"
             break
         r_new = np.asarray(fun(x_new), dtype=float)
         nfev += 1
         cost_new = 0.5 * float(r_new @ r_new)
-        js = j @ s
-        predicted = -float(g @ s) - 0.5 * float(js @ js)
+        predicted = -g_s - 0.5 * js2
         actual = cost - cost_new
         if math.isfinite(cost_new) and actual > 0 and predicted > 0:
             rho = actual / predicted
@@ -145,3 +133,72 @@ def levenberg_marquardt(
     converged = bool(reason)
     return LeastSquaresResult(x, cost, r, j, nfev, njev, converged,
                               reason or "evaluation budget spent", mu)
+
+
+_OK, _GRADIENT_ZERO, _DAMPING_USELESS, _SINGULAR, _STEP_BELOW_XTOL = range(5)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _step(j, r, x, lo, hi, mu, xtol, mu_max):
+    """One damped step (compiled: for a handful of parameters numpy's per-call overhead
+    would be most of an iteration). Returns (status, x_new, g.s, |J s|^2), status one of
+    _OK, _GRADIENT_ZERO (no free parameter has a gradient), _DAMPING_USELESS (mu past
+    ``mu_max``), _SINGULAR (the damped normal equations), _STEP_BELOW_XTOL."""
+    m, n = j.shape
+    g = j.T @ r
+    free = np.empty(n, dtype=np.bool_)
+    nf = 0
+    for i in range(n):  # held on a bound while the descent -g points out of the box
+        free[i] = not ((x[i] <= lo[i] and g[i] > 0) or (x[i] >= hi[i] and g[i] < 0))
+        if free[i]:
+            nf += 1
+    idx = np.flatnonzero(free)
+    a = np.zeros((nf, nf))
+    rhs = np.empty(nf)
+    dmax = 0.0
+    any_g = False
+    for p in range(nf):
+        rhs[p] = -g[idx[p]]
+        any_g = any_g or g[idx[p]] != 0
+        for q in range(nf):
+            acc = 0.0
+            for t in range(m):
+                acc += j[t, idx[p]] * j[t, idx[q]]
+            a[p, q] = acc
+        dmax = max(dmax, a[p, p])
+    x_new = x.copy()
+    if not dmax > 0 or not any_g:
+        return _GRADIENT_ZERO, x_new, 0.0, 0.0
+    if mu > mu_max:
+        return _DAMPING_USELESS, x_new, 0.0, 0.0
+    for p in range(nf):  # Marquardt: mu diag(J^T J), a zero column still damped
+        a[p, p] += mu * max(a[p, p], 1e-30 * dmax)
+    for p in range(nf):  # Gaussian elimination, partial pivoting
+        piv = p
+        for q in range(p + 1, nf):
+            if abs(a[q, p]) > abs(a[piv, p]):
+                piv = q
+        if a[piv, p] == 0 or not math.isfinite(a[piv, p]):
+            return _SINGULAR, x_new, 0.0, 0.0
+        if piv != p:
+            for q in range(nf):
+                a[p, q], a[piv, q] = a[piv, q], a[p, q]
+            rhs[p], rhs[piv] = rhs[piv], rhs[p]
+        for q in range(p + 1, nf):
+            f = a[q, p] / a[p, p]
+            for t in range(p, nf):
+                a[q, t] -= f * a[p, t]
+            rhs[q] -= f * rhs[p]
+    h = np.empty(nf)
+    for p in range(nf - 1, -1, -1):
+        acc = rhs[p]
+        for q in range(p + 1, nf):
+            acc -= a[p, q] * h[q]
+        h[p] = acc / a[p, p]
+    for p in range(nf):
+        x_new[idx[p]] = min(max(x[idx[p]] + h[p], lo[idx[p]]), hi[idx[p]])
+    s = x_new - x
+    if math.sqrt(s @ s) < xtol * (xtol + math.sqrt(x @ x)):
+        return _STEP_BELOW_XTOL, x_new, 0.0, 0.0
+    js = j @ s
+    return _OK, x_new, g @ s, js @ js

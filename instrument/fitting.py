@@ -466,8 +466,9 @@ def _residuals(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray)
         model = spec.build(p)
     except ValueError:
         return np.full(sp.n_data, 1e150)
-    diff = model.complex_stiffness(sp.omega) - sp.values
-    r = np.einsum("nij,nj->ni", w, np.stack([diff.real, diff.imag], axis=1)).reshape(-1)
+    diff = np.asarray(model.complex_stiffness(sp.omega) - sp.values, dtype=complex)
+    # (Re, Im) of each frequency: the complex array's own memory, (n, 2)
+    r = np.einsum("nij,nj->ni", w, diff.view(float).reshape(-1, 2)).reshape(-1)
     if sp.static is not None:
         k_eq = model.equilibrium_stiffness or 0.0
         r = np.append(r, (k_eq - sp.static[0]) / sp.static[1])
@@ -479,7 +480,8 @@ def _jacobian(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray) 
     p = _from_theta(th, spec.kinds)
     dk, dk_eq = spec.grad(sp.omega, p)
     d = _dp_dtheta(p, spec.kinds)
-    rows = np.einsum("nij,jnm->nim", w, np.stack([dk.real, dk.imag])).reshape(-1, p.size)
+    parts = np.ascontiguousarray(dk, dtype=complex).view(float).reshape(dk.shape[0], p.size, 2)
+    rows = np.einsum("nij,nmj->nim", w, parts).reshape(-1, p.size)  # (Re, Im) whitened
     if sp.static is not None:
         rows = np.vstack([rows, dk_eq[None, :] / sp.static[1]])
     return rows * d
