@@ -20,8 +20,10 @@ Frequencies ``omega`` in rad/s; magnitudes of W21 in rad/(N m).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from .equilibrium import OperatingPoint
@@ -72,9 +74,16 @@ def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
     enter through cos theta3 = Re(BC) / u~ and sin theta3 = Im(BC) / u~ (Eqs. 7-10).
     """
     g = gripper
+    d, l = g.frame_length, g.jaw_length
+    if isinstance(theta2, _SCALARS) and isinstance(theta4, _SCALARS):
+        # one grip point (most calls): the same arithmetic, compiled, as numpy scalars
+        u_t, *rest = _geometry_kernel(g.theta2_hat + float(theta2), g.theta4_hat + float(theta4),
+                                      d, l)
+        s2, s4, cos2, cos4, U2, U4, T2, T4 = (np.float64(v) for v in rest)
+        return GeometryTerms(l=l, u0=np.float64(u_t) - g.rest_length, s2=s2, s4=s4, cos2=cos2,
+                             cos4=cos4, U2=U2, U4=U4, T2=T2, T4=T4)
     th2t = g.theta2_hat + _float(theta2)
     th4t = g.theta4_hat + _float(theta4)
-    d, l = g.frame_length, g.jaw_length
     c2, sn2, c4, sn4 = np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t)
     u_t, c3, s3 = coupler_trig(c2, sn2, c4, sn4, d, l)  # Eqs. 7-10
     U2, U4, T2, T4 = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-36
@@ -84,6 +93,20 @@ def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
         cos2=c2 * c3 + sn2 * s3, cos4=c4 * c3 + sn4 * s3,  # cos(th~ - th3)
         U2=U2, U4=U4, T2=T2, T4=T4,
     )
+
+
+_SCALARS = (float, int, np.floating, np.integer)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _geometry_kernel(th2t, th4t, d, l):
+    """:func:`geometry_terms` at one grip point, from the absolute jaw angles: (u~, s2, s4,
+    cos2, cos4, U2, U4, T2, T4), the same operations in the same order."""
+    c2, sn2, c4, sn4 = math.cos(th2t), math.sin(th2t), math.cos(th4t), math.sin(th4t)
+    u_t, c3, s3 = coupler_trig(c2, sn2, c4, sn4, d, l)  # Eqs. 7-10
+    U2, U4, T2, T4 = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-36
+    return (u_t, sn2 * c3 - c2 * s3, sn4 * c3 - c4 * s3, c2 * c3 + sn2 * s3, c4 * c3 + sn4 * s3,
+            U2, U4, T2, T4)
 
 
 def _float(x):

@@ -139,3 +139,16 @@ def test_damping_affine_equals_the_full_map(k):
     np.testing.assert_allclose(affine.theta_ratio(c), h, rtol=1e-13)
     small = c <= 1e-2
     np.testing.assert_allclose(affine.w21(c)[:, small[0]], w[:, small[0]], rtol=1e-13)
+
+
+def test_one_grip_point_s_compiled_terms_are_the_array_ones_to_the_last_bit():
+    # geometry_terms takes a compiled path for floats; the numpy path for arrays
+    from instrument.linearization import geometry_terms
+
+    rng = np.random.default_rng(11)
+    fields = ("u0", "s2", "s4", "cos2", "cos4", "U2", "U4", "T2", "T4")
+    for a, b in rng.normal(scale=0.02, size=(300, 2)):
+        one = geometry_terms(G, float(a), np.float64(b))
+        arr = geometry_terms(G, np.array([a]), np.array([b]))
+        assert [getattr(one, f) for f in fields] == [getattr(arr, f)[0] for f in fields]
+        assert all(isinstance(getattr(one, f), np.float64) for f in fields)
