@@ -484,7 +484,7 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
     if t.size < 2 * batches:
         return None
     degree = len(x2s[0].trend)
-    rate_design = lockin_rate_map(omegas, degree, 0.5 * (t[-1] - t[0])) @ design
+    rate_map = lockin_rate_map(omegas, degree, 0.5 * (t[-1] - t[0]))
     coefs = [np.array([ds[0].offset, *(v for d in ds for v in (d.phasor.real, -d.phasor.imag)),
                        *ds[0].trend]) for ds in (x2s, x4s)]
     resid = np.vstack([block.theta2 - coefs[0] @ design, block.theta4 - coefs[1] @ design])
@@ -494,7 +494,7 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
         noise_cov, _ = residual_cov(resid, design, "white" if noise == "white" else "batch",
                                     batches)
     return block_balance(params, block.theta2, block.theta4, coefs[0], coefs[1], design,
-                         rate_design, noise_cov)
+                         rate_map, noise_cov)
 
 
 def _magnitude_slope(params, op, k, omega, c) -> float:

@@ -395,8 +395,15 @@ def lockin_line_regressors(t, omegas: Sequence[float], degree: int, *,
     for i, w in enumerate(omegas):
         np.cos(w * t, out=a[1 + 2 * i])
         np.sin(w * t, out=a[2 + 2 * i])
-    if degree:
-        a[1 + 2 * n_lines:] = np.polynomial.legendre.legvander((t - tm) / half, degree)[:, 1:].T
+    if degree:  # P1..Pd of the reduced time, written in place (numpy's legvander recursion)
+        tau = (t - tm) / half
+        rows = [a[0]] + [a[1 + 2 * n_lines + j] for j in range(degree)]  # P0 = the constant
+        rows[1][:] = tau
+        for i in range(2, degree + 1):
+            np.multiply(rows[i - 1], tau, out=rows[i])
+            rows[i] *= 2 * i - 1
+            rows[i] -= rows[i - 2] * (i - 1)
+            rows[i] /= i
     if derivative:
         return lockin_rate_map(omegas, degree, half) @ a
     return a

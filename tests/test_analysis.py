@@ -76,7 +76,7 @@ def _rectification(k, c, w, n, t0):
     Noise-free trajectories of the block (the same for every seed, hence cached); the
     balance is affine in d to round-off, so a few secant steps converge.
     """
-    from instrument.demodulation import lockin_regressors
+    from instrument.demodulation import lockin_rate_map, lockin_regressors
     from instrument.estimators import block_balance
 
     sample = KelvinVoigt(k, c)
@@ -89,7 +89,7 @@ def _rectification(k, c, w, n, t0):
     e = np.exp(1j * w * t)
     th2, th4 = op.theta2 + np.real(x2 * e), op.theta4 + np.real(x4 * e)
     design = lockin_regressors(t, w, 0)
-    rates = lockin_regressors(t, w, 0, derivative=True)
+    rates = lockin_rate_map([w], 0, 0.5 * (t[-1] - t[0]))
     zero = np.zeros((2, 2))
 
     def residual(d):

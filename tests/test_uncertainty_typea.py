@@ -12,7 +12,7 @@ import pytest
 
 from instrument.analysis import analyse_grip
 from instrument.batch_means import batch_trend, difference_cov, line_fit, residual_cov
-from instrument.demodulation import demodulate_many, lockin_regressors
+from instrument.demodulation import demodulate_many, lockin_rate_map, lockin_regressors
 from instrument.device import SampleBlock
 from instrument.equilibrium import equilibrium_for_torque
 from instrument.estimators import block_balance, mismatch_scale
@@ -41,7 +41,7 @@ def _balance(t, th2, th4, omega, noise="white"):
     """The analysis' own path: lock-in with a cubic trend, then the block's balance."""
     (d2, d4, _), _ = demodulate_many(t, [th2, th4, th2], omega, drift=3)
     design = lockin_regressors(t, omega, 3)
-    rates = lockin_regressors(t, omega, 3, derivative=True)
+    rates = lockin_rate_map([omega], 3, 0.5 * (t[-1] - t[0]))
     coefs = [np.array([d.offset, d.phasor.real, -d.phasor.imag, *d.trend]) for d in (d2, d4)]
     resid = np.vstack([th2 - coefs[0] @ design, th4 - coefs[1] @ design])
     s, _ = residual_cov(resid, design, noise)

@@ -248,14 +248,15 @@ def hinge_balance(params: GripperParams, theta4, rate4) -> float:
         np.mean(rate4))
 
 
-def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, rate_design,
+def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, rate_map,
                   noise_cov: np.ndarray) -> Balance:
     """:class:`Balance` of a block of samples in periodic steady state, with its covariance.
 
     ``theta2``, ``theta4``: the measured samples (A and R are their exact means);
     ``coef2``, ``coef4``: the lock-in coefficients of each angle on the regressors
-    ``design`` (p, n) whose time derivatives are ``rate_design`` (p, n)
-    (:func:`~instrument.demodulation.lockin_regressors`): the fitted (noise-free) trajectories
+    ``design`` (p, n) whose time derivatives are ``rate_map @ design``, ``rate_map`` (p, p)
+    (:func:`~instrument.demodulation.lockin_regressors`,
+    :func:`~instrument.demodulation.lockin_rate_map`): the fitted (noise-free) trajectories
     and their rates, used for B = <du/dt l s4> (a derivative of the raw samples would be all
     noise). ``noise_cov`` is the 2x2 (long-run) covariance per sample of the angles' noise.
 
@@ -267,11 +268,13 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     """
     th = [np.asarray(theta2, float), np.asarray(theta4, float)]
     a = np.asarray(design, float)
-    da = np.asarray(rate_design, float)
+    dmap = np.asarray(rate_map, float)
+    if dmap.shape != (a.shape[0], a.shape[0]):
+        raise ValueError(f"rate_map must be ({a.shape[0]}, {a.shape[0]}), got {dmap.shape}")
     coefs = [np.asarray(coef2, float), np.asarray(coef4, float)]
     n = th[0].size
     fit = [cf @ a for cf in coefs]
-    rate = [cf @ da for cf in coefs]
+    rate = [(cf @ dmap) @ a for cf in coefs]  # the rate's coefficients on the regressors
     arm, _ = _arms(params, th[0], th[1])
     _, rarm = _arms(params, fit[0], fit[1])  # l s4 U_i on the fitted orbit (Eq. 13)
     big_a = float(np.mean(arm))
@@ -282,13 +285,14 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     # samples / coefficients; B on the coefficients (dB/dcoef), mapped to the samples by
     # the least-squares solution coef = G^-1 a e.
     gram = a @ a.T
-    g_rate = da.mean(axis=1)  # d mean(rate)/d coef
+    g_rate = dmap @ a.mean(axis=1)  # d mean(rate)/d coef
     # The weights are smooth along the orbit: their sums are taken on every ``stride``-th
     # sample (at least ~ COV_POINTS of them), which changes the covariance by far less than
     # its own precision and keeps long blocks cheap.
     stride = max(1, n // COV_POINTS)
     sub = slice(0, None, stride)
-    fs, rs, a_s, da_s = [f[sub] for f in fit], [r[sub] for r in rate], a[:, sub], da[:, sub]
+    fs, rs, a_s = [f[sub] for f in fit], [r[sub] for r in rate], a[:, sub]
+    da_s = dmap @ a_s
     ga = _arm_grad(params, fs[0], fs[1])  # (2, n / stride)
     rarm_s = rarm[:, sub]
     h = 1e-6 * np.array([np.max(np.abs(fit[0])), np.max(np.abs(fit[1]))]) + 1e-12
