@@ -33,6 +33,7 @@ Frequencies ``omega`` in rad/s, times in s; time is the last axis of arrays.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -255,10 +256,7 @@ def demodulate_many(
     for i in range(m):
         x0, ca, sb = coef[0, i], coef[1, i], coef[2, i]
         trend = tuple(float(v) for v in coef[3:, i])
-        d = 0.0
-        if degree:
-            d = float(np.polynomial.legendre.legval(0.0, np.polynomial.legendre.legder(
-                (0.0, *trend)))) / half
+        d = _slope_at_middle(coef[3:, i], half)
         out.append(
             Demodulated(
                 omega=float(omega), offset=float(x0), phasor=complex(ca, -sb), drift=float(d),
@@ -346,10 +344,7 @@ def demodulate_lines(
         line = []
         for i in range(m):
             trend = tuple(float(v) for v in coef[trend_rows, i])
-            d = 0.0
-            if degree:
-                d = float(np.polynomial.legendre.legval(0.0, np.polynomial.legendre.legder(
-                    (0.0, *trend)))) / half
+            d = _slope_at_middle(coef[trend_rows, i], half)
             line.append(Demodulated(
                 omega=w, offset=float(coef[0, i]),
                 phasor=complex(coef[rows.start, i], -coef[rows.start + 1, i]), drift=d,
@@ -407,6 +402,22 @@ def lockin_line_regressors(t, omegas: Sequence[float], degree: int, *,
     if derivative:
         return lockin_rate_map(omegas, degree, half) @ a
     return a
+
+
+def _slope_at_middle(trend: np.ndarray, half_span: float) -> float:
+    """d/dt of the trend sum_k trend[k] P_(k+1)(tau) at the window's middle (tau = 0) [1/s]."""
+    if not trend.size:
+        return 0.0
+    return float(trend @ _legendre_slopes_at_zero(trend.size)) / half_span
+
+
+@functools.cache
+def _legendre_slopes_at_zero(degree: int) -> np.ndarray:
+    """P_k'(0) for k = 1..degree (1, 0, -3/2, 0, 15/8, ...), read-only."""
+    out = np.array([np.polynomial.legendre.legval(0.0, np.polynomial.legendre.legder(
+        np.eye(degree + 1)[k])) for k in range(1, degree + 1)])
+    out.flags.writeable = False
+    return out
 
 
 def _regressors(given, t: np.ndarray, omegas, degree: int) -> np.ndarray:

@@ -130,8 +130,10 @@ def joint_damping(
     curve = _curve(params, op, k, omega, quantity)
     r = _resid(curve, values, sigma, 10.0**grid, observable)
     chi = np.sum(r * r, axis=0)
-    minima = [i for i in range(grid.size)
-              if (i == 0 or chi[i] <= chi[i - 1]) and (i == grid.size - 1 or chi[i] <= chi[i + 1])]
+    # local minima of the grid (ends included): no lower neighbour
+    below_left = np.concatenate([[True], chi[1:] <= chi[:-1]])
+    below_right = np.concatenate([chi[:-1] <= chi[1:], [True]])
+    minima = np.flatnonzero(below_left & below_right).tolist()
     fits = []
     for i in minima:
         lc, jac = _gauss_newton(curve, values, sigma, grid[i], observable, lo, hi)
