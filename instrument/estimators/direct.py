@@ -194,13 +194,19 @@ def _arms(params: GripperParams, theta2: np.ndarray, theta4: np.ndarray
 def _arm_grad(params: GripperParams, theta2, theta4) -> np.ndarray:
     """d(u l s4)/d(theta2, theta4) [m^2/rad], shape (2,) + shape of the rotations."""
     x = [np.asarray(theta2, dtype=float), np.asarray(theta4, dtype=float)]
+    if x[0].ndim and x[0].shape == x[1].shape:  # arrays: the compiled pass, the same values
+        def arm(a, b):
+            return _arms(params, a, b)[0]
+    else:
+        def arm(a, b):
+            return _arm(params, a, b)[0]
     grad = []
     for i in range(2):
         h = 1e-6 * np.abs(x[i]) + 1e-12
         xp, xm = list(x), list(x)
         xp[i] = x[i] + h
         xm[i] = x[i] - h
-        grad.append((_arm(params, *xp)[0] - _arm(params, *xm)[0]) / (2 * h))
+        grad.append((arm(*xp) - arm(*xm)) / (2 * h))
     return np.array(grad, dtype=float)
 
 
@@ -302,7 +308,7 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
         xp, xm = list(fs), list(fs)
         xp[i] = fs[i] + h[i]
         xm[i] = fs[i] - h[i]
-        drarm = (_rate_arm(params, *xp) - _rate_arm(params, *xm)) / (2 * h[i])  # (2, n/stride)
+        drarm = (_arms(params, *xp)[1] - _arms(params, *xm)[1]) / (2 * h[i])  # (2, n/stride)
         # dB/dcoef_i = mean(d(l s4 U)/dtheta_i . rate * a + l s4 U_i * da)
         db = stride * (a_s @ (drarm[0] * rs[0] + drarm[1] * rs[1]) + da_s @ rarm_s[i]) / n
         dr = params.hinge_damping * g_rate if i == 1 else np.zeros_like(g_rate)
