@@ -120,10 +120,21 @@ def cramer_rao(
             theta += [0.0, -eps[j]]
     theta = np.array(theta)
     scale = np.abs(theta) + np.r_[0, 0, 0, np.repeat(eps, 2) if not torque_known else []]
-    jac = np.empty((len(observe(theta)), len(theta)))
-    for i in range(len(theta)):
+    y0 = observe(theta)
+    jac = np.empty((len(y0), len(theta)))
+    for i in range(3):  # k, c, tau0: central differences (the grip point moves with them)
         d = np.zeros_like(theta)
         d[i] = 1e-6 * scale[i]
         jac[:, i] = (observe(theta + d) - observe(theta - d)) / (2 * d[i])
+    if not torque_known:  # y is linear in each torque phasor u_j: its columns in closed form
+        _, w11, w21 = _responses(params, *theta[:3], omega)
+        jac[:, 3:] = 0.0
+        row = 2
+        for j in range(m):
+            row += 2 if j in with_means else 0
+            for col, unit in ((3 + 2 * j, 1.0), (4 + 2 * j, 1j)):  # d/d Re u_j, d/d Im u_j
+                th2, th4 = w11[j] * unit, w21[j] * unit
+                jac[row:row + 4, col] = (th2.real, th2.imag, th4.real, th4.imag)
+            row += 4
     fim = jac.T @ (weight[:, None] * jac)
     return np.linalg.inv(fim)[:2, :2]
