@@ -317,7 +317,8 @@ def analyse_frequency(
     noise = _checked_noise(block, mode, k_static, noise, "analyse_frequency")
     # A cubic trend over a window of a few periods would be confounded with the sinusoid.
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, omega) >= 4 else 1
-    design = lockin_line_regressors(block.t, [omega], degree)  # the balance's too
+    # the balance's too; a block too short for a lock-in is refused by demodulate_many
+    design = lockin_line_regressors(block.t, [omega], degree) if len(block) > 1 else None
     phasors, cov = demodulate_many(
         block.t, [block.theta2, block.theta4, block.tau2], omega, drift=degree, noise=noise,
         regressors=design,
@@ -359,7 +360,8 @@ def analyse_multisine(
     noise = _checked_noise(block, mode, k_static, noise, "analyse_multisine")
     omegas = [float(w) for w in omegas]
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, min(omegas)) >= 4 else 1
-    design = lockin_line_regressors(block.t, omegas, degree)  # the balance's too
+    # the balance's too; a block too short for a lock-in is refused by demodulate_lines
+    design = lockin_line_regressors(block.t, omegas, degree) if len(block) > 1 else None
     lines, covs = demodulate_lines(
         block.t, [block.theta2, block.theta4, block.tau2], omegas, drift=degree, noise=noise,
         regressors=design,

@@ -18,12 +18,16 @@ onto the box; it is taken when the cost falls, and mu follows Nielsen's rule (ga
 rho = actual / predicted reduction: mu times max(1/3, 1 - (2 rho - 1)^3) on success, times
 nu = 2, 4, 8, ... on failure).
 
-It stops, converged, when a taken step lowers the cost by less than ``ftol`` times it, when
-a step is shorter than ``xtol`` (|dx| < xtol (xtol + |x|)), when no free parameter has a
-gradient, or when the damping has grown past any use (no step lowers the cost); and,
-not converged, after ``max_nfev`` evaluations (of r and of J together), or, with
-``stall=(chunk, rel)``, when ``chunk`` evaluations have lowered the cost by less than ``rel``
-times it (a search crawling along a flat valley).
+A step that would leave the box stops where it first meets it, that parameter on its bound.
+
+It stops, converged, when a taken step lowers the cost by less than ``ftol`` times it (and
+the model predicted the step well, gain ratio above 1/4), when a step is shorter than
+``xtol`` (|dx| < xtol (xtol + |x|)), when no free parameter has a gradient, or when the
+damping has grown past any use (no step lowers the cost); and, not converged, after
+``max_nfev`` evaluations (of r and of J together; the last step may take it one over), with
+``stall=(chunk, rel)`` when ``chunk`` evaluations have lowered the cost by less than ``rel``
+times it (a search crawling along a flat valley), or when the start's cost or a Jacobian is
+not finite.
 """
 
 from __future__ import annotations
@@ -79,7 +83,8 @@ def levenberg_marquardt(
     ``jac(x)`` is d fun/dx, shape (m, n). ``damping``: the starting mu (default 1e-3; it
     multiplies diag(J^T J)), e.g. a previous result's, to continue a search. ``stall``:
     (chunk, rel), the progress rule above (none by default).
-    A non-finite cost (a residual of inf or nan) counts as a failed step.
+    A non-finite cost after a step (a residual of inf or nan) counts as a failed step; at the
+    start it ends the search, not converged.
     """
     lo = np.asarray(lo, dtype=float)
     hi = np.asarray(hi, dtype=float)
@@ -89,6 +94,8 @@ def levenberg_marquardt(
     j = np.asarray(jac(x), dtype=float)
     nfev, njev = 1, 1
     mu = 1e-3 if damping is None else float(damping)
+    if not (math.isfinite(cost) and np.all(np.isfinite(j))):
+        return LeastSquaresResult(x, cost, r, j, nfev, njev, False, "non-finite start", mu)
     nu = 2.0
     reason = ""
     chunk, stall_rel = stall if stall is not None else (max_nfev, 0.0)
@@ -122,9 +129,12 @@ def levenberg_marquardt(
             x, r, cost = x_new, r_new, cost_new
             j = np.asarray(jac(x), dtype=float)
             njev += 1
+            if not np.all(np.isfinite(j)):
+                return LeastSquaresResult(x, cost, r, j, nfev, njev, False,
+                                          "non-finite Jacobian", mu)
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
-            if actual < ftol * cost:
+            if actual < ftol * cost and rho > 0.25:  # a small change the model predicted
                 reason = "cost change below ftol"
                 break
         else:
@@ -195,10 +205,26 @@ def _step(j, r, x, lo, hi, mu, xtol, mu_max):
         for q in range(p + 1, nf):
             acc -= a[p, q] * h[q]
         h[p] = acc / a[p, p]
+    # the step stops where it first meets the box (that parameter lands on its bound, and
+    # is held from the next step on if the descent still points out)
+    alpha, first = 1.0, -1
     for p in range(nf):
-        x_new[idx[p]] = min(max(x[idx[p]] + h[p], lo[idx[p]]), hi[idx[p]])
+        i = idx[p]
+        if h[p] < 0 and x[i] + h[p] < lo[i]:
+            f = (lo[i] - x[i]) / h[p]
+        elif h[p] > 0 and x[i] + h[p] > hi[i]:
+            f = (hi[i] - x[i]) / h[p]
+        else:
+            continue
+        if f < alpha:
+            alpha, first = f, i
+    for p in range(nf):
+        i = idx[p]
+        x_new[i] = min(max(x[i] + alpha * h[p], lo[i]), hi[i])
+    if first >= 0:
+        x_new[first] = lo[first] if h[np.searchsorted(idx, first)] < 0 else hi[first]
     s = x_new - x
-    if math.sqrt(s @ s) < xtol * (xtol + math.sqrt(x @ x)):
+    if first < 0 and math.sqrt(s @ s) < xtol * (xtol + math.sqrt(x @ x)):
         return _STEP_BELOW_XTOL, x_new, 0.0, 0.0
     js = j @ s
     return _OK, x_new, g @ s, js @ js

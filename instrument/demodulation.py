@@ -212,8 +212,9 @@ def demodulate_many(
     noise : {"white", "local", "readout"}
         How the phasors' covariance is estimated (see the module docstring).
     regressors : numpy.ndarray, optional
-        ``lockin_regressors(t, omega, drift)``, if the caller has them already (a block's
-        balance uses them too); computed here otherwise.
+        ``lockin_regressors(t, omega, int(drift))`` of these very ``t`` and ``omega``, if the
+        caller has them already (a block's balance uses them too; only their shape is
+        checked); computed here otherwise.
 
     Returns
     -------

@@ -67,7 +67,7 @@ N_STARTS = 3  # best grid points refined by least squares
 LOG_SPAN = 12.0  # [decades] log-parameters are searched this far either side of the data's scale
 FTOL = 1e-12  # a start has converged when a step changes chi2 by less than this fraction of it
 XTOL = 1e-10  # ... or the log-parameters by less than this fraction of their norm
-CHUNK_NFEV = 10  # function evaluations per parameter between two checks of a start's progress
+CHUNK_NFEV = 10  # residual evaluations per parameter between two checks of a start's progress
 STALL_REL = 1e-4  # a start ends when a chunk lowers chi2 by less than this fraction of it
 MAX_NFEV = 200  # most evaluations per parameter and start (residuals and Jacobians)
 UNRESOLVED_REL_STD = 1.0  # a parameter whose std exceeds this fraction of it is unresolved
@@ -511,11 +511,12 @@ def _minimise(fun, jac, th0: np.ndarray, bounds, n_par: int):
     of itself (a start crawling along a flat valley: more evaluations would not change chi2
     to any meaningful digit), or after :data:`MAX_NFEV` evaluations per parameter. Returns
     the solver's result, the evaluations spent (residuals and analytic Jacobians) and
-    whether the optimiser converged.
+    whether the optimiser converged. A chunk counts residuals and Jacobians, two per
+    parameter and residual evaluation (an accepted step evaluates both).
     """
     lo, hi = bounds
     res = levenberg_marquardt(fun, jac, th0, lo, hi, max_nfev=MAX_NFEV * n_par, ftol=FTOL,
-                              xtol=XTOL, stall=(CHUNK_NFEV * n_par, STALL_REL))
+                              xtol=XTOL, stall=(2 * CHUNK_NFEV * n_par, STALL_REL))
     return res, res.nfev + res.njev, res.converged
 
 
@@ -554,17 +555,17 @@ def fit_model(spectrum: MeasuredSpectrum, model: str, *, gm_arms: int = 2,
             f"{model}: {n_par} parameters but only {spectrum.n_data} data points")
     w = spectrum.whitening()
     lo, hi = _bounds(spec, spectrum)
-    best, evals, cut_short = None, 0, False
+    best, evals, cut_short = None, 0, ""
     for p0 in spec.starts(spectrum):
         th0 = np.clip(_to_theta(p0, spec.kinds), lo + 1e-9, hi - 1e-9)
         res, nfev, converged = _minimise(lambda th: _residuals(spec, spectrum, w, th),
                                          lambda th: _jacobian(spec, spectrum, w, th), th0,
                                          (lo, hi), n_par)
         evals += nfev
-        if best is None or res.cost < best.cost:
-            best, cut_short = res, not converged
+        if math.isfinite(res.cost) and (best is None or res.cost < best.cost):
+            best, cut_short = res, "" if converged else res.reason
     if best is None:
-        raise ValueError(f"{model}: no starting point could be found for this spectrum")
+        raise ValueError(f"{model}: no starting point gave a finite chi2 for this spectrum")
     th = best.x
     p = _from_theta(th, spec.kinds)
     chi2 = float(2.0 * best.cost)
@@ -597,8 +598,9 @@ def fit_model(spectrum: MeasuredSpectrum, model: str, *, gm_arms: int = 2,
     loose_names = tuple(nm for nm, u in zip(spec.names, unresolved, strict=True) if u)
     note = ""
     if cut_short:
-        note = (f"{model}: stopped after {evals} evaluations, chi2 no longer improving "
-                "(a degenerate fit)")
+        why = ("chi2 no longer improving (a degenerate fit)" if cut_short == "stalled"
+               else f"not converged ({cut_short})")
+        note = f"{model}: stopped after {evals} evaluations, {why}"
     if loose_names:
         note += ("; " if note else f"{model}: ") + ", ".join(loose_names) + " unresolved"
     return ModelFit(

@@ -101,7 +101,10 @@ _SCALARS = (float, int, np.floating, np.integer)
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _geometry_kernel(th2t, th4t, d, l):
     """:func:`geometry_terms` at one grip point, from the absolute jaw angles: (u~, s2, s4,
-    cos2, cos4, U2, U4, T2, T4), the same operations in the same order."""
+    cos2, cos4, U2, U4, T2, T4), the same operations in the same order
+    (``tests/test_linearization.py`` checks the two agree to the last bit). Numba's cache
+    of this function is keyed on this file: after editing only ``kinematics.coupler_trig``
+    or ``closure_partials_trig`` in a source tree, clear ``__pycache__``."""
     c2, sn2, c4, sn4 = math.cos(th2t), math.sin(th2t), math.cos(th4t), math.sin(th4t)
     u_t, c3, s3 = coupler_trig(c2, sn2, c4, sn4, d, l)  # Eqs. 7-10
     U2, U4, T2, T4 = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-36
@@ -111,7 +114,7 @@ def _geometry_kernel(th2t, th4t, d, l):
 
 def _float(x):
     """A float as a numpy scalar (cheaper arithmetic than a 0-d array), else a float array."""
-    if isinstance(x, float | int | np.floating | np.integer):
+    if isinstance(x, _SCALARS):
         return np.float64(x)
     return np.asarray(x, dtype=float)
 

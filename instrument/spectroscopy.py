@@ -71,9 +71,10 @@ def spectrum_points(params, op, per_frequency: Sequence, angle_cov=None,
     grip's compression). ``values_only``: K', K'' and tan delta alone, every std and
     covariance nan and no moduli (the uncertainty budget's re-analyses read only the values;
     the operating point's propagation and the model-error term are most of a point's cost).
-    ``known``: the points of an earlier call on the first frequencies of the same record with
-    the same ``params``, ``op``, ``angle_cov`` and ``geometry`` (each point depends on its
-    own frequency's data alone), kept while their frequencies match; the rest are computed.
+    ``known``: the points of an earlier full (not values-only) call on the first frequencies
+    of the same record with the same ``params``, ``op``, ``angle_cov`` and ``geometry`` (each
+    point depends on its own frequency's data alone), kept as given while their frequencies
+    match (nothing else is checked); the rest are computed.
     """
     per = list(per_frequency)
     if not per:

@@ -103,3 +103,26 @@ def test_a_search_that_stops_lowering_the_cost_is_stalled():
     free = levenberg_marquardt(fun, jac, np.array([-1.2, 1.0]), lo, hi, max_nfev=400,
                                ftol=1e-12)
     assert free.nfev + free.njev > res.nfev + res.njev  # without the rule it goes on
+
+
+def test_a_non_finite_start_ends_it_not_converged():
+    lo, hi = np.full(2, -10.0), np.full(2, 10.0)
+    res = levenberg_marquardt(lambda x: np.array([np.nan, 1.0]), _rosenbrock_jac,
+                              np.array([0.5, 0.5]), lo, hi, max_nfev=100)
+    assert not res.converged and res.reason == "non-finite start"
+    res = levenberg_marquardt(_rosenbrock, lambda x: np.array([[np.inf, 1.0], [0.0, 1.0]]),
+                              np.array([0.5, 0.5]), lo, hi, max_nfev=100)
+    assert not res.converged and res.reason == "non-finite start"
+
+
+def test_a_step_out_of_the_box_stops_on_the_first_bound_it_meets():
+    # from (0, 0) towards (4, 1) in the box [0, 2] x [0, 2]: x0 meets its bound first, at
+    # half the step; x1 goes on in later steps to its own optimum, inside
+    def fun(x):
+        return np.array([x[0] - 4.0, x[1] - 1.0])
+
+    res = levenberg_marquardt(fun, lambda x: np.eye(2), np.zeros(2), np.zeros(2),
+                              np.full(2, 2.0), max_nfev=100)
+    assert res.converged
+    assert res.x[0] == 2.0  # on its bound, exactly
+    assert abs(res.x[1] - 1.0) < 1e-6

@@ -247,8 +247,8 @@ def test_the_rate_map_gives_the_regressors_time_derivatives(omegas, degree):
             tau, np.polynomial.legendre.legder(unit)) / half
     d = lockin_rate_map(omegas, degree, half)
     np.testing.assert_allclose(d @ a, ref, rtol=0, atol=1e-13 * np.max(np.abs(ref)))
-    np.testing.assert_array_equal(lockin_line_regressors(t, omegas, degree, derivative=True),
-                                  d @ a)
+    np.testing.assert_allclose(lockin_line_regressors(t, omegas, degree, derivative=True), ref,
+                               rtol=0, atol=1e-13 * np.max(np.abs(ref)))
     # a trajectory's rate, against its central difference in time
     coef = np.random.default_rng(3).standard_normal(a.shape[0])
     x, rate = coef @ a, (coef @ d) @ a

@@ -383,12 +383,14 @@ def test_static_balance_is_eq18_and_sharpens_k():
 
 def test_closed_form_whitening_is_the_cholesky_factor_of_the_inverse():
     """_solve's closed-form 2x2 whitening: W^T W = C^-1, W the transposed Cholesky factor."""
-    from instrument.estimators.direct import _whitening
+    from instrument.estimators.direct import _whiten2
 
     rng = np.random.default_rng(3)
     x = rng.normal(size=(50, 2, 2)) * np.logspace(-12, 3, 50)[:, None, None]
     cov = x @ np.swapaxes(x, 1, 2) + 1e-3 * np.abs(x).max(axis=(1, 2))[:, None, None] ** 2 * np.eye(2)
-    w = _whitening(cov)
+    w = np.zeros_like(cov)
+    for i, c in enumerate(cov):
+        w[i, 0, 0], w[i, 0, 1], w[i, 1, 1] = _whiten2(c[0, 0], c[0, 1], c[1, 0], c[1, 1])
     ref = np.swapaxes(np.linalg.cholesky(np.linalg.inv(cov)), 1, 2)
     assert np.allclose(w, ref, rtol=1e-10, atol=0.0)
     assert np.allclose(np.swapaxes(w, 1, 2) @ w @ cov, np.eye(2), rtol=0, atol=1e-10)

@@ -259,9 +259,11 @@ def test_two_arms_on_a_one_arm_spectrum_are_cheap_and_unresolved():
         # k_inf stays determined: it is the Kelvin-Voigt k
         kv = all_fits["kelvin-voigt"]
         assert abs(gm.value("k_inf") - kv.value("k")) < 3 * gm.std("k_inf")
-        if not gm.converged:
+        if not gm.converged:  # a start crawling along the flat valley, cut short
             assert gm.note in all_fits.summary and "stopped after" in gm.note
             cut_short += 1
+        else:
+            assert "stopped after" not in gm.note
     assert cut_short < 5  # the note of a cut-short fit: test_a_fit_cut_short_says_so
 
 
@@ -297,6 +299,7 @@ def test_a_start_that_stops_lowering_chi2_is_cut_short():
     res, spent, converged = F._minimise(fun, jac, np.array([-1.2, 1.0]),
                                         (np.full(2, -10.0), np.full(2, 10.0)), 2)
     assert not converged and res.reason == "stalled"
-    assert spent <= 2 * F.CHUNK_NFEV + 1  # the first check of progress is the last
+    # the first check of progress (CHUNK_NFEV residuals and as many Jacobians a parameter)
+    assert spent <= 2 * F.CHUNK_NFEV * 2 + 1
     assert 0.5e6 < res.cost < 0.5e6 + 12.1  # lower than at the start, not at the floor
     assert np.max(np.abs(res.x - 1.0)) > 1e-3

@@ -9,10 +9,15 @@ CHECK = ("import json, sys; from threadpoolctl import threadpool_info; "
          "if i['user_api'] == 'blas']))")
 
 
-def _blas_threads(code: str) -> list:
+THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "GOTO_NUM_THREADS",
+                    "MKL_NUM_THREADS", "BLIS_NUM_THREADS")
+
+
+def _blas_threads(code: str, clean: bool = False) -> list:
     import json
 
-    out = subprocess.run([sys.executable, "-c", code + "; " + CHECK], check=True,
+    env = {k: v for k, v in os.environ.items() if not (clean and k in THREAD_VARIABLES)}
+    out = subprocess.run([sys.executable, "-c", code + "; " + CHECK], check=True, env=env,
                          capture_output=True, text=True, timeout=120).stdout
     return json.loads(out.strip().splitlines()[-1])
 
@@ -23,9 +28,9 @@ def test_every_blas_in_the_process_gets_one_thread():
                          "single_threaded_blas()")
     assert len(libs) >= 1
     assert all(n == 1 for _, n in libs), libs
-    if (os.cpu_count() or 1) > 1 and "OPENBLAS_NUM_THREADS" not in os.environ:
-        # the control: left alone, OpenBLAS takes every core
-        assert max(n for _, n in _blas_threads("import numpy, scipy.linalg")) > 1
+    if len(os.sched_getaffinity(0)) > 1:
+        # the control: left alone (no thread variables), OpenBLAS takes every core
+        assert max(n for _, n in _blas_threads("import numpy, scipy.linalg", clean=True)) > 1
 
 
 def test_the_command_line_runs_with_one_blas_thread():

@@ -447,16 +447,6 @@ def _whiten2(s00, s01, s10, s11):
     return l00, l10, math.sqrt(i11 - l10 * l10)
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _whitening(cov: np.ndarray) -> np.ndarray:
-    """:func:`_whiten2` of a stack (m, 2, 2) of covariances, shape (m, 2, 2)."""
-    w = np.zeros_like(cov)
-    for i in range(cov.shape[0]):
-        w[i, 0, 0], w[i, 0, 1], w[i, 1, 1] = _whiten2(cov[i, 0, 0], cov[i, 0, 1], cov[i, 1, 0],
-                                                      cov[i, 1, 1])
-    return w
-
-
 def direct_estimate(
     params: GripperParams,
     op: OperatingPoint,
