@@ -12,12 +12,26 @@ start; a campaign's Dask workers get one thread from Dask's own default
 
 from __future__ import annotations
 
-__all__ = ["single_threaded_blas"]
+import os
+import sys
+
+__all__ = ["single_threaded_blas", "BLAS_THREAD_VARIABLES"]
+
+# read by each BLAS library when it loads (OpenBLAS, its GotoBLAS names, MKL, BLIS)
+BLAS_THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "MKL_NUM_THREADS",
+                         "BLIS_NUM_THREADS")
 
 
 def single_threaded_blas() -> None:
-    """Limit every BLAS loaded in this process (numpy's and scipy's) to one thread."""
-    import scipy.linalg  # noqa: F401  (loads scipy's own BLAS, so that the limit reaches it)
-    from threadpoolctl import threadpool_limits
+    """Limit every BLAS of this process (numpy's and scipy's) to one thread.
 
-    threadpool_limits(1, user_api="blas")
+    A library not loaded yet reads the variables above when it loads (they are set to 1, and
+    child processes inherit them), so a command that has not imported numpy pays nothing at
+    start; the libraries already loaded are limited through threadpoolctl.
+    """
+    for name in BLAS_THREAD_VARIABLES:
+        os.environ[name] = "1"
+    if "numpy" in sys.modules:
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(1, user_api="blas")
