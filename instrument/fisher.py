@@ -120,8 +120,8 @@ def cramer_rao(
             theta += [0.0, -eps[j]]
     theta = np.array(theta)
     scale = np.abs(theta) + np.r_[0, 0, 0, np.repeat(eps, 2) if not torque_known else []]
-    y0 = observe(theta)
-    jac = np.empty((len(y0), len(theta)))
+    rows = 2 + 2 * len(with_means) + 4 * m  # the grip's angles, the records' means, the lines
+    jac = np.empty((rows, len(theta)))
     for i in range(3):  # k, c, tau0: central differences (the grip point moves with them)
         d = np.zeros_like(theta)
         d[i] = 1e-6 * scale[i]
