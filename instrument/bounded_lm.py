@@ -207,22 +207,22 @@ def _step(j, r, x, lo, hi, mu, xtol, mu_max):
         h[p] = acc / a[p, p]
     # the step stops where it first meets the box (that parameter lands on its bound, and
     # is held from the next step on if the descent still points out)
-    alpha, first = 1.0, -1
+    alpha, first, bound = 1.0, -1, 0.0
     for p in range(nf):
         i = idx[p]
         if h[p] < 0 and x[i] + h[p] < lo[i]:
-            f = (lo[i] - x[i]) / h[p]
+            f, b = (lo[i] - x[i]) / h[p], lo[i]
         elif h[p] > 0 and x[i] + h[p] > hi[i]:
-            f = (hi[i] - x[i]) / h[p]
+            f, b = (hi[i] - x[i]) / h[p], hi[i]
         else:
             continue
         if f < alpha:
-            alpha, first = f, i
+            alpha, first, bound = f, i, b
     for p in range(nf):
         i = idx[p]
         x_new[i] = min(max(x[i] + alpha * h[p], lo[i]), hi[i])
     if first >= 0:
-        x_new[first] = lo[first] if h[np.searchsorted(idx, first)] < 0 else hi[first]
+        x_new[first] = bound
     s = x_new - x
     if first < 0 and math.sqrt(s @ s) < xtol * (xtol + math.sqrt(x @ x)):
         return _STEP_BELOW_XTOL, x_new, 0.0, 0.0
