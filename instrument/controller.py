@@ -70,15 +70,36 @@ def loop_margins(
     ``grip_torque`` on a sample of stiffness ``k`` (any c: the grip loop is dominated by the
     static gain and the undamped common mode of the jaws).
     """
-    h = 1.0 / rate_hz
-    if omega is None:
-        omega = np.logspace(-3, math.log10(math.pi * rate_hz), 20000)
+    return _margins(ki, kp, kd, _plant_response(k, params, grip_torque, rate_hz, omega))
+
+
+def _plant_response(k: float, params: GripperParams, grip_torque: float, rate_hz: float,
+                    omega=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(omega, W21(i omega), e^{-1.5 i omega h}) of :func:`loop_margins`' loop."""
+    omega = _default_omega(rate_hz) if omega is None else omega
     s = 1j * omega
     sample = KelvinVoigt(k, 1e-3)
     op = equilibrium_for_torque(params, sample, grip_torque)
     plant = w21(coefficients(params, sample, op), omega)
+    h = 1.0 / rate_hz
+    return omega, plant, np.exp(-1.5 * s * h)
+
+
+@lru_cache(maxsize=8)
+def _default_omega(rate_hz: float) -> np.ndarray:
+    """The frequency grid of the margins [rad/s]: 1e-3 to the Nyquist frequency (read-only)."""
+    omega = np.logspace(-3, math.log10(math.pi * rate_hz), 20000)
+    omega.flags.writeable = False
+    return omega
+
+
+def _margins(ki: float, kp: float, kd: float, response) -> tuple[float, float, float]:
+    """:func:`loop_margins` of the PID (ki, kp, kd) on a plant response of
+    :func:`_plant_response` (the same plant serves every gain)."""
+    omega, plant, delay = response
+    s = 1j * omega
     ctrl = ki / s + kp + kd * s
-    loop = ctrl * plant * np.exp(-1.5 * s * h)
+    loop = ctrl * plant * delay
     mag = np.abs(loop)
     phase = np.unwrap(np.angle(loop))
     # Phase crossovers: arg L = -pi (mod 2 pi); gain margin from the largest |L| there.
@@ -154,11 +175,10 @@ def advise_gains(
 def _advise(params: GripperParams, lo: float, hi: float, target_gain_margin: float,
             rate_hz: float, grip_torque: float) -> Advice:
     ks = np.geomspace(lo, hi, 13)
-    gms = [loop_margins(1.0, 0.0, 0.0, k, params=params, grip_torque=grip_torque,
-                        rate_hz=rate_hz)[0] for k in ks]
+    plants = [_plant_response(k, params, grip_torque, rate_hz) for k in ks]
+    gms = [_margins(1.0, 0.0, 0.0, plant)[0] for plant in plants]
     ki = float(min(gms) / target_gain_margin)
-    margins = [loop_margins(ki, 0.0, 0.0, k, params=params, grip_torque=grip_torque,
-                            rate_hz=rate_hz) for k in ks]
+    margins = [_margins(ki, 0.0, 0.0, plant) for plant in plants]
     return Advice(
         settings=RegulatorSettings(ki=ki),
         gain_margin=float(min(m[0] for m in margins)),

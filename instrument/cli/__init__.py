@@ -14,6 +14,7 @@ request was refused (the message says which); 130 interrupted from the keyboard.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import sys
 from collections.abc import Sequence
@@ -59,6 +60,12 @@ def main(argv: list[str] | None = None, commands: Sequence[str] = INSTRUMENT_COM
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+    finally:
+        # The command is done. What is left in memory goes to the cyclic collector's permanent
+        # generation: the interpreter's collections at exit would otherwise walk numba's
+        # compiler objects for about 0.3 s. Files are still flushed and closed, and atexit
+        # handlers still run.
+        gc.freeze()
 
 
 if __name__ == "__main__":
