@@ -18,11 +18,12 @@ import gc
 import importlib
 import sys
 from collections.abc import Sequence
+from typing import NoReturn
 
 from .. import __version__
 from ..threads import single_threaded_blas
 
-__all__ = ["INSTRUMENT_COMMANDS", "build_parser", "main", "EXIT_USAGE", "EXIT_INTERRUPTED"]
+__all__ = ["INSTRUMENT_COMMANDS", "build_parser", "main", "entry", "EXIT_USAGE", "EXIT_INTERRUPTED"]
 
 # Subcommand modules of the instrument, in the order ``--help`` lists them.
 INSTRUMENT_COMMANDS = (
@@ -48,9 +49,11 @@ def build_parser(commands: Sequence[str] = INSTRUMENT_COMMANDS) -> argparse.Argu
     return parser
 
 
-def main(argv: list[str] | None = None, commands: Sequence[str] = INSTRUMENT_COMMANDS) -> int:
-    """Parse ``argv`` and run the command; return its exit status."""
-    args = build_parser(commands).parse_args(argv)
+def main(argv: list[str] | None = None, commands: Sequence[str] = INSTRUMENT_COMMANDS, *,
+         parser: argparse.ArgumentParser | None = None) -> int:
+    """Parse ``argv`` and run the command; return its exit status. ``parser``: the one
+    :func:`build_parser` gives for ``commands``, if the caller has built it already."""
+    args = (parser or build_parser(commands)).parse_args(argv)
     single_threaded_blas()
     try:
         return int(args.func(args) or 0)
@@ -60,13 +63,29 @@ def main(argv: list[str] | None = None, commands: Sequence[str] = INSTRUMENT_COM
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
+
+
+def entry(commands: Sequence[str] = INSTRUMENT_COMMANDS) -> NoReturn:
+    """The process's entry point (the ``tweezers`` script, ``python -m``): :func:`main`, with
+    the cyclic garbage collector spared what lives as long as the process.
+
+    The parser's imports (numpy, scipy, numba and the instrument) make objects that are never
+    garbage; collecting while they are made, and walking them again at exit, costs a short
+    command such as ``tweezers measure`` about 0.4 s. So the collector is off while the parser
+    is built, what exists then is moved to its permanent generation (``gc.freeze``), and again
+    when the command is done. The command itself runs with the collector as usual; files are
+    still flushed and closed at exit, and atexit handlers still run.
+    """
+    gc.disable()
+    try:
+        parser = build_parser(commands)
     finally:
-        # The command is done. What is left in memory goes to the cyclic collector's permanent
-        # generation: the interpreter's collections at exit would otherwise walk numba's
-        # compiler objects for about 0.3 s. Files are still flushed and closed, and atexit
-        # handlers still run.
-        gc.freeze()
+        gc.enable()
+    gc.freeze()
+    status = main(None, commands, parser=parser)
+    gc.freeze()
+    sys.exit(status)
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -11,9 +11,10 @@ from __future__ import annotations
 
 from instrument.cli import INSTRUMENT_COMMANDS
 from instrument.cli import build_parser as _build_parser
+from instrument.cli import entry as _entry
 from instrument.cli import main as _main
 
-__all__ = ["COMMANDS", "build_parser", "main"]
+__all__ = ["COMMANDS", "build_parser", "main", "entry"]
 
 # Every subcommand, in the order ``tweezers --help`` lists them.
 COMMANDS = ("server.cli.serve", "server.cli.run", "server.cli.calibrate", "server.cli.campaign",
@@ -29,3 +30,9 @@ def build_parser():
 def main(argv: list[str] | None = None) -> int:
     """Run ``tweezers`` with ``argv`` (the process's arguments when None)."""
     return _main(argv, COMMANDS)
+
+
+def entry() -> None:
+    """The process's entry point: ``tweezers`` and ``python -m server.cli``
+    (:func:`instrument.cli.entry`)."""
+    _entry(COMMANDS)

@@ -1,7 +1,5 @@
 """``python -m server.cli``: the ``tweezers`` command."""
 
-import sys
+from . import entry
 
-from . import main
-
-sys.exit(main())
+entry()
