@@ -39,6 +39,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+import numba
 import numpy as np
 
 from .batch_means import difference_cov
@@ -148,6 +149,29 @@ def polar_std(z: complex, cov: np.ndarray) -> tuple[float, float]:
     return math.sqrt(max(c[0, 0], 0.0)), math.sqrt(max(c[1, 1], 0.0))
 
 
+def _kron(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.kron`` of two 2-D arrays (the same products), without its general machinery."""
+    (m, n), (p, q) = a.shape, b.shape
+    return (a[:, None, :, None] * b[None, :, None, :]).reshape(m * p, n * q)
+
+
+@numba.njit(cache=True, nogil=True)
+def _block_defect(t, x) -> int:
+    """0 if ``t`` (n,) and ``x`` (m, n) are finite and ``t`` strictly increasing; 1 if a value
+    is not finite, 2 if ``t`` does not increase (one pass, no temporaries)."""
+    for i in range(t.size):
+        if not math.isfinite(t[i]):
+            return 1
+    for j in range(x.shape[0]):
+        for i in range(x.shape[1]):
+            if not math.isfinite(x[j, i]):
+                return 1
+    for i in range(1, t.size):
+        if not t[i] > t[i - 1]:
+            return 2
+    return 0
+
+
 def _check_block(t, omega: float, signals: Sequence) -> tuple[np.ndarray, np.ndarray]:
     t = np.asarray(t, dtype=float)
     if t.ndim != 1 or t.size < 8:
@@ -157,10 +181,10 @@ def _check_block(t, omega: float, signals: Sequence) -> tuple[np.ndarray, np.nda
     x = np.asarray(signals, dtype=float)
     if x.ndim != 2 or x.shape[1] != t.size:
         raise ValueError(f"each signal must have the {t.size} samples of t, got shape {x.shape}")
-    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(x))):
+    defect = _block_defect(t, x)
+    if defect == 1:
         raise ValueError("t and the signals must be finite")
-    dt = np.diff(t)
-    if np.any(dt <= 0):
+    if defect == 2:
         raise ValueError("t must be strictly increasing")
     return t, x
 
@@ -248,7 +272,7 @@ def demodulate_many(
     base = flip @ unscaled @ flip
     s = resid @ resid.T / (n - p)  # residual (cross-)covariance per sample
     noise_s = difference_cov(resid)[0] if noise == "readout" else s
-    cov = np.kron(noise_s, base)  # block (i, j) = s_ij (A^T A)^-1 on (Re X, Im X)
+    cov = _kron(noise_s, base)  # block (i, j) = s_ij (A^T A)^-1 on (Re X, Im X)
     if noise == "local":
         local = _local_cov(t, resid, omega)
         if local is not None:
@@ -337,7 +361,7 @@ def demodulate_lines(
     results, covs = [], []
     for j, w in enumerate(omegas):
         rows = slice(1 + 2 * j, 3 + 2 * j)
-        cov = np.kron(noise_s, flip @ inv[rows, rows] @ flip)
+        cov = _kron(noise_s, flip @ inv[rows, rows] @ flip)
         if noise == "local":
             local = _local_cov(t, resid, w)
             if local is not None:

@@ -416,6 +416,47 @@ def test_the_compiled_arms_are_the_numpy_ones_to_the_last_bit():
         direct._arms(DEFAULT_GRIPPER, th2, th4[:-1])
 
 
+def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_compiled_arms():
+    """``direct._balance_sums`` (A on the samples, B on the fitted orbit, in one pass) against
+    their numpy specification on ``_arms`` (to round-off of a sum over 200 000 samples), and
+    ``_balance_gradients`` against ``_arm_grad`` and central differences of ``_arms`` (to the
+    last bit: the same operations)."""
+    from instrument.demodulation import lockin_rate_map, lockin_regressors
+    from instrument.estimators import direct
+
+    rng = np.random.default_rng(5)
+    n, omega = 200_000, 30.0
+    t = np.arange(n) * 1e-4
+    design = lockin_regressors(t, omega, 3)
+    dmap = lockin_rate_map([omega], 3, 0.5 * (t[-1] - t[0]))
+    c2 = np.array([-6.2e-3, 1e-4, -2e-5, 1e-7, -3e-8, 2e-9])
+    c4 = np.array([-4.3e-4, 3e-5, 1e-4, -2e-7, 1e-8, 0.0])
+    th2 = c2 @ design + 1e-6 * rng.standard_normal(n)
+    th4 = c4 @ design + 1e-6 * rng.standard_normal(n)
+    p = DEFAULT_GRIPPER
+    geom = (p.theta2_hat, p.theta4_hat, p.frame_length, p.jaw_length, p.rest_length)
+    r2, r4 = c2 @ dmap, c4 @ dmap
+    big_a, big_b, max2, max4 = direct._balance_sums(th2, th4, design, c2, c4, r2, r4, *geom)
+    fit2, fit4 = c2 @ design, c4 @ design
+    arm, _ = direct._arms(p, th2, th4)
+    _, rarm = direct._arms(p, fit2, fit4)
+    ref_b = np.mean(rarm[0] * (r2 @ design) + rarm[1] * (r4 @ design))
+    assert big_a == pytest.approx(np.mean(arm), rel=1e-13, abs=0)
+    assert big_b == pytest.approx(ref_b, rel=1e-11, abs=0)
+    assert (max2, max4) == pytest.approx((np.max(np.abs(fit2)), np.max(np.abs(fit4))), rel=1e-15)
+    fs2, fs4 = fit2[::40], fit4[::40]
+    h = (1e-6 * max2 + 1e-12, 1e-6 * max4 + 1e-12)
+    ga, rarm_s, drarm = (np.empty((2, fs2.size)), np.empty((2, fs2.size)),
+                         np.empty((2, 2, fs2.size)))
+    direct._balance_gradients(fs2, fs4, h[0], h[1], *geom, ga, rarm_s, drarm)
+    assert np.array_equal(ga, direct._arm_grad(p, fs2, fs4))
+    assert np.array_equal(rarm_s, direct._arms(p, fs2, fs4)[1])
+    for i, shifted in enumerate(((fs2 + h[0], fs4), (fs2, fs4 + h[1]))):
+        minus = (fs2 - h[0], fs4) if i == 0 else (fs2, fs4 - h[1])
+        ref = (direct._arms(p, *shifted)[1] - direct._arms(p, *minus)[1]) / (2 * h[i])
+        assert np.array_equal(drarm[i], ref)
+
+
 def _solve_reference(terms, h_cov, theta, balances):
     """The direct solve written in numpy (the compiled _solve's specification)."""
     abr, bcov = balances

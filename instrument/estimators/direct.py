@@ -174,6 +174,84 @@ def _arms_kernel(theta2, theta4, th2hat, th4hat, d, l, rest, arm, rate2, rate4):
         rate4[i] = l * s4 * u4
 
 
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _arm_at(th2t, th4t, d, l, rest):
+    """(u l s4, l s4 U2, l s4 U4) at one pair of absolute jaw angles: :func:`_arms_kernel`'s
+    operations for one sample."""
+    c2, sn2, c4, sn4 = math.cos(th2t), math.sin(th2t), math.cos(th4t), math.sin(th4t)
+    u_t, c3, s3 = coupler_trig(c2, sn2, c4, sn4, d, l)  # Eqs. 7-10
+    u2, u4, _, _ = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-34
+    s4 = sn4 * c3 - c4 * s3  # sin(theta~4 - theta3)
+    return (u_t - rest) * l * s4, l * s4 * u2, l * s4 * u4
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _balance_sums(theta2, theta4, design, c2, c4, r2, r4, th2hat, th4hat, d, l, rest):
+    """A = <u l s4> on the samples and B = <l s4 (U2 rate2 + U4 rate4)> on the fitted orbit
+    (coefficients ``c2``, ``c4`` on the regressors ``design``, rates ``r2``, ``r4``) in one
+    pass, with the largest |fitted angle| of each jaw. The means are summed in runs of 256
+    samples (the error of a long running sum would grow with the block's length)."""
+    n = theta2.size
+    p = design.shape[0]
+    sum_a = 0.0
+    sum_b = 0.0
+    run_a = 0.0
+    run_b = 0.0
+    max2 = 0.0
+    max4 = 0.0
+    for i in range(n):
+        arm, _, _ = _arm_at(th2hat + theta2[i], th4hat + theta4[i], d, l, rest)
+        f2 = 0.0
+        f4 = 0.0
+        q2 = 0.0
+        q4 = 0.0
+        for j in range(p):
+            a = design[j, i]
+            f2 += c2[j] * a
+            f4 += c4[j] * a
+            q2 += r2[j] * a
+            q4 += r4[j] * a
+        _, rate2, rate4 = _arm_at(th2hat + f2, th4hat + f4, d, l, rest)
+        run_a += arm
+        run_b += rate2 * q2 + rate4 * q4
+        max2 = max(max2, abs(f2))
+        max4 = max(max4, abs(f4))
+        if (i & 255) == 255:
+            sum_a += run_a
+            sum_b += run_b
+            run_a = 0.0
+            run_b = 0.0
+    return (sum_a + run_a) / n, (sum_b + run_b) / n, max2, max4
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _balance_gradients(f2, f4, h2, h4, th2hat, th4hat, d, l, rest, ga, rarm, drarm):
+    """On fitted angles ``f2``, ``f4``: ``ga`` (2, n) d(u l s4)/d(theta2, theta4) by central
+    differences of step 1e-6 |theta| + 1e-12 (:func:`_arm_grad`'s), ``rarm`` (2, n) l s4 U_i,
+    and ``drarm`` (2, 2, n) d(l s4 U_j)/d theta_i by central differences of steps ``h2``,
+    ``h4``; the same operations as those functions on :func:`_arms`, sample by sample."""
+    for i in range(f2.size):
+        x2 = f2[i]
+        x4 = f4[i]
+        _, rarm[0, i], rarm[1, i] = _arm_at(th2hat + x2, th4hat + x4, d, l, rest)
+        h = 1e-6 * abs(x2) + 1e-12
+        ap, _, _ = _arm_at(th2hat + (x2 + h), th4hat + x4, d, l, rest)
+        am, _, _ = _arm_at(th2hat + (x2 - h), th4hat + x4, d, l, rest)
+        ga[0, i] = (ap - am) / (2 * h)
+        h = 1e-6 * abs(x4) + 1e-12
+        ap, _, _ = _arm_at(th2hat + x2, th4hat + (x4 + h), d, l, rest)
+        am, _, _ = _arm_at(th2hat + x2, th4hat + (x4 - h), d, l, rest)
+        ga[1, i] = (ap - am) / (2 * h)
+        _, p2, p4 = _arm_at(th2hat + (x2 + h2), th4hat + x4, d, l, rest)
+        _, m2, m4 = _arm_at(th2hat + (x2 - h2), th4hat + x4, d, l, rest)
+        drarm[0, 0, i] = (p2 - m2) / (2 * h2)
+        drarm[0, 1, i] = (p4 - m4) / (2 * h2)
+        _, p2, p4 = _arm_at(th2hat + x2, th4hat + (x4 + h4), d, l, rest)
+        _, m2, m4 = _arm_at(th2hat + x2, th4hat + (x4 - h4), d, l, rest)
+        drarm[1, 0, i] = (p2 - m2) / (2 * h4)
+        drarm[1, 1, i] = (p4 - m4) / (2 * h4)
+
+
 def _arms(params: GripperParams, theta2: np.ndarray, theta4: np.ndarray
           ) -> tuple[np.ndarray, np.ndarray]:
     """(u l s4, l s4 (U2, U4)) on arrays of rotations of one shape (at least 1-D):
@@ -272,48 +350,47 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     variance is that of the regression actually fitted (cubic trend and sinusoid), and the
     rate-dependent part of the orbit's mean (the area its loop encloses) is included.
     """
-    th = [np.asarray(theta2, float), np.asarray(theta4, float)]
-    a = np.asarray(design, float)
+    th = [np.ascontiguousarray(theta2, float), np.ascontiguousarray(theta4, float)]
+    a = np.ascontiguousarray(design, float)
     dmap = np.asarray(rate_map, float)
     if dmap.shape != (a.shape[0], a.shape[0]):
         raise ValueError(f"rate_map must be ({a.shape[0]}, {a.shape[0]}), got {dmap.shape}")
     coefs = [np.asarray(coef2, float), np.asarray(coef4, float)]
+    rate_coefs = [cf @ dmap for cf in coefs]  # the rate's coefficients on the regressors
     n = th[0].size
-    fit = [cf @ a for cf in coefs]
-    rate = [(cf @ dmap) @ a for cf in coefs]  # the rate's coefficients on the regressors
-    arm, _ = _arms(params, th[0], th[1])
-    _, rarm = _arms(params, fit[0], fit[1])  # l s4 U_i on the fitted orbit (Eq. 13)
-    big_a = float(np.mean(arm))
-    big_b = float(np.mean(rarm[0] * rate[0] + rarm[1] * rate[1]))
+    geom = (params.theta2_hat, params.theta4_hat, params.frame_length, params.jaw_length,
+            params.rest_length)
+    # A on the samples, B on the fitted orbit (l s4 U_i there, Eq. 13), in one pass
+    big_a, big_b, max2, max4 = _balance_sums(th[0], th[1], a, coefs[0], coefs[1],
+                                             rate_coefs[0], rate_coefs[1], *geom)
+    mean_a = a.mean(axis=1)
+    g_rate = dmap @ mean_a  # d mean(rate)/d coef
     big_r = params.hinge_stiffness * float(np.mean(th[1])) + params.hinge_damping * float(
-        np.mean(rate[1]))
+        rate_coefs[1] @ mean_a)
     # Linear functionals: A = mean(arm(theta)), R = k4 mean(theta4) + c4 mean(rate4) on raw
     # samples / coefficients; B on the coefficients (dB/dcoef), mapped to the samples by
     # the least-squares solution coef = G^-1 a e.
     gram = a @ a.T
-    g_rate = dmap @ a.mean(axis=1)  # d mean(rate)/d coef
     # The weights are smooth along the orbit: their sums are taken on every ``stride``-th
     # sample (at least ~ COV_POINTS of them), which changes the covariance by far less than
     # its own precision and keeps long blocks cheap.
     stride = max(1, n // COV_POINTS)
-    sub = slice(0, None, stride)
-    fs, rs, a_s = [f[sub] for f in fit], [r[sub] for r in rate], a[:, sub]
+    a_s = np.ascontiguousarray(a[:, ::stride])
+    fs = [cf @ a_s for cf in coefs]
+    rs = [rc @ a_s for rc in rate_coefs]
     da_s = dmap @ a_s
-    ga = _arm_grad(params, fs[0], fs[1])  # (2, n / stride)
-    rarm_s = rarm[:, sub]
-    h = 1e-6 * np.array([np.max(np.abs(fit[0])), np.max(np.abs(fit[1]))]) + 1e-12
+    ns = a_s.shape[1]
+    ga, rarm_s, drarm = np.empty((2, ns)), np.empty((2, ns)), np.empty((2, 2, ns))
+    h = 1e-6 * np.array([max2, max4]) + 1e-12
+    _balance_gradients(fs[0], fs[1], h[0], h[1], *geom, ga, rarm_s, drarm)
     w_coef = []  # per angle i: (3, p) weights on the coefficients, plus the direct sample part
     w_samp = []
     for i in range(2):
-        xp, xm = list(fs), list(fs)
-        xp[i] = fs[i] + h[i]
-        xm[i] = fs[i] - h[i]
-        drarm = (_arms(params, *xp)[1] - _arms(params, *xm)[1]) / (2 * h[i])  # (2, n/stride)
         # dB/dcoef_i = mean(d(l s4 U)/dtheta_i . rate * a + l s4 U_i * da)
-        db = stride * (a_s @ (drarm[0] * rs[0] + drarm[1] * rs[1]) + da_s @ rarm_s[i]) / n
+        db = stride * (a_s @ (drarm[i, 0] * rs[0] + drarm[i, 1] * rs[1]) + da_s @ rarm_s[i]) / n
         dr = params.hinge_damping * g_rate if i == 1 else np.zeros_like(g_rate)
         w_coef.append(np.vstack([np.zeros_like(db), db, dr]))
-        samp = np.zeros((3, fs[0].size))  # the sample weights / sqrt(stride): sums scale right
+        samp = np.zeros((3, ns))  # the sample weights / sqrt(stride): sums scale right
         samp[0] = ga[i] / n
         if i == 1:
             samp[2] = params.hinge_stiffness / n
@@ -332,7 +409,7 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
             inner = (w_samp[i] @ w_samp[j].T + sa_i @ ginv @ w_coef[j].T
                      + w_coef[i] @ ginv @ sa_j.T + w_coef[i] @ ginv @ w_coef[j].T)
             cov += s[i, j] * inner
-    return Balance(A=big_a, B=big_b, R=big_r, cov=0.5 * (cov + cov.T))
+    return Balance(A=float(big_a), B=float(big_b), R=big_r, cov=0.5 * (cov + cov.T))
 
 
 def _balance_arrays(balances: tuple) -> tuple[np.ndarray, np.ndarray]:
