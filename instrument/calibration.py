@@ -47,7 +47,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import expm
-from scipy.optimize import least_squares
 
 from .batch_means import batch_trend
 from .demodulation import demodulate_many
@@ -338,6 +337,8 @@ def _fit(points: list[CalibrationPoint], static_gain: float, static_std: float, 
         r = [w @ np.array([e.real, e.imag]) for w, e in zip(whit, d, strict=True)]
         r.append(np.array([(q / a - static_gain) / static_std]))
         return np.concatenate(r)
+
+    from scipy.optimize import least_squares  # here: a measurement does not calibrate
 
     sol = least_squares(resid, np.log(x0), method="lm", xtol=1e-14, ftol=1e-14, gtol=1e-14)
     x = np.exp(sol.x)

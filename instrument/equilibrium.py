@@ -15,11 +15,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.optimize import brentq
 
 from .kinematics import closure
 from .params import GripperParams, KelvinVoigt
 from .results import OperatingPoint
+from .solvers import brent_root
 
 __all__ = [
     "OperatingPoint",
@@ -123,7 +123,7 @@ def equilibrium_for_theta4(gripper: GripperParams, sample: KelvinVoigt, theta4: 
     lim = 0.5
     lo, hi = (-lim, 0.0) if theta4 < 0 else (0.0, lim)
     try:
-        theta2 = brentq(eq18, lo, hi, xtol=1e-16, rtol=4 * np.finfo(float).eps, maxiter=200)
+        theta2 = brent_root(eq18, lo, hi, xtol=1e-16, rtol=4 * np.finfo(float).eps, maxiter=200)
     except ValueError as exc:
         raise ValueError(f"theta4 = {theta4!r} rad cannot be reached by any grip") from exc
     _, _, u, th3 = _geometry(g, theta2, theta4)

@@ -29,7 +29,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import nnls
 from scipy.special import chdtrc
 
 from .bounded_lm import levenberg_marquardt
@@ -41,6 +40,7 @@ from .samples import (
     PowerLaw,
     Zener,
 )
+from .solvers import nonnegative_least_squares
 
 __all__ = [
     "REJECT_P",
@@ -246,7 +246,7 @@ def _linear_solve(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndar
         b = np.append(b, sp.static[0] / sp.static[1])
     scale = np.maximum(np.linalg.norm(a, axis=0), 1e-300)
     try:
-        x, rnorm = nnls(a / scale, b, maxiter=50 * a.shape[1])
+        x, rnorm = nonnegative_least_squares(a / scale, b, maxiter=50 * a.shape[1])
     except RuntimeError:
         return None, math.inf
     return x / scale, float(rnorm**2)

@@ -26,11 +26,11 @@ from functools import lru_cache
 from typing import Literal
 
 import numpy as np
-from scipy.optimize import brentq, minimize_scalar
 
 from .equilibrium import OperatingPoint
 from .linearization import DampingAffine, damping_affine, frequency_response_map
 from .params import GripperParams
+from .solvers import bounded_minimum, brent_root
 
 __all__ = [
     "DampingInversion",
@@ -153,11 +153,9 @@ def _pieces(params: GripperParams, op: OperatingPoint, k: float, omega: float,
     extrema = []
     for i in extrema_idx:
         peak = sig[i - 1] > 0 if sig[i - 1] != 0 else sig[i] < 0
-        res = minimize_scalar(
-            (lambda lc: -y(lc)) if peak else y, bounds=(logc[i - 1], logc[i + 1]),
-            method="bounded", options={"xatol": 1e-12},
-        )
-        extrema.append(float(res.x))
+        x = bounded_minimum((lambda lc: -y(lc)) if peak else y, float(logc[i - 1]),
+                            float(logc[i + 1]), xatol=1e-12)
+        extrema.append(float(x))
     return of_c, (float(logc[0]), *extrema, float(logc[-1])), tuple(extrema)
 
 
@@ -220,7 +218,7 @@ def invert_damping(
             elif gb == 0:
                 root = b
             else:
-                root = brentq(g, a, b, xtol=1e-15, rtol=4 * np.finfo(float).eps, maxiter=200)
+                root = brent_root(g, a, b, xtol=1e-15, rtol=4 * np.finfo(float).eps, maxiter=200)
             c = 10.0**root
             if candidates and abs(c / candidates[-1] - 1) < 1e-9:
                 continue  # the same root found at a shared edge

@@ -28,10 +28,10 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
-from scipy.optimize import nnls
 from scipy.special import gamma
 
 from . import params as _params
+from .solvers import nonnegative_least_squares
 
 __all__ = [
     "Parameter",
@@ -201,7 +201,7 @@ def springpot_prony(c_alpha: float, alpha: float, band=DEFAULT_BAND, *,
 
     Relaxation times are log-spaced, ``per_decade`` a decade, from 10^-margin / high to
     10^margin / low; the non-negative arm weights and dashpot solve a non-negative least
-    squares fit (Lawson-Hanson, ``scipy.optimize.nnls``) of K* relative to |K*| on a grid of
+    squares fit (Lawson-Hanson, :func:`~instrument.solvers.nonnegative_least_squares`) of K* relative to |K*| on a grid of
     20 frequencies a decade over the band. If NNLS fails, the closed-form quadrature of
     Eq. T10 (midpoint rule in ln tau, tails lumped into one long arm and the dashpot) is
     used. The arms carry no spring in parallel: the result is a fluid, like the springpot.
@@ -241,7 +241,7 @@ def springpot_prony(c_alpha: float, alpha: float, band=DEFAULT_BAND, *,
     b_vec = np.concatenate([(target / np.abs(target)).real, (target / np.abs(target)).imag])
     scale = np.append(np.full(taus.size, c_alpha), c_alpha)  # column scaling
     try:
-        x, _ = nnls(a_mat * scale, b_vec / 1.0, maxiter=50 * a_mat.shape[1])
+        x, _ = nonnegative_least_squares(a_mat * scale, b_vec / 1.0, maxiter=50 * a_mat.shape[1])
         x = x * scale
         k_w, c_w = x[:-1], float(x[-1])
     except RuntimeError:

@@ -37,7 +37,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.optimize import minimize
 
 from ..config import ProtocolConfig
 from ..excitation import (
@@ -168,6 +167,8 @@ def informative_multisine(params: GripperParams, k: float, c: float, grip_torque
                 return 1e300  # not a design (finite, for the simplex's comparisons)
 
         simplex = np.vstack([np.zeros(m), 2.0 * np.eye(m)])  # steps of e^2 in power share
+        from scipy.optimize import minimize  # here: a measurement without a target needs none
+
         best = minimize(objective, np.zeros(m), method="Nelder-Mead",
                         options={"xatol": 0.05, "fatol": 1e-3, "maxfev": 30 * m,
                                  "initial_simplex": simplex})
