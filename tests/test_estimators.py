@@ -518,3 +518,64 @@ def test_the_compiled_direct_solve_is_its_numpy_specification(seed):
         np.testing.assert_allclose(a_w, ref_a, rtol=1e-12, atol=0)
         np.testing.assert_allclose(sol, ref_sol, rtol=1e-9, atol=1e-12 * np.max(np.abs(ref_sol)))
         assert chi2 == pytest.approx(ref_chi2, rel=1e-8, abs=1e-20)
+
+
+def _joint_residuals_reference(params, op, k, omega, values, sigma, c, observable, quantity):
+    """Residuals (n, len(c)) of the joint fit at the dampings ``c``, written in numpy on the
+    DampingAffine model (the compiled residuals' specification)."""
+    from instrument.inversion import response_in_c
+
+    affine = response_in_c(params, op, k, omega[:, None])
+    z = (affine.w21 if quantity == "w21" else affine.theta_ratio)(np.asarray(c)[None, :])
+    model = np.abs(z) if observable == "magnitude" else np.angle(z)
+    diff = model - values[:, None]
+    if observable == "phase":
+        diff = np.angle(np.exp(1j * diff))
+    return diff / sigma[:, None]
+
+
+def test_the_joint_fits_compiled_chi2_is_numpys_and_its_minimum_a_minimum():
+    """On noisy amplitudes and phases of 24 samples, four observables each: the compiled
+    chi2 over a log grid of c equals the numpy model's to 1e-12 relative; the fit's c is a
+    minimum of that numpy chi2 (none lower at c (1 +- 1e-6)) and its std is the Gauss-Newton
+    curvature's of the numpy residuals (widened by the misfit as the estimator says)."""
+    from instrument.estimators import joint
+    from instrument.estimators.misfit import mismatch_scale
+    from instrument.inversion import response_in_c
+
+    rng = np.random.default_rng(21)
+    omega = np.array([3.0, 7.0, 15.0, 31.0, 62.0])
+    for _ in range(24):
+        k, c = 10.0 ** rng.uniform(-3, 0), 10.0 ** rng.uniform(-5, -1)
+        op = equilibrium_for_torque(G, KelvinVoigt(k, c), -2e-9)
+        for observable, quantity in (("magnitude", "w21"), ("phase", "h"), ("phase", "w21"),
+                                     ("magnitude", "h")):
+            affine = response_in_c(G, op, k, omega)
+            z = (affine.w21 if quantity == "w21" else affine.theta_ratio)(c)
+            clean = np.abs(z) if observable == "magnitude" else np.angle(z)
+            sigma = (1e-3 * np.abs(clean) if observable == "magnitude"
+                     else np.full(omega.size, 1e-3))
+            values = clean + sigma * rng.standard_normal(omega.size)
+
+            def resid(cs, values=values, sigma=sigma, op=op, k=k, observable=observable,
+                      quantity=quantity):
+                return _joint_residuals_reference(G, op, k, omega, values, sigma, cs,
+                                                  observable, quantity)
+
+            grid = np.linspace(-7.0, 1.0, 321)
+            ours = joint._chi2_on(joint._affine(G, op, k, omega), quantity == "h",
+                                  observable == "phase", values, sigma, grid)
+            assert np.allclose(ours, np.sum(resid(10.0**grid) ** 2, axis=0), rtol=1e-12, atol=0)
+            fit = joint_damping(G, op, k, omega, values, sigma, observable=observable,
+                                quantity=quantity)
+            around = np.sum(resid(fit.c * np.array([1.0, 1 - 1e-6, 1 + 1e-6])) ** 2, axis=0)
+            assert fit.chi2 == pytest.approx(around[0], rel=1e-12)
+            if fit.ambiguous or "edge" in fit.note:
+                continue
+            assert around[0] <= min(around[1:]) * (1 + 1e-12)
+            lc, h = math.log10(fit.c), 1e-6
+            jac = (resid(10.0 ** np.array([lc + h]))[:, 0]
+                   - resid(10.0 ** np.array([lc - h]))[:, 0]) / (2 * h)
+            scale = mismatch_scale(fit.chi2, omega.size - 1)
+            std = fit.c * math.log(10) * math.sqrt(scale / (jac @ jac))
+            assert fit.std == pytest.approx(std, rel=1e-4)  # its Jacobian: the last iterate's

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from ..equilibrium import OperatingPoint
@@ -37,41 +38,91 @@ class JointFit:
     note: str = ""
 
 
-def _curve(params, op, k, omega, quantity):
-    """W21 or H over ``omega`` as a function of c alone (Eq. 38 is affine in c)."""
-    affine = response_in_c(params, op, k, omega[:, None])
-    return affine.w21 if quantity == "w21" else affine.theta_ratio
+def _affine(params, op, k, omega) -> np.ndarray:
+    """Eq. 38's polynomials at ``omega`` split by c (:class:`~instrument.linearization.
+    DampingAffine`), stacked (8, n): p2_0, p2_1, p4_0, p4_1, q2_0, q2_1, q4_0, q4_1."""
+    a = response_in_c(params, op, k, omega)  # Eq. 38 is affine in c
+    return np.ascontiguousarray(np.stack(
+        [np.broadcast_to(v, omega.shape) for v in (a.p2_0, a.p2_1, a.p4_0, a.p4_1, a.q2_0,
+                                                   a.q2_1, a.q4_0, a.q4_1)]), dtype=complex)
 
 
-def _resid(curve, values, sigma, c, observable):
-    z = curve(np.atleast_1d(c)[None, :])
-    model = np.abs(z) if observable == "magnitude" else np.angle(z)
-    diff = model - values[:, None]
-    if observable == "phase":
-        diff = np.angle(np.exp(1j * diff))
-    return diff / sigma[:, None]
+@numba.njit(cache=True, nogil=True)
+def _cdiv(ar, ai, br, bi):
+    """(ar + i ai) / (br + i bi) as numpy divides complex numbers (Smith's scaling)."""
+    if abs(br) >= abs(bi):
+        if br == 0 and bi == 0:
+            return ar / abs(br), ai / abs(br)
+        rat = bi / br
+        scl = 1.0 / (br + bi * rat)
+        return (ar + ai * rat) * scl, (ai - ar * rat) * scl
+    rat = br / bi
+    scl = 1.0 / (bi + br * rat)
+    return (ar * rat + ai) * scl, (ai * rat - ar) * scl
 
 
-def _gauss_newton(curve, values, sigma, lc0, observable, lo, hi):
-    """Gauss-Newton in log10 c from lc0, kept inside [lo, hi]; returns (lc, jacobian).
+@numba.njit(cache=True, nogil=True)
+def _residuals(coef, ratio, phase, values, sigma, c, out):
+    """``out`` (n,): (f_j(c) - values_j) / sigma_j, f the magnitude or the phase (``phase``)
+    of W21 or, with ``ratio``, of H = -q4 / p4 (Eqs. 41-42), the phase's difference wrapped
+    to (-pi, pi]."""
+    for j in range(values.size):
+        q4r = coef[6, j].real + c * coef[7, j].real
+        q4i = coef[6, j].imag + c * coef[7, j].imag
+        p4r = coef[2, j].real + c * coef[3, j].real
+        p4i = coef[2, j].imag + c * coef[3, j].imag
+        if ratio:  # H = -q4 / p4
+            zr, zi = _cdiv(-q4r, -q4i, p4r, p4i)
+        else:  # W21 = -q4 / (p2 p4 - q2 q4)
+            p2r = coef[0, j].real + c * coef[1, j].real
+            p2i = coef[0, j].imag + c * coef[1, j].imag
+            q2r = coef[4, j].real + c * coef[5, j].real
+            q2i = coef[4, j].imag + c * coef[5, j].imag
+            dr = (p2r * p4r - p2i * p4i) - (q2r * q4r - q2i * q4i)
+            di = (p2r * p4i + p2i * p4r) - (q2r * q4i + q2i * q4r)
+            zr, zi = _cdiv(-q4r, -q4i, dr, di)
+        if phase:
+            d = math.atan2(zi, zr) - values[j]
+            d = math.atan2(math.sin(d), math.cos(d))
+        else:
+            d = math.hypot(zr, zi) - values[j]
+        out[j] = d / sigma[j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _chi2_on(coef, ratio, phase, values, sigma, lcs):
+    """chi2 at every log10 c of ``lcs``."""
+    r = np.empty(values.size)
+    out = np.empty(lcs.size)
+    for g in range(lcs.size):
+        _residuals(coef, ratio, phase, values, sigma, 10.0 ** lcs[g], r)
+        out[g] = r @ r
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _gauss_newton(coef, ratio, phase, values, sigma, lc0, lo, hi):
+    """Gauss-Newton in log10 c from lc0, kept inside [lo, hi]; returns (lc, jacobian, chi2).
 
     A step longer than ``QUADRATIC_STEP`` is halved while it does not lower chi2; a shorter one
     (deep in the basin, where chi2 changes at round-off) is taken whole. Stops when the step
     is below ``CONVERGED_STEP`` in log10 c (then c is within about 1e-12 relative of the
     minimum), or when no fraction of a long step down to 2^-20 lowers chi2.
     """
+    n = values.size
     lc = lc0
-    jac = np.zeros(values.size)
+    jac = np.zeros(n)
+    r0, rp, rm, rn = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     hstep = 1e-6
     for _ in range(30):
-        r = _resid(curve, values, sigma, 10.0 ** np.array([lc, lc + hstep, lc - hstep]),
-                   observable)
-        r0 = r[:, 0]
-        jac = (r[:, 1] - r[:, 2]) / (2 * hstep)
-        jj = float(jac @ jac)
+        _residuals(coef, ratio, phase, values, sigma, 10.0**lc, r0)
+        _residuals(coef, ratio, phase, values, sigma, 10.0 ** (lc + hstep), rp)
+        _residuals(coef, ratio, phase, values, sigma, 10.0 ** (lc - hstep), rm)
+        jac = (rp - rm) / (2 * hstep)
+        jj = jac @ jac
         if jj == 0:
             break
-        step = -float(jac @ r0) / jj
+        step = -(jac @ r0) / jj
         step = max(min(step, 0.5), -0.5)
         new = min(max(lc + step, lo), hi)
         if abs(step) < CONVERGED_STEP:
@@ -79,19 +130,22 @@ def _gauss_newton(curve, values, sigma, lc0, observable, lo, hi):
             break
         if abs(step) > QUADRATIC_STEP:
             # halve the step while it does not reduce chi2
-            f0 = float(r0 @ r0)
+            f0 = r0 @ r0
+            descent = False
             for _ in range(20):
-                rn = _resid(curve, values, sigma, 10.0**new, observable)[:, 0]
-                if float(rn @ rn) <= f0:
+                _residuals(coef, ratio, phase, values, sigma, 10.0**new, rn)
+                if rn @ rn <= f0:
+                    descent = True
                     break
                 new = lc + 0.5 * (new - lc)
-            else:
+            if not descent:
                 break  # no descent left
         if abs(new - lc) < 1e-14:
             lc = new
             break
         lc = new
-    return lc, jac
+    _residuals(coef, ratio, phase, values, sigma, 10.0**lc, r0)
+    return lc, jac, r0 @ r0
 
 
 def joint_damping(
@@ -127,18 +181,17 @@ def joint_damping(
     sigma = np.maximum(np.nan_to_num(stds, nan=np.inf), floor)
     lo, hi = math.log10(bracket[0]), math.log10(bracket[1])
     grid = np.linspace(lo, hi, int(40 * (hi - lo)) + 1)
-    curve = _curve(params, op, k, omega, quantity)
-    r = _resid(curve, values, sigma, 10.0**grid, observable)
-    chi = np.sum(r * r, axis=0)
+    ratio, phase = quantity != "w21", observable != "magnitude"
+    coef = _affine(params, op, k, omega)
+    chi = _chi2_on(coef, ratio, phase, values, sigma, grid)
     # local minima of the grid (ends included): no lower neighbour
     below_left = np.concatenate([[True], chi[1:] <= chi[:-1]])
     below_right = np.concatenate([chi[:-1] <= chi[1:], [True]])
     minima = np.flatnonzero(below_left & below_right).tolist()
     fits = []
     for i in minima:
-        lc, jac = _gauss_newton(curve, values, sigma, grid[i], observable, lo, hi)
-        rr = _resid(curve, values, sigma, 10.0**lc, observable)[:, 0]
-        fits.append((float(rr @ rr), lc, jac))
+        lc, jac, chi2 = _gauss_newton(coef, ratio, phase, values, sigma, grid[i], lo, hi)
+        fits.append((float(chi2), float(lc), jac))
     fits.sort(key=lambda f: f[0])
     # merge minima that converged to the same point
     distinct = [fits[0]]
@@ -168,8 +221,8 @@ def joint_damping(
         dk = 1e-4 * k
         shifted = []
         for kk in (k + dk, k - dk):
-            lck, _ = _gauss_newton(_curve(params, op, kk, omega, quantity), values, sigma, lc,
-                                   observable, lo, hi)
+            lck, _, _ = _gauss_newton(_affine(params, op, kk, omega), ratio, phase, values,
+                                      sigma, lc, lo, hi)
             shifted.append(10.0**lck)
         dcdk = (shifted[0] - shifted[1]) / (2 * dk)
         var += (dcdk * k_std) ** 2
