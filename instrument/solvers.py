@@ -43,13 +43,14 @@ def brent_root(f: Callable[[float], float], a: float, b: float, *, xtol: float =
             raise ValueError(f"the function value at x={x:f} is nan; the solver cannot continue")
         return fx
 
+    xtol, rtol = float(xtol), float(rtol)
     xpre, xcur = float(a), float(b)
     xblk = fblk = spre = scur = 0.0
     fpre, fcur = value(xpre), value(xcur)
     if fpre == 0:
-        return xpre
+        return float(xpre)
     if fcur == 0:
-        return xcur
+        return float(xcur)
     if math.copysign(1.0, fpre) == math.copysign(1.0, fcur):
         raise ValueError("f(a) and f(b) must have different signs")
     for _ in range(maxiter):
@@ -62,7 +63,7 @@ def brent_root(f: Callable[[float], float], a: float, b: float, *, xtol: float =
         delta = (xtol + rtol * abs(xcur)) / 2
         sbis = (xblk - xcur) / 2
         if fcur == 0 or abs(sbis) < delta:
-            return xcur
+            return float(xcur)
         if abs(spre) > delta and abs(fcur) < abs(fpre):
             if xpre == xblk:  # interpolate
                 stry = -fcur * (xcur - xpre) / (fcur - fpre)
@@ -89,6 +90,7 @@ def bounded_minimum(f: Callable[[float], float], a: float, b: float, *, xatol: f
                     maxiter: int = 500) -> float:
     """A local minimum of ``f`` on [a, b] by Brent's golden-section and parabolic search
     (``scipy.optimize.minimize_scalar(method="bounded")``, ported); its x, to ``xatol``."""
+    a, b = float(a), float(b)
     if not (math.isfinite(a) and math.isfinite(b)) or a > b:
         raise ValueError("the bounds must be finite with a <= b")
     sqrt_eps = math.sqrt(2.2e-16)
@@ -151,7 +153,7 @@ def bounded_minimum(f: Callable[[float], float], a: float, b: float, *, xatol: f
         tol2 = 2.0 * tol1
         if num >= maxiter:
             break
-    return xf
+    return float(xf)
 
 
 def _sign(x: float) -> float:

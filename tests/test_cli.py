@@ -201,14 +201,23 @@ def test_the_command_tree_is_built_without_the_web_layers_libraries():
 def test_the_entry_point_runs_the_command_with_the_collector_on_and_exits_with_its_status(
         tmp_path):
     """`tweezers` (``entry``): the parser's imports are frozen out of the collector's way, the
-    command runs with the collector enabled, and the process exits with the command's status."""
+    command runs with the collector enabled (its cyclic garbage is finalized at exit), and the
+    process exits with the command's status."""
     (tmp_path / "probe_command.py").write_text(
         "import gc\n"
+        "class Cycle:\n"
+        "    def __init__(self, path):\n"
+        "        self.me, self.out = self, open(path, 'w')\n"
+        "        self.out.write('data ')\n"
+        "    def __del__(self):\n"
+        "        self.out.write('finalized')\n"
+        "        self.out.close()\n"
         "def register(sub):\n"
         "    p = sub.add_parser('probe')\n"
         "    p.set_defaults(func=run)\n"
         "def run(args):\n"
         "    print(gc.isenabled(), gc.get_freeze_count() > 0)\n"
+        "    Cycle('cycle.txt')  # garbage in a reference cycle, finalized at exit as usual\n"
         "    return 3\n")
     env = {**_env(), "PYTHONPATH": os.pathsep.join([str(tmp_path), str(ROOT)])}
     out = subprocess.run([sys.executable, "-c", "from instrument.cli import entry; "
@@ -216,6 +225,7 @@ def test_the_entry_point_runs_the_command_with_the_collector_on_and_exits_with_i
                          capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
     assert out.returncode == 3, out.stderr
     assert out.stdout.split() == ["True", "True"]
+    assert (tmp_path / "cycle.txt").read_text() == "data finalized"
     refused = subprocess.run([sys.executable, "-m", "server.cli", "measure", "--k", "-1"],
                              capture_output=True, text=True, env=_env(), cwd=ROOT, timeout=120)
     assert refused.returncode == 2 and "--k" in refused.stderr

@@ -457,6 +457,27 @@ def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_compiled_arms():
         assert np.array_equal(drarm[i], ref)
 
 
+def test_block_balance_refuses_samples_that_do_not_match_its_design():
+    """The compiled sums read every sample and design column unchecked: mismatched lengths,
+    2-D angles and coefficients of another design are refused before them."""
+    from instrument.demodulation import lockin_rate_map, lockin_regressors
+    from instrument.estimators import block_balance
+
+    t = np.arange(2000) * 1e-4
+    design = lockin_regressors(t, 30.0, 3)
+    dmap = lockin_rate_map([30.0], 3, 0.5 * (t[-1] - t[0]))
+    coef = np.array([-1e-3, 1e-4, 0.0, 0.0, 0.0, 0.0])
+    th = coef @ design
+    cov = np.eye(2) * 1e-10
+    ok = block_balance(DEFAULT_GRIPPER, th, th, coef, coef, design, dmap, cov)
+    assert math.isfinite(ok.A) and math.isfinite(ok.B)
+    for bad in ((th, th[:-5], coef, coef), (th.reshape(40, 50), th.reshape(40, 50), coef, coef)):
+        with pytest.raises(ValueError, match="1-D with the design's 2000 samples"):
+            block_balance(DEFAULT_GRIPPER, *bad, design, dmap, cov)
+    with pytest.raises(ValueError, match="6 rows"):
+        block_balance(DEFAULT_GRIPPER, th, th, coef[:4], coef[:4], design, dmap, cov)
+
+
 def _solve_reference(terms, h_cov, theta, balances):
     """The direct solve written in numpy (the compiled _solve's specification)."""
     abr, bcov = balances
@@ -537,9 +558,10 @@ def _joint_residuals_reference(params, op, k, omega, values, sigma, c, observabl
 def test_the_joint_fits_compiled_chi2_is_numpys_and_its_minimum_a_minimum():
     """On noisy amplitudes and phases of 24 samples, four observables each: the compiled
     chi2 over a log grid of c equals the numpy model's to 1e-12 relative; the fit's c is a
-    minimum of that numpy chi2 (none lower at c (1 +- 1e-6)) and, for the 64 of 96 fits
-    that are unambiguous and well determined (std < 10 %), its std is the Gauss-Newton
-    curvature's of the numpy residuals (widened by the misfit as the estimator says)."""
+    minimum of that numpy chi2 (none lower at c (1 +- 1e-6)) unless it is on the range's
+    edge (2 of 96), and, for the 64 of 96 fits that are unambiguous and well determined
+    (std < 10 %), its std is the Gauss-Newton curvature's of the numpy residuals (widened by
+    the misfit as the estimator says)."""
     from instrument.estimators import joint
     from instrument.estimators.misfit import mismatch_scale
     from instrument.inversion import response_in_c
@@ -571,9 +593,11 @@ def test_the_joint_fits_compiled_chi2_is_numpys_and_its_minimum_a_minimum():
                                 quantity=quantity)
             around = np.sum(resid(fit.c * np.array([1.0, 1 - 1e-6, 1 + 1e-6])) ** 2, axis=0)
             assert fit.chi2 == pytest.approx(around[0], rel=1e-12)
-            if fit.ambiguous or "edge" in fit.note or not fit.std < 0.1 * fit.c:
-                continue  # the curvature test is for a well-determined minimum
+            if "edge" in fit.note:
+                continue  # the best c on the searched range's edge: no interior minimum
             assert around[0] <= min(around[1:]) * (1 + 1e-12)
+            if fit.ambiguous or not fit.std < 0.1 * fit.c:
+                continue  # the curvature test is for a well-determined minimum
             lc, h = math.log10(fit.c), 1e-6
             jac = (resid(10.0 ** np.array([lc + h]))[:, 0]
                    - resid(10.0 ** np.array([lc - h]))[:, 0]) / (2 * h)

@@ -67,14 +67,14 @@ def main(argv: list[str] | None = None, commands: Sequence[str] = INSTRUMENT_COM
 
 def entry(commands: Sequence[str] = INSTRUMENT_COMMANDS) -> NoReturn:
     """The process's entry point (the ``tweezers`` script, ``python -m``): :func:`main`, with
-    the cyclic garbage collector spared what lives as long as the process.
+    the cyclic garbage collector spared what the imports make.
 
-    The parser's imports (numpy, scipy, numba and the instrument) make objects that are never
-    garbage; collecting while they are made, and walking them again at exit, costs a short
-    command such as ``tweezers measure`` about 0.4 s. So the collector is off while the parser
-    is built, what exists then is moved to its permanent generation (``gc.freeze``), and again
-    when the command is done. The command itself runs with the collector as usual; files are
-    still flushed and closed at exit, and atexit handlers still run.
+    The parser's imports (numpy, scipy, numba and the instrument) make objects that live as
+    long as the process; collecting while they are made, and walking them again in every
+    later full collection and at exit, cost a short command such as ``tweezers measure``
+    about 0.4 s. So the collector is off while the parser is built, and what exists then is
+    moved to its permanent generation (``gc.freeze``). The command itself runs with the
+    collector as usual, and what it creates is collected and finalized as usual.
     """
     gc.disable()
     try:
@@ -82,9 +82,7 @@ def entry(commands: Sequence[str] = INSTRUMENT_COMMANDS) -> NoReturn:
     finally:
         gc.enable()
     gc.freeze()
-    status = main(None, commands, parser=parser)
-    gc.freeze()
-    sys.exit(status)
+    sys.exit(main(None, commands, parser=parser))
 
 
 if __name__ == "__main__":

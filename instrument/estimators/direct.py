@@ -355,7 +355,12 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     dmap = np.asarray(rate_map, float)
     if dmap.shape != (a.shape[0], a.shape[0]):
         raise ValueError(f"rate_map must be ({a.shape[0]}, {a.shape[0]}), got {dmap.shape}")
+    if not (th[0].ndim == 1 and th[0].shape == th[1].shape == (a.shape[1],)):
+        raise ValueError(f"theta2 and theta4 must be 1-D with the design's {a.shape[1]} samples, "
+                         f"got {th[0].shape} and {th[1].shape}")
     coefs = [np.asarray(coef2, float), np.asarray(coef4, float)]
+    if not coefs[0].shape == coefs[1].shape == (a.shape[0],):
+        raise ValueError(f"coef2 and coef4 must have the design's {a.shape[0]} rows")
     rate_coefs = [cf @ dmap for cf in coefs]  # the rate's coefficients on the regressors
     n = th[0].size
     geom = (params.theta2_hat, params.theta4_hat, params.frame_length, params.jaw_length,

@@ -47,7 +47,7 @@ def _affine(params, op, k, omega) -> np.ndarray:
                                                    a.q2_1, a.q4_0, a.q4_1)]), dtype=complex)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _cdiv(ar, ai, br, bi):
     """(ar + i ai) / (br + i bi) as numpy divides complex numbers (Smith's scaling)."""
     if abs(br) >= abs(bi):
@@ -61,7 +61,7 @@ def _cdiv(ar, ai, br, bi):
     return (ar * rat + ai) * scl, (ai * rat - ar) * scl
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _residuals(coef, ratio, phase, values, sigma, c, out):
     """``out`` (n,): (f_j(c) - values_j) / sigma_j, f the magnitude or the phase (``phase``)
     of W21 or, with ``ratio``, of H = -q4 / p4 (Eqs. 41-42), the phase's difference wrapped
@@ -89,7 +89,7 @@ def _residuals(coef, ratio, phase, values, sigma, c, out):
         out[j] = d / sigma[j]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _chi2_on(coef, ratio, phase, values, sigma, lcs):
     """chi2 at every log10 c of ``lcs``."""
     r = np.empty(values.size)
@@ -100,7 +100,7 @@ def _chi2_on(coef, ratio, phase, values, sigma, lcs):
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _gauss_newton(coef, ratio, phase, values, sigma, lc0, lo, hi):
     """Gauss-Newton in log10 c from lc0, kept inside [lo, hi]; returns (lc, jacobian, chi2).
 

@@ -9,6 +9,8 @@ is the same as ``tweezers``.
 
 from __future__ import annotations
 
+from typing import NoReturn
+
 from instrument.cli import INSTRUMENT_COMMANDS
 from instrument.cli import build_parser as _build_parser
 from instrument.cli import entry as _entry
@@ -32,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     return _main(argv, COMMANDS)
 
 
-def entry() -> None:
+def entry() -> NoReturn:
     """The process's entry point: ``tweezers`` and ``python -m server.cli``
     (:func:`instrument.cli.entry`)."""
     _entry(COMMANDS)
