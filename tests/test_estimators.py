@@ -417,10 +417,12 @@ def test_the_compiled_arms_are_the_numpy_ones_to_the_last_bit():
 
 
 def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_compiled_arms():
-    """``direct._balance_sums`` (A on the samples, B on the fitted orbit, in one pass) against
-    their numpy specification on ``_arms`` (to round-off of a sum over 200 000 samples), and
-    ``_balance_gradients`` against ``_arm_grad`` and central differences of ``_arms`` (to the
-    last bit: the same operations)."""
+    """``direct._balance_sums`` (A on the samples, B on the fitted orbit, in one pass, the
+    jaws' cosines by angle addition) against their numpy specification on ``_arms`` (to
+    round-off of a sum over 200 000 samples), and ``_balance_gradients`` against
+    ``_arm_grad`` and central differences of ``_arms`` (to the round-off a step of 1e-6 of
+    the angle amplifies: 2e-6 and 2e-5 of the largest value; 4e-7 and 5e-6 seen); with
+    rotations beyond ``SMALL_ROTATION`` too (math's trigonometry there)."""
     from instrument.demodulation import lockin_rate_map, lockin_regressors
     from instrument.estimators import direct
 
@@ -429,32 +431,56 @@ def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_compiled_arms():
     t = np.arange(n) * 1e-4
     design = lockin_regressors(t, omega, 3)
     dmap = lockin_rate_map([omega], 3, 0.5 * (t[-1] - t[0]))
-    c2 = np.array([-6.2e-3, 1e-4, -2e-5, 1e-7, -3e-8, 2e-9])
-    c4 = np.array([-4.3e-4, 3e-5, 1e-4, -2e-7, 1e-8, 0.0])
-    th2 = c2 @ design + 1e-6 * rng.standard_normal(n)
-    th4 = c4 @ design + 1e-6 * rng.standard_normal(n)
     p = DEFAULT_GRIPPER
-    geom = (p.theta2_hat, p.theta4_hat, p.frame_length, p.jaw_length, p.rest_length)
-    r2, r4 = c2 @ dmap, c4 @ dmap
-    big_a, big_b, max2, max4 = direct._balance_sums(th2, th4, design, c2, c4, r2, r4, *geom)
-    fit2, fit4 = c2 @ design, c4 @ design
-    arm, _ = direct._arms(p, th2, th4)
-    _, rarm = direct._arms(p, fit2, fit4)
-    ref_b = np.mean(rarm[0] * (r2 @ design) + rarm[1] * (r4 @ design))
-    assert big_a == pytest.approx(np.mean(arm), rel=1e-13, abs=0)
-    assert big_b == pytest.approx(ref_b, rel=1e-11, abs=0)
-    assert (max2, max4) == pytest.approx((np.max(np.abs(fit2)), np.max(np.abs(fit4))), rel=1e-15)
-    fs2, fs4 = fit2[::40], fit4[::40]
-    h = (1e-6 * max2 + 1e-12, 1e-6 * max4 + 1e-12)
-    ga, rarm_s, drarm = (np.empty((2, fs2.size)), np.empty((2, fs2.size)),
-                         np.empty((2, 2, fs2.size)))
-    direct._balance_gradients(fs2, fs4, h[0], h[1], *geom, ga, rarm_s, drarm)
-    assert np.array_equal(ga, direct._arm_grad(p, fs2, fs4))
-    assert np.array_equal(rarm_s, direct._arms(p, fs2, fs4)[1])
-    for i, shifted in enumerate(((fs2 + h[0], fs4), (fs2, fs4 + h[1]))):
-        minus = (fs2 - h[0], fs4) if i == 0 else (fs2, fs4 - h[1])
-        ref = (direct._arms(p, *shifted)[1] - direct._arms(p, *minus)[1]) / (2 * h[i])
-        assert np.array_equal(drarm[i], ref)
+    geom = direct._near_geometry(p)
+    for scale in (1.0, 40.0):  # jaw rotations of a few mrad, and up to 0.25 rad
+        c2 = np.array([-6.2e-3, 1e-4, -2e-5, 1e-7, -3e-8, 2e-9]) * scale
+        c4 = np.array([-4.3e-4, 3e-5, 1e-4, -2e-7, 1e-8, 0.0]) * scale
+        th2 = c2 @ design + 1e-6 * rng.standard_normal(n)
+        th4 = c4 @ design + 1e-6 * rng.standard_normal(n)
+        r2, r4 = c2 @ dmap, c4 @ dmap
+        big_a, big_b, max2, max4 = direct._balance_sums(th2, th4, design, c2, c4, r2, r4, geom)
+        fit2, fit4 = c2 @ design, c4 @ design
+        arm, _ = direct._arms(p, th2, th4)
+        _, rarm = direct._arms(p, fit2, fit4)
+        ref_b = np.mean(rarm[0] * (r2 @ design) + rarm[1] * (r4 @ design))
+        assert big_a == pytest.approx(np.mean(arm), rel=1e-13, abs=0)
+        assert big_b == pytest.approx(ref_b, rel=1e-11, abs=0)
+        assert (max2, max4) == pytest.approx((np.max(np.abs(fit2)), np.max(np.abs(fit4))),
+                                             rel=1e-15)
+        fs2, fs4 = fit2[::40], fit4[::40]
+        h = (1e-6 * max2 + 1e-12, 1e-6 * max4 + 1e-12)
+        ga, rarm_s, drarm = (np.empty((2, fs2.size)), np.empty((2, fs2.size)),
+                             np.empty((2, 2, fs2.size)))
+        direct._balance_gradients(fs2, fs4, h[0], h[1], geom, ga, rarm_s, drarm)
+        ref_ga = direct._arm_grad(p, fs2, fs4)
+        # a 1-ulp change of a cosine moves u - rest (a difference of near-equal lengths) by
+        # ~1e-13 of itself, which a step of 1e-6 of the angle turns into ~1e-7 of the slope
+        print("ga", scale, np.max(np.abs(ga - ref_ga)) / np.max(np.abs(ref_ga)))
+        assert np.allclose(ga, ref_ga, rtol=1e-6, atol=1e-6 * np.max(np.abs(ref_ga)))
+        assert np.allclose(rarm_s, direct._arms(p, fs2, fs4)[1], rtol=1e-14, atol=0)
+        for i, shifted in enumerate(((fs2 + h[0], fs4), (fs2, fs4 + h[1]))):
+            minus = (fs2 - h[0], fs4) if i == 0 else (fs2, fs4 - h[1])
+            ref = (direct._arms(p, *shifted)[1] - direct._arms(p, *minus)[1]) / (2 * h[i])
+            assert np.max(np.abs(drarm[i] - ref)) <= 2e-5 * np.max(np.abs(ref))
+
+
+def test_cos_sin_near_a_base_angle_are_maths_to_round_off():
+    """The balance's angle addition against math.cos and math.sin of the sum: within 3e-16
+    for 20 000 rotations up to SMALL_ROTATION about five base angles (a right angle
+    included), and math's own values beyond it."""
+    from instrument.estimators.direct import SMALL_ROTATION, _cos_sin_near
+
+    rng = np.random.default_rng(6)
+    xs = np.concatenate([rng.uniform(-SMALL_ROTATION, SMALL_ROTATION, 20_000),
+                         rng.uniform(-1e-4, 1e-4, 2000), [0.0, SMALL_ROTATION, -SMALL_ROTATION]])
+    for base in (1.2, -0.3, 2.9, 0.0, math.pi / 2):
+        cb, sb = math.cos(base), math.sin(base)
+        worst = max(max(abs(c - math.cos(base + x)), abs(s - math.sin(base + x)))
+                    for c, s, x in ((*_cos_sin_near(base, cb, sb, float(x)), x) for x in xs))
+        assert worst <= 3e-16
+        for x in (0.3, -2.0):
+            assert _cos_sin_near(base, cb, sb, x) == (math.cos(base + x), math.sin(base + x))
 
 
 def test_block_balance_refuses_samples_that_do_not_match_its_design():

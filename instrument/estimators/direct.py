@@ -174,23 +174,61 @@ def _arms_kernel(theta2, theta4, th2hat, th4hat, d, l, rest, arm, rate2, rate4):
         rate4[i] = l * s4 * u4
 
 
+#: Rotations up to this size [rad] get their cosine and sine from the rest angle's by the
+#: angle-addition formula (:func:`_cos_sin_near`); larger ones from math's cos and sin.
+SMALL_ROTATION = 0.1
+_R = tuple(1.0 / v for v in (2.0, 12.0, 30.0, 56.0, 90.0, 132.0, 6.0, 20.0, 42.0, 72.0, 110.0,
+                             156.0))  # the Taylor series' ratios of successive terms
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _arm_at(th2t, th4t, d, l, rest):
-    """(u l s4, l s4 U2, l s4 U4) at one pair of absolute jaw angles: :func:`_arms_kernel`'s
-    operations for one sample."""
-    c2, sn2, c4, sn4 = math.cos(th2t), math.sin(th2t), math.cos(th4t), math.sin(th4t)
-    u_t, c3, s3 = coupler_trig(c2, sn2, c4, sn4, d, l)  # Eqs. 7-10
-    u2, u4, _, _ = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-34
-    s4 = sn4 * c3 - c4 * s3  # sin(theta~4 - theta3)
+def _cos_sin_near(base, cos_base, sin_base, x):
+    """cos and sin of ``base + x`` from the base angle's: for |x| <= SMALL_ROTATION by the
+    angle-addition formula with cos x and sin x from their Taylor series to x^12 and x^13
+    (truncated below 1e-25), within a few 1e-16 of math's on the sum (tested); otherwise
+    math's. A jaw's rotation is a few mrad: four multiply-adds instead of a trigonometric
+    call, which is most of the balance's cost on every sample."""
+    if not abs(x) <= SMALL_ROTATION:
+        t = base + x
+        return math.cos(t), math.sin(t)
+    r = _R
+    x2 = x * x
+    cx = 1.0 - x2 * r[0] * (1.0 - x2 * r[1] * (1.0 - x2 * r[2] * (1.0 - x2 * r[3] * (
+        1.0 - x2 * r[4] * (1.0 - x2 * r[5])))))
+    sx = x * (1.0 - x2 * r[6] * (1.0 - x2 * r[7] * (1.0 - x2 * r[8] * (1.0 - x2 * r[9] * (
+        1.0 - x2 * r[10] * (1.0 - x2 * r[11]))))))
+    return cos_base * cx - sin_base * sx, sin_base * cx + cos_base * sx
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _arm_near(x2, x4, geom):
+    """(u l s4, l s4 U2, l s4 U4) at the jaw rotations ``x2``, ``x4`` [rad]: what
+    :func:`_arms_kernel` computes for one sample, to round-off: the jaws' cosines and sines by
+    :func:`_cos_sin_near`, the length u~ by a square root and one reciprocal for its
+    quotients (``kinematics.coupler_trig`` and ``closure_partials_trig`` use hypot and
+    divide, which cost more than the rest on every sample).
+    ``geom`` = (theta2_hat, theta4_hat, d, l, rest length, cos and sin of both hats)."""
+    th2hat, th4hat, d, l, rest, cb2, sb2, cb4, sb4 = geom
+    c2, sn2 = _cos_sin_near(th2hat, cb2, sb2, x2)
+    c4, sn4 = _cos_sin_near(th4hat, cb4, sb4, x4)
+    re = d - l * c2 + l * c4  # Eq. 7
+    im = -l * sn2 + l * sn4  # Eq. 8
+    u_t = math.sqrt(re * re + im * im)  # Eq. 9
+    inv = 1.0 / u_t
+    s4 = (sn4 * re - c4 * im) * inv  # sin(theta~4 - theta3), theta3 by Eq. 10
+    s24 = sn2 * c4 - c2 * sn4
+    u2 = (d * l * sn2 + l * l * s24) * inv  # Eq. 33
+    u4 = (-d * l * sn4 - l * l * s24) * inv  # Eq. 34
     return (u_t - rest) * l * s4, l * s4 * u2, l * s4 * u4
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _balance_sums(theta2, theta4, design, c2, c4, r2, r4, th2hat, th4hat, d, l, rest):
+def _balance_sums(theta2, theta4, design, c2, c4, r2, r4, geom):
     """A = <u l s4> on the samples and B = <l s4 (U2 rate2 + U4 rate4)> on the fitted orbit
     (coefficients ``c2``, ``c4`` on the regressors ``design``, rates ``r2``, ``r4``) in one
-    pass, with the largest |fitted angle| of each jaw. The means are summed in runs of 256
-    samples (the error of a long running sum would grow with the block's length)."""
+    pass, with the largest |fitted angle| of each jaw (``geom`` as for :func:`_arm_near`).
+    The means are summed in runs of 256 samples (the error of a long running sum would grow
+    with the block's length)."""
     n = theta2.size
     p = design.shape[0]
     sum_a = 0.0
@@ -200,7 +238,7 @@ def _balance_sums(theta2, theta4, design, c2, c4, r2, r4, th2hat, th4hat, d, l, 
     max2 = 0.0
     max4 = 0.0
     for i in range(n):
-        arm, _, _ = _arm_at(th2hat + theta2[i], th4hat + theta4[i], d, l, rest)
+        arm, _, _ = _arm_near(theta2[i], theta4[i], geom)
         f2 = 0.0
         f4 = 0.0
         q2 = 0.0
@@ -211,7 +249,7 @@ def _balance_sums(theta2, theta4, design, c2, c4, r2, r4, th2hat, th4hat, d, l, 
             f4 += c4[j] * a
             q2 += r2[j] * a
             q4 += r4[j] * a
-        _, rate2, rate4 = _arm_at(th2hat + f2, th4hat + f4, d, l, rest)
+        _, rate2, rate4 = _arm_near(f2, f4, geom)
         run_a += arm
         run_b += rate2 * q2 + rate4 * q4
         max2 = max(max2, abs(f2))
@@ -225,31 +263,38 @@ def _balance_sums(theta2, theta4, design, c2, c4, r2, r4, th2hat, th4hat, d, l, 
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _balance_gradients(f2, f4, h2, h4, th2hat, th4hat, d, l, rest, ga, rarm, drarm):
+def _balance_gradients(f2, f4, h2, h4, geom, ga, rarm, drarm):
     """On fitted angles ``f2``, ``f4``: ``ga`` (2, n) d(u l s4)/d(theta2, theta4) by central
     differences of step 1e-6 |theta| + 1e-12 (:func:`_arm_grad`'s), ``rarm`` (2, n) l s4 U_i,
     and ``drarm`` (2, 2, n) d(l s4 U_j)/d theta_i by central differences of steps ``h2``,
-    ``h4``; the same operations as those functions on :func:`_arms`, sample by sample."""
+    ``h4``; those functions' operations on :func:`_arm_near`, sample by sample."""
     for i in range(f2.size):
         x2 = f2[i]
         x4 = f4[i]
-        _, rarm[0, i], rarm[1, i] = _arm_at(th2hat + x2, th4hat + x4, d, l, rest)
+        _, rarm[0, i], rarm[1, i] = _arm_near(x2, x4, geom)
         h = 1e-6 * abs(x2) + 1e-12
-        ap, _, _ = _arm_at(th2hat + (x2 + h), th4hat + x4, d, l, rest)
-        am, _, _ = _arm_at(th2hat + (x2 - h), th4hat + x4, d, l, rest)
+        ap, _, _ = _arm_near(x2 + h, x4, geom)
+        am, _, _ = _arm_near(x2 - h, x4, geom)
         ga[0, i] = (ap - am) / (2 * h)
         h = 1e-6 * abs(x4) + 1e-12
-        ap, _, _ = _arm_at(th2hat + x2, th4hat + (x4 + h), d, l, rest)
-        am, _, _ = _arm_at(th2hat + x2, th4hat + (x4 - h), d, l, rest)
+        ap, _, _ = _arm_near(x2, x4 + h, geom)
+        am, _, _ = _arm_near(x2, x4 - h, geom)
         ga[1, i] = (ap - am) / (2 * h)
-        _, p2, p4 = _arm_at(th2hat + (x2 + h2), th4hat + x4, d, l, rest)
-        _, m2, m4 = _arm_at(th2hat + (x2 - h2), th4hat + x4, d, l, rest)
+        _, p2, p4 = _arm_near(x2 + h2, x4, geom)
+        _, m2, m4 = _arm_near(x2 - h2, x4, geom)
         drarm[0, 0, i] = (p2 - m2) / (2 * h2)
         drarm[0, 1, i] = (p4 - m4) / (2 * h2)
-        _, p2, p4 = _arm_at(th2hat + x2, th4hat + (x4 + h4), d, l, rest)
-        _, m2, m4 = _arm_at(th2hat + x2, th4hat + (x4 - h4), d, l, rest)
+        _, p2, p4 = _arm_near(x2, x4 + h4, geom)
+        _, m2, m4 = _arm_near(x2, x4 - h4, geom)
         drarm[1, 0, i] = (p2 - m2) / (2 * h4)
         drarm[1, 1, i] = (p4 - m4) / (2 * h4)
+
+
+def _near_geometry(params: GripperParams) -> tuple:
+    """``geom`` of :func:`_arm_near` for ``params``."""
+    t2, t4 = params.theta2_hat, params.theta4_hat
+    return (t2, t4, params.frame_length, params.jaw_length, params.rest_length, math.cos(t2),
+            math.sin(t2), math.cos(t4), math.sin(t4))
 
 
 def _arms(params: GripperParams, theta2: np.ndarray, theta4: np.ndarray
@@ -363,11 +408,10 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
         raise ValueError(f"coef2 and coef4 must have the design's {a.shape[0]} rows")
     rate_coefs = [cf @ dmap for cf in coefs]  # the rate's coefficients on the regressors
     n = th[0].size
-    geom = (params.theta2_hat, params.theta4_hat, params.frame_length, params.jaw_length,
-            params.rest_length)
+    geom = _near_geometry(params)
     # A on the samples, B on the fitted orbit (l s4 U_i there, Eq. 13), in one pass
     big_a, big_b, max2, max4 = _balance_sums(th[0], th[1], a, coefs[0], coefs[1],
-                                             rate_coefs[0], rate_coefs[1], *geom)
+                                             rate_coefs[0], rate_coefs[1], geom)
     mean_a = a.mean(axis=1)
     g_rate = dmap @ mean_a  # d mean(rate)/d coef
     big_r = params.hinge_stiffness * float(np.mean(th[1])) + params.hinge_damping * float(
@@ -387,7 +431,7 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     ns = a_s.shape[1]
     ga, rarm_s, drarm = np.empty((2, ns)), np.empty((2, ns)), np.empty((2, 2, ns))
     h = 1e-6 * np.array([max2, max4]) + 1e-12
-    _balance_gradients(fs[0], fs[1], h[0], h[1], *geom, ga, rarm_s, drarm)
+    _balance_gradients(fs[0], fs[1], h[0], h[1], geom, ga, rarm_s, drarm)
     w_coef = []  # per angle i: (3, p) weights on the coefficients, plus the direct sample part
     w_samp = []
     for i in range(2):
