@@ -236,6 +236,14 @@ def _tau_grid(sp: MeasuredSpectrum) -> np.ndarray:
 
 def _linear_solve(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndarray | None):
     """NNLS of the whitened system sum_m x_m columns[:, m] = K*, x >= 0; (x, chi2)."""
+    return _solve_whitened(*_whitened(sp, columns, static_row))
+
+
+def _whitened(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndarray | None
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The whitened system (a, b) of :func:`_linear_solve`: each column of ``a`` depends on
+    its own column of ``columns`` (and entry of ``static_row``) alone, so a solve on some of
+    them may take those columns of ``a``."""
     w = sp.whitening()
     re, im = columns.real, columns.imag
     rows = np.einsum("nij,jnm->nim", w, np.stack([re, im]))  # (n, 2, m)
@@ -244,6 +252,11 @@ def _linear_solve(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndar
     if sp.static is not None and static_row is not None:
         a = np.vstack([a, static_row[None, :] / sp.static[1]])
         b = np.append(b, sp.static[0] / sp.static[1])
+    return a, b
+
+
+def _solve_whitened(a: np.ndarray, b: np.ndarray):
+    """(x, chi2) of the NNLS of a whitened system, its columns scaled to unit norm."""
     scale = np.maximum(np.linalg.norm(a, axis=0), 1e-300)
     try:
         x, rnorm = nonnegative_least_squares(a / scale, b, maxiter=50 * a.shape[1])
@@ -361,14 +374,16 @@ def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
     def starts(sp):
         cands = []
         grid = _tau_grid(sp)
+        # every grid arm's whitened column once; each combination takes its columns
+        cols = [np.ones_like(sp.omega) + 0j] + ([1j * sp.omega] if dashpot else [])
+        cols += [_arm(sp.omega, tau) for tau in grid]
+        static = np.zeros(len(cols))
+        static[0] = 1.0
+        a_all, rhs = _whitened(sp, np.stack(cols, axis=1), static)
         for taus in itertools.combinations(range(grid.size), n_arms):
             if any(b - a < 2 for a, b in itertools.pairwise(taus)):
                 continue
-            cols = [np.ones_like(sp.omega) + 0j] + ([1j * sp.omega] if dashpot else [])
-            cols += [_arm(sp.omega, grid[t]) for t in taus]
-            static = np.zeros(len(cols))
-            static[0] = 1.0
-            x, r = _linear_solve(sp, np.stack(cols, axis=1), static)
+            x, r = _solve_whitened(a_all[:, list(range(off)) + [off + t for t in taus]], rhs)
             if x is None:
                 continue
             p = list(x[:off])
