@@ -42,9 +42,11 @@ def _affine(params, op, k, omega) -> np.ndarray:
     """Eq. 38's polynomials at ``omega`` split by c (:class:`~instrument.linearization.
     DampingAffine`), stacked (8, n): p2_0, p2_1, p4_0, p4_1, q2_0, q2_1, q4_0, q4_1."""
     a = response_in_c(params, op, k, omega)  # Eq. 38 is affine in c
-    return np.ascontiguousarray(np.stack(
-        [np.broadcast_to(v, omega.shape) for v in (a.p2_0, a.p2_1, a.p4_0, a.p4_1, a.q2_0,
-                                                   a.q2_1, a.q4_0, a.q4_1)]), dtype=complex)
+    out = np.empty((8, omega.size), dtype=complex)
+    for row, v in zip(out, (a.p2_0, a.p2_1, a.p4_0, a.p4_1, a.q2_0, a.q2_1, a.q4_0, a.q4_1),
+                      strict=True):
+        row[...] = v  # an array over omega, or a constant
+    return out
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
