@@ -74,15 +74,15 @@ def loop_margins(
 
 
 def _plant_response(k: float, params: GripperParams, grip_torque: float, rate_hz: float,
-                    omega=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(omega, W21(i omega), e^{-1.5 i omega h}) of :func:`loop_margins`' loop."""
+                    omega=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(omega, s = i omega, W21(s), e^{-1.5 s h}) of :func:`loop_margins`' loop."""
     omega = _default_omega(rate_hz) if omega is None else omega
     s = 1j * omega
     sample = KelvinVoigt(k, 1e-3)
     op = equilibrium_for_torque(params, sample, grip_torque)
     plant = w21(coefficients(params, sample, op), omega)
     h = 1.0 / rate_hz
-    return omega, plant, np.exp(-1.5 * s * h)
+    return omega, s, plant, np.exp(-1.5 * s * h)
 
 
 @lru_cache(maxsize=8)
@@ -96,8 +96,7 @@ def _default_omega(rate_hz: float) -> np.ndarray:
 def _margins(ki: float, kp: float, kd: float, response) -> tuple[float, float, float]:
     """:func:`loop_margins` of the PID (ki, kp, kd) on a plant response of
     :func:`_plant_response` (the same plant serves every gain)."""
-    omega, plant, delay = response
-    s = 1j * omega
+    omega, s, plant, delay = response
     ctrl = ki / s + kp + kd * s
     loop = ctrl * plant * delay
     mag = np.abs(loop)

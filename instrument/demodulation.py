@@ -511,7 +511,7 @@ def _local_cov(t: np.ndarray, resid: np.ndarray, omega: float) -> np.ndarray | N
     c = (z[:, :, None] * np.conj(z[:, None, :])).mean(axis=0)  # cross-spectrum at omega
     rot = np.array([[0.0, -1.0], [1.0, 0.0]])
     # block (i, j) = 0.5 [[Re c_ij, -Im c_ij], [Im c_ij, Re c_ij]] (circular complex noise)
-    return 0.5 * (np.kron(c.real, np.eye(2)) + np.kron(c.imag, rot))
+    return 0.5 * (_kron(c.real, np.eye(2)) + _kron(c.imag, rot))
 
 
 def demodulate(t, x, omega: float, *, drift: bool | int = True,

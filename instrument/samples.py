@@ -201,8 +201,8 @@ def springpot_prony(c_alpha: float, alpha: float, band=DEFAULT_BAND, *,
 
     Relaxation times are log-spaced, ``per_decade`` a decade, from 10^-margin / high to
     10^margin / low; the non-negative arm weights and dashpot solve a non-negative least
-    squares fit (Lawson-Hanson, :func:`~instrument.solvers.nonnegative_least_squares`) of K* relative to |K*| on a grid of
-    20 frequencies a decade over the band. If NNLS fails, the closed-form quadrature of
+    squares fit (Lawson-Hanson, :func:`~instrument.solvers.nonnegative_least_squares`) of K*
+    relative to |K*| on a grid of 20 frequencies a decade over the band. If NNLS fails, the closed-form quadrature of
     Eq. T10 (midpoint rule in ln tau, tails lumped into one long arm and the dashpot) is
     used. The arms carry no spring in parallel: the result is a fluid, like the springpot.
 
