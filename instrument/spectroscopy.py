@@ -263,19 +263,23 @@ def with_model_fits(result: MeasurementResult, *, static: tuple[float, float] | 
 
 
 FLUID_MODELS = ("maxwell", "power-law")  # models that carry no static force at all
+# the parameter that holds a static force, in the models that may carry one
+EQUILIBRIUM_SPRING = {"zener": "k_inf", "generalized-maxwell": "k_inf",
+                      "fractional-kelvin-voigt": "k"}
 
 
 def flows(fit: ModelFitResult) -> bool:
     """True when the fitted model has no equilibrium stiffness (a fluid or a creeping solid).
 
     Maxwell and power-law samples never hold a static force; a generalized Maxwell body or a
-    Zener whose equilibrium spring ``k_inf`` is not resolved from zero (below 2 of its stds)
-    does not either.
+    Zener whose equilibrium spring ``k_inf`` is not resolved from zero (below 2 of its stds),
+    or a fractional Kelvin-Voigt whose spring ``k`` is not (a springpot alone, i.e. a power
+    law), does not either. A spring at its bound 0 has no std (nan): it is not resolved.
     """
     if fit.model in FLUID_MODELS:
         return True
-    k_inf = fit.parameters.get("k_inf")
-    return k_inf is not None and not k_inf.value > 2 * k_inf.std
+    spring = fit.parameters.get(EQUILIBRIUM_SPRING.get(fit.model, ""))
+    return spring is not None and not spring.value > 2 * spring.std
 
 
 def without_equilibrium_stiffness(result: MeasurementResult) -> MeasurementResult:

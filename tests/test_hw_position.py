@@ -24,6 +24,7 @@ from instrument.samples import (
     parse_sample,
 )
 from instrument.simulator import SimulatedGripper
+from instrument.spectroscopy import flows
 
 
 @pytest.fixture
@@ -169,7 +170,13 @@ def test_a_power_law_sample_is_measured_in_the_position_drive_through_the_emulat
         result = run_measurement(gripper, config, lambda e: isinstance(e, Status)
                                  and messages.append(e.message))
     assert any("holding jaw 2's position" in m for m in messages)
-    assert result.selected_model == "power-law"
+    # The power law, or the fractional Kelvin-Voigt whose spring is not resolved from zero (a
+    # springpot alone: the same law). Which of the two BIC picks depends on the noise, and
+    # through the emulator the noise drawn depends on the host's timing: of 12 runs on the
+    # simulated backend one came within 0.12 of the margin, and CI has seen the other.
+    chosen = next(m for m in result.models if m.selected)
+    assert chosen.model == "power-law" or (chosen.model == "fractional-kelvin-voigt"
+                                           and flows(chosen)), result.model_summary
     assert "no equilibrium stiffness" in result.stiffness.note
     for p in result.spectrum:
         exact = complex(truth.complex_stiffness(p.omega))

@@ -11,9 +11,14 @@ from instrument.equilibrium import equilibrium_for_torque
 from instrument.measurement import run_measurement
 from instrument.moduli import Prism
 from instrument.params import DEFAULT_GRIPPER, KelvinVoigt
-from instrument.results import Estimate, MeasurementResult, SpectrumPoint
+from instrument.results import Estimate, MeasurementResult, ModelFitResult, Parameter, SpectrumPoint
 from instrument.simulator import SimulatedGripper
-from instrument.spectroscopy import MIN_FIT_FREQUENCIES, spectrum_points, with_model_fits
+from instrument.spectroscopy import (
+    MIN_FIT_FREQUENCIES,
+    flows,
+    spectrum_points,
+    with_model_fits,
+)
 
 K, C = 0.02, 2e-3
 OMEGAS = (5.0, 20.0, 80.0, 320.0)
@@ -180,6 +185,28 @@ def _assert_spectrum_within(result, truth, n_std=5.0):
         exact = complex(truth.complex_stiffness(p.omega))
         assert abs(p.storage - exact.real) < n_std * p.storage_std, p
         assert abs(p.loss - exact.imag) < n_std * p.loss_std, p
+
+
+def _fit(model, **parameters):
+    return ModelFitResult(model, {n: Parameter(v, s, "N/m") for n, (v, s) in parameters.items()},
+                          1.0, 1, 0.3, 5.0, 6.0)
+
+
+@pytest.mark.parametrize(("fit", "expected"), [
+    (_fit("power-law", k0=(0.01, 1e-5), alpha=(0.2, 1e-4)), True),
+    (_fit("maxwell", k=(0.01, 1e-5), c=(1e-3, 1e-6)), True),
+    (_fit("kelvin-voigt", k=(0.01, 1e-5), c=(1e-3, 1e-6)), False),
+    (_fit("zener", k_inf=(1e-3, 1e-5), k1=(0.01, 1e-5), c1=(1e-3, 1e-6)), False),
+    (_fit("zener", k_inf=(1e-5, 1e-5), k1=(0.01, 1e-5), c1=(1e-3, 1e-6)), True),
+    (_fit("generalized-maxwell", k_inf=(1e-14, math.nan), k1=(0.01, 1e-5)), True),
+    (_fit("fractional-kelvin-voigt", k=(5.5e-5, 3.7e-5), c_alpha=(6.3e-3, 3e-5)), True),
+    (_fit("fractional-kelvin-voigt", k=(1.2e-14, math.nan), c_alpha=(6.3e-3, 2e-6)), True),
+    (_fit("fractional-kelvin-voigt", k=(1e-3, 4e-5), c_alpha=(6.3e-3, 3e-5)), False),
+], ids=["power-law", "maxwell", "kelvin-voigt", "zener-spring", "zener-no-spring",
+        "gm-spring-at-bound", "fkv-spring-unresolved", "fkv-spring-at-bound", "fkv-spring"])
+def test_a_model_flows_when_its_equilibrium_spring_is_not_resolved_from_zero(fit, expected):
+    """A fractional Kelvin-Voigt whose k is within 2 std of 0 (or at its bound) is a power law."""
+    assert flows(fit) is expected
 
 
 def test_a_creeping_grip_is_held_in_position_and_its_spectrum_measured_there():
