@@ -319,9 +319,10 @@ def analyse_frequency(
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, omega) >= 4 else 1
     # the balance's too; a block too short for a lock-in is refused by demodulate_many
     design = lockin_line_regressors(block.t, [omega], degree) if len(block) > 1 else None
+    resid = np.empty((3, len(block)))  # the balance's noise comes from them
     phasors, cov = demodulate_many(
         block.t, [block.theta2, block.theta4, block.tau2], omega, drift=degree, noise=noise,
-        regressors=design,
+        regressors=design, residuals=resid,
     )
     if noise == "readout":
         phasors, cov = _exact_torque(phasors, cov)
@@ -329,7 +330,7 @@ def analyse_frequency(
     return _frequency_data(
         params, op, block, omega, mode, k_static, phasors, cov, noise=noise, degree=degree,
         readout=readout, settle_periods=settle_periods,
-        balance=(_block_balance(params, block, [omega], [x2], [x4], noise, design)
+        balance=(_block_balance(params, block, [omega], [x2], [x4], noise, design, resid[:2])
                  if balance else None),
         inversions=inversions, amplitude_peak=peak_amplitude(block.theta4),
         amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
@@ -362,16 +363,17 @@ def analyse_multisine(
     degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, min(omegas)) >= 4 else 1
     # the balance's too; a block too short for a lock-in is refused by demodulate_lines
     design = lockin_line_regressors(block.t, omegas, degree) if len(block) > 1 else None
+    resid = np.empty((3, len(block)))  # the balance's noise comes from them
     lines, covs = demodulate_lines(
         block.t, [block.theta2, block.theta4, block.tau2], omegas, drift=degree, noise=noise,
-        regressors=design,
+        regressors=design, residuals=resid,
     )
     if noise == "readout":
         lines, covs = (list(v) for v in zip(*(_exact_torque(ln, cv)
                                                for ln, cv in zip(lines, covs, strict=True)),
                                              strict=True))
     balance = _block_balance(params, block, omegas, [ln[0] for ln in lines],
-                             [ln[1] for ln in lines], noise, design)
+                             [ln[1] for ln in lines], noise, design, resid[:2])
     out = []
     for j, (w, phasors, cov) in enumerate(zip(omegas, lines, covs, strict=True)):
         amp = phasors[1].amplitude
@@ -471,7 +473,8 @@ def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, n
 
 def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[float],
                    x2s: Sequence[Demodulated], x4s: Sequence[Demodulated], noise: str,
-                   design: np.ndarray, batches: int = BATCHES) -> Balance | None:
+                   design: np.ndarray, resid: np.ndarray | None = None,
+                   batches: int = BATCHES) -> Balance | None:
     """Jaw 4's mean force balance over the block; None if the block is too short for it.
 
     ``omegas`` are the excited lines (one for a stepped sine), ``x2s``/``x4s`` their lock-in
@@ -480,7 +483,8 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
     differences (``"readout"``: closed loop, where the balance holds for the motion the loop
     adds and only the readout noise disturbs it) or from their batch means with the degrees
     of freedom the lock-in left them (``"local"``); :func:`block_balance` propagates it.
-    ``design`` holds the lock-in's regressors (:func:`lockin_line_regressors` of the block).
+    ``design`` holds the lock-in's regressors (:func:`lockin_line_regressors` of the block),
+    ``resid`` the lock-in's residuals of theta2 and theta4 (2, n) if the caller has them.
     """
     t = np.asarray(block.t, float)
     if t.size < 2 * batches:
@@ -489,7 +493,8 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
     rate_map = lockin_rate_map(omegas, degree, 0.5 * (t[-1] - t[0]))
     coefs = [np.array([ds[0].offset, *(v for d in ds for v in (d.phasor.real, -d.phasor.imag)),
                        *ds[0].trend]) for ds in (x2s, x4s)]
-    resid = np.vstack([block.theta2 - coefs[0] @ design, block.theta4 - coefs[1] @ design])
+    if resid is None:
+        resid = np.vstack([block.theta2 - coefs[0] @ design, block.theta4 - coefs[1] @ design])
     if noise == "readout":
         noise_cov, _ = difference_cov(resid)
     else:

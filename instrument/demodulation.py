@@ -42,8 +42,6 @@ from typing import Literal
 import numba
 import numpy as np
 
-from .batch_means import difference_cov
-
 __all__ = [
     "Demodulated",
     "demodulate",
@@ -218,6 +216,7 @@ def demodulate_many(
     drift: bool | int = True,
     noise: NoiseModel = "white",
     regressors: np.ndarray | None = None,
+    residuals: np.ndarray | None = None,
 ) -> tuple[list[Demodulated], np.ndarray]:
     """Lock-in demodulation of several signals sampled at the same times.
 
@@ -239,6 +238,9 @@ def demodulate_many(
         ``lockin_regressors(t, omega, int(drift))`` of these very ``t`` and ``omega``, if the
         caller has them already (a block's balance uses them too; only their shape is
         checked); computed here otherwise.
+    residuals : numpy.ndarray, optional
+        A C-contiguous float array of shape (m, n) that receives the fit's residuals (the
+        signals less their fitted trajectories), for a caller that uses them too.
 
     Returns
     -------
@@ -260,18 +262,10 @@ def demodulate_many(
     if n <= p:
         raise ValueError("too few samples for the fit")
     a = _regressors(regressors, t, [omega], degree)
-    centre = x.mean(axis=1)  # fit the centred signals: smaller dynamic range
-    xc = x - centre[:, None]
-    # Normal equations: the regressors are nearly orthogonal over whole periods (cond ~ 3).
-    gram = a @ a.T
-    coef = np.linalg.solve(gram, a @ xc.T)  # shape (p, m)
-    resid = xc - coef.T @ a
-    coef[0] += centre
-    unscaled = np.linalg.inv(gram)[1:3, 1:3]  # (A^T A)^-1 for (a, b)
+    coef, resid, s, noise_s, inv = _least_squares(a, x, noise, residuals)
+    unscaled = inv[1:3, 1:3]  # (A^T A)^-1 for (a, b)
     flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
     base = flip @ unscaled @ flip
-    s = resid @ resid.T / (n - p)  # residual (cross-)covariance per sample
-    noise_s = difference_cov(resid)[0] if noise == "readout" else s
     cov = _kron(noise_s, base)  # block (i, j) = s_ij (A^T A)^-1 on (Re X, Im X)
     if noise == "local":
         local = _local_cov(t, resid, omega)
@@ -300,6 +294,7 @@ def demodulate_lines(
     drift: bool | int = True,
     noise: NoiseModel = "white",
     regressors: np.ndarray | None = None,
+    residuals: np.ndarray | None = None,
 ) -> tuple[list[list[Demodulated]], list[np.ndarray]]:
     """Simultaneous lock-in of several lines (a multisine) in several signals.
 
@@ -314,7 +309,7 @@ def demodulate_lines(
     orthogonal, so each line's phasor is what :func:`demodulate_many` would give for a
     single sine, free of the other lines (no leakage). Parameters as for
     :func:`demodulate_many`, with ``omegas`` the lines [rad/s] (and ``regressors``
-    :func:`lockin_line_regressors` of them).
+    :func:`lockin_line_regressors` of them, ``residuals`` an (m, n) array for the residuals).
 
     Returns
     -------
@@ -347,15 +342,7 @@ def demodulate_lines(
     if n <= p:
         raise ValueError("too few samples for the fit")
     a = _regressors(regressors, t, omegas, degree)  # 1, (cos, sin) per line, P1..Pd
-    centre = x.mean(axis=1)
-    xc = x - centre[:, None]
-    gram = a @ a.T
-    coef = np.linalg.solve(gram, a @ xc.T)  # shape (p, m)
-    resid = xc - coef.T @ a
-    coef[0] += centre
-    inv = np.linalg.inv(gram)
-    s = resid @ resid.T / (n - p)
-    noise_s = difference_cov(resid)[0] if noise == "readout" else s
+    coef, resid, s, noise_s, inv = _least_squares(a, x, noise, residuals)
     flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
     trend_rows = slice(1 + 2 * nl, p)
     results, covs = [], []
@@ -379,6 +366,113 @@ def demodulate_lines(
         results.append(line)
         covs.append(cov)
     return results, covs
+
+
+def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | None):
+    """The lock-in's fit of the signals ``x`` (m, n) on the regressors ``a`` (p, n).
+
+    Returns the coefficients (p, m), the residuals (m, n; into ``out`` if given), their
+    (cross-)covariance per sample ``resid resid^T / (n - p)``, the noise covariance the
+    phasors' covariance scales (that one, or under ``noise="readout"`` the first differences'
+    :func:`~instrument.batch_means.difference_cov`) and (A^T A)^-1. The signals are fitted
+    centred (a smaller dynamic range) by the normal equations: over whole periods the
+    regressors are nearly orthogonal (cond ~ 3). Both passes over the samples are compiled
+    (:func:`_normal_sums`, :func:`_residual_sums`); ``tests/test_demodulation.py`` checks them
+    against the same algebra in numpy.
+    """
+    (p, n), m = a.shape, x.shape[0]
+    a = np.ascontiguousarray(a)
+    x = np.ascontiguousarray(x)
+    if out is None:
+        resid = np.empty((m, n))
+    elif out.shape != (m, n) or out.dtype != np.float64 or not out.flags.c_contiguous:
+        raise ValueError(f"residuals must be a C-contiguous float array of shape {(m, n)}")
+    else:
+        resid = out
+    centre, gram, rhs = _normal_sums(a, x)
+    coef = np.linalg.solve(gram, rhs)  # shape (p, m)
+    rr, dd = _residual_sums(a, x, centre, coef, resid, noise == "readout")
+    coef[0] += centre
+    s = rr / (n - p)  # residual (cross-)covariance per sample
+    noise_s = dd / (2.0 * (n - 1)) if noise == "readout" else s  # difference_cov's
+    return coef, resid, s, noise_s, np.linalg.inv(gram)
+
+
+# The sums below are dot products over runs of RUN samples (the error of a long running sum
+# would grow with the block's length); within a run the compiler may reorder the additions
+# (fastmath "reassoc", which lets it use vector registers): round-off only.
+RUN = 256
+_SUMS = {"reassoc", "contract"}
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_SUMS)
+def _normal_sums(a, x):
+    """The signals' means, A A^T and A (x - mean)^T (p, p and p, m)."""
+    (p, n), m = a.shape, x.shape[0]
+    centre = np.zeros(m)
+    for j in range(m):
+        total = 0.0
+        for k0 in range(0, n, RUN):
+            run = 0.0
+            for k in range(k0, min(k0 + RUN, n)):
+                run += x[j, k]
+            total += run
+        centre[j] = total / n
+    gram = np.zeros((p, p))
+    rhs = np.zeros((p, m))
+    for k0 in range(0, n, RUN):
+        k1 = min(k0 + RUN, n)
+        for i in range(p):
+            for q in range(i + 1):
+                run = 0.0
+                for k in range(k0, k1):
+                    run += a[i, k] * a[q, k]
+                gram[i, q] += run
+            for j in range(m):
+                c = centre[j]
+                run = 0.0
+                for k in range(k0, k1):
+                    run += a[i, k] * (x[j, k] - c)
+                rhs[i, j] += run
+    for i in range(p):
+        for q in range(i):
+            gram[q, i] = gram[i, q]
+    return centre, gram, rhs
+
+
+@numba.njit(cache=True, nogil=True, fastmath=_SUMS)
+def _residual_sums(a, x, centre, coef, resid, differences):
+    """The residuals x - mean - coef^T A into ``resid`` (m, n), their sum of products
+    resid resid^T and, if ``differences``, that of their first differences (else zeros)."""
+    (p, n), m = a.shape, x.shape[0]
+    for j in range(m):
+        c = centre[j]
+        for k in range(n):
+            resid[j, k] = x[j, k] - c
+        for i in range(p):
+            w = coef[i, j]
+            for k in range(n):
+                resid[j, k] -= w * a[i, k]
+    rr = np.zeros((m, m))
+    dd = np.zeros((m, m))
+    for k0 in range(0, n, RUN):
+        k1 = min(k0 + RUN, n)
+        for j in range(m):
+            for q in range(j + 1):
+                run = 0.0
+                for k in range(k0, k1):
+                    run += resid[j, k] * resid[q, k]
+                rr[j, q] += run
+                if differences:
+                    run = 0.0
+                    for k in range(max(k0, 1), k1):  # the first is of samples 1 and 0
+                        run += (resid[j, k] - resid[j, k - 1]) * (resid[q, k] - resid[q, k - 1])
+                    dd[j, q] += run
+    for j in range(m):
+        for q in range(j):
+            rr[q, j] = rr[j, q]
+            dd[q, j] = dd[j, q]
+    return rr, dd
 
 
 def lockin_regressors(t, omega: float, degree: int, *, derivative: bool = False) -> np.ndarray:
@@ -406,27 +500,41 @@ def lockin_line_regressors(t, omegas: Sequence[float], degree: int, *,
     -------
     numpy.ndarray, shape (1 + 2 L + degree, n)
     """
-    t = np.asarray(t, dtype=float)
-    tm = 0.5 * (t[0] + t[-1])
+    t = np.ascontiguousarray(t, dtype=float)
     half = 0.5 * (t[-1] - t[0])
-    n_lines = len(omegas)
-    a = np.empty((1 + 2 * n_lines + degree, t.size))
-    a[0] = 1.0
-    for i, w in enumerate(omegas):
-        np.cos(w * t, out=a[1 + 2 * i])
-        np.sin(w * t, out=a[2 + 2 * i])
-    if degree:  # P1..Pd of the reduced time, written in place (numpy's legvander recursion)
-        tau = (t - tm) / half
-        rows = [a[0]] + [a[1 + 2 * n_lines + j] for j in range(degree)]  # P0 = the constant
-        rows[1][:] = tau
-        for i in range(2, degree + 1):
-            np.multiply(rows[i - 1], tau, out=rows[i])
-            rows[i] *= 2 * i - 1
-            rows[i] -= rows[i - 2] * (i - 1)
-            rows[i] /= i
+    w = np.array([float(v) for v in omegas])
+    a = np.empty((1 + 2 * w.size + int(degree), t.size))
+    _fill_regressors(t, w, a)
     if derivative:
         return lockin_rate_map(omegas, degree, half) @ a
     return a
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_regressors(t, omegas, a):
+    """The rows of :func:`lockin_line_regressors` into ``a`` (1 + 2 L + degree, n), sample by
+    sample: cos and sin of omega t as numpy's (both are the C library's), and P1..Pd of the
+    reduced time by numpy's ``legvander`` recursion, the same operations in the same order
+    (``tests/test_demodulation.py`` checks every value against numpy's)."""
+    n_lines, n = omegas.size, t.size
+    degree = a.shape[0] - 1 - 2 * n_lines
+    tm = 0.5 * (t[0] + t[-1])
+    half = 0.5 * (t[-1] - t[0])
+    base = 1 + 2 * n_lines
+    for k in range(n):
+        a[0, k] = 1.0
+        for i in range(n_lines):
+            x = omegas[i] * t[k]
+            a[1 + 2 * i, k] = math.cos(x)
+            a[2 + 2 * i, k] = math.sin(x)
+        if degree:
+            tau = (t[k] - tm) / half
+            a[base, k] = tau
+            before, last = 1.0, tau  # P_(i-2), P_(i-1)
+            for i in range(2, degree + 1):
+                v = ((last * tau) * (2 * i - 1) - before * (i - 1)) / i
+                a[base + i - 1, k] = v
+                before, last = last, v
 
 
 def _slope_at_middle(trend: np.ndarray, half_span: float) -> float:

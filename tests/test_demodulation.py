@@ -278,3 +278,62 @@ def test_regressors_given_are_the_ones_it_would_build_and_are_checked():
         [(d.phasor, d.offset, d.trend) for d in ln] for ln in given_l]
     with pytest.raises(ValueError, match="regressors must have shape"):
         demodulate_many(t, x, 31.4, drift=3, regressors=lockin_line_regressors(t, [31.4], 1))
+
+
+@pytest.mark.parametrize("omegas, degree", [([3.0], 0), ([3.0], 1), ([31.1], 3),
+                                            ([3.0, 30.0, 62.0], 3), ([7.0, 21.0], 5),
+                                            ([300.0], 8)])
+def test_the_compiled_regressors_are_numpy_s_to_the_last_bit(omegas, degree):
+    """cos and sin of omega t as numpy's, P1..Pd as numpy's legvander (same operations)."""
+    from instrument.demodulation import lockin_line_regressors
+
+    t = 12.3 + np.arange(40001) / 1e4
+    tau = (t - 0.5 * (t[0] + t[-1])) / (0.5 * (t[-1] - t[0]))
+    ref = [np.ones_like(t)]
+    for w in omegas:
+        ref += [np.cos(w * t), np.sin(w * t)]
+    ref += list(np.polynomial.legendre.legvander(tau, degree).T[1:])
+    np.testing.assert_array_equal(lockin_line_regressors(t, omegas, degree), np.array(ref))
+
+
+@pytest.mark.parametrize("n, lines, degree", [(1201, [314.0], 0), (2001, [31.4], 1),
+                                              (20000, [31.4], 3), (83777, [3.0], 3),
+                                              (30000, [10.0, 20.0, 40.0], 3)])
+def test_the_compiled_fit_is_the_normal_equations_in_numpy(n, lines, degree):
+    """Coefficients, residuals, their covariance and that of their first differences against
+    numpy's algebra (centred signals, normal equations), to round-off, over one period or
+    more (where the lock-in is used: the regressors nearly orthogonal)."""
+    from instrument.batch_means import difference_cov
+    from instrument.demodulation import _least_squares, lockin_line_regressors
+
+    rng = np.random.default_rng(n)
+    t = 4.2 + np.arange(n) / 1e4
+    a = lockin_line_regressors(t, lines, degree)
+    x = np.array([0.01 + 1e-4 * np.sin(lines[0] * t + 0.3) + 1e-6 * rng.standard_normal(n),
+                  0.03 + 2e-4 * np.cos(lines[-1] * t) + 1e-6 * rng.standard_normal(n),
+                  -1e-9 + 1e-11 * np.sin(lines[0] * t) + 1e-13 * rng.standard_normal(n)])
+    centre = x.mean(axis=1)
+    xc = x - centre[:, None]
+    gram = a @ a.T
+    coef = np.linalg.solve(gram, a @ xc.T)
+    resid = xc - coef.T @ a
+    coef[0] += centre
+    out = np.empty_like(x)
+    got_coef, got_resid, s, noise_s, inv = _least_squares(a, x, "readout", out)
+    assert got_resid is out
+    for j in range(3):  # each signal's coefficients to round-off of the largest
+        np.testing.assert_allclose(got_coef[:, j], coef[:, j], rtol=0,
+                                   atol=1e-12 * np.max(np.abs(coef[:, j])))
+    for j in range(3):  # each signal's residuals to round-off of the signal itself
+        np.testing.assert_allclose(got_resid[j], resid[j], rtol=0,
+                                   atol=1e-12 * np.max(np.abs(x[j])))
+    p = a.shape[0]
+    scale = np.sqrt(np.outer(np.diag(s), np.diag(s)))
+    np.testing.assert_allclose(s / scale, resid @ resid.T / (n - p) / scale, atol=1e-9)
+    np.testing.assert_allclose(noise_s / scale, difference_cov(resid)[0] / scale, atol=1e-9)
+    np.testing.assert_allclose(inv, np.linalg.inv(gram), rtol=0,
+                               atol=1e-12 * np.max(np.abs(inv)))
+    white = _least_squares(a, x, "white", None)
+    assert white[3] is white[2]  # the white model's noise is the residual covariance
+    with pytest.raises(ValueError, match="residuals must be a C-contiguous float array"):
+        _least_squares(a, x, "white", np.empty((2, n)))
