@@ -28,6 +28,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 from scipy.special import chdtrc
 
@@ -123,8 +124,13 @@ class MeasuredSpectrum:
 
     @property
     def values(self) -> np.ndarray:
-        """K* = K' + i K'' [N/m], complex."""
-        return self.storage + 1j * self.loss
+        """K* = K' + i K'' [N/m], complex (computed once; read-only)."""
+        z = self.__dict__.get("_values")
+        if z is None:
+            z = self.storage + 1j * self.loss
+            z.flags.writeable = False
+            object.__setattr__(self, "_values", z)
+        return z
 
     @property
     def n_data(self) -> int:
@@ -476,18 +482,17 @@ def _dp_dtheta(p: np.ndarray, kinds) -> np.ndarray:
 
 
 def _residuals(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray) -> np.ndarray:
+    """W (K*(p) - K*_measured) by frequency, (Re, Im), then (k_eq(p) - k_static) / std."""
     p = _from_theta(th, spec.kinds)
     try:
         model = spec.build(p)
     except ValueError:
         return np.full(sp.n_data, 1e150)
     diff = np.asarray(model.complex_stiffness(sp.omega) - sp.values, dtype=complex)
-    # (Re, Im) of each frequency: the complex array's own memory, (n, 2)
-    r = np.einsum("nij,nj->ni", w, diff.view(float).reshape(-1, 2)).reshape(-1)
+    static = math.nan
     if sp.static is not None:
-        k_eq = model.equilibrium_stiffness or 0.0
-        r = np.append(r, (k_eq - sp.static[0]) / sp.static[1])
-    return r
+        static = ((model.equilibrium_stiffness or 0.0) - sp.static[0]) / sp.static[1]
+    return _whitened_residuals(w, diff, static, sp.n_data)
 
 
 def _jacobian(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray) -> np.ndarray:
@@ -495,11 +500,41 @@ def _jacobian(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray) 
     p = _from_theta(th, spec.kinds)
     dk, dk_eq = spec.grad(sp.omega, p)
     d = _dp_dtheta(p, spec.kinds)
-    parts = np.ascontiguousarray(dk, dtype=complex).view(float).reshape(dk.shape[0], p.size, 2)
-    rows = np.einsum("nij,nmj->nim", w, parts).reshape(-1, p.size)  # (Re, Im) whitened
-    if sp.static is not None:
-        rows = np.vstack([rows, dk_eq[None, :] / sp.static[1]])
-    return rows * d
+    static = math.nan if sp.static is None else sp.static[1]
+    return _whitened_jacobian(w, np.asarray(dk, dtype=complex), np.asarray(dk_eq, dtype=float),
+                              static, d, sp.n_data)
+
+
+@numba.njit(cache=True, nogil=True)
+def _whitened_residuals(w, diff, static, n_data):
+    """(W_j (Re, Im) of diff_j for each frequency j, then ``static`` if there is a static
+    point (n_data odd)): numpy's einsum "nij,nj->ni", the same products and sums."""
+    out = np.empty(n_data)
+    for j in range(diff.size):
+        re, im = diff[j].real, diff[j].imag
+        out[2 * j] = w[j, 0, 0] * re + w[j, 0, 1] * im
+        out[2 * j + 1] = w[j, 1, 0] * re + w[j, 1, 1] * im
+    if n_data > 2 * diff.size:
+        out[n_data - 1] = static
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _whitened_jacobian(w, dk, dk_eq, static_std, d, n_data):
+    """The Jacobian's rows: W_j (Re, Im) of dK*/dp at each frequency (einsum
+    "nij,nmj->nim"'s products and sums), then dK_eq/dp / std if there is a static point;
+    every column times dp/dtheta ``d``."""
+    n, m = dk.shape
+    out = np.empty((n_data, m))
+    for j in range(n):
+        for q in range(m):
+            re, im = dk[j, q].real, dk[j, q].imag
+            out[2 * j, q] = (w[j, 0, 0] * re + w[j, 0, 1] * im) * d[q]
+            out[2 * j + 1, q] = (w[j, 1, 0] * re + w[j, 1, 1] * im) * d[q]
+    if n_data > 2 * n:
+        for q in range(m):
+            out[n_data - 1, q] = (dk_eq[q] / static_std) * d[q]
+    return out
 
 
 def _bounds(spec: _Spec, sp: MeasuredSpectrum) -> tuple[np.ndarray, np.ndarray]:

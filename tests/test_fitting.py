@@ -303,3 +303,28 @@ def test_a_start_that_stops_lowering_chi2_is_cut_short():
     assert spent <= 2 * F.CHUNK_NFEV * 2 + 1
     assert 0.5e6 < res.cost < 0.5e6 + 12.1  # lower than at the start, not at the floor
     assert np.max(np.abs(res.x - 1.0)) > 1e-3
+
+
+@pytest.mark.parametrize("static", [None, (0.01, 1e-4)])
+def test_the_compiled_whitening_is_numpy_s_einsum_to_the_last_bit(static):
+    """The residuals and the Jacobian's rows: W_j (Re, Im) at each frequency, as numpy's
+    einsum computes them, then the static point's row; columns times dp/dtheta."""
+    from instrument.fitting import _whitened_jacobian, _whitened_residuals
+
+    rng = np.random.default_rng(7)
+    n, m = 9, 5
+    cov = np.array([np.cov(rng.standard_normal((2, 6))) for _ in range(n)])
+    w = np.linalg.inv(np.linalg.cholesky(cov))
+    diff = rng.standard_normal(n) + 1j * rng.standard_normal(n)
+    dk = rng.standard_normal((n, m)) + 1j * rng.standard_normal((n, m))
+    dk_eq, d = rng.standard_normal(m), rng.uniform(0.1, 2.0, m)
+    n_data = 2 * n + (static is not None)
+    term = math.nan if static is None else 0.37
+    ref = np.einsum("nij,nj->ni", w, diff.view(float).reshape(-1, 2)).reshape(-1)
+    rows = np.einsum("nij,nmj->nim", w, dk.view(float).reshape(n, m, 2)).reshape(-1, m)
+    if static is not None:
+        ref = np.append(ref, term)
+        rows = np.vstack([rows, dk_eq[None, :] / static[1]])
+    std = math.nan if static is None else static[1]
+    np.testing.assert_array_equal(_whitened_residuals(w, diff, term, n_data), ref)
+    np.testing.assert_array_equal(_whitened_jacobian(w, dk, dk_eq, std, d, n_data), rows * d)
