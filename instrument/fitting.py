@@ -41,7 +41,7 @@ from .samples import (
     PowerLaw,
     Zener,
 )
-from .solvers import nonnegative_least_squares
+from .solvers import nonnegative_least_squares, nonnegative_least_squares_on_columns
 
 __all__ = [
     "REJECT_P",
@@ -272,9 +272,14 @@ def _solve_whitened(a: np.ndarray, b: np.ndarray):
 
 
 def _scales(sp: MeasuredSpectrum) -> tuple[float, float]:
-    k_scale = float(np.median(np.abs(sp.values)))
-    c_scale = k_scale / float(np.exp(np.mean(np.log(sp.omega))))
-    return max(k_scale, 1e-300), max(c_scale, 1e-300)
+    """The spectrum's typical stiffness [N/m] and damping [N s/m] (computed once)."""
+    scales = sp.__dict__.get("_scales")
+    if scales is None:
+        k_scale = float(np.median(np.abs(sp.values)))
+        c_scale = k_scale / float(np.exp(np.mean(np.log(sp.omega))))
+        scales = (max(k_scale, 1e-300), max(c_scale, 1e-300))
+        object.__setattr__(sp, "_scales", scales)
+    return scales
 
 
 def _floor(values: np.ndarray, kinds: Sequence[str], sp: MeasuredSpectrum) -> np.ndarray:
@@ -295,7 +300,8 @@ def _best(cands: list[tuple[float, np.ndarray]], kinds, sp) -> list[np.ndarray]:
     out: list[np.ndarray] = []
     for _, v in cands:
         p = _floor(v, kinds, sp)
-        if not any(np.allclose(p, q, rtol=1e-9, atol=0.0) for q in out):
+        # np.allclose(p, q, rtol=1e-9, atol=0) on these finite values, without its machinery
+        if not any(bool(np.all(np.abs(p - q) <= 1e-9 * np.abs(q))) for q in out):
             out.append(p)
         if len(out) == N_STARTS:
             break
@@ -386,16 +392,23 @@ def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
         static = np.zeros(len(cols))
         static[0] = 1.0
         a_all, rhs = _whitened(sp, np.stack(cols, axis=1), static)
-        for taus in itertools.combinations(range(grid.size), n_arms):
-            if any(b - a < 2 for a, b in itertools.pairwise(taus)):
+        combos = [taus for taus in itertools.combinations(range(grid.size), n_arms)
+                  if all(b - a >= 2 for a, b in itertools.pairwise(taus))]
+        # each combination's NNLS on its columns scaled to unit norm (_solve_whitened's),
+        # in one compiled loop; a column's scale is its own, whatever the combination
+        scale = np.maximum(np.linalg.norm(a_all, axis=0), 1e-300)
+        which = np.array([list(range(off)) + [off + t for t in taus] for taus in combos],
+                         dtype=np.int64).reshape(len(combos), off + n_arms)
+        xs, norms, done = nonnegative_least_squares_on_columns(
+            a_all / scale, rhs, which, maxiter=50 * which.shape[1])
+        for taus, row, x, rnorm, ok in zip(combos, which, xs, norms, done, strict=True):
+            if not ok:
                 continue
-            x, r = _solve_whitened(a_all[:, list(range(off)) + [off + t for t in taus]], rhs)
-            if x is None:
-                continue
+            x = x / scale[row]
             p = list(x[:off])
             for j, t in enumerate(taus):
                 p += [x[off + j], x[off + j] * grid[t]]
-            cands.append((r, np.array(p)))
+            cands.append((float(rnorm**2), np.array(p)))
         return _best(cands, kinds, sp)
 
     def grad(w, p):  # K* = k_inf + i w c + sum of arms

@@ -18,7 +18,8 @@ from collections.abc import Callable
 import numba
 import numpy as np
 
-__all__ = ["brent_root", "bounded_minimum", "nonnegative_least_squares"]
+__all__ = ["brent_root", "bounded_minimum", "nonnegative_least_squares",
+           "nonnegative_least_squares_on_columns"]
 
 EPS = float(np.finfo(float).eps)
 _RTOL_MIN = 4 * EPS  # scipy's brentq refuses a smaller rtol
@@ -180,6 +181,43 @@ def nonnegative_least_squares(a, b, *, maxiter: int | None = None) -> tuple[np.n
     if status:
         raise RuntimeError("nonnegative_least_squares: the maximum number of iterations was reached")
     return x, float(np.linalg.norm(a @ x - b))
+
+
+def nonnegative_least_squares_on_columns(a, b, columns, *, maxiter: int | None = None
+                                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`nonnegative_least_squares` of ``b`` on each set of ``a``'s columns.
+
+    ``columns`` (k, q) holds one set of q column indices per row. Returns x (k, q), the
+    residual norms (k,) and whether each solve finished within ``maxiter`` (default 10 q)
+    least-squares solves (k,; where not, x is the solve's last and the norm inf): what k
+    calls of :func:`nonnegative_least_squares` on ``a[:, row]`` give, in one compiled loop.
+    """
+    a = np.ascontiguousarray(a, dtype=float)
+    b = np.ascontiguousarray(b, dtype=float).reshape(-1)
+    cols = np.ascontiguousarray(columns, dtype=np.int64)
+    if a.ndim != 2 or a.shape[0] != b.size:
+        raise ValueError(f"a must be (m, n) and b (m,), got {a.shape} and {b.shape}")
+    if cols.ndim != 2 or (cols.size and (cols.min() < 0 or cols.max() >= a.shape[1])):
+        raise ValueError(f"columns must be (k, q) indices of a's {a.shape[1]} columns")
+    if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
+        raise ValueError("a and b must be finite")
+    return _lawson_hanson_on_columns(a, b, cols, int(maxiter or 10 * cols.shape[1]))
+
+
+@numba.njit(cache=True, nogil=True)
+def _lawson_hanson_on_columns(a, b, cols, maxiter):
+    k, q = cols.shape
+    xs = np.zeros((k, q))
+    norms = np.full(k, np.inf)
+    done = np.zeros(k, dtype=np.bool_)
+    for r in range(k):
+        sub = np.ascontiguousarray(a[:, cols[r]])
+        x, status = _lawson_hanson(sub, b, maxiter)
+        xs[r] = x
+        if status == 0:
+            done[r] = True
+            norms[r] = math.sqrt(np.dot(sub @ x - b, sub @ x - b))
+    return xs, norms, done
 
 
 @numba.njit(cache=True, nogil=True)

@@ -124,3 +124,26 @@ def test_nonnegative_least_squares_edge_cases():
     big = rng.standard_normal((40, 20))
     with pytest.raises(RuntimeError, match="iterations"):
         nonnegative_least_squares(big, big @ np.abs(rng.standard_normal(20)), maxiter=2)
+
+
+def test_nonnegative_least_squares_on_columns_is_one_call_per_set():
+    """x to the last bit of a call per column set, the norm to round-off; a set whose solve
+    does not finish is flagged (norm inf), and bad input is refused."""
+    from instrument.solvers import nonnegative_least_squares_on_columns
+
+    rng = np.random.default_rng(11)
+    a = rng.standard_normal((15, 12))
+    b = rng.standard_normal(15)
+    sets = np.array([[0, i, j] for i in range(1, 12) for j in range(i + 2, 12)])
+    xs, norms, done = nonnegative_least_squares_on_columns(a, b, sets, maxiter=150)
+    assert done.all()
+    for row, x, norm in zip(sets, xs, norms, strict=True):
+        one, one_norm = nonnegative_least_squares(a[:, row], b, maxiter=150)
+        np.testing.assert_array_equal(x, one)
+        assert norm == pytest.approx(one_norm, rel=1e-13)
+    _, norms, done = nonnegative_least_squares_on_columns(a, b, sets[:3], maxiter=1)
+    assert not done.all() and np.all(np.isinf(norms[~done]))
+    with pytest.raises(ValueError, match="columns must be"):
+        nonnegative_least_squares_on_columns(a, b, [[0, 12]])
+    with pytest.raises(ValueError, match="finite"):
+        nonnegative_least_squares_on_columns(np.full((15, 3), np.nan), b, [[0, 1]])
