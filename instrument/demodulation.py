@@ -156,14 +156,16 @@ def _kron(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True)
 def _block_defect(t, x) -> int:
-    """0 if ``t`` (n,) and ``x`` (m, n) are finite and ``t`` strictly increasing; 1 if a value
-    is not finite, 2 if ``t`` does not increase (one pass, no temporaries)."""
+    """0 if ``t`` (n,) and the signals ``x`` (a tuple of (n,) arrays) are finite and ``t``
+    strictly increasing; 1 if a value is not finite, 2 if ``t`` does not increase (one
+    pass, no temporaries)."""
     for i in range(t.size):
         if not math.isfinite(t[i]):
             return 1
-    for j in range(x.shape[0]):
-        for i in range(x.shape[1]):
-            if not math.isfinite(x[j, i]):
+    for j in range(len(x)):
+        xj = x[j]
+        for i in range(xj.size):
+            if not math.isfinite(xj[i]):
                 return 1
     for i in range(1, t.size):
         if not t[i] > t[i - 1]:
@@ -171,15 +173,18 @@ def _block_defect(t, x) -> int:
     return 0
 
 
-def _check_block(t, omega: float, signals: Sequence) -> tuple[np.ndarray, np.ndarray]:
+def _check_block(t, omega: float, signals: Sequence) -> tuple[np.ndarray, tuple]:
+    """``t`` as a float array and the signals as a tuple of contiguous float arrays (not
+    stacked: no copy of what already is one), checked."""
     t = np.asarray(t, dtype=float)
     if t.ndim != 1 or t.size < 8:
         raise ValueError("t must be a 1-D array of at least 8 samples")
     if not (isinstance(omega, int | float | np.floating) and math.isfinite(omega) and omega > 0):
         raise ValueError(f"omega must be a finite positive number [rad/s], got {omega!r}")
-    x = np.asarray(signals, dtype=float)
-    if x.ndim != 2 or x.shape[1] != t.size:
-        raise ValueError(f"each signal must have the {t.size} samples of t, got shape {x.shape}")
+    x = tuple(np.ascontiguousarray(v, dtype=float) for v in signals)
+    if not x or any(v.shape != t.shape for v in x):
+        raise ValueError(f"each signal must have the {t.size} samples of t, got shapes "
+                         f"{[v.shape for v in x]}")
     defect = _block_defect(t, x)
     if defect == 1:
         raise ValueError("t and the signals must be finite")
@@ -301,7 +306,7 @@ def demodulate_many(
     t, x = _check_block(t, omega, signals)
     if noise not in ("white", "local", "readout"):
         raise ValueError(f"noise must be 'white', 'local' or 'readout', got {noise!r}")
-    n, m = t.size, x.shape[0]
+    n, m = t.size, len(x)
     tm = 0.5 * (t[0] + t[-1])
     half = 0.5 * (t[-1] - t[0])
     degree = int(drift)
@@ -381,7 +386,7 @@ def demodulate_lines(
             raise ValueError(f"omega must be a finite positive number [rad/s], got {w!r}")
     if noise not in ("white", "local", "readout"):
         raise ValueError(f"noise must be 'white', 'local' or 'readout', got {noise!r}")
-    n, m, nl = t.size, x.shape[0], len(omegas)
+    n, m, nl = t.size, len(x), len(omegas)
     tm = 0.5 * (t[0] + t[-1])
     half = 0.5 * (t[-1] - t[0])
     degree = int(drift)
@@ -418,7 +423,8 @@ def demodulate_lines(
 
 
 def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | None):
-    """The lock-in's fit of the signals ``x`` (m, n) on the regressors ``a`` (p, n).
+    """The lock-in's fit of the signals ``x`` (a tuple of m contiguous (n,) float arrays,
+    as :func:`_check_block` gives them) on the regressors ``a`` (p, n).
 
     Returns the coefficients (p, m), the residuals (m, n; into ``out`` if given), their
     (cross-)covariance per sample ``resid resid^T / (n - p)``, the noise covariance the
@@ -429,9 +435,8 @@ def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | N
     (:func:`_normal_sums`, :func:`_residual_sums`); ``tests/test_demodulation.py`` checks them
     against the same algebra in numpy.
     """
-    (p, n), m = a.shape, x.shape[0]
+    (p, n), m = a.shape, len(x)
     a = np.ascontiguousarray(a)
-    x = np.ascontiguousarray(x)
     if out is None:
         resid = np.empty((m, n))
     elif out.shape != (m, n) or out.dtype != np.float64 or not out.flags.c_contiguous:
@@ -456,15 +461,17 @@ _SUMS = {"reassoc", "contract"}
 
 @numba.njit(cache=True, nogil=True, fastmath=_SUMS)
 def _normal_sums(a, x):
-    """The signals' means, A A^T and A (x - mean)^T (p, p and p, m)."""
-    (p, n), m = a.shape, x.shape[0]
+    """The signals' means, A A^T and A (x - mean)^T (p, p and p, m); ``x`` a tuple of the m
+    signals, each (n,)."""
+    (p, n), m = a.shape, len(x)
     centre = np.zeros(m)
     for j in range(m):
+        xj = x[j]
         total = 0.0
         for k0 in range(0, n, RUN):
             run = 0.0
             for k in range(k0, min(k0 + RUN, n)):
-                run += x[j, k]
+                run += xj[k]
             total += run
         centre[j] = total / n
     gram = np.zeros((p, p))
@@ -478,10 +485,11 @@ def _normal_sums(a, x):
                     run += a[i, k] * a[q, k]
                 gram[i, q] += run
             for j in range(m):
+                xj = x[j]
                 c = centre[j]
                 run = 0.0
                 for k in range(k0, k1):
-                    run += a[i, k] * (x[j, k] - c)
+                    run += a[i, k] * (xj[k] - c)
                 rhs[i, j] += run
     for i in range(p):
         for q in range(i):
@@ -493,11 +501,12 @@ def _normal_sums(a, x):
 def _residual_sums(a, x, centre, coef, resid, differences):
     """The residuals x - mean - coef^T A into ``resid`` (m, n), their sum of products
     resid resid^T and, if ``differences``, that of their first differences (else zeros)."""
-    (p, n), m = a.shape, x.shape[0]
+    (p, n), m = a.shape, len(x)
     for j in range(m):
+        xj = x[j]
         c = centre[j]
         for k in range(n):
-            resid[j, k] = x[j, k] - c
+            resid[j, k] = xj[k] - c
         for i in range(p):
             w = coef[i, j]
             for k in range(n):

@@ -319,7 +319,7 @@ def test_the_compiled_fit_is_the_normal_equations_in_numpy(n, lines, degree):
     resid = xc - coef.T @ a
     coef[0] += centre
     out = np.empty_like(x)
-    got_coef, got_resid, s, noise_s, inv = _least_squares(a, x, "readout", out)
+    got_coef, got_resid, s, noise_s, inv = _least_squares(a, tuple(x), "readout", out)
     assert got_resid is out
     for j in range(3):  # each signal's coefficients to round-off of the largest
         np.testing.assert_allclose(got_coef[:, j], coef[:, j], rtol=0,
@@ -333,10 +333,10 @@ def test_the_compiled_fit_is_the_normal_equations_in_numpy(n, lines, degree):
     np.testing.assert_allclose(noise_s / scale, difference_cov(resid)[0] / scale, atol=1e-9)
     np.testing.assert_allclose(inv, np.linalg.inv(gram), rtol=0,
                                atol=1e-12 * np.max(np.abs(inv)))
-    white = _least_squares(a, x, "white", None)
+    white = _least_squares(a, tuple(x), "white", None)
     assert white[3] is white[2]  # the white model's noise is the residual covariance
     with pytest.raises(ValueError, match="residuals must be a C-contiguous float array"):
-        _least_squares(a, x, "white", np.empty((2, n)))
+        _least_squares(a, tuple(x), "white", np.empty((2, n)))
 
 
 def test_sample_step_is_numpy_s_median_of_the_steps():
