@@ -76,12 +76,19 @@ def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
     g = gripper
     d, l = g.frame_length, g.jaw_length
     if isinstance(theta2, _SCALARS) and isinstance(theta4, _SCALARS):
-        # one grip point (most calls): the same arithmetic, compiled, as numpy scalars
-        u_t, *rest = _geometry_kernel(g.theta2_hat + float(theta2), g.theta4_hat + float(theta4),
-                                      d, l)
-        s2, s4, cos2, cos4, U2, U4, T2, T4 = (np.float64(v) for v in rest)
-        return GeometryTerms(l=l, u0=np.float64(u_t) - g.rest_length, s2=s2, s4=s4, cos2=cos2,
-                             cos4=cos4, U2=U2, U4=U4, T2=T2, T4=T4)
+        # one grip point (most calls): the same arithmetic, compiled, as numpy scalars; an
+        # analysis asks for the same few points many times, so they are kept
+        key = (g.theta2_hat, g.theta4_hat, d, l, float(theta2), float(theta4))
+        terms = _POINTS.get(key)
+        if terms is None:
+            u_t, *rest = _geometry_kernel(g.theta2_hat + key[4], g.theta4_hat + key[5], d, l)
+            s2, s4, cos2, cos4, U2, U4, T2, T4 = (np.float64(v) for v in rest)
+            terms = GeometryTerms(l=l, u0=np.float64(u_t) - g.rest_length, s2=s2, s4=s4,
+                                  cos2=cos2, cos4=cos4, U2=U2, U4=U4, T2=T2, T4=T4)
+            if len(_POINTS) >= _POINTS_KEPT:
+                _POINTS.clear()
+            _POINTS[key] = terms
+        return terms
     th2t = g.theta2_hat + _float(theta2)
     th4t = g.theta4_hat + _float(theta4)
     c2, sn2, c4, sn4 = np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t)
@@ -96,6 +103,11 @@ def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
 
 
 _SCALARS = (float, int, np.floating, np.integer)
+# geometry_terms of the grip points asked for lately, by (the four-bar's parameters, which
+# are all the terms depend on, and the rotations); the terms are immutable, so one object
+# serves every caller. Bounded: cleared when full.
+_POINTS: dict[tuple[float, ...], GeometryTerms] = {}
+_POINTS_KEPT = 4096
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")

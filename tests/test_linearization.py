@@ -152,3 +152,25 @@ def test_one_grip_point_s_compiled_terms_are_the_array_ones_to_the_last_bit():
         arr = geometry_terms(G, np.array([a]), np.array([b]))
         assert [getattr(one, f) for f in fields] == [getattr(arr, f)[0] for f in fields]
         assert all(isinstance(getattr(one, f), np.float64) for f in fields)
+
+
+def test_a_grip_point_s_terms_are_kept_per_four_bar_and_rotations():
+    """A point asked for again is the same (immutable) object; another four-bar, or another
+    rotation, gets its own terms, equal to the ones computed afresh; the store is bounded."""
+    import dataclasses
+
+    from instrument import linearization as L
+
+    first = L.geometry_terms(G, 1e-3, -2e-3)
+    assert L.geometry_terms(G, 1e-3, np.float64(-2e-3)) is first
+    other = dataclasses.replace(G, jaw_length=G.jaw_length * 1.001)
+    moved = L.geometry_terms(other, 1e-3, -2e-3)
+    L._POINTS.clear()
+    assert moved == L.geometry_terms(other, 1e-3, -2e-3) and moved != first
+    assert L.geometry_terms(G, 1e-3, -2e-3) == first
+    # a parameter outside the four-bar (the hinges) does not change the geometry
+    assert L.geometry_terms(dataclasses.replace(G, hinge_stiffness=1e-6), 1e-3, -2e-3) is \
+        L.geometry_terms(G, 1e-3, -2e-3)
+    for i in range(L._POINTS_KEPT + 10):
+        L.geometry_terms(G, 1e-6 * i, 0.0)
+    assert len(L._POINTS) <= L._POINTS_KEPT
