@@ -424,7 +424,7 @@ def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: lis
 
     At the weighted least-squares optimum of r(p) = W (K*(p) - y) (and the static point's
     (k_eq(p) - k_static) / u), a change dy of the data moves the parameters by
-    dp = J^+ W dy, J = dr/dp (numerical, at the fitted p); dy is each input's sensitivity of
+    dp = J^+ W dy, J = dr/dp (the fit's analytic one, at the fitted p); dy is each input's sensitivity of
     the spectrum points (and of the static k). Returns, per parameter name, one sensitivity
     per input (nan where the fit has no model to rebuild).
     """
@@ -449,23 +449,13 @@ def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: lis
     except (ValueError, KeyError):
         return {}
 
-    def model(p):
-        m = spec.build(p)
-        z = m.complex_stiffness(sp.omega)
-        out = np.einsum("nij,nj->ni", w, np.stack([z.real, z.imag], axis=1)).reshape(-1)
-        if static is not None:
-            out = np.append(out, (m.equilibrium_stiffness or 0.0) / static[1])
-        return out
-
-    jac = np.empty((sp.n_data, p0.size))
-    try:
-        for i in range(p0.size):
-            h = 1e-6 * abs(p0[i]) if p0[i] != 0 else 1e-9
-            pp, pm = p0.copy(), p0.copy()
-            pp[i] += h
-            pm[i] -= h
-            jac[:, i] = (model(pp) - model(pm)) / (2 * h)
-    except ValueError:
+    # the fit's own analytic dK*/dp and dK_eq/dp, whitened as its residuals are
+    dk, dk_eq = spec.grad(sp.omega, p0)
+    jac = fitting._whitened_jacobian(w, np.asarray(dk, dtype=complex),
+                                     np.asarray(dk_eq, dtype=float),
+                                     math.nan if static is None else static[1],
+                                     np.ones(p0.size), sp.n_data)
+    if not np.all(np.isfinite(jac)):
         return {}
     pinv = np.linalg.pinv(jac)
     rows: dict[str, list[float]] = {name: [] for name in spec.names}
