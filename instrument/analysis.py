@@ -65,7 +65,6 @@ from .demodulation import (
     periods_in,
     polar_std,
     rms_amplitude,
-    sample_step,
 )
 from .device import SampleBlock
 from .equilibrium import OperatingPoint, operating_point_from_angles
@@ -430,7 +429,7 @@ def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, n
     h, h_cov = ratio(x4.phasor, x2.phasor, cov[np.ix_(idx_h, idx_h)])
     w, w_cov = ratio(x4.phasor, xt.phasor, cov[np.ix_(idx_w, idx_w)])
     if len(block) > 1:  # back to the continuous-time W21 (H needs no correction)
-        dt = sample_step(block.t)
+        dt = float(np.median(np.diff(block.t)))
         undo = complex_matrix(1.0 / sampled_data_factor(omega, dt, readout))
         w = complex(np.array([w.real, w.imag]) @ undo.T @ np.array([1.0, 1j]))
         w_cov = undo @ w_cov @ undo.T

@@ -48,7 +48,6 @@ __all__ = [
     "demodulate_many",
     "demodulate_lines",
     "whole_periods",
-    "sample_step",
     "periods_in",
     "average",
     "peak_amplitude",
@@ -198,54 +197,6 @@ def periods_in(t, omega: float) -> float:
     t = np.asarray(t, dtype=float)
     dt = (t[-1] - t[0]) / (t.size - 1)
     return t.size * dt * omega / (2 * math.pi)
-
-
-def sample_step(t) -> float:
-    """The median sampling interval of ``t`` [s]: ``np.median(np.diff(t))``, exactly.
-
-    Uniformly sampled times have only a few distinct steps (the rounding of t): their
-    median is counted in one compiled pass; numpy's is taken when there are more.
-    """
-    t = np.ascontiguousarray(t, dtype=float)
-    if t.ndim != 1 or t.size < 2:
-        raise ValueError("t must be a 1-D array of at least 2 samples")
-    step = _counted_median_step(t)
-    return float(np.median(np.diff(t))) if math.isnan(step) else step
-
-
-@numba.njit(cache=True, nogil=True)
-def _counted_median_step(t):
-    """np.median(np.diff(t)) when the steps take at most 16 distinct values, else nan."""
-    slots = 16
-    values = np.empty(slots)
-    counts = np.zeros(slots, dtype=np.int64)
-    used = 0
-    for i in range(t.size - 1):
-        d = t[i + 1] - t[i]
-        if not d == d:
-            return math.nan
-        j = 0
-        while j < used and values[j] != d:
-            j += 1
-        if j == used:
-            if used == slots:
-                return math.nan
-            values[used] = d
-            used += 1
-        counts[j] += 1
-    order = np.argsort(values[:used])
-    n = t.size - 1
-    lo_rank, hi_rank = (n - 1) // 2, n // 2  # the middle one or two of the sorted steps
-    lo = hi = math.nan
-    seen = 0
-    for j in order:
-        if math.isnan(lo) and lo_rank < seen + counts[j]:
-            lo = values[j]
-        if hi_rank < seen + counts[j]:
-            hi = values[j]
-            break
-        seen += counts[j]
-    return lo if lo_rank == hi_rank else (lo + hi) / 2.0
 
 
 def whole_periods(t, omega: float) -> slice:

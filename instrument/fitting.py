@@ -395,7 +395,7 @@ def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
         combos = [taus for taus in itertools.combinations(range(grid.size), n_arms)
                   if all(b - a >= 2 for a, b in itertools.pairwise(taus))]
         # each combination's NNLS on its columns scaled to unit norm (_solve_whitened's),
-        # in one compiled loop; a column's scale is its own, whatever the combination
+        # in one loop; a column's scale is its own, whatever the combination
         scale = np.maximum(np.linalg.norm(a_all, axis=0), 1e-300)
         which = np.array([list(range(off)) + [off + t for t in taus] for taus in combos],
                          dtype=np.int64).reshape(len(combos), off + n_arms)

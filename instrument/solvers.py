@@ -190,7 +190,8 @@ def nonnegative_least_squares_on_columns(a, b, columns, *, maxiter: int | None =
     ``columns`` (k, q) holds one set of q column indices per row. Returns x (k, q), the
     residual norms (k,) and whether each solve finished within ``maxiter`` (default 10 q)
     least-squares solves (k,; where not, x is the solve's last and the norm inf): what k
-    calls of :func:`nonnegative_least_squares` on ``a[:, row]`` give, in one compiled loop.
+    calls of :func:`nonnegative_least_squares` on ``a[:, row]`` give, with the input
+    checked once.
     """
     a = np.ascontiguousarray(a, dtype=float)
     b = np.ascontiguousarray(b, dtype=float).reshape(-1)
@@ -201,22 +202,17 @@ def nonnegative_least_squares_on_columns(a, b, columns, *, maxiter: int | None =
         raise ValueError(f"columns must be (k, q) indices of a's {a.shape[1]} columns")
     if not (np.all(np.isfinite(a)) and np.all(np.isfinite(b))):
         raise ValueError("a and b must be finite")
-    return _lawson_hanson_on_columns(a, b, cols, int(maxiter or 10 * cols.shape[1]))
-
-
-@numba.njit(cache=True, nogil=True)
-def _lawson_hanson_on_columns(a, b, cols, maxiter):
-    k, q = cols.shape
-    xs = np.zeros((k, q))
+    limit = int(maxiter or 10 * cols.shape[1])
+    k = cols.shape[0]
+    xs = np.zeros((k, cols.shape[1]))
     norms = np.full(k, np.inf)
-    done = np.zeros(k, dtype=np.bool_)
-    for r in range(k):
+    done = np.zeros(k, dtype=bool)
+    for r in range(k):  # the compiled method itself, without the checks of each call
         sub = np.ascontiguousarray(a[:, cols[r]])
-        x, status = _lawson_hanson(sub, b, maxiter)
-        xs[r] = x
+        xs[r], status = _lawson_hanson(sub, b, limit)
         if status == 0:
             done[r] = True
-            norms[r] = math.sqrt(np.dot(sub @ x - b, sub @ x - b))
+            norms[r] = float(np.linalg.norm(sub @ xs[r] - b))
     return xs, norms, done
 
 

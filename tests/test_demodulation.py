@@ -338,17 +338,3 @@ def test_the_compiled_fit_is_the_normal_equations_in_numpy(n, lines, degree):
     with pytest.raises(ValueError, match="residuals must be a C-contiguous float array"):
         _least_squares(a, tuple(x), "white", np.empty((2, n)))
 
-
-def test_sample_step_is_numpy_s_median_of_the_steps():
-    """Counted when the steps take few values, numpy's otherwise: equal in every case."""
-    from instrument.demodulation import sample_step
-
-    rng = np.random.default_rng(2)
-    for n in (2, 3, 4, 5, 8, 211, 20945, 100001):
-        for t in (3.1 + np.arange(n) / 1e4, 1234.5 + np.arange(n) / 1e4, np.arange(n) * 0.25,
-                  51.7 + np.arange(n) / 7e3,  # uniform: a few distinct rounded steps
-                  np.cumsum(rng.uniform(0.5, 1.5, n)) * 1e-4,  # every step its own
-                  17.0 + np.arange(n) * 1e-4 + rng.normal(0, 1e-9, n)):  # jittered
-            assert sample_step(t) == float(np.median(np.diff(t)))
-    with pytest.raises(ValueError, match="at least 2 samples"):
-        sample_step([1.0])

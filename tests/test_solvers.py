@@ -127,8 +127,8 @@ def test_nonnegative_least_squares_edge_cases():
 
 
 def test_nonnegative_least_squares_on_columns_is_one_call_per_set():
-    """x to the last bit of a call per column set, the norm to round-off; a set whose solve
-    does not finish is flagged (norm inf), and bad input is refused."""
+    """x and the norm to the last bit of a call per column set; a set whose solve does not
+    finish is flagged (norm inf), and bad input is refused."""
     from instrument.solvers import nonnegative_least_squares_on_columns
 
     rng = np.random.default_rng(11)
@@ -140,7 +140,7 @@ def test_nonnegative_least_squares_on_columns_is_one_call_per_set():
     for row, x, norm in zip(sets, xs, norms, strict=True):
         one, one_norm = nonnegative_least_squares(a[:, row], b, maxiter=150)
         np.testing.assert_array_equal(x, one)
-        assert norm == pytest.approx(one_norm, rel=1e-13)
+        assert norm == one_norm
     _, norms, done = nonnegative_least_squares_on_columns(a, b, sets[:3], maxiter=1)
     assert not done.all() and np.all(np.isinf(norms[~done]))
     with pytest.raises(ValueError, match="columns must be"):
