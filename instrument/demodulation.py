@@ -180,10 +180,16 @@ def _check_block(t, omega: float, signals: Sequence) -> tuple[np.ndarray, tuple]
         raise ValueError("t must be a 1-D array of at least 8 samples")
     if not (isinstance(omega, int | float | np.floating) and math.isfinite(omega) and omega > 0):
         raise ValueError(f"omega must be a finite positive number [rad/s], got {omega!r}")
-    x = tuple(np.ascontiguousarray(v, dtype=float) for v in signals)
-    if not x or any(v.shape != t.shape for v in x):
-        raise ValueError(f"each signal must have the {t.size} samples of t, got shapes "
-                         f"{[v.shape for v in x]}")
+    if isinstance(signals, np.ndarray) and signals.ndim != 2:
+        raise ValueError(f"signals must be a sequence of arrays (m, n), got an array of shape "
+                         f"{signals.shape}")
+    # read-only arrays copied: the compiled passes take one tuple type for all the signals
+    x = tuple(v if v.flags.writeable else v.copy()
+              for v in (np.ascontiguousarray(s, dtype=float) for s in signals))
+    wrong = next((v.shape for v in x if v.shape != t.shape), None)
+    if not x or wrong is not None:
+        raise ValueError(f"each signal must have the {t.size} samples of t, got "
+                         f"{'none' if not x else f'shape {wrong}'}")
     defect = _block_defect(t, x)
     if defect == 1:
         raise ValueError("t and the signals must be finite")
@@ -390,8 +396,10 @@ def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | N
     a = np.ascontiguousarray(a)
     if out is None:
         resid = np.empty((m, n))
-    elif out.shape != (m, n) or out.dtype != np.float64 or not out.flags.c_contiguous:
-        raise ValueError(f"residuals must be a C-contiguous float array of shape {(m, n)}")
+    elif (out.shape != (m, n) or out.dtype != np.float64 or not out.flags.c_contiguous
+          or not out.flags.writeable):
+        raise ValueError(f"residuals must be a writeable C-contiguous float array of shape "
+                         f"{(m, n)}")
     else:
         resid = out
     centre, gram, rhs = _normal_sums(a, x)
@@ -519,11 +527,12 @@ def lockin_line_regressors(t, omegas: Sequence[float], degree: int, *,
     return a
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _fill_regressors(t, omegas, a):
     """The rows of :func:`lockin_line_regressors` into ``a`` (1 + 2 L + degree, n), sample by
-    sample: cos and sin of omega t as numpy's (both are the C library's), and P1..Pd of the
-    reduced time by numpy's ``legvander`` recursion, the same operations in the same order
+    sample: cos and sin of omega t by the C library (numpy's too on CPUs without AVX-512,
+    where numpy may use its own vectorised ones, within an ulp), and P1..Pd of the reduced
+    time by numpy's ``legvander`` recursion, the same operations in the same order
     (``tests/test_demodulation.py`` checks every value against numpy's)."""
     n_lines, n = omegas.size, t.size
     degree = a.shape[0] - 1 - 2 * n_lines

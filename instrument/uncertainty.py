@@ -441,6 +441,7 @@ def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: lis
     if k is not None and k.resolved and k.value > 0 and not rec.creeping:
         static = (k.value, k.std)  # measured_spectrum adds the floor
     sp = measured_spectrum(points, static)
+    static = sp.static  # (value, std with its floor) as the fit weighed it, or None
     w = sp.whitening()
     omega0 = fit.parameters["omega0"].value if "omega0" in fit.parameters else 1.0
     try:

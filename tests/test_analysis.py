@@ -421,3 +421,27 @@ def test_batch_trend_recovers_slopes_with_calibrated_std():
     z = np.array(z)
     assert np.all(np.abs(np.std(z, axis=0) - 1) < 0.15)
     assert mean_cov.shape == (2, 2) and mean[0] == pytest.approx(3e-6 * t.mean(), abs=1e-7)
+
+
+@pytest.mark.parametrize("noise", ["white", "readout", "local"])
+def test_the_balance_from_the_lock_in_s_residuals_is_the_one_it_would_compute(noise):
+    """The lock-in hands its residuals to jaw 4's balance: the same A, B, R, and the same
+    covariance to round-off, as the balance recomputing them from the coefficients."""
+    from instrument.analysis import _block_balance
+    from instrument.demodulation import demodulate_many, lockin_line_regressors
+
+    rng = np.random.default_rng(4)
+    n, w = 40000, 31.4
+    t = 2.0 + np.arange(n) / 1e4
+    th2 = -4e-3 + 2e-4 * np.sin(w * t) + 1e-6 * rng.standard_normal(n)
+    th4 = 3e-3 + 1e-4 * np.sin(w * t - 0.3) + 1e-6 * rng.standard_normal(n)
+    tau = -2e-9 + 2e-10 * np.sin(w * t)
+    block = SampleBlock(t, th2, th4, tau, np.zeros(n), np.zeros(n))
+    design = lockin_line_regressors(t, [w], 3)
+    resid = np.empty((3, n))
+    (x2, x4, _), _ = demodulate_many(t, [th2, th4, tau], w, drift=3, noise=noise,
+                                     regressors=design, residuals=resid)
+    given = _block_balance(DEFAULT_GRIPPER, block, [w], [x2], [x4], noise, design, resid[:2])
+    own = _block_balance(DEFAULT_GRIPPER, block, [w], [x2], [x4], noise, design)
+    assert (given.A, given.B, given.R) == (own.A, own.B, own.R)
+    np.testing.assert_allclose(given.cov, own.cov, rtol=0, atol=1e-12 * np.max(np.abs(own.cov)))

@@ -284,7 +284,8 @@ def test_regressors_given_are_the_ones_it_would_build_and_are_checked():
                                             ([3.0, 30.0, 62.0], 3), ([7.0, 21.0], 5),
                                             ([300.0], 8)])
 def test_the_compiled_regressors_are_numpy_s_to_the_last_bit(omegas, degree):
-    """cos and sin of omega t as numpy's, P1..Pd as numpy's legvander (same operations)."""
+    """cos and sin of omega t as numpy's (within an ulp where numpy has its own vectorised
+    ones, on AVX-512), P1..Pd as numpy's legvander to the last bit (same operations)."""
     from instrument.demodulation import lockin_line_regressors
 
     t = 12.3 + np.arange(40001) / 1e4
@@ -293,7 +294,11 @@ def test_the_compiled_regressors_are_numpy_s_to_the_last_bit(omegas, degree):
     for w in omegas:
         ref += [np.cos(w * t), np.sin(w * t)]
     ref += list(np.polynomial.legendre.legvander(tau, degree).T[1:])
-    np.testing.assert_array_equal(lockin_line_regressors(t, omegas, degree), np.array(ref))
+    got, ref = lockin_line_regressors(t, omegas, degree), np.array(ref)
+    trig = slice(1, 1 + 2 * len(omegas))
+    np.testing.assert_array_max_ulp(got[trig], ref[trig], maxulp=1)
+    np.testing.assert_array_equal(np.delete(got, np.s_[trig], axis=0),
+                                  np.delete(ref, np.s_[trig], axis=0))
 
 
 @pytest.mark.parametrize("n, lines, degree", [(1201, [314.0], 0), (2001, [31.4], 1),
@@ -329,12 +334,53 @@ def test_the_compiled_fit_is_the_normal_equations_in_numpy(n, lines, degree):
                                    atol=1e-12 * np.max(np.abs(x[j])))
     p = a.shape[0]
     scale = np.sqrt(np.outer(np.diag(s), np.diag(s)))
-    np.testing.assert_allclose(s / scale, resid @ resid.T / (n - p) / scale, atol=1e-9)
-    np.testing.assert_allclose(noise_s / scale, difference_cov(resid)[0] / scale, atol=1e-9)
+    np.testing.assert_allclose(s / scale, resid @ resid.T / (n - p) / scale, atol=1e-11)
+    np.testing.assert_allclose(noise_s / scale, difference_cov(resid)[0] / scale, atol=1e-11)
     np.testing.assert_allclose(inv, np.linalg.inv(gram), rtol=0,
                                atol=1e-12 * np.max(np.abs(inv)))
     white = _least_squares(a, tuple(x), "white", None)
     assert white[3] is white[2]  # the white model's noise is the residual covariance
-    with pytest.raises(ValueError, match="residuals must be a C-contiguous float array"):
+    with pytest.raises(ValueError, match="residuals must be a writeable C-contiguous float"):
         _least_squares(a, tuple(x), "white", np.empty((2, n)))
 
+
+
+@pytest.mark.parametrize("n", [60, 255, 256, 257])
+def test_the_compiled_fit_of_one_short_signal_is_numpy_s(n):
+    """One signal, fewer samples than a run of the sums (or just around one)."""
+    from instrument.demodulation import _least_squares, lockin_line_regressors
+
+    t = np.arange(n) / 1e4
+    w = 2 * np.pi / (t[-1] - t[0] + 1e-4)  # one period over the block
+    a = lockin_line_regressors(t, [w], 1)
+    x = 0.02 + 1e-4 * np.sin(w * t + 0.4) + 1e-6 * np.random.default_rng(n).standard_normal(n)
+    coef = np.linalg.solve(a @ a.T, a @ (x - x.mean()))
+    resid = x - x.mean() - coef @ a
+    coef[0] += x.mean()
+    got_coef, got_resid, s, _, _ = _least_squares(a, (x,), "white", None)
+    np.testing.assert_allclose(got_coef[:, 0], coef, rtol=0, atol=1e-12 * np.max(np.abs(coef)))
+    np.testing.assert_allclose(got_resid[0], resid, rtol=0, atol=1e-12 * np.max(np.abs(x)))
+    assert s[0, 0] == pytest.approx(resid @ resid / (n - a.shape[0]), rel=1e-11)
+
+
+def test_read_only_and_mixed_signals_are_demodulated_like_writable_ones():
+    from instrument.demodulation import demodulate_many
+
+    t = np.arange(4000) / 1e4
+    x = [np.sin(31.4 * t), 0.3 + np.cos(31.4 * t + 0.2)]
+    frozen = [v.copy() for v in x]
+    frozen[0].flags.writeable = False
+    ref, ref_cov = demodulate_many(t, x, 31.4)
+    got, got_cov = demodulate_many(t, frozen, 31.4)
+    assert [d.phasor for d in got] == [d.phasor for d in ref]
+    np.testing.assert_array_equal(got_cov, ref_cov)
+    stacked, _ = demodulate_many(t, np.array(x), 31.4)  # a 2-D array of the signals
+    assert [d.phasor for d in stacked] == [d.phasor for d in ref]
+    with pytest.raises(ValueError, match=r"signals must be a sequence of arrays"):
+        demodulate_many(t, x[0], 31.4)
+    with pytest.raises(ValueError, match=r"the 4000 samples of t, got shape \(3999,\)"):
+        demodulate_many(t, [x[0], x[1][:-1]], 31.4)
+    out = np.empty((2, t.size))
+    out.flags.writeable = False
+    with pytest.raises(ValueError, match="residuals must be a writeable"):
+        demodulate_many(t, x, 31.4, residuals=out)
