@@ -473,7 +473,7 @@ def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, n
 
 def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[float],
                    x2s: Sequence[Demodulated], x4s: Sequence[Demodulated], noise: str,
-                   design: np.ndarray, resid: np.ndarray | None = None,
+                   design: np.ndarray, resid: np.ndarray,
                    batches: int = BATCHES) -> Balance | None:
     """Jaw 4's mean force balance over the block; None if the block is too short for it.
 
@@ -484,7 +484,7 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
     adds and only the readout noise disturbs it) or from their batch means with the degrees
     of freedom the lock-in left them (``"local"``); :func:`block_balance` propagates it.
     ``design`` holds the lock-in's regressors (:func:`lockin_line_regressors` of the block),
-    ``resid`` the lock-in's residuals of theta2 and theta4 (2, n) if the caller has them.
+    ``resid`` the lock-in's residuals of theta2 and theta4 (2, n).
     """
     t = np.asarray(block.t, float)
     if t.size < 2 * batches:
@@ -493,8 +493,6 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
     rate_map = lockin_rate_map(omegas, degree, 0.5 * (t[-1] - t[0]))
     coefs = [np.array([ds[0].offset, *(v for d in ds for v in (d.phasor.real, -d.phasor.imag)),
                        *ds[0].trend]) for ds in (x2s, x4s)]
-    if resid is None:
-        resid = np.vstack([block.theta2 - coefs[0] @ design, block.theta4 - coefs[1] @ design])
     if noise == "readout":
         noise_cov, _ = difference_cov(resid)
     else:

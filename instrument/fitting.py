@@ -23,6 +23,7 @@ Units: omega in rad/s, stiffnesses in N/m, dampings in N s/m.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Callable, Sequence
@@ -122,14 +123,11 @@ class MeasuredSpectrum:
                 raise ValueError("static must be (value, std) with a finite value and std > 0")
             object.__setattr__(self, "static", (value, std))
 
-    @property
+    @functools.cached_property
     def values(self) -> np.ndarray:
         """K* = K' + i K'' [N/m], complex (computed once; read-only)."""
-        z = self.__dict__.get("_values")
-        if z is None:
-            z = self.storage + 1j * self.loss
-            z.flags.writeable = False
-            object.__setattr__(self, "_values", z)
+        z = self.storage + 1j * self.loss
+        z.flags.writeable = False
         return z
 
     @property

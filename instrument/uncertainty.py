@@ -424,9 +424,10 @@ def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: lis
 
     At the weighted least-squares optimum of r(p) = W (K*(p) - y) (and the static point's
     (k_eq(p) - k_static) / u), a change dy of the data moves the parameters by
-    dp = J^+ W dy, J = dr/dp (the fit's analytic one, at the fitted p); dy is each input's sensitivity of
-    the spectrum points (and of the static k). Returns, per parameter name, one sensitivity
-    per input (nan where the fit has no model to rebuild).
+    dp = J^+ W dy, J = dr/dp (the fit's analytic one, at the fitted p, and W the fit's own
+    whitening); dy is each input's sensitivity of the spectrum points (and of the static k).
+    Returns, per parameter name, one sensitivity per input (nan where an input's dy is
+    not finite); empty where the fit's model or its Jacobian cannot be had.
     """
     from . import fitting  # the fitted model's parametrisation
 
@@ -461,11 +462,10 @@ def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: lis
     pinv = np.linalg.pinv(jac)
     rows: dict[str, list[float]] = {name: [] for name in spec.names}
     for row in sens:
-        dy = np.array([[row.get(f"spectrum:{j}:storage", math.nan),
-                        row.get(f"spectrum:{j}:loss", math.nan)] for j in index])
-        dw = np.einsum("nij,nj->ni", w, dy).reshape(-1)
-        if static is not None:
-            dw = np.append(dw, row.get("stiffness:static", math.nan) / static[1])
+        dy = np.array([complex(row.get(f"spectrum:{j}:storage", math.nan),
+                               row.get(f"spectrum:{j}:loss", math.nan)) for j in index])
+        dk = math.nan if static is None else row.get("stiffness:static", math.nan) / static[1]
+        dw = fitting._whitened_residuals(w, dy, dk, sp.n_data)
         dp = pinv @ dw if np.all(np.isfinite(dw)) else np.full(p0.size, math.nan)
         for name, value in zip(spec.names, dp, strict=True):
             rows[name].append(float(value))

@@ -426,7 +426,7 @@ def test_batch_trend_recovers_slopes_with_calibrated_std():
 @pytest.mark.parametrize("noise", ["white", "readout", "local"])
 def test_the_balance_from_the_lock_in_s_residuals_is_the_one_it_would_compute(noise):
     """The lock-in hands its residuals to jaw 4's balance: the same A, B, R, and the same
-    covariance to round-off, as the balance recomputing them from the coefficients."""
+    covariance to round-off, as with the residuals recomputed from the coefficients."""
     from instrument.analysis import _block_balance
     from instrument.demodulation import demodulate_many, lockin_line_regressors
 
@@ -442,6 +442,8 @@ def test_the_balance_from_the_lock_in_s_residuals_is_the_one_it_would_compute(no
     (x2, x4, _), _ = demodulate_many(t, [th2, th4, tau], w, drift=3, noise=noise,
                                      regressors=design, residuals=resid)
     given = _block_balance(DEFAULT_GRIPPER, block, [w], [x2], [x4], noise, design, resid[:2])
-    own = _block_balance(DEFAULT_GRIPPER, block, [w], [x2], [x4], noise, design)
+    coefs = [np.array([d.offset, d.phasor.real, -d.phasor.imag, *d.trend]) for d in (x2, x4)]
+    recomputed = np.vstack([th2 - coefs[0] @ design, th4 - coefs[1] @ design])
+    own = _block_balance(DEFAULT_GRIPPER, block, [w], [x2], [x4], noise, design, recomputed)
     assert (given.A, given.B, given.R) == (own.A, own.B, own.R)
     np.testing.assert_allclose(given.cov, own.cov, rtol=0, atol=1e-12 * np.max(np.abs(own.cov)))
