@@ -415,10 +415,10 @@ def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | N
 # would grow with the block's length); within a run the compiler may reorder the additions
 # (fastmath "reassoc", which lets it use vector registers): round-off only.
 RUN = 256
-_SUMS = {"reassoc", "contract"}
+SUM_FASTMATH = {"reassoc", "contract"}
 
 
-@numba.njit(cache=True, nogil=True, fastmath=_SUMS)
+@numba.njit(cache=True, nogil=True, fastmath=SUM_FASTMATH)
 def _normal_sums(a, x):
     """The signals' means, A A^T and A (x - mean)^T (p, p and p, m); ``x`` a tuple of the m
     signals, each (n,)."""
@@ -456,7 +456,7 @@ def _normal_sums(a, x):
     return centre, gram, rhs
 
 
-@numba.njit(cache=True, nogil=True, fastmath=_SUMS)
+@numba.njit(cache=True, nogil=True, fastmath=SUM_FASTMATH)
 def _residual_sums(a, x, centre, coef, resid, differences):
     """The residuals x - mean - coef^T A into ``resid`` (m, n), their sum of products
     resid resid^T and, if ``differences``, that of their first differences (else zeros)."""

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from ..demodulation import RUN, SUM_FASTMATH
 from ..equilibrium import OperatingPoint, operating_point_from_angles
 from ..kinematics import closure_partials_trig, coupler_trig
 from ..linearization import _coefficients, geometry_terms
@@ -181,16 +182,12 @@ _R = tuple(1.0 / v for v in (2.0, 12.0, 30.0, 56.0, 90.0, 132.0, 6.0, 20.0, 42.0
                              156.0))  # the Taylor series' ratios of successive terms
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _cos_sin_near(base, cos_base, sin_base, x):
-    """cos and sin of ``base + x`` from the base angle's: for |x| <= SMALL_ROTATION by the
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _cos_sin_taylor(cos_base, sin_base, x):
+    """cos and sin of ``base + x`` for |x| <= SMALL_ROTATION, from the base angle's: the
     angle-addition formula with cos x and sin x from their Taylor series to x^12 and x^13
-    (truncated below 1e-25), within a few 1e-16 of math's on the sum (tested); otherwise
-    math's. A jaw's rotation is a few mrad: four multiply-adds instead of a trigonometric
-    call, which is most of the balance's cost on every sample."""
-    if not abs(x) <= SMALL_ROTATION:
-        t = base + x
-        return math.cos(t), math.sin(t)
+    (truncated below 1e-25), within a few 1e-16 of math's on the sum (tested). No branch:
+    a loop of these compiles to vector instructions."""
     r = _R
     x2 = x * x
     cx = 1.0 - x2 * r[0] * (1.0 - x2 * r[1] * (1.0 - x2 * r[2] * (1.0 - x2 * r[3] * (
@@ -198,6 +195,31 @@ def _cos_sin_near(base, cos_base, sin_base, x):
     sx = x * (1.0 - x2 * r[6] * (1.0 - x2 * r[7] * (1.0 - x2 * r[8] * (1.0 - x2 * r[9] * (
         1.0 - x2 * r[10] * (1.0 - x2 * r[11]))))))
     return cos_base * cx - sin_base * sx, sin_base * cx + cos_base * sx
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _cos_sin_near(base, cos_base, sin_base, x):
+    """cos and sin of ``base + x``: :func:`_cos_sin_taylor` for |x| <= SMALL_ROTATION,
+    otherwise math's. A jaw's rotation is a few mrad: four multiply-adds instead of a
+    trigonometric call, which is most of the balance's cost on every sample."""
+    if not abs(x) <= SMALL_ROTATION:
+        t = base + x
+        return math.cos(t), math.sin(t)
+    return _cos_sin_taylor(cos_base, sin_base, x)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _arm_trig(c2, sn2, c4, sn4, d, l, rest):
+    """(u l s4, l s4 U2, l s4 U4) from the jaws' cosines and sines (:func:`_arm_near`)."""
+    re = d - l * c2 + l * c4  # Eq. 7
+    im = -l * sn2 + l * sn4  # Eq. 8
+    u_t = math.sqrt(re * re + im * im)  # Eq. 9
+    inv = 1.0 / u_t
+    s4 = (sn4 * re - c4 * im) * inv  # sin(theta~4 - theta3), theta3 by Eq. 10
+    s24 = sn2 * c4 - c2 * sn4
+    u2 = (d * l * sn2 + l * l * s24) * inv  # Eq. 33
+    u4 = (-d * l * sn4 - l * l * s24) * inv  # Eq. 34
+    return (u_t - rest) * l * s4, l * s4 * u2, l * s4 * u4
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -211,55 +233,82 @@ def _arm_near(x2, x4, geom):
     th2hat, th4hat, d, l, rest, cb2, sb2, cb4, sb4 = geom
     c2, sn2 = _cos_sin_near(th2hat, cb2, sb2, x2)
     c4, sn4 = _cos_sin_near(th4hat, cb4, sb4, x4)
-    re = d - l * c2 + l * c4  # Eq. 7
-    im = -l * sn2 + l * sn4  # Eq. 8
-    u_t = math.sqrt(re * re + im * im)  # Eq. 9
-    inv = 1.0 / u_t
-    s4 = (sn4 * re - c4 * im) * inv  # sin(theta~4 - theta3), theta3 by Eq. 10
-    s24 = sn2 * c4 - c2 * sn4
-    u2 = (d * l * sn2 + l * l * s24) * inv  # Eq. 33
-    u4 = (-d * l * sn4 - l * l * s24) * inv  # Eq. 34
-    return (u_t - rest) * l * s4, l * s4 * u2, l * s4 * u4
+    return _arm_trig(c2, sn2, c4, sn4, d, l, rest)
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _arm_small(x2, x4, d, l, rest, cb2, sb2, cb4, sb4):
+    """:func:`_arm_near` where both |rotations| <= SMALL_ROTATION, without a branch."""
+    c2, sn2 = _cos_sin_taylor(cb2, sb2, x2)
+    c4, sn4 = _cos_sin_taylor(cb4, sb4, x4)
+    return _arm_trig(c2, sn2, c4, sn4, d, l, rest)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=SUM_FASTMATH)
 def _balance_sums(theta2, theta4, design, c2, c4, r2, r4, geom):
     """A = <u l s4> on the samples and B = <l s4 (U2 rate2 + U4 rate4)> on the fitted orbit
-    (coefficients ``c2``, ``c4`` on the regressors ``design``, rates ``r2``, ``r4``) in one
-    pass, with the largest |fitted angle| of each jaw (``geom`` as for :func:`_arm_near`).
-    The means are summed in runs of 256 samples (the error of a long running sum would grow
-    with the block's length)."""
+    (coefficients ``c2``, ``c4`` on the regressors ``design``, rates ``r2``, ``r4``), with the
+    largest |fitted angle| of each jaw (``geom`` as for :func:`_arm_near`).
+
+    In runs of RUN samples (the error of a long running sum would grow with the block's
+    length): the run's fitted angles and rates first, then, where every rotation of the run
+    is within SMALL_ROTATION (a jaw turns by a few mrad), the arms by :func:`_arm_small` in
+    loops without a branch (vector instructions, the additions reordered within the run:
+    round-off only); otherwise by :func:`_arm_near` sample by sample."""
+    th2hat, th4hat, d, l, rest, cb2, sb2, cb4, sb4 = geom
     n = theta2.size
     p = design.shape[0]
+    f2, f4, q2, q4 = np.empty(RUN), np.empty(RUN), np.empty(RUN), np.empty(RUN)
     sum_a = 0.0
     sum_b = 0.0
-    run_a = 0.0
-    run_b = 0.0
     max2 = 0.0
     max4 = 0.0
-    for i in range(n):
-        arm, _, _ = _arm_near(theta2[i], theta4[i], geom)
-        f2 = 0.0
-        f4 = 0.0
-        q2 = 0.0
-        q4 = 0.0
+    for s in range(0, n, RUN):
+        m = min(RUN, n - s)
+        for k in range(m):
+            f2[k] = 0.0
+            f4[k] = 0.0
+            q2[k] = 0.0
+            q4[k] = 0.0
         for j in range(p):
-            a = design[j, i]
-            f2 += c2[j] * a
-            f4 += c4[j] * a
-            q2 += r2[j] * a
-            q4 += r4[j] * a
-        _, rate2, rate4 = _arm_near(f2, f4, geom)
-        run_a += arm
-        run_b += rate2 * q2 + rate4 * q4
-        max2 = max(max2, abs(f2))
-        max4 = max(max4, abs(f4))
-        if (i & 255) == 255:
-            sum_a += run_a
-            sum_b += run_b
-            run_a = 0.0
-            run_b = 0.0
-    return (sum_a + run_a) / n, (sum_b + run_b) / n, max2, max4
+            a2, a4, b2, b4 = c2[j], c4[j], r2[j], r4[j]
+            for k in range(m):
+                a = design[j, s + k]
+                f2[k] += a2 * a
+                f4[k] += a4 * a
+                q2[k] += b2 * a
+                q4[k] += b4 * a
+        big = 0.0  # the run's largest |rotation|, raw or fitted
+        for k in range(m):
+            big = max(big, abs(theta2[s + k]), abs(theta4[s + k]))
+            max2 = max(max2, abs(f2[k]))
+            max4 = max(max4, abs(f4[k]))
+        big = max(big, max2, max4)
+        run_a = 0.0
+        run_b = 0.0
+        if big <= SMALL_ROTATION:
+            for k in range(m):
+                run_a += _arm_small(theta2[s + k], theta4[s + k], d, l, rest, cb2, sb2, cb4,
+                                    sb4)[0]
+            for k in range(m):
+                _, rate2, rate4 = _arm_small(f2[k], f4[k], d, l, rest, cb2, sb2, cb4, sb4)
+                run_b += rate2 * q2[k] + rate4 * q4[k]
+        else:
+            for k in range(m):
+                run_a += _arm_near(theta2[s + k], theta4[s + k], geom)[0]
+                _, rate2, rate4 = _arm_near(f2[k], f4[k], geom)
+                run_b += rate2 * q2[k] + rate4 * q4[k]
+        sum_a += run_a
+        sum_b += run_b
+    return sum_a / n, sum_b / n, max2, max4
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _arm_either(x2, x4, small, geom):
+    """:func:`_arm_small` if ``small`` (the same for a whole loop), else :func:`_arm_near`."""
+    if small:
+        return _arm_small(x2, x4, geom[2], geom[3], geom[4], geom[5], geom[6], geom[7], geom[8])
+    return _arm_near(x2, x4, geom)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -267,25 +316,31 @@ def _balance_gradients(f2, f4, h2, h4, geom, ga, rarm, drarm):
     """On fitted angles ``f2``, ``f4``: ``ga`` (2, n) d(u l s4)/d(theta2, theta4) by central
     differences of step 1e-6 |theta| + 1e-12 (:func:`_arm_grad`'s), ``rarm`` (2, n) l s4 U_i,
     and ``drarm`` (2, 2, n) d(l s4 U_j)/d theta_i by central differences of steps ``h2``,
-    ``h4``; those functions' operations on :func:`_arm_near`, sample by sample."""
+    ``h4``; those functions' operations, point by point: by :func:`_arm_small` where every
+    shifted rotation is within SMALL_ROTATION, else by :func:`_arm_near`."""
+    big2 = 0.0
+    big4 = 0.0
+    for i in range(f2.size):
+        big2 = max(big2, abs(f2[i]))
+        big4 = max(big4, abs(f4[i]))
+    small = (big2 * (1 + 1e-6) + 1e-12 + abs(h2) <= SMALL_ROTATION
+             and big4 * (1 + 1e-6) + 1e-12 + abs(h4) <= SMALL_ROTATION)
     for i in range(f2.size):
         x2 = f2[i]
         x4 = f4[i]
-        _, rarm[0, i], rarm[1, i] = _arm_near(x2, x4, geom)
+        _, rarm[0, i], rarm[1, i] = _arm_either(x2, x4, small, geom)
         h = 1e-6 * abs(x2) + 1e-12
-        ap, _, _ = _arm_near(x2 + h, x4, geom)
-        am, _, _ = _arm_near(x2 - h, x4, geom)
-        ga[0, i] = (ap - am) / (2 * h)
+        ga[0, i] = (_arm_either(x2 + h, x4, small, geom)[0]
+                    - _arm_either(x2 - h, x4, small, geom)[0]) / (2 * h)
         h = 1e-6 * abs(x4) + 1e-12
-        ap, _, _ = _arm_near(x2, x4 + h, geom)
-        am, _, _ = _arm_near(x2, x4 - h, geom)
-        ga[1, i] = (ap - am) / (2 * h)
-        _, p2, p4 = _arm_near(x2 + h2, x4, geom)
-        _, m2, m4 = _arm_near(x2 - h2, x4, geom)
+        ga[1, i] = (_arm_either(x2, x4 + h, small, geom)[0]
+                    - _arm_either(x2, x4 - h, small, geom)[0]) / (2 * h)
+        _, p2, p4 = _arm_either(x2 + h2, x4, small, geom)
+        _, m2, m4 = _arm_either(x2 - h2, x4, small, geom)
         drarm[0, 0, i] = (p2 - m2) / (2 * h2)
         drarm[0, 1, i] = (p4 - m4) / (2 * h2)
-        _, p2, p4 = _arm_near(x2, x4 + h4, geom)
-        _, m2, m4 = _arm_near(x2, x4 - h4, geom)
+        _, p2, p4 = _arm_either(x2, x4 + h4, small, geom)
+        _, m2, m4 = _arm_either(x2, x4 - h4, small, geom)
         drarm[1, 0, i] = (p2 - m2) / (2 * h4)
         drarm[1, 1, i] = (p4 - m4) / (2 * h4)
 
