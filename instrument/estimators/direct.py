@@ -313,34 +313,29 @@ def _arm_either(x2, x4, small, geom):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _balance_gradients(f2, f4, h2, h4, geom, ga, rarm, drarm):
-    """On fitted angles ``f2``, ``f4``: ``ga`` (2, n) d(u l s4)/d(theta2, theta4) by central
-    differences of step 1e-6 |theta| + 1e-12 (:func:`_arm_grad`'s), ``rarm`` (2, n) l s4 U_i,
-    and ``drarm`` (2, 2, n) d(l s4 U_j)/d theta_i by central differences of steps ``h2``,
-    ``h4``; those functions' operations, point by point: by :func:`_arm_small` where every
-    shifted rotation is within SMALL_ROTATION, else by :func:`_arm_near`."""
+    """On fitted angles ``f2``, ``f4``: ``rarm`` (2, n) l s4 U_i, and by central differences
+    of steps ``h2``, ``h4`` ``ga`` (2, n) d(u l s4)/d(theta2, theta4) and ``drarm`` (2, 2, n)
+    d(l s4 U_j)/d theta_i (both from the same four shifted evaluations), point by point: by
+    :func:`_arm_small` where every shifted rotation is within SMALL_ROTATION, else by
+    :func:`_arm_near`."""
     big2 = 0.0
     big4 = 0.0
     for i in range(f2.size):
         big2 = max(big2, abs(f2[i]))
         big4 = max(big4, abs(f4[i]))
-    small = (big2 * (1 + 1e-6) + 1e-12 + abs(h2) <= SMALL_ROTATION
-             and big4 * (1 + 1e-6) + 1e-12 + abs(h4) <= SMALL_ROTATION)
+    small = (big2 + abs(h2) <= SMALL_ROTATION and big4 + abs(h4) <= SMALL_ROTATION)
     for i in range(f2.size):
         x2 = f2[i]
         x4 = f4[i]
         _, rarm[0, i], rarm[1, i] = _arm_either(x2, x4, small, geom)
-        h = 1e-6 * abs(x2) + 1e-12
-        ga[0, i] = (_arm_either(x2 + h, x4, small, geom)[0]
-                    - _arm_either(x2 - h, x4, small, geom)[0]) / (2 * h)
-        h = 1e-6 * abs(x4) + 1e-12
-        ga[1, i] = (_arm_either(x2, x4 + h, small, geom)[0]
-                    - _arm_either(x2, x4 - h, small, geom)[0]) / (2 * h)
-        _, p2, p4 = _arm_either(x2 + h2, x4, small, geom)
-        _, m2, m4 = _arm_either(x2 - h2, x4, small, geom)
+        ap, p2, p4 = _arm_either(x2 + h2, x4, small, geom)
+        am, m2, m4 = _arm_either(x2 - h2, x4, small, geom)
+        ga[0, i] = (ap - am) / (2 * h2)
         drarm[0, 0, i] = (p2 - m2) / (2 * h2)
         drarm[0, 1, i] = (p4 - m4) / (2 * h2)
-        _, p2, p4 = _arm_either(x2, x4 + h4, small, geom)
-        _, m2, m4 = _arm_either(x2, x4 - h4, small, geom)
+        ap, p2, p4 = _arm_either(x2, x4 + h4, small, geom)
+        am, m2, m4 = _arm_either(x2, x4 - h4, small, geom)
+        ga[1, i] = (ap - am) / (2 * h4)
         drarm[1, 0, i] = (p2 - m2) / (2 * h4)
         drarm[1, 1, i] = (p4 - m4) / (2 * h4)
 
