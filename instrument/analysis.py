@@ -46,7 +46,7 @@ k in N/m, c in N s/m, angles in rad, torques in N m, omega in rad/s.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
@@ -524,6 +524,7 @@ def analyse_measurement(
     finite_amplitude: bool = True,
     values_only: bool = False,
     known_spectrum: Sequence[SpectrumPoint] = (),
+    joint_starts: Mapping[str, float] | None = None,
 ) -> MeasurementResult:
     """Best k and c with their std and method, every estimate beside them, the spectrum.
 
@@ -539,7 +540,10 @@ def analyse_measurement(
     estimates by their method. For callers that read only values (the uncertainty budget's
     re-analyses). ``known_spectrum``: the spectrum of an earlier analysis of the same record
     with fewer frequencies (a stepped sine's after its previous frequency), whose points are
-    kept (:func:`spectrum_points`' ``known``).
+    kept (:func:`spectrum_points`' ``known``). ``joint_starts``: by method ("amplitude",
+    "phase"), a c [N s/m] at which that joint fit starts instead of searching its grid
+    (:func:`~instrument.estimators.joint_damping`'s ``start``): the budget's re-analyses
+    stay in the basin the measurement found.
     """
     per = list(per_frequency)
     if not per:
@@ -586,9 +590,11 @@ def analyse_measurement(
             estimates.append(Estimate("damping", math.nan, math.inf, _method(observable),
                                       "needs a positive static k"))
             continue
+        start = (joint_starts or {}).get(_method(observable))
         try:
             jf = joint_damping(params, op, k_estimate.value, omega, values, stds,
-                               observable=observable, quantity=quantity, k_std=k_std, hint=hint)
+                               observable=observable, quantity=quantity, k_std=k_std, hint=hint,
+                               start=start)
         except ValueError as exc:
             estimates.append(Estimate("damping", math.nan, math.inf, _method(observable), str(exc)))
             continue

@@ -11,6 +11,7 @@ frame link AD; ``theta2``/``theta4`` are the jaw rotations from the initial conf
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields
 
@@ -111,9 +112,10 @@ class CombDrive:
         """r_max = r0 + 2 n (g + w) [m] (paper, after Eq. 16)."""
         return self.inner_radius + 2 * self.fingers * (self.gap + self.finger_width)
 
-    @property
+    @functools.cached_property
     def equivalent_radius(self) -> float:
-        """R_hat [m] from the sums over A_k and B_k (paper, Eq. 16)."""
+        """R_hat [m] from the sums over A_k and B_k (paper, Eq. 16); computed once (the
+        fields are frozen)."""
         n, g, w, r0 = self.fingers, self.gap, self.finger_width, self.inner_radius
         total = 0.0
         for k in range(1, n):
@@ -196,9 +198,10 @@ class GripperParams:
         """c2 = c4 [N m s/rad], air damping of each jaw (Table 1, or the air model if unset)."""
         return self.air.coefficient if self.damping is None else self.damping
 
-    @property
+    @functools.cached_property
     def rest_length(self) -> float:
-        """u_hat [m]: length of BC at theta2 = theta4 = 0 (loop closure, Eqs. 6-10).
+        """u_hat [m]: length of BC at theta2 = theta4 = 0 (loop closure, Eqs. 6-10), computed
+        once (the fields are frozen).
 
         The code takes the sample as unstressed in the initial configuration (159.135 um with
         Table 1's angles); Table 1's rounded 150 um and d - 2 l cos(theta2_hat) are not used.

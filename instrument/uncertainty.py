@@ -28,8 +28,9 @@ Units: SI; each input's own unit is in its :class:`Input`.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -161,15 +162,18 @@ def calibrated_inputs(params: GripperParams, cal: CalibrationUncertainty,
     ]
 
 
-def device_inputs(info) -> list[Input]:
+@functools.lru_cache(maxsize=16)
+def device_inputs(info) -> tuple[Input, ...]:
     """The budget's inputs for a device (a :class:`~instrument.device.DeviceInfo`).
 
     A calibrated device (``info.calibration`` set) gives :func:`calibrated_inputs`, else
-    :func:`tolerance_inputs` of ``info.tolerances``.
+    :func:`tolerance_inputs` of ``info.tolerances``. Kept by ``info`` (frozen): the same
+    inputs for every measurement on a device, so that what :func:`sensitivities` derives
+    from each (:func:`_moved`) is kept with them.
     """
     if info.calibration is not None:
-        return calibrated_inputs(info.params, info.calibration, info.tolerances)
-    return tolerance_inputs(info.params, info.tolerances)
+        return tuple(calibrated_inputs(info.params, info.calibration, info.tolerances))
+    return tuple(tolerance_inputs(info.params, info.tolerances))
 
 
 def _scaled(params: GripperParams, ratio: float) -> GripperParams:
@@ -283,7 +287,8 @@ def _retorqued(fd: FrequencyData, scale: float) -> FrequencyData:
 
 
 def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
-              orbits: _Orbits | None = None) -> MeasurementResult:
+              orbits: _Orbits | None = None,
+              joint_starts: Mapping[str, float] | None = None) -> MeasurementResult:
     """The final analysis of the recorded data with the gripper's parameters ``params``.
 
     With ``params == rec.params`` this is the measurement's own final result (to round-off).
@@ -294,7 +299,8 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
     Without the model fits the analysis computes values only
     (:func:`~instrument.analysis.analyse_measurement`'s ``values_only``: the same values,
     no stds they do not depend on): the budget reads values, and the fits, which would weigh
-    the points by their stds, are not run.
+    the points by their stds, are not run. ``joint_starts`` (by method, the measured joint
+    fits' c) start the joint fits there (:func:`~instrument.analysis.analyse_measurement`).
     """
     grip = rec.grip
     m2, m4, tau = grip.mean
@@ -309,7 +315,7 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
            for fd, orbit, terms in zip(rec.per_frequency, orbits.orbits, orbits.terms,
                                        strict=True)]
     result = analysis.analyse_measurement(params, k_static, op, per, grip=grip,
-                                          values_only=not models)
+                                          values_only=not models, joint_starts=joint_starts)
     if not models:
         return result
     static = None
@@ -348,12 +354,14 @@ def _fields(params, prefix: str = "") -> dict[str, object]:
     return out
 
 
+@functools.lru_cache(maxsize=256)
 def _moved(params: GripperParams, item: Input) -> tuple[str, float, float] | None:
     """The one parameter ``item`` moves: (its dotted name, d parameter / d input, the change
     over +-u); None if the input moves several parameters (or a field that is not a number).
 
     A field counts as moved where either shifted set differs from ``params`` (a field that a
-    shift sets to the same new value at +u and -u is moved too)."""
+    shift sets to the same new value at +u and -u is moved too). Kept by (``params``,
+    ``item``): both are frozen, and :func:`device_inputs` gives a device the same inputs."""
     base = _fields(params)
     plus, minus = _fields(item.shift(params, item.u)), _fields(item.shift(params, -item.u))
     moved = [name for name in base if plus[name] != base[name] or minus[name] != base[name]]
@@ -365,7 +373,8 @@ def _moved(params: GripperParams, item: Input) -> tuple[str, float, float] | Non
     return moved[0], (a - b) / (2 * item.u), abs(a - b)
 
 
-def sensitivities(rec: Recorded, inputs: Sequence[Input]) -> list[dict[str, float]]:
+def sensitivities(rec: Recorded, inputs: Sequence[Input],
+                  joint_starts: Mapping[str, float] | None = None) -> list[dict[str, float]]:
     """d output / d input for each input, by output key (:func:`_values`).
 
     The outputs are the estimates and the spectrum (the model fits are propagated by
@@ -380,9 +389,9 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input]) -> list[dict[str, floa
 
     def difference(item: Input) -> dict[str, float]:
         plus = _values(reanalyse(rec, item.shift(rec.params, item.u), models=False,
-                                 orbits=orbits))
+                                 orbits=orbits, joint_starts=joint_starts))
         minus = _values(reanalyse(rec, item.shift(rec.params, -item.u), models=False,
-                                  orbits=orbits))
+                                  orbits=orbits, joint_starts=joint_starts))
         row = {}
         for key in plus.keys() | minus.keys():
             a, b = plus.get(key, math.nan), minus.get(key, math.nan)
@@ -500,6 +509,13 @@ def _with(est: Estimate | None, key: str, inputs, sens) -> Estimate | None:
     return dataclasses.replace(est, calibration_std=cal, combined_std=None, budget=entries)
 
 
+def _joint_starts(result: MeasurementResult) -> dict[str, float]:
+    """The joint fits' c of ``result`` by method, where positive and finite: the re-analyses
+    start their joint fits there (:func:`reanalyse`)."""
+    return {e.method: e.value for e in result.estimates
+            if e.method in ("amplitude", "phase") and math.isfinite(e.value) and e.value > 0}
+
+
 def with_budget(result: MeasurementResult, rec: Recorded, inputs: Sequence[Input]
                 ) -> MeasurementResult:
     """``result`` with the uncertainty budget of ``inputs`` on every estimate.
@@ -511,7 +527,7 @@ def with_budget(result: MeasurementResult, rec: Recorded, inputs: Sequence[Input
     ``calibration_std``. The values themselves are not changed.
     """
     inputs = list(inputs)
-    sens = sensitivities(rec, inputs)
+    sens = sensitivities(rec, inputs, _joint_starts(result))
 
     def cal_of(key: str) -> float:
         if key.startswith("model:") and all(key not in row for row in sens):

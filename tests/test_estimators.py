@@ -304,6 +304,46 @@ def test_joint_damping_single_phase_is_ambiguous():
     assert abs(picked.c / c - 1) < 1e-6
 
 
+def test_joint_damping_from_a_start_is_the_searched_fit_and_stays_in_its_basin():
+    """``start`` skips the grid search: from the searched fit's own c (or 5 % off it) the
+    Gauss-Newton lands on the same c (to 1e-12) and std, over 5 noisy draws and both
+    observables; in the single-phase case that has two minima, a start near each gives that
+    one, never ambiguous; a start outside the bracket is taken into it; a c <= 0 is refused."""
+    k, c = 1e-2, 1e-3
+    op, co = _case(k, c)
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        for observable, quantity, clean in (
+                ("magnitude", "w21", np.abs(w21(co, OMEGAS))),
+                ("phase", "h", np.angle(theta_ratio(co, OMEGAS)))):
+            sig = 3e-3 * np.abs(clean) if observable == "magnitude" else np.full(4, 3e-3)
+            values = clean + sig * rng.standard_normal(4)
+            kw = dict(observable=observable, quantity=quantity, k_std=1e-3 * k)
+            searched = joint_damping(G, op, k, OMEGAS, values, sig, hint=c, **kw)
+            for start in (searched.c, 1.05 * searched.c, 0.95 * searched.c):
+                fit = joint_damping(G, op, k, OMEGAS, values, sig, start=start, **kw)
+                assert fit.c == pytest.approx(searched.c, rel=1e-12)
+                assert fit.std == pytest.approx(searched.std, rel=1e-6)
+                assert not fit.ambiguous
+    c2 = 1e-2
+    op2, co2 = _case(k, c2)
+    ph = np.angle(theta_ratio(co2, OMEGAS[3:]))
+    kw = dict(observable="phase", quantity="h")
+    both = joint_damping(G, op2, k, OMEGAS[3:], ph, [1e-3], **kw)
+    assert both.ambiguous
+    basins = []
+    for near in (c2, 3e-5):
+        hinted = joint_damping(G, op2, k, OMEGAS[3:], ph, [1e-3], hint=near, **kw)
+        started = joint_damping(G, op2, k, OMEGAS[3:], ph, [1e-3], start=hinted.c, **kw)
+        assert started.c == pytest.approx(hinted.c, rel=1e-12) and not started.ambiguous
+        basins.append(started.c)
+    assert basins[0] == pytest.approx(c2, rel=1e-6) and basins[1] < 0.5 * c2  # two minima
+    edge = joint_damping(G, op, k, OMEGAS, np.abs(w21(co, OMEGAS)), np.zeros(4), start=1e9)
+    assert edge.c == pytest.approx(c, rel=1e-6)  # taken into the bracket, then descended
+    with pytest.raises(ValueError, match="start"):
+        joint_damping(G, op, k, OMEGAS, np.abs(w21(co, OMEGAS)), np.zeros(4), start=0.0)
+
+
 def test_misfit_widens_the_covariance():
     k, c = 1e-2, 1e-3
     op, co = _case(k, c)

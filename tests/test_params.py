@@ -30,6 +30,20 @@ def test_rest_length_follows_the_geometry():
     assert g.rest_length == pytest.approx(g.frame_length + 2 * g.jaw_length * math.cos(1.7), rel=1e-12)
 
 
+def test_the_derived_values_kept_on_an_instance_follow_a_replaced_one():
+    """rest_length and the comb's equivalent radius are computed once per instance (frozen
+    fields); an instance made by dataclasses.replace computes its own, equal to a fresh one's."""
+    g = GripperParams()
+    assert g.rest_length == g.rest_length and g.comb.equivalent_radius > 0
+    moved = dataclasses.replace(g, theta2_hat=math.pi - 1.7, theta4_hat=1.7)
+    assert moved.rest_length == GripperParams(theta2_hat=math.pi - 1.7, theta4_hat=1.7).rest_length
+    assert moved.rest_length != g.rest_length
+    comb = dataclasses.replace(g.comb, gap=2 * g.comb.gap)
+    assert comb.equivalent_radius == CombDrive(gap=2 * g.comb.gap).equivalent_radius
+    assert comb.torque_constant != g.comb.torque_constant
+    assert dataclasses.replace(g, comb=comb) != g and GripperParams() == g
+
+
 def test_comb_equivalent_radius_and_constants():
     comb = CombDrive()
     assert comb.equivalent_radius == pytest.approx(7.095e-4, rel=1e-3)

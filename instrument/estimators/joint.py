@@ -163,6 +163,7 @@ def joint_damping(
     k_std: float = 0.0,
     hint: float | None = None,
     bracket: tuple[float, float] = C_BRACKET,
+    start: float | None = None,
 ) -> JointFit:
     """c minimising sum_j ((f_j(c) - values_j) / stds_j)^2 at known k (Eqs. 41-42).
 
@@ -170,7 +171,11 @@ def joint_damping(
     a log grid over ``bracket`` and refined by Gauss-Newton in log c; its std comes from the
     Gauss-Newton curvature, plus ``(dc/dk) k_std`` from re-fitting at k +- a step. If another
     local minimum is within one unit of chi2 of the best, the fit is ``ambiguous``; ``hint``
-    (another estimate of c) then picks the basin nearest to it in log c.
+    (another estimate of c) then picks the basin nearest to it in log c. With ``start`` (a
+    c > 0 [N s/m], taken into ``bracket``) the grid is not searched: the Gauss-Newton starts
+    there and the minimum of that basin is the fit (never ``ambiguous``): for re-fits of
+    nearly the same data, such as the uncertainty budget's, whose c must stay in the
+    measured basin.
     """
     omega = np.atleast_1d(np.asarray(omega, dtype=float))
     values = np.atleast_1d(np.asarray(values, dtype=float))
@@ -185,14 +190,19 @@ def joint_damping(
     grid = np.linspace(lo, hi, int(40 * (hi - lo)) + 1)
     ratio, phase = quantity != "w21", observable != "magnitude"
     coef = _affine(params, op, k, omega)
-    chi = _chi2_on(coef, ratio, phase, values, sigma, grid)
-    # local minima of the grid (ends included): no lower neighbour
-    below_left = np.concatenate([[True], chi[1:] <= chi[:-1]])
-    below_right = np.concatenate([chi[:-1] <= chi[1:], [True]])
-    minima = np.flatnonzero(below_left & below_right).tolist()
+    if start is not None:
+        if not (math.isfinite(start) and start > 0):
+            raise ValueError(f"start must be a finite c > 0 [N s/m], got {start!r}")
+        starts = [min(max(math.log10(start), lo), hi)]
+    else:
+        chi = _chi2_on(coef, ratio, phase, values, sigma, grid)
+        # local minima of the grid (ends included): no lower neighbour
+        below_left = np.concatenate([[True], chi[1:] <= chi[:-1]])
+        below_right = np.concatenate([chi[:-1] <= chi[1:], [True]])
+        starts = grid[np.flatnonzero(below_left & below_right)].tolist()
     fits = []
-    for i in minima:
-        lc, jac, chi2 = _gauss_newton(coef, ratio, phase, values, sigma, grid[i], lo, hi)
+    for lc0 in starts:
+        lc, jac, chi2 = _gauss_newton(coef, ratio, phase, values, sigma, lc0, lo, hi)
         fits.append((float(chi2), float(lc), jac))
     fits.sort(key=lambda f: f[0])
     # merge minima that converged to the same point
