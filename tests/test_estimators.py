@@ -344,6 +344,22 @@ def test_joint_damping_from_a_start_is_the_searched_fit_and_stays_in_its_basin()
         joint_damping(G, op, k, OMEGAS, np.abs(w21(co, OMEGAS)), np.zeros(4), start=0.0)
 
 
+def test_the_direct_fits_2x2_pseudo_inverse_is_numpys():
+    """``direct._pinv_2x2`` against numpy's pinv: 2000 Gram matrices of columns scaled 1e5
+    apart (to 1e-14 of the largest element), a singular one and an ill-conditioned one
+    (numpy's own path there)."""
+    from instrument.estimators.direct import _pinv_2x2
+
+    rng = np.random.default_rng(2)
+    for _ in range(2000):
+        a = rng.standard_normal((9, 2)) * np.array([1e3, 1e-2])
+        m = a.T @ a
+        ref = np.linalg.pinv(m)
+        assert np.max(np.abs(_pinv_2x2(m) - ref)) <= 1e-14 * np.max(np.abs(ref))
+    for m in (np.array([[1.0, 1.0], [1.0, 1.0]]), np.array([[1.0, 1.0], [1.0, 1.0 + 1e-13]])):
+        np.testing.assert_array_equal(_pinv_2x2(m), np.linalg.pinv(m))
+
+
 def test_misfit_widens_the_covariance():
     k, c = 1e-2, 1e-3
     op, co = _case(k, c)

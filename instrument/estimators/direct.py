@@ -623,6 +623,18 @@ def _whiten2(s00, s01, s10, s11):
     return l00, l10, math.sqrt(i11 - l10 * l10)
 
 
+def _pinv_2x2(m: np.ndarray) -> np.ndarray:
+    """The pseudo-inverse of a symmetric positive semi-definite 2x2 ``m`` (a Gram matrix): the
+    closed-form inverse where ``m`` is well conditioned (det above 1e-10 of the diagonals'
+    product: a condition number below ~4e10), numpy's SVD-based pinv otherwise (which costs
+    ten times more on so small a matrix)."""
+    a, b, d = float(m[0, 0]), 0.5 * float(m[0, 1] + m[1, 0]), float(m[1, 1])
+    det = a * d - b * b
+    if a > 0 and d > 0 and det > 1e-10 * a * d and math.isfinite(det):
+        return np.array([[d, -b], [-b, a]]) / det
+    return np.linalg.pinv(m)
+
+
 def direct_estimate(
     params: GripperParams,
     op: OperatingPoint,
@@ -684,7 +696,7 @@ def direct_estimate(
         done += 1
     weighted = bool(np.any(h_cov != 0))
     if weighted:
-        cov = np.linalg.pinv(a_w.T @ a_w)
+        cov = _pinv_2x2(a_w.T @ a_w)
     else:
         cov = np.zeros((2, 2))
         chi2 = 0.0
