@@ -42,6 +42,8 @@ from typing import Literal
 import numba
 import numpy as np
 
+from .angle_addition import SMALL_ROTATION, cos_sin_taylor
+
 __all__ = [
     "Demodulated",
     "demodulate",
@@ -529,10 +531,15 @@ def lockin_line_regressors(t, omegas: Sequence[float], degree: int, *,
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _fill_regressors(t, omegas, a):
-    """The rows of :func:`lockin_line_regressors` into ``a`` (1 + 2 L + degree, n), sample by
-    sample: cos and sin of omega t by the C library (numpy's too on CPUs without AVX-512,
-    where numpy may use its own vectorised ones, within an ulp), and P1..Pd of the reduced
-    time by numpy's ``legvander`` recursion, the same operations in the same order
+    """The rows of :func:`lockin_line_regressors` into ``a`` (1 + 2 L + degree, n).
+
+    cos and sin of omega t: in runs over which omega t advances by at most SMALL_ROTATION,
+    the C library's at the run's first sample and the others by angle addition from it
+    (:func:`~instrument.angle_addition.cos_sin_taylor`, in loops that compile to vector
+    instructions): within 3.3e-16 of the C library's on every sample (numpy's too on CPUs
+    without AVX-512, where numpy may use its own within an ulp), the C library's on a run
+    where the samples' times advance further (an irregular clock). P1..Pd of the reduced time
+    by numpy's ``legvander`` recursion, row by row, the same operations in the same order
     (``tests/test_demodulation.py`` checks every value against numpy's)."""
     n_lines, n = omegas.size, t.size
     degree = a.shape[0] - 1 - 2 * n_lines
@@ -541,18 +548,44 @@ def _fill_regressors(t, omegas, a):
     base = 1 + 2 * n_lines
     for k in range(n):
         a[0, k] = 1.0
-        for i in range(n_lines):
-            x = omegas[i] * t[k]
-            a[1 + 2 * i, k] = math.cos(x)
-            a[2 + 2 * i, k] = math.sin(x)
-        if degree:
-            tau = (t[k] - tm) / half
-            a[base, k] = tau
-            before, last = 1.0, tau  # P_(i-2), P_(i-1)
-            for i in range(2, degree + 1):
-                v = ((last * tau) * (2 * i - 1) - before * (i - 1)) / i
-                a[base + i - 1, k] = v
-                before, last = last, v
+    step_t = (t[-1] - t[0]) / max(n - 1, 1)  # the mean sampling step
+    dx = np.empty(RUN)
+    cs = np.empty(RUN)
+    sn = np.empty(RUN)
+    for i in range(n_lines):
+        w = omegas[i]
+        rc, rs = 1 + 2 * i, 2 + 2 * i
+        run = max(1, min(RUN, int(0.9 * SMALL_ROTATION / (abs(w) * step_t + 1e-300))))
+        for s in range(0, n, run):
+            m = min(run, n - s)
+            x0 = w * t[s]
+            c0, s0 = math.cos(x0), math.sin(x0)
+            big = 0.0
+            for k in range(m):
+                dx[k] = w * t[s + k] - x0
+                big = max(big, abs(dx[k]))
+            if big <= SMALL_ROTATION:
+                for k in range(m):
+                    cs[k], sn[k] = cos_sin_taylor(c0, s0, dx[k])
+                for k in range(m):
+                    a[rc, s + k] = cs[k]
+                    a[rs, s + k] = sn[k]
+                a[rc, s] = c0
+                a[rs, s] = s0
+            else:
+                for k in range(m):
+                    x = w * t[s + k]
+                    a[rc, s + k] = math.cos(x)
+                    a[rs, s + k] = math.sin(x)
+    if degree:
+        for k in range(n):
+            a[base, k] = (t[k] - tm) / half  # P1 = tau
+        for i in range(2, degree + 1):  # P_i from P_(i-1) and P_(i-2), row by row
+            for k in range(n):
+                tau = a[base, k]
+                before = a[base + i - 3, k] if i > 2 else 1.0
+                a[base + i - 1, k] = ((a[base + i - 2, k] * tau) * (2 * i - 1)
+                                      - before * (i - 1)) / i
 
 
 def _slope_at_middle(trend: np.ndarray, half_span: float) -> float:

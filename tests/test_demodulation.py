@@ -283,22 +283,28 @@ def test_regressors_given_are_the_ones_it_would_build_and_are_checked():
 @pytest.mark.parametrize("omegas, degree", [([3.0], 0), ([3.0], 1), ([31.1], 3),
                                             ([3.0, 30.0, 62.0], 3), ([7.0, 21.0], 5),
                                             ([300.0], 8)])
-def test_the_compiled_regressors_are_numpy_s_to_the_last_bit(omegas, degree):
-    """cos and sin of omega t as numpy's (within an ulp where numpy has its own vectorised
-    ones, on AVX-512), P1..Pd as numpy's legvander to the last bit (same operations)."""
+def test_the_compiled_regressors_are_numpy_s(omegas, degree):
+    """cos and sin of omega t within 3.4e-16 of numpy's (angle addition from the C library's
+    at the start of each run; numpy's may differ from the C library's by an ulp on AVX-512),
+    P1..Pd as numpy's legvander to the last bit (same operations): on a regular clock, on one
+    with a gap of 0.3 s (the run across it from the C library alone) and on a jittered one."""
     from instrument.demodulation import lockin_line_regressors
 
-    t = 12.3 + np.arange(40001) / 1e4
-    tau = (t - 0.5 * (t[0] + t[-1])) / (0.5 * (t[-1] - t[0]))
-    ref = [np.ones_like(t)]
-    for w in omegas:
-        ref += [np.cos(w * t), np.sin(w * t)]
-    ref += list(np.polynomial.legendre.legvander(tau, degree).T[1:])
-    got, ref = lockin_line_regressors(t, omegas, degree), np.array(ref)
-    trig = slice(1, 1 + 2 * len(omegas))
-    np.testing.assert_array_max_ulp(got[trig], ref[trig], maxulp=1)
-    np.testing.assert_array_equal(np.delete(got, np.s_[trig], axis=0),
-                                  np.delete(ref, np.s_[trig], axis=0))
+    rng = np.random.default_rng(4)
+    regular = 12.3 + np.arange(40001) / 1e4
+    gap = np.concatenate([regular[:20000], regular[20000:] + 0.3])
+    jitter = regular + 2e-6 * rng.uniform(-1, 1, regular.size)
+    for t in (regular, gap, jitter):
+        tau = (t - 0.5 * (t[0] + t[-1])) / (0.5 * (t[-1] - t[0]))
+        ref = [np.ones_like(t)]
+        for w in omegas:
+            ref += [np.cos(w * t), np.sin(w * t)]
+        ref += list(np.polynomial.legendre.legvander(tau, degree).T[1:])
+        got, ref = lockin_line_regressors(t, omegas, degree), np.array(ref)
+        trig = slice(1, 1 + 2 * len(omegas))
+        assert np.max(np.abs(got[trig] - ref[trig])) <= 3.4e-16
+        np.testing.assert_array_equal(np.delete(got, np.s_[trig], axis=0),
+                                      np.delete(ref, np.s_[trig], axis=0))
 
 
 @pytest.mark.parametrize("n, lines, degree", [(1201, [314.0], 0), (2001, [31.4], 1),

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from ..angle_addition import SMALL_ROTATION, cos_sin_taylor
 from ..demodulation import RUN, SUM_FASTMATH
 from ..equilibrium import OperatingPoint, operating_point_from_angles
 from ..kinematics import closure_partials_trig, coupler_trig
@@ -175,37 +176,16 @@ def _arms_kernel(theta2, theta4, th2hat, th4hat, d, l, rest, arm, rate2, rate4):
         rate4[i] = l * s4 * u4
 
 
-#: Rotations up to this size [rad] get their cosine and sine from the rest angle's by the
-#: angle-addition formula (:func:`_cos_sin_near`); larger ones from math's cos and sin.
-SMALL_ROTATION = 0.1
-_R = tuple(1.0 / v for v in (2.0, 12.0, 30.0, 56.0, 90.0, 132.0, 6.0, 20.0, 42.0, 72.0, 110.0,
-                             156.0))  # the Taylor series' ratios of successive terms
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _cos_sin_taylor(cos_base, sin_base, x):
-    """cos and sin of ``base + x`` for |x| <= SMALL_ROTATION, from the base angle's: the
-    angle-addition formula with cos x and sin x from their Taylor series to x^12 and x^13
-    (truncated below 1e-25), within a few 1e-16 of math's on the sum (tested). No branch:
-    a loop of these compiles to vector instructions."""
-    r = _R
-    x2 = x * x
-    cx = 1.0 - x2 * r[0] * (1.0 - x2 * r[1] * (1.0 - x2 * r[2] * (1.0 - x2 * r[3] * (
-        1.0 - x2 * r[4] * (1.0 - x2 * r[5])))))
-    sx = x * (1.0 - x2 * r[6] * (1.0 - x2 * r[7] * (1.0 - x2 * r[8] * (1.0 - x2 * r[9] * (
-        1.0 - x2 * r[10] * (1.0 - x2 * r[11]))))))
-    return cos_base * cx - sin_base * sx, sin_base * cx + cos_base * sx
-
-
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _cos_sin_near(base, cos_base, sin_base, x):
-    """cos and sin of ``base + x``: :func:`_cos_sin_taylor` for |x| <= SMALL_ROTATION,
-    otherwise math's. A jaw's rotation is a few mrad: four multiply-adds instead of a
-    trigonometric call, which is most of the balance's cost on every sample."""
+    """cos and sin of ``base + x``: :func:`~instrument.angle_addition.cos_sin_taylor` for
+    |x| <= SMALL_ROTATION, otherwise math's. A jaw's rotation is a few mrad: a few
+    multiply-adds instead of a trigonometric call, which is most of the balance's cost on
+    every sample."""
     if not abs(x) <= SMALL_ROTATION:
         t = base + x
         return math.cos(t), math.sin(t)
-    return _cos_sin_taylor(cos_base, sin_base, x)
+    return cos_sin_taylor(cos_base, sin_base, x)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
@@ -239,8 +219,8 @@ def _arm_near(x2, x4, geom):
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _arm_small(x2, x4, d, l, rest, cb2, sb2, cb4, sb4):
     """:func:`_arm_near` where both |rotations| <= SMALL_ROTATION, without a branch."""
-    c2, sn2 = _cos_sin_taylor(cb2, sb2, x2)
-    c4, sn4 = _cos_sin_taylor(cb4, sb4, x4)
+    c2, sn2 = cos_sin_taylor(cb2, sb2, x2)
+    c4, sn4 = cos_sin_taylor(cb4, sb4, x4)
     return _arm_trig(c2, sn2, c4, sn4, d, l, rest)
 
 
