@@ -521,6 +521,31 @@ def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_compiled_arms():
             assert np.max(np.abs(drarm[i] - ref)) <= 2e-5 * np.max(np.abs(ref))
 
 
+def test_the_balance_terms_on_an_orbit_are_the_numpy_means():
+    """``balance_terms`` (one compiled pass, vectorised where the rotations are small) against
+    the means of ``_arm`` and ``_rate_arm`` (numpy, through geometry_terms) on 20 periods of
+    an orbit of a few mrad and on one reaching 0.25 rad (math's trigonometry there): A to
+    1e-13, B (a near-cancelling mean of rates) to 1e-11 of its terms' scale, R exact;
+    arrays of unequal lengths are refused."""
+    from instrument.estimators import direct
+
+    p = DEFAULT_GRIPPER
+    t = np.linspace(0, 2 * np.pi * 20, 1280, endpoint=False)
+    for scale in (1.0, 40.0):
+        f2 = (-6.2e-3 + 1e-4 * np.cos(t) + 2e-6 * t) * scale
+        f4 = (-4.3e-4 + 1e-4 * np.sin(t - 0.3)) * scale
+        r2, r4 = (-3e-4 * np.sin(t) + 2e-6) * scale, 3e-4 * np.cos(t - 0.3) * scale
+        big_a, big_b, big_r = direct.balance_terms(p, f2, f4, r2, r4)
+        arm = direct._arm(p, f2, f4)[0]
+        rarm = direct._rate_arm(p, f2, f4)
+        terms = rarm[0] * r2 + rarm[1] * r4
+        assert big_a == pytest.approx(np.mean(arm), rel=1e-13, abs=0)
+        assert abs(big_b - np.mean(terms)) <= 1e-11 * np.max(np.abs(terms))
+        assert big_r == direct.hinge_balance(p, f4, r4)
+    with pytest.raises(ValueError, match="one length"):
+        direct.balance_terms(p, f2, f4[:-1], r2, r4)
+
+
 def test_cos_sin_near_a_base_angle_are_maths_to_round_off():
     """The balance's angle addition against math.cos and math.sin of the sum: within 3e-16
     for 20 000 rotations up to SMALL_ROTATION about five base angles (a right angle

@@ -395,9 +395,44 @@ def balance_terms(params: GripperParams, theta2, theta4, rate2, rate4) -> tuple[
     A = <u l s4>, B = <du/dt l s4>, R = <k4 theta4 + c4 dtheta4/dt>, the means over the
     samples given (whole periods of a steady orbit).
     """
-    arm, rarm = _arms(params, theta2, theta4)
-    big_b = float(np.mean(rarm[0] * np.asarray(rate2) + rarm[1] * np.asarray(rate4)))
-    return float(np.mean(arm)), big_b, hinge_balance(params, theta4, rate4)
+    th2, th4 = np.ascontiguousarray(theta2, float), np.ascontiguousarray(theta4, float)
+    rt2, rt4 = np.ascontiguousarray(rate2, float), np.ascontiguousarray(rate4, float)
+    if not (th2.ndim == 1 and th2.shape == th4.shape == rt2.shape == rt4.shape and th2.size):
+        raise ValueError("theta2, theta4 and their rates must be 1-D arrays of one length")
+    big_a, big_b = _orbit_sums(th2, th4, rt2, rt4, _near_geometry(params))
+    return big_a, big_b, hinge_balance(params, theta4, rate4)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", fastmath=SUM_FASTMATH)
+def _orbit_sums(theta2, theta4, rate2, rate4, geom):
+    """(<u l s4>, <l s4 (U2 rate2 + U4 rate4)>) on a trajectory: :func:`_arm_small` in runs of
+    RUN points (vector instructions) where the run's rotations are within SMALL_ROTATION,
+    :func:`_arm_near` otherwise."""
+    th2hat, th4hat, d, l, rest, cb2, sb2, cb4, sb4 = geom
+    n = theta2.size
+    sum_a = 0.0
+    sum_b = 0.0
+    for s in range(0, n, RUN):
+        m = min(RUN, n - s)
+        big = 0.0
+        for k in range(m):
+            big = max(big, abs(theta2[s + k]), abs(theta4[s + k]))
+        run_a = 0.0
+        run_b = 0.0
+        if big <= SMALL_ROTATION:
+            for k in range(m):
+                arm, q2, q4 = _arm_small(theta2[s + k], theta4[s + k], d, l, rest, cb2, sb2,
+                                         cb4, sb4)
+                run_a += arm
+                run_b += q2 * rate2[s + k] + q4 * rate4[s + k]
+        else:
+            for k in range(m):
+                arm, q2, q4 = _arm_near(theta2[s + k], theta4[s + k], geom)
+                run_a += arm
+                run_b += q2 * rate2[s + k] + q4 * rate4[s + k]
+        sum_a += run_a
+        sum_b += run_b
+    return sum_a / n, sum_b / n
 
 
 def hinge_balance(params: GripperParams, theta4, rate4) -> float:
