@@ -320,9 +320,10 @@ def analyse_frequency(
     # the balance's too; a block too short for a lock-in is refused by demodulate_many
     design = lockin_line_regressors(block.t, [omega], degree) if len(block) > 1 else None
     resid = np.empty((3, len(block)))  # the balance's noise comes from them
+    gram = np.empty((3 + degree, 3 + degree))  # and its weights' projection from this
     phasors, cov = demodulate_many(
         block.t, [block.theta2, block.theta4, block.tau2], omega, drift=degree, noise=noise,
-        regressors=design, residuals=resid,
+        regressors=design, residuals=resid, gram=gram,
     )
     if noise == "readout":
         phasors, cov = _exact_torque(phasors, cov)
@@ -330,8 +331,8 @@ def analyse_frequency(
     return _frequency_data(
         params, op, block, omega, mode, k_static, phasors, cov, noise=noise, degree=degree,
         readout=readout, settle_periods=settle_periods,
-        balance=(_block_balance(params, block, [omega], [x2], [x4], noise, design, resid[:2])
-                 if balance else None),
+        balance=(_block_balance(params, block, [omega], [x2], [x4], noise, design, resid[:2],
+                                gram) if balance else None),
         inversions=inversions, amplitude_peak=peak_amplitude(block.theta4),
         amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
     )
@@ -364,16 +365,18 @@ def analyse_multisine(
     # the balance's too; a block too short for a lock-in is refused by demodulate_lines
     design = lockin_line_regressors(block.t, omegas, degree) if len(block) > 1 else None
     resid = np.empty((3, len(block)))  # the balance's noise comes from them
+    p = 1 + 2 * len(omegas) + degree
+    gram = np.empty((p, p))  # and its weights' projection from this
     lines, covs = demodulate_lines(
         block.t, [block.theta2, block.theta4, block.tau2], omegas, drift=degree, noise=noise,
-        regressors=design, residuals=resid,
+        regressors=design, residuals=resid, gram=gram,
     )
     if noise == "readout":
         lines, covs = (list(v) for v in zip(*(_exact_torque(ln, cv)
                                                for ln, cv in zip(lines, covs, strict=True)),
                                              strict=True))
     balance = _block_balance(params, block, omegas, [ln[0] for ln in lines],
-                             [ln[1] for ln in lines], noise, design, resid[:2])
+                             [ln[1] for ln in lines], noise, design, resid[:2], gram)
     out = []
     for j, (w, phasors, cov) in enumerate(zip(omegas, lines, covs, strict=True)):
         amp = phasors[1].amplitude
@@ -473,7 +476,7 @@ def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, n
 
 def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[float],
                    x2s: Sequence[Demodulated], x4s: Sequence[Demodulated], noise: str,
-                   design: np.ndarray, resid: np.ndarray,
+                   design: np.ndarray, resid: np.ndarray, gram: np.ndarray | None = None,
                    batches: int = BATCHES) -> Balance | None:
     """Jaw 4's mean force balance over the block; None if the block is too short for it.
 
@@ -484,7 +487,8 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
     adds and only the readout noise disturbs it) or from their batch means with the degrees
     of freedom the lock-in left them (``"local"``); :func:`block_balance` propagates it.
     ``design`` holds the lock-in's regressors (:func:`lockin_line_regressors` of the block),
-    ``resid`` the lock-in's residuals of theta2 and theta4 (2, n).
+    ``resid`` the lock-in's residuals of theta2 and theta4 (2, n), ``gram`` its
+    ``design @ design.T`` if at hand.
     """
     t = np.asarray(block.t, float)
     if t.size < 2 * batches:
@@ -499,7 +503,7 @@ def _block_balance(params: GripperParams, block: SampleBlock, omegas: Sequence[f
         noise_cov, _ = residual_cov(resid, design, "white" if noise == "white" else "batch",
                                     batches)
     return block_balance(params, block.theta2, block.theta4, coefs[0], coefs[1], design,
-                         rate_map, noise_cov)
+                         rate_map, noise_cov, gram=gram)
 
 
 def _magnitude_slope(params, op, k, omega, c) -> float:

@@ -230,6 +230,7 @@ def demodulate_many(
     noise: NoiseModel = "white",
     regressors: np.ndarray | None = None,
     residuals: np.ndarray | None = None,
+    gram: np.ndarray | None = None,
 ) -> tuple[list[Demodulated], np.ndarray]:
     """Lock-in demodulation of several signals sampled at the same times.
 
@@ -254,6 +255,9 @@ def demodulate_many(
     residuals : numpy.ndarray, optional
         A C-contiguous float array of shape (m, n) that receives the fit's residuals (the
         signals less their fitted trajectories), for a caller that uses them too.
+    gram : numpy.ndarray, optional
+        A writeable float array of shape (p, p) that receives the regressors' Gram matrix
+        A A^T (p = 3 + degree), for a caller that uses it too.
 
     Returns
     -------
@@ -275,7 +279,7 @@ def demodulate_many(
     if n <= p:
         raise ValueError("too few samples for the fit")
     a = _regressors(regressors, t, [omega], degree)
-    coef, resid, s, noise_s, inv = _least_squares(a, x, noise, residuals)
+    coef, resid, s, noise_s, inv = _least_squares(a, x, noise, residuals, gram)
     unscaled = inv[1:3, 1:3]  # (A^T A)^-1 for (a, b)
     flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
     base = flip @ unscaled @ flip
@@ -308,6 +312,7 @@ def demodulate_lines(
     noise: NoiseModel = "white",
     regressors: np.ndarray | None = None,
     residuals: np.ndarray | None = None,
+    gram: np.ndarray | None = None,
 ) -> tuple[list[list[Demodulated]], list[np.ndarray]]:
     """Simultaneous lock-in of several lines (a multisine) in several signals.
 
@@ -322,7 +327,8 @@ def demodulate_lines(
     orthogonal, so each line's phasor is what :func:`demodulate_many` would give for a
     single sine, free of the other lines (no leakage). Parameters as for
     :func:`demodulate_many`, with ``omegas`` the lines [rad/s] (and ``regressors``
-    :func:`lockin_line_regressors` of them, ``residuals`` an (m, n) array for the residuals).
+    :func:`lockin_line_regressors` of them, ``residuals`` an (m, n) array for the residuals,
+    ``gram`` a (p, p) one for A A^T, p = 1 + 2 L + degree).
 
     Returns
     -------
@@ -355,7 +361,7 @@ def demodulate_lines(
     if n <= p:
         raise ValueError("too few samples for the fit")
     a = _regressors(regressors, t, omegas, degree)  # 1, (cos, sin) per line, P1..Pd
-    coef, resid, s, noise_s, inv = _least_squares(a, x, noise, residuals)
+    coef, resid, s, noise_s, inv = _least_squares(a, x, noise, residuals, gram)
     flip = np.diag([1.0, -1.0])  # (a, b) -> (Re X, Im X) = (a, -b)
     trend_rows = slice(1 + 2 * nl, p)
     results, covs = [], []
@@ -381,14 +387,16 @@ def demodulate_lines(
     return results, covs
 
 
-def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | None):
+def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | None,
+                   gram_out: np.ndarray | None = None):
     """The lock-in's fit of the signals ``x`` (a tuple of m contiguous (n,) float arrays,
     as :func:`_check_block` gives them) on the regressors ``a`` (p, n).
 
     Returns the coefficients (p, m), the residuals (m, n; into ``out`` if given), their
     (cross-)covariance per sample ``resid resid^T / (n - p)``, the noise covariance the
     phasors' covariance scales (that one, or under ``noise="readout"`` the first differences'
-    :func:`~instrument.batch_means.difference_cov`) and (A^T A)^-1. The signals are fitted
+    :func:`~instrument.batch_means.difference_cov`) and (A^T A)^-1; A A^T into ``gram_out``
+    if given. The signals are fitted
     centred (a smaller dynamic range) by the normal equations: over whole periods the
     regressors are nearly orthogonal (cond ~ 3). Both passes over the samples are compiled
     (:func:`_normal_sums`, :func:`_residual_sums`); ``tests/test_demodulation.py`` checks them
@@ -404,7 +412,12 @@ def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | N
                          f"{(m, n)}")
     else:
         resid = out
+    if gram_out is not None and (gram_out.shape != (p, p) or gram_out.dtype != np.float64
+                                 or not gram_out.flags.writeable):
+        raise ValueError(f"gram must be a writeable float array of shape {(p, p)}")
     centre, gram, rhs = _normal_sums(a, x)
+    if gram_out is not None:
+        gram_out[...] = gram
     coef = np.linalg.solve(gram, rhs)  # shape (p, m)
     rr, dd = _residual_sums(a, x, centre, coef, resid, noise == "readout")
     coef[0] += centre

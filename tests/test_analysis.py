@@ -447,3 +447,17 @@ def test_the_balance_from_the_lock_in_s_residuals_is_the_one_it_would_compute(no
     own = _block_balance(DEFAULT_GRIPPER, block, [w], [x2], [x4], noise, design, recomputed)
     assert (given.A, given.B, given.R) == (own.A, own.B, own.R)
     np.testing.assert_allclose(given.cov, own.cov, rtol=0, atol=1e-12 * np.max(np.abs(own.cov)))
+    # and its Gram matrix: A A^T to round-off, the balance the same (R through the regressors'
+    # means from the constant row, to round-off)
+    gram = np.empty((6, 6))
+    demodulate_many(t, [th2, th4, tau], w, drift=3, noise=noise, regressors=design,
+                    residuals=resid, gram=gram)
+    np.testing.assert_allclose(gram, design @ design.T, rtol=1e-13, atol=1e-9)
+    with_gram = _block_balance(DEFAULT_GRIPPER, block, [w], [x2], [x4], noise, design,
+                               resid[:2], gram)
+    assert (with_gram.A, with_gram.B) == (given.A, given.B)
+    assert with_gram.R == pytest.approx(given.R, rel=1e-14)
+    np.testing.assert_allclose(with_gram.cov, given.cov, rtol=0,
+                               atol=1e-12 * np.max(np.abs(given.cov)))
+    with pytest.raises(ValueError, match="gram must be"):
+        demodulate_many(t, [th2, th4, tau], w, drift=3, regressors=design, gram=np.empty((5, 5)))

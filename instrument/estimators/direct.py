@@ -443,7 +443,7 @@ def hinge_balance(params: GripperParams, theta4, rate4) -> float:
 
 
 def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, rate_map,
-                  noise_cov: np.ndarray) -> Balance:
+                  noise_cov: np.ndarray, *, gram: np.ndarray | None = None) -> Balance:
     """:class:`Balance` of a block of samples in periodic steady state, with its covariance.
 
     ``theta2``, ``theta4``: the measured samples (A and R are their exact means);
@@ -453,6 +453,9 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     :func:`~instrument.demodulation.lockin_rate_map`): the fitted (noise-free) trajectories
     and their rates, used for B = <du/dt l s4> (a derivative of the raw samples would be all
     noise). ``noise_cov`` is the 2x2 (long-run) covariance per sample of the angles' noise.
+    ``gram``: ``design @ design.T`` if the caller has it (the lock-in's normal equations,
+    :func:`~instrument.demodulation.demodulate_many`'s ``gram``), whose first row, that of
+    the constant regressor, also gives the regressors' means.
 
     The covariance of (A, B, R) is propagated to first order from the samples' noise: each of
     A, B, R is a linear functional sum_t w(t) e(t) of the noise e of each angle (B through the
@@ -477,14 +480,20 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     # A on the samples, B on the fitted orbit (l s4 U_i there, Eq. 13), in one pass
     big_a, big_b, max2, max4 = _balance_sums(th[0], th[1], a, coefs[0], coefs[1],
                                              rate_coefs[0], rate_coefs[1], geom)
-    mean_a = a.mean(axis=1)
+    if gram is None:
+        gram = a @ a.T
+        mean_a = a.mean(axis=1)
+    else:
+        gram = np.asarray(gram, float)
+        if gram.shape != (a.shape[0], a.shape[0]):
+            raise ValueError(f"gram must be ({a.shape[0]}, {a.shape[0]}), got {gram.shape}")
+        mean_a = gram[0] / n  # the constant row's products: the rows' sums
     g_rate = dmap @ mean_a  # d mean(rate)/d coef
     big_r = params.hinge_stiffness * float(np.mean(th[1])) + params.hinge_damping * float(
         rate_coefs[1] @ mean_a)
     # Linear functionals: A = mean(arm(theta)), R = k4 mean(theta4) + c4 mean(rate4) on raw
     # samples / coefficients; B on the coefficients (dB/dcoef), mapped to the samples by
     # the least-squares solution coef = G^-1 a e.
-    gram = a @ a.T
     # The weights are smooth along the orbit: their sums are taken on every ``stride``-th
     # sample (at least ~ COV_POINTS of them), which changes the covariance by far less than
     # its own precision and keeps long blocks cheap.
