@@ -176,8 +176,20 @@ def ratio(num: complex, den: complex, cov: np.ndarray) -> tuple[complex, np.ndar
     if den == 0:
         raise ValueError("the denominator phasor is zero: no excitation at this frequency")
     z = num / den
-    jac = np.hstack([complex_matrix(1.0 / den), complex_matrix(-num / den**2)])  # dz = dN/D - N dD/D^2
+    a, b = 1.0 / den, -num / den**2  # dz = a dN + b dD, as real 2x2 blocks (complex_matrix)
+    jac = np.array([[a.real, -a.imag, b.real, -b.imag], [a.imag, a.real, b.imag, b.real]])
     return z, jac @ np.asarray(cov, float) @ jac.T
+
+
+STEP_SAMPLES = 4096  # steps of a block whose median is its sampling step
+
+
+def _sampling_step(t) -> float:
+    """The block's sampling step [s]: the median of its first STEP_SAMPLES steps (a lost
+    sample or a late one does not move it; the clock's rate does not change within a block,
+    and the median of every step would cost more than the rest of a short block's ratios)."""
+    t = np.asarray(t, dtype=float)
+    return float(np.median(np.diff(t[:STEP_SAMPLES + 1])))
 
 
 def _to_ratio(z: complex, cov: np.ndarray) -> Ratio:
@@ -432,7 +444,7 @@ def _frequency_data(params, op, block, omega, mode, k_static, phasors, cov, *, n
     h, h_cov = ratio(x4.phasor, x2.phasor, cov[np.ix_(idx_h, idx_h)])
     w, w_cov = ratio(x4.phasor, xt.phasor, cov[np.ix_(idx_w, idx_w)])
     if len(block) > 1:  # back to the continuous-time W21 (H needs no correction)
-        dt = float(np.median(np.diff(block.t)))
+        dt = _sampling_step(block.t)
         undo = complex_matrix(1.0 / sampled_data_factor(omega, dt, readout))
         w = complex(np.array([w.real, w.imag]) @ undo.T @ np.array([1.0, 1j]))
         w_cov = undo @ w_cov @ undo.T

@@ -418,12 +418,13 @@ def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | N
     centre, gram, rhs = _normal_sums(a, x)
     if gram_out is not None:
         gram_out[...] = gram
-    coef = np.linalg.solve(gram, rhs)  # shape (p, m)
+    inv = np.linalg.inv(gram)  # well conditioned (cond ~ 3): the inverse serves both
+    coef = inv @ rhs  # shape (p, m)
     rr, dd = _residual_sums(a, x, centre, coef, resid, noise == "readout")
     coef[0] += centre
     s = rr / (n - p)  # residual (cross-)covariance per sample
     noise_s = dd / (2.0 * (n - 1)) if noise == "readout" else s  # difference_cov's
-    return coef, resid, s, noise_s, np.linalg.inv(gram)
+    return coef, resid, s, noise_s, inv
 
 
 # The sums below are dot products over runs of RUN samples (the error of a long running sum

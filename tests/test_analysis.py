@@ -461,3 +461,16 @@ def test_the_balance_from_the_lock_in_s_residuals_is_the_one_it_would_compute(no
                                atol=1e-12 * np.max(np.abs(given.cov)))
     with pytest.raises(ValueError, match="gram must be"):
         demodulate_many(t, [th2, th4, tau], w, drift=3, regressors=design, gram=np.empty((5, 5)))
+
+
+def test_a_blocks_sampling_step_ignores_a_gap_and_is_bounded_in_cost():
+    """The sampled-data correction's step: the median of the first STEP_SAMPLES steps, the
+    clock's own step through a lost stretch of samples and on a long block alike."""
+    from instrument.analysis import STEP_SAMPLES, _sampling_step
+
+    t = 3.0 + np.arange(50_000) * 1e-4
+    assert _sampling_step(t) == pytest.approx(1e-4, rel=1e-9)
+    gapped = np.concatenate([t[:100], t[130:]])  # 30 samples lost
+    assert _sampling_step(gapped) == pytest.approx(1e-4, rel=1e-9)
+    assert _sampling_step(t[:5]) == pytest.approx(1e-4, rel=1e-9)
+    assert STEP_SAMPLES < t.size
