@@ -132,7 +132,7 @@ def _point_values(params, op, per, omega) -> list[SpectrumPoint]:
     covariance."""
     points = []
     for fd, w in zip(per, omega, strict=True):
-        op_j, _ = block_operating_point(params, fd)
+        op_j = _block_state(params, fd)
         if op_j is None:
             op_j = op
         if not (math.isfinite(w) and w > 0 and cmath.isfinite(fd.h)):
@@ -158,15 +158,23 @@ def block_operating_point(params, fd):
     their white-noise variance per sample over the block's length; (None, None) if the
     offsets are not finite or do not make an operating point.
     """
-    th2, th4, tau = fd.phasors
-    if not all(math.isfinite(x.offset) for x in (th2, th4, tau)):
+    op = _block_state(params, fd)
+    if op is None:
         return None, None
-    try:
-        op = operating_point_from_angles(params, th2.offset, th4.offset, tau.offset)
-    except ValueError:
-        return None, None
+    th2, th4, _ = fd.phasors
     op_cov = np.diag([th2.noise_var / max(th2.n, 1), th4.noise_var / max(th4.n, 1)])
     return op, op_cov
+
+
+def _block_state(params, fd):
+    """:func:`block_operating_point`'s operating point alone (None where it has none)."""
+    th2, th4, tau = fd.phasors
+    if not all(math.isfinite(x.offset) for x in (th2, th4, tau)):
+        return None
+    try:
+        return operating_point_from_angles(params, th2.offset, th4.offset, tau.offset)
+    except ValueError:
+        return None
 
 
 def _model_error_cov(params, op, fd, k_star: complex) -> np.ndarray:
