@@ -162,15 +162,24 @@ def calibrated_inputs(params: GripperParams, cal: CalibrationUncertainty,
     ]
 
 
-@functools.lru_cache(maxsize=16)
 def device_inputs(info) -> tuple[Input, ...]:
     """The budget's inputs for a device (a :class:`~instrument.device.DeviceInfo`).
 
     A calibrated device (``info.calibration`` set) gives :func:`calibrated_inputs`, else
     :func:`tolerance_inputs` of ``info.tolerances``. Kept by ``info`` (frozen): the same
     inputs for every measurement on a device, so that what :func:`sensitivities` derives
-    from each (:func:`_moved`) is kept with them.
+    from each (:func:`_moved`) is kept with them (an info that cannot be hashed gets new
+    ones each time).
     """
+    try:
+        hash(info)
+    except TypeError:
+        return _device_inputs.__wrapped__(info)
+    return _device_inputs(info)
+
+
+@functools.lru_cache(maxsize=16)
+def _device_inputs(info) -> tuple[Input, ...]:
     if info.calibration is not None:
         return tuple(calibrated_inputs(info.params, info.calibration, info.tolerances))
     return tuple(tolerance_inputs(info.params, info.tolerances))

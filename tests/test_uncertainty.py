@@ -298,3 +298,23 @@ def test_with_budget_leaves_the_values_alone(recorded):
     again = U.with_budget(bare, rec, inputs[:2])
     assert again.stiffness.value == result.stiffness.value
     assert len(again.stiffness.budget) == 2
+
+
+def test_a_devices_inputs_are_kept_and_an_unhashable_info_still_gets_them():
+    """device_inputs gives the same inputs (the same objects) for the same device info, so
+    what the budget derives from them is kept; an info that cannot be hashed gets equal ones."""
+    from instrument.simulator import SimulatedGripper
+
+    info = SimulatedGripper(KelvinVoigt(0.01, 1e-3)).info
+    first = U.device_inputs(info)
+    assert U.device_inputs(info) is first and len(first) == len(U.tolerance_inputs(info.params))
+
+    class Unhashable:
+        __hash__ = None
+
+        def __init__(self, base):
+            for f in dataclasses.fields(base):
+                setattr(self, f.name, getattr(base, f.name))
+
+    again = U.device_inputs(Unhashable(info))
+    assert [(i.source, i.value, i.u) for i in again] == [(i.source, i.value, i.u) for i in first]
