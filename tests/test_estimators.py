@@ -270,27 +270,32 @@ def _slow_joint(op, k, values, stds, observable, quantity, c_near):
     return c, c * math.log(10) / math.sqrt(j @ j)
 
 
+def _noisy_draws(co, rng, draws: int = 5):
+    """(observable, quantity, values, stds): ``draws`` noisy copies of |W21| and of arg H at
+    OMEGAS (std 3e-3 relative and 3e-3 rad)."""
+    for _ in range(draws):
+        for observable, quantity, clean in (
+                ("magnitude", "w21", np.abs(w21(co, OMEGAS))),
+                ("phase", "h", np.angle(theta_ratio(co, OMEGAS)))):
+            sig = 3e-3 * np.abs(clean) if observable == "magnitude" else np.full(4, 3e-3)
+            yield observable, quantity, clean + sig * rng.standard_normal(4), sig
+
+
 @pytest.mark.parametrize("k, c", [(1e-2, 1e-3), (1.0, 1e-2), (1e-3, 1e-4)])
 def test_joint_damping_lands_on_the_stationary_point_found_independently(k, c):
     """Over 5 noisy draws per sample and both observables the Gauss-Newton fit (the c-affine
     form, its stopping rule) gives the c of the independent slow path to 1e-9 (or 1e-7 of the
     std, where chi2 is flat) and its std to 1e-6."""
     op, co = _case(k, c)
-    rng = np.random.default_rng(21)
-    for _ in range(5):
-        for observable, quantity, clean in (
-                ("magnitude", "w21", np.abs(w21(co, OMEGAS))),
-                ("phase", "h", np.angle(theta_ratio(co, OMEGAS)))):
-            sig = 3e-3 * np.abs(clean) if observable == "magnitude" else np.full(4, 3e-3)
-            values = clean + sig * rng.standard_normal(4)
-            fit = joint_damping(G, op, k, OMEGAS, values, sig, observable=observable,
-                                quantity=quantity, hint=c)
-            assert fit.chi2 < 30  # a fit without misfit: its std is the curvature's
-            slow_c, slow_std = _slow_joint(op, k, values, sig, observable, quantity, fit.c)
-            # where chi2 is flat (|W21| at k = 1 N/m barely moves with c) round-off in the model
-            # limits where either path puts the root: a 1e-7 part of the std
-            assert abs(fit.c - slow_c) <= 1e-9 * slow_c + 1e-7 * slow_std
-            assert fit.std == pytest.approx(slow_std, rel=1e-6)
+    for observable, quantity, values, sig in _noisy_draws(co, np.random.default_rng(21)):
+        fit = joint_damping(G, op, k, OMEGAS, values, sig, observable=observable,
+                            quantity=quantity, hint=c)
+        assert fit.chi2 < 30  # a fit without misfit: its std is the curvature's
+        slow_c, slow_std = _slow_joint(op, k, values, sig, observable, quantity, fit.c)
+        # where chi2 is flat (|W21| at k = 1 N/m barely moves with c) round-off in the model
+        # limits where either path puts the root: a 1e-7 part of the std
+        assert abs(fit.c - slow_c) <= 1e-9 * slow_c + 1e-7 * slow_std
+        assert fit.std == pytest.approx(slow_std, rel=1e-6)
 
 
 def test_joint_damping_single_phase_is_ambiguous():
@@ -311,20 +316,14 @@ def test_joint_damping_from_a_start_is_the_searched_fit_and_stays_in_its_basin()
     one, never ambiguous; a start outside the bracket is taken into it; a c <= 0 is refused."""
     k, c = 1e-2, 1e-3
     op, co = _case(k, c)
-    rng = np.random.default_rng(8)
-    for _ in range(5):
-        for observable, quantity, clean in (
-                ("magnitude", "w21", np.abs(w21(co, OMEGAS))),
-                ("phase", "h", np.angle(theta_ratio(co, OMEGAS)))):
-            sig = 3e-3 * np.abs(clean) if observable == "magnitude" else np.full(4, 3e-3)
-            values = clean + sig * rng.standard_normal(4)
-            kw = dict(observable=observable, quantity=quantity, k_std=1e-3 * k)
-            searched = joint_damping(G, op, k, OMEGAS, values, sig, hint=c, **kw)
-            for start in (searched.c, 1.05 * searched.c, 0.95 * searched.c):
-                fit = joint_damping(G, op, k, OMEGAS, values, sig, start=start, **kw)
-                assert fit.c == pytest.approx(searched.c, rel=1e-12)
-                assert fit.std == pytest.approx(searched.std, rel=1e-6)
-                assert not fit.ambiguous
+    for observable, quantity, values, sig in _noisy_draws(co, np.random.default_rng(8)):
+        kw = dict(observable=observable, quantity=quantity, k_std=1e-3 * k)
+        searched = joint_damping(G, op, k, OMEGAS, values, sig, hint=c, **kw)
+        for start in (searched.c, 1.05 * searched.c, 0.95 * searched.c):
+            fit = joint_damping(G, op, k, OMEGAS, values, sig, start=start, **kw)
+            assert fit.c == pytest.approx(searched.c, rel=1e-12)
+            assert fit.std == pytest.approx(searched.std, rel=1e-6)
+            assert not fit.ambiguous
     c2 = 1e-2
     op2, co2 = _case(k, c2)
     ph = np.angle(theta_ratio(co2, OMEGAS[3:]))
