@@ -569,7 +569,8 @@ def _fill_regressors(t, omegas, a):
     for i in range(n_lines):
         w = omegas[i]
         rc, rs = 1 + 2 * i, 2 + 2 * i
-        run = max(1, min(RUN, int(0.9 * SMALL_ROTATION / (abs(w) * step_t + 1e-300))))
+        fits = 0.9 * SMALL_ROTATION / (abs(w) * step_t)  # samples a run can span (inf, nan)
+        run = max(1, int(fits)) if fits < RUN else RUN
         for s in range(0, n, run):
             m = min(run, n - s)
             x0 = w * t[s]
