@@ -20,6 +20,7 @@ Frequencies in rad/s, c in N s/m, k in N/m, phases in rad, |W21| in rad/(N m).
 
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -99,13 +100,6 @@ def response_in_c(params: GripperParams, op: OperatingPoint, k: float, omega) ->
     return damping_affine(params, k, omega, op.theta2, op.theta4)  # Eqs. 37-42
 
 
-def _observable(z, observable: Observable, target: float):
-    """Curve value on the grid; the phase relative to the target, wrapped to (-pi, pi]."""
-    if observable == "magnitude":
-        return np.abs(z) - target
-    return np.angle(z * np.exp(-1j * target))
-
-
 def _check(k: float, omega: float, value: float, bracket: tuple[float, float], quantity: str,
            observable: str) -> None:
     for name, v in (("k", k), ("omega", omega), ("measured value", value)):
@@ -122,27 +116,55 @@ def _check(k: float, omega: float, value: float, bracket: tuple[float, float], q
         raise ValueError(f"observable must be 'magnitude' or 'phase', got {observable!r}")
 
 
+def _scalar_response(affine, quantity: Quantity):
+    """W21(c) or H(c) of a one-frequency :class:`~instrument.linearization.DampingAffine` as
+    a function of a scalar c: its ``w21`` and ``theta_ratio`` (Eqs. 41-42) on Python complex
+    numbers."""
+    p2_0, p2_1, p4_0, p4_1, q2_0, q2_1, q4_0, q4_1 = (
+        complex(np.ravel(v)[0]) for v in (affine.p2_0, affine.p2_1, affine.p4_0, affine.p4_1,
+                                          affine.q2_0, affine.q2_1, affine.q4_0, affine.q4_1))
+    if quantity == "w21":
+        def w21(c: float) -> complex:
+            q4 = q4_0 + c * q4_1
+            return -q4 / ((p2_0 + c * p2_1) * (p4_0 + c * p4_1) - (q2_0 + c * q2_1) * q4)
+        return w21
+
+    def theta_ratio(c: float) -> complex:
+        return -(q4_0 + c * q4_1) / (p4_0 + c * p4_1)
+    return theta_ratio
+
+
+def _observable_at(z: complex, observable: Observable, target: float) -> float:
+    """The curve's value at ``z``: |z| less the target, or the phase relative to the target,
+    wrapped to (-pi, pi]."""
+    if observable == "magnitude":
+        return abs(z) - target
+    return cmath.phase(z * cmath.exp(-1j * target))
+
+
 @lru_cache(maxsize=64)
 def _pieces(params: GripperParams, op: OperatingPoint, k: float, omega: float,
             quantity: Quantity, observable: Observable, bracket: tuple[float, float]):
     """The curve of :func:`invert_damping` split into monotone pieces in log c.
 
-    Returns ``(of_c, edges, extrema)``: the response as a function of c, the piece edges in
-    log10 c (the bracket's ends and the refined extrema) and the extrema alone. They do not
-    depend on the measured value: a frequency's repeated inversions (the settling test's
-    one-period estimates, the final one) share them.
+    Returns ``(of_c, edges, extrema)``: the response as a function of a scalar c (Python's
+    complex arithmetic on the c-free terms of :func:`response_in_c`, the same algebra as its
+    arrays' to round-off, without numpy's cost per operation), the piece edges in log10 c
+    (the bracket's ends and the refined extrema) and the extrema alone. They do not depend
+    on the measured value: a frequency's repeated inversions (the settling test's one-period
+    estimates, the final one) share them.
     """
     lo, hi = bracket
     ngrid = max(int(GRID_PER_DECADE * math.log10(hi / lo)), 16) + 1
     logc = np.linspace(math.log10(lo), math.log10(hi), ngrid)
     affine = response_in_c(params, op, k, omega)  # the c-free terms once
-    of_c = affine.w21 if quantity == "w21" else affine.theta_ratio
-    z = of_c(10.0**logc)
+    z = (affine.w21 if quantity == "w21" else affine.theta_ratio)(10.0**logc)
     curve = np.abs(z) if observable == "magnitude" else np.unwrap(np.angle(z))
+    of_c = _scalar_response(affine, quantity)
 
     def y(lc: float) -> float:
         zc = of_c(10.0**lc)
-        return float(abs(zc) if observable == "magnitude" else np.angle(zc))
+        return abs(zc) if observable == "magnitude" else cmath.phase(zc)
 
     # Monotone pieces: sign changes of the grid slope, ignoring round-off-flat steps.
     dy = np.diff(curve)
@@ -202,7 +224,7 @@ def invert_damping(
                                    (float(bracket[0]), float(bracket[1])))
 
     def g(lc: float) -> float:
-        return float(_observable(of_c(10.0**lc), observable, value))
+        return _observable_at(of_c(10.0**lc), observable, value)
 
     candidates, branches = [], []
     nseg = len(edges) - 1
