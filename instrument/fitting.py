@@ -23,6 +23,7 @@ Units: omega in rad/s, stiffnesses in N/m, dampings in N s/m.
 
 from __future__ import annotations
 
+import cmath
 import functools
 import itertools
 import math
@@ -226,9 +227,119 @@ class _Spec:
     kinds: tuple[str, ...]  # "k" (stiffness), "c" (damping), "a" (exponent, logit)
     build: Callable[[np.ndarray], object]
     starts: Callable[[MeasuredSpectrum], list[np.ndarray]]
-    # dK*/dp at (omega, p), (n, m) complex, and dK_eq/dp, (m,): the analytic Jacobian
-    grad: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
+    code: int  # the model in the compiled evaluations (_KV ... _POWER)
+    arms: int = 0  # a generalized Maxwell body's arms
+    dashpot: bool = False  # ... and its parallel dashpot
+    omega0: float = 1.0  # [rad/s] the power law's reference frequency
     fixed: dict[str, tuple[float, str]] = field(default_factory=dict)
+
+    def kstar(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, float]:
+        """K*(w) at the parameters ``p`` [N/m] and the equilibrium stiffness (0 for none):
+        the model's own complex_stiffness and equilibrium_stiffness (T1-T9), compiled, for
+        ``p`` inside every parameter's range (:func:`_plain`)."""
+        out = np.empty(w.size, dtype=complex)
+        k_eq = _kstar_kernel(self.code, w, p, self.arms, self.dashpot, self.omega0, out)
+        return out, k_eq
+
+    def grad(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """dK*/dp at (w, p), (n, m) complex, and dK_eq/dp, (m,): the analytic Jacobian."""
+        dk = np.empty((w.size, p.size), dtype=complex)
+        dk_eq = np.zeros(p.size)
+        _grad_kernel(self.code, w, p, self.arms, self.dashpot, self.omega0, dk, dk_eq)
+        return dk, dk_eq
+
+
+_KV, _MAXWELL, _ZENER, _GM, _FKV, _POWER = range(6)  # the models' codes
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _kstar_kernel(code, w, p, arms, dashpot, omega0, out):
+    """K*(w) of model ``code`` at ``p`` into ``out``; returns the equilibrium stiffness (0 for
+    a fluid): Eqs. T1 (Kelvin-Voigt, k c), T2 (Maxwell, k c), T3 (Zener, k_inf k1 c1), T4
+    (generalized Maxwell, k_inf [c] k_i c_i), T5 (fractional Kelvin-Voigt, k c_alpha alpha),
+    T9 (power law, k0 alpha about omega0), the operations of the sample models'
+    complex_stiffness (``tests/test_fitting.py`` checks the two agree to round-off)."""
+    for j in range(w.size):
+        iw = 1j * w[j]
+        if code == 0:  # _KV
+            out[j] = p[0] + iw * p[1]  # [T1]
+        elif code == 1:  # _MAXWELL
+            z = iw * (p[1] / p[0])
+            out[j] = p[0] * z / (1.0 + z)  # [T2]
+        elif code == 2:  # _ZENER
+            z = iw * (p[2] / p[1])
+            out[j] = p[0] + p[1] * z / (1.0 + z)  # [T3]
+        elif code == 3:  # _GM
+            off = 2 if dashpot else 1
+            v = p[0] + iw * (p[1] if dashpot else 0.0)
+            for i in range(arms):
+                k, c = p[off + 2 * i], p[off + 2 * i + 1]
+                z = iw * (c / k)
+                v = v + k * z / (1.0 + z)  # [T4]
+            out[j] = v
+        elif code == 4:  # _FKV
+            out[j] = p[0] + p[1] * iw ** p[2]  # [T5]
+        else:  # _POWER
+            out[j] = p[0] * (iw / omega0) ** p[1]  # [T9]
+    if code == 0 or code == 2 or code == 3 or code == 4:
+        return p[0]  # k, k_inf (a generalized Maxwell or a springpot with 0 flows: 0)
+    return 0.0
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _arm_derivatives(iw, k, c):
+    """d/dk and d/dc of a Maxwell arm's K* = k i w tau / (1 + i w tau), tau = c / k [T2].
+
+    From 1/K* = 1/k + 1/(i w c): dK*/dk = K*^2 / k^2, dK*/dc = K*^2 / (i w c^2).
+    """
+    z = iw * (c / k)
+    kk = k * (z / (1.0 + z))
+    return kk * kk / (k * k), kk * kk / (iw * (c * c))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _grad_kernel(code, w, p, arms, dashpot, omega0, dk, dk_eq):
+    """dK*/dp (n, m) into ``dk`` and dK_eq/dp into ``dk_eq`` (zeros on entry) of
+    :func:`_kstar_kernel`'s model ``code``."""
+    for j in range(w.size):
+        iw = 1j * w[j]
+        if code == 0:  # K* = k + i w c
+            dk[j, 0] = 1.0
+            dk[j, 1] = iw
+        elif code == 1:
+            dk[j, 0], dk[j, 1] = _arm_derivatives(iw, p[0], p[1])
+        elif code == 2:  # K* = k_inf + arm(k1, c1)
+            dk[j, 0] = 1.0
+            dk[j, 1], dk[j, 2] = _arm_derivatives(iw, p[1], p[2])
+        elif code == 3:  # K* = k_inf + i w c + sum of arms
+            off = 2 if dashpot else 1
+            dk[j, 0] = 1.0
+            if dashpot:
+                dk[j, 1] = iw
+            for i in range(arms):
+                dk[j, off + 2 * i], dk[j, off + 2 * i + 1] = _arm_derivatives(
+                    iw, p[off + 2 * i], p[off + 2 * i + 1])
+        elif code == 4:  # K* = k + c_alpha (i w)^alpha
+            x = iw ** p[2]
+            dk[j, 0] = 1.0
+            dk[j, 1] = x
+            dk[j, 2] = p[1] * x * cmath.log(iw)
+        else:  # K* = k0 (i w / omega0)^alpha
+            y = iw / omega0
+            x = y ** p[1]
+            dk[j, 0] = x
+            dk[j, 1] = p[0] * x * cmath.log(y)
+    if code == 0 or code == 2 or code == 3 or code == 4:
+        dk_eq[0] = 1.0  # the equilibrium stiffness is the first parameter
+
+
+def _plain(p: np.ndarray, kinds) -> bool:
+    """Every parameter finite and strictly inside its range (an exponent in (0, 1), the rest
+    > 0): where the compiled evaluations hold; the model classes accept every such ``p``."""
+    for v, kind in zip(p, kinds, strict=True):
+        if not (math.isfinite(v) and v > 0 and (kind != "a" or v < 1)):
+            return False
+    return True
 
 
 def _tau_grid(sp: MeasuredSpectrum) -> np.ndarray:
@@ -311,31 +422,13 @@ def _arm(w, tau):
     return z / (1.0 + z)
 
 
-def _arm_grad(w, k, c) -> tuple[np.ndarray, np.ndarray]:
-    """d/dk and d/dc of a Maxwell arm's K* = k i w tau / (1 + i w tau), tau = c / k [T2].
-
-    From 1/K* = 1/k + 1/(i w c): dK*/dk = K*^2 / k^2, dK*/dc = K*^2 / (i w c^2).
-    """
-    kk = k * _arm(w, c / k)
-    return kk**2 / k**2, kk**2 / (1j * w * c**2)
-
-
-def _static_first(m: int) -> np.ndarray:
-    """dK_eq/dp of a model whose equilibrium stiffness is its first parameter."""
-    out = np.zeros(m)
-    out[0] = 1.0
-    return out
-
-
 def _kv_spec() -> _Spec:
     def starts(sp):
         cols = np.stack([np.ones_like(sp.omega) + 0j, 1j * sp.omega], axis=1)
         x, r = _linear_solve(sp, cols, np.array([1.0, 0.0]))
         return _best([(r, x)], "kc", sp) if x is not None else []
-    def grad(w, p):  # K* = k + i w c [T1]
-        return np.stack([np.ones_like(w) + 0j, 1j * w], axis=1), _static_first(2)
     return _Spec("kelvin-voigt", ("k", "c"), ("N/m", "N s/m"), ("k", "c"),
-                 lambda p: KelvinVoigt(p[0], p[1]), starts, grad)
+                 lambda p: KelvinVoigt(p[0], p[1]), starts, _KV)
 
 
 def _maxwell_spec() -> _Spec:
@@ -346,10 +439,8 @@ def _maxwell_spec() -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], x[0] * tau])))
         return _best(cands, "kc", sp)
-    def grad(w, p):
-        return np.stack(_arm_grad(w, p[0], p[1]), axis=1), np.zeros(2)
     return _Spec("maxwell", ("k", "c"), ("N/m", "N s/m"), ("k", "c"),
-                 lambda p: Maxwell(p[0], p[1]), starts, grad)
+                 lambda p: Maxwell(p[0], p[1]), starts, _MAXWELL)
 
 
 def _zener_spec() -> _Spec:
@@ -361,11 +452,8 @@ def _zener_spec() -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], x[1], x[1] * tau])))
         return _best(cands, "kkc", sp)
-    def grad(w, p):  # K* = k_inf + arm(k1, c1) [T3]
-        return (np.stack([np.ones_like(w) + 0j, *_arm_grad(w, p[1], p[2])], axis=1),
-                _static_first(3))
     return _Spec("zener", ("k_inf", "k1", "c1"), ("N/m", "N/m", "N s/m"), ("k", "k", "c"),
-                 lambda p: Zener(p[0], p[1], p[2]), starts, grad)
+                 lambda p: Zener(p[0], p[1], p[2]), starts, _ZENER)
 
 
 def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
@@ -409,12 +497,8 @@ def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
             cands.append((float(rnorm**2), np.array(p)))
         return _best(cands, kinds, sp)
 
-    def grad(w, p):  # K* = k_inf + i w c + sum of arms
-        cols = [np.ones_like(w) + 0j] + ([1j * w] if dashpot else [])
-        for i in range(n_arms):
-            cols += _arm_grad(w, p[off + 2 * i], p[off + 2 * i + 1])
-        return np.stack(cols, axis=1), _static_first(len(kinds))
-    return _Spec("generalized-maxwell", tuple(names), units, tuple(kinds), build, starts, grad)
+    return _Spec("generalized-maxwell", tuple(names), units, tuple(kinds), build, starts, _GM,
+                 arms=n_arms, dashpot=dashpot)
 
 
 def _fkv_spec() -> _Spec:
@@ -426,13 +510,9 @@ def _fkv_spec() -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], x[1], a])))
         return _best(cands, "kca", sp)
-    def grad(w, p):  # K* = k + c_alpha (i w)^alpha [T5]
-        iw = (1j * w) ** p[2]
-        return (np.stack([np.ones_like(w) + 0j, iw, p[1] * iw * np.log(1j * w)], axis=1),
-                _static_first(3))
     return _Spec("fractional-kelvin-voigt", ("k", "c_alpha", "alpha"),
                  ("N/m", "N s^alpha/m", "1"), ("k", "c", "a"),
-                 lambda p: FractionalKelvinVoigt(p[0], p[1], p[2]), starts, grad)
+                 lambda p: FractionalKelvinVoigt(p[0], p[1], p[2]), starts, _FKV)
 
 
 def _power_spec(omega0: float) -> _Spec:
@@ -443,11 +523,8 @@ def _power_spec(omega0: float) -> _Spec:
             if x is not None:
                 cands.append((r, np.array([x[0], a])))
         return _best(cands, "ka", sp)
-    def grad(w, p):  # K* = k0 (i w / omega0)^alpha [T9]
-        x = (1j * w / omega0) ** p[1]
-        return np.stack([x, p[0] * x * np.log(1j * w / omega0)], axis=1), np.zeros(2)
     return _Spec("power-law", ("k0", "alpha"), ("N/m", "1"), ("k", "a"),
-                 lambda p: PowerLaw(p[0], p[1], omega0), starts, grad,
+                 lambda p: PowerLaw(p[0], p[1], omega0), starts, _POWER, omega0=omega0,
                  fixed={"omega0": (omega0, "rad/s")})
 
 
@@ -495,14 +572,18 @@ def _dp_dtheta(p: np.ndarray, kinds) -> np.ndarray:
 def _residuals(spec: _Spec, sp: MeasuredSpectrum, w: np.ndarray, th: np.ndarray) -> np.ndarray:
     """W (K*(p) - K*_measured) by frequency, (Re, Im), then (k_eq(p) - k_static) / std."""
     p = _from_theta(th, spec.kinds)
-    try:
-        model = spec.build(p)
-    except ValueError:
-        return np.full(sp.n_data, 1e150)
-    diff = np.asarray(model.complex_stiffness(sp.omega) - sp.values, dtype=complex)
+    if _plain(p, spec.kinds):  # the compiled model
+        kstar, k_eq = spec.kstar(sp.omega, p)
+    else:  # the model class itself decides (a parameter on its bound, or refused)
+        try:
+            model = spec.build(p)
+        except ValueError:
+            return np.full(sp.n_data, 1e150)
+        kstar, k_eq = model.complex_stiffness(sp.omega), model.equilibrium_stiffness or 0.0
+    diff = np.asarray(kstar - sp.values, dtype=complex)
     static = math.nan
     if sp.static is not None:
-        static = ((model.equilibrium_stiffness or 0.0) - sp.static[0]) / sp.static[1]
+        static = (k_eq - sp.static[0]) / sp.static[1]
     return _whitened_residuals(w, diff, static, sp.n_data)
 
 

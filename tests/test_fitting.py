@@ -200,6 +200,33 @@ def test_true_model_selected_in_95_percent(truth):
 
 
 @pytest.mark.parametrize("model", FIT_MODELS)
+def test_the_compiled_model_is_the_sample_models_own(model):
+    """The fits' compiled K* and equilibrium stiffness (``_Spec.kstar``) against the sample
+    model the spec builds (its complex_stiffness, equilibrium_stiffness or 0), at 50 random
+    parameter sets over 12 decades a parameter and 3e-2..3e4 rad/s: within 1e-13 of |K*|
+    (the generalized Maxwell with one to four arms, with and without its dashpot); parameters
+    outside the ranges are left to the model class (``_plain``)."""
+    rng = np.random.default_rng(9)
+    w = np.logspace(-1.5, 4.5, 25)
+    shapes = [(2, False)] if model != "generalized-maxwell" else [
+        (n, dash) for n in (1, 2, 3, 4) for dash in (False, True)]
+    for arms, dashpot in shapes:
+        spec = F._spec(model, gm_arms=arms, gm_dashpot=dashpot, omega0=2.0)
+        for _ in range(50):
+            p = np.array([rng.uniform(0.02, 0.98) if kd == "a" else 10 ** rng.uniform(-8, 4)
+                          for kd in spec.kinds])
+            assert F._plain(p, spec.kinds)
+            got, k_eq = spec.kstar(w, p)
+            built = spec.build(p)
+            ref = built.complex_stiffness(w)
+            assert np.max(np.abs(got - ref) / np.abs(ref)) <= 1e-13
+            assert k_eq == (built.equilibrium_stiffness or 0.0)
+    kinds = spec.kinds
+    edge = np.array([1.0 if kd == "a" else 0.0 for kd in kinds])
+    assert not F._plain(edge, kinds) and not F._plain(np.full(len(kinds), np.nan), kinds)
+
+
+@pytest.mark.parametrize("model", FIT_MODELS)
 def test_analytic_jacobian_matches_finite_differences(model):
     sp = _spectrum(S.Zener(0.008, 0.012, 6e-5), np.random.default_rng(4))
     spec = F._spec(model, gm_arms=2, gm_dashpot=True, omega0=2.0)
