@@ -5,8 +5,12 @@ step from one sample to the next: both need cos and sin of ``base + x`` with |x|
 cos, sin of ``base`` known. :func:`cos_sin_taylor` takes cos x and sin x from their Taylor
 series and adds the angles: a few multiply-adds instead of a trigonometric call, and, having
 no branch, a loop of them compiles to vector instructions (the C library's cos and sin do
-not). Within 3.3e-16 of math's cos and sin of the sum for |x| <= SMALL_ROTATION
-(``tests/test_estimators.py``, ``tests/test_demodulation.py``).
+not). Within 3.4e-16 of math's cos and sin of the sum for |x| <= SMALL_ROTATION
+(``tests/test_angle_addition.py``).
+
+The compiled functions that use it (``demodulation._fill_regressors``, the balance's kernels
+in ``estimators/direct.py``) inline it, and numba's cache of each is keyed on its own file:
+after editing this file alone in a source tree, clear those files' ``__pycache__``.
 """
 
 from __future__ import annotations

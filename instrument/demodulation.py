@@ -429,7 +429,9 @@ def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | N
 
 # The sums below are dot products over runs of RUN samples (the error of a long running sum
 # would grow with the block's length); within a run the compiler may reorder the additions
-# (fastmath "reassoc", which lets it use vector registers): round-off only.
+# (fastmath "reassoc", which lets it use vector registers): round-off only. The balance's
+# kernels (estimators/direct.py) take both too; numba's cache of a kernel is keyed on its own
+# file, so after changing them here alone in a source tree, clear that file's __pycache__.
 RUN = 256
 SUM_FASTMATH = {"reassoc", "contract"}
 
@@ -550,7 +552,7 @@ def _fill_regressors(t, omegas, a):
     cos and sin of omega t: in runs over which omega t advances by at most SMALL_ROTATION,
     the C library's at the run's first sample and the others by angle addition from it
     (:func:`~instrument.angle_addition.cos_sin_taylor`, in loops that compile to vector
-    instructions): within 3.3e-16 of the C library's on every sample (numpy's too on CPUs
+    instructions): within 3.4e-16 of the C library's on every sample (numpy's too on CPUs
     without AVX-512, where numpy may use its own within an ulp), the C library's on a run
     where the samples' times advance further (an irregular clock). P1..Pd of the reduced time
     by numpy's ``legvander`` recursion, row by row, the same operations in the same order

@@ -363,14 +363,26 @@ def _fields(params, prefix: str = "") -> dict[str, object]:
     return out
 
 
-@functools.lru_cache(maxsize=256)
 def _moved(params: GripperParams, item: Input) -> tuple[str, float, float] | None:
     """The one parameter ``item`` moves: (its dotted name, d parameter / d input, the change
     over +-u); None if the input moves several parameters (or a field that is not a number).
 
     A field counts as moved where either shifted set differs from ``params`` (a field that a
     shift sets to the same new value at +u and -u is moved too). Kept by (``params``,
-    ``item``): both are frozen, and :func:`device_inputs` gives a device the same inputs."""
+    ``item``): both are frozen, and :func:`device_inputs` gives a device the same inputs
+    (an input that cannot be hashed, with a shift of its own, is worked out each time)."""
+    try:
+        return _moved_kept(params, item)
+    except TypeError:  # unhashable
+        return _moved_now(params, item)
+
+
+@functools.lru_cache(maxsize=256)
+def _moved_kept(params: GripperParams, item: Input) -> tuple[str, float, float] | None:
+    return _moved_now(params, item)
+
+
+def _moved_now(params: GripperParams, item: Input) -> tuple[str, float, float] | None:
     base = _fields(params)
     plus, minus = _fields(item.shift(params, item.u)), _fields(item.shift(params, -item.u))
     moved = [name for name in base if plus[name] != base[name] or minus[name] != base[name]]

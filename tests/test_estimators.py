@@ -357,6 +357,10 @@ def test_the_direct_fits_2x2_pseudo_inverse_is_numpys():
         assert np.max(np.abs(_pinv_2x2(m) - ref)) <= 1e-14 * np.max(np.abs(ref))
     for m in (np.array([[1.0, 1.0], [1.0, 1.0]]), np.array([[1.0, 1.0], [1.0, 1.0 + 1e-13]])):
         np.testing.assert_array_equal(_pinv_2x2(m), np.linalg.pinv(m))
+    for scale in (1e-8, 1e-20):  # a column of round-off: numpy's cut-off, not a huge inverse
+        a = rng.standard_normal((9, 2)) * np.array([1.0, scale])
+        m = a.T @ a
+        np.testing.assert_array_equal(_pinv_2x2(m), np.linalg.pinv(m))
 
 
 def test_misfit_widens_the_covariance():
@@ -488,10 +492,13 @@ def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_compiled_arms():
     dmap = lockin_rate_map([omega], 3, 0.5 * (t[-1] - t[0]))
     p = DEFAULT_GRIPPER
     geom = direct._near_geometry(p)
-    for scale in (1.0, 40.0):  # jaw rotations of a few mrad, and up to 0.25 rad
+    # jaw rotations of a few mrad; up to 0.25 rad; and a few mrad fitted with raw samples
+    # beyond SMALL_ROTATION in a middle stretch only (the runs there sample by sample)
+    bump = np.where((np.arange(n) > n // 3) & (np.arange(n) < n // 2), 0.2, 0.0)
+    for scale, extra in ((1.0, 0.0), (40.0, 0.0), (1.0, bump)):
         c2 = np.array([-6.2e-3, 1e-4, -2e-5, 1e-7, -3e-8, 2e-9]) * scale
         c4 = np.array([-4.3e-4, 3e-5, 1e-4, -2e-7, 1e-8, 0.0]) * scale
-        th2 = c2 @ design + 1e-6 * rng.standard_normal(n)
+        th2 = c2 @ design + 1e-6 * rng.standard_normal(n) + extra
         th4 = c4 @ design + 1e-6 * rng.standard_normal(n)
         r2, r4 = c2 @ dmap, c4 @ dmap
         big_a, big_b, max2, max4 = direct._balance_sums(th2, th4, design, c2, c4, r2, r4, geom)
@@ -524,8 +531,8 @@ def test_the_balance_terms_on_an_orbit_are_the_numpy_means():
     """``balance_terms`` (one compiled pass, vectorised where the rotations are small) against
     the means of ``_arm`` and ``_rate_arm`` (numpy, through geometry_terms) on 20 periods of
     an orbit of a few mrad and on one reaching 0.25 rad (math's trigonometry there): A to
-    1e-13, B (a near-cancelling mean of rates) to 1e-11 of its terms' scale, R exact;
-    arrays of unequal lengths are refused."""
+    1e-13, B (a near-cancelling mean of rates) to 1e-11 of its terms' scale, R exact; arrays
+    that broadcast are taken whole, none gives nan, arrays that do not broadcast are refused."""
     from instrument.estimators import direct
 
     p = DEFAULT_GRIPPER
@@ -541,7 +548,12 @@ def test_the_balance_terms_on_an_orbit_are_the_numpy_means():
         assert big_a == pytest.approx(np.mean(arm), rel=1e-13, abs=0)
         assert abs(big_b - np.mean(terms)) <= 1e-11 * np.max(np.abs(terms))
         assert big_r == direct.hinge_balance(p, f4, r4)
-    with pytest.raises(ValueError, match="one length"):
+    two_d = direct.balance_terms(p, f2.reshape(32, 40), f4.reshape(32, 40), r2.reshape(32, 40),
+                                 r4[0])
+    flat = direct.balance_terms(p, f2, f4, r2, np.full(f2.size, r4[0]))
+    assert two_d == pytest.approx(flat, rel=1e-12)  # any shapes that broadcast
+    assert all(math.isnan(v) for v in direct.balance_terms(p, [], [], [], []))
+    with pytest.raises(ValueError):
         direct.balance_terms(p, f2, f4[:-1], r2, r4)
 
 

@@ -318,3 +318,21 @@ def test_a_devices_inputs_are_kept_and_an_unhashable_info_still_gets_them():
 
     again = U.device_inputs(Unhashable(info))
     assert [(i.source, i.value, i.u) for i in again] == [(i.source, i.value, i.u) for i in first]
+
+
+def test_an_input_whose_shift_cannot_be_hashed_still_gets_its_sensitivity_path():
+    """_moved keeps what it derives by (params, input); an input whose shift is an unhashable
+    callable is worked out without the store, to the same answer as a hashable twin."""
+
+    class Shift:  # a callable that is not hashable
+        __hash__ = None
+
+        def __call__(self, p, d):
+            return dataclasses.replace(p, hinge_stiffness=p.hinge_stiffness + d)
+
+    params = DEFAULT_GRIPPER
+    odd = U.Input("k2 (unhashable shift)", params.hinge_stiffness, 1e-9, "N m/rad", Shift())
+    twin = U.Input("k2", params.hinge_stiffness, 1e-9, "N m/rad",
+                   lambda p, d: dataclasses.replace(p, hinge_stiffness=p.hinge_stiffness + d))
+    assert U._moved(params, odd) == U._moved(params, twin)
+    assert U._moved(params, twin)[0] == "hinge_stiffness"

@@ -218,7 +218,9 @@ def _arm_near(x2, x4, geom):
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _arm_small(x2, x4, d, l, rest, cb2, sb2, cb4, sb4):
-    """:func:`_arm_near` where both |rotations| <= SMALL_ROTATION, without a branch."""
+    """:func:`_arm_near` where both |rotations| <= SMALL_ROTATION, without a branch (its
+    angle addition inlined from :mod:`instrument.angle_addition`: see the note there on
+    numba's cache)."""
     c2, sn2 = cos_sin_taylor(cb2, sb2, x2)
     c4, sn4 = cos_sin_taylor(cb4, sb4, x4)
     return _arm_trig(c2, sn2, c4, sn4, d, l, rest)
@@ -259,11 +261,15 @@ def _balance_sums(theta2, theta4, design, c2, c4, r2, r4, geom):
                 q2[k] += b2 * a
                 q4[k] += b4 * a
         big = 0.0  # the run's largest |rotation|, raw or fitted
+        run2 = 0.0
+        run4 = 0.0
         for k in range(m):
             big = max(big, abs(theta2[s + k]), abs(theta4[s + k]))
-            max2 = max(max2, abs(f2[k]))
-            max4 = max(max4, abs(f4[k]))
-        big = max(big, max2, max4)
+            run2 = max(run2, abs(f2[k]))
+            run4 = max(run4, abs(f4[k]))
+        max2 = max(max2, run2)
+        max4 = max(max4, run4)
+        big = max(big, run2, run4)
         run_a = 0.0
         run_b = 0.0
         if big <= SMALL_ROTATION:
@@ -393,12 +399,13 @@ def balance_terms(params: GripperParams, theta2, theta4, rate2, rate4) -> tuple[
     """(A, B, R) of :class:`Balance` on a trajectory of jaw rotations and their rates (Eq. 15).
 
     A = <u l s4>, B = <du/dt l s4>, R = <k4 theta4 + c4 dtheta4/dt>, the means over the
-    samples given (whole periods of a steady orbit).
+    samples given (whole periods of a steady orbit; arrays of any shapes that broadcast
+    together, nan for none).
     """
-    th2, th4 = np.ascontiguousarray(theta2, float), np.ascontiguousarray(theta4, float)
-    rt2, rt4 = np.ascontiguousarray(rate2, float), np.ascontiguousarray(rate4, float)
-    if not (th2.ndim == 1 and th2.shape == th4.shape == rt2.shape == rt4.shape and th2.size):
-        raise ValueError("theta2, theta4 and their rates must be 1-D arrays of one length")
+    th2, th4, rt2, rt4 = (np.ascontiguousarray(v, dtype=float).ravel()
+                          for v in np.broadcast_arrays(theta2, theta4, rate2, rate4))
+    if th2.size == 0:
+        return math.nan, math.nan, math.nan
     big_a, big_b = _orbit_sums(th2, th4, rt2, rt4, _near_geometry(params))
     return big_a, big_b, hinge_balance(params, theta4, rate4)
 
@@ -649,12 +656,15 @@ def _whiten2(s00, s01, s10, s11):
 
 def _pinv_2x2(m: np.ndarray) -> np.ndarray:
     """The pseudo-inverse of a symmetric positive semi-definite 2x2 ``m`` (a Gram matrix): the
-    closed-form inverse where ``m`` is well conditioned (det above 1e-10 of the diagonals'
-    product: a condition number below ~4e10), numpy's SVD-based pinv otherwise (which costs
-    ten times more on so small a matrix)."""
+    closed-form inverse where ``m`` is well conditioned (its eigenvalues' ratio below 1e12,
+    and the columns' correlation short of 1 - 1e-10), numpy's SVD-based pinv otherwise
+    (which costs ten times more on so small a matrix, and cuts off a singular value below
+    1e-15 of the largest)."""
     a, b, d = float(m[0, 0]), 0.5 * float(m[0, 1] + m[1, 0]), float(m[1, 1])
     det = a * d - b * b
-    if a > 0 and d > 0 and det > 1e-10 * a * d and math.isfinite(det):
+    big = 0.5 * (a + d) + math.hypot(0.5 * (a - d), b)  # the larger eigenvalue
+    if (a > 0 and d > 0 and math.isfinite(det) and det > 1e-10 * a * d
+            and det > 1e-12 * big * big):  # det / big is the smaller eigenvalue
         return np.array([[d, -b], [-b, a]]) / det
     return np.linalg.pinv(m)
 
