@@ -557,6 +557,31 @@ def test_the_balance_terms_on_an_orbit_are_the_numpy_means():
         direct.balance_terms(p, f2, f4[:-1], r2, r4)
 
 
+def test_the_static_balance_is_its_numpy_definition():
+    """``static_balance`` (one compiled evaluation of the arms and their slopes) against the
+    same quantities through geometry_terms (``_arm``, ``_rate_arm``, ``_arm_grad``) at five
+    grip points: A to 1e-14, B to 1e-13, the covariance to 1e-6 (the slopes' central
+    differences amplify round-off)."""
+    from instrument.estimators import direct
+
+    p = DEFAULT_GRIPPER
+    mean_cov = np.array([[2e-12, 3e-13], [3e-13, 1e-12]])
+    rate_cov = np.array([[4e-10, 0.0], [0.0, 2e-10]])
+    for th2, th4 in ((-6.2e-3, -4.3e-4), (-1e-3, -1e-4), (-2e-2, -3e-3), (-0.08, -0.01),
+                     (-3e-3, 0.0)):
+        bal = direct.static_balance(p, th2, th4, 2e-6, -1e-6, mean_cov, rate_cov)
+        arm = float(direct._arm(p, th2, th4)[0])
+        rates = direct._rate_arm(p, th2, th4)
+        grad = direct._arm_grad(p, th2, th4)
+        jm = np.array([grad, [0.0, 0.0], [0.0, p.hinge_stiffness]])
+        jr = np.array([[0.0, 0.0], rates, [0.0, p.hinge_damping]])
+        cov = jm @ mean_cov @ jm.T + jr @ rate_cov @ jr.T
+        assert bal.A == pytest.approx(arm, rel=1e-14)
+        assert bal.B == pytest.approx(float(rates @ [2e-6, -1e-6]), rel=1e-13)
+        assert bal.R == p.hinge_stiffness * th4 + p.hinge_damping * -1e-6
+        np.testing.assert_allclose(bal.cov, cov, rtol=1e-6, atol=1e-6 * np.max(np.abs(cov)))
+
+
 def test_cos_sin_near_a_base_angle_are_maths_to_round_off():
     """The balance's angle addition against math.cos and math.sin of the sum: within 3e-16
     for 20 000 rotations up to SMALL_ROTATION about five base angles (a right angle

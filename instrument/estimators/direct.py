@@ -382,17 +382,28 @@ def static_balance(params: GripperParams, theta2: float, theta4: float, rate2: f
     ``mean_cov`` is the 2x2 covariance of the mean angles [rad^2], ``rate_cov`` that of the
     rates [rad^2/s^2]; the two are taken as uncorrelated (true of a line's mean and slope).
     """
-    arm, gt = _arm(params, theta2, theta4)
-    b_grad = _rate_arm(params, theta2, theta4)  # Eq. 13
-    a_grad = _arm_grad(params, theta2, theta4)
-    # (A, B, R) = (arm(mean), b_grad . rates, k4 theta4 + c4 rate4) to first order
-    jm = np.array([a_grad, [0.0, 0.0], [0.0, params.hinge_stiffness]])
-    jr = np.array([[0.0, 0.0], b_grad, [0.0, params.hinge_damping]])
+    arm, u2, u4, g2, g4 = _static_arms(float(theta2), float(theta4), _near_geometry(params))
+    # (A, B, R) = (arm(mean), (U2, U4) . rates (Eq. 13), k4 theta4 + c4 rate4) to first order
+    jm = np.array([[g2, g4], [0.0, 0.0], [0.0, params.hinge_stiffness]])
+    jr = np.array([[0.0, 0.0], [u2, u4], [0.0, params.hinge_damping]])
     cov = jm @ np.asarray(mean_cov, float) @ jm.T + jr @ np.asarray(rate_cov, float) @ jr.T
     return Balance(
-        A=float(arm), B=float(b_grad @ np.array([rate2, rate4])),
+        A=arm, B=u2 * rate2 + u4 * rate4,
         R=params.hinge_stiffness * theta4 + params.hinge_damping * rate4, cov=cov,
     )
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _static_arms(x2, x4, geom):
+    """At one grip point: u l s4, l s4 (U2, U4) and d(u l s4)/d(theta2, theta4) by
+    :func:`_arm_grad`'s central differences (step 1e-6 |theta| + 1e-12), all by
+    :func:`_arm_near`."""
+    arm, u2, u4 = _arm_near(x2, x4, geom)
+    h = 1e-6 * abs(x2) + 1e-12
+    g2 = (_arm_near(x2 + h, x4, geom)[0] - _arm_near(x2 - h, x4, geom)[0]) / (2 * h)
+    h = 1e-6 * abs(x4) + 1e-12
+    g4 = (_arm_near(x2, x4 + h, geom)[0] - _arm_near(x2, x4 - h, geom)[0]) / (2 * h)
+    return arm, u2, u4, g2, g4
 
 
 def balance_terms(params: GripperParams, theta2, theta4, rate2, rate4) -> tuple[float, float, float]:

@@ -187,7 +187,6 @@ def joint_damping(
     floor = 1e-12 * np.maximum(np.abs(values), 1e-300) if observable == "magnitude" else 1e-12
     sigma = np.maximum(np.nan_to_num(stds, nan=np.inf), floor)
     lo, hi = math.log10(bracket[0]), math.log10(bracket[1])
-    grid = np.linspace(lo, hi, int(40 * (hi - lo)) + 1)
     ratio, phase = quantity != "w21", observable != "magnitude"
     coef = _affine(params, op, k, omega)
     if start is not None:
@@ -195,6 +194,7 @@ def joint_damping(
             raise ValueError(f"start must be a finite c > 0 [N s/m], got {start!r}")
         starts = [min(max(math.log10(start), lo), hi)]
     else:
+        grid = np.linspace(lo, hi, int(40 * (hi - lo)) + 1)
         chi = _chi2_on(coef, ratio, phase, values, sigma, grid)
         # local minima of the grid (ends included): no lower neighbour
         below_left = np.concatenate([[True], chi[1:] <= chi[:-1]])
