@@ -323,8 +323,9 @@ def analyse_frequency(
     ``readout``: the device's conventions (:mod:`instrument.readout`), which undo the
     sampled-data factor of theta4/tau2. ``balance=False`` leaves out jaw 4's block balance
     (``FrequencyData.balance`` None) and ``inversions=False`` the amplitude and phase
-    inversions for c (None, branch "none"): what the settling test's one-period estimates,
-    which compare the ratios alone, do not need.
+    inversions for c (None, branch "none") and block C's peak and rms amplitudes of theta4
+    (nan): what the settling test's one-period estimates, which compare the ratios alone,
+    do not need.
     """
     noise = _checked_noise(block, mode, k_static, noise, "analyse_frequency")
     # A cubic trend over a window of a few periods would be confounded with the sinusoid.
@@ -345,8 +346,9 @@ def analyse_frequency(
         readout=readout, settle_periods=settle_periods,
         balance=(_block_balance(params, block, [omega], [x2], [x4], noise, design, resid[:2],
                                 gram) if balance else None),
-        inversions=inversions, amplitude_peak=peak_amplitude(block.theta4),
-        amplitude_rms=rms_amplitude(block.t, block.theta4, omega),
+        inversions=inversions,
+        amplitude_peak=peak_amplitude(block.theta4) if inversions else math.nan,
+        amplitude_rms=rms_amplitude(block.t, block.theta4, omega) if inversions else math.nan,
     )
 
 

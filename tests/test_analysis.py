@@ -265,12 +265,16 @@ def test_a_frequency_analysed_without_its_balance_has_the_same_result():
 
 def test_a_frequency_analysed_without_its_inversions_has_the_same_ratios():
     """The settling test's one-period estimates (inversions=False): the ratios of the full
-    analysis, to the last bit, and no damping (None, branch "none")."""
+    analysis, to the last bit, and no damping (None, branch "none"), nor block C's peak and rms
+    amplitudes (nan)."""
     rng = np.random.default_rng(1)
     op, _, _, blocks = synthetic(1e-2, 1e-3, [20.0], 1e-6, rng, periods=8)
-    full = analyse_frequency(G, op, blocks[0], 20.0, "torque", 1e-2).result
-    bare = analyse_frequency(G, op, blocks[0], 20.0, "torque", 1e-2, balance=False,
-                             inversions=False).result
+    full_data = analyse_frequency(G, op, blocks[0], 20.0, "torque", 1e-2)
+    bare_data = analyse_frequency(G, op, blocks[0], 20.0, "torque", 1e-2, balance=False,
+                                  inversions=False)
+    full, bare = full_data.result, bare_data.result
+    assert math.isnan(bare_data.amplitude_rms) and math.isnan(bare_data.amplitude_peak)
+    assert full_data.amplitude_rms == pytest.approx(full.amplitude_theta4, rel=1e-2)
     assert full.damping_from_amplitude == pytest.approx(1e-3, rel=0.05)
     assert bare.damping_from_amplitude is None and bare.damping_from_phase is None
     assert bare.phase_branch == "none"
