@@ -188,8 +188,12 @@ def _sampling_step(t) -> float:
     """The block's sampling step [s]: the median of its first STEP_SAMPLES steps (a lost
     sample or a late one does not move it; the clock's rate does not change within a block,
     and the median of every step would cost more than the rest of a short block's ratios)."""
-    t = np.asarray(t, dtype=float)
-    return float(np.median(np.diff(t[:STEP_SAMPLES + 1])))
+    steps = np.diff(np.asarray(t, dtype=float)[:STEP_SAMPLES + 1])
+    k = steps.size // 2
+    if steps.size % 2:  # np.median's value, by its partition, without its overhead
+        return float(np.partition(steps, k)[k])
+    middle = np.partition(steps, (k - 1, k))
+    return float(0.5 * (middle[k - 1] + middle[k]))
 
 
 def _to_ratio(z: complex, cov: np.ndarray) -> Ratio:

@@ -478,3 +478,7 @@ def test_a_blocks_sampling_step_ignores_a_gap_and_is_bounded_in_cost():
     assert _sampling_step(gapped) == pytest.approx(1e-4, rel=1e-9)
     assert _sampling_step(t[:5]) == pytest.approx(1e-4, rel=1e-9)
     assert STEP_SAMPLES < t.size
+    rng = np.random.default_rng(3)
+    for n in (2, 3, 10, 4096, 4097, 5000):  # numpy's median, odd and even counts
+        clock = np.sort(rng.uniform(0, 1, n))
+        assert _sampling_step(clock) == float(np.median(np.diff(clock[:STEP_SAMPLES + 1])))
