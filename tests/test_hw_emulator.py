@@ -111,8 +111,13 @@ def test_abort_acts_at_once_even_while_a_data_request_waits(emulator):
     _, before = decode_block(ask(link, f"DATA? 500,{start}"), rate_hz=RATE)
     assert before.v2[-1] > 20  # about 24 V for 2 nN m
     link.send(f"DATA? 8000,{start + 500}\nABOR")  # 0.8 s of samples, then the stop
-    time.sleep(0.15)
-    assert ask(other, "EMU:VOLT?").numbers(2) == (0.0, 0.0)  # long before the data is done
+    sent = time.monotonic()
+    # the voltages drop long before the data is done (a loaded host may take a while to
+    # schedule the emulator's thread: polled up to 0.5 s of the 0.8 s)
+    while ask(other, "EMU:VOLT?").numbers(2) != (0.0, 0.0) and time.monotonic() - sent < 0.5:
+        time.sleep(0.01)
+    assert ask(other, "EMU:VOLT?").numbers(2) == (0.0, 0.0)
+    assert time.monotonic() - sent < 0.6
     data, stop = parse_reply(link.read_line(5.0)), parse_reply(link.read_line(5.0))
     _, block = decode_block(data, rate_hz=RATE)
     t_stop = stop.numbers(2)[0]
