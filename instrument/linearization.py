@@ -89,17 +89,15 @@ def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
                 _POINTS.clear()
             _POINTS[key] = terms
         return terms
-    th2t = g.theta2_hat + _float(theta2)
-    th4t = g.theta4_hat + _float(theta4)
-    c2, sn2, c4, sn4 = np.cos(th2t), np.sin(th2t), np.cos(th4t), np.sin(th4t)
-    u_t, c3, s3 = coupler_trig(c2, sn2, c4, sn4, d, l)  # Eqs. 7-10
-    U2, U4, T2, T4 = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-36
-    return GeometryTerms(
-        l=l, u0=u_t - g.rest_length,
-        s2=sn2 * c3 - c2 * s3, s4=sn4 * c3 - c4 * s3,  # sin(th~ - th3)
-        cos2=c2 * c3 + sn2 * s3, cos4=c4 * c3 + sn4 * s3,  # cos(th~ - th3)
-        U2=U2, U4=U4, T2=T2, T4=T4,
-    )
+    # arrays (broadcast together): the same compiled arithmetic, point by point
+    th2t, th4t = np.broadcast_arrays(g.theta2_hat + _float(theta2),
+                                     g.theta4_hat + _float(theta4))
+    out = np.empty((9,) + th2t.shape)
+    _geometry_points(np.ascontiguousarray(th2t).reshape(-1),
+                     np.ascontiguousarray(th4t).reshape(-1), d, l, out.reshape(9, -1))
+    u_t, s2, s4, cos2, cos4, U2, U4, T2, T4 = out
+    return GeometryTerms(l=l, u0=u_t - g.rest_length, s2=s2, s4=s4, cos2=cos2, cos4=cos4,
+                         U2=U2, U4=U4, T2=T2, T4=T4)
 
 
 _SCALARS = (float, int, np.floating, np.integer)
@@ -113,8 +111,8 @@ _POINTS_KEPT = 4096
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _geometry_kernel(th2t, th4t, d, l):
     """:func:`geometry_terms` at one grip point, from the absolute jaw angles: (u~, s2, s4,
-    cos2, cos4, U2, U4, T2, T4), the same operations in the same order
-    (``tests/test_linearization.py`` checks the two agree to the last bit). Numba's cache
+    cos2, cos4, U2, U4, T2, T4); the arrays' path applies it point by point
+    (:func:`_geometry_points`), so the two agree to the last bit. Numba's cache
     of this function is keyed on this file: after editing only ``kinematics.coupler_trig``
     or ``closure_partials_trig`` in a source tree, clear ``__pycache__``."""
     c2, sn2, c4, sn4 = math.cos(th2t), math.sin(th2t), math.cos(th4t), math.sin(th4t)
@@ -122,6 +120,15 @@ def _geometry_kernel(th2t, th4t, d, l):
     U2, U4, T2, T4 = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-36
     return (u_t, sn2 * c3 - c2 * s3, sn4 * c3 - c4 * s3, c2 * c3 + sn2 * s3, c4 * c3 + sn4 * s3,
             U2, U4, T2, T4)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _geometry_points(th2t, th4t, d, l, out):
+    """:func:`_geometry_kernel` at every point of ``th2t``, ``th4t`` (1-D) into the rows of
+    ``out`` (9, n)."""
+    for i in range(th2t.size):
+        (out[0, i], out[1, i], out[2, i], out[3, i], out[4, i], out[5, i], out[6, i],
+         out[7, i], out[8, i]) = _geometry_kernel(th2t[i], th4t[i], d, l)
 
 
 def _float(x):
