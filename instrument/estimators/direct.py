@@ -79,17 +79,38 @@ class DirectTerms:
 
 def _row_parts(params: GripperParams, op: OperatingPoint, s: np.ndarray):
     """Affine parts of q4 = b41 s + b40 and p4 = a42 s^2 + a41 s + a40 in (k, c) (Eq. 38)."""
-    gt = geometry_terms(params, op.theta2, op.theta4)  # one grip point, three (k, c)
-    hinges = (params.inertia, params.hinge_stiffness, params.hinge_damping)
-    c00 = _coefficients(gt, 0.0, 0.0, *hinges)
-    c10 = _coefficients(gt, 1.0, 0.0, *hinges)
-    c01 = _coefficients(gt, 0.0, 1.0, *hinges)
-    p0 = (c00.a42 * s + c00.a41) * s + c00.a40  # Eq. 38: I4 s^2 + c4 s + k4 at k = c = 0
-    pk = c10.a40 - c00.a40  # Eq. 38: d a40 / dk
-    pc = (c01.a41 - c00.a41) * s  # Eq. 38: s d a41 / dc
-    qk = c10.b40 - c00.b40  # Eq. 38: d b40 / dk (b40 = b41 = 0 at k = c = 0)
-    qc = (c01.b41 - c00.b41) * s  # Eq. 38: s d b41 / dc
+    a42, a41, a40, pk, da41, qk, db41 = _row_coefficients(params, op.theta2, op.theta4)
+    p0 = (a42 * s + a41) * s + a40  # Eq. 38: I4 s^2 + c4 s + k4 at k = c = 0
+    pc = da41 * s  # Eq. 38: s d a41 / dc
+    qc = db41 * s  # Eq. 38: s d b41 / dc
     return p0, pk, pc, qk, qc
+
+
+def _row_coefficients(params: GripperParams, theta2: float, theta4: float) -> tuple:
+    """The s-free parts of :func:`_row_parts` at one grip point: a42, a41, a40 at k = c = 0,
+    d a40 / dk, d a41 / dc, d b40 / dk, d b41 / dc (Eq. 38, from its coefficients at three
+    (k, c)). Kept by (the gripper's numbers they depend on, the rotations): an analysis and
+    its stds ask for the same few points many times (bounded like geometry_terms' store)."""
+    key = (params.theta2_hat, params.theta4_hat, params.frame_length, params.jaw_length,
+           params.inertia, params.hinge_stiffness, params.hinge_damping, float(theta2),
+           float(theta4))
+    parts = _ROWS.get(key)
+    if parts is None:
+        gt = geometry_terms(params, theta2, theta4)  # one grip point, three (k, c)
+        hinges = (params.inertia, params.hinge_stiffness, params.hinge_damping)
+        c00 = _coefficients(gt, 0.0, 0.0, *hinges)
+        c10 = _coefficients(gt, 1.0, 0.0, *hinges)
+        c01 = _coefficients(gt, 0.0, 1.0, *hinges)
+        parts = (c00.a42, c00.a41, c00.a40, c10.a40 - c00.a40, c01.a41 - c00.a41,
+                 c10.b40 - c00.b40,  # b40 = b41 = 0 at k = c = 0
+                 c01.b41 - c00.b41)
+        if len(_ROWS) >= 4096:
+            _ROWS.clear()
+        _ROWS[key] = parts
+    return parts
+
+
+_ROWS: dict[tuple[float, ...], tuple] = {}  # _row_coefficients' store (immutable values)
 
 
 def direct_terms(params: GripperParams, op: OperatingPoint, omega, h) -> DirectTerms:
