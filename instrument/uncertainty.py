@@ -448,8 +448,8 @@ def _usable(p) -> bool:
             and p.storage_std > 0 and p.loss_std > 0)
 
 
-def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: list[dict]
-                        ) -> dict[str, list[float]]:
+def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: list[dict],
+                        data: _FitData | None = None) -> dict[str, list[float]]:
     """d parameter / d input of one fitted model, by the fit's linearization.
 
     At the weighted least-squares optimum of r(p) = W (K*(p) - y) (and the static point's
@@ -457,23 +457,17 @@ def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: lis
     dp = J^+ W dy, J = dr/dp (the fit's analytic one, at the fitted p, and W the fit's own
     whitening); dy is each input's sensitivity of the spectrum points (and of the static k).
     Returns, per parameter name, one sensitivity per input (nan where an input's dy is
-    not finite); empty where the fit's model or its Jacobian cannot be had.
+    not finite); empty where the fit's model or its Jacobian cannot be had. ``data``
+    (:meth:`_FitData.of` the same result, record and sensitivities) saves its
+    re-evaluation when several models are propagated.
     """
     from . import fitting  # the fitted model's parametrisation
 
-    # in the fitter's order (it sorts the points by frequency)
-    index = sorted((j for j, p in enumerate(result.spectrum) if _usable(p)),
-                   key=lambda j: result.spectrum[j].omega)
-    if not index:
+    if data is None:
+        data = _FitData.of(result, rec, sens)
+    if data.spectrum is None:
         return {}
-    points = [result.spectrum[j] for j in index]
-    static = None
-    k = result.estimate("stiffness", "static")
-    if k is not None and k.resolved and k.value > 0 and not rec.creeping:
-        static = (k.value, k.std)  # measured_spectrum adds the floor
-    sp = measured_spectrum(points, static)
-    static = sp.static  # (value, std with its floor) as the fit weighed it, or None
-    w = sp.whitening()
+    sp, w, static = data.spectrum, data.whitening, data.spectrum.static
     omega0 = fit.parameters["omega0"].value if "omega0" in fit.parameters else 1.0
     try:
         spec = fitting._spec(fit.model, gm_arms=2, gm_dashpot=False, omega0=omega0)
@@ -491,15 +485,48 @@ def model_sensitivities(result: MeasurementResult, rec: Recorded, fit, sens: lis
         return {}
     pinv = np.linalg.pinv(jac)
     rows: dict[str, list[float]] = {name: [] for name in spec.names}
-    for row in sens:
-        dy = np.array([complex(row.get(f"spectrum:{j}:storage", math.nan),
-                               row.get(f"spectrum:{j}:loss", math.nan)) for j in index])
-        dk = math.nan if static is None else row.get("stiffness:static", math.nan) / static[1]
-        dw = fitting._whitened_residuals(w, dy, dk, sp.n_data)
-        dp = pinv @ dw if np.all(np.isfinite(dw)) else np.full(p0.size, math.nan)
+    for dw in data.whitened:
+        dp = pinv @ dw if dw is not None else np.full(p0.size, math.nan)
         for name, value in zip(spec.names, dp, strict=True):
             rows[name].append(float(value))
     return rows
+
+
+@dataclass(frozen=True)
+class _FitData:
+    """What :func:`model_sensitivities` propagates, the same for every model of a result: the
+    spectrum as the fits weighed it (None without a usable point), its whitening, and each
+    input's whitened change of the data (None where not finite)."""
+
+    spectrum: object
+    whitening: np.ndarray | None
+    whitened: tuple
+
+    @classmethod
+    def of(cls, result: MeasurementResult, rec: Recorded, sens: list[dict]) -> _FitData:
+        from . import fitting
+
+        # in the fitter's order (it sorts the points by frequency)
+        index = sorted((j for j, p in enumerate(result.spectrum) if _usable(p)),
+                       key=lambda j: result.spectrum[j].omega)
+        if not index:
+            return cls(None, None, ())
+        points = [result.spectrum[j] for j in index]
+        static = None
+        k = result.estimate("stiffness", "static")
+        if k is not None and k.resolved and k.value > 0 and not rec.creeping:
+            static = (k.value, k.std)  # measured_spectrum adds the floor
+        sp = measured_spectrum(points, static)
+        static = sp.static  # (value, std with its floor) as the fit weighed it, or None
+        w = sp.whitening()
+        whitened = []
+        for row in sens:
+            dy = np.array([complex(row.get(f"spectrum:{j}:storage", math.nan),
+                                   row.get(f"spectrum:{j}:loss", math.nan)) for j in index])
+            dk = math.nan if static is None else row.get("stiffness:static", math.nan) / static[1]
+            dw = fitting._whitened_residuals(w, dy, dk, sp.n_data)
+            whitened.append(dw if np.all(np.isfinite(dw)) else None)
+        return cls(sp, w, tuple(whitened))
 
 
 def _key(est: Estimate | None) -> str:
@@ -559,8 +586,9 @@ def with_budget(result: MeasurementResult, rec: Recorded, inputs: Sequence[Input
     spectrum = [dataclasses.replace(p, storage_calibration_std=cal_of(f"spectrum:{j}:storage"),
                                     loss_calibration_std=cal_of(f"spectrum:{j}:loss"))
                 for j, p in enumerate(result.spectrum)]
+    data = _FitData.of(result, rec, sens) if result.models else None
     for fit in result.models:
-        for name, row in model_sensitivities(result, rec, fit, sens).items():
+        for name, row in model_sensitivities(result, rec, fit, sens, data).items():
             for j, value in enumerate(row):
                 sens[j][f"model:{fit.model}:{name}"] = value
     models = [dataclasses.replace(fit, parameters={
