@@ -601,31 +601,44 @@ def analyse_measurement(
         c_best = c_dir
     hint = fit.c if fit is not None and fit.c > 0 else None
     k_std = k_estimate.std if math.isfinite(k_estimate.std) and not values_only else 0.0
-    k_ok = math.isfinite(k_estimate.value) and k_estimate.value > 0
-    for observable, quantity, values, stds in (
-        ("magnitude", "w21", [fd.result.theta4_over_tau2.magnitude for fd in per],
-         [fd.result.theta4_over_tau2.magnitude_std for fd in per]),
-        ("phase", "h", [fd.result.theta4_over_theta2.phase for fd in per],
-         [fd.result.theta4_over_theta2.phase_std for fd in per]),
-    ):
-        if not k_ok:
-            estimates.append(Estimate("damping", math.nan, math.inf, _method(observable),
-                                      "needs a positive static k"))
-            continue
+    for observable in ("magnitude", "phase"):
         start = (joint_starts or {}).get(_method(observable))
-        try:
-            jf = joint_damping(params, op, k_estimate.value, omega, values, stds,
-                               observable=observable, quantity=quantity, k_std=k_std, hint=hint,
-                               start=start)
-        except ValueError as exc:
-            estimates.append(Estimate("damping", math.nan, math.inf, _method(observable), str(exc)))
-            continue
-        note = _join(jf.note, _c_note(k_estimate.value, jf.c, jf.std, omega))
-        estimates.append(Estimate("damping", float(jf.c), float(jf.std), _method(observable), note))
+        estimates.append(joint_estimate(params, op, k_estimate, per, observable, k_std=k_std,
+                                        hint=hint, start=start))
     if c_best is None:
         c_best = next((e for e in estimates if e.method == "amplitude"), None)
     return MeasurementResult(best_k, c_best, op, [fd.result for fd in per], estimates,
                              spectrum=spectrum)
+
+
+def joint_estimate(params: GripperParams, op: OperatingPoint, k_estimate: Estimate,
+                   per_frequency: Sequence[FrequencyData], observable: str, *,
+                   k_std: float = 0.0, hint: float | None = None,
+                   start: float | None = None) -> Estimate:
+    """The amplitude (``observable="magnitude"``: |W21|) or phase (arg H) estimate of c over
+    every frequency at the static k (:func:`~instrument.estimators.joint_damping`), as
+    :func:`analyse_measurement` reports it; nan with a note where it cannot be had."""
+    per = list(per_frequency)
+    method = _method(observable)
+    if not (math.isfinite(k_estimate.value) and k_estimate.value > 0):
+        return Estimate("damping", math.nan, math.inf, method, "needs a positive static k")
+    if observable == "magnitude":
+        quantity = "w21"
+        values = [fd.result.theta4_over_tau2.magnitude for fd in per]
+        stds = [fd.result.theta4_over_tau2.magnitude_std for fd in per]
+    else:
+        quantity = "h"
+        values = [fd.result.theta4_over_theta2.phase for fd in per]
+        stds = [fd.result.theta4_over_theta2.phase_std for fd in per]
+    omega = np.array([fd.omega for fd in per])
+    try:
+        jf = joint_damping(params, op, k_estimate.value, omega, values, stds,
+                           observable=observable, quantity=quantity, k_std=k_std, hint=hint,
+                           start=start)
+    except ValueError as exc:
+        return Estimate("damping", math.nan, math.inf, method, str(exc))
+    note = _join(jf.note, _c_note(k_estimate.value, jf.c, jf.std, omega))
+    return Estimate("damping", float(jf.c), float(jf.std), method, note)
 
 
 def with_crb(result: MeasurementResult, params: GripperParams, config,

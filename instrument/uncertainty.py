@@ -295,6 +295,16 @@ def _retorqued(fd: FrequencyData, scale: float) -> FrequencyData:
                                w21=fd.w21 / scale, w21_cov=fd.w21_cov / scale**2)
 
 
+TORQUE_CONSTANT = "comb.measured_torque_constant"  # the field a torque-constant input moves
+
+
+def _static_estimate(rec: Recorded, params: GripperParams) -> Estimate:
+    """The static k of the recorded grip with ``params`` (Eq. 18)."""
+    m2, m4, _ = rec.grip.mean
+    st = static_stiffness(params, m2, m4, rec.grip.angle_cov)  # Eq. 18
+    return Estimate("stiffness", st.k, st.std, "static")
+
+
 def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
               orbits: _Orbits | None = None,
               joint_starts: Mapping[str, float] | None = None) -> MeasurementResult:
@@ -314,8 +324,7 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
     grip = rec.grip
     m2, m4, tau = grip.mean
     op = operating_point_from_angles(params, m2, m4, tau)
-    st = static_stiffness(params, m2, m4, grip.angle_cov)  # Eq. 18
-    k_static = Estimate("stiffness", st.k, st.std, "static")
+    k_static = _static_estimate(rec, params)
     scale = params.comb.torque_constant / rec.params.comb.torque_constant
     if orbits is None:
         orbits = _Orbits.of(rec)
@@ -404,9 +413,28 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input],
     single parameter (Table 1's digits of k2, the hinge's width and radius) share one, over
     the +-u that moves it least (above round-off), and the chain rule d output / d input = (d output / d
     parameter)(d parameter / d input); any other input has its own over +-u. An output
-    missing or not finite in either re-analysis gets a nan sensitivity.
+    missing or not finite in either re-analysis gets a nan sensitivity. The torque constant
+    enters the analysis through the recorded torques alone (:func:`reanalyse`), and they
+    only through |W21|: its re-analyses are the amplitude fit's alone, every other output
+    keeping its value (a sensitivity of 0), where that fit starts at a measured c.
     """
     orbits = _Orbits.of(rec)
+    starts = dict(joint_starts or {})
+
+    def retorqued(item: Input) -> float:
+        """(amplitude c at +u - at -u) / 2u, the torques rescaled by the shifted K_T."""
+        k_static = _static_estimate(rec, rec.params)
+        values = []
+        for sign in (1.0, -1.0):
+            params = item.shift(rec.params, sign * item.u)
+            scale = params.comb.torque_constant / rec.params.comb.torque_constant
+            per = [_retorqued(fd, scale) for fd in rec.per_frequency]
+            m2, m4, tau = rec.grip.mean
+            op = operating_point_from_angles(params, m2, m4, tau)
+            values.append(analysis.joint_estimate(params, op, k_static, per, "magnitude",
+                                                  start=starts["amplitude"]).value)
+        a, b = values
+        return (a - b) / (2 * item.u) if math.isfinite(a) and math.isfinite(b) else math.nan
 
     def difference(item: Input) -> dict[str, float]:
         plus = _values(reanalyse(rec, item.shift(rec.params, item.u), models=False,
@@ -426,13 +454,22 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input],
             groups.setdefault(m[0], []).append(i)
     recorded = _fields(rec.params)
     sens: list[dict[str, float] | None] = [None] * len(inputs)
-    for name, members in groups.items():
+    torque_only = TORQUE_CONSTANT in groups and len(groups) > 1 and "amplitude" in starts
+    keys: set[str] = set()  # every output, from the other groups' rows
+    # the torque constant's group last: its row takes the others' outputs
+    for name in sorted(groups, key=lambda nm: torque_only and nm == TORQUE_CONSTANT):
+        members = groups[name]
         # the smallest change of the parameter (the most local derivative) above round-off
         # (of its recorded value; a field the inputs set, unset before, has none)
         scale = abs(recorded[name] or 0.0)
         usable = [i for i in members if moved[i][2] > 1e-9 * scale] or members
         lead = min(usable, key=lambda i: moved[i][2])
-        row = difference(inputs[lead])
+        if torque_only and name == TORQUE_CONSTANT:
+            row = dict.fromkeys(keys, 0.0)
+            row["damping:amplitude"] = retorqued(inputs[lead])
+        else:
+            row = difference(inputs[lead])
+            keys |= row.keys()
         for i in members:
             ratio = moved[i][1] / moved[lead][1]
             sens[i] = row if i == lead else {key: v * ratio for key, v in row.items()}

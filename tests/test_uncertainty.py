@@ -336,3 +336,28 @@ def test_an_input_whose_shift_cannot_be_hashed_still_gets_its_sensitivity_path()
                    lambda p, d: dataclasses.replace(p, hinge_stiffness=p.hinge_stiffness + d))
     assert U._moved(params, odd) == U._moved(params, twin)
     assert U._moved(params, twin)[0] == "hinge_stiffness"
+
+
+def test_the_torque_constants_sensitivities_from_the_amplitude_fit_alone_are_the_full_ones(
+        recorded):
+    """With the measured c to start at, the torque constant's inputs are propagated by the
+    amplitude fit alone (K_T reaches the analysis only through |W21|): the same
+    sensitivities as the full re-analyses, which search the fits' grids, within 1e-6 of
+    the amplitude c's (the two fits' convergence), and exactly 0 for every other output."""
+    result, rec, inputs = recorded
+    starts = U._joint_starts(result)
+    assert "amplitude" in starts
+    fast = U.sensitivities(rec, inputs, starts)
+    full = U.sensitivities(rec, inputs)  # no starts: every group re-analysed whole
+    torque = [i for i, item in enumerate(inputs)
+              if (U._moved(rec.params, item) or ("",))[0] == U.TORQUE_CONSTANT]
+    assert len(torque) == 2  # the comb gap and Eq. 16's model
+    for i in torque:
+        assert fast[i].keys() == full[i].keys()
+        assert fast[i]["damping:amplitude"] == pytest.approx(full[i]["damping:amplitude"],
+                                                             rel=1e-6)
+        assert fast[i]["damping:amplitude"] != 0
+        assert all(v == 0 for k, v in full[i].items() if k != "damping:amplitude")
+        assert all(v == 0 for k, v in fast[i].items() if k != "damping:amplitude")
+    for i in set(range(len(inputs))) - set(torque):  # the rest: the same re-analyses
+        assert fast[i].keys() == full[i].keys()
