@@ -586,6 +586,17 @@ def _calibration_std(entries: Sequence[BudgetEntry]) -> float:
     return math.sqrt(sum(e.contribution**2 for e in entries))  # GUM Eq. 10
 
 
+def _quadrature(key: str, inputs: Sequence[Input], sens: list[dict[str, float]]) -> float:
+    """``_calibration_std(_entries(key, ...))`` without building the entries: the same
+    contributions summed in the same (largest first) order."""
+    parts = []
+    for item, row in zip(inputs, sens, strict=True):
+        c = row.get(key, math.nan)
+        parts.append(abs(c) * float(item.u) if math.isfinite(c) else math.inf)
+    parts.sort(key=lambda v: -v if math.isfinite(v) else -math.inf)
+    return math.sqrt(sum(v**2 for v in parts))  # GUM Eq. 10
+
+
 def _with(est: Estimate | None, key: str, inputs, sens) -> Estimate | None:
     if est is None:
         return None
@@ -617,7 +628,7 @@ def with_budget(result: MeasurementResult, rec: Recorded, inputs: Sequence[Input
     def cal_of(key: str) -> float:
         if key.startswith("model:") and all(key not in row for row in sens):
             return 0.0  # a parameter the model holds fixed
-        return _calibration_std(_entries(key, inputs, sens))
+        return _quadrature(key, inputs, sens)
 
     estimates = [_with(e, _key(e), inputs, sens) for e in result.estimates]
     spectrum = [dataclasses.replace(p, storage_calibration_std=cal_of(f"spectrum:{j}:storage"),
