@@ -455,10 +455,10 @@ def test_closed_form_whitening_is_the_cholesky_factor_of_the_inverse():
     assert np.allclose(np.swapaxes(w, 1, 2) @ w @ cov, np.eye(2), rtol=0, atol=1e-10)
 
 
-def test_the_compiled_arms_are_the_numpy_ones_to_the_last_bit():
-    """``direct._arms`` (one compiled pass, used on every sample of a block) against
-    ``_arm`` and ``_rate_arm`` (numpy, through geometry_terms) on a noisy orbit, strided
-    and 2-D inputs included; unequal shapes are refused."""
+def test_the_arms_on_arrays_are_the_one_point_ones_to_the_last_bit():
+    """``_arm`` and ``_rate_arm`` (through geometry_terms' array path) on a noisy orbit,
+    strided and 2-D inputs included, against the same at one point (its scalar path) for 200
+    of the points; the shapes follow the inputs'."""
     from instrument.estimators import direct
 
     rng = np.random.default_rng(3)
@@ -467,19 +467,21 @@ def test_the_compiled_arms_are_the_numpy_ones_to_the_last_bit():
     th2 = -6.2e-3 + 1e-4 * np.sin(30 * t) + 1e-6 * rng.standard_normal(n)
     th4 = -4.3e-4 + 1e-4 * np.cos(30 * t) + 1e-6 * rng.standard_normal(n)
     for a, b in ((th2, th4), (th2[::3], th4[::3]), (th2.reshape(100, -1), th4.reshape(100, -1))):
-        arm, rates = direct._arms(DEFAULT_GRIPPER, a, b)
+        arm = direct._arm(DEFAULT_GRIPPER, a, b)[0]
+        rates = direct._rate_arm(DEFAULT_GRIPPER, a, b)
         assert arm.shape == a.shape and rates.shape == (2,) + a.shape
-        assert np.array_equal(arm, direct._arm(DEFAULT_GRIPPER, a, b)[0])
-        assert np.array_equal(rates, direct._rate_arm(DEFAULT_GRIPPER, a, b))
-    with pytest.raises(ValueError, match="shape"):
-        direct._arms(DEFAULT_GRIPPER, th2, th4[:-1])
+        for i in rng.choice(a.size, 200, replace=False):
+            x2, x4 = float(a.reshape(-1)[i]), float(b.reshape(-1)[i])
+            assert arm.reshape(-1)[i] == direct._arm(DEFAULT_GRIPPER, x2, x4)[0]
+            assert np.array_equal(rates.reshape(2, -1)[:, i],
+                                  direct._rate_arm(DEFAULT_GRIPPER, x2, x4))
 
 
-def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_compiled_arms():
+def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_arms():
     """``direct._balance_sums`` (A on the samples, B on the fitted orbit, in one pass, the
-    jaws' cosines by angle addition) against their numpy specification on ``_arms`` (to
-    round-off of a sum over 200 000 samples), and ``_balance_gradients`` against
-    ``_arm_grad`` and central differences of ``_arms`` (to the round-off a step of 1e-6 of
+    jaws' cosines by angle addition) against their numpy specification on ``_arm`` and
+    ``_rate_arm`` (to round-off of a sum over 200 000 samples), and ``_balance_gradients`` against
+    ``_arm_grad`` and central differences of ``_rate_arm`` (to the round-off a step of 1e-6 of
     the angle amplifies: 2e-6 and 2e-5 of the largest value; 4e-7 and 5e-6 seen); with
     rotations beyond ``SMALL_ROTATION`` too (math's trigonometry there)."""
     from instrument.demodulation import lockin_rate_map, lockin_regressors
@@ -503,8 +505,8 @@ def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_compiled_arms():
         r2, r4 = c2 @ dmap, c4 @ dmap
         big_a, big_b, max2, max4 = direct._balance_sums(th2, th4, design, c2, c4, r2, r4, geom)
         fit2, fit4 = c2 @ design, c4 @ design
-        arm, _ = direct._arms(p, th2, th4)
-        _, rarm = direct._arms(p, fit2, fit4)
+        arm = direct._arm(p, th2, th4)[0]
+        rarm = direct._rate_arm(p, fit2, fit4)
         ref_b = np.mean(rarm[0] * (r2 @ design) + rarm[1] * (r4 @ design))
         assert big_a == pytest.approx(np.mean(arm), rel=1e-13, abs=0)
         assert big_b == pytest.approx(ref_b, rel=1e-11, abs=0)
@@ -520,10 +522,10 @@ def test_the_balances_one_pass_sums_are_the_numpy_means_of_the_compiled_arms():
         # ~1e-13 of itself, which a step of 1e-6 of the angle turns into ~1e-7 of the slope
         print("ga", scale, np.max(np.abs(ga - ref_ga)) / np.max(np.abs(ref_ga)))
         assert np.allclose(ga, ref_ga, rtol=1e-6, atol=1e-6 * np.max(np.abs(ref_ga)))
-        assert np.allclose(rarm_s, direct._arms(p, fs2, fs4)[1], rtol=1e-14, atol=0)
+        assert np.allclose(rarm_s, direct._rate_arm(p, fs2, fs4), rtol=1e-14, atol=0)
         for i, shifted in enumerate(((fs2 + h[0], fs4), (fs2, fs4 + h[1]))):
             minus = (fs2 - h[0], fs4) if i == 0 else (fs2, fs4 - h[1])
-            ref = (direct._arms(p, *shifted)[1] - direct._arms(p, *minus)[1]) / (2 * h[i])
+            ref = (direct._rate_arm(p, *shifted) - direct._rate_arm(p, *minus)) / (2 * h[i])
             assert np.max(np.abs(drarm[i] - ref)) <= 2e-5 * np.max(np.abs(ref))
 
 

@@ -28,7 +28,6 @@ import numpy as np
 from ..angle_addition import SMALL_ROTATION, cos_sin_taylor
 from ..demodulation import RUN, SUM_FASTMATH
 from ..equilibrium import OperatingPoint, operating_point_from_angles
-from ..kinematics import closure_partials_trig, coupler_trig
 from ..linearization import _coefficients, geometry_terms
 from ..params import GripperParams
 from .misfit import mismatch_scale
@@ -172,29 +171,11 @@ class Balance:
 
 
 def _arm(params: GripperParams, theta2, theta4):
-    """u l s4 and its ingredients at rotations (floats or arrays)."""
+    """u l s4 and its ingredients at rotations (floats or arrays), through geometry_terms: with
+    :func:`_rate_arm` and :func:`_arm_grad`, the definition the compiled balance passes are
+    tested against."""
     gt = geometry_terms(params, theta2, theta4)
     return gt.u0 * gt.l * gt.s4, gt
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _arms_kernel(theta2, theta4, th2hat, th4hat, d, l, rest, arm, rate2, rate4):
-    """:func:`_arm` and :func:`_rate_arm` on long arrays in one pass (no temporaries): the
-    same operations as :func:`instrument.linearization.geometry_terms` (the same helpers), sample by sample, in
-    the same order (``tests/test_estimators.py`` checks the two agree to the last bit).
-    Numba's cache of this function is keyed on this file: after editing only
-    ``kinematics.coupler_trig`` or ``closure_partials_trig`` in a source tree, clear
-    ``__pycache__``."""
-    for i in range(theta2.size):
-        th2t = th2hat + theta2[i]
-        th4t = th4hat + theta4[i]
-        c2, sn2, c4, sn4 = math.cos(th2t), math.sin(th2t), math.cos(th4t), math.sin(th4t)
-        u_t, c3, s3 = coupler_trig(c2, sn2, c4, sn4, d, l)  # Eqs. 7-10
-        u2, u4, _, _ = closure_partials_trig(c2, sn2, c4, sn4, u_t, d, l)  # Eqs. 33-34
-        s4 = sn4 * c3 - c4 * s3  # sin(theta~4 - theta3)
-        arm[i] = (u_t - rest) * l * s4
-        rate2[i] = l * s4 * u2
-        rate4[i] = l * s4 * u4
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
@@ -226,8 +207,8 @@ def _arm_trig(c2, sn2, c4, sn4, d, l, rest):
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _arm_near(x2, x4, geom):
     """(u l s4, l s4 U2, l s4 U4) at the jaw rotations ``x2``, ``x4`` [rad]: what
-    :func:`_arms_kernel` computes for one sample, to round-off: the jaws' cosines and sines by
-    :func:`_cos_sin_near`, the length u~ by a square root and one reciprocal for its
+    :func:`_arm` and :func:`_rate_arm` give for one sample, to round-off: the jaws' cosines
+    and sines by :func:`_cos_sin_near`, the length u~ by a square root and one reciprocal for its
     quotients (``kinematics.coupler_trig`` and ``closure_partials_trig`` use hypot and
     divide, which cost more than the rest on every sample).
     ``geom`` = (theta2_hat, theta4_hat, d, l, rest length, cos and sin of both hats)."""
@@ -354,32 +335,12 @@ def _near_geometry(params: GripperParams) -> tuple:
             math.sin(t2), math.cos(t4), math.sin(t4))
 
 
-def _arms(params: GripperParams, theta2: np.ndarray, theta4: np.ndarray
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """(u l s4, l s4 (U2, U4)) on arrays of rotations of one shape (at least 1-D):
-    :func:`_arm`'s first value and :func:`_rate_arm`, compiled (a block's balance evaluates
-    them on every sample)."""
-    theta2 = np.ascontiguousarray(theta2, dtype=float)
-    theta4 = np.ascontiguousarray(theta4, dtype=float)
-    if theta2.shape != theta4.shape:
-        raise ValueError(f"theta2 and theta4 differ in shape: {theta2.shape}, {theta4.shape}")
-    arm = np.empty_like(theta2)
-    rates = np.empty((2,) + theta2.shape)
-    _arms_kernel(theta2.reshape(-1), theta4.reshape(-1), params.theta2_hat, params.theta4_hat,
-                 params.frame_length, params.jaw_length, params.rest_length,
-                 arm.reshape(-1), rates[0].reshape(-1), rates[1].reshape(-1))
-    return arm, rates
-
-
 def _arm_grad(params: GripperParams, theta2, theta4) -> np.ndarray:
     """d(u l s4)/d(theta2, theta4) [m^2/rad], shape (2,) + shape of the rotations."""
     x = [np.asarray(theta2, dtype=float), np.asarray(theta4, dtype=float)]
-    if x[0].ndim and x[0].shape == x[1].shape:  # arrays: the compiled pass, the same values
-        def arm(a, b):
-            return _arms(params, a, b)[0]
-    else:
-        def arm(a, b):
-            return _arm(params, a, b)[0]
+
+    def arm(a, b):
+        return _arm(params, a, b)[0]
     grad = []
     for i in range(2):
         h = 1e-6 * np.abs(x[i]) + 1e-12
