@@ -396,9 +396,9 @@ def _least_squares(a: np.ndarray, x: np.ndarray, noise: str, out: np.ndarray | N
     (cross-)covariance per sample ``resid resid^T / (n - p)``, the noise covariance the
     phasors' covariance scales (that one, or under ``noise="readout"`` the first differences'
     :func:`~instrument.batch_means.difference_cov`) and (A^T A)^-1; A A^T into ``gram_out``
-    if given. The signals are fitted
-    centred (a smaller dynamic range) by the normal equations: over whole periods the
-    regressors are nearly orthogonal (cond ~ 3). Both passes over the samples are compiled
+    if given. The signals are fitted centred (a smaller dynamic range) by the normal
+    equations: over whole periods the regressors are nearly orthogonal (cond ~ 3). Both
+    passes over the samples are compiled
     (:func:`_normal_sums`, :func:`_residual_sums`); ``tests/test_demodulation.py`` checks them
     against the same algebra in numpy.
     """
@@ -584,11 +584,9 @@ def _fill_regressors(t, omegas, a):
             if big <= SMALL_ROTATION:
                 for k in range(m):
                     cs[k], sn[k] = cos_sin_taylor(c0, s0, dx[k])
-                for k in range(m):
+                for k in range(m):  # the run's first: the C library's (a zero step)
                     a[rc, s + k] = cs[k]
                     a[rs, s + k] = sn[k]
-                a[rc, s] = c0
-                a[rs, s] = s0
             else:
                 for k in range(m):
                     x = w * t[s + k]
