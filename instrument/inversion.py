@@ -116,24 +116,6 @@ def _check(k: float, omega: float, value: float, bracket: tuple[float, float], q
         raise ValueError(f"observable must be 'magnitude' or 'phase', got {observable!r}")
 
 
-def _scalar_response(affine, quantity: Quantity):
-    """W21(c) or H(c) of a one-frequency :class:`~instrument.linearization.DampingAffine` as
-    a function of a scalar c: its ``w21`` and ``theta_ratio`` (Eqs. 41-42) on Python complex
-    numbers."""
-    p2_0, p2_1, p4_0, p4_1, q2_0, q2_1, q4_0, q4_1 = (
-        complex(np.ravel(v)[0]) for v in (affine.p2_0, affine.p2_1, affine.p4_0, affine.p4_1,
-                                          affine.q2_0, affine.q2_1, affine.q4_0, affine.q4_1))
-    if quantity == "w21":
-        def w21(c: float) -> complex:
-            q4 = q4_0 + c * q4_1
-            return -q4 / ((p2_0 + c * p2_1) * (p4_0 + c * p4_1) - (q2_0 + c * q2_1) * q4)
-        return w21
-
-    def theta_ratio(c: float) -> complex:
-        return -(q4_0 + c * q4_1) / (p4_0 + c * p4_1)
-    return theta_ratio
-
-
 def _observable_at(z: complex, observable: Observable, target: float) -> float:
     """The curve's value at ``z``: |z| less the target, or the phase relative to the target,
     wrapped to (-pi, pi]."""
@@ -147,9 +129,9 @@ def _pieces(params: GripperParams, op: OperatingPoint, k: float, omega: float,
             quantity: Quantity, observable: Observable, bracket: tuple[float, float]):
     """The curve of :func:`invert_damping` split into monotone pieces in log c.
 
-    Returns ``(of_c, edges, extrema)``: the response as a function of a scalar c (Python's
-    complex arithmetic on the c-free terms of :func:`response_in_c`, the same algebra as its
-    arrays' to round-off, without numpy's cost per operation), the piece edges in log10 c
+    Returns ``(of_c, edges, extrema)``: the response as a function of a scalar c (the
+    c-free terms of :func:`response_in_c` at this frequency, ``DampingAffine.at``), the
+    piece edges in log10 c
     (the bracket's ends and the refined extrema) and the extrema alone. They do not depend
     on the measured value: a frequency's repeated inversions (the settling test's one-period
     estimates, the final one) share them.
@@ -160,7 +142,8 @@ def _pieces(params: GripperParams, op: OperatingPoint, k: float, omega: float,
     affine = response_in_c(params, op, k, omega)  # the c-free terms once
     z = (affine.w21 if quantity == "w21" else affine.theta_ratio)(10.0**logc)
     curve = np.abs(z) if observable == "magnitude" else np.unwrap(np.angle(z))
-    of_c = _scalar_response(affine, quantity)
+    one = affine.at(0)  # Python's complex arithmetic for the scalar c of the root finders
+    of_c = one.w21 if quantity == "w21" else one.theta_ratio
 
     def y(lc: float) -> float:
         zc = of_c(10.0**lc)

@@ -21,7 +21,7 @@ Frequencies ``omega`` in rad/s; magnitudes of W21 in rad/(N m).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numba
 import numpy as np
@@ -262,9 +262,11 @@ def frequency_response_map(gripper: GripperParams, k, c, omega, theta2, theta4):
 class DampingAffine:
     """Eq. 38's polynomials at s = i omega split by their dependence on c (they are affine in it).
 
-    ``p2 = p2_0 + c p2_1`` and likewise ``p4``, ``q2``, ``q4`` (complex arrays over omega) at a
-    fixed gripper, grip point and stiffness k: the geometry, k and omega are evaluated once,
-    and W21 or H at any c costs a few complex operations (:meth:`w21`, :meth:`theta_ratio`).
+    ``p2 = p2_0 + c p2_1`` and likewise ``p4``, ``q2``, ``q4`` (complex arrays over omega, or
+    complex numbers at one frequency: :meth:`at`) at a fixed gripper, grip point and
+    stiffness k: the geometry, k and omega are evaluated once, and W21 or H at any c costs a
+    few complex operations (:meth:`w21`, :meth:`theta_ratio`; on complex numbers and a float
+    c, Python's arithmetic, without numpy's cost per operation).
     """
 
     p2_0: np.ndarray
@@ -276,9 +278,13 @@ class DampingAffine:
     q4_0: np.ndarray
     q4_1: np.ndarray
 
+    def at(self, j: int = 0) -> DampingAffine:
+        """The terms of the ``j``-th frequency, as complex numbers."""
+        return DampingAffine(*(complex(np.ravel(getattr(self, f.name))[j]) for f in fields(self)))
+
     def w21(self, c):
         """W21(i omega) [rad/(N m)] at damping(s) ``c`` broadcast against omega (Eqs. 41-42)."""
-        c = np.asarray(c, dtype=float)
+        c = c if isinstance(c, float) else np.asarray(c, dtype=float)
         q4 = self.q4_0 + c * self.q4_1
         p2 = self.p2_0 + c * self.p2_1
         p4 = self.p4_0 + c * self.p4_1
@@ -287,7 +293,7 @@ class DampingAffine:
 
     def theta_ratio(self, c):
         """H(i omega) [-] at damping(s) ``c`` broadcast against omega."""
-        c = np.asarray(c, dtype=float)
+        c = c if isinstance(c, float) else np.asarray(c, dtype=float)
         return -(self.q4_0 + c * self.q4_1) / (self.p4_0 + c * self.p4_1)
 
 

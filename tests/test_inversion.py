@@ -145,11 +145,11 @@ def test_the_pieces_of_a_curve_are_shared_by_its_inversions_and_split_it_at_its_
 
 
 def test_the_inversions_scalar_response_is_the_arrays_to_round_off():
-    """The root finders' W21(c) and H(c) on Python complex numbers against the
-    DampingAffine arrays at 200 c over the bracket, for three k and three frequencies: within
+    """The root finders' W21(c) and H(c) on Python complex numbers (``DampingAffine.at``, a
+    float c) against the DampingAffine arrays at 200 c over the bracket, for three k and three frequencies: within
     1e-14 of |z| (and within 1e-11 of inversion.response, the full model: the c-affine form's
     own round-off where |W21| is large)."""
-    from instrument.inversion import _scalar_response, response, response_in_c
+    from instrument.inversion import response, response_in_c
 
     cs = np.logspace(-7, 1, 200)
     for k in (1e-3, 1e-2, 1.0):
@@ -157,8 +157,10 @@ def test_the_inversions_scalar_response_is_the_arrays_to_round_off():
         for w in (3.0, 31.0, 300.0):
             affine = response_in_c(G, op, k, [w])
             for quantity, arrays in (("w21", affine.w21(cs)), ("h", affine.theta_ratio(cs))):
-                f = _scalar_response(affine, quantity)
+                one = affine.at(0)
+                f = one.w21 if quantity == "w21" else one.theta_ratio
                 got = np.array([f(float(c)) for c in cs])
+                assert type(f(1e-3)) is complex  # Python's arithmetic, not numpy's
                 ref = arrays.ravel()
                 assert np.max(np.abs(got - ref) / np.abs(ref)) <= 1e-14
                 full = response(G, op, k, w, cs, quantity)
