@@ -41,7 +41,7 @@ from .equilibrium import operating_point_from_angles
 from .estimators import static_stiffness
 from .estimators.direct import balance_terms, hinge_balance
 from .params import DEFAULT_TOLERANCES, CalibrationUncertainty, GripperParams, Tolerances
-from .results import BudgetEntry, Estimate, MeasurementResult, Ratio
+from .results import BudgetEntry, Estimate, MeasurementResult, OperatingPoint, Ratio
 from .spectroscopy import measured_spectrum, with_model_fits
 
 __all__ = [
@@ -162,6 +162,24 @@ def calibrated_inputs(params: GripperParams, cal: CalibrationUncertainty,
     ]
 
 
+def _kept(maxsize: int):
+    """``functools.lru_cache(maxsize)`` for calls whose arguments can be hashed (frozen
+    dataclasses); a call with an argument that cannot be is worked out each time."""
+    def wrap(fn):
+        kept = functools.lru_cache(maxsize=maxsize)(fn)
+
+        @functools.wraps(fn)
+        def call(*args):
+            try:
+                hash(args)
+            except TypeError:
+                return fn(*args)
+            return kept(*args)
+        return call
+    return wrap
+
+
+@_kept(16)
 def device_inputs(info) -> tuple[Input, ...]:
     """The budget's inputs for a device (a :class:`~instrument.device.DeviceInfo`).
 
@@ -171,15 +189,6 @@ def device_inputs(info) -> tuple[Input, ...]:
     from each (:func:`_moved`) is kept with them (an info that cannot be hashed gets new
     ones each time).
     """
-    try:
-        hash(info)
-    except TypeError:
-        return _device_inputs.__wrapped__(info)
-    return _device_inputs(info)
-
-
-@functools.lru_cache(maxsize=16)
-def _device_inputs(info) -> tuple[Input, ...]:
     if info.calibration is not None:
         return tuple(calibrated_inputs(info.params, info.calibration, info.tolerances))
     return tuple(tolerance_inputs(info.params, info.tolerances))
@@ -298,11 +307,15 @@ def _retorqued(fd: FrequencyData, scale: float) -> FrequencyData:
 TORQUE_CONSTANT = "comb.measured_torque_constant"  # the field a torque-constant input moves
 
 
-def _static_estimate(rec: Recorded, params: GripperParams) -> Estimate:
-    """The static k of the recorded grip with ``params`` (Eq. 18)."""
-    m2, m4, _ = rec.grip.mean
+def _grip_with(rec: Recorded, params: GripperParams) -> tuple[OperatingPoint, Estimate, float]:
+    """With ``params``: the recorded grip's operating point, its static k (Eq. 18), and the
+    factor K_T' / K_T by which the recorded torques (the device's K_T v^2) were in truth
+    scaled."""
+    m2, m4, tau = rec.grip.mean
+    op = operating_point_from_angles(params, m2, m4, tau)
     st = static_stiffness(params, m2, m4, rec.grip.angle_cov)  # Eq. 18
-    return Estimate("stiffness", st.k, st.std, "static")
+    scale = params.comb.torque_constant / rec.params.comb.torque_constant
+    return op, Estimate("stiffness", st.k, st.std, "static"), scale
 
 
 def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
@@ -322,10 +335,7 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
     fits' c) start the joint fits there (:func:`~instrument.analysis.analyse_measurement`).
     """
     grip = rec.grip
-    m2, m4, tau = grip.mean
-    op = operating_point_from_angles(params, m2, m4, tau)
-    k_static = _static_estimate(rec, params)
-    scale = params.comb.torque_constant / rec.params.comb.torque_constant
+    op, k_static, scale = _grip_with(rec, params)
     if orbits is None:
         orbits = _Orbits.of(rec)
     per = [_retorqued(dataclasses.replace(fd, balance=_rebalance(fd, rec.params, params, orbit,
@@ -372,6 +382,7 @@ def _fields(params, prefix: str = "") -> dict[str, object]:
     return out
 
 
+@_kept(256)
 def _moved(params: GripperParams, item: Input) -> tuple[str, float, float] | None:
     """The one parameter ``item`` moves: (its dotted name, d parameter / d input, the change
     over +-u); None if the input moves several parameters (or a field that is not a number).
@@ -380,18 +391,6 @@ def _moved(params: GripperParams, item: Input) -> tuple[str, float, float] | Non
     shift sets to the same new value at +u and -u is moved too). Kept by (``params``,
     ``item``): both are frozen, and :func:`device_inputs` gives a device the same inputs
     (an input that cannot be hashed, with a shift of its own, is worked out each time)."""
-    try:
-        return _moved_kept(params, item)
-    except TypeError:  # unhashable
-        return _moved_now(params, item)
-
-
-@functools.lru_cache(maxsize=256)
-def _moved_kept(params: GripperParams, item: Input) -> tuple[str, float, float] | None:
-    return _moved_now(params, item)
-
-
-def _moved_now(params: GripperParams, item: Input) -> tuple[str, float, float] | None:
     base = _fields(params)
     plus, minus = _fields(item.shift(params, item.u)), _fields(item.shift(params, -item.u))
     moved = [name for name in base if plus[name] != base[name] or minus[name] != base[name]]
@@ -423,14 +422,11 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input],
 
     def retorqued(item: Input) -> float:
         """(amplitude c at +u - at -u) / 2u, the torques rescaled by the shifted K_T."""
-        k_static = _static_estimate(rec, rec.params)
         values = []
         for sign in (1.0, -1.0):
             params = item.shift(rec.params, sign * item.u)
-            scale = params.comb.torque_constant / rec.params.comb.torque_constant
+            op, k_static, scale = _grip_with(rec, params)
             per = [_retorqued(fd, scale) for fd in rec.per_frequency]
-            m2, m4, tau = rec.grip.mean
-            op = operating_point_from_angles(params, m2, m4, tau)
             values.append(analysis.joint_estimate(params, op, k_static, per, "magnitude",
                                                   start=starts["amplitude"]).value)
         a, b = values
@@ -571,37 +567,46 @@ def _key(est: Estimate | None) -> str:
     return "" if est is None else f"{est.quantity}:{est.method}"
 
 
+def _contribution(item: Input, c: float) -> float:
+    """|c| u of an input of sensitivity ``c`` (inf where c is not finite)."""
+    return abs(c) * item.u if math.isfinite(c) else math.inf
+
+
+def _largest_first(contribution: float) -> float:
+    """The sort key that puts the largest contribution (an infinite one first) first."""
+    return -contribution if math.isfinite(contribution) else -math.inf
+
+
 def _entries(key: str, inputs: Sequence[Input], sens: list[dict[str, float]]) -> list[BudgetEntry]:
     out = []
     for item, row in zip(inputs, sens, strict=True):
         c = row.get(key, math.nan)
         out.append(BudgetEntry(source=item.source, value=float(item.value), u=float(item.u),
                                input_unit=item.unit, sensitivity=float(c),
-                               contribution=abs(c) * item.u if math.isfinite(c) else math.inf))
-    out.sort(key=lambda e: -e.contribution if math.isfinite(e.contribution) else -math.inf)
+                               contribution=_contribution(item, c)))
+    out.sort(key=lambda e: _largest_first(e.contribution))
     return out
 
 
-def _calibration_std(entries: Sequence[BudgetEntry]) -> float:
-    return math.sqrt(sum(e.contribution**2 for e in entries))  # GUM Eq. 10
+def _calibration_std(contributions) -> float:
+    """The quadrature sum of the contributions (GUM Eq. 10), in their order."""
+    return math.sqrt(sum(v**2 for v in contributions))  # GUM Eq. 10
 
 
 def _quadrature(key: str, inputs: Sequence[Input], sens: list[dict[str, float]]) -> float:
-    """``_calibration_std(_entries(key, ...))`` without building the entries: the same
-    contributions summed in the same (largest first) order."""
-    parts = []
-    for item, row in zip(inputs, sens, strict=True):
-        c = row.get(key, math.nan)
-        parts.append(abs(c) * float(item.u) if math.isfinite(c) else math.inf)
-    parts.sort(key=lambda v: -v if math.isfinite(v) else -math.inf)
-    return math.sqrt(sum(v**2 for v in parts))  # GUM Eq. 10
+    """``_calibration_std`` of :func:`_entries`' contributions without building the
+    entries: the same contributions in the same (largest first) order."""
+    return _calibration_std(sorted(
+        (_contribution(item, row.get(key, math.nan)) for item, row in zip(inputs, sens,
+                                                                            strict=True)),
+        key=_largest_first))
 
 
 def _with(est: Estimate | None, key: str, inputs, sens) -> Estimate | None:
     if est is None:
         return None
     entries = _entries(key, inputs, sens)
-    cal = _calibration_std(entries) if est.resolved else math.inf
+    cal = _calibration_std(e.contribution for e in entries) if est.resolved else math.inf
     return dataclasses.replace(est, calibration_std=cal, combined_std=None, budget=entries)
 
 
