@@ -131,6 +131,14 @@ class MeasuredSpectrum:
         z.flags.writeable = False
         return z
 
+    @functools.cached_property
+    def scales(self) -> tuple[float, float]:
+        """The spectrum's typical stiffness [N/m] and damping [N s/m] (computed once): the
+        median |K*| and that over the frequencies' geometric mean."""
+        k_scale = float(np.median(np.abs(self.values)))
+        c_scale = k_scale / float(np.exp(np.mean(np.log(self.omega))))
+        return max(k_scale, 1e-300), max(c_scale, 1e-300)
+
     @property
     def n_data(self) -> int:
         """Real data points: 2 per frequency, plus the static point."""
@@ -380,20 +388,9 @@ def _solve_whitened(a: np.ndarray, b: np.ndarray):
     return x / scale, float(rnorm**2)
 
 
-def _scales(sp: MeasuredSpectrum) -> tuple[float, float]:
-    """The spectrum's typical stiffness [N/m] and damping [N s/m] (computed once)."""
-    scales = sp.__dict__.get("_scales")
-    if scales is None:
-        k_scale = float(np.median(np.abs(sp.values)))
-        c_scale = k_scale / float(np.exp(np.mean(np.log(sp.omega))))
-        scales = (max(k_scale, 1e-300), max(c_scale, 1e-300))
-        object.__setattr__(sp, "_scales", scales)
-    return scales
-
-
 def _floor(values: np.ndarray, kinds: Sequence[str], sp: MeasuredSpectrum) -> np.ndarray:
     """Replace zeros (NNLS at its bound) by a small positive value for the log transform."""
-    k_scale, c_scale = _scales(sp)
+    k_scale, c_scale = sp.scales
     out = values.astype(float).copy()
     for i, kind in enumerate(kinds):
         if kind in "kc" and out[i] <= 0:
@@ -630,7 +627,7 @@ def _whitened_jacobian(w, dk, dk_eq, static_std, d, n_data):
 
 
 def _bounds(spec: _Spec, sp: MeasuredSpectrum) -> tuple[np.ndarray, np.ndarray]:
-    k_scale, c_scale = _scales(sp)
+    k_scale, c_scale = sp.scales
     lo, hi = [], []
     span = LOG_SPAN * math.log(10.0)
     for kind in spec.kinds:
