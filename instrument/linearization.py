@@ -83,11 +83,9 @@ def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
         if terms is None:
             u_t, *rest = _geometry_kernel(g.theta2_hat + key[4], g.theta4_hat + key[5], d, l)
             s2, s4, cos2, cos4, U2, U4, T2, T4 = (np.float64(v) for v in rest)
-            terms = GeometryTerms(l=l, u0=np.float64(u_t) - g.rest_length, s2=s2, s4=s4,
-                                  cos2=cos2, cos4=cos4, U2=U2, U4=U4, T2=T2, T4=T4)
-            if len(_POINTS) >= _POINTS_KEPT:
-                _POINTS.clear()
-            _POINTS[key] = terms
+            terms = _POINTS.keep(key, GeometryTerms(
+                l=l, u0=np.float64(u_t) - g.rest_length, s2=s2, s4=s4, cos2=cos2, cos4=cos4,
+                U2=U2, U4=U4, T2=T2, T4=T4))
         return terms
     # arrays (broadcast together): the same compiled arithmetic, point by point
     th2t, th4t = np.broadcast_arrays(g.theta2_hat + _float(theta2),
@@ -101,11 +99,28 @@ def geometry_terms(gripper: GripperParams, theta2, theta4) -> GeometryTerms:
 
 
 _SCALARS = (float, int, np.floating, np.integer)
+
+
+class _Store(dict):
+    """Immutable values kept by key (one object serves every caller; races between threads
+    cost a duplicate computation at most), bounded: cleared when ``size`` are held."""
+
+    def __init__(self, size: int) -> None:
+        super().__init__()
+        self.size = size
+
+    def keep(self, key, value):
+        """``value``, kept under ``key``."""
+        if len(self) >= self.size:
+            self.clear()
+        self[key] = value
+        return value
+
+
+_POINTS_KEPT = 4096  # grip points a store keeps
 # geometry_terms of the grip points asked for lately, by (the four-bar's parameters, which
-# are all the terms depend on, and the rotations); the terms are immutable, so one object
-# serves every caller. Bounded: cleared when full.
-_POINTS: dict[tuple[float, ...], GeometryTerms] = {}
-_POINTS_KEPT = 4096
+# are all the terms depend on, and the rotations)
+_POINTS = _Store(_POINTS_KEPT)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")

@@ -28,7 +28,7 @@ import numpy as np
 from ..angle_addition import SMALL_ROTATION, cos_sin_taylor
 from ..demodulation import RUN, SUM_FASTMATH
 from ..equilibrium import OperatingPoint, operating_point_from_angles
-from ..linearization import _coefficients, geometry_terms
+from ..linearization import _POINTS_KEPT, _coefficients, _Store, geometry_terms
 from ..params import GripperParams
 from .misfit import mismatch_scale
 
@@ -89,7 +89,7 @@ def _row_coefficients(params: GripperParams, theta2: float, theta4: float) -> tu
     """The s-free parts of :func:`_row_parts` at one grip point: a42, a41, a40 at k = c = 0,
     d a40 / dk, d a41 / dc, d b40 / dk, d b41 / dc (Eq. 38, from its coefficients at three
     (k, c)). Kept by (the gripper's numbers they depend on, the rotations): an analysis and
-    its stds ask for the same few points many times (bounded like geometry_terms' store)."""
+    its stds ask for the same few points many times (a store like geometry_terms')."""
     key = (params.theta2_hat, params.theta4_hat, params.frame_length, params.jaw_length,
            params.inertia, params.hinge_stiffness, params.hinge_damping, float(theta2),
            float(theta4))
@@ -100,16 +100,14 @@ def _row_coefficients(params: GripperParams, theta2: float, theta4: float) -> tu
         c00 = _coefficients(gt, 0.0, 0.0, *hinges)
         c10 = _coefficients(gt, 1.0, 0.0, *hinges)
         c01 = _coefficients(gt, 0.0, 1.0, *hinges)
-        parts = (c00.a42, c00.a41, c00.a40, c10.a40 - c00.a40, c01.a41 - c00.a41,
-                 c10.b40 - c00.b40,  # b40 = b41 = 0 at k = c = 0
-                 c01.b41 - c00.b41)
-        if len(_ROWS) >= 4096:
-            _ROWS.clear()
-        _ROWS[key] = parts
+        parts = _ROWS.keep(key, (c00.a42, c00.a41, c00.a40, c10.a40 - c00.a40,
+                                 c01.a41 - c00.a41,
+                                 c10.b40 - c00.b40,  # b40 = b41 = 0 at k = c = 0
+                                 c01.b41 - c00.b41))
     return parts
 
 
-_ROWS: dict[tuple[float, ...], tuple] = {}  # _row_coefficients' store (immutable values)
+_ROWS = _Store(_POINTS_KEPT)  # _row_coefficients' store
 
 
 def direct_terms(params: GripperParams, op: OperatingPoint, omega, h) -> DirectTerms:
