@@ -2,6 +2,7 @@
 
 import dataclasses
 import itertools
+import json
 import math
 
 import numpy as np
@@ -86,6 +87,50 @@ def test_events_cover_every_sample_in_order_and_the_phases_in_sequence():
     results = [e for e in events if isinstance(e, ResultReady)]
     assert results[-1].final and results[-1].result == result
     assert not any(e.final for e in results[:-1])
+
+
+def _shown_estimates(events):
+    """(frequency index, settle period, device time [s]) of every one-period estimate."""
+    shown, t = [], 0.0
+    for e in events:
+        if isinstance(e, Frames) and len(e.block.t):
+            t = float(e.block.t[-1])
+        elif isinstance(e, FrequencyEstimate) and not e.converged:
+            shown.append((e.index, e.result.settle_periods, t))
+    return shown
+
+
+def test_the_least_wait_shows_estimates_at_a_display_pace_and_decides_the_same(monkeypatch):
+    """Within the least wait a one-period estimate is analysed and emitted at most once per
+    SHOW_INTERVAL of device time (and the first period's); the two the convergence test
+    compares always. Against analysing every period (SHOW_INTERVAL = 0), the same periods
+    are waited and the result is the same to the last bit, with noise (seed 3)."""
+    from instrument.measurement import settling
+
+    # 300 rad/s: 21 ms periods and a least wait of 13 of them; 3 rad/s: 2.1 s periods
+    config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(3.0, 300.0)))
+
+    def run():
+        events = []
+        sim = SimulatedGripper(KelvinVoigt(0.01, 0.001), rng=np.random.default_rng(3))
+        return run_measurement(sim, config, events.append), _shown_estimates(events)
+
+    paced, shown = run()
+    monkeypatch.setattr(settling, "SHOW_INTERVAL", 0.0)
+    every, all_shown = run()
+    assert json.dumps(paced.to_dict()) == json.dumps(every.to_dict())  # nan as nan
+    assert set(shown) < set(all_shown)
+    for index in (0, 1):
+        periods = [p for i, p, _ in all_shown if i == index]
+        waited = paced.per_frequency[index].settle_periods
+        assert periods == list(range(1, waited + 1))  # every period, when every one is shown
+        mine = [(p, t) for i, p, t in shown if i == index]
+        assert mine[0][0] == 1 and [p for p, _ in mine[-2:]] == [waited - 1, waited]
+        early = [t for p, t in mine if p < waited - 1]
+        assert all(b - a >= settling.SHOW_INTERVAL for a, b in zip(early, early[1:]))
+    # the slow frequency's periods are longer than the interval: each one is shown
+    assert [p for i, p, _ in shown if i == 0] == list(range(1, paced.per_frequency[0].settle_periods + 1))
+    assert len([1 for i, _, _ in shown if i == 1]) < paced.per_frequency[1].settle_periods / 2
 
 
 def test_abort_stops_the_drive_and_keeps_the_data():

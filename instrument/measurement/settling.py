@@ -4,7 +4,9 @@ Settling is detected, not a fixed wait: the grip is settled when theta4 stays wi
 of its target and its drift is below it over a window; an excitation has settled when two
 consecutive one-period estimates of theta4/theta2 agree to within their noise. Since noise
 cannot tell a slow creep from a settled state within a few periods, every wait also lasts at
-least ``SETTLE_TIME_CONSTANTS`` of the linearized plant's slowest time constant.
+least ``SETTLE_TIME_CONSTANTS`` of the linearized plant's slowest time constant. Within that
+least wait the one-period estimates decide nothing: they are shown (emitted) at most one per
+``SHOW_INTERVAL`` of device time, and the two the first comparison needs always.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from .recorder import BlockReader
 __all__ = [
     "SETTLE_RTOL",
     "SETTLE_TIME_CONSTANTS",
+    "SHOW_INTERVAL",
     "SLOW_C",
     "slowest_time_constant",
     "settle_grip",
@@ -38,6 +41,9 @@ SETTLE_RTOL = 2e-5
 # evaluated at the damping estimate so far, or at SLOW_C before there is one.
 SETTLE_TIME_CONSTANTS = 10.0
 SLOW_C = 0.1  # [N s/m], the most viscous sample of the specified range (MODEL.md)
+# Within the least wait a one-period estimate is only shown: at most one per this much device
+# time (a display's pace; at 300 rad/s a period lasts 21 ms), the first period's always.
+SHOW_INTERVAL = 0.5  # [s]
 
 
 def slowest_time_constant(params: GripperParams, op, k: float, c: float) -> float:
@@ -83,14 +89,22 @@ def settle_excitation(reader: BlockReader, params: GripperParams, op, omega: flo
     """Wait whole periods until the one-period estimates of theta4/theta2 converge.
 
     At least ``settle_periods`` and ``least`` periods, at most ``max_settle_periods``;
-    returns the number of periods waited. Each one-period estimate is emitted (not converged).
+    returns the number of periods waited. The one-period estimates are emitted (not
+    converged): every one from period ``least - 1`` on (the test compares period p with p - 1
+    from p = ``least``), and before it one per ``SHOW_INTERVAL`` of device time, which decide
+    nothing and are not analysed otherwise.
     """
     ex = config.excitation
     period_n = 2 * math.pi / omega * reader.rate_hz
     least = min(max(ex.settle_periods, least), ex.max_settle_periods)
     prev = None
+    shown = -math.inf  # [s] device time at the end of the last period shown
     for p in range(1, ex.max_settle_periods + 1):
         block = reader.read(int(math.ceil(period_n)) + 1)  # one whole period at least
+        end = float(block.t[-1]) if len(block) else math.inf
+        if p < least - 1 and end - shown < SHOW_INTERVAL:
+            continue  # within the least wait and shown recently: nothing to decide or show
+        shown = end
         fres = analysis.analyse_frequency(params, op, block, omega, ex.mode, k_static,
                                           settle_periods=p, balance=False,
                                           inversions=False).result
