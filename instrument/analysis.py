@@ -574,7 +574,8 @@ def analyse_measurement(
                                geometry, values_only=values_only, known=known_spectrum)
     omega = np.array([fd.omega for fd in per])
     balances = _balances(params, per, grip)
-    fit = _direct(params, op, per, grip, balances, op_std=not values_only)
+    # the grip angles' propagation only in the fit whose covariance is kept (_with_model_error)
+    fit = _direct(params, op, per, grip, balances, op_std=False)
     if fit is not None:
         fit = _with_model_error(params, op, per, grip, balances, fit, correct=finite_amplitude,
                                 op_std=not values_only)
@@ -709,8 +710,11 @@ def _method(observable: str) -> str:
 
 
 def _with_model_error(params, op, per, grip, balances, fit: DirectFit, *, correct: bool = True,
-                      op_std: bool = True) -> DirectFit:
+                      op_std: bool = True) -> DirectFit | None:
     """The fit corrected for the linearization's error, that error's std in its covariance.
+
+    ``fit`` is the uncorrected fit without the grip angles' propagation (its values are the
+    same); the returned fit has it if ``op_std``.
 
     H is corrected by :func:`linearisation_error` (an O(eps^2) estimate of the describing
     function's departure from the linear H) and the fit redone: with ``correct`` its (k, c)
@@ -719,21 +723,26 @@ def _with_model_error(params, op, per, grip, balances, fit: DirectFit, *, correc
     good to a factor 0.5-2); its outer product is added to the covariance. Without ``correct`` (data of the linearized model) only the std is
     added.
     """
+    def uncorrected() -> DirectFit | None:
+        return _direct(params, op, per, grip, balances, op_std=True) if op_std else fit
+
     omega = np.array([fd.omega for fd in per])
     try:
         dh = linearisation_error(params, op, fit.k, fit.c, omega,
                                  [fd.phasors[0].phasor for fd in per],
                                  [fd.phasors[1].phasor for fd in per])
     except (ValueError, FloatingPointError):
-        return fit
+        return uncorrected()
     if not np.all(np.isfinite(dh)):
-        return fit
-    shifted = _direct(params, op, per, grip, balances, h_shift=dh, op_std=op_std)
+        return uncorrected()
+    shifted = _direct(params, op, per, grip, balances, h_shift=dh, op_std=op_std and correct)
     if shifted is None:
-        return fit
+        return uncorrected()
     delta = MODEL_ERROR_FACTOR * np.array([shifted.k - fit.k, shifted.c - fit.c])
     model_cov = np.outer(delta, delta)
-    base = shifted if correct else fit
+    base = shifted if correct else uncorrected()
+    if base is None:
+        return None
     return replace(base, cov=base.cov + model_cov, model_cov=model_cov)
 
 
