@@ -71,6 +71,27 @@ def test_block_balance_covariance_matches_monte_carlo():
     assert np.std([c[1, 1] for c in covs]) < 0.05 * rep[1, 1]
 
 
+@pytest.mark.parametrize("omega, periods", [(3.0, 4), (30.0, 7), (300.0, 20)])  # 84k-4k samples
+def test_block_balance_covariance_on_cell_midpoints_is_the_full_sums(monkeypatch, omega, periods):
+    """The balance's covariance summed on COV_POINTS cells' midpoints (the last cell holding
+    the rest) is the one summed on every sample: variances within 1e-4, covariances within
+    1e-3 of sqrt(var_i var_j) (on the instrument's final blocks: 4e-6 and 4e-4)."""
+    from instrument.estimators import direct
+
+    rng = np.random.default_rng(11)
+    _, t, th2, th4 = _orbit(omega, periods)
+    th2 = th2 + SIGMA * rng.standard_normal(t.size)
+    th4 = th4 + SIGMA * rng.standard_normal(t.size)
+    assert t.size > 4 * direct.COV_POINTS  # cut in cells of 4 samples or more
+    cells, _ = _balance(t, th2, th4, omega)
+    monkeypatch.setattr(direct, "COV_POINTS", 10**9)  # every sample
+    full, _ = _balance(t, th2, th4, omega)
+    d = np.sqrt(np.diag(full.cov))
+    assert np.allclose(np.diag(cells.cov) / d**2, 1.0, rtol=0, atol=1e-4)
+    assert np.max(np.abs(cells.cov - full.cov) / np.outer(d, d)) < 1e-3
+    assert (cells.A, cells.B, cells.R) == (full.A, full.B, full.R)  # the means are every sample's
+
+
 def test_rate_variance_is_the_cubic_trends_not_a_lines():
     """The mean rate of the cubic trend has about 10/3 the variance of a straight-line slope."""
     omega = 300.0

@@ -46,7 +46,7 @@ __all__ = [
 ]
 
 
-COV_POINTS = 4000  # samples of a block on which its balance's covariance is summed
+COV_POINTS = 1000  # cells of a block on whose midpoints its balance's covariance is summed
 
 
 def complex_matrix(z: complex) -> np.ndarray:
@@ -492,15 +492,22 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     # Linear functionals: A = mean(arm(theta)), R = k4 mean(theta4) + c4 mean(rate4) on raw
     # samples / coefficients; B on the coefficients (dB/dcoef), mapped to the samples by
     # the least-squares solution coef = G^-1 a e.
-    # The weights are smooth along the orbit: their sums are taken on every ``stride``-th
-    # sample (at least ~ COV_POINTS of them), which changes the covariance by far less than
-    # its own precision and keeps long blocks cheap.
+    # The weights are smooth along the orbit: their sums are taken by the midpoint rule on
+    # cells of ``stride`` samples (at least ~ COV_POINTS of them; the last cell holds the rest),
+    # which keeps long blocks cheap and changes the covariance by far less than its precision.
     stride = max(1, n // COV_POINTS)
-    a_s = np.ascontiguousarray(a[:, ::stride])
+    cells = n // stride
+    pick = np.arange(cells) * stride + stride // 2  # each cell's middle sample
+    width = np.full(cells, float(stride))  # samples a cell stands for
+    if n > cells * stride:
+        pick = np.append(pick, (cells * stride + n) // 2)
+        width = np.append(width, float(n - cells * stride))
+    a_s = np.ascontiguousarray(a[:, pick])
     fs = [cf @ a_s for cf in coefs]
     rs = [rc @ a_s for rc in rate_coefs]
     da_s = dmap @ a_s
     ns = a_s.shape[1]
+    root = np.sqrt(width)
     ga, rarm_s, drarm = np.empty((2, ns)), np.empty((2, ns)), np.empty((2, 2, ns))
     h = 1e-6 * np.array([max2, max4]) + 1e-12
     _balance_gradients(fs[0], fs[1], h[0], h[1], geom, ga, rarm_s, drarm)
@@ -508,15 +515,16 @@ def block_balance(params: GripperParams, theta2, theta4, coef2, coef4, design, r
     w_samp = []
     for i in range(2):
         # dB/dcoef_i = mean(d(l s4 U)/dtheta_i . rate * a + l s4 U_i * da)
-        db = stride * (a_s @ (drarm[i, 0] * rs[0] + drarm[i, 1] * rs[1]) + da_s @ rarm_s[i]) / n
+        db = (a_s @ (width * (drarm[i, 0] * rs[0] + drarm[i, 1] * rs[1]))
+              + da_s @ (width * rarm_s[i])) / n
         dr = params.hinge_damping * g_rate if i == 1 else np.zeros_like(g_rate)
         w_coef.append(np.vstack([np.zeros_like(db), db, dr]))
-        samp = np.zeros((3, ns))  # the sample weights / sqrt(stride): sums scale right
+        samp = np.zeros((3, ns))  # the sample weights * sqrt(width): sums scale right
         samp[0] = ga[i] / n
         if i == 1:
             samp[2] = params.hinge_stiffness / n
-        w_samp.append(samp * math.sqrt(stride))
-    a = a_s * math.sqrt(stride)  # so that samp @ a.T is the full sum
+        w_samp.append(samp * root)
+    a = a_s * root  # so that samp @ a.T is the full sum
     cov = np.zeros((3, 3))
     ginv = np.linalg.inv(gram)
     s = np.asarray(noise_cov, float)
