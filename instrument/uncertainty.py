@@ -37,7 +37,7 @@ import numpy as np
 
 from . import analysis
 from .analysis import FrequencyData, GripData
-from .equilibrium import operating_point_from_angles
+from .equilibrium import operating_point_from_angles, stiffness_from_angles
 from .estimators import static_stiffness
 from .estimators.direct import balance_terms, hinge_balance
 from .params import DEFAULT_TOLERANCES, CalibrationUncertainty, GripperParams, Tolerances
@@ -307,15 +307,22 @@ def _retorqued(fd: FrequencyData, scale: float) -> FrequencyData:
 TORQUE_CONSTANT = "comb.measured_torque_constant"  # the field a torque-constant input moves
 
 
-def _grip_with(rec: Recorded, params: GripperParams) -> tuple[OperatingPoint, Estimate, float]:
-    """With ``params``: the recorded grip's operating point, its static k (Eq. 18), and the
+def _grip_with(rec: Recorded, params: GripperParams, *, std: bool = True
+               ) -> tuple[OperatingPoint, Estimate, float]:
+    """With ``params``: the recorded grip's operating point, its static k (Eq. 18; with its
+    std, or with ``std=False`` a std of 0, for re-analyses that read values only), and the
     factor K_T' / K_T by which the recorded torques (the device's K_T v^2) were in truth
     scaled."""
     m2, m4, tau = rec.grip.mean
     op = operating_point_from_angles(params, m2, m4, tau)
-    st = static_stiffness(params, m2, m4, rec.grip.angle_cov)  # Eq. 18
+    if std:
+        st = static_stiffness(params, m2, m4, rec.grip.angle_cov)  # Eq. 18
+        k_static = Estimate("stiffness", st.k, st.std, "static")
+    else:
+        k_static = Estimate("stiffness", float(stiffness_from_angles(params, m2, m4)), 0.0,
+                            "static")  # Eq. 18
     scale = params.comb.torque_constant / rec.params.comb.torque_constant
-    return op, Estimate("stiffness", st.k, st.std, "static"), scale
+    return op, k_static, scale
 
 
 def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
@@ -335,7 +342,7 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
     fits' c) start the joint fits there (:func:`~instrument.analysis.analyse_measurement`).
     """
     grip = rec.grip
-    op, k_static, scale = _grip_with(rec, params)
+    op, k_static, scale = _grip_with(rec, params, std=models)
     if orbits is None:
         orbits = _Orbits.of(rec)
     per = [_retorqued(dataclasses.replace(fd, balance=_rebalance(fd, rec.params, params, orbit,
@@ -425,7 +432,7 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input],
         values = []
         for sign in (1.0, -1.0):
             params = item.shift(rec.params, sign * item.u)
-            op, k_static, scale = _grip_with(rec, params)
+            op, k_static, scale = _grip_with(rec, params, std=False)
             per = [_retorqued(fd, scale) for fd in rec.per_frequency]
             values.append(analysis.joint_estimate(params, op, k_static, per, "magnitude",
                                                   start=starts["amplitude"]).value)
