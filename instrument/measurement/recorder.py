@@ -53,19 +53,22 @@ class BlockReader:
         """Read ``n`` samples in blocks of at most ``block_n``; return them joined."""
         blocks = []
         left = n
+        read, emit, cancelled = self.gripper.read, self.emit, self.cancelled
         while left > 0:
-            if self.cancelled():
+            if cancelled():
                 raise MeasurementAborted("measurement aborted")
-            block = self.gripper.read(min(left, self.block_n))
-            left -= len(block)
-            self.elapsed += len(block) / self.rate_hz
-            self.emit(Frames(self.phase, block))
+            block = read(min(left, self.block_n))
+            got = len(block)
+            left -= got
+            self.elapsed += got / self.rate_hz
+            emit(Frames(self.phase, block))
             blocks.append(block)
             if block.trip:
                 raise InterlockTripped(block.trip)
-            if len(block) == 0:
+            if got == 0:
                 break
-            if self.progress - self._last_progress >= 0.01:
-                self._last_progress = self.progress
-                self.emit(Status(self.phase, self.progress))
+            progress = self.progress
+            if progress - self._last_progress >= 0.01:
+                self._last_progress = progress
+                emit(Status(self.phase, progress))
         return SampleBlock.concatenate(blocks)
