@@ -14,6 +14,7 @@ import numpy as np
 
 from ..equilibrium import OperatingPoint
 from ..inversion import C_BRACKET, Observable, Quantity, response_in_c
+from ..linearization import _Store
 from ..params import GripperParams
 from .misfit import mismatch_scale
 
@@ -40,13 +41,23 @@ class JointFit:
 
 def _affine(params, op, k, omega) -> np.ndarray:
     """Eq. 38's polynomials at ``omega`` split by c (:class:`~instrument.linearization.
-    DampingAffine`), stacked (8, n): p2_0, p2_1, p4_0, p4_1, q2_0, q2_1, q4_0, q4_1."""
+    DampingAffine`), stacked (8, n): p2_0, p2_1, p4_0, p4_1, q2_0, q2_1, q4_0, q4_1.
+
+    Kept for the last few (params, grip, k, omega): an analysis fits the amplitudes and the
+    phases at the same k, each also at k +- a step. Not to be written to."""
+    key = (params, op.theta2, op.theta4, k, omega.tobytes())
+    kept = _AFFINE.get(key)
+    if kept is not None:
+        return kept
     a = response_in_c(params, op, k, omega)  # Eq. 38 is affine in c
     out = np.empty((8, omega.size), dtype=complex)
     for row, v in zip(out, (a.p2_0, a.p2_1, a.p4_0, a.p4_1, a.q2_0, a.q2_1, a.q4_0, a.q4_1),
                       strict=True):
         row[...] = v  # an array over omega, or a constant
-    return out
+    return _AFFINE.keep(key, out)
+
+
+_AFFINE = _Store(16)  # _affine's, by (params, grip angles, k, omega)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
