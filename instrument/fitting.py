@@ -378,6 +378,21 @@ def _whitened(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndarray 
     return a, b
 
 
+def _solves(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndarray,
+            which) -> list[tuple[np.ndarray, float]]:
+    """:func:`_linear_solve` on each row of ``which`` (indices of ``columns``' columns):
+    (x, chi2) per row, chi2 inf where the NNLS did not finish. The columns are whitened
+    once (:func:`_whitened`: each depends on its own alone) and each is scaled by its own
+    norm, as :func:`_solve_whitened` scales a system's; one compiled loop solves them all."""
+    a, b = _whitened(sp, columns, static_row)
+    scale = np.maximum(np.linalg.norm(a, axis=0), 1e-300)
+    which = np.asarray(which, dtype=np.int64)
+    xs, norms, done = nonnegative_least_squares_on_columns(a / scale, b, which,
+                                                           maxiter=50 * which.shape[1])
+    return [(x / scale[row], float(rnorm**2) if ok else math.inf)
+            for row, x, rnorm, ok in zip(which, xs, norms, done, strict=True)]
+
+
 def _solve_whitened(a: np.ndarray, b: np.ndarray):
     """(x, chi2) of the NNLS of a whitened system, its columns scaled to unit norm."""
     scale = np.maximum(np.linalg.norm(a, axis=0), 1e-300)
@@ -414,6 +429,16 @@ def _best(cands: list[tuple[float, np.ndarray]], kinds, sp) -> list[np.ndarray]:
     return out
 
 
+def _with_spring(sp: MeasuredSpectrum, terms) -> list[tuple[np.ndarray, float]]:
+    """:func:`_solves` of K* = x0 + x1 term for each of ``terms`` (arrays over omega): a
+    spring (the static k's too) and one more element."""
+    cols = np.stack([np.ones_like(sp.omega) + 0j, *terms], axis=1)
+    static = np.zeros(cols.shape[1])
+    static[0] = 1.0
+    which = np.stack([np.zeros(len(terms), dtype=np.int64), np.arange(1, len(terms) + 1)], axis=1)
+    return _solves(sp, cols, static, which)
+
+
 def _arm(w, tau):
     z = 1j * w * tau
     return z / (1.0 + z)
@@ -430,25 +455,21 @@ def _kv_spec() -> _Spec:
 
 def _maxwell_spec() -> _Spec:
     def starts(sp):
-        cands = []
-        for tau in _tau_grid(sp):
-            x, r = _linear_solve(sp, _arm(sp.omega, tau)[:, None], np.array([0.0]))
-            if x is not None:
-                cands.append((r, np.array([x[0], x[0] * tau])))
-        return _best(cands, "kc", sp)
+        grid = _tau_grid(sp)
+        arms = np.stack([_arm(sp.omega, tau) for tau in grid], axis=1)
+        solved = _solves(sp, arms, np.zeros(grid.size), np.arange(grid.size)[:, None])
+        return _best([(r, np.array([x[0], x[0] * tau])) for (x, r), tau in zip(solved, grid)],
+                     "kc", sp)
     return _Spec("maxwell", ("k", "c"), ("N/m", "N s/m"), ("k", "c"),
                  lambda p: Maxwell(p[0], p[1]), starts, _MAXWELL)
 
 
 def _zener_spec() -> _Spec:
     def starts(sp):
-        cands = []
-        for tau in _tau_grid(sp):
-            cols = np.stack([np.ones_like(sp.omega) + 0j, _arm(sp.omega, tau)], axis=1)
-            x, r = _linear_solve(sp, cols, np.array([1.0, 0.0]))
-            if x is not None:
-                cands.append((r, np.array([x[0], x[1], x[1] * tau])))
-        return _best(cands, "kkc", sp)
+        grid = _tau_grid(sp)
+        solved = _with_spring(sp, [_arm(sp.omega, tau) for tau in grid])
+        return _best([(r, np.array([x[0], x[1], x[1] * tau]))
+                      for (x, r), tau in zip(solved, grid)], "kkc", sp)
     return _Spec("zener", ("k_inf", "k1", "c1"), ("N/m", "N/m", "N s/m"), ("k", "k", "c"),
                  lambda p: Zener(p[0], p[1], p[2]), starts, _ZENER)
 
@@ -474,24 +495,18 @@ def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
         cols += [_arm(sp.omega, tau) for tau in grid]
         static = np.zeros(len(cols))
         static[0] = 1.0
-        a_all, rhs = _whitened(sp, np.stack(cols, axis=1), static)
         combos = [taus for taus in itertools.combinations(range(grid.size), n_arms)
                   if all(b - a >= 2 for a, b in itertools.pairwise(taus))]
-        # each combination's NNLS on its columns scaled to unit norm (_solve_whitened's),
-        # in one loop; a column's scale is its own, whatever the combination
-        scale = np.maximum(np.linalg.norm(a_all, axis=0), 1e-300)
         which = np.array([list(range(off)) + [off + t for t in taus] for taus in combos],
                          dtype=np.int64).reshape(len(combos), off + n_arms)
-        xs, norms, done = nonnegative_least_squares_on_columns(
-            a_all / scale, rhs, which, maxiter=50 * which.shape[1])
-        for taus, row, x, rnorm, ok in zip(combos, which, xs, norms, done, strict=True):
-            if not ok:
+        for taus, (x, rnorm2) in zip(combos, _solves(sp, np.stack(cols, axis=1), static, which),
+                                     strict=True):
+            if not math.isfinite(rnorm2):
                 continue
-            x = x / scale[row]
             p = list(x[:off])
             for j, t in enumerate(taus):
                 p += [x[off + j], x[off + j] * grid[t]]
-            cands.append((float(rnorm**2), np.array(p)))
+            cands.append((rnorm2, np.array(p)))
         return _best(cands, kinds, sp)
 
     return _Spec("generalized-maxwell", tuple(names), units, tuple(kinds), build, starts, _GM,
@@ -500,13 +515,9 @@ def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
 
 def _fkv_spec() -> _Spec:
     def starts(sp):
-        cands = []
-        for a in ALPHA_GRID:
-            cols = np.stack([np.ones_like(sp.omega) + 0j, (1j * sp.omega) ** a], axis=1)
-            x, r = _linear_solve(sp, cols, np.array([1.0, 0.0]))
-            if x is not None:
-                cands.append((r, np.array([x[0], x[1], a])))
-        return _best(cands, "kca", sp)
+        solved = _with_spring(sp, [(1j * sp.omega) ** a for a in ALPHA_GRID])
+        return _best([(r, np.array([x[0], x[1], a])) for (x, r), a in zip(solved, ALPHA_GRID)],
+                     "kca", sp)
     return _Spec("fractional-kelvin-voigt", ("k", "c_alpha", "alpha"),
                  ("N/m", "N s^alpha/m", "1"), ("k", "c", "a"),
                  lambda p: FractionalKelvinVoigt(p[0], p[1], p[2]), starts, _FKV)
@@ -514,12 +525,10 @@ def _fkv_spec() -> _Spec:
 
 def _power_spec(omega0: float) -> _Spec:
     def starts(sp):
-        cands = []
-        for a in ALPHA_GRID:
-            x, r = _linear_solve(sp, ((1j * sp.omega / omega0) ** a)[:, None], np.array([0.0]))
-            if x is not None:
-                cands.append((r, np.array([x[0], a])))
-        return _best(cands, "ka", sp)
+        cols = np.stack([(1j * sp.omega / omega0) ** a for a in ALPHA_GRID], axis=1)
+        solved = _solves(sp, cols, np.zeros(len(ALPHA_GRID)), np.arange(len(ALPHA_GRID))[:, None])
+        return _best([(r, np.array([x[0], a])) for (x, r), a in zip(solved, ALPHA_GRID)],
+                     "ka", sp)
     return _Spec("power-law", ("k0", "alpha"), ("N/m", "1"), ("k", "a"),
                  lambda p: PowerLaw(p[0], p[1], omega0), starts, _POWER, omega0=omega0,
                  fixed={"omega0": (omega0, "rad/s")})
