@@ -96,6 +96,7 @@ __all__ = [
     "analyse_frequency",
     "analyse_multisine",
     "analyse_measurement",
+    "linearisation_shift",
     "ratio",
     "with_crb",
 ]
@@ -547,6 +548,7 @@ def analyse_measurement(
     values_only: bool = False,
     known_spectrum: Sequence[SpectrumPoint] = (),
     joint_starts: Mapping[str, float] | None = None,
+    h_shift: np.ndarray | None = None,
 ) -> MeasurementResult:
     """Best k and c with their std and method, every estimate beside them, the spectrum.
 
@@ -565,7 +567,11 @@ def analyse_measurement(
     kept (:func:`spectrum_points`' ``known``). ``joint_starts``: by method ("amplitude",
     "phase"), a c [N s/m] at which that joint fit starts instead of searching its grid
     (:func:`~instrument.estimators.joint_damping`'s ``start``): the budget's re-analyses
-    stay in the basin the measurement found.
+    stay in the basin the measurement found. ``h_shift``: per frequency, the linearization's
+    error by which the direct fit's H is corrected, held as given instead of estimated at
+    this analysis' own uncorrected fit (:func:`linearisation_shift`); with ``values_only``
+    only the corrected fit is made. The budget's re-analyses hold the measurement's: its
+    change with the device's parameters is of second order (docs/uncertainty.md).
     """
     per = list(per_frequency)
     if not per:
@@ -574,11 +580,16 @@ def analyse_measurement(
                                geometry, values_only=values_only, known=known_spectrum)
     omega = np.array([fd.omega for fd in per])
     balances = _balances(params, per, grip)
-    # the grip angles' propagation only in the fit whose covariance is kept (_with_model_error)
-    fit = _direct(params, op, per, grip, balances, op_std=False)
-    if fit is not None:
-        fit = _with_model_error(params, op, per, grip, balances, fit, correct=finite_amplitude,
-                                op_std=not values_only)
+    fit = None
+    if values_only and h_shift is not None and finite_amplitude:  # the corrected fit alone
+        fit = _direct(params, op, per, grip, balances, h_shift=h_shift, op_std=False)
+    if fit is None:
+        # the grip angles' propagation only in the fit whose covariance is kept
+        fit = _direct(params, op, per, grip, balances, op_std=False)
+        if fit is not None:
+            fit = _with_model_error(params, op, per, grip, balances, fit,
+                                    correct=finite_amplitude, op_std=not values_only,
+                                    h_shift=h_shift)
     if fit is not None and grip is not None and grip.creep_sigma > CREEP_SIGMA:
         k_estimate = _creep_corrected(params, grip, fit, k_estimate)
     estimates = [k_estimate]
@@ -709,12 +720,40 @@ def _method(observable: str) -> str:
     return "amplitude" if observable == "magnitude" else "phase"
 
 
+def linearisation_shift(params: GripperParams, op: OperatingPoint,
+                        per_frequency: Sequence[FrequencyData], grip: GripData | None = None
+                        ) -> np.ndarray | None:
+    """The linearization's error of H (complex, per frequency) by which
+    :func:`analyse_measurement` corrects the direct fit of these data: estimated at their
+    uncorrected direct fit; None where there is none (no direct fit, or no finite error)."""
+    per = list(per_frequency)
+    if not per:
+        return None
+    fit = _direct(params, op, per, grip, _balances(params, per, grip), op_std=False)
+    return None if fit is None else _linearisation_error(params, op, per, fit)
+
+
+def _linearisation_error(params, op, per, fit: DirectFit) -> np.ndarray | None:
+    """:func:`linearisation_error` at the fit's (k, c) on the measured orbits; None if it is
+    not finite or cannot be had."""
+    omega = np.array([fd.omega for fd in per])
+    try:
+        dh = linearisation_error(params, op, fit.k, fit.c, omega,
+                                 [fd.phasors[0].phasor for fd in per],
+                                 [fd.phasors[1].phasor for fd in per])
+    except (ValueError, FloatingPointError):
+        return None
+    return dh if np.all(np.isfinite(dh)) else None
+
+
 def _with_model_error(params, op, per, grip, balances, fit: DirectFit, *, correct: bool = True,
-                      op_std: bool = True) -> DirectFit | None:
+                      op_std: bool = True, h_shift: np.ndarray | None = None
+                      ) -> DirectFit | None:
     """The fit corrected for the linearization's error, that error's std in its covariance.
 
     ``fit`` is the uncorrected fit without the grip angles' propagation (its values are the
-    same); the returned fit has it if ``op_std``.
+    same); the returned fit has it if ``op_std``. ``h_shift``: the error held as given
+    (:func:`analyse_measurement`), else estimated at ``fit``.
 
     H is corrected by :func:`linearisation_error` (an O(eps^2) estimate of the describing
     function's departure from the linear H) and the fit redone: with ``correct`` its (k, c)
@@ -726,14 +765,8 @@ def _with_model_error(params, op, per, grip, balances, fit: DirectFit, *, correc
     def uncorrected() -> DirectFit | None:
         return _direct(params, op, per, grip, balances, op_std=True) if op_std else fit
 
-    omega = np.array([fd.omega for fd in per])
-    try:
-        dh = linearisation_error(params, op, fit.k, fit.c, omega,
-                                 [fd.phasors[0].phasor for fd in per],
-                                 [fd.phasors[1].phasor for fd in per])
-    except (ValueError, FloatingPointError):
-        return uncorrected()
-    if not np.all(np.isfinite(dh)):
+    dh = _linearisation_error(params, op, per, fit) if h_shift is None else h_shift
+    if dh is None:
         return uncorrected()
     shifted = _direct(params, op, per, grip, balances, h_shift=dh, op_std=op_std and correct)
     if shifted is None:

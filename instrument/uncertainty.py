@@ -52,6 +52,7 @@ __all__ = [
     "calibrated_inputs",
     "device_inputs",
     "reanalyse",
+    "held_shift",
     "sensitivities",
     "model_sensitivities",
     "with_budget",
@@ -327,7 +328,8 @@ def _grip_with(rec: Recorded, params: GripperParams, *, std: bool = True
 
 def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
               orbits: _Orbits | None = None,
-              joint_starts: Mapping[str, float] | None = None) -> MeasurementResult:
+              joint_starts: Mapping[str, float] | None = None,
+              h_shift: np.ndarray | None = None) -> MeasurementResult:
     """The final analysis of the recorded data with the gripper's parameters ``params``.
 
     With ``params == rec.params`` this is the measurement's own final result (to round-off).
@@ -340,6 +342,8 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
     no stds they do not depend on): the budget reads values, and the fits, which would weigh
     the points by their stds, are not run. ``joint_starts`` (by method, the measured joint
     fits' c) start the joint fits there (:func:`~instrument.analysis.analyse_measurement`).
+    ``h_shift`` (:func:`~instrument.analysis.linearisation_shift` of ``rec``) holds the
+    linearization's error of H at the measurement's instead of estimating it anew.
     """
     grip = rec.grip
     op, k_static, scale = _grip_with(rec, params, std=models)
@@ -350,7 +354,8 @@ def reanalyse(rec: Recorded, params: GripperParams, *, models: bool = True,
            for fd, orbit, terms in zip(rec.per_frequency, orbits.orbits, orbits.terms,
                                        strict=True)]
     result = analysis.analyse_measurement(params, k_static, op, per, grip=grip,
-                                          values_only=not models, joint_starts=joint_starts)
+                                          values_only=not models, joint_starts=joint_starts,
+                                          h_shift=h_shift)
     if not models:
         return result
     static = None
@@ -409,6 +414,14 @@ def _moved(params: GripperParams, item: Input) -> tuple[str, float, float] | Non
     return moved[0], (a - b) / (2 * item.u), abs(a - b)
 
 
+def held_shift(rec: Recorded) -> np.ndarray | None:
+    """The linearization's error of H that the measurement corrected ``rec``'s direct fit by
+    (:func:`~instrument.analysis.linearisation_shift` at the recorded parameters): what the
+    budget's re-analyses hold (:func:`reanalyse`'s ``h_shift``)."""
+    op = _grip_with(rec, rec.params, std=False)[0]
+    return analysis.linearisation_shift(rec.params, op, rec.per_frequency, rec.grip)
+
+
 def sensitivities(rec: Recorded, inputs: Sequence[Input],
                   joint_starts: Mapping[str, float] | None = None) -> list[dict[str, float]]:
     """d output / d input for each input, by output key (:func:`_values`).
@@ -422,10 +435,15 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input],
     missing or not finite in either re-analysis gets a nan sensitivity. The torque constant
     enters the analysis through the recorded torques alone (:func:`reanalyse`), and they
     only through |W21|: its re-analyses are the amplitude fit's alone, every other output
-    keeping its value (a sensitivity of 0), where that fit starts at a measured c.
+    keeping its value (a sensitivity of 0), where that fit starts at a measured c. The
+    re-analyses hold the linearization's error of H at the measurement's
+    (:func:`~instrument.analysis.linearisation_shift`): an O(eps^2) correction whose own
+    change with the device's parameters is of second order (below 2e-3 of any budget
+    entry, docs/uncertainty.md).
     """
     orbits = _Orbits.of(rec)
     starts = dict(joint_starts or {})
+    held = held_shift(rec)
 
     def retorqued(item: Input) -> float:
         """(amplitude c at +u - at -u) / 2u, the torques rescaled by the shifted K_T."""
@@ -441,9 +459,9 @@ def sensitivities(rec: Recorded, inputs: Sequence[Input],
 
     def difference(item: Input) -> dict[str, float]:
         plus = _values(reanalyse(rec, item.shift(rec.params, item.u), models=False,
-                                 orbits=orbits, joint_starts=joint_starts))
+                                 orbits=orbits, joint_starts=joint_starts, h_shift=held))
         minus = _values(reanalyse(rec, item.shift(rec.params, -item.u), models=False,
-                                  orbits=orbits, joint_starts=joint_starts))
+                                  orbits=orbits, joint_starts=joint_starts, h_shift=held))
         row = {}
         for key in plus.keys() | minus.keys():
             a, b = plus.get(key, math.nan), minus.get(key, math.nan)

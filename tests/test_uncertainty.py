@@ -98,9 +98,13 @@ def test_a_reanalysis_without_the_fits_has_the_same_values_and_no_spectrum_stds(
 
 
 def _own_difference(rec, item):
-    """d output / d input by the input's own central difference over +-u."""
-    plus = U._values(U.reanalyse(rec, item.shift(rec.params, item.u), models=False))
-    minus = U._values(U.reanalyse(rec, item.shift(rec.params, -item.u), models=False))
+    """d output / d input by the input's own central difference over +-u (the re-analyses
+    holding the measurement's linearization error, as the budget's do)."""
+    held = U.held_shift(rec)
+    plus = U._values(U.reanalyse(rec, item.shift(rec.params, item.u), models=False,
+                                 h_shift=held))
+    minus = U._values(U.reanalyse(rec, item.shift(rec.params, -item.u), models=False,
+                                  h_shift=held))
     return {key: (plus[key] - minus[key]) / (2 * item.u) for key in plus}
 
 
@@ -361,3 +365,26 @@ def test_the_torque_constants_sensitivities_from_the_amplitude_fit_alone_are_the
         assert all(v == 0 for k, v in fast[i].items() if k != "damping:amplitude")
     for i in set(range(len(inputs))) - set(torque):  # the rest: the same re-analyses
         assert fast[i].keys() == full[i].keys()
+
+
+def test_holding_the_measurements_linearisation_error_gives_the_budget_of_re_estimating_it(
+        recorded, monkeypatch):
+    """The re-analyses hold the measurement's linearization error of H (its change with the
+    device's parameters is of second order): against estimating it anew in each, every
+    calibration std within 1e-5 and every budget entry above 1e-3 of its total within 2e-3."""
+    result, rec, inputs = recorded
+    held = U.held_shift(rec)
+    assert held is not None and np.all(np.isfinite(held)) and np.all(held != 0)
+    fast = U.with_budget(result, rec, inputs)
+    monkeypatch.setattr(U, "held_shift", lambda rec: None)  # each re-analysis estimates its own
+    anew = U.with_budget(result, rec, inputs)
+    checked = 0
+    for a, b in zip(fast.estimates, anew.estimates, strict=True):
+        if not (b.calibration_std and math.isfinite(b.calibration_std)):
+            continue
+        assert a.calibration_std == pytest.approx(b.calibration_std, rel=1e-5), a
+        for x, y in zip(a.budget, b.budget, strict=True):
+            if y.contribution > 1e-3 * b.calibration_std:
+                assert x.contribution == pytest.approx(y.contribution, rel=2e-3), (a, x)
+                checked += 1
+    assert checked >= 10
