@@ -458,8 +458,8 @@ def _maxwell_spec() -> _Spec:
         grid = _tau_grid(sp)
         arms = np.stack([_arm(sp.omega, tau) for tau in grid], axis=1)
         solved = _solves(sp, arms, np.zeros(grid.size), np.arange(grid.size)[:, None])
-        return _best([(r, np.array([x[0], x[0] * tau])) for (x, r), tau in zip(solved, grid)],
-                     "kc", sp)
+        return _best([(r, np.array([x[0], x[0] * tau]))
+                      for (x, r), tau in zip(solved, grid, strict=True)], "kc", sp)
     return _Spec("maxwell", ("k", "c"), ("N/m", "N s/m"), ("k", "c"),
                  lambda p: Maxwell(p[0], p[1]), starts, _MAXWELL)
 
@@ -469,7 +469,7 @@ def _zener_spec() -> _Spec:
         grid = _tau_grid(sp)
         solved = _with_spring(sp, [_arm(sp.omega, tau) for tau in grid])
         return _best([(r, np.array([x[0], x[1], x[1] * tau]))
-                      for (x, r), tau in zip(solved, grid)], "kkc", sp)
+                      for (x, r), tau in zip(solved, grid, strict=True)], "kkc", sp)
     return _Spec("zener", ("k_inf", "k1", "c1"), ("N/m", "N/m", "N s/m"), ("k", "k", "c"),
                  lambda p: Zener(p[0], p[1], p[2]), starts, _ZENER)
 
@@ -516,8 +516,8 @@ def _gm_spec(n_arms: int, dashpot: bool) -> _Spec:
 def _fkv_spec() -> _Spec:
     def starts(sp):
         solved = _with_spring(sp, [(1j * sp.omega) ** a for a in ALPHA_GRID])
-        return _best([(r, np.array([x[0], x[1], a])) for (x, r), a in zip(solved, ALPHA_GRID)],
-                     "kca", sp)
+        return _best([(r, np.array([x[0], x[1], a]))
+                      for (x, r), a in zip(solved, ALPHA_GRID, strict=True)], "kca", sp)
     return _Spec("fractional-kelvin-voigt", ("k", "c_alpha", "alpha"),
                  ("N/m", "N s^alpha/m", "1"), ("k", "c", "a"),
                  lambda p: FractionalKelvinVoigt(p[0], p[1], p[2]), starts, _FKV)
@@ -526,9 +526,10 @@ def _fkv_spec() -> _Spec:
 def _power_spec(omega0: float) -> _Spec:
     def starts(sp):
         cols = np.stack([(1j * sp.omega / omega0) ** a for a in ALPHA_GRID], axis=1)
-        solved = _solves(sp, cols, np.zeros(len(ALPHA_GRID)), np.arange(len(ALPHA_GRID))[:, None])
-        return _best([(r, np.array([x[0], a])) for (x, r), a in zip(solved, ALPHA_GRID)],
-                     "ka", sp)
+        single = np.arange(len(ALPHA_GRID))[:, None]  # each power alone
+        solved = _solves(sp, cols, np.zeros(len(ALPHA_GRID)), single)
+        return _best([(r, np.array([x[0], a]))
+                      for (x, r), a in zip(solved, ALPHA_GRID, strict=True)], "ka", sp)
     return _Spec("power-law", ("k0", "alpha"), ("N/m", "1"), ("k", "a"),
                  lambda p: PowerLaw(p[0], p[1], omega0), starts, _POWER, omega0=omega0,
                  fixed={"omega0": (omega0, "rad/s")})

@@ -127,9 +127,10 @@ def test_the_least_wait_shows_estimates_at_a_display_pace_and_decides_the_same(m
         mine = [(p, t) for i, p, t in shown if i == index]
         assert mine[0][0] == 1 and [p for p, _ in mine[-2:]] == [waited - 1, waited]
         early = [t for p, t in mine if p < waited - 1]
-        assert all(b - a >= settling.SHOW_INTERVAL for a, b in zip(early, early[1:]))
+        assert all(b - a >= settling.SHOW_INTERVAL for a, b in itertools.pairwise(early))
     # the slow frequency's periods are longer than the interval: each one is shown
-    assert [p for i, p, _ in shown if i == 0] == list(range(1, paced.per_frequency[0].settle_periods + 1))
+    slow_waited = paced.per_frequency[0].settle_periods
+    assert [p for i, p, _ in shown if i == 0] == list(range(1, slow_waited + 1))
     assert len([1 for i, _, _ in shown if i == 1]) < paced.per_frequency[1].settle_periods / 2
 
 
