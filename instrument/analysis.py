@@ -576,6 +576,11 @@ def analyse_measurement(
     per = list(per_frequency)
     if not per:
         return MeasurementResult(k_estimate, None, op, [], [k_estimate])
+    if h_shift is not None:
+        h_shift = np.asarray(h_shift, dtype=complex)
+        if h_shift.shape != (len(per),) or not np.all(np.isfinite(h_shift)):
+            raise ValueError(f"h_shift must be {len(per)} finite complex numbers, one per "
+                             f"frequency, got shape {h_shift.shape}")
     spectrum = spectrum_points(params, op, per, grip.angle_cov if grip is not None else None,
                                geometry, values_only=values_only, known=known_spectrum)
     omega = np.array([fd.omega for fd in per])

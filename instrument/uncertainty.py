@@ -311,9 +311,10 @@ TORQUE_CONSTANT = "comb.measured_torque_constant"  # the field a torque-constant
 def _grip_with(rec: Recorded, params: GripperParams, *, std: bool = True
                ) -> tuple[OperatingPoint, Estimate, float]:
     """With ``params``: the recorded grip's operating point, its static k (Eq. 18; with its
-    std, or with ``std=False`` a std of 0, for re-analyses that read values only), and the
-    factor K_T' / K_T by which the recorded torques (the device's K_T v^2) were in truth
-    scaled."""
+    std, or with ``std=False`` a std of 0, for re-analyses that read values only: where Eq.
+    18 is undefined that k is nan, which gives those outputs a nan sensitivity, instead of
+    :func:`~instrument.estimators.static_stiffness`'s ValueError), and the factor K_T' / K_T
+    by which the recorded torques (the device's K_T v^2) were in truth scaled."""
     m2, m4, tau = rec.grip.mean
     op = operating_point_from_angles(params, m2, m4, tau)
     if std:

@@ -100,15 +100,42 @@ def _shown_estimates(events):
     return shown
 
 
-def test_the_least_wait_shows_estimates_at_a_display_pace_and_decides_the_same(monkeypatch):
+@pytest.mark.parametrize("drifting", [False, True], ids=["waits its least", "waits longer"])
+def test_the_least_wait_shows_estimates_at_a_display_pace_and_decides_the_same(monkeypatch,
+                                                                              drifting):
     """Within the least wait a one-period estimate is analysed and emitted at most once per
-    SHOW_INTERVAL of device time (and the first period's); the two the convergence test
-    compares always. Against analysing every period (SHOW_INTERVAL = 0), the same periods
-    are waited and the result is the same to the last bit, with noise (seed 3)."""
-    from instrument.measurement import settling
+    SHOW_INTERVAL of device time (and the first period's); from period least - 1 on, every
+    one (the convergence test compares p with p - 1 from p = least). Against analysing every
+    period (SHOW_INTERVAL = 0), the same periods are waited and the result is the same to the
+    last bit (noise, seed 3): where the wait ends at its least, and where the one-period
+    estimates are made to drift by 1 % a period up to period 15, so that it goes on to 17."""
+    from instrument import analysis
+    from instrument.measurement import sequence, settling
 
+    if drifting:
+        analyse = analysis.analyse_frequency
+
+        def drifted(*args, settle_periods=0, balance=True, **kwargs):
+            fd = analyse(*args, settle_periods=settle_periods, balance=balance, **kwargs)
+            if balance or settle_periods > 15:
+                return fd
+            h = fd.result.theta4_over_theta2
+            h = dataclasses.replace(h, magnitude=h.magnitude * (1 + 0.01 * settle_periods))
+            return dataclasses.replace(fd, result=dataclasses.replace(
+                fd.result, theta4_over_theta2=h))
+
+        monkeypatch.setattr(analysis, "analyse_frequency", drifted)
     # 300 rad/s: 21 ms periods and a least wait of 13 of them; 3 rad/s: 2.1 s periods
     config = ProtocolConfig(excitation=ExcitationConfig(frequencies=(3.0, 300.0)))
+    leasts = []
+    settle = sequence.settle_excitation
+
+    def recorded(reader, params, op, omega, k, cfg, index, least=0):
+        ex = cfg.excitation
+        leasts.append(min(max(ex.settle_periods, least), ex.max_settle_periods))
+        return settle(reader, params, op, omega, k, cfg, index, least)
+
+    monkeypatch.setattr(sequence, "settle_excitation", recorded)
 
     def run():
         events = []
@@ -116,22 +143,27 @@ def test_the_least_wait_shows_estimates_at_a_display_pace_and_decides_the_same(m
         return run_measurement(sim, config, events.append), _shown_estimates(events)
 
     paced, shown = run()
+    least = list(leasts)
     monkeypatch.setattr(settling, "SHOW_INTERVAL", 0.0)
     every, all_shown = run()
+    assert leasts[2:] == least  # the same least waits
     assert json.dumps(paced.to_dict()) == json.dumps(every.to_dict())  # nan as nan
     assert set(shown) < set(all_shown)
+    waited = [fr.settle_periods for fr in paced.per_frequency]
+    assert waited == ([17, 17] if drifting else least)
     for index in (0, 1):
         periods = [p for i, p, _ in all_shown if i == index]
-        waited = paced.per_frequency[index].settle_periods
-        assert periods == list(range(1, waited + 1))  # every period, when every one is shown
+        assert periods == list(range(1, waited[index] + 1))  # every one, when all are shown
         mine = [(p, t) for i, p, t in shown if i == index]
-        assert mine[0][0] == 1 and [p for p, _ in mine[-2:]] == [waited - 1, waited]
-        early = [t for p, t in mine if p < waited - 1]
+        assert mine[0][0] == 1
+        assert [p for p, _ in mine if p >= least[index] - 1] == list(
+            range(max(least[index] - 1, 1), waited[index] + 1))
+        early = [t for p, t in mine if p < least[index] - 1]
         assert all(b - a >= settling.SHOW_INTERVAL for a, b in itertools.pairwise(early))
     # the slow frequency's periods are longer than the interval: each one is shown
-    slow_waited = paced.per_frequency[0].settle_periods
-    assert [p for i, p, _ in shown if i == 0] == list(range(1, slow_waited + 1))
-    assert len([1 for i, _, _ in shown if i == 1]) < paced.per_frequency[1].settle_periods / 2
+    assert [p for i, p, _ in shown if i == 0] == list(range(1, waited[0] + 1))
+    skipped = least[1] - 2 - len([1 for i, p, _ in shown if i == 1 and p < least[1] - 1])
+    assert skipped >= least[1] / 2  # most of the fast frequency's least wait is not analysed
 
 
 def test_abort_stops_the_drive_and_keeps_the_data():

@@ -375,6 +375,13 @@ def test_holding_the_measurements_linearisation_error_gives_the_budget_of_re_est
     result, rec, inputs = recorded
     held = U.held_shift(rec)
     assert held is not None and np.all(np.isfinite(held)) and np.all(held != 0)
+    # held at the recorded parameters, a values-only re-analysis is the measurement itself
+    mine, measured = U._values(U.reanalyse(rec, rec.params, models=False, h_shift=held)), \
+        U._values(result)
+    for key in ("stiffness:direct", "damping:direct", "damping:amplitude", "damping:phase"):
+        assert mine[key] == pytest.approx(measured[key], rel=1e-12), key
+    flipped = U._values(U.reanalyse(rec, rec.params, models=False, h_shift=-held))
+    assert flipped["damping:direct"] != pytest.approx(measured["damping:direct"], rel=1e-7)
     fast = U.with_budget(result, rec, inputs)
     monkeypatch.setattr(U, "held_shift", lambda rec: None)  # each re-analysis estimates its own
     anew = U.with_budget(result, rec, inputs)
@@ -388,3 +395,11 @@ def test_holding_the_measurements_linearisation_error_gives_the_budget_of_re_est
                 assert x.contribution == pytest.approx(y.contribution, rel=2e-3), (a, x)
                 checked += 1
     assert checked >= 10
+
+
+@pytest.mark.parametrize("bad", [np.zeros(2), np.full(3, np.nan), 1e-6])
+def test_a_held_shift_that_is_not_one_finite_number_per_frequency_is_refused(recorded, bad):
+    _, rec, _ = recorded
+    assert len(rec.per_frequency) == 3
+    with pytest.raises(ValueError, match="h_shift must be 3 finite complex numbers"):
+        U.reanalyse(rec, rec.params, models=False, h_shift=bad)

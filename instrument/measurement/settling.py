@@ -42,7 +42,8 @@ SETTLE_RTOL = 2e-5
 SETTLE_TIME_CONSTANTS = 10.0
 SLOW_C = 0.1  # [N s/m], the most viscous sample of the specified range (MODEL.md)
 # Within the least wait a one-period estimate is only shown: at most one per this much device
-# time (a display's pace; at 300 rad/s a period lasts 21 ms), the first period's always.
+# time (a display's pace; at 300 rad/s a period lasts 21 ms), the first period's always; from
+# period least - 1 on (the first comparison's two) every one is analysed and shown.
 SHOW_INTERVAL = 0.5  # [s]
 
 
