@@ -43,7 +43,7 @@ from .samples import (
     PowerLaw,
     Zener,
 )
-from .solvers import nonnegative_least_squares, nonnegative_least_squares_on_columns
+from .solvers import nonnegative_least_squares_on_columns
 
 __all__ = [
     "REJECT_P",
@@ -357,16 +357,12 @@ def _tau_grid(sp: MeasuredSpectrum) -> np.ndarray:
     return np.logspace(lo, hi, n)
 
 
-def _linear_solve(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndarray | None):
-    """NNLS of the whitened system sum_m x_m columns[:, m] = K*, x >= 0; (x, chi2)."""
-    return _solve_whitened(*_whitened(sp, columns, static_row))
-
-
 def _whitened(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndarray | None
               ) -> tuple[np.ndarray, np.ndarray]:
-    """The whitened system (a, b) of :func:`_linear_solve`: each column of ``a`` depends on
-    its own column of ``columns`` (and entry of ``static_row``) alone, so a solve on some of
-    them may take those columns of ``a``."""
+    """The whitened system (a, b) of sum_m x_m columns[:, m] = K* (and the static k's row,
+    ``static_row``, if the spectrum has one): each column of ``a`` depends on its own column
+    of ``columns`` (and entry of ``static_row``) alone, so a solve on some of them may take
+    those columns of ``a``."""
     w = sp.whitening()
     re, im = columns.real, columns.imag
     rows = np.einsum("nij,jnm->nim", w, np.stack([re, im]))  # (n, 2, m)
@@ -380,10 +376,10 @@ def _whitened(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndarray 
 
 def _solves(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndarray,
             which) -> list[tuple[np.ndarray, float]]:
-    """:func:`_linear_solve` on each row of ``which`` (indices of ``columns``' columns):
-    (x, chi2) per row, chi2 inf where the NNLS did not finish. The columns are whitened
-    once (:func:`_whitened`: each depends on its own alone) and each is scaled by its own
-    norm, as :func:`_solve_whitened` scales a system's; one compiled loop solves them all."""
+    """The NNLS (x >= 0) of :func:`_whitened`'s system on each row of ``which`` (indices of
+    ``columns``' columns): (x, chi2) per row, chi2 inf where it did not finish. The columns
+    are whitened once (each depends on its own alone) and each is scaled to unit norm, its
+    own whatever the row; one compiled loop solves them all."""
     a, b = _whitened(sp, columns, static_row)
     scale = np.maximum(np.linalg.norm(a, axis=0), 1e-300)
     which = np.asarray(which, dtype=np.int64)
@@ -391,16 +387,6 @@ def _solves(sp: MeasuredSpectrum, columns: np.ndarray, static_row: np.ndarray,
                                                            maxiter=50 * which.shape[1])
     return [(x / scale[row], float(rnorm**2) if ok else math.inf)
             for row, x, rnorm, ok in zip(which, xs, norms, done, strict=True)]
-
-
-def _solve_whitened(a: np.ndarray, b: np.ndarray):
-    """(x, chi2) of the NNLS of a whitened system, its columns scaled to unit norm."""
-    scale = np.maximum(np.linalg.norm(a, axis=0), 1e-300)
-    try:
-        x, rnorm = nonnegative_least_squares(a / scale, b, maxiter=50 * a.shape[1])
-    except RuntimeError:
-        return None, math.inf
-    return x / scale, float(rnorm**2)
 
 
 def _floor(values: np.ndarray, kinds: Sequence[str], sp: MeasuredSpectrum) -> np.ndarray:
@@ -446,9 +432,7 @@ def _arm(w, tau):
 
 def _kv_spec() -> _Spec:
     def starts(sp):
-        cols = np.stack([np.ones_like(sp.omega) + 0j, 1j * sp.omega], axis=1)
-        x, r = _linear_solve(sp, cols, np.array([1.0, 0.0]))
-        return _best([(r, x)], "kc", sp) if x is not None else []
+        return _best([(r, x) for x, r in _with_spring(sp, [1j * sp.omega])], "kc", sp)
     return _Spec("kelvin-voigt", ("k", "c"), ("N/m", "N s/m"), ("k", "c"),
                  lambda p: KelvinVoigt(p[0], p[1]), starts, _KV)
 
