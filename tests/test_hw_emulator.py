@@ -110,19 +110,28 @@ def test_abort_acts_at_once_even_while_a_data_request_waits(emulator):
     start = int(ask(link, "DATA:IND?").numbers(1)[0])
     _, before = decode_block(ask(link, f"DATA? 500,{start}"), rate_hz=RATE)
     assert before.v2[-1] > 20  # about 24 V for 2 nN m
-    link.send(f"DATA? 8000,{start + 500}\nABOR")  # 0.8 s of samples, then the stop
+    link.send(f"DATA? 8000,{start + 500}")  # 0.8 s of samples, answered when all exist
+    # the stop is sent once the request is underway (0.1 s of its samples exist), so that it
+    # lands inside the requested block whatever the host's scheduling
+    deadline = time.monotonic() + 5
+    while int(ask(other, "DATA:IND?").numbers(1)[0]) < start + 1500:
+        assert time.monotonic() < deadline
+        time.sleep(0.005)
+    link.send("ABOR")
     sent = time.monotonic()
     # the voltages drop long before the data is done (a loaded host may take a while to
-    # schedule the emulator's thread: polled up to 0.5 s of the 0.8 s)
+    # schedule the emulator's thread: polled up to 0.5 s of the 0.7 s left)
     while ask(other, "EMU:VOLT?").numbers(2) != (0.0, 0.0) and time.monotonic() - sent < 0.5:
         time.sleep(0.01)
     assert ask(other, "EMU:VOLT?").numbers(2) == (0.0, 0.0)
     assert time.monotonic() - sent < 0.6
     data, stop = parse_reply(link.read_line(5.0)), parse_reply(link.read_line(5.0))
     _, block = decode_block(data, rate_hz=RATE)
-    t_stop = stop.numbers(2)[0]
+    t_stop = stop.numbers(2)[0]  # the device time of the first sample at zero volts
     assert len(block) == 8000 and block.t[0] < t_stop < block.t[-1]
-    assert np.all(block.v2[block.t > t_stop] == 0) and block.v2[0] > 20
+    first_off = int(round((t_stop - block.t[0]) * RATE))
+    assert first_off >= 1000 - 1
+    assert np.all(block.v2[:first_off] > 20) and np.all(block.v2[first_off:] == 0)
     link.close()
     other.close()
 
