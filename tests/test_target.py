@@ -16,6 +16,7 @@ from instrument.config import (
 from instrument.excitation import LINE_HARMONICS, design_multisine
 from instrument.measurement import run_measurement
 from instrument.measurement.target import (
+    LEAST_K,
     MARGIN,
     MIN_SHARE,
     first_stage,
@@ -77,16 +78,18 @@ def test_the_design_beats_equal_lines_and_single_lines(quantity):
                                    NOISE, RATE, STATIC_N)
     assert design.signal.peak() == pytest.approx(PEAK, rel=1e-6)  # inside the one-sided range
 
-    def seconds(signal):
+    def seconds(signal):  # the data acquired for it: the need, with MARGIN, in whole periods
         v = quantity_variance(DEFAULT_GRIPPER, k, c, TAU0, signal.omegas, signal.amplitudes,
                               1.0, NOISE, RATE, STATIC_N, quantity)
-        return max(1, math.ceil(v / target_var / signal.period - 1e-9)) * signal.period
+        return max(1, math.ceil(v * MARGIN / target_var / signal.period - 1e-9)) * signal.period
 
     best = design.signal.omegas[int(np.argmax(design.signal.amplitudes))]
     equal = design_multisine([n * float(f"{best / 5:.3g}") for n in LINE_HARMONICS], PEAK)
-    assert design.seconds <= seconds(equal) * 1.0001
+    assert design.acquired == pytest.approx(seconds(design.signal), rel=1e-9)
+    assert design.seconds == pytest.approx(design.variance_per_second / target_var, rel=1e-12)
+    assert design.acquired <= seconds(equal) * 1.0001
     for omega in np.geomspace(1, 600, 9):
-        assert design.seconds <= seconds(design_multisine([float(omega)], PEAK)) * 1.0001
+        assert design.acquired <= seconds(design_multisine([float(omega)], PEAK)) * 1.0001
 
 
 def test_given_lines_are_kept_and_weighted_by_their_information():
@@ -265,6 +268,33 @@ def test_no_period_left_after_the_transient_ends_before_the_excitation(monkeypat
     assert (result.target.met, result.target.stages) == (False, 0)
     assert "before the excitation" in result.target.note
     assert result.target.reached == math.inf and result.per_frequency == []
+
+
+def test_a_fluid_whose_grip_holds_no_force_is_designed_at_the_least_k():
+    # A Maxwell fluid relaxes to no force: its static k is about 0 (here of either sign), where
+    # the design's linearized model has no bound; it is designed at LEAST_K and measured.
+    from instrument.samples import Maxwell
+
+    g = SimulatedGripper(Maxwell(0.1, 1e-3), noise=NoiseConfig(NOISE), rng=np.random.default_rng(1))
+    result = run_measurement(g, ProtocolConfig(excitation=MULTISINE, fit_models=("kelvin-voigt",),
+                                               target=TargetConfig("damping", 1e-2, 30.0)))
+    assert abs(result.stiffness.value) < LEAST_K * 100  # no static stiffness to speak of
+    assert result.target.met and result.target.stages >= 1, result.target
+    assert len(result.per_frequency) == len(result.target.lines) >= 1
+
+
+def test_a_design_that_fails_ends_before_the_excitation_and_says_why(monkeypatch):
+    from instrument.measurement import sequence
+
+    def no_design(*args, **kwargs):
+        raise ValueError("no frequency of the adaptive range gives information")
+
+    monkeypatch.setattr(sequence, "informative_multisine", no_design)
+    result = _run(KelvinVoigt(0.017, 0.0029), 1)
+    assert (result.target.met, result.target.stages) == (False, 0)
+    assert "no excitation could be designed" in result.target.note
+    assert "no frequency of the adaptive range" in result.target.note
+    assert result.stiffness is not None and result.per_frequency == []
 
 
 @pytest.mark.parametrize("k", [0.0, -1e-3, math.nan])

@@ -91,6 +91,7 @@ from .settling import (
 )
 from .target import (
     ETA_MAX,
+    LEAST_K,
     first_stage,
     informative_multisine,
     next_stage,
@@ -406,10 +407,18 @@ class MeasurementRun:
             return self._end_before_excitation(
                 [], [], f"the static block gave {quantity} = {value0:.3g}, not a positive value "
                 "to aim a relative std at: ended before the excitation")
-        design = informative_multisine(
-            params, k0, c0, op.tau2, ex.amplitude * abs(op.tau2), quantity,
-            target_var, noise, self.rate, self.grip.n,
-            lines=ex.frequencies)
+        # A fluid's relaxed grip holds no force: its static k is about 0 (either sign), and
+        # the linearized model is designed at LEAST_K instead.
+        k_design = k0 if math.isfinite(k0) and k0 > LEAST_K else LEAST_K
+        try:
+            design = informative_multisine(
+                params, k_design, c0, op.tau2, ex.amplitude * abs(op.tau2), quantity,
+                target_var, noise, self.rate, self.grip.n,
+                lines=ex.frequencies)
+        except (ValueError, np.linalg.LinAlgError) as exc:  # no design: said, not raised
+            return self._end_before_excitation(
+                [], [], f"no excitation could be designed at k = {k_design:.3g} N/m, c = "
+                f"{c0:.3g} N s/m ({exc}): ended before the excitation")
         signal = design.signal
         reader.status("excitation", "exciting " + ", ".join(f"{w:g}" for w in signal.omegas)
                       + f" rad/s at once until std({quantity})/{quantity} <= "
@@ -440,7 +449,6 @@ class MeasurementRun:
         blocks: list[SampleBlock] = []
         periods = stages = 0
         eta = predicted = math.nan
-        k_now, c_now = k0, c0
         while decision.periods > 0:
             periods += decision.periods
             stages += 1
@@ -458,8 +466,8 @@ class MeasurementRun:
             if self.latest.damping is not None and self.latest.damping.resolved \
                     and self.latest.damping.value > 0:
                 c_now = self.latest.damping.value
-            if not (math.isfinite(k_now) and k_now > 0):
-                k_now = k0
+            if not (math.isfinite(k_now) and k_now > LEAST_K):
+                k_now = k_design
             seconds = periods * period
             bound = math.sqrt(quantity_variance(
                 params, k_now, c_now, op.tau2, signal.omegas, [fd.eps for fd in self.measured],

@@ -9,8 +9,9 @@ measures one quantity, k or c, to a relative std within a time limit:
    the quantity per second of data for any multisine. Among the single line at the most
    informative frequency (a scan of ADAPTIVE_RANGE, whole periods counted) and the lines at harmonics
    :data:`~instrument.excitation.LINE_HARMONICS` around it with their power shares
-   optimised, the design kept is the one that reaches the target in the least device time,
-   data rounded up to whole fundamental periods (the lock-in needs them). Given
+   optimised, the design kept is the one whose acquisition is shortest: its data time for
+   the target times MARGIN, rounded up to whole fundamental periods (the lock-in needs
+   them; :attr:`Design.acquired`). Given
    ``excitation.frequencies``, those lines are kept and only their shares are optimised (each
    at least :data:`MIN_SHARE` of the power). The sum is scaled to the peak the one-sided
    torque range allows (``excitation.amplitude`` |tau2^0|), which the configuration already
@@ -51,6 +52,7 @@ from ..params import GripperParams, KelvinVoigt
 from .planning import ADAPTIVE_RANGE
 
 __all__ = [
+    "LEAST_K",
     "MARGIN",
     "MIN_SHARE",
     "PILOT_FRACTION",
@@ -70,6 +72,7 @@ MIN_SHARE = 0.05  # the least power share of a line the request asked for
 PILOT_FRACTION = 0.5  # of the predicted data time, acquired before the inefficiency is measured
 ETA_MAX = 4.0  # the largest inefficiency std / bound the rule believes (a pilot outlier)
 SCAN_POINTS = 25  # frequencies of the single-line scan over ADAPTIVE_RANGE
+LEAST_K = 1e-6  # [N/m] the least k a design is linearized at (the bound's k-steps need k > 0)
 REFERENCE_NOISE = 1e-5  # [rad] the noise at which floor_relative_std is computed, then scaled
 
 
@@ -99,12 +102,20 @@ class Design:
 
     ``variance_per_second`` [unit^2 s]: the quantity's Cramér-Rao variance times the data
     time (so ``variance_per_second / T`` for ``T`` seconds of data); ``seconds`` [s] the data
-    time it needs for the target variance, whole fundamental periods.
+    time it needs for the target variance.
     """
 
     signal: Multisine
     variance_per_second: float
     seconds: float
+
+    @property
+    def acquired(self) -> float:
+        """[s] the data time it needs times MARGIN, in whole fundamental periods: what
+        :func:`first_stage` acquires for a need of up to two periods, and about what the
+        stages add up to beyond. The designs are compared on it, so that a line whose period
+        the need (with its margin) just exceeds pays for the whole period more."""
+        return _whole(self.seconds * MARGIN, self.signal.period)
 
 
 def _quick(omegas, peak: float, weights=None) -> Multisine:
@@ -149,7 +160,7 @@ def informative_multisine(params: GripperParams, k: float, c: float, grip_torque
 
     def design(signal: Multisine) -> Design:
         v = var_1s(signal)
-        return Design(signal, v, _whole(v / target_var, signal.period))
+        return Design(signal, v, v / target_var)
 
     def weighted(omegas, floor: float) -> Design:
         m = len(omegas)
@@ -188,7 +199,7 @@ def informative_multisine(params: GripperParams, k: float, c: float, grip_torque
                          f"{quantity} at k = {k:.3g} N/m, c = {c:.3g} N s/m")
     # The single line that is fastest in whole periods, and the spread around the most
     # informative one (harmonic 5 at it) with its power shares optimised.
-    candidates = [min(scan, key=lambda d: (d.seconds, d.variance_per_second))]
+    candidates = [min(scan, key=lambda d: (d.acquired, d.variance_per_second))]
     w0 = _rounded(min(scan, key=lambda d: d.variance_per_second).signal.omegas[0]
                   / LINE_HARMONICS[1])
     spread = [n * w0 for n in LINE_HARMONICS if lo <= n * w0 <= hi]
@@ -196,7 +207,7 @@ def informative_multisine(params: GripperParams, k: float, c: float, grip_torque
         candidates.append(weighted(spread, 0.0))
     except ValueError:  # no common fundamental after all: the single line
         pass
-    return min(candidates, key=lambda d: (d.seconds, d.variance_per_second))
+    return min(candidates, key=lambda d: (d.acquired, d.variance_per_second))
 
 
 @dataclass(frozen=True)
