@@ -14,11 +14,12 @@ the sample's slowest time constants and one period of that line. The target-driv
 std of c meets the target) runs once, beside them: it needs no scaling runs.
 
 With ``--z-seeds N`` (30 for the figures of the README) it then runs the multisine (at the
-periods found above) and the target protocol over seeds 1..N on each sample and prints
+periods found above) and the target protocol over seeds 1..N (``--z-first F``: F..F+N-1)
+on each sample and prints
 std(z) of k and c, with the target protocol's device seconds and how often it met the target
 (calibrated: std(z) in 0.8-1.25).
 
-    python bench/time_to_result.py [--target 1e-3] [--seed 1] [--z-seeds 30]
+    python bench/time_to_result.py [--target 1e-3] [--seed 1] [--z-seeds 30] [--z-first 1]
 """
 
 from __future__ import annotations
@@ -101,12 +102,13 @@ def z_scores(sample, result) -> tuple[float, float]:
             (result.damping.value - sample.c) / result.damping.std)
 
 
-def z_check(sample, periods: int, target: float, seeds: int) -> None:
-    """std(z) of k and c over ``seeds`` seeds: the multisine at ``periods``, the target."""
+def z_check(sample, periods: int, target: float, seeds: int, first: int = 1) -> None:
+    """std(z) of k and c over seeds first..first+seeds-1: the multisine at ``periods``, the
+    target."""
     name = f"k={sample.k:g} c={sample.c:g}"
     for label, kwargs in (("multisine", {"periods": periods}), ("target", {"target": target})):
         zs, device, met = [], [], 0
-        for seed in range(1, seeds + 1):
+        for seed in range(first, first + seeds):
             r, _ = measure(sample, "multisine", kwargs.get("periods", 2), seed,
                            kwargs.get("target"))
             zs.append(z_scores(sample, r))
@@ -125,6 +127,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--z-seeds", type=int, default=0,
                     help="seeds of the std(z) check of the multisine and target protocols")
+    ap.add_argument("--z-first", type=int, default=1, help="the std(z) check's first seed")
     args = ap.parse_args()
     print(f"angle noise {NOISE:g} rad at 10 kHz, target std(c)/c = {args.target:g}")
     print("(periods: of the fundamental per run; for the target protocol, its stages)")
@@ -154,9 +157,10 @@ def main() -> None:
             print(f"{'':>24s} {waveform:>9s} {seconds['sine'] / seconds[waveform]:.2f}x shorter "
                   f"than the stepped sine, {seconds[waveform] / total:.2f}x the floor")
     if args.z_seeds:
-        print(f"\nz-scores over {args.z_seeds} seeds (calibrated: std(z) in 0.8-1.25)")
+        print(f"\nz-scores over seeds {args.z_first}-{args.z_first + args.z_seeds - 1} "
+              "(calibrated: std(z) in 0.8-1.25)")
         for sample in SAMPLES:
-            z_check(sample, found[sample, "multisine"], args.target, args.z_seeds)
+            z_check(sample, found[sample, "multisine"], args.target, args.z_seeds, args.z_first)
 
 
 if __name__ == "__main__":
