@@ -27,9 +27,11 @@ REFERENCE = {"theta2": -6.241863e-03, "theta4": -4.265119e-04, "u": -8.612835e-0
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    """One server for the module (sessions are cheap, a server start is not)."""
+    """One server for the module (sessions are cheap, a server start is not), running one
+    simulated session at a time (the tests here run one after another; ``finished`` queues)."""
     folder = tmp_path_factory.mktemp("client-server")
-    live = LiveServer(folder / "tweezers.sqlite3", folder / "server.log").start()
+    live = LiveServer(folder / "tweezers.sqlite3", folder / "server.log",
+                      {"max_simulated_sessions": 1}).start()
     yield live
     live.stop()
 
@@ -49,10 +51,20 @@ def finished(server):
     """
     seen = []
     with TweezersClient(server.url) as client:
+        # A real-time session ahead of it keeps the reference queued until its stream is
+        # open (then it is aborted): a fast-paced grip of some 50 ms cannot end unseen.
+        ahead = client.create_session(sample={"k": 0.01, "c": 0.001}, seed=12, pace="realtime")
         s = client.create_session(name="reference", sample={"k": 0.01, "c": 0.001}, seed=11,
                                   protocol={"excitation": EXCITATION})
-        assert s.status in ("queued", "running")
-        s = client.wait(s.id, on_progress=seen.append, timeout=120, stream=True)
+        assert s.status == "queued"
+
+        def follow(status):
+            if not seen:  # the stream is open: let the reference run
+                client.abort(ahead.id)
+            seen.append(status)
+
+        s = client.wait(s.id, on_progress=follow, timeout=120, stream=True)
+        assert seen[0].status == "queued" and client.get_session(ahead.id).status == "aborted"
     return s, seen
 
 

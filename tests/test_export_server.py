@@ -26,7 +26,8 @@ pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"),
                                 reason="reads the server's memory from /proc (Linux)")
 
 MEMORY_LIMIT = 150e6  # [bytes] an export may add to the server's resident memory
-HEALTH_LIMIT = 1.0  # [s] the longest /api/health may take meanwhile
+HEALTH_LIMIT = 3.0  # [s] the longest /api/health may take meanwhile (a loaded 2-core host
+# answers in about 0.6 s while an export runs; an export that blocked the server took many s)
 BLOCK = 50_000
 CONFIG = {"backend": "simulated", "seed": 3, "software_version": "0.1.0",
           "sample": {"k": 0.01, "c": 0.001}, "controller": {"rate_hz": 10_000.0}}

@@ -389,7 +389,7 @@ def test_a_client_that_does_not_read_stalls_nothing(server_factory):
             assert rate > 0.8 * 10_000  # the session kept its real-time pace
             t0 = time.monotonic()
             assert client.get("/api/health").status_code == 200
-            assert time.monotonic() - t0 < 1.0
+            assert time.monotonic() - t0 < 3.0  # a stalled server would not answer at all
             client.post(f"/api/sessions/{sid}/abort")
             session = wait_for(client, sid, finished)
             assert session["status"] == "aborted"
