@@ -51,21 +51,40 @@ def finished(server):
     """
     seen = []
     with TweezersClient(server.url) as client:
-        # A real-time session ahead of it keeps the reference queued until its stream is
-        # open (then it is aborted): a fast-paced grip of some 50 ms cannot end unseen.
         ahead = client.create_session(sample={"k": 0.01, "c": 0.001}, seed=12, pace="realtime")
-        s = client.create_session(name="reference", sample={"k": 0.01, "c": 0.001}, seed=11,
-                                  protocol={"excitation": EXCITATION})
-        assert s.status == "queued"
-
-        def follow(status):
-            if not seen:  # the stream is open: let the reference run
+        try:
+            s = client.create_session(name="reference", sample={"k": 0.01, "c": 0.001}, seed=11,
+                                      protocol={"excitation": EXCITATION})
+            assert s.status == "queued"
+            s = _wait_from_the_start(client, s.id, ahead.id, on_progress=seen.append,
+                                     timeout=120)
+        finally:  # a fixture failing early must not leave it holding the only session slot
+            if not client.get_session(ahead.id).done:
                 client.abort(ahead.id)
-            seen.append(status)
-
-        s = client.wait(s.id, on_progress=follow, timeout=120, stream=True)
         assert seen[0].status == "queued" and client.get_session(ahead.id).status == "aborted"
     return s, seen
+
+
+def _wait_from_the_start(client, session_id: str, ahead_id: str, **wait_args):
+    """``client.wait`` over the stream of a session queued behind the real-time ``ahead_id``,
+    which is aborted once the stream's first message has come: a fast-paced grip of some
+    50 ms of wall time cannot end before the stream is open, however loaded the host."""
+    opened = client.stream
+
+    def stream(sid, timeout=None):
+        messages = opened(sid, timeout=timeout)
+        try:
+            first = next(messages)  # the server has subscribed this stream
+        finally:
+            client.abort(ahead_id)
+        yield first
+        yield from messages
+
+    client.stream = stream
+    try:
+        return client.wait(session_id, stream=True, **wait_args)
+    finally:
+        del client.stream  # the method again
 
 
 def assert_agrees(estimate, truth, rel=0.01, sigmas=5.0):
@@ -156,11 +175,17 @@ def test_stream_delivers_frames_and_the_result(tw):
 
 
 def test_wait_over_the_websocket_reports_progress(tw):
+    ahead = tw.create_session(sample={"k": 0.01, "c": 0.001}, seed=7, pace="realtime")
     s = tw.create_session(sample={"k": 0.01, "c": 0.001}, seed=6,
                           protocol={"excitation": {"frequencies": [20.0], "periods": 5}})
     seen = []
     # polling every 30 s would see the start and the end only: the phases come from the stream
-    done = tw.wait(s.id, on_progress=seen.append, poll=30.0, stream=True, timeout=60)
+    try:
+        done = _wait_from_the_start(tw, s.id, ahead.id, on_progress=seen.append, poll=30.0,
+                                    timeout=60)
+    finally:
+        if not tw.get_session(ahead.id).done:
+            tw.abort(ahead.id)
     assert done.status == "completed" and done.result is not None
     running = [x for x in seen if x.status == "running"]
     assert len(running) >= 3
