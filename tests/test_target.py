@@ -270,15 +270,31 @@ def test_no_period_left_after_the_transient_ends_before_the_excitation(monkeypat
     assert result.target.reached == math.inf and result.per_frequency == []
 
 
-def test_a_fluid_whose_grip_holds_no_force_is_designed_at_the_least_k():
+def test_a_fluid_whose_grip_holds_no_force_is_designed_at_the_least_k(monkeypatch):
     # A Maxwell fluid relaxes to no force: its static k is about 0 (here of either sign), where
     # the design's linearized model has no bound; it is designed at LEAST_K and measured.
+    from instrument.measurement import sequence
     from instrument.samples import Maxwell
 
+    static, designed_at = [], []
+    grip, design = sequence.analysis.analyse_grip, sequence.informative_multisine
+
+    def spy_grip(*args, **kwargs):
+        out = grip(*args, **kwargs)
+        static.append(out[0].value)
+        return out
+
+    def spy_design(params, k, *args, **kwargs):
+        designed_at.append(k)
+        return design(params, k, *args, **kwargs)
+
+    monkeypatch.setattr(sequence.analysis, "analyse_grip", spy_grip)
+    monkeypatch.setattr(sequence, "informative_multisine", spy_design)
     g = SimulatedGripper(Maxwell(0.1, 1e-3), noise=NoiseConfig(NOISE), rng=np.random.default_rng(1))
     result = run_measurement(g, ProtocolConfig(excitation=MULTISINE, fit_models=("kelvin-voigt",),
                                                target=TargetConfig("damping", 1e-2, 30.0)))
-    assert abs(result.stiffness.value) < LEAST_K * 100  # no static stiffness to speak of
+    assert len(static) == 1 and static[0] < LEAST_K, static  # no static stiffness (seed 1: < 0)
+    assert designed_at == [LEAST_K]
     assert result.target.met and result.target.stages >= 1, result.target
     assert len(result.per_frequency) == len(result.target.lines) >= 1
 

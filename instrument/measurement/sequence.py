@@ -462,12 +462,11 @@ class MeasurementRun:
                                                        grip=self.grip, geometry=cfg.geometry)
             reader.emit(ResultReady(self.latest, final=False))
             est = self.latest.stiffness if quantity == "stiffness" else self.latest.damping
-            k_now, c_now = self.latest.stiffness.value, c0
+            k_fit, c_now = self.latest.stiffness.value, c0
             if self.latest.damping is not None and self.latest.damping.resolved \
                     and self.latest.damping.value > 0:
                 c_now = self.latest.damping.value
-            if not (math.isfinite(k_now) and k_now > LEAST_K):
-                k_now = k_design
+            k_now = k_fit if math.isfinite(k_fit) and k_fit > LEAST_K else k_design  # the bound's
             seconds = periods * period
             bound = math.sqrt(quantity_variance(
                 params, k_now, c_now, op.tau2, signal.omegas, [fd.eps for fd in self.measured],
@@ -477,7 +476,8 @@ class MeasurementRun:
                 ratio = est.std / bound if est is not None and est.resolved else 1.0
                 eta = min(max(ratio, 1.0), ETA_MAX)
             predicted = eta * bound
-            value = k_now if quantity == "stiffness" else c_now
+            value = c_now if quantity == "damping" else (
+                k_fit if math.isfinite(k_fit) and k_fit > 0 else value0)  # what the target is of
             decision = next_stage(seconds, predicted, target.relative_std * value, period,
                                   target.time_limit - reader.elapsed)
         for index, fdata in enumerate(self.measured):

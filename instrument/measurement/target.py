@@ -160,6 +160,10 @@ def informative_multisine(params: GripperParams, k: float, c: float, grip_torque
 
     def design(signal: Multisine) -> Design:
         v = var_1s(signal)
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"no finite positive variance of {quantity} for lines "
+                             f"{', '.join(f'{w:g}' for w in signal.omegas)} rad/s at "
+                             f"k = {k:.3g} N/m, c = {c:.3g} N s/m")
         return Design(signal, v, v / target_var)
 
     def weighted(omegas, floor: float) -> Design:
