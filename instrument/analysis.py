@@ -380,48 +380,31 @@ def analyse_multisine(
     """
     noise = _checked_noise(block, mode, k_static, noise, "analyse_multisine")
     omegas = [float(w) for w in omegas]
-    short = len(block) > 1 and periods_in(block.t, min(omegas)) < 4
-    degree = 1 if short else TREND_DEGREE
-    fitted = omegas + (_second_harmonics(omegas, block) if short else [])
+    degree = TREND_DEGREE if len(block) > 1 and periods_in(block.t, min(omegas)) >= 4 else 1
     # the balance's too; a block too short for a lock-in is refused by demodulate_lines
-    design = lockin_line_regressors(block.t, fitted, degree) if len(block) > 1 else None
+    design = lockin_line_regressors(block.t, omegas, degree) if len(block) > 1 else None
     resid = np.empty((3, len(block)))  # the balance's noise comes from them
-    p = 1 + 2 * len(fitted) + degree
+    p = 1 + 2 * len(omegas) + degree
     gram = np.empty((p, p))  # and its weights' projection from this
     lines, covs = demodulate_lines(
-        block.t, [block.theta2, block.theta4, block.tau2], fitted, drift=degree, noise=noise,
+        block.t, [block.theta2, block.theta4, block.tau2], omegas, drift=degree, noise=noise,
         regressors=design, residuals=resid, gram=gram,
     )
     if noise == "readout":
         lines, covs = (list(v) for v in zip(*(_exact_torque(ln, cv)
                                                for ln, cv in zip(lines, covs, strict=True)),
                                              strict=True))
-    balance = _block_balance(params, block, fitted, [ln[0] for ln in lines],
+    balance = _block_balance(params, block, omegas, [ln[0] for ln in lines],
                              [ln[1] for ln in lines], noise, design, resid[:2], gram)
     out = []
-    for j, (w, phasors, cov) in enumerate(zip(omegas, lines[:len(omegas)], covs, strict=False)):
+    for j, (w, phasors, cov) in enumerate(zip(omegas, lines, covs, strict=True)):
         amp = phasors[1].amplitude
         out.append(_frequency_data(
             params, op, block, w, mode, k_static, phasors, cov, noise=noise,
-            degree=degree + 2 * (len(fitted) - 1), readout=readout,
+            degree=degree + 2 * (len(omegas) - 1), readout=readout,
             settle_periods=settle_periods, balance=balance if j == 0 else None,
             amplitude_peak=amp, amplitude_rms=amp, extra={"multisine_line": j},
         ))
-    return out
-
-
-def _second_harmonics(omegas: Sequence[float], block: SampleBlock) -> list[float]:
-    """The second harmonics 2 omega of the lines that are no line themselves, below the
-    Nyquist frequency: fitted as nuisance lines of a short block, whose linear trend the
-    response's second-order distortion would otherwise leak through into the lines."""
-    nyquist = math.pi * (len(block.t) - 1) / (block.t[-1] - block.t[0])
-    taken = {round(w, 9) for w in omegas}
-    out = []
-    for w in omegas:
-        h = 2 * w
-        if round(h, 9) not in taken and h < 0.8 * nyquist:
-            taken.add(round(h, 9))
-            out.append(h)
     return out
 
 

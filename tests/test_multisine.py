@@ -1,7 +1,6 @@
 """Multisine excitation end to end: the simulated drive, the lock-in of every line, the session."""
 
 import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -112,27 +111,6 @@ def test_multisine_measurement_finds_k_and_c_and_agrees_with_the_stepped_sine():
     assert abs(diff) < 4 * math.hypot(multi.damping.std, stepped.damping.std)
     # The four lines at once take less device time than one after the other.
     assert multi.device_seconds < stepped.device_seconds
-
-
-@pytest.mark.parametrize("periods", [1, 2])
-def test_a_short_record_fits_the_second_harmonics_and_leaks_no_distortion_into_c(periods):
-    # One line at the full peak (20 % of the grip torque), noise-free: over one period the
-    # linear trend is not orthogonal to the response's second harmonic, which leaked into c
-    # (-6.2e-5 of c over one period, -7.2e-6 over two, before the 2 omega nuisance lines).
-    truth = KelvinVoigt(0.017, 0.0029)
-    gripper = SimulatedGripper(truth, noise=None)
-    config = ProtocolConfig(excitation=ExcitationConfig(waveform="multisine", periods=periods,
-                                                        frequencies=(24.5,)),
-                            fit_models=("kelvin-voigt",))
-    result = run_measurement(gripper, config)
-    assert abs(result.damping.value - truth.c) < 2e-6 * truth.c, result.damping
-    assert [f.omega for f in result.per_frequency] == [24.5]  # the nuisance line is not shown
-
-
-def test_second_harmonics_skip_lines_and_the_nyquist_band():
-    block = SimpleNamespace(t=np.arange(1001) / 1e4)  # 10 kHz: Nyquist at 31 416 rad/s
-    assert analysis._second_harmonics([10.0, 20.0, 30.0], block) == [40.0, 60.0]
-    assert analysis._second_harmonics([12000.0, 20000.0], block) == [24000.0]
 
 
 def test_analyse_multisine_gives_the_stepped_sine_objects():
