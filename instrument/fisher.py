@@ -33,9 +33,16 @@ from .params import GripperParams, KelvinVoigt
 __all__ = ["cramer_rao"]
 
 
-def _responses(params: GripperParams, k: float, c: float, tau0: float, omega: np.ndarray):
+def _responses(params: GripperParams, k: float, c: float, tau0: float, omega: np.ndarray,
+               ops: dict | None = None):
+    """(grip point, W11, W21) at (k, c, tau0); ``ops`` keeps the grip points by (k, tau0):
+    c does not enter the statics (Eqs. 17-18), so the c-steps share the centre's."""
     sample = KelvinVoigt(k, c)
-    op = equilibrium_for_torque(params, sample, tau0)
+    op = None if ops is None else ops.get((k, tau0))
+    if op is None:
+        op = equilibrium_for_torque(params, sample, tau0)
+        if ops is not None:
+            ops[(k, tau0)] = op
     co = coefficients(params, sample, op)
     s = 1j * omega
     p2 = (co.a22 * s + co.a21) * s + co.a20
@@ -92,13 +99,15 @@ def cramer_rao(
             owner[label] = j
     with_means = sorted(owner.values())
 
+    ops: dict = {}  # the grip points of this bound's steps
+
     def observe(theta: np.ndarray) -> np.ndarray:
         k, c, tau0 = theta[:3]
         if torque_known:
             u = -1j * eps  # tau = eps sin(wt) = Re(-i eps e^{iwt})
         else:
             u = theta[3::2] + 1j * theta[4::2]
-        op, w11, w21 = _responses(params, k, c, tau0, omega)
+        op, w11, w21 = _responses(params, k, c, tau0, omega, ops)
         y = [op.theta2, op.theta4]
         for j in range(m):
             th2, th4 = w11[j] * u[j], w21[j] * u[j]
@@ -127,7 +136,7 @@ def cramer_rao(
         d[i] = 1e-6 * scale[i]
         jac[:, i] = (observe(theta + d) - observe(theta - d)) / (2 * d[i])
     if not torque_known:  # y is linear in each torque phasor u_j: its columns in closed form
-        _, w11, w21 = _responses(params, *theta[:3], omega)
+        _, w11, w21 = _responses(params, *theta[:3], omega, ops)
         jac[:, 3:] = 0.0
         row = 2
         for j in range(m):

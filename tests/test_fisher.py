@@ -48,3 +48,25 @@ def test_one_record_counts_its_means_once():
     assert np.allclose(alone, one, rtol=1e-12)
     with pytest.raises(ValueError, match="records"):
         cramer_rao(DEFAULT_GRIPPER, SAMPLE, config, 1e-6, records=[0, 0])
+
+
+def test_the_c_steps_share_the_centres_grip_point_and_change_nothing(monkeypatch):
+    # c does not enter the statics (Eqs. 17-18): 5 equilibrium solves (the centre, k and tau0
+    # steps) instead of 7, and the bound is the one of solving each step anew, to the bit.
+    from instrument import fisher
+
+    sample, config = KelvinVoigt(0.01, 1e-3), ProtocolConfig()
+    kwargs = {"frequencies": [10.0, 20.0, 40.0], "periods": [20, 20, 20]}
+    solves = []
+    solve = fisher.equilibrium_for_torque
+    monkeypatch.setattr(fisher, "equilibrium_for_torque",
+                        lambda *a: solves.append(a) or solve(*a))
+    shared = fisher.cramer_rao(DEFAULT_GRIPPER, sample, config, 1e-5, **kwargs)
+    assert len(solves) == 5
+    responses = fisher._responses
+    monkeypatch.setattr(fisher, "_responses",
+                        lambda params, k, c, tau0, omega, ops=None:
+                        responses(params, k, c, tau0, omega))
+    anew = fisher.cramer_rao(DEFAULT_GRIPPER, sample, config, 1e-5, **kwargs)
+    assert len(solves) == 5 + 7
+    assert np.array_equal(shared, anew)
