@@ -192,6 +192,20 @@ def test_a_target_session_reports_how_it_ended():
     assert from_dict(MeasurementResult, result.to_dict()).target == t  # the client reads it back
 
 
+def test_a_stiffness_target_whose_std_exceeds_the_prediction_acquires_until_it_is_met():
+    # At the default noise (1e-6 rad) the design takes one line at 600 rad/s for k, where the
+    # pilot's std is about 20 times the bound: beyond ETA_MAX, the prediction (6.6e-5) said
+    # "met" after one stage while the reported std was 1.1e-3. The reported std decides too.
+    g = SimulatedGripper(KelvinVoigt(0.01, 0.001), noise=NoiseConfig(1e-6),
+                         rng=np.random.default_rng(2))
+    result = run_measurement(g, ProtocolConfig(excitation=MULTISINE, fit_models=("kelvin-voigt",),
+                                               target=TargetConfig("stiffness", 1e-3, 60.0)))
+    t = result.target
+    assert t.met and t.reached <= 1e-3 and t.stages >= 2, t
+    assert t.reached == pytest.approx(result.stiffness.std / result.stiffness.value)
+    assert t.note == "the predicted std met the target"
+
+
 def test_a_target_beyond_the_time_limit_stops_there_and_says_so():
     result = _run(KelvinVoigt(0.2, 0.02), 1, TargetConfig("damping", 1e-4, 12.0))
     assert not result.target.met

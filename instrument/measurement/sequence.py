@@ -478,13 +478,18 @@ class MeasurementRun:
             predicted = eta * bound
             value = c_now if quantity == "damping" else (
                 k_fit if math.isfinite(k_fit) and k_fit > 0 else value0)  # what the target is of
-            decision = next_stage(seconds, predicted, target.relative_std * value, period,
+            # The rule decides on the prediction; a reported std above it (an inefficiency
+            # beyond ETA_MAX: the prediction is known wrong there) also asks for more data.
+            reported = est.std if est is not None and est.resolved else math.nan
+            deciding = reported if reported > predicted else predicted
+            decision = next_stage(seconds, deciding, target.relative_std * value, period,
                                   target.time_limit - reader.elapsed)
         for index, fdata in enumerate(self.measured):
             reader.emit(FrequencyEstimate(index, fdata.result, converged=True))
         note = ("the predicted std met the target" if decision.reason == "met" else
                 f"stopped at the time limit of {target.time_limit:g} s: the design predicted "
-                f"{design.seconds:.3g} s of data for the target")
+                f"{design.seconds:.3g} s of data for the target, the record reached "
+                f"{reported / value:.3g} of {quantity} after {seconds:.3g} s")
         self.target_outcome = TargetOutcome(
             quantity, target.relative_std, target.time_limit, math.nan, predicted / value,
             False, stages, list(signal.omegas), [fd.eps for fd in self.measured], note)
