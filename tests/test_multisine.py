@@ -194,3 +194,25 @@ def test_the_stored_config_keeps_the_multisine_and_replays_it(tmp_path):
     stored = created["config"]
     assert stored["protocol"]["excitation"]["waveform"] == "multisine"
     assert SessionSpec.from_config(stored).protocol.excitation.waveform == "multisine"
+
+
+def test_the_static_block_after_the_probe_leaves_out_the_probes_decay():
+    # Switching the probe off leaves its response to decay freely; averaged, it made the
+    # noise-free static k wrong by -2.6e-3, and at 1e-6 rad of readout noise the block's
+    # first differences said 9.3e-12 rad^2 per sample, so the crb came out 3 times too large.
+    from instrument.measurement import MeasurementRun
+
+    def run(noise):
+        gripper = SimulatedGripper(KelvinVoigt(0.01, 0.001), noise=noise,
+                                   rng=np.random.default_rng(3))
+        config = ProtocolConfig(excitation=ExcitationConfig(waveform="multisine"),
+                                fit_models=("kelvin-voigt",))
+        measurement = MeasurementRun.start(gripper, config, lambda e: None, lambda: False)
+        return measurement, measurement.run()
+
+    clean, _ = run(None)
+    assert abs(clean.k_static.value - 0.01) < 1e-6 * 0.01, clean.k_static
+    noisy, result = run(NoiseConfig(1e-6))
+    assert noisy.grip.noise_var == pytest.approx(1e-12, rel=0.1)
+    for estimate in (result.stiffness, result.damping):
+        assert 0.85 < estimate.std / estimate.crb < 1.2, estimate

@@ -263,15 +263,24 @@ class MeasurementRun:
         self.gripper.drive(Drive("torque", offset=tau_hold))
         th2, th4 = float(np.mean(window.theta2)), float(np.mean(window.theta4))
         k_rough = float(stiffness_from_angles(params, th2, th4))
-        relax = SETTLE_TIME_CONSTANTS * slowest_time_constant(
-            params, operating_point_from_angles(params, th2, th4, tau_hold), k_rough, c_relax)
+        op_rough = operating_point_from_angles(params, th2, th4, tau_hold)
+        relax = SETTLE_TIME_CONSTANTS * slowest_time_constant(params, op_rough, k_rough, c_relax)
+        static_time = self.config.static_time
         if self.probed_at is not None:  # held, with the zero-mean probe on it, since the grip
             relax -= self.probed_at - self.grip_done_at
+            # Switching the probe off leaves its response to decay freely: the block's first
+            # ten time constants at the probed c are not averaged (within the block's time
+            # while at most half of it; beyond, waited before it).
+            off = SETTLE_TIME_CONSTANTS * slowest_time_constant(
+                params, op_rough, k_rough, self.c_probe if self.c_probe is not None else c_relax)
+            if off <= 0.5 * static_time:
+                static_time -= off
+            relax = max(relax, off)
         if relax > 0:
             wait = min(relax, grip.timeout)
             reader.planned += wait  # the plan did not know the sample yet
             reader.read(int(round(wait * rate)))
-        static = reader.read(int(round(self.config.static_time * rate)))
+        static = reader.read(int(round(static_time * rate)))
         self.k_static, self.op, self.grip = analysis.analyse_grip(params, static)
         if self.grip.creep_sigma > analysis.CREEP_SIGMA:
             self.hold_position(static)
