@@ -135,7 +135,9 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
     assert 2 <= len(before) < 7, "the kill came too late to show a resume"  # a cell waits
     assert all(c["submitted"] == 1 and c["runs"] == 1 for c in before.values())
     cut = [i for i, c in at_kill.items() if c["status"] == "pending" and c["runs"] == 1]
-    assert len(cut) == 1, at_kill  # one worker thread: the cell running at the kill
+    # one worker thread: the cell running at the kill, and on a loaded host perhaps the one
+    # before it, which the worker had finished but whose result the server had not stored
+    assert 1 <= len(cut) <= 2, at_kill
     waiting = [i for i, c in at_kill.items() if c["status"] == "pending" and c["runs"] == 0]
 
     server.start()  # same database: the unfinished campaign resumes
@@ -147,10 +149,10 @@ def test_killed_server_resumes_the_campaign_and_runs_nothing_twice(dask_cli_clus
         assert after[i]["result"] == cell["result"]
         assert after[i]["finished_at"] == cell["finished_at"]
         assert after[i]["submitted"] == 1 and after[i]["runs"] == 1
-    # the cell cut by the kill ran again exactly once; those not started, once in all
-    assert after[cut[0]]["runs"] == 2 and after[cut[0]]["submitted"] == 2
+    # the cells cut by the kill ran again exactly once; those not started, once in all
+    assert all(after[i]["runs"] == 2 and after[i]["submitted"] == 2 for i in cut)
     assert all(after[i]["runs"] == 1 and after[i]["submitted"] == 2 for i in waiting)
-    assert sum(c["runs"] for c in after.values()) == 8 + 1
+    assert sum(c["runs"] for c in after.values()) == 8 + len(cut)
 
     results = httpx.get(f"{server.url}/api/campaigns/{cid}/results", timeout=30).json()
     assert results["total"] == 8 and [c["index"] for c in results["cells"]] == list(range(8))

@@ -174,10 +174,15 @@ def test_a_power_law_sample_is_measured_in_the_position_drive_through_the_emulat
     # springpot alone: the same law). Which of the two BIC picks depends on the noise, and
     # through the emulator the noise drawn depends on the host's timing: of 12 runs on the
     # simulated backend one came within 0.12 of the margin, and CI has seen the other.
+    # Its spring is 0 in truth, so a run in 20 finds it beyond 2 stds (where `flows` calls it
+    # resolved; CI has seen 2.3): the test asks for it within 3 (one run in 370).
     chosen = next(m for m in result.models if m.selected)
-    assert chosen.model == "power-law" or (chosen.model == "fractional-kelvin-voigt"
-                                           and flows(chosen)), result.model_summary
-    assert "no equilibrium stiffness" in result.stiffness.note
+    spring = chosen.parameters.get("k")
+    assert chosen.model == "power-law" or (
+        chosen.model == "fractional-kelvin-voigt"
+        and (flows(chosen) or not spring.value > 3 * spring.std)), result.model_summary
+    if flows(chosen):  # the headline says so (a spring at 2-3 stds is reported as one)
+        assert "no equilibrium stiffness" in result.stiffness.note
     for p in result.spectrum:
         exact = complex(truth.complex_stiffness(p.omega))
         assert abs(p.storage - exact.real) < 5 * p.storage_std

@@ -192,17 +192,20 @@ def test_a_target_session_reports_how_it_ended():
     assert from_dict(MeasurementResult, result.to_dict()).target == t  # the client reads it back
 
 
-def test_a_stiffness_target_whose_std_exceeds_the_prediction_acquires_until_it_is_met():
-    # At the default noise (1e-6 rad) the design takes one line at 600 rad/s for k, where the
-    # pilot's std is about 20 times the bound: beyond ETA_MAX, the prediction (6.6e-5) said
-    # "met" after one stage while the reported std was 1.1e-3. The reported std decides too.
-    g = SimulatedGripper(KelvinVoigt(0.01, 0.001), noise=NoiseConfig(1e-6),
-                         rng=np.random.default_rng(2))
-    result = run_measurement(g, ProtocolConfig(excitation=MULTISINE, fit_models=("kelvin-voigt",),
-                                               target=TargetConfig("stiffness", 1e-3, 60.0)))
+def test_a_reported_std_above_the_prediction_acquires_until_it_meets_the_target(monkeypatch):
+    # A prediction the record's std belies (here the bound made 2 times too optimistic, and
+    # no inefficiency believed: ETA_MAX = 1) said "met" after the pilot while the reported std
+    # was about twice the target; the reported std asks for more data then.
+    from instrument.measurement import sequence
+
+    variance = sequence.quantity_variance
+    monkeypatch.setattr(sequence, "quantity_variance", lambda *a: variance(*a) / 4)
+    monkeypatch.setattr(sequence, "ETA_MAX", 1.0)
+    result = _run(KelvinVoigt(0.002, 2e-4), 1)  # a pilot of half the need, then the rest
     t = result.target
     assert t.met and t.reached <= 1e-3 and t.stages >= 2, t
-    assert t.reached == pytest.approx(result.stiffness.std / result.stiffness.value)
+    assert t.reached == pytest.approx(result.damping.std / result.damping.value)
+    assert t.predicted < 0.6 * t.reached  # the prediction stopped on was the optimistic one
     assert t.note == "the predicted std met the target"
 
 
