@@ -69,6 +69,38 @@ def test_measure_refuses_a_negative_stiffness_naming_the_option(capsys):
     assert "--k" in capsys.readouterr().err
 
 
+def test_measure_to_a_target_reports_how_it_ended(capsys):
+    args = ["measure", "--k", "0.017", "--c", "0.0029", "--noise", "1e-5", "--seed", "1",
+            "--target", "c:1e-3", "--time-limit", "30"]
+    assert main([*args, "--json"]) == 0
+    record = json.loads(capsys.readouterr().out)
+    protocol = record["config"]["protocol"]
+    assert protocol["target"] == {"quantity": "damping", "relative_std": 1e-3, "time_limit": 30.0}
+    assert protocol["excitation"]["waveform"] == "multisine"  # what a target plays
+    result = from_dict(MeasurementResult, record["result"])
+    assert result.target.met and result.target.reached <= 1e-3
+    assert main(args) == 0  # the text says so too
+    assert "target std(c)/c <= 0.001: met" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("extra, option", [
+    (["--target", "c:1e-3", "--waveform", "sine"], "--waveform"),
+    (["--time-limit", "30"], "--time-limit"),
+    (["--target", "k:1e-3", "--time-limit", "2"], "--time-limit"),
+])
+def test_measure_refuses_a_bad_target_naming_the_option(capsys, extra, option):
+    assert main(["measure", "--k", "0.01", "--c", "0.001", *extra]) == 2
+    assert f"tweezers measure: {option}" in capsys.readouterr().err
+
+
+def test_measure_refuses_a_target_that_is_not_k_or_c_below_1(capsys):
+    for spec in ("x:1e-3", "c:2", "c"):
+        with pytest.raises(SystemExit) as exc:
+            main(["measure", "--k", "0.01", "--c", "0.001", "--target", spec])
+        assert exc.value.code == 2
+        assert "--target" in capsys.readouterr().err
+
+
 def test_advise_warns_of_an_unstable_gain_and_exits_1(capsys):
     assert main(["advise", "--ki", "1"]) == 1
     err = capsys.readouterr().err

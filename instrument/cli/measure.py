@@ -17,7 +17,7 @@ import math
 import secrets
 import sys
 
-from .options import add_noise, add_protocol, add_sample, add_seed
+from .options import add_noise, add_protocol, add_sample, add_seed, positive
 
 __all__ = ["register", "run", "SEED_BITS", "strict_json"]
 
@@ -39,11 +39,35 @@ def register(sub) -> None:
                    help="grip by the PID straight to this theta4 [rad] (default: torque ramp)")
     p.add_argument("--tau2", type=float, default=None,
                    help="grip torque [N m] (default -2e-9)")
+    p.add_argument("--waveform", choices=("sine", "multisine"), default=None,
+                   help="the frequencies one after another, or all at once (default: sine; "
+                   "multisine with --target)")
+    p.add_argument("--target", type=target_spec, default=None, metavar="k|c:REL",
+                   help="acquire until the relative std of k or c reaches REL, like c:1e-3 "
+                   "(an information-weighted multisine; default: a fixed protocol)")
+    p.add_argument("--time-limit", type=positive, default=None, metavar="S",
+                   help="the longest device time of a --target measurement [s] (default 60)")
     add_noise(p, default=DEFAULT_NOISE, shown=f"{DEFAULT_NOISE:g} rad")
     add_seed(p, shown="drawn at random")
     p.add_argument("--json", action="store_true",
                    help="print the result, seed, configuration, version and truth as JSON")
     p.set_defaults(func=run)
+
+
+def target_spec(text: str) -> tuple[str, float]:
+    """``k:REL`` or ``c:REL`` (also ``stiffness:``/``damping:``): the quantity and its relative
+    std to reach, in (0, 1)."""
+    names = {"k": "stiffness", "stiffness": "stiffness", "c": "damping", "damping": "damping"}
+    name, _, rel = text.partition(":")
+    quantity = names.get(name.strip().lower())
+    try:
+        value = float(rel)
+    except ValueError:
+        value = math.nan
+    if quantity is None or not 0 < value < 1:
+        raise argparse.ArgumentTypeError(
+            f"expected k:REL or c:REL with REL in (0, 1), like c:1e-3: got {text!r}")
+    return quantity, value
 
 
 def strict_json(value):
@@ -63,7 +87,14 @@ def run(args) -> int:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from .. import __version__
-    from ..config import ExcitationConfig, GripConfig, NoiseConfig, ProtocolConfig
+    from ..config import (
+        ConfigError,
+        ExcitationConfig,
+        GripConfig,
+        NoiseConfig,
+        ProtocolConfig,
+        TargetConfig,
+    )
     from ..events import Status
     from ..formatting import estimate_line, format_estimate
     from ..measurement import run_measurement
@@ -77,12 +108,27 @@ def run(args) -> int:
         return 2
     seed = secrets.randbits(SEED_BITS) if args.seed is None else args.seed
     noise = None if args.noise is None else NoiseConfig(float(args.noise))
+    if args.time_limit is not None and args.target is None:
+        print("tweezers measure: --time-limit bounds a --target measurement: give --target",
+              file=sys.stderr)
+        return 2
+    waveform = args.waveform or ("multisine" if args.target is not None else None)
     given = {"mode": args.mode, "amplitude": args.amplitude, "periods": args.periods,
-             "frequencies": tuple(args.frequencies) if args.frequencies else None}
-    excitation = ExcitationConfig(**{k: v for k, v in given.items() if v is not None})
-    config = ProtocolConfig(grip=GripConfig(theta4_ref=args.theta4_ref, tau2=args.tau2),
-                            excitation=excitation)
-    config.validate()
+             "frequencies": tuple(args.frequencies) if args.frequencies else None,
+             "waveform": waveform}
+    target = None if args.target is None else TargetConfig(
+        *args.target, *(() if args.time_limit is None else (args.time_limit,)))
+    try:
+        excitation = ExcitationConfig(**{k: v for k, v in given.items() if v is not None})
+        config = ProtocolConfig(grip=GripConfig(theta4_ref=args.theta4_ref, tau2=args.tau2),
+                                excitation=excitation, target=target)
+        config.validate()
+    except ConfigError as exc:  # e.g. a target with --waveform sine, a multisine's peak
+        option = {"waveform": "--waveform", "target": "--target", "time_limit": "--time-limit",
+                  "frequencies": "--frequencies", "amplitude": "--amplitude",
+                  "mode": "--mode", "periods": "--periods"}.get(str(exc.loc[-1]), "")
+        print(f"tweezers measure: {option + ': ' if option else ''}{exc}", file=sys.stderr)
+        return 2
     pace = args.pace or "fast"
     gripper = SimulatedGripper(sample, noise=noise,
                                rng=np.random.default_rng(seed), pace=pace)
@@ -122,6 +168,13 @@ def run(args) -> int:
     for quantity, est in (("stiffness", result.stiffness), ("damping", result.damping)):
         true = f"   true {truth[quantity]:g}" if truth.get(quantity) is not None else ""
         out.print(f"{estimate_line(quantity, est, unicode=True)}{true}", markup=False)
+    if result.target is not None:
+        t, symbol = result.target, "k" if result.target.quantity == "stiffness" else "c"
+        out.print(f"target std({symbol})/{symbol} <= {t.relative_std:g}: "
+                  f"{'met' if t.met else 'NOT met'}, {t.reached:.3g} in {result.device_seconds:.2f}"
+                  f" device s ({t.stages} stage{'s' if t.stages != 1 else ''}, lines "
+                  f"{', '.join(f'{w:g}' for w in t.lines) or 'none'} rad/s): {t.note}",
+                  markup=False)
     out.print(f"seed {seed} (--seed {seed} replays this run)", markup=False)
     out.print("every estimate:", markup=False)
     for e in result.estimates:
