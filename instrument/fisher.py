@@ -34,15 +34,13 @@ __all__ = ["cramer_rao"]
 
 
 def _responses(params: GripperParams, k: float, c: float, tau0: float, omega: np.ndarray,
-               ops: dict | None = None):
+               ops: dict):
     """(grip point, W11, W21) at (k, c, tau0); ``ops`` keeps the grip points by (k, tau0):
     c does not enter the statics (Eqs. 17-18), so the c-steps share the centre's."""
     sample = KelvinVoigt(k, c)
-    op = None if ops is None else ops.get((k, tau0))
+    op = ops.get((k, tau0))
     if op is None:
-        op = equilibrium_for_torque(params, sample, tau0)
-        if ops is not None:
-            ops[(k, tau0)] = op
+        op = ops[(k, tau0)] = equilibrium_for_torque(params, sample, tau0)
     co = coefficients(params, sample, op)
     s = 1j * omega
     p2 = (co.a22 * s + co.a21) * s + co.a20

@@ -65,8 +65,8 @@ def test_the_c_steps_share_the_centres_grip_point_and_change_nothing(monkeypatch
     assert len(solves) == 5
     responses = fisher._responses
     monkeypatch.setattr(fisher, "_responses",
-                        lambda params, k, c, tau0, omega, ops=None:
-                        responses(params, k, c, tau0, omega))
+                        lambda params, k, c, tau0, omega, ops:
+                        responses(params, k, c, tau0, omega, {}))
     anew = fisher.cramer_rao(DEFAULT_GRIPPER, sample, config, 1e-5, **kwargs)
     assert len(solves) == 5 + 7
     assert np.array_equal(shared, anew)
