@@ -23,6 +23,9 @@ __all__ = ["register", "run", "SEED_BITS", "strict_json"]
 
 SEED_BITS = 32  # seeds drawn when --seed is not given (as the server draws them)
 DEFAULT_NOISE = 1e-6  # [rad], angle readout noise std per sample
+# configuration fields set by an option of the same name (a refusal names the option)
+OPTION_FIELDS = ("waveform", "target", "time_limit", "frequencies", "amplitude", "mode",
+                 "periods")
 
 
 def register(sub) -> None:
@@ -124,10 +127,9 @@ def run(args) -> int:
                                 excitation=excitation, target=target)
         config.validate()
     except ConfigError as exc:  # e.g. a target with --waveform sine, a multisine's peak
-        option = {"waveform": "--waveform", "target": "--target", "time_limit": "--time-limit",
-                  "frequencies": "--frequencies", "amplitude": "--amplitude",
-                  "mode": "--mode", "periods": "--periods"}.get(str(exc.loc[-1]), "")
-        print(f"tweezers measure: {option + ': ' if option else ''}{exc}", file=sys.stderr)
+        field = str(exc.loc[-1])
+        option = f"--{field.replace('_', '-')}: " if field in OPTION_FIELDS else ""
+        print(f"tweezers measure: {option}{exc}", file=sys.stderr)
         return 2
     pace = args.pace or "fast"
     gripper = SimulatedGripper(sample, noise=noise,
