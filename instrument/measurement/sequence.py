@@ -264,15 +264,15 @@ class MeasurementRun:
         th2, th4 = float(np.mean(window.theta2)), float(np.mean(window.theta4))
         k_rough = float(stiffness_from_angles(params, th2, th4))
         op_rough = operating_point_from_angles(params, th2, th4, tau_hold)
-        relax = SETTLE_TIME_CONSTANTS * slowest_time_constant(params, op_rough, k_rough, c_relax)
-        static_time = self.config.static_time
+        settle = SETTLE_TIME_CONSTANTS * slowest_time_constant(params, op_rough, k_rough, c_relax)
+        relax, static_time = settle, self.config.static_time
         if self.probed_at is not None:  # held, with the zero-mean probe on it, since the grip
             relax -= self.probed_at - self.grip_done_at
             # Switching the probe off leaves its response to decay freely: the block's first
             # ten time constants at the probed c are not averaged (within the block's time
             # while at most half of it; beyond, waited before it).
-            off = SETTLE_TIME_CONSTANTS * slowest_time_constant(
-                params, op_rough, k_rough, self.c_probe if self.c_probe is not None else c_relax)
+            off = settle if self.c_probe is None else SETTLE_TIME_CONSTANTS * \
+                slowest_time_constant(params, op_rough, k_rough, self.c_probe)
             if off <= 0.5 * static_time:
                 static_time -= off
             relax = max(relax, off)
